@@ -1,0 +1,38 @@
+# oaworkstation: `make run` starts the workstation on the simulated pool,
+# `make test` runs the whole suite headless. Both install what is missing first.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+
+.PHONY: run test test-slow bench install sysdeps screenshot clean
+
+install: $(STAMP)
+
+sysdeps:
+	@bash scripts/sysdeps.sh
+
+$(STAMP): pyproject.toml scripts/sysdeps.sh
+	@bash scripts/sysdeps.sh
+	@test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[test]'
+	@touch $(STAMP)
+
+run: install
+	@bash scripts/sysdeps.sh
+	$(VENV)/bin/oaw
+
+test: install
+	@bash scripts/sysdeps.sh
+	QT_QPA_PLATFORM=offscreen $(PY) -m pytest -q -p no:cacheprovider
+
+test-slow: install
+	QT_QPA_PLATFORM=offscreen OAW_SLOW=1 $(PY) -m pytest -q -p no:cacheprovider -m slow
+
+bench: install
+	@for b in benchmarks/bench_*.py; do echo "== $$b"; QT_QPA_PLATFORM=offscreen $(PY) $$b || exit 1; done
+
+screenshot: install
+	xvfb-run -a -s "-screen 0 1600x1000x24" $(VENV)/bin/oaw --screenshot docs/screenshot.png --quit-after 8
+
+clean:
+	rm -rf $(VENV) build *.egg-info

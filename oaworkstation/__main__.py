@@ -1,0 +1,3 @@
+from oaworkstation.cli import main
+
+raise SystemExit(main())

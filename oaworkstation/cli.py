@@ -1,0 +1,79 @@
+"""The `oaw` command line.
+
+Each subsystem owns its sub-command in its own module, exposing
+``register(subparsers)`` which adds a parser whose ``func(args) -> int`` runs it.
+Modules are imported lazily so `oaw --help` stays fast and a broken optional
+subsystem cannot take the others down. With no sub-command, `oaw` starts the GUI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# (sub-command, module exposing register(subparsers))
+SUBCOMMANDS: list[tuple[str, str]] = [
+    ("simulate", "oaworkstation.sim.cli"),
+    ("sonar", "oaworkstation.sensors.oculus.cli"),
+    ("zed", "oaworkstation.sensors.zed.cli"),
+    ("vehicle", "oaworkstation.sensors.mavlink.cli"),
+    ("stereo", "oaworkstation.vision.cli"),
+    ("calibrate", "oaworkstation.calibration.cli"),
+]
+
+
+class UsageError(Exception):
+    """A user mistake on the command line or in an input file: exit status 2."""
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="oaw",
+        description="Opto-acoustic workstation. Without a sub-command it starts the GUI "
+        "(on the simulated pool unless --config names real hardware).",
+    )
+    parser.add_argument("--config", help="settings file (TOML or JSON) for real hardware")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one setting, e.g. --set sonar.range_m=5")
+    parser.add_argument("--screenshot", help="save a screenshot of the main window to FILE")
+    parser.add_argument("--quit-after", type=float, default=None, metavar="SECONDS",
+                        help="quit the GUI after SECONDS (with --screenshot: take it then)")
+    parser.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = parser.add_subparsers(dest="command")
+    for name, module in SUBCOMMANDS:
+        if only is not None and name != only:
+            continue
+        importlib.import_module(module).register(sub)
+    return parser
+
+
+def _run_gui(args: argparse.Namespace) -> int:
+    from oaworkstation.gui.app import run  # the only place the GUI is imported
+
+    return run(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # Import only the sub-command that was asked for (fast start, isolated failures).
+    first = next((a for a in argv if not a.startswith("-")), None)
+    only = first if first in {n for n, _ in SUBCOMMANDS} else None
+    parser = build_parser(only=only) if only else build_parser(only="__none__")
+    if not only and any(a in ("-h", "--help") for a in argv):
+        parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.version:
+        from oaworkstation import __version__
+
+        print(__version__)
+        return 0
+    if args.command is None:
+        return _run_gui(args)
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"oaw {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130

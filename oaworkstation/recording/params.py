@@ -1,0 +1,12 @@
+"""Settings of session recording."""
+
+from oaworkstation.settings.schema import Param, declare
+
+SECTION = declare("recording", "Recording", [
+    Param("directory", str, "sessions", "where new sessions are created"),
+    Param("jpeg_quality", int, 90, "JPEG quality of stereo images", minimum=10, maximum=100),
+    Param("writer_threads", int, 2, "JPEG writer pool size", minimum=1, maximum=16),
+    Param("queue_frames", int, 256, "frames buffered before the drop policy applies", minimum=8,
+          maximum=100000),
+    Param("low_disk_mb", float, 2000.0, "warn below this free space", "MB", 0.0, 1e7),
+])

@@ -1,0 +1,112 @@
+"""One simulated pool scenario: world + rig + trajectory, the single ground truth.
+
+Every simulated device (sonar server, stereo camera, ArduSub vehicle) takes a
+PoolScenario and asks it for poses at simulation time t. Live devices in
+different processes agree on t without talking to each other: ``live_time``
+is wall-clock time modulo the trajectory's duration.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from oaworkstation.geometry.transforms import Transform
+from oaworkstation.sim import trajectory as traj
+from oaworkstation.sim.rig import Rig
+from oaworkstation.sim.world import PoolWorld, make_pool_world
+
+PRESETS = ("pool-calibration", "pool-survey", "approach")
+DEFAULT_DURATION_S = {"pool-calibration": 60.0, "pool-survey": 60.0, "approach": 30.0}
+
+
+@dataclass
+class PoolScenario:
+    world: PoolWorld
+    rig: Rig
+    trajectory: traj.Trajectory
+    preset: str = "custom"
+    seed: int = 0
+    sonar_range_m: float = 2.0
+
+    @classmethod
+    def from_preset(cls, preset: str = "pool-calibration", seed: int = 0, duration_s: float | None = None,
+                    rig: Rig | None = None, world: PoolWorld | None = None) -> "PoolScenario":
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        duration = DEFAULT_DURATION_S[preset] if duration_s is None else float(duration_s)
+        if not duration > 0:
+            raise ValueError(f"duration must be positive, got {duration_s}")
+        rig = rig or Rig()
+        world = world or make_pool_world(seed=seed)
+        if preset == "pool-calibration":
+            tr = traj.fixed_stations(world, rig, duration_s=duration, seed=seed)
+        elif preset == "pool-survey":
+            tr = traj.lawnmower(world, rig, duration_s=duration, seed=seed)
+        else:
+            tr = traj.approach(world, rig, duration_s=duration, seed=seed)
+        return cls(world=world, rig=rig, trajectory=tr, preset=preset, seed=seed)
+
+    @property
+    def duration(self) -> float:
+        return self.trajectory.duration
+
+    # poses at simulation time t ---------------------------------------------
+    def body_to_world(self, t: float) -> Transform:
+        return self.trajectory.body_to_world(t)
+
+    def camera_to_world(self, t: float) -> Transform:
+        return self.trajectory.body_to_world(t) @ self.rig.camera_to_body
+
+    def right_camera_to_world(self, t: float) -> Transform:
+        return self.camera_to_world(t) @ self.rig.right_from_left.inverse()
+
+    def sonar_to_world(self, t: float) -> Transform:
+        return self.camera_to_world(t) @ self.rig.sonar_to_camera
+
+    def camera_to_world_matrices(self, ts) -> np.ndarray:
+        return self.trajectory.body_to_world_matrices(ts) @ self.rig.camera_to_body.matrix
+
+    def depth_m(self, t: float) -> float:
+        """Vehicle depth below the water surface (positive down)."""
+        return float(self.world.water_surface_z_m - self.trajectory.body_state([t])[0][0, 2])
+
+    def attitude_rpy(self, t: float) -> np.ndarray:
+        """(roll, pitch, yaw) radians, NED, as ArduSub reports; yaw in [-pi, pi)."""
+        rpy = self.trajectory.body_state([t])[1][0].copy()
+        rpy[2] = (rpy[2] + np.pi) % (2 * np.pi) - np.pi
+        return rpy
+
+    def is_still(self, t: float) -> bool:
+        return self.trajectory.station_at(t) >= 0
+
+    @staticmethod
+    def live_time_of(duration: float, wall_time_s: float | None = None) -> float:
+        return (time.time() if wall_time_s is None else wall_time_s) % duration
+
+    def live_time(self, wall_time_s: float | None = None) -> float:
+        """Simulation time for a live twin: shared by every process without coordination."""
+        return self.live_time_of(self.duration, wall_time_s)
+
+    # ground truth files -----------------------------------------------------
+    def ground_truth_dict(self, resolution: str = "VGA") -> dict:
+        d = {"schema_version": 1, "preset": self.preset, "seed": self.seed,
+             "duration_s": self.duration, "sonar_range_m": self.sonar_range_m}
+        d.update(self.world.to_dict())
+        d.update(self.rig.to_dict(resolution))
+        d["stations"] = [{"station": s, "start_s": a, "end_s": b}
+                         for s, a, b in self.trajectory.station_intervals()]
+        return d
+
+    def write_ground_truth(self, out_dir: Path, resolution: str = "VGA") -> None:
+        """ground_truth/world.json and ground_truth/trajectory.csv (atomic writes)."""
+        gt = Path(out_dir) / "ground_truth"
+        gt.mkdir(parents=True, exist_ok=True)
+        tmp = gt / "world.json.part"
+        tmp.write_text(json.dumps(self.ground_truth_dict(resolution), indent=1))
+        tmp.replace(gt / "world.json")
+        self.trajectory.write_camera_csv(gt / "trajectory.csv", self.rig.camera_to_body)
