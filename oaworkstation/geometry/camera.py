@@ -81,14 +81,37 @@ def project(points_camera: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarr
                      intrinsics.fy * d[..., 1] + intrinsics.cy], axis=-1)
 
 
-def undistort_normalized(pixels: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
-    """Pixels (N, 2) -> normalised undistorted image coordinates (N, 2)."""
-    import cv2
+def undistort_normalized(pixels: np.ndarray, intrinsics: CameraIntrinsics, iterations: int = 20) -> np.ndarray:
+    """Pixels (N, 2) -> normalised undistorted image coordinates (N, 2).
 
-    px = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
-    out = cv2.undistortPointsIter(px, intrinsics.matrix, intrinsics.dist_coeffs, None, None,
-                                  (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12))
-    return out.reshape(np.asarray(pixels).shape)
+    Newton's method on the distortion model with its analytic 2x2 Jacobian:
+    converges to ~1e-12 in a few steps for any realistic lens, where OpenCV's
+    fixed-point iteration stalls at strong pincushion (flat ports).
+    """
+    px = np.asarray(pixels, dtype=np.float64)
+    k1, k2, p1, p2, k3 = intrinsics.distortion
+    xd = np.stack([(px[..., 0] - intrinsics.cx) / intrinsics.fx, (px[..., 1] - intrinsics.cy) / intrinsics.fy],
+                  axis=-1)
+    if not any(intrinsics.distortion):
+        return xd
+    xy = xd.copy()
+    for _ in range(iterations):
+        x, y = xy[..., 0], xy[..., 1]
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
+        err = distort_normalized(xy, intrinsics.distortion) - xd
+        j00 = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
+        j01 = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
+        j10 = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
+        j11 = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
+        det = j00 * j11 - j01 * j10
+        dx = (j11 * err[..., 0] - j01 * err[..., 1]) / det
+        dy = (-j10 * err[..., 0] + j00 * err[..., 1]) / det
+        xy = xy - np.stack([dx, dy], axis=-1)
+        if np.nanmax(np.abs(err)) < 1e-14:
+            break
+    return xy
 
 
 def pixel_rays(pixels: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
