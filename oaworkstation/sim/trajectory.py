@@ -223,16 +223,23 @@ def fixed_stations(world: PoolWorld, rig: Rig, duration_s: float = 60.0, n_stati
     centre = tops[:, :2].mean(axis=0)
     states: list[np.ndarray] = []
     tries = 0
-    heights = np.linspace(0.45, 0.80, n_stations)
-    rng.shuffle(heights)
+    # stratified distances so the stations really differ in range; heights follow
+    # (the 20-degree vertical aperture ties the height to the distance)
+    distances = np.linspace(1.0, 1.5, n_stations)
+    rng.shuffle(distances)
+    height_fraction = np.linspace(0.0, 1.0, n_stations)
+    rng.shuffle(height_fraction)
     while len(states) < n_stations:
         tries += 1
         if tries > 20000:
             raise RuntimeError(f"could not find {n_stations} stations seeing all cylinders (seed {seed})")
         k = len(states)
         beta = rng.uniform(-np.pi, np.pi)
-        dist = rng.uniform(0.75, 1.45)
-        h_cam = heights[k] + rng.uniform(-0.05, 0.05)
+        dist = distances[k] + rng.uniform(-0.04, 0.04)
+        # feasible camera heights grow with distance (measured: 0.45 m at 1.0 m, 0.75 m at 1.5 m)
+        h_max = 0.45 + 0.6 * (dist - 1.0)
+        q = np.clip(height_fraction[k] + rng.uniform(-0.15, 0.15), 0.0, 1.0)
+        h_cam = 0.34 + q * (h_max - 0.34)
         xy = centre - dist * np.array([np.cos(beta), np.sin(beta)])
         if not _in_tank(world, xy):
             continue
@@ -320,14 +327,15 @@ def approach(world: PoolWorld, rig: Rig, target_id: int = 1, duration_s: float =
     """Approach a cylinder head-on from far to close (the pilot-assist scenario)."""
     rng = np.random.default_rng(seed)
     top = world.cylinder(target_id).top_center_world
-    centre = world.plate_center_world[:2]
-    direction = top[:2] - centre
-    direction = direction / (np.linalg.norm(direction) + 1e-9)
-    beta = np.arctan2(-direction[1], -direction[0]) + rng.uniform(-0.3, 0.3)
-    u = np.array([np.cos(beta), np.sin(beta)])  # from target towards start
-    for d0 in np.linspace(start_distance_m, end_distance_m + 0.3, 20):
-        if _in_tank(world, top[:2] + d0 * u, margin=0.25):
-            break
+    # start from the side with the most room (the tank's long axis), jittered by the seed
+    best = None
+    for beta in np.radians([180.0, 0.0, 90.0, -90.0]) + rng.uniform(-0.25, 0.25):
+        u = np.array([np.cos(beta), np.sin(beta)])
+        room = max((d for d in np.linspace(end_distance_m + 0.3, start_distance_m, 30)
+                    if _in_tank(world, top[:2] + d * u, margin=0.25)), default=0.0)
+        if best is None or room > best[0]:
+            best = (room, u)
+    d0, u = best
     start_xy, end_xy = top[:2] + d0 * u, top[:2] + end_distance_m * u
     yaw = np.arctan2(-u[0], -u[1])
     a = np.array([start_xy[0], start_xy[1], 0.9, 0.0, 0.0, yaw])
