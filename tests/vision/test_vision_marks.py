@@ -42,7 +42,8 @@ def test_editing_and_observers():
     assert c.confirmed and c.target == 5 and ms.get("sonar", 11, 3) is None
     assert ms.targets() == [1, 5]
     assert seen == [4, 3, 3]
-    assert [m.key for m in ms.select(sensor="sonar", confirmed=True)] == [("sonar", 11, 5)]
+    assert sorted(m.key for m in ms.select(sensor="sonar", confirmed=True)) == [("sonar", 10, 1), ("sonar", 11, 5)]
+    assert ms.select(sensor="sonar", confirmed=False) == []
     with pytest.raises(MarksError):
         ms.confirm("left", 99, 1)
     with pytest.raises(MarksError, match="image mark"):
