@@ -5,7 +5,7 @@
 set -u
 PKGS="python3-venv libusb-1.0-0 libgl1 libegl1 libvulkan1 mesa-vulkan-drivers libxkbcommon0 libxkbcommon-x11-0
 libxcb1 libxcb-icccm4 libxcb-image0 libxcb-keysyms1 libxcb-randr0 libxcb-render-util0 libxcb-xinerama0
-libxcb-xfixes0 libxcb-shape0 libxcb-cursor0 libxcb-xkb1 libdbus-1-3 libfontconfig1 libglib2.0-0 xvfb"
+libxcb-xfixes0 libxcb-shape0 libxcb-cursor0 libxcb-xkb1 libdbus-1-3 libfontconfig1 libglib2.0-0 xvfb ${OAW_SYSDEPS_EXTRA:-}"
 if ! command -v dpkg-query >/dev/null 2>&1; then
   echo "sysdeps: not a Debian/Ubuntu system; install the equivalents of: $(echo $PKGS)" >&2
   exit 0
