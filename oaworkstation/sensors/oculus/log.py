@@ -1,0 +1,280 @@
+"""Sonar logs: the `.oculus` container (ViewPoint layout) and raw TCP streams.
+
+`.oculus` layout (natural C alignment, see oculus-protocol.md): a 48-byte LogHeader,
+then per record a 40-byte LogItem and its payload; record type 10 holds one network
+message verbatim. Times:
+
+- ``LogItem.time`` is the host wall-clock receive time in seconds since the Unix epoch;
+- ``LogHeader.time`` is the wall clock when the file was opened and ``LogHeader.key``
+  (unused while ``encryption`` is 0) holds the host monotonic clock at that same
+  instant, in nanoseconds. A record's monotonic stamp is
+  ``key + (item wall ns - header wall ns)``, so receive times keep both clocks.
+
+The writer appends each record with one write and flushes it, so a killed recorder
+leaves a file readable up to its last whole record; the reader stops quietly at a
+torn tail and resynchronises on the 0xAABBCCDD item marker after corruption.
+
+Raw streams (the bytes as the sonar sent them) carry no receive times: their pings
+get ``Stamp(0, 0)``; their order in the file is the only time information.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import struct
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO, Iterator
+
+from oaworkstation.sensors.oculus import codec
+from oaworkstation.sensors.oculus.stream import StreamParser
+from oaworkstation.sensors.oculus.types import ReceivedPing
+from oaworkstation.sim.clock import Stamp
+
+log = logging.getLogger(__name__)
+
+FILE_MAGIC = 0x11223344
+ITEM_MAGIC = 0xAABBCCDD
+ITEM_MAGIC_BYTES = struct.pack("<I", ITEM_MAGIC)
+LOG_HEADER = struct.Struct("<II16sHH4xqd")  # 48
+LOG_ITEM = struct.Struct("<IIHH4xdH2xII4x")  # 40
+assert LOG_HEADER.size == 48 and LOG_ITEM.size == 40
+
+RT_SETTINGS = 1
+RT_OCULUS_SONAR = 10
+RT_VIEW_INFO = 500
+MAX_RECORD = codec.MAX_PAYLOAD + 1024
+
+__all__ = ["LogError", "LogHeader", "LogRecord", "OculusLogWriter", "ReceivedPing", "is_oculus_log",
+           "read_log_header", "iter_records", "read_messages", "read_pings"]
+
+
+class LogError(ValueError):
+    """A sonar log that cannot be read; the message names the file and the byte offset."""
+
+
+@dataclass(frozen=True)
+class LogHeader:
+    size_header: int
+    source: str
+    version: int
+    encryption: int
+    monotonic_ns: int
+    wall_time_s: float
+
+
+@dataclass(frozen=True)
+class LogRecord:
+    type: int
+    version: int
+    wall_time_s: float
+    payload: bytes
+    offset: int  # byte offset of the LogItem in the file
+
+
+def is_oculus_log(path: str | Path) -> bool:
+    with open(path, "rb") as fh:
+        head = fh.read(4)
+    return len(head) == 4 and struct.unpack("<I", head)[0] == FILE_MAGIC
+
+
+def _read_header(fh: BinaryIO, path: Path) -> LogHeader:
+    raw = fh.read(LOG_HEADER.size)
+    if len(raw) < LOG_HEADER.size:
+        raise LogError(f"{path}: {len(raw)} bytes, too short for the 48-byte .oculus LogHeader")
+    magic, size, source, version, enc, key, t = LOG_HEADER.unpack(raw)
+    if magic != FILE_MAGIC:
+        raise LogError(f"{path}: fileHeader 0x{magic:08X} is not 0x{FILE_MAGIC:08X} (not an .oculus log)")
+    if size < LOG_HEADER.size or size > 4096:
+        raise LogError(f"{path}: LogHeader.sizeHeader {size} is implausible")
+    if enc != 0:
+        raise LogError(f"{path}: encrypted .oculus logs (encryption {enc}) are not supported")
+    fh.seek(size)
+    return LogHeader(size, source.split(b"\0", 1)[0].decode("ascii", "replace"), version, enc, key, t)
+
+
+def read_log_header(path: str | Path) -> LogHeader:
+    path = Path(path)
+    with open(path, "rb") as fh:
+        return _read_header(fh, path)
+
+
+def iter_records(path: str | Path) -> Iterator[LogRecord]:
+    """Every whole record of an .oculus log, in file order (payloads decompressed)."""
+    path = Path(path)
+    with open(path, "rb") as fh:
+        _read_header(fh, path)
+        while True:
+            pos = fh.tell()
+            item = fh.read(LOG_ITEM.size)
+            if not item:
+                return
+            if len(item) < LOG_ITEM.size:
+                log.warning("%s: torn LogItem at byte %d (recording interrupted); stopping there", path, pos)
+                return
+            magic, size_header, rtype, version, t, compression, orig, psize = LOG_ITEM.unpack(item)
+            if magic != ITEM_MAGIC or not LOG_ITEM.size <= size_header <= 4096 or psize > MAX_RECORD:
+                nxt = _resync(fh, pos + 1)
+                if nxt is None:
+                    log.warning("%s: corrupt LogItem at byte %d and no later record; stopping", path, pos)
+                    return
+                log.warning("%s: corrupt LogItem at byte %d; resynchronised at byte %d", path, pos, nxt)
+                fh.seek(nxt)
+                continue
+            if size_header > LOG_ITEM.size:
+                fh.seek(pos + size_header)
+            payload = fh.read(psize)
+            if len(payload) < psize:
+                log.warning("%s: torn record at byte %d (recording interrupted); stopping there", path, pos)
+                return
+            if compression == 1:
+                try:
+                    payload = zlib.decompress(payload[4:])  # qCompress: u32 big-endian size + zlib
+                except zlib.error as exc:
+                    log.warning("%s: record at byte %d: bad qCompress payload (%s); skipped", path, pos, exc)
+                    continue
+            elif compression != 0:
+                log.warning("%s: record at byte %d: unknown compression %d; skipped", path, pos, compression)
+                continue
+            yield LogRecord(rtype, version, t, payload, pos)
+
+
+def _resync(fh: BinaryIO, start: int) -> int | None:
+    fh.seek(start)
+    carry = b""
+    base = start
+    while True:
+        block = fh.read(1 << 20)
+        if not block:
+            return None
+        data = carry + block
+        i = data.find(ITEM_MAGIC_BYTES)
+        if i >= 0:
+            return base - len(carry) + i
+        carry = data[-3:]
+        base += len(block)
+
+
+def read_messages(path: str | Path) -> Iterator[tuple[bytes, Stamp]]:
+    """(message bytes, receive stamp) for every network message in a log or raw stream."""
+    path = Path(path)
+    if not path.is_file():
+        raise LogError(f"{path}: no such sonar log")
+    if is_oculus_log(path):
+        hdr = read_log_header(path)
+        wall0_ns = int(round(hdr.wall_time_s * 1e9))
+        for rec in iter_records(path):
+            if rec.type != RT_OCULUS_SONAR:
+                continue
+            wall_ns = int(round(rec.wall_time_s * 1e9))
+            mono_ns = hdr.monotonic_ns + (wall_ns - wall0_ns) if hdr.monotonic_ns else 0
+            yield rec.payload, Stamp(mono_ns, wall_ns)
+    else:
+        parser = StreamParser()
+        zero = Stamp(0, 0)
+        with open(path, "rb") as fh:
+            while True:
+                chunk = fh.read(1 << 20)
+                if not chunk:
+                    break
+                for m in parser.feed(chunk):
+                    yield m.data, zero
+        if parser.stats.malformed or parser.stats.garbage_bytes:
+            log.warning("%s: %d malformed headers, %d garbage bytes skipped", path, parser.stats.malformed,
+                        parser.stats.garbage_bytes)
+
+
+def read_pings(path: str | Path) -> Iterator[ReceivedPing]:
+    """Every valid SimplePingResult of an .oculus log or a raw stream, in order, with its stamp."""
+    path = Path(path)
+    for data, stamp in read_messages(path):
+        if len(data) < codec.HEADER_SIZE or data[:2] != codec.MAGIC:
+            log.warning("%s: a record that is not an Oculus message; skipped", path)
+            continue
+        try:
+            h = codec.Header.decode(data)
+            if h.msg_id != codec.MSG_SIMPLE_PING_RESULT:
+                continue
+            ping = codec.SimplePing.decode(data, h)
+        except codec.ProtocolError as exc:
+            log.warning("%s: malformed ping skipped: %s", path, exc)
+            continue
+        yield ReceivedPing(ping, stamp, data)
+
+
+class OculusLogWriter:
+    """Append network messages verbatim with their receive time to an .oculus log.
+
+    Each record goes out in one write followed by a flush, so a killed process leaves
+    every whole record readable. ``atomic=True`` (batch writers) writes ``name.part``
+    and renames it on :meth:`close`, so an unfinished file never has the final name.
+    """
+
+    def __init__(self, path: str | Path, *, start: Stamp | None = None, atomic: bool = False,
+                 fsync_interval_s: float | None = 2.0):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.atomic = atomic
+        self._target = self.path.with_name(self.path.name + ".part") if atomic else self.path
+        if start is None:
+            start = Stamp(time.monotonic_ns(), time.time_ns())
+        self.start = start
+        self.records = 0
+        self.bytes = 0
+        self._fsync_interval = fsync_interval_s
+        self._last_sync = time.monotonic()
+        self._fh: BinaryIO | None = open(self._target, "wb")
+        header = LOG_HEADER.pack(FILE_MAGIC, LOG_HEADER.size, b"Oculus", 1, 0, start.monotonic_ns,
+                                 start.wall_ns * 1e-9)
+        self._write(header)
+
+    def _write(self, data: bytes) -> None:
+        if self._fh is None:
+            raise ValueError(f"{self.path}: log already closed")
+        self._fh.write(data)
+        self._fh.flush()
+        self.bytes += len(data)
+        if self._fsync_interval is not None and time.monotonic() - self._last_sync > self._fsync_interval:
+            os.fsync(self._fh.fileno())
+            self._last_sync = time.monotonic()
+
+    def write_message(self, message: bytes, stamp: Stamp | None = None, record_type: int = RT_OCULUS_SONAR) -> None:
+        """One network message (or other record payload) with its host receive time."""
+        if stamp is None:
+            stamp = Stamp(time.monotonic_ns(), time.time_ns())
+        # wall time derived from the monotonic stamp keeps both clocks consistent on read-back
+        wall_ns = self.start.wall_ns + (stamp.monotonic_ns - self.start.monotonic_ns)
+        item = LOG_ITEM.pack(ITEM_MAGIC, LOG_ITEM.size, record_type, 1, wall_ns * 1e-9, 0, len(message),
+                             len(message))
+        self._write(item + bytes(message))
+        self.records += 1
+
+    def close(self) -> None:
+        if self._fh is None:
+            return
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self._fh.close()
+        self._fh = None
+        if self.atomic:
+            self._target.replace(self.path)
+
+    def abort(self) -> None:
+        """Close and remove an atomic writer's unfinished .part file."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+        if self.atomic:
+            self._target.unlink(missing_ok=True)
+
+    def __enter__(self) -> "OculusLogWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None and self.atomic:
+            self.abort()
+        else:
+            self.close()
