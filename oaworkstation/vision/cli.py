@@ -1,0 +1,134 @@
+"""`oaw stereo ...`: underwater stereo calibration and the calibration session's marks.
+
+- `oaw stereo calibrate --left GLOB --right GLOB --board chessboard:COLSxROWS|charuco:COLSxROWS
+  --square-size S --out DIR` writes DIR/stereo_calibration.json (the `oaw zed info` format
+  plus rms_left, rms_right, rms_stereo and per-frame RMS).
+- `oaw stereo marks SESSION` detects the opto-acoustic targets automatically in a session
+  (both sensors, at still stations) and writes SESSION/marks.json for the operator to confirm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("stereo", help="underwater stereo calibration and target marks",
+                       description="Stereo camera tools: calibrate in water from board images; "
+                                   "detect the opto-acoustic targets of a calibration session.")
+    ssub = p.add_subparsers(dest="stereo_command")
+    c = ssub.add_parser("calibrate", help="calibrate both cameras and the pair from board images",
+                        description="Calibrate the ZED2 in water (paper 5.2) from left/right images of a "
+                                    "chessboard or ChArUco board; writes DIR/stereo_calibration.json.")
+    c.add_argument("--left", required=True, metavar="GLOB", help="left images, e.g. 'cal/left/*.png'")
+    c.add_argument("--right", required=True, metavar="GLOB", help="right images (paired in sorted order)")
+    c.add_argument("--board", required=True, metavar="KIND:COLSxROWS",
+                   help="chessboard:COLSxROWS (inner corners) or charuco:COLSxROWS (squares)")
+    c.add_argument("--square-size", required=True, type=float, metavar="S", help="square side in metres")
+    c.add_argument("--marker-size", type=float, default=None, metavar="M",
+                   help="ChArUco marker side in metres (default 0.7 x square)")
+    c.add_argument("--dictionary", default=None, help="ChArUco ArUco dictionary (default DICT_4X4_250)")
+    c.add_argument("--legacy-pattern", action="store_true", help="ChArUco board made before OpenCV 4.6")
+    c.add_argument("--initial", type=Path, default=None, metavar="FILE",
+                   help="starting values (e.g. the factory calibration as `oaw zed info` prints it)")
+    c.add_argument("--max-frames", type=int, default=40, metavar="N", help="well-spread views to use (default 40)")
+    c.add_argument("--fix-k3", action="store_true", help="keep the k3 distortion term at its start value")
+    c.add_argument("--out", type=Path, default=Path("calib"), metavar="DIR",
+                   help="output folder (default calib/)")
+    c.set_defaults(func=run_calibrate)
+    m = ssub.add_parser("marks", help="detect the opto-acoustic targets of a session automatically",
+                        description="Synchronise sonar and stereo at still stations, detect the cylinders in "
+                                    "both sensors with proposed ids, and write SESSION/marks.json.")
+    m.add_argument("session", type=Path, metavar="SESSION")
+    m.add_argument("--tolerance", type=float, default=0.050, metavar="SECONDS",
+                   help="max sonar-stereo stamp difference of a pair (default 0.05)")
+    m.add_argument("--all-frames", action="store_true", help="also use pairs where the vehicle moves")
+    m.add_argument("--force", action="store_true", help="replace an existing marks.json")
+    m.set_defaults(func=run_marks)
+    p.set_defaults(func=lambda args: _no_command(p))
+
+
+def _no_command(parser: argparse.ArgumentParser) -> int:
+    from oaworkstation.cli import UsageError
+
+    raise UsageError("a sub-command is needed: calibrate or marks (see oaw stereo --help)")
+
+
+def _images(pattern: str, which: str) -> list[str]:
+    from oaworkstation.cli import UsageError
+
+    files = sorted(glob.glob(pattern))
+    files = [f for f in files if Path(f).is_file()]
+    if not files:
+        raise UsageError(f"--{which} {pattern!r}: no image files match")
+    return files
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    import cv2
+
+    from oaworkstation.cli import UsageError
+    from oaworkstation.vision.stereo_calibration import (BoardSpec, CalibrationInputError, StereoCalibration,
+                                                         calibrate_stereo, detect_views)
+
+    try:
+        board = BoardSpec.parse(args.board, args.square_size, args.marker_size, args.dictionary,
+                                args.legacy_pattern)
+    except CalibrationInputError as exc:
+        raise UsageError(str(exc)) from None
+    if args.max_frames < 3:
+        raise UsageError("--max-frames must be at least 3")
+    left, right = _images(args.left, "left"), _images(args.right, "right")
+    if len(left) != len(right):
+        raise UsageError(f"--left matches {len(left)} images but --right matches {len(right)}; "
+                         f"they are paired in sorted order and must match one to one")
+    first = cv2.imread(left[0], cv2.IMREAD_GRAYSCALE)
+    if first is None:
+        raise UsageError(f"{left[0]}: cannot be read as an image")
+    image_size = (first.shape[1], first.shape[0])
+    initial = None
+    if args.initial is not None:
+        try:
+            initial = StereoCalibration.load(args.initial)
+        except CalibrationInputError as exc:
+            raise UsageError(str(exc)) from None
+        if initial.image_size != image_size:
+            initial = StereoCalibration(initial.left.scaled(*image_size), initial.right.scaled(*image_size),
+                                        initial.rotation, initial.translation_m)
+    try:
+        views, skipped = detect_views(left, right, board, names=[Path(f).name for f in left])
+        print(f"stereo calibrate: board found in {len(views)} of {len(left)} stereo pairs", file=sys.stderr)
+        cal = calibrate_stereo(views, board, image_size, initial=initial, max_views=args.max_frames,
+                               fix_k3=args.fix_k3, skipped=skipped)
+    except CalibrationInputError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out {args.out}: cannot create it ({exc.strerror})") from None
+    out = args.out / "stereo_calibration.json"
+    cal.save(out)
+    print(json.dumps({"file": str(out), "frames_used": len(cal.frames_used), "rms_left": cal.rms_left,
+                      "rms_right": cal.rms_right, "rms_stereo": cal.rms_stereo, "fx_left": cal.left.fx,
+                      "baseline_m": cal.baseline_m}))
+    return 0
+
+
+def run_marks(args: argparse.Namespace) -> int:
+    from oaworkstation.cli import UsageError
+    from oaworkstation.vision.pipeline import PipelineError, detect_session_marks
+
+    if (args.session / "marks.json").exists() and not args.force:
+        raise UsageError(f"{args.session / 'marks.json'} exists (use --force to replace it)")
+    try:
+        marks = detect_session_marks(args.session, tolerance_s=args.tolerance,
+                                     stations_only=not args.all_frames, save=True)
+    except PipelineError as exc:
+        raise UsageError(str(exc)) from None
+    counts = {s: len(marks.select(sensor=s)) for s in ("sonar", "left", "right")}
+    print(json.dumps({"marks": str(args.session / "marks.json"), "pairs": len(marks.pairs), **counts}))
+    return 0
