@@ -34,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--dictionary", default=None, help="ChArUco ArUco dictionary (default DICT_4X4_250)")
     c.add_argument("--legacy-pattern", action="store_true", help="ChArUco board made before OpenCV 4.6")
     c.add_argument("--initial", type=Path, default=None, metavar="FILE",
-                   help="starting values (e.g. the factory calibration as `oaw zed info` prints it)")
+                   help="starting values: the factory SN<serial>.conf or a calibration JSON")
     c.add_argument("--max-frames", type=int, default=40, metavar="N", help="well-spread views to use (default 40)")
     c.add_argument("--fix-k3", action="store_true", help="keep the k3 distortion term at its start value")
     c.add_argument("--out", type=Path, default=Path("calib"), metavar="DIR",
@@ -72,7 +72,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     import cv2
 
     from oaworkstation.cli import UsageError
-    from oaworkstation.vision.stereo_calibration import (BoardSpec, CalibrationInputError, StereoCalibration,
+    from oaworkstation.sensors.zed.calibration import CalibrationError, load_calibration
+    from oaworkstation.vision.stereo_calibration import (BoardSpec, CalibrationInputError, StereoCalibrationResult,
                                                          calibrate_stereo, detect_views)
 
     try:
@@ -93,12 +94,13 @@ def run_calibrate(args: argparse.Namespace) -> int:
     initial = None
     if args.initial is not None:
         try:
-            initial = StereoCalibration.load(args.initial)
-        except CalibrationInputError as exc:
-            raise UsageError(str(exc)) from None
+            zed = load_calibration(args.initial)
+        except CalibrationError as exc:
+            raise UsageError(f"--initial: {exc}") from None
+        initial = StereoCalibrationResult.from_zed(zed)
         if initial.image_size != image_size:
-            initial = StereoCalibration(initial.left.scaled(*image_size), initial.right.scaled(*image_size),
-                                        initial.rotation, initial.translation_m)
+            initial = StereoCalibrationResult(initial.left.scaled(*image_size), initial.right.scaled(*image_size),
+                                              initial.rotation, initial.translation_m)
     try:
         views, skipped = detect_views(left, right, board, names=[Path(f).name for f in left])
         print(f"stereo calibrate: board found in {len(views)} of {len(left)} stereo pairs", file=sys.stderr)

@@ -239,8 +239,12 @@ def select_views(views: list[View], board: BoardSpec, image_size: tuple[int, int
 
 
 @dataclass
-class StereoCalibration:
-    """Intrinsics of both cameras and x_right = R x_left + T, with the fit's RMS errors (px)."""
+class StereoCalibrationResult:
+    """Intrinsics of both cameras and x_right = R x_left + T, with the fit's RMS errors (px).
+
+    The file it writes is the sensors/zed calibration format (what `oaw zed info`
+    prints, plus provenance and rms_*), so every loader of the workstation reads it.
+    """
 
     left: CameraIntrinsics
     right: CameraIntrinsics
@@ -262,37 +266,43 @@ class StereoCalibration:
     def baseline_m(self) -> float:
         return float(np.linalg.norm(self.translation_m))
 
-    def to_dict(self) -> dict[str, Any]:
-        """The format `oaw zed info` prints, plus the RMS figures and the frames."""
+    @property
+    def resolution(self) -> str | None:
         from oaworkstation.sim.rig import ZED_RESOLUTIONS
 
         w, h = self.image_size
-        resolution = next((k for k, (rw, rh, _) in ZED_RESOLUTIONS.items() if (rw, rh) == (w, h)), None)
+        return next((k for k, (rw, rh, _) in ZED_RESOLUTIONS.items() if (rw, rh) == (w, h)), None)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The format `oaw zed info` prints, plus the RMS figures, provenance and the frames."""
+        from oaworkstation.sensors.zed.calibration import CALIBRATION_FORMAT, CALIBRATION_SCHEMA_VERSION
+
+        w, h = self.image_size
 
         def cam(c: CameraIntrinsics) -> dict:
             return {"fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy, "distortion": list(c.distortion)}
 
-        return {"resolution": resolution, "image_size": [w, h], "left": cam(self.left), "right": cam(self.right),
-                "rotation": np.asarray(self.rotation).tolist(),
+        return {"format": CALIBRATION_FORMAT, "schema_version": CALIBRATION_SCHEMA_VERSION,
+                "resolution": self.resolution, "image_size": [w, h], "left": cam(self.left),
+                "right": cam(self.right), "rotation": np.asarray(self.rotation).tolist(),
                 "translation_m": [float(v) for v in self.translation_m],
                 "rms_left": self.rms_left, "rms_right": self.rms_right, "rms_stereo": self.rms_stereo,
+                "provenance": {"source": "oaw stereo calibrate", "medium": "water", "board": self.board,
+                               "frames_used": len(self.frames_used)},
                 "baseline_m": self.baseline_m, "per_frame": self.per_frame, "frames_used": self.frames_used,
-                "frames_skipped": self.frames_skipped, "board": self.board,
+                "frames_skipped": self.frames_skipped,
                 "extrinsics_convention": "x_right = R x_left + T (OpenCV), metres"}
 
+    def to_zed(self):
+        """As a sensors.zed.calibration.StereoCalibration (rectification, triangulation)."""
+        from oaworkstation.sensors.zed.calibration import StereoCalibration
+
+        return StereoCalibration.from_dict(self.to_dict(), source="oaw stereo calibrate")
+
     @classmethod
-    def from_dict(cls, d: dict, where: str = "calibration") -> "StereoCalibration":
-        """Read this format (or `oaw zed info`'s); image_size may sit at the top or per camera."""
-        try:
-            size = d.get("image_size") or d["left"]["image_size"]
-            left = CameraIntrinsics.from_dict(d["left"], image_size=size)
-            right = CameraIntrinsics.from_dict(d["right"], image_size=d["right"].get("image_size", size))
-            rot = np.asarray(d["rotation"], dtype=float).reshape(3, 3)
-            t = np.asarray(d["translation_m"], dtype=float).reshape(3)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise CalibrationInputError(f"{where}: not a stereo calibration ({exc!r} missing or malformed)") from None
-        return cls(left, right, rot, t, float(d.get("rms_left", "nan")), float(d.get("rms_right", "nan")),
-                   float(d.get("rms_stereo", "nan")))
+    def from_zed(cls, cal) -> "StereoCalibrationResult":
+        """Starting values from any calibration the workstation reads (factory SN.conf, JSON)."""
+        return cls(cal.left, cal.right, np.asarray(cal.rotation, float), np.asarray(cal.translation_m, float))
 
     def save(self, path: str | Path) -> None:
         path = Path(path)
@@ -303,20 +313,11 @@ class StereoCalibration:
             os.fsync(fh.fileno())
         tmp.replace(path)
 
-    @classmethod
-    def load(cls, path: str | Path) -> "StereoCalibration":
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise CalibrationInputError(f"{path}: cannot be read as JSON ({exc})") from None
-        return cls.from_dict(data, where=str(path))
-
 
 def calibrate_stereo(views: list[View], board: BoardSpec, image_size: tuple[int, int], *,
-                     initial: StereoCalibration | None = None, max_views: int = 40,
+                     initial: StereoCalibrationResult | None = None, max_views: int = 40,
                      fix_k3: bool = False, reject_factor: float = 3.0,
-                     skipped: Sequence[str] = ()) -> StereoCalibration:
+                     skipped: Sequence[str] = ()) -> StereoCalibrationResult:
     """Calibrate both cameras then the pair (all refined jointly) from detected views.
 
     Views whose stereo RMS exceeds ``reject_factor`` x the median are dropped and
@@ -380,7 +381,7 @@ def calibrate_stereo(views: list[View], board: BoardSpec, image_size: tuple[int,
                           "rms_right": float(e[1]), "rms_stereo": float(np.sqrt((e[0] ** 2 + e[1] ** 2) / 2)),
                           "distance_m": float(np.linalg.norm(np.asarray(tv).reshape(3)))})
     unused = [v.name for v in views if v not in chosen and not any(d.startswith(v.name + ":") for d in dropped)]
-    return StereoCalibration(
+    return StereoCalibrationResult(
         left, right, np.asarray(rot, float), np.asarray(t, float).reshape(3),
         rms_left=rms_l, rms_right=rms_r,
         rms_stereo=float(rms_s), per_frame=per_frame, frames_used=[v.name for v in chosen],

@@ -12,7 +12,7 @@ from oaworkstation.cli import main
 from oaworkstation.geometry.camera import CameraIntrinsics, project
 from oaworkstation.geometry.rotations import opk_to_matrix
 from oaworkstation.sim.rig import Rig
-from oaworkstation.vision.stereo_calibration import (BoardSpec, CalibrationInputError, StereoCalibration, View,
+from oaworkstation.vision.stereo_calibration import (BoardSpec, CalibrationInputError, StereoCalibrationResult, View,
                                                      calibrate_stereo, select_views)
 
 
@@ -54,7 +54,7 @@ def test_recovers_flat_port_model_from_factory_start():
     true_l, true_r = rig.underwater_intrinsics("VGA")
     fl, fr = rig.factory_intrinsics("VGA")
     board, views = _synthetic_views(rig)
-    init = StereoCalibration(fl, fr, np.eye(3), np.array([-0.12, 0.0, 0.0]))
+    init = StereoCalibrationResult(fl, fr, np.eye(3), np.array([-0.12, 0.0, 0.0]))
     cal = calibrate_stereo(views, board, (672, 376), initial=init, max_views=25)
     assert len(cal.frames_used) == 25 and len(cal.per_frame) == 25
     for est, true in ((cal.left, true_l), (cal.right, true_r)):
@@ -66,8 +66,10 @@ def test_recovers_flat_port_model_from_factory_start():
     d = cal.to_dict()
     assert d["resolution"] == "VGA" and d["image_size"] == [672, 376]
     assert set(d["left"]) == {"fx", "fy", "cx", "cy", "distortion"}
+    from oaworkstation.sensors.zed.calibration import StereoCalibration
     back = StereoCalibration.from_dict(json.loads(json.dumps(d)))
     assert back.left == cal.left and np.allclose(back.rotation, cal.rotation)
+    assert back.rms["rms_stereo"] == pytest.approx(cal.rms_stereo)
 
 
 def test_gross_view_is_rejected_and_selection_spreads():
