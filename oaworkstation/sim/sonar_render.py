@@ -1,0 +1,699 @@
+"""Oculus M750d polar image rendered from the simulated pool (seed paper section 6).
+
+The image is (n_ranges, n_beams): range bin i has its centre at
+``(i + 0.5) * range_resolution_m`` and beam k looks along ``bearings_deg[k]``
+(the asin-spaced table of ``geometry.sonar.oculus_like_bearings``).
+
+How a ping is formed (all vectorised, no Python loop over pixels):
+
+1. Rays. The fan is sampled on a grid of azimuth columns (uniform in sin(azimuth),
+   a quarter of the beam width apart, as a line array forms its beams) times
+   elevation rows over the vertical aperture (about 0.2 degree apart). Each ray
+   carries its solid angle and the two-way vertical beam pattern. This grid
+   depends only on the config and is cached.
+2. First hit of each ray on the plate / tank floor (z = 0), the tank walls
+   and the five cylinders (analytic ray-disk and ray-cylinder intersection).
+   Cylinders are tested only for the rays inside their angular window, and those
+   rays are re-cast 8 times finer in elevation so that the acoustic shadow edges
+   are sharp. A ray blocked by a cylinder returns nothing from the plate behind
+   it: that is the shadow.
+3. Energy. A surface element returns ``B(delta) sigma0(theta) dA / r^4``;
+   with ``dA = r^2 dOmega / cos(theta)`` a ray returns
+   ``B dOmega sigma0 / (r^2 cos theta)``, times two-way absorption.
+   ``sigma0 = mu * texture * cos^n(theta)`` (Lambert-like: n = 2 for the rough
+   plate, 3 for the smoother tank floor, the plate brighter and its texture
+   stronger). The texture is seeded by the world's seed (it belongs to the pool).
+4. Range bins. A ray stands for an elevation strip; its energy is spread
+   uniformly over the strip's range extent ``|dr/d delta| * d delta`` (the local
+   plane of the hit), accumulated exactly per bin with a second-difference
+   splat and two cumulative sums. So no bin is skipped however steep the
+   incidence: nothing aliases in range whatever the elevation step.
+5. Cylinder tops: distributed scatterers (see ``_disk_scatterers``).
+6. Beams: the column image is multiplied by speckle (seeded, exponential, so
+   that after the beam pattern it is correlated over a resolution cell), then
+   summed across columns with the horizontal beam pattern (a sparse matrix),
+   blurred along range by the pulse (Gaussian of FWHM = the datasheet range
+   resolution), plus additive noise power, then TVG (20 log r + 2 alpha r),
+   the gain and a soft compression to [0, 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.ndimage as ndi
+import scipy.sparse as sp
+
+from oaworkstation.geometry.sonar import M750D_HF, M750D_LF, M750D_MODES, SonarMode, oculus_like_bearings
+from oaworkstation.geometry.transforms import Transform
+from oaworkstation.sim.world import PoolWorld
+
+# --- acoustic model constants (relative units; the image is normalised) -------------
+PLATE_MU = 0.30           # plate backscatter strength (rough painted sheet: bright)
+PLATE_EXPONENT = 2.0      # Lambert: sigma0 ~ cos^2
+PLATE_TEXTURE_SIGMA = 0.55  # log-normal texture strength of the plate
+FLOOR_MU = 0.10           # tank floor (smoother concrete/liner: darker)
+FLOOR_EXPONENT = 3.0
+FLOOR_TEXTURE_SIGMA = 0.30
+WALL_MU = 0.12
+WALL_EXPONENT = 3.0
+CYLINDER_TOP_SIGMA = 3.0  # aluminium top/rim, per unit area: a strong, compact echo
+CYLINDER_SIDE_MU = 0.03   # machined side: smooth metal, little diffuse return
+NOISE_POWER = 4.0e-8      # additive receiver noise power (before TVG), relative units
+REFERENCE_POWER = 3.3e-5   # power (after TVG, gain 50 %) that maps to amplitude 1
+GAIN_DB_PER_PERCENT = 0.4  # gain_percent 0..100 -> -20..+20 dB around 50 %
+VERTICAL_SPAN = 0.8       # elevation rays over +-0.8 x the vertical aperture
+ELEVATION_STEP_DEG = 0.3
+FINE_ELEVATION_FACTOR = 8
+COLUMNS_PER_BEAMWIDTH = 3
+N_DISK_SCATTERERS = 256
+
+
+def absorption_db_per_m(frequency_hz: float) -> float:
+    """Fresh-water absorption at MHz frequencies (viscous term ~4.9e-4 f_kHz^2 dB/km)."""
+    f_khz = frequency_hz / 1e3
+    return 4.9e-4 * f_khz * f_khz / 1e3
+
+
+@dataclass(frozen=True)
+class SonarRenderConfig:
+    """What the sonar is set to for one ping (hashable: the geometry cache key)."""
+
+    mode: SonarMode = M750D_LF
+    range_m: float = 2.0
+    n_beams: int = 512
+    n_ranges: int | None = None
+    gain_percent: float = 50.0
+    speckle: bool = True
+    noise: bool = True
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.mode, SonarMode):
+            raise ValueError(f"SonarRenderConfig.mode must be a SonarMode (M750D_LF or M750D_HF), got {self.mode!r}")
+        r = float(self.range_m)
+        if not (math.isfinite(r) and self.mode.min_range_m <= r <= self.mode.max_range_m):
+            raise ValueError(f"SonarRenderConfig.range_m = {self.range_m} m is outside the {self.mode.name} mode's "
+                             f"{self.mode.min_range_m}..{self.mode.max_range_m} m")
+        object.__setattr__(self, "range_m", r)
+        if isinstance(self.n_beams, bool) or int(self.n_beams) != self.n_beams or not 2 <= int(self.n_beams) <= 4096:
+            raise ValueError(f"SonarRenderConfig.n_beams must be an integer in 2..4096, got {self.n_beams!r}")
+        object.__setattr__(self, "n_beams", int(self.n_beams))
+        if self.n_ranges is not None:
+            if isinstance(self.n_ranges, bool) or int(self.n_ranges) != self.n_ranges or not 2 <= int(self.n_ranges) <= 20000:
+                raise ValueError(f"SonarRenderConfig.n_ranges must be None or an integer in 2..20000, "
+                                 f"got {self.n_ranges!r}")
+            object.__setattr__(self, "n_ranges", int(self.n_ranges))
+        g = float(self.gain_percent)
+        if not (math.isfinite(g) and 0.0 <= g <= 100.0):
+            raise ValueError(f"SonarRenderConfig.gain_percent must be in 0..100, got {self.gain_percent!r}")
+        object.__setattr__(self, "gain_percent", g)
+
+    @property
+    def resolved_n_ranges(self) -> int:
+        """n_ranges, or the datasheet range resolution's count of bins over range_m."""
+        if self.n_ranges is not None:
+            return self.n_ranges
+        return max(2, int(round(self.range_m / self.mode.range_resolution_m)))
+
+    @property
+    def range_resolution_m(self) -> float:
+        return self.range_m / self.resolved_n_ranges
+
+
+@dataclass
+class SonarImage:
+    """One rendered ping: intensity (n_ranges, n_beams) float32 in [0, 1]."""
+
+    intensity: np.ndarray
+    bearings_deg: np.ndarray
+    range_resolution_m: float
+    mode: SonarMode = field(default=M750D_LF)
+
+    @property
+    def n_ranges(self) -> int:
+        return int(self.intensity.shape[0])
+
+    @property
+    def n_beams(self) -> int:
+        return int(self.intensity.shape[1])
+
+    @property
+    def range_m(self) -> float:
+        return self.n_ranges * self.range_resolution_m
+
+    @property
+    def ranges_m(self) -> np.ndarray:
+        """Bin centres: (i + 0.5) * range_resolution_m."""
+        return (np.arange(self.n_ranges) + 0.5) * self.range_resolution_m
+
+    def samples(self, bits: int = 8) -> np.ndarray:
+        """The image as the sonar would send it: uint8 / uint16 / uint32 full scale."""
+        dtypes = {8: np.uint8, 16: np.uint16, 32: np.uint32}
+        if bits not in dtypes:
+            raise ValueError(f"bits must be 8, 16 or 32, got {bits!r}")
+        full = float(2 ** bits - 1)
+        x = np.clip(self.intensity.astype(np.float64), 0.0, 1.0) * full
+        return np.rint(x).astype(dtypes[bits])
+
+
+# --- config-only geometry (cached) -------------------------------------------------
+@dataclass
+class _FanGeometry:
+    n_ranges: int
+    bin_m: float
+    bearings_deg: np.ndarray
+    col_sin: np.ndarray          # (n_cols,) sin(azimuth) of each column, uniform
+    col_step: float              # spacing in sin(azimuth)
+    col_alpha: np.ndarray        # (n_cols,) azimuth, rad
+    delta: np.ndarray            # (n_elev,) elevation rows, rad
+    d_delta: float
+    dirs_sonar: np.ndarray       # (n_cols * n_elev, 3) unit ray directions in S
+    ddirs_sonar: np.ndarray      # (n_cols * n_elev, 3) d(direction)/d(elevation) * d(elevation) in S
+    adirs_sonar: np.ndarray      # (n_cols * n_elev, 3) d(direction)/d(azimuth) * d(azimuth) in S
+    ray_col: np.ndarray          # (n_cols * n_elev,) column index of each ray
+    ray_weight: np.ndarray       # (n_cols * n_elev,) B_v(delta) * dOmega
+    beam_matrix: sp.csr_matrix   # (n_beams, n_cols): horizontal two-way beam pattern
+    tvg: np.ndarray              # (n_ranges,) 20 log r + 2 alpha r, on power
+    blur_sigma_bins: float
+    absorption_np_per_m: float   # two-way power loss exponent: exp(-k r)
+    vertical_half_rad: float
+    disk_uv: np.ndarray          # (N, 2) unit-disk scatterer positions
+    disk_w: np.ndarray           # (N,) taper weights * area fraction (sum = effective area / (pi R^2))
+
+    @property
+    def n_cols(self) -> int:
+        return int(self.col_sin.size)
+
+    @property
+    def n_elev(self) -> int:
+        return int(self.delta.size)
+
+
+def vertical_pattern(delta_rad: np.ndarray, vertical_aperture_deg: float) -> np.ndarray:
+    """Two-way vertical beam pattern: flat-topped (super-Gaussian), -3 dB at +-aperture/2."""
+    half = math.radians(vertical_aperture_deg) / 2.0
+    return np.exp(-math.log(2.0) * (np.asarray(delta_rad) / half) ** 4)
+
+
+def _horizontal_pattern(ds: np.ndarray, fwhm_sin: float) -> np.ndarray:
+    """Two-way horizontal pattern of a line array vs. sin(azimuth) offset (Gaussian main lobe)."""
+    return np.exp(-4.0 * math.log(2.0) * (ds / fwhm_sin) ** 2)
+
+
+def _disk_scatterers(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Scatterer positions on the unit disk (Fermat spiral: even areal coverage) and weights.
+
+    Why distributed and symmetric: the calibration uses the cylinder's top centre as
+    the target point and the operator/detector marks the middle of the blob, so the
+    echo must peak and have its centroid at the top centre. A 90 mm aluminium disk at
+    1-2 m is only a few beams wide and ~20 range bins deep, and the beam pattern and
+    the pulse merge its rim glints into one spot. A single near-edge glint (the rim
+    facing the sonar) would put the echo ~R cos(grazing) ~ 35 mm (about 9 bins) short
+    of the top centre and bias the calibration's translation by that much. So the top
+    is a strong scatterer spread over the disk with a raised-cosine (Hann) taper in
+    radius, symmetric about the centre: its range profile has one maximum, at the
+    centre's range, and its centroid is there too (up to the small gradients of the
+    beam pattern and spreading across the disk, well under a bin).
+    """
+    k = np.arange(n) + 0.5
+    rho = np.sqrt(k / n)
+    theta = k * math.pi * (3.0 - math.sqrt(5.0))
+    uv = np.stack([rho * np.cos(theta), rho * np.sin(theta)], axis=1)
+    w = np.cos(0.5 * math.pi * rho) ** 2
+    w = w / n  # each point stands for pi R^2 / n of area; weights relative to pi R^2
+    return uv, w
+
+
+def _build_geometry(config: SonarRenderConfig) -> _FanGeometry:
+    mode = config.mode
+    n_ranges = config.resolved_n_ranges
+    bin_m = config.range_m / n_ranges
+    bearings = oculus_like_bearings(config.n_beams, mode.horizontal_aperture_deg)
+
+    bw = math.radians(mode.angular_resolution_deg)  # two-way -3 dB width at broadside, in sin space
+    half = math.radians(mode.horizontal_aperture_deg) / 2.0
+    s_max = min(math.sin(half) + 2.0 * bw, 0.999)
+    n_cols = int(math.ceil(2.0 * s_max / (bw / COLUMNS_PER_BEAMWIDTH))) + 1
+    col_sin = np.linspace(-s_max, s_max, n_cols)
+    col_step = float(col_sin[1] - col_sin[0])
+    col_alpha = np.arcsin(col_sin)
+
+    v_half = math.radians(mode.vertical_aperture_deg) / 2.0
+    span = 2.0 * VERTICAL_SPAN * math.radians(mode.vertical_aperture_deg)
+    n_elev = int(math.ceil(span / math.radians(ELEVATION_STEP_DEG)))
+    d_delta = span / n_elev
+    delta = -span / 2.0 + (np.arange(n_elev) + 0.5) * d_delta
+
+    a = col_alpha[:, None]
+    d = delta[None, :]
+    cd, sd = np.cos(d), np.sin(d)
+    sa, ca = np.sin(a), np.cos(a)
+    dirs = np.stack(np.broadcast_arrays(cd * sa, cd * ca, sd), axis=-1).reshape(-1, 3)
+    ddirs = np.stack(np.broadcast_arrays(-sd * sa, -sd * ca, cd), axis=-1).reshape(-1, 3) * d_delta
+    d_alpha = col_step / np.cos(col_alpha)  # uniform in sin -> d alpha = d s / cos alpha
+    da = d_alpha[:, None]
+    adirs = np.stack(np.broadcast_arrays(cd * ca * da, -cd * sa * da, 0.0 * cd * da), axis=-1).reshape(-1, 3)
+    weight = (vertical_pattern(delta, mode.vertical_aperture_deg)[None, :] * np.cos(delta)[None, :]
+              * d_delta * d_alpha[:, None]).reshape(-1)
+    ray_col = np.repeat(np.arange(n_cols), n_elev)
+
+    # horizontal beam pattern: beam k sums the columns near sin(bearing_k)
+    beam_sin = np.sin(np.radians(bearings))
+    reach = int(math.ceil(1.6 * bw / col_step))
+    centre = np.rint((beam_sin - col_sin[0]) / col_step).astype(int)
+    offs = np.arange(-reach, reach + 1)
+    cols = centre[:, None] + offs[None, :]
+    valid = (cols >= 0) & (cols < n_cols)
+    cols_c = np.clip(cols, 0, n_cols - 1)
+    # x (1 deg / beam width): the narrower HF beam has the higher directivity gain, so
+    # the bottom (an extended target) looks as bright in both modes
+    vals = _horizontal_pattern(col_sin[cols_c] - beam_sin[:, None], bw) * valid * (1.0 / mode.angular_resolution_deg)
+    rows = np.repeat(np.arange(config.n_beams), offs.size)
+    beam_matrix = sp.csr_matrix((vals.ravel().astype(np.float32), (rows, cols_c.ravel())),
+                                shape=(config.n_beams, n_cols))
+    beam_matrix.eliminate_zeros()
+
+    r = (np.arange(n_ranges) + 0.5) * bin_m
+    alpha_db = absorption_db_per_m(mode.frequency_hz)
+    tvg = r * r * 10.0 ** (2.0 * alpha_db * r / 10.0)
+    blur_sigma = (mode.range_resolution_m / bin_m) / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+
+    uv, w = _disk_scatterers(N_DISK_SCATTERERS)
+    return _FanGeometry(
+        n_ranges=n_ranges, bin_m=bin_m, bearings_deg=bearings, col_sin=col_sin, col_step=col_step,
+        col_alpha=col_alpha, delta=delta, d_delta=d_delta, dirs_sonar=dirs, ddirs_sonar=ddirs, adirs_sonar=adirs,
+        ray_col=ray_col, ray_weight=weight, beam_matrix=beam_matrix, tvg=tvg, blur_sigma_bins=blur_sigma,
+        absorption_np_per_m=2.0 * alpha_db * math.log(10.0) / 10.0, vertical_half_rad=v_half,
+        disk_uv=uv, disk_w=w)
+
+
+# --- backscatter texture of the bottom (part of the world) ---------------------------
+@dataclass
+class _Texture:
+    """Log-normal backscatter-strength field on a regular grid over world xy."""
+
+    origin_xy: np.ndarray
+    cell_m: float
+    values: np.ndarray  # (nx, ny) multiplicative strength, mean ~1
+
+    def lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        i = np.clip(((x - self.origin_xy[0]) / self.cell_m).astype(np.intp), 0, self.values.shape[0] - 1)
+        j = np.clip(((y - self.origin_xy[1]) / self.cell_m).astype(np.intp), 0, self.values.shape[1] - 1)
+        return self.values[i, j]
+
+
+def _make_texture(rng: np.random.Generator, origin_xy, size_xy, cell_m: float, sigma_log: float) -> _Texture:
+    nx = int(math.ceil(size_xy[0] / cell_m))
+    ny = int(math.ceil(size_xy[1] / cell_m))
+    field_ = np.zeros((nx, ny))
+    for scale_m, amp in ((0.01, 0.5), (0.04, 1.0), (0.15, 0.8)):  # grain, patches, large-scale variation
+        n = ndi.gaussian_filter(rng.standard_normal((nx, ny)), scale_m / cell_m, mode="wrap")
+        field_ += amp * n / max(float(n.std()), 1e-12)
+    field_ /= float(field_.std())
+    values = np.exp(sigma_log * field_ - 0.5 * sigma_log ** 2)
+    return _Texture(np.asarray(origin_xy, dtype=float), cell_m, values.astype(np.float64))
+
+
+# --- the renderer -----------------------------------------------------------------
+@dataclass
+class _Hits:
+    """First hits of the rays that returned something: their indices, range, strip extent, energy."""
+
+    index: np.ndarray
+    t: np.ndarray
+    extent: np.ndarray
+    energy: np.ndarray
+
+
+class SonarRenderer:
+    """Renders Oculus M750d pings of a PoolWorld; speckle/noise seeded by ``seed``.
+
+    Two renderers with the same world and seed produce the same sequence of images
+    for the same sequence of poses and configs (each ping draws fresh speckle).
+    """
+
+    def __init__(self, world: PoolWorld, seed: int = 0) -> None:
+        self.world = world
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x50A4]))
+        tex_rng = np.random.default_rng(np.random.SeedSequence([int(world.seed), 0x7E47]))
+        self._plate_tex = _make_texture(tex_rng, (0.0, 0.0), world.plate_size_m, 0.005, PLATE_TEXTURE_SIGMA)
+        self._floor_tex = _make_texture(tex_rng, world.tank_min_xy, world.tank_size_m[:2], 0.01,
+                                        FLOOR_TEXTURE_SIGMA)
+        ids, tops = world.cylinder_array()
+        self._cyl_top = tops.reshape(-1, 3)
+        self._cyl_r = np.array([c.radius_m for c in world.cylinders], dtype=float)
+        self._cyl_h = np.array([c.height_m for c in world.cylinders], dtype=float)
+        self._geometry: dict[tuple, _FanGeometry] = {}
+
+    # geometry cache ---------------------------------------------------------------
+    def geometry(self, config: SonarRenderConfig) -> _FanGeometry:
+        key = (config.mode, config.range_m, config.n_beams, config.resolved_n_ranges)
+        g = self._geometry.get(key)
+        if g is None:
+            g = self._geometry[key] = _build_geometry(config)
+        return g
+
+    # ray tracing ------------------------------------------------------------------
+    def _trace(self, origin: np.ndarray, dirs: np.ndarray, ddirs: np.ndarray, adirs: np.ndarray,
+               weight: np.ndarray, max_range: float, absorb: float, with_cylinders: bool,
+               keep: np.ndarray | None = None) -> _Hits:
+        """First hit of rays (world frame) on bottom, walls and (optionally) cylinders.
+
+        ``ddirs``/``adirs``: the change of direction across the ray's elevation and
+        azimuth cell; they give the strip's range extent on the local plane of the
+        hit. Rays that escape (water surface), fall beyond ``max_range`` or are not in
+        ``keep`` are dropped: the result is compacted and ``index`` says which rays remain.
+        """
+        w = self.world
+        ox, oy, oz = origin
+        dx, dy, dz = dirs[:, 0], dirs[:, 1], dirs[:, 2]
+        xmin, ymin = w.tank_min_xy
+        xmax, ymax = w.tank_max_xy
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # the sonar is inside the tank, so each bound has the sign of its direction
+            tx = np.abs((np.where(dx > 0, xmax, xmin) - ox) / dx)
+            ty = np.abs((np.where(dy > 0, ymax, ymin) - oy) / dy)
+            tz = np.abs((np.where(dz > 0, w.water_surface_z_m, 0.0) - oz) / dz)
+        t_wall = np.minimum(tx, ty)
+        hit_floor = (dz < 0) & (tz <= t_wall)
+        t = np.where(hit_floor, tz, t_wall)
+        alive = hit_floor | (t_wall < tz)  # otherwise the ray leaves through the water surface
+        alive &= t < max_range
+        if keep is not None:
+            alive &= keep
+        index = np.flatnonzero(alive)
+        t = t[index]
+        hit_floor = hit_floor[index]
+        d = dirs[index]
+        dd = ddirs[index]
+        da = adirs[index]
+        wall_x = (tx <= ty)[index]
+        # n . d, n . dd, n . da for the hit surface's normal (z for the floor, x or y for a wall)
+        axis = np.where(hit_floor, 2, np.where(wall_x, 0, 1))
+        rows = np.arange(index.size)
+        nd = d[rows, axis]
+        ndd = dd[rows, axis]
+        nda = da[rows, axis]
+        px = ox + t * d[:, 0]
+        py = oy + t * d[:, 1]
+        plate_w, plate_h = w.plate_size_m
+        on_plate = hit_floor & (px >= 0.0) & (px <= plate_w) & (py >= 0.0) & (py <= plate_h)
+        on_floor = hit_floor & ~on_plate
+        mu = np.where(on_plate, PLATE_MU, np.where(on_floor, FLOOR_MU, WALL_MU))
+        expo = np.where(on_plate, PLATE_EXPONENT, np.where(on_floor, FLOOR_EXPONENT, WALL_EXPONENT))
+        tex = np.ones(index.size)
+        tex[on_plate] = self._plate_tex.lookup(px[on_plate], py[on_plate])
+        tex[on_floor] = self._floor_tex.lookup(px[on_floor], py[on_floor])
+
+        if with_cylinders and self._cyl_top.size:
+            t_cyl, c_nd, c_ndd, c_nda, top_hit = self._cylinder_hits(origin, d, dd, da)
+            blocked = t_cyl < t
+            t = np.where(blocked, t_cyl, t)
+            nd = np.where(blocked, c_nd, nd)
+            ndd = np.where(blocked, c_ndd, ndd)
+            nda = np.where(blocked, c_nda, nda)
+            # the top disk's echo is the distributed-scatterer model; the side returns weakly
+            mu = np.where(blocked, np.where(top_hit, 0.0, CYLINDER_SIDE_MU), mu)
+            expo = np.where(blocked, 2.0, expo)
+            tex = np.where(blocked, 1.0, tex)
+
+        cos_inc = np.clip(np.abs(nd), 1e-6, 1.0)
+        energy = weight[index] * mu * tex * cos_inc ** (expo - 1.0) * np.exp(-absorb * t) / (t * t)
+        extent = t / cos_inc * np.hypot(ndd, nda)
+        return _Hits(index, t, extent, energy)
+
+    def _cylinder_hits(self, origin: np.ndarray, dirs: np.ndarray, ddirs: np.ndarray, adirs: np.ndarray):
+        """Nearest ray-cylinder hit (top disk or side) over all cylinders: t, n.d, n.dd, n.da, top?"""
+        c = self._cyl_top  # (m, 3)
+        rad = self._cyl_r[None, :]
+        z_top = c[None, :, 2]
+        z_base = z_top - self._cyl_h[None, :]
+        ox = origin[0] - c[None, :, 0]
+        oy = origin[1] - c[None, :, 1]
+        oz = origin[2]
+        dx, dy, dz = dirs[:, 0:1], dirs[:, 1:2], dirs[:, 2:3]
+        inf = np.inf
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_top = np.where(dz < -1e-12, (z_top - oz) / dz, inf)
+            top_ok = (t_top > 0) & ((ox + t_top * dx) ** 2 + (oy + t_top * dy) ** 2 <= rad * rad)
+            t_top = np.where(top_ok, t_top, inf)
+            a = dx * dx + dy * dy
+            b = 2.0 * (dx * ox + dy * oy)
+            cc = ox * ox + oy * oy - rad * rad
+            disc = b * b - 4.0 * a * cc
+            t_side = np.where(disc >= 0.0, (-b - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * a), inf)
+            z_side = oz + t_side * dz
+            side_ok = (t_side > 0) & (z_side >= z_base) & (z_side <= z_top)
+            t_side = np.where(side_ok, t_side, inf)
+        top_first = t_top <= t_side
+        t_each = np.minimum(t_top, t_side)  # (n, m)
+        k = np.argmin(t_each, axis=1)
+        rows = np.arange(dirs.shape[0])
+        t_best = t_each[rows, k]
+        top_hit = top_first[rows, k]
+        # side normal: radial, horizontal, at the hit point
+        tb = np.where(np.isfinite(t_best), t_best, 0.0)
+        nx = (ox[0, k] + tb * dirs[:, 0]) / self._cyl_r[k]
+        ny = (oy[0, k] + tb * dirs[:, 1]) / self._cyl_r[k]
+
+        def dot(v: np.ndarray) -> np.ndarray:
+            return np.where(top_hit, v[:, 2], nx * v[:, 0] + ny * v[:, 1])
+
+        return t_best, dot(dirs), dot(ddirs), dot(adirs), top_hit
+
+    def _cylinder_window_mask(self, g: _FanGeometry, world_to_sonar: Transform) -> np.ndarray:
+        """(n_cols, n_elev) cells whose rays may hit a cylinder (angular box + margin)."""
+        mask = np.zeros((g.n_cols, g.n_elev), dtype=bool)
+        if not self._cyl_top.size:
+            return mask
+        ang = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
+        ring = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (16, 2)
+        for top, r, h in zip(self._cyl_top, self._cyl_r, self._cyl_h):
+            rims = [np.column_stack([top[0] + 1.05 * r * ring[:, 0], top[1] + 1.05 * r * ring[:, 1],
+                                     np.full(16, z)]) for z in (top[2], top[2] - h)]
+            ps = world_to_sonar.apply(np.vstack(rims))
+            rng_ = np.linalg.norm(ps, axis=1)
+            if np.any(rng_ < 1e-3) or np.all(ps[:, 1] <= 0):
+                continue
+            s = ps[:, 0] / np.hypot(ps[:, 0], ps[:, 1])
+            el = np.arcsin(np.clip(ps[:, 2] / rng_, -1, 1))
+            c0 = int(np.floor((s.min() - g.col_sin[0]) / g.col_step)) - 1
+            c1 = int(np.ceil((s.max() - g.col_sin[0]) / g.col_step)) + 1
+            e0 = int(np.floor((el.min() - g.delta[0]) / g.d_delta)) - 1
+            e1 = int(np.ceil((el.max() - g.delta[0]) / g.d_delta)) + 1
+            c0, c1 = max(c0, 0), min(c1, g.n_cols - 1)
+            e0, e1 = max(e0, 0), min(e1, g.n_elev - 1)
+            if c0 <= c1 and e0 <= e1:
+                mask[c0:c1 + 1, e0:e1 + 1] = True
+        return mask
+
+    # rendering --------------------------------------------------------------------
+    def render(self, sonar_to_world: Transform, config: SonarRenderConfig | None = None) -> SonarImage:
+        """One ping seen from ``sonar_to_world`` (S: X right, Y forward, Z up)."""
+        config = SonarRenderConfig() if config is None else config
+        if not isinstance(config, SonarRenderConfig):
+            raise TypeError(f"config must be a SonarRenderConfig, got {type(config).__name__}")
+        if not isinstance(sonar_to_world, Transform):
+            raise TypeError(f"sonar_to_world must be a Transform, got {type(sonar_to_world).__name__}")
+        g = self.geometry(config)
+        origin = np.asarray(sonar_to_world.translation, dtype=float)
+        w = self.world
+        lo, hi = w.tank_min_xy, w.tank_max_xy
+        if not (lo[0] < origin[0] < hi[0] and lo[1] < origin[1] < hi[1] and 0.0 < origin[2] < w.water_surface_z_m):
+            raise ValueError(f"sonar_to_world puts the sonar at {np.round(origin, 3).tolist()} m, "
+                             f"outside the water of the tank")
+        rot = sonar_to_world.rotation
+        world_to_sonar = Transform(rot.T, -(rot.T @ origin))
+        max_range = config.range_m + g.bin_m
+
+        # coarse pass: every ray but those near cylinders, which are re-cast finer below
+        mask = self._cylinder_window_mask(g, world_to_sonar)
+        dirs = g.dirs_sonar @ rot.T
+        ddirs = g.ddirs_sonar @ rot.T
+        adirs = g.adirs_sonar @ rot.T
+        hits = self._trace(origin, dirs, ddirs, adirs, g.ray_weight, max_range, g.absorption_np_per_m,
+                           False, keep=~mask.reshape(-1))
+        strips = [(g.ray_col[hits.index], hits.t, hits.extent, hits.energy)]
+
+        # fine pass inside the cylinders' angular windows, with the cylinders
+        cells = np.flatnonzero(mask.reshape(-1))
+        if cells.size:
+            k = FINE_ELEVATION_FACTOR
+            ci, ei = np.divmod(cells, g.n_elev)
+            sub = (np.arange(k) + 0.5) / k - 0.5
+            delta = (g.delta[ei][:, None] + sub[None, :] * g.d_delta).reshape(-1)
+            alpha = np.repeat(g.col_alpha[ci], k)
+            d_alpha = g.col_step / np.cos(alpha)
+            step = g.d_delta / k
+            cd, sd, sa, ca = np.cos(delta), np.sin(delta), np.sin(alpha), np.cos(alpha)
+            fd = np.column_stack([cd * sa, cd * ca, sd]) @ rot.T
+            fdd = np.column_stack([-sd * sa * step, -sd * ca * step, cd * step]) @ rot.T
+            fda = np.column_stack([cd * ca * d_alpha, -cd * sa * d_alpha, np.zeros_like(cd)]) @ rot.T
+            fw = vertical_pattern(delta, config.mode.vertical_aperture_deg) * cd * step * d_alpha
+            fh = self._trace(origin, fd, fdd, fda, fw, max_range, g.absorption_np_per_m, True)
+            strips.append((np.repeat(ci, k)[fh.index], fh.t, fh.extent, fh.energy))
+
+        strips.extend(self._disk_strips(g, config, world_to_sonar, origin))
+        column_power = self._accumulate(g, strips)  # (n_cols, n_ranges) float32
+
+        if config.speckle:
+            column_power *= self._rng.standard_exponential(column_power.shape, dtype=np.float32)
+        if g.blur_sigma_bins > 0.05:  # the pulse: range resolution of the datasheet
+            column_power = ndi.gaussian_filter1d(column_power, g.blur_sigma_bins, axis=1, mode="constant",
+                                                 truncate=3.0)
+        beams = np.asarray(g.beam_matrix @ column_power)  # (n_beams, n_ranges)
+        if config.noise:
+            beams += np.float32(NOISE_POWER) * self._rng.standard_exponential(beams.shape, dtype=np.float32)
+        gain = 10.0 ** ((config.gain_percent - 50.0) * GAIN_DB_PER_PERCENT / 10.0)
+        np.maximum(beams, 0.0, out=beams)
+        beams *= (g.tvg * (gain / REFERENCE_POWER)).astype(np.float32)[None, :]
+        np.sqrt(beams, out=beams)  # amplitude
+        np.expm1(-beams, out=beams)
+        np.negative(beams, out=beams)  # soft knee 1 - exp(-a): monotonic, so peaks stay where they are
+        return SonarImage(np.ascontiguousarray(beams.T), g.bearings_deg.copy(), g.bin_m, config.mode)
+
+    def _disk_strips(self, g: _FanGeometry, config: SonarRenderConfig, world_to_sonar: Transform,
+                     origin: np.ndarray) -> list[tuple]:
+        """Distributed scatterers over each cylinder's top disk (see ``_disk_scatterers``)."""
+        if not self._cyl_top.size:
+            return []
+        m = self._cyl_top.shape[0]
+        n = g.disk_uv.shape[0]
+        pts = np.empty((m, n, 3))
+        pts[:, :, 0] = self._cyl_top[:, None, 0] + self._cyl_r[:, None] * g.disk_uv[None, :, 0]
+        pts[:, :, 1] = self._cyl_top[:, None, 1] + self._cyl_r[:, None] * g.disk_uv[None, :, 1]
+        pts[:, :, 2] = self._cyl_top[:, None, 2]
+        area = (np.pi * self._cyl_r ** 2)[:, None] * g.disk_w[None, :]
+        visible = np.broadcast_to((origin[2] > self._cyl_top[:, 2])[:, None], (m, n))  # top seen from above
+        ps = world_to_sonar.apply(pts.reshape(-1, 3))
+        r = np.linalg.norm(ps, axis=1)
+        horiz = np.hypot(ps[:, 0], ps[:, 1])
+        s = ps[:, 0] / np.maximum(horiz, 1e-12)
+        delta = np.arctan2(ps[:, 2], horiz)
+        bv = vertical_pattern(delta, config.mode.vertical_aperture_deg)
+        bv = np.where((np.abs(delta) <= VERTICAL_SPAN * math.radians(config.mode.vertical_aperture_deg))
+                      & (ps[:, 1] > 0) & visible.reshape(-1), bv, 0.0)
+        e = CYLINDER_TOP_SIGMA * area.reshape(-1) * bv / r ** 4 * np.exp(-g.absorption_np_per_m * r)
+        cpos = (s - g.col_sin[0]) / g.col_step
+        c0 = np.floor(cpos).astype(np.intp)
+        fc = cpos - c0
+        ok = (c0 >= 0) & (c0 + 1 < g.n_cols) & (e > 0)
+        c0, fc, r, e = c0[ok], fc[ok], r[ok], e[ok]
+        ext = np.full(r.shape, g.bin_m)  # a point: a one-bin box = linear interpolation between bins
+        return [(c0, r, ext, e * (1.0 - fc)), (c0 + 1, r, ext, e * fc)]
+
+    @staticmethod
+    def _accumulate(g: _FanGeometry, strips: list[tuple]) -> np.ndarray:
+        """Spread each strip's energy uniformly over [t - ext/2, t + ext/2] into range bins.
+
+        Exact per-bin integrals via a second-difference splat (two ramps per strip)
+        followed by two cumulative sums along range. Returns (n_cols, n_ranges) float32.
+        """
+        n = g.n_ranges
+        width = n + 3
+        cols = np.concatenate([s[0] for s in strips]).astype(np.intp)
+        t = np.concatenate([s[1] for s in strips])
+        ext = np.maximum(np.concatenate([s[2] for s in strips]), g.bin_m)
+        e = np.concatenate([s[3] for s in strips])
+        inv = 1.0 / g.bin_m
+        u0 = (t - 0.5 * ext) * inv
+        u1 = (t + 0.5 * ext) * inv
+        keep = (e > 0) & (u0 < n) & (u1 > 0)
+        cols, u0, u1, e = cols[keep], u0[keep], u1[keep], e[keep]
+        dens = e / (u1 - u0)
+        u = np.concatenate([np.clip(u0, 0.0, n + 1.0), np.clip(u1, 0.0, n + 1.0)])
+        dd = np.concatenate([dens, -dens])
+        m = np.floor(u).astype(np.intp)
+        f = u - m
+        idx = np.tile(cols * width, 2) + m
+        vf = dd * f
+        d2 = np.bincount(np.concatenate([idx, idx + 1]), weights=np.concatenate([dd - vf, vf]),
+                         minlength=g.n_cols * width).reshape(g.n_cols, width)
+        np.cumsum(d2, axis=1, out=d2)
+        np.cumsum(d2, axis=1, out=d2)  # d2[:, k] = integral of the density up to bin edge k + 1
+        power = np.empty((g.n_cols, n), dtype=np.float32)
+        power[:, 0] = d2[:, 0]
+        np.subtract(d2[:, 1:n], d2[:, :n - 1], out=power[:, 1:])
+        np.maximum(power, 0.0, out=power)
+        return power
+
+
+# --- eyeballing -------------------------------------------------------------------
+def polar_to_fan_image(image: SonarImage, width_px: int = 800) -> np.ndarray:
+    """The polar image resampled into a Cartesian fan (uint8 grey, sonar at bottom centre)."""
+    rmax = image.range_m
+    half = math.radians(float(np.max(np.abs(image.bearings_deg))))
+    x_half = rmax * math.sin(half)
+    scale = width_px / (2.0 * x_half)
+    height_px = int(math.ceil(rmax * scale))
+    xs = (np.arange(width_px) + 0.5) / scale - x_half
+    ys = rmax - (np.arange(height_px) + 0.5) / scale
+    xg, yg = np.meshgrid(xs, ys)
+    r = np.hypot(xg, yg)
+    az = np.degrees(np.arctan2(xg, yg))
+    bi = np.interp(az, image.bearings_deg, np.arange(image.n_beams), left=-1, right=-1)
+    ri = r / image.range_resolution_m - 0.5
+    inside = (bi >= 0) & (ri >= 0) & (ri <= image.n_ranges - 1)
+    b0 = np.clip(np.rint(bi).astype(int), 0, image.n_beams - 1)
+    r0 = np.clip(np.rint(ri).astype(int), 0, image.n_ranges - 1)
+    out = np.where(inside, image.intensity[r0, b0], 0.0)
+    return np.rint(np.clip(out, 0, 1) * 255).astype(np.uint8)
+
+
+def save_png(image: SonarImage, path: str | Path, fan: bool = False) -> Path:
+    """Write the polar image (far range at the top, beam 0 on the left) or the fan as PNG."""
+    import cv2
+
+    path = Path(path)
+    if fan:
+        pixels = polar_to_fan_image(image)
+    else:
+        pixels = np.rint(np.clip(image.intensity[::-1], 0, 1) * 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".png", pixels)
+    if not ok:
+        raise OSError(f"could not encode {path} as PNG")
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_bytes(buf.tobytes())
+    tmp.replace(path)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python -m oaworkstation.sim.sonar_render OUT.png [--station N] [--mode HF] [--fan]."""
+    from oaworkstation.sim.scenario import PoolScenario
+
+    p = argparse.ArgumentParser(description="Render one simulated M750d ping as a PNG for eyeballing")
+    p.add_argument("out", type=Path)
+    p.add_argument("--preset", default="pool-calibration")
+    p.add_argument("--station", type=int, default=0)
+    p.add_argument("--mode", choices=("LF", "HF"), default="LF")
+    p.add_argument("--range", type=float, default=2.0, dest="range_m")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--gain", type=float, default=50.0)
+    p.add_argument("--clean", action="store_true", help="no speckle and no noise")
+    p.add_argument("--fan", action="store_true", help="Cartesian fan instead of the polar image")
+    a = p.parse_args(argv)
+    sc = PoolScenario.from_preset(a.preset, seed=a.seed)
+    intervals = sc.trajectory.station_intervals()
+    if intervals:
+        _, t0, t1 = intervals[a.station % len(intervals)]
+        t = 0.5 * (t0 + t1)
+    else:
+        t = 0.0
+    cfg = SonarRenderConfig(mode=M750D_HF if a.mode == "HF" else M750D_LF, range_m=a.range_m,
+                            gain_percent=a.gain, speckle=not a.clean, noise=not a.clean)
+    img = SonarRenderer(sc.world, seed=a.seed).render(sc.sonar_to_world(t), cfg)
+    print(save_png(img, a.out, fan=a.fan))
+    return 0
+
+
+__all__ = ["SonarRenderer", "SonarRenderConfig", "SonarImage", "save_png", "polar_to_fan_image",
+           "vertical_pattern", "absorption_db_per_m", "M750D_LF", "M750D_HF", "M750D_MODES"]
+
+if __name__ == "__main__":
+    raise SystemExit(main())
