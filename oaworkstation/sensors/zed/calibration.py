@@ -164,8 +164,8 @@ class StereoCalibration:
         intr, r, p = ((cal.left, maps.rectify_left, maps.projection_left) if eye == "left"
                       else (cal.right, maps.rectify_right, maps.projection_right))
         px = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
-        out = cv2.undistortPointsIter(px, intr.matrix, intr.dist_coeffs, r, p,
-                                      (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12))
+        out = cv2.undistortPoints(px, intr.matrix, intr.dist_coeffs, R=r, P=p,
+                                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12))
         return out.reshape(-1, 2)
 
     # files -----------------------------------------------------------------------
@@ -313,6 +313,10 @@ def parse_factory_conf(text: str, source: str = "<conf>") -> dict[str, StereoCal
     return out
 
 
+def _num(value: float) -> str:
+    return f"{float(value):.12g}"
+
+
 def format_factory_conf(calibrations: dict[str, StereoCalibration], *, single_t: bool = False,
                         misc: dict | None = None) -> str:
     """Write a ZED-style SN<serial>.conf (the inverse of :func:`parse_factory_conf`).
@@ -329,20 +333,20 @@ def format_factory_conf(calibrations: dict[str, StereoCalibration], *, single_t:
         cal = calibrations[res]
         for eye, c in (("LEFT", cal.left), ("RIGHT", cal.right)):
             k1, k2, p1, p2, k3 = c.distortion
-            lines += [f"[{eye}_CAM_{res}]", f"cx={c.cx!r}", f"cy={c.cy!r}", f"fx={c.fx!r}", f"fy={c.fy!r}",
-                      f"k1={k1!r}", f"k2={k2!r}", f"p1={p1!r}", f"p2={p2!r}", f"k3={k3!r}", ""]
+            lines += [f"[{eye}_CAM_{res}]", f"cx={_num(c.cx)}", f"cy={_num(c.cy)}", f"fx={_num(c.fx)}", f"fy={_num(c.fy)}",
+                      f"k1={_num(k1)}", f"k2={_num(k2)}", f"p1={_num(p1)}", f"p2={_num(p2)}", f"k3={_num(k3)}", ""]
     first = calibrations[next(r for r in RESOLUTION_NAMES if r in calibrations)]
-    lines += ["[STEREO]", f"Baseline={-first.translation_m[0] * 1000.0!r}"]
+    lines += ["[STEREO]", f"Baseline={_num(-first.translation_m[0] * 1000.0)}"]
     if single_t:
-        lines += [f"TY={first.translation_m[1] * 1000.0!r}", f"TZ={first.translation_m[2] * 1000.0!r}"]
+        lines += [f"TY={_num(first.translation_m[1] * 1000.0)}", f"TZ={_num(first.translation_m[2] * 1000.0)}"]
     for res in RESOLUTION_NAMES:
         if res not in calibrations:
             continue
         cal = calibrations[res]
         rvec = cv2.Rodrigues(cal.rotation)[0].reshape(3)
         if not single_t:
-            lines += [f"TY_{res}={cal.translation_m[1] * 1000.0!r}", f"TZ_{res}={cal.translation_m[2] * 1000.0!r}"]
-        lines += [f"CV_{res}={float(rvec[1])!r}", f"RX_{res}={float(rvec[0])!r}", f"RZ_{res}={float(rvec[2])!r}"]
+            lines += [f"TY_{res}={_num(cal.translation_m[1] * 1000.0)}", f"TZ_{res}={_num(cal.translation_m[2] * 1000.0)}"]
+        lines += [f"CV_{res}={_num(float(rvec[1]))}", f"RX_{res}={_num(float(rvec[0]))}", f"RZ_{res}={_num(float(rvec[2]))}"]
     lines.append("")
     if misc:
         lines += ["[MISC]"] + [f"{k}={v}" for k, v in misc.items()] + [""]
