@@ -119,6 +119,24 @@ class ArduSubModel:
         return {"rpy": sc.attitude_rpy(t), "rates": rates, "depth": sc.depth_m(t),
                 "position_world": pos[1], "velocity_world": vel_world}
 
+    def kinematics_many(self, ts: np.ndarray) -> list[dict[str, Any]]:
+        """:meth:`kinematics` at many times at once (vectorised; for recorded sessions)."""
+        sc = self.scenario
+        ts = np.asarray(ts, dtype=float)
+        h = 0.01
+        t0 = np.clip(ts - h, 0.0, sc.duration)
+        t1 = np.clip(ts + h, 0.0, sc.duration)
+        p0, _ = sc.trajectory.body_state(t0)
+        p1, _ = sc.trajectory.body_state(t1)
+        pos, rpy = sc.trajectory.body_state(ts)
+        vel = (p1 - p0) / np.maximum(t1 - t0, 1e-9)[:, None]
+        rpy = rpy.copy()
+        rpy[:, 2] = (rpy[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        rates = sc.trajectory.angular_velocity_body(ts)
+        depth = sc.world.water_surface_z_m - pos[:, 2]
+        return [{"rpy": rpy[i], "rates": rates[i], "depth": float(depth[i]), "position_world": pos[i],
+                 "velocity_world": vel[i]} for i in range(len(ts))]
+
     def battery_v(self, t_boot_s: float) -> float:
         return self.battery_full_v - self.battery_drain_v_per_h * t_boot_s / 3600.0
 
@@ -127,7 +145,8 @@ class ArduSubModel:
         return (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
                 | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0))
 
-    def message(self, name: str, t: float, t_boot_s: float, kin: dict[str, Any] | None = None) -> list[Any]:
+    def message(self, name: str, t: float, t_boot_s: float, kin: dict[str, Any] | None = None,
+                wall_time_s: float | None = None) -> list[Any]:
         """The message(s) ``name`` at simulation time t (``t_boot_s`` since the vehicle booted)."""
         boot_ms = int(t_boot_s * 1000) & 0xFFFFFFFF
         mav = self.mav
@@ -136,7 +155,8 @@ class ArduSubModel:
                                          self.custom_mode,
                                          M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY)]
         if name == "SYSTEM_TIME":
-            return [mav.system_time_encode(int(time.time() * 1e6), boot_ms)]
+            wall = time.time() if wall_time_s is None else wall_time_s
+            return [mav.system_time_encode(int(wall * 1e6), boot_ms)]
         if name == "NAMED_VALUE_FLOAT":
             return [mav.named_value_float_encode(boot_ms, k.encode(), v) for k, v in self.named_values.items()]
         volts = self.battery_v(t_boot_s)

@@ -247,6 +247,8 @@ class TlogWriter:
         """Append one packet, stamped ``time_us`` (or ``time_unix`` seconds, or now)."""
         if self._closed:
             raise ValueError(f"{self.path}: TlogWriter is closed")
+        if not raw or raw[0] not in (MAGIC_V1, MAGIC_V2):
+            raise ValueError(f"{self.path}: not a MAVLink packet ({bytes(raw[:4])!r}...)")
         if time_us is None:
             time_us = int(round((time.time() if time_unix is None else time_unix) * 1e6))
         self._fh.write(_TS.pack(time_us) + bytes(raw))
@@ -258,7 +260,11 @@ class TlogWriter:
                 self._last_flush = now
 
     def write_message(self, msg: Any, time_unix: float | None = None) -> None:
-        self.write(msg.get_msgbuf(), time_unix)
+        """Append a message that was sent or received (so pymavlink holds its packed bytes)."""
+        raw = msg.get_msgbuf()
+        if not raw:
+            raise ValueError(f"{self.path}: {msg.get_type()} was never packed; write(msg.pack(mav)) instead")
+        self.write(raw, time_unix)
 
     def flush(self) -> None:
         self._fh.flush()
