@@ -1,0 +1,331 @@
+"""Qt-free adapters from the live device classes to what the GUI's workers need.
+
+Each adapter wraps one live device of the other packages (sonar client, stereo
+camera + capture thread, vehicle link) behind the same small surface: start
+with a data callback, stop, health, read back settings as 'section.name' keys,
+apply one setting and report the device's confirmation or error. The GUI's
+QThread workers own an adapter each; nothing here imports Qt.
+
+``SimulatedPool`` starts the simulated twins (sonar server on loopback TCP,
+ArduSub over loopback UDP) for the default start-up and the tests.
+"""
+
+from __future__ import annotations
+
+import importlib
+import socket
+import threading
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+
+class DeviceUnavailable(RuntimeError):
+    """A device (or the package that drives it) is not available: the message says why."""
+
+
+def _import(module: str, name: str, what: str) -> Any:
+    """Import ``module.name`` or raise DeviceUnavailable naming what is missing."""
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as exc:
+        raise DeviceUnavailable(f"{what}: {module} is not available ({exc})") from None
+    try:
+        return getattr(mod, name)
+    except AttributeError:
+        raise DeviceUnavailable(f"{what}: {module}.{name} is not available") from None
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A currently free loopback port (for UDP twins that cannot bind port 0 themselves)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+ApplyResult = tuple[bool, str, Any]  # ok, message, confirmed value
+
+
+class DeviceAdapter:
+    """One device as the GUI sees it. Subclasses wrap a live device class."""
+
+    name = "device"
+    section = ""
+
+    def start(self, on_data: Callable[[Any], None]) -> None:
+        raise NotImplementedError
+
+    def stop(self) -> None:
+        raise NotImplementedError
+
+    def health(self) -> dict:
+        return {}
+
+    def read_back(self) -> dict[str, Any]:
+        return {}
+
+    def apply(self, key: str, value: Any) -> ApplyResult:
+        return False, f"{key}: {self.name} has no settable parameters", None
+
+
+# ---------------------------------------------------------------------------
+SONAR_KEYS = ("mode", "range_m", "gain_percent", "gamma", "ping_rate", "data_bits", "beams",
+              "speed_of_sound", "salinity_ppt")
+
+
+class SonarAdapter(DeviceAdapter):
+    """The Oculus TCP link (sensors.oculus.client.SonarClient)."""
+
+    name = "sonar"
+    section = "sonar"
+
+    def __init__(self, settings, host: str | None = None, port: int | None = None,
+                 status_port: int | None = None) -> None:
+        self.settings = settings
+        self.host = host if host is not None else (settings["sonar.host"] or None)
+        self.port = int(port if port is not None else settings["sonar.port"])
+        self.status_port = int(status_port if status_port is not None else settings["sonar.status_port"])
+        self.client = None
+
+    def fire_settings(self) -> dict:
+        return {k: self.settings[f"sonar.{k}"] for k in SONAR_KEYS}
+
+    def start(self, on_data: Callable[[Any], None]) -> None:
+        SonarClient = _import("oaworkstation.sensors.oculus.client", "SonarClient", "sonar")
+        self.client = SonarClient(host=self.host, port=self.port, status_port=self.status_port,
+                                  settings=self.fire_settings())
+        self.client.add_ping_callback(on_data)
+        self.client.start()
+
+    def stop(self) -> None:
+        if self.client is not None:
+            self.client.stop()
+            self.client = None
+
+    def health(self) -> dict:
+        return dict(self.client.health()) if self.client is not None else {}
+
+    def read_back(self) -> dict[str, Any]:
+        if self.client is None:
+            return {}
+        cur = self.client.current_settings()
+        return {f"sonar.{k}": v for k, v in cur.items() if k in SONAR_KEYS}
+
+    def apply(self, key: str, value: Any) -> ApplyResult:
+        section, _, name = key.partition(".")
+        if section != "sonar" or name not in SONAR_KEYS:
+            return False, f"{key}: not a sonar fire setting", None
+        if self.client is None:
+            return False, f"{key}: the sonar is not connected", None
+        try:
+            self.client.apply_settings(**{name: value})
+        except Exception as exc:  # the client's validation or link error, shown to the user
+            return False, f"{key}: sonar rejected {value!r}: {exc}", None
+        confirmed = self.client.current_settings().get(name, value)
+        return True, f"sonar confirmed {name} = {confirmed}", confirmed
+
+
+# ---------------------------------------------------------------------------
+CAMERA_KEYS = ("resolution", "fps", "exposure_percent", "gain_percent")
+
+
+class CameraAdapter(DeviceAdapter):
+    """The ZED2 (or simulated / playback) camera with its capture thread."""
+
+    name = "stereo"
+    section = "camera"
+
+    def __init__(self, settings, backend: str | None = None, **options: Any) -> None:
+        self.settings = settings
+        self.backend = backend or settings["camera.backend"]
+        self.options = options
+        self.camera = None
+        self.capture = None
+        self._on_data: Callable | None = None
+
+    def _open(self) -> None:
+        open_camera = _import("oaworkstation.sensors.zed.camera", "open_camera", "camera")
+        CaptureThread = _import("oaworkstation.sensors.zed.capture", "CaptureThread", "camera")
+        opts = dict(self.options)
+        opts.setdefault("resolution", self.settings["camera.resolution"])
+        opts.setdefault("fps", self.settings["camera.fps"])
+        if self.backend == "uvc":
+            opts.setdefault("device_index", self.settings["camera.device_index"])
+        if self.backend == "playback":
+            opts.setdefault("session", self.settings["camera.playback_session"])
+        if self.settings["camera.calibration_file"]:
+            opts.setdefault("calibration_file", self.settings["camera.calibration_file"])
+        self.camera = open_camera(self.backend, **opts)
+        self.camera.open()
+        self.capture = CaptureThread(self.camera, self._deliver)
+        self.capture.start()
+
+    def _deliver(self, frame: Any, *rest: Any) -> None:
+        if self._on_data is not None:
+            self._on_data(frame)
+
+    def start(self, on_data: Callable[[Any], None]) -> None:
+        self._on_data = on_data
+        self._open()
+
+    def stop(self) -> None:
+        if self.capture is not None:
+            self.capture.stop()
+            self.capture = None
+        if self.camera is not None:
+            self.camera.close()
+            self.camera = None
+
+    def health(self) -> dict:
+        out: dict = {}
+        if self.capture is not None:
+            for k in ("frames", "drops", "dropped", "errors", "rate_hz", "fps"):
+                v = getattr(self.capture, k, None)
+                if v is not None and not callable(v):
+                    out[k] = v
+            h = getattr(self.capture, "health", None)
+            if callable(h):
+                out.update(h())
+        return out
+
+    def info(self) -> dict:
+        return dict(self.camera.info()) if self.camera is not None else {}
+
+    def read_back(self) -> dict[str, Any]:
+        info = self.info()
+        return {f"camera.{k}": info[k] for k in CAMERA_KEYS if k in info}
+
+    def apply(self, key: str, value: Any) -> ApplyResult:
+        section, _, name = key.partition(".")
+        if section != "camera" or name not in CAMERA_KEYS:
+            return False, f"{key}: not a live camera setting", None
+        if self.camera is None:
+            return False, f"{key}: the camera is not open", None
+        try:
+            if name in ("resolution", "fps"):
+                # A mode change reopens the camera (the capture thread owns it).
+                self.options[name] = value
+                on_data = self._on_data
+                self.stop()
+                self._on_data = on_data
+                self._open()
+            else:
+                self.camera.set(**{name: value})
+        except Exception as exc:
+            return False, f"{key}: camera rejected {value!r}: {exc}", None
+        confirmed = self.info().get(name, value)
+        return True, f"camera confirmed {name} = {confirmed}", confirmed
+
+
+# ---------------------------------------------------------------------------
+class VehicleAdapter(DeviceAdapter):
+    """The MAVLink vehicle link: telemetry states and the parameter protocol."""
+
+    name = "vehicle"
+    section = "ardusub"
+
+    def __init__(self, settings, connection: str | None = None) -> None:
+        self.settings = settings
+        self.connection = connection or settings["vehicle.connection"]
+        self.link = None
+
+    def start(self, on_data: Callable[[Any], None]) -> None:
+        VehicleLink = _import("oaworkstation.sensors.mavlink.link", "VehicleLink", "vehicle")
+        self.link = VehicleLink(self.connection)
+        self.link.add_state_callback(on_data)
+        self.link.start()
+
+    def stop(self) -> None:
+        if self.link is not None:
+            self.link.stop()
+            self.link = None
+
+    def health(self) -> dict:
+        return dict(self.link.health()) if self.link is not None else {}
+
+    def read_back(self, timeout: float = 5.0) -> dict[str, Any]:
+        if self.link is None:
+            return {}
+        params = self.link.request_all_params(timeout)
+        return {f"ardusub.{k}": v for k, v in params.items()}
+
+    def apply(self, key: str, value: Any) -> ApplyResult:
+        section, _, name = key.partition(".")
+        if section != "ardusub":
+            return False, f"{key}: not a vehicle parameter", None
+        if self.link is None:
+            return False, f"{key}: the vehicle link is not up", None
+        try:
+            confirmed = self.link.set_param(name, value, 3.0)
+        except Exception as exc:
+            return False, f"{key}: vehicle did not confirm {value!r}: {exc}", None
+        if confirmed is None or isinstance(confirmed, bool):
+            confirmed = self.link.get_param(name)
+        return True, f"vehicle confirmed {name} = {confirmed}", confirmed
+
+
+# ---------------------------------------------------------------------------
+@dataclass
+class SimulatedPool:
+    """The simulated twins for the default start-up: one scenario shared by all.
+
+    ``free_ports=True`` (tests) binds every server to a free loopback port;
+    the user's default is the standard ports (52100/52102, MAVLink 14550).
+    """
+
+    settings: Any
+    free_ports: bool = False
+    scenario: Any = None
+    sonar_server: Any = None
+    vehicle_sim: Any = None
+    sonar_endpoint: tuple[str, int, int] | None = None
+    vehicle_connection: str | None = None
+    errors: dict = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def make_scenario(self):
+        if self.scenario is None:
+            from oaworkstation.sim.scenario import PoolScenario
+
+            s = self.settings
+            self.scenario = PoolScenario.from_preset(s["sim.preset"], seed=s["sim.seed"],
+                                                     duration_s=s["sim.duration_s"])
+        return self.scenario
+
+    def start_sonar(self) -> tuple[str, int, int]:
+        SimulatedSonar = _import("oaworkstation.sensors.oculus.simserver", "SimulatedSonar", "simulated sonar")
+        port = 0 if self.free_ports else self.settings["sonar.port"]
+        status_port = free_port(socket.SOCK_DGRAM) if self.free_ports else self.settings["sonar.status_port"]
+        self.sonar_server = SimulatedSonar(scenario=self.make_scenario(), host="127.0.0.1", port=port,
+                                           status_port=status_port)
+        self.sonar_server.start()
+        self.sonar_endpoint = ("127.0.0.1", int(self.sonar_server.port), int(status_port))
+        return self.sonar_endpoint
+
+    def start_vehicle(self) -> str:
+        SimulatedArduSub = _import("oaworkstation.sensors.mavlink.sim_vehicle", "SimulatedArduSub",
+                                   "simulated vehicle")
+        port = free_port(socket.SOCK_DGRAM) if self.free_ports else 14550
+        self.vehicle_sim = SimulatedArduSub(scenario=self.make_scenario(), out=f"udpout:127.0.0.1:{port}")
+        self.vehicle_sim.start()
+        self.vehicle_connection = f"udpin:127.0.0.1:{port}"
+        return self.vehicle_connection
+
+    def stop(self) -> None:
+        for attr in ("sonar_server", "vehicle_sim"):
+            dev = getattr(self, attr)
+            if dev is not None:
+                try:
+                    dev.stop()
+                finally:
+                    setattr(self, attr, None)
+
+    # adapters wired to the twins ------------------------------------------
+    def sonar_adapter(self) -> SonarAdapter:
+        host, port, status_port = self.sonar_endpoint or self.start_sonar()
+        return SonarAdapter(self.settings, host=host, port=port, status_port=status_port)
+
+    def camera_adapter(self) -> CameraAdapter:
+        return CameraAdapter(self.settings, backend="sim", scenario=self.make_scenario())
+
+    def vehicle_adapter(self) -> VehicleAdapter:
+        return VehicleAdapter(self.settings, connection=self.vehicle_connection or self.start_vehicle())

@@ -1,0 +1,470 @@
+"""The workstation's main window: dockable panes over Qt-free models, one QThread
+worker per device and for rendering, layout and settings persisted with QSettings.
+
+Data flow: device thread -> worker sink (recorder: every frame) and latest slot
+-> ``FrameThrottle`` on the UI thread (newest frame only, at most the screen
+rate) -> pane. Closing the window stops every worker in its own thread, ends
+the threads and the simulated twins, then saves the layout.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PyQt5.QtCore import QObject, QSettings, QThread, QTimer, Qt, pyqtSignal
+from PyQt5.QtWidgets import QAction, QDockWidget, QLabel, QMainWindow, QMessageBox, QWidget
+
+from oaworkstation.gui.devices import SimulatedPool
+from oaworkstation.gui.hud import TelemetryHud
+from oaworkstation.gui.log_panel import LogPanel
+from oaworkstation.gui.marks_logic import LiveMarks
+from oaworkstation.gui.models import (HealthModel, LogModel, ParameterModel, RecordingModel, SceneModel,
+                                      TelemetryModel, fan_footprint_sonar)
+from oaworkstation.gui.param_table import ParameterTable
+from oaworkstation.gui.playback import PlaybackWorker
+from oaworkstation.gui.recorder import Recorder
+from oaworkstation.gui.session_bar import SessionBar
+from oaworkstation.gui.sonar_pane import SonarPane
+from oaworkstation.gui.stereo_pane import StereoPane
+from oaworkstation.gui.viewer3d import RenderWorker, Viewer3DWidget, pool_plate_outline
+from oaworkstation.gui.workers import DeviceWorker, FrameThrottle, WorkerHost
+
+LAYOUT_VERSION = 1
+DEVICE_OF_SECTION = {"sonar": "sonar", "camera": "stereo", "ardusub": "vehicle"}
+
+
+class _Dispatch(QObject):
+    """Carries calls from the UI thread to a worker's slots (queued across threads)."""
+
+    apply = pyqtSignal(str, object)
+    readBack = pyqtSignal()
+    playbackOpen = pyqtSignal(str)
+    playbackPlay = pyqtSignal(bool)
+    playbackSpeed = pyqtSignal(float)
+    playbackSeek = pyqtSignal(float)
+    render = pyqtSignal()
+
+
+class MainWindow(QMainWindow):
+    def __init__(self, settings, *, pool: SimulatedPool | None = None, devices: dict | None = None,
+                 qsettings: QSettings | None = None, start_devices: bool = True, render3d: bool = True) -> None:
+        super().__init__()
+        self.setWindowTitle("oaworkstation - opto-acoustic workstation")
+        self.setObjectName("oaworkstation-main")
+        self.settings = settings
+        self.pool = pool
+        self.device_factories = devices or {}
+        self.qsettings = qsettings or QSettings("oaworkstation", "workstation")
+        self._closed = False
+        self.mode = "live"
+
+        # models
+        self.health = HealthModel()
+        self.log = LogModel()
+        self.params = ParameterModel(settings)
+        self.telemetry = TelemetryModel()
+        self.marks = LiveMarks()
+        self.scene = SceneModel()
+        self.recording = RecordingModel()
+        self.recorder = Recorder(settings)
+        self._unsub_settings = settings.subscribe(self.params.settings_changed)
+
+        # panes
+        self.sonar_pane = SonarPane(settings, self.marks)
+        self.stereo_pane = StereoPane(settings, self.marks)
+        self.param_table = ParameterTable(self.params, router=self._route_param)
+        self.hud = TelemetryHud(self.telemetry, self.health)
+        self.session_bar = SessionBar(self.recording)
+        self.log_panel = LogPanel(self.log, self.health)
+        self.host = WorkerHost(self)
+        self.dispatch: dict[str, _Dispatch] = {}
+        self.render_worker: RenderWorker | None = None
+        if render3d:
+            self.render_worker = RenderWorker()
+            d = self.dispatch["render"] = _Dispatch()
+            d.render.connect(self.render_worker.render_pending)
+            self.render_worker.logMessage.connect(self.log.log)
+        self.viewer = Viewer3DWidget(self.scene, self.render_worker)
+        if not render3d:
+            self.viewer.set_unavailable("3D view not available: disabled (--no-3d)")
+        else:
+            self.viewer.renderRequested.connect(self.dispatch["render"].render)
+
+        self.setDockNestingEnabled(True)
+        self.setCorner(Qt.TopLeftCorner, Qt.LeftDockWidgetArea)
+        self.setCorner(Qt.BottomLeftCorner, Qt.LeftDockWidgetArea)
+        self.docks: dict[str, QDockWidget] = {}
+        self._add_dock("stereo", "Stereo (left | right)", self.stereo_pane, Qt.TopDockWidgetArea)
+        self._add_dock("sonar", "Sonar fan", self.sonar_pane, Qt.TopDockWidgetArea)
+        self._add_dock("viewer", "3D pose viewer", self.viewer, Qt.BottomDockWidgetArea)
+        self._add_dock("hud", "Telemetry", self.hud, Qt.BottomDockWidgetArea)
+        self._add_dock("params", "Parameters", self.param_table, Qt.LeftDockWidgetArea)
+        self._add_dock("session", "Session and recording", self.session_bar, Qt.BottomDockWidgetArea)
+        self._add_dock("log", "Log and device health", self.log_panel, Qt.BottomDockWidgetArea)
+        self._default_layout()
+        self._menus()
+        self.status_label = QLabel("")
+        self.statusBar().addPermanentWidget(self.status_label)
+
+        # session bar wiring
+        self.session_bar.recordToggled.connect(self.set_recording)
+        self.session_bar.openSession.connect(self.open_playback)
+        self.session_bar.liveRequested.connect(self.back_to_live)
+
+        self.throttles: dict[str, FrameThrottle] = {}
+        self.workers: dict[str, DeviceWorker] = {}
+        self.playback: PlaybackWorker | None = None
+        self._timer = QTimer(self)
+        self._timer.setInterval(500)
+        self._timer.timeout.connect(self._slow_tick)
+        self._timer.start()
+        self._setup_scene()
+        self._restore_layout()
+        if self.render_worker is not None:
+            self.host.add("render", self.render_worker)
+        if start_devices:
+            self.start_devices()
+        self.log.info("workstation started" + (" on the simulated pool" if pool is not None else ""))
+
+    # layout ------------------------------------------------------------------
+    def _add_dock(self, name: str, title: str, widget: QWidget, area) -> QDockWidget:
+        dock = QDockWidget(title, self)
+        dock.setObjectName(f"dock-{name}")
+        dock.setWidget(widget)
+        dock.setFeatures(QDockWidget.DockWidgetMovable | QDockWidget.DockWidgetFloatable |
+                         QDockWidget.DockWidgetClosable)
+        self.addDockWidget(area, dock)
+        self.docks[name] = dock
+        return dock
+
+    def _default_layout(self) -> None:
+        d = self.docks
+        for dock in d.values():
+            dock.setFloating(False)
+            dock.show()
+        self.addDockWidget(Qt.LeftDockWidgetArea, d["params"])
+        self.addDockWidget(Qt.TopDockWidgetArea, d["stereo"])
+        self.splitDockWidget(d["stereo"], d["sonar"], Qt.Horizontal)
+        self.addDockWidget(Qt.BottomDockWidgetArea, d["viewer"])
+        self.splitDockWidget(d["viewer"], d["hud"], Qt.Horizontal)
+        self.splitDockWidget(d["hud"], d["log"], Qt.Horizontal)
+        self.addDockWidget(Qt.BottomDockWidgetArea, d["session"])
+        self.splitDockWidget(d["viewer"], d["session"], Qt.Vertical)
+        self.resizeDocks([d["params"]], [330], Qt.Horizontal)
+        self.resizeDocks([d["stereo"], d["sonar"]], [900, 520], Qt.Horizontal)
+        self.resizeDocks([d["stereo"], d["viewer"], d["session"]], [430, 330, 70], Qt.Vertical)
+        self.resizeDocks([d["viewer"], d["hud"], d["log"]], [430, 430, 470], Qt.Horizontal)
+
+    def _menus(self) -> None:
+        m = self.menuBar().addMenu("&File")
+        act = QAction("Open session for playback...", self)
+        act.triggered.connect(self.session_bar._choose_session)
+        m.addAction(act)
+        act = QAction("Calibration wizard...", self)
+        act.triggered.connect(self.open_wizard)
+        m.addAction(act)
+        act = QAction("Save settings", self)
+        act.triggered.connect(self.save_settings)
+        m.addAction(act)
+        m.addSeparator()
+        act = QAction("Quit", self)
+        act.setShortcut("Ctrl+Q")
+        act.triggered.connect(self.close)
+        m.addAction(act)
+        v = self.menuBar().addMenu("&View")
+        for dock in self.docks.values():
+            v.addAction(dock.toggleViewAction())
+        v.addSeparator()
+        act = QAction("Reset layout", self)
+        act.triggered.connect(self._default_layout)
+        v.addAction(act)
+
+    def _restore_layout(self) -> None:
+        if int(self.qsettings.value("layout_version", 0) or 0) != LAYOUT_VERSION:
+            self.resize(1600, 1000)
+            return
+        geom = self.qsettings.value("geometry")
+        state = self.qsettings.value("state")
+        if geom is not None:
+            self.restoreGeometry(geom)
+        else:
+            self.resize(1600, 1000)
+        if state is not None:
+            self.restoreState(state, LAYOUT_VERSION)
+
+    def save_layout(self) -> None:
+        self.qsettings.setValue("layout_version", LAYOUT_VERSION)
+        self.qsettings.setValue("geometry", self.saveGeometry())
+        self.qsettings.setValue("state", self.saveState(LAYOUT_VERSION))
+        self.qsettings.setValue("display", {k: v for k, v in self.settings.section("display").items()})
+        self.qsettings.sync()
+
+    def save_settings(self) -> None:
+        from oaworkstation.settings import default_settings_path
+
+        path = default_settings_path()
+        self.settings.save(path)
+        self.log.info(f"settings saved to {path}")
+
+    # devices -----------------------------------------------------------------
+    def start_devices(self) -> None:
+        for name, factory in self.device_factories.items():
+            self.add_device(name, factory)
+
+    def add_device(self, name: str, factory) -> DeviceWorker:
+        w = DeviceWorker(name, factory)
+        self.workers[name] = w
+        self.health.update(name, state="starting")
+        w.stateChanged.connect(lambda st, msg, n=name: self._device_state(n, st, msg))
+        w.healthChanged.connect(lambda h, n=name: self._device_health(n, h))
+        w.readBack.connect(self.params.read_back)
+        w.applied.connect(self._applied)
+        w.logMessage.connect(self.log.log)
+        d = self.dispatch[name] = _Dispatch()
+        d.apply.connect(w.apply)
+        d.readBack.connect(w.read_back)
+        max_fps = float(self.settings["display.max_fps"])
+        if name == "sonar":
+            w.sinks.append(self.recorder.sink_sonar)
+            t = FrameThrottle(w.latest, self._draw_ping, max_fps, self)
+        elif name == "stereo":
+            w.sinks.append(self.recorder.sink_stereo)
+            t = FrameThrottle(w.latest, self.stereo_pane.show_frame, max_fps, self)
+        else:
+            t = FrameThrottle(w.latest, self.telemetry.update, max_fps, self)
+        w.frameReady.connect(t.wake)
+        self.throttles[name] = t
+        self.host.add(name, w)
+        return w
+
+    def _draw_ping(self, received: Any) -> None:
+        if self.mode == "live":
+            self.sonar_pane.show_ping(received, self.workers["sonar"].latest.received - 1)
+
+    def _device_state(self, name: str, state: str, message: str) -> None:
+        self.health.update(name, state=state, message=message)
+        if state in ("not available", "error"):
+            pane = {"sonar": self.sonar_pane, "stereo": self.stereo_pane}.get(name)
+            if pane is not None:
+                pane.set_unavailable(message)
+        if state == "live" and name == "stereo":
+            QTimer.singleShot(0, self._load_stereo_calibration)
+
+    def _device_health(self, name: str, h: dict) -> None:
+        rate = float(h.get("ping_rate_hz", h.get("fps", h.get("rate_hz", 0.0))) or 0.0)
+        frames = int(h.get("pings", h.get("frames", h.get("received", 0))) or 0)
+        drops = int(h.get("drops", 0) or 0) + int(h.get("malformed", 0) or 0) + int(h.get("dropped", 0) or 0)
+        state = h.get("state")
+        fields: dict[str, Any] = {"rate_hz": rate, "frames": frames, "drops": drops}
+        if isinstance(state, str) and state in ("lost", "connecting", "reconnecting"):
+            fields["state"] = "lost" if state == "lost" else "starting"
+            fields["message"] = state
+        elif isinstance(state, str) and state in ("live", "connected", "streaming"):
+            fields["state"] = "live"
+        self.health.update(name, **fields)
+
+    def _load_stereo_calibration(self) -> None:
+        """The stereo calibration for marks and rectification: the configured file, else the
+        simulated rig's true underwater calibration."""
+        cal = None
+        try:
+            path = self.settings["camera.calibration_file"]
+            if path:
+                from oaworkstation.sensors.zed.calibration import load_calibration
+
+                cal = load_calibration(path, self.settings["camera.resolution"])
+            elif self.pool is not None:
+                from oaworkstation.sensors.zed.calibration import calibration_from_rig
+
+                cal = calibration_from_rig(self.pool.make_scenario().rig, self.settings["camera.resolution"])
+        except Exception as exc:
+            self.log.warning(f"stereo calibration not loaded: {exc}")
+        if cal is not None:
+            self.stereo_pane.set_calibration(cal)
+            self.recorder.calibration = cal
+
+    # parameters ----------------------------------------------------------------
+    def _route_param(self, key: str, value: Any) -> bool:
+        row = self.params.rows[key]
+        device = DEVICE_OF_SECTION.get(row.section)
+        if device is None or not (row.param.device or row.section == "ardusub"):
+            return False
+        if device not in self.workers:
+            if row.section == "ardusub":
+                self.params.result(key, False, f"{key}: no vehicle link")
+                return True
+            return False  # no device: only the stored setting changes
+        if row.section != "ardusub":
+            try:
+                self.settings.set(key, value, where="parameter table")
+            except Exception as exc:
+                self.params.result(key, False, str(exc))
+                return True
+        self.dispatch[device].apply.emit(key, value)
+        return True
+
+    def _applied(self, key: str, ok: bool, message: str, confirmed: Any) -> None:
+        self.params.result(key, ok, message, confirmed)
+
+    # recording -----------------------------------------------------------------
+    def set_recording(self, on: bool) -> None:
+        if on and not self.recorder.active:
+            try:
+                if "stereo" in self.workers and self.workers["stereo"].adapter is not None:
+                    try:
+                        self.recorder.camera_info = self.workers["stereo"].adapter.info()
+                    except Exception:
+                        self.recorder.camera_info = {}
+                root = self.recorder.start(stereo="stereo" in self.workers, sonar="sonar" in self.workers,
+                                           telemetry="vehicle" in self.workers)
+                self._attach_mavlink_recorder(True)
+                self.log.info(f"recording into {root}")
+            except Exception as exc:
+                self.log.error(f"cannot start recording: {exc}")
+                self.session_bar.record_button.setChecked(False)
+        elif not on and self.recorder.active:
+            self._attach_mavlink_recorder(False)
+            root = self.recorder.stop(self.marks.markset)
+            self.log.info(f"recording finished: {root}")
+        self.recording.update(self.recorder.status())
+
+    def _attach_mavlink_recorder(self, on: bool) -> None:
+        """The tlog needs raw MAVLink packets: hook the link's raw-packet callback if it has one."""
+        w = self.workers.get("vehicle")
+        link = getattr(getattr(w, "adapter", None), "link", None)
+        if link is None:
+            return
+        add = getattr(link, "add_raw_callback", None) or getattr(link, "add_packet_callback", None)
+        remove = getattr(link, "remove_raw_callback", None) or getattr(link, "remove_packet_callback", None)
+        if on and add is not None:
+            add(self.recorder.sink_mavlink)
+        elif not on and remove is not None:
+            remove(self.recorder.sink_mavlink)
+        elif on and add is None:
+            self.log.warning("telemetry: the vehicle link offers no raw packets; tlog not recorded")
+
+    # playback ------------------------------------------------------------------
+    def open_playback(self, root: str) -> None:
+        if self.playback is None:
+            self.playback = PlaybackWorker()
+            d = self.dispatch["playback"] = _Dispatch()
+            d.playbackOpen.connect(self.playback.open)
+            d.playbackPlay.connect(self.playback.set_playing)
+            d.playbackSpeed.connect(self.playback.set_speed)
+            d.playbackSeek.connect(self.playback.seek)
+            self.session_bar.playToggled.connect(d.playbackPlay)
+            self.session_bar.speedChanged.connect(d.playbackSpeed)
+            self.session_bar.seekRequested.connect(d.playbackSeek)
+            self.playback.opened.connect(self.session_bar.playback_opened)
+            self.playback.position.connect(self.session_bar.playback_position)
+            self.playback.finished.connect(self.session_bar.playback_finished)
+            self.playback.failed.connect(self.log.error)
+            self.playback.stereoFrame.connect(self._playback_frame)
+            self.playback.sonarPing.connect(self._playback_ping)
+            self.playback.vehicleState.connect(self._playback_state)
+            self.host.add("playback", self.playback, start_slot="")
+        self.mode = "playback"
+        self.log.info(f"playback of {root}")
+        self.dispatch["playback"].playbackOpen.emit(root)
+
+    def _playback_frame(self, frame: Any) -> None:
+        if self.mode == "playback":
+            self.stereo_pane.show_frame(frame)
+
+    def _playback_ping(self, received: Any, index: int) -> None:
+        if self.mode == "playback":
+            self.sonar_pane.show_ping(received, index)
+
+    def _playback_state(self, state: Any) -> None:
+        if self.mode == "playback":
+            self.telemetry.update(state)
+
+    def back_to_live(self) -> None:
+        if self.playback is not None:
+            self.dispatch["playback"].playbackPlay.emit(False)
+        self.mode = "live"
+        self.session_bar.playback_closed()
+
+    # calibration wizard ----------------------------------------------------------
+    def open_wizard(self, session_root: str | None = None):
+        from oaworkstation.gui.wizard import CalibrationWizard
+
+        wiz = CalibrationWizard(self.settings, self.log, parent=self, session_root=session_root)
+        wiz.calibrated.connect(self._calibration_done)
+        wiz.show()
+        self.wizard = wiz
+        return wiz
+
+    def _calibration_done(self, sonar_to_camera: Any) -> None:
+        self.stereo_pane.set_opto_acoustic(sonar_to_camera, self.settings["calibration.vertical_aperture_deg"])
+        self.log.info("opto-acoustic calibration applied: sonar marks are drawn as elevation arcs")
+
+    # 3D scene ------------------------------------------------------------------
+    def _setup_scene(self) -> None:
+        if self.pool is None:
+            from oaworkstation.sim.world import PLATE_SIZE_M
+
+            w, h = PLATE_SIZE_M
+            self.scene.set_static(plate=np.array([[0, 0, 0], [w, 0, 0], [w, h, 0], [0, h, 0], [0, 0, 0]], float))
+            return
+        sc = self.pool.make_scenario()
+        _, coded = sc.world.coded_target_array()
+        _, cyl = sc.world.cylinder_array()
+        self.scene.set_static(targets=cyl, plate=pool_plate_outline(sc.world), points=coded,
+                              point_colors=np.tile([0.75, 0.75, 0.8], (len(coded), 1)))
+        for _, a, b in sc.trajectory.station_intervals():
+            self.scene.camera_poses.append(sc.camera_to_world(0.5 * (a + b)).matrix)
+
+    def _update_pose(self) -> None:
+        """Simulated pool: the camera pose and sonar footprint from the shared ground truth."""
+        if self.pool is None or self.pool.scenario is None or self.mode != "live":
+            return
+        sc = self.pool.scenario
+        t = sc.live_time()
+        from oaworkstation.geometry.sonar import M750D_MODES
+
+        mode = M750D_MODES[1 if self.settings["sonar.mode"] == "LF" else 2]
+        footprint_sonar = fan_footprint_sonar(self.settings["sonar.range_m"], mode.horizontal_aperture_deg)
+        fan_world = sc.sonar_to_world(t).apply(footprint_sonar)
+        self.scene.set_pose(sc.camera_to_world(t).matrix, fan_world)
+
+    def _slow_tick(self) -> None:
+        self._update_pose()
+        self.recording.update(self.recorder.status())
+        parts = []
+        for name, h in sorted(self.health.devices.items()):
+            parts.append(f"{name}: {h.state} {h.rate_hz:.1f} Hz")
+        self.status_label.setText("   ".join(parts))
+
+    # shutdown --------------------------------------------------------------------
+    def shutdown(self) -> list[str]:
+        """Stop recording, every worker and the simulated twins; returns workers that hung."""
+        if self._closed:
+            return []
+        self._closed = True
+        self._timer.stop()
+        for t in self.throttles.values():
+            t._timer.stop()
+        if self.recorder.active:
+            try:
+                self._attach_mavlink_recorder(False)
+                self.recorder.stop(self.marks.markset)
+            except Exception as exc:
+                self.log.error(f"recording not closed cleanly: {exc}")
+        self.viewer.close_view()
+        hung = self.host.stop_all()
+        if self.pool is not None:
+            self.pool.stop()
+        self._unsub_settings()
+        for name in hung:
+            self.log.error(f"worker {name} did not stop in time")
+        return hung
+
+    def closeEvent(self, event) -> None:
+        self.save_layout()
+        self.shutdown()
+        super().closeEvent(event)

@@ -1,0 +1,625 @@
+"""Qt-free application state that the panes observe (napari-style model/view split).
+
+Nothing here imports Qt: logic is testable without a display and never calls a
+widget. Panes subscribe to a model and redraw on notification; device workers
+push data into the models from their threads (models are thread-safe where a
+device thread writes to them).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from oaworkstation.settings.schema import Param, SettingsError, schema
+
+
+class Observable:
+    """A minimal observer list: subscribe(cb) returns an unsubscribe function."""
+
+    def __init__(self) -> None:
+        self._observers: list[Callable[..., None]] = []
+
+    def subscribe(self, callback: Callable[..., None]) -> Callable[[], None]:
+        self._observers.append(callback)
+        return lambda: self._observers.remove(callback) if callback in self._observers else None
+
+    def notify(self, *args: Any) -> None:
+        for cb in list(self._observers):
+            cb(*args)
+
+
+# ---------------------------------------------------------------------------
+# Latest-value slot: device thread -> display (drops stale frames, counts them)
+# ---------------------------------------------------------------------------
+class LatestSlot:
+    """Holds only the newest item for display; counts what the display skipped.
+
+    ``put`` is called from a device thread for every frame and returns True when
+    the consumer should be woken (nothing was pending), so a burst of frames
+    produces one wake-up, not a flood of queued events on the UI thread.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._item: Any = None
+        self._pending = False
+        self.received = 0
+        self.taken = 0
+        self.skipped = 0
+
+    def put(self, item: Any) -> bool:
+        with self._lock:
+            self.received += 1
+            if self._pending:
+                self.skipped += 1
+            wake = not self._pending
+            self._item = item
+            self._pending = True
+            return wake
+
+    def take(self) -> Any:
+        """The newest item (None if nothing new since the last take)."""
+        with self._lock:
+            if not self._pending:
+                return None
+            self._pending = False
+            self.taken += 1
+            return self._item
+
+    @property
+    def pending(self) -> bool:
+        return self._pending
+
+    def peek(self) -> Any:
+        return self._item
+
+
+class RateMeter:
+    """Event rate over a sliding window (for the HUD and the benchmark)."""
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self.window_s = window_s
+        self._times: list[float] = []
+        self.count = 0
+
+    def tick(self, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
+        self._times.append(now)
+        self.count += 1
+        cut = now - self.window_s
+        while self._times and self._times[0] < cut:
+            self._times.pop(0)
+
+    def rate(self, now: float | None = None) -> float:
+        now = time.monotonic() if now is None else now
+        times = [t for t in self._times if t >= now - self.window_s]
+        if len(times) < 2:
+            return 0.0
+        span = times[-1] - times[0]
+        return (len(times) - 1) / span if span > 0 else 0.0
+
+
+# ---------------------------------------------------------------------------
+# Device health (HUD, log panel)
+# ---------------------------------------------------------------------------
+@dataclass
+class DeviceHealth:
+    name: str
+    state: str = "stopped"  # starting | live | lost | stopped | not available | error
+    rate_hz: float = 0.0
+    frames: int = 0
+    drops: int = 0
+    message: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.state == "live"
+
+
+class HealthModel(Observable):
+    """Per-device link state, rate and drop count; notifies (name, DeviceHealth)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.devices: dict[str, DeviceHealth] = {}
+
+    def update(self, name: str, **fields: Any) -> DeviceHealth:
+        h = self.devices.setdefault(name, DeviceHealth(name))
+        for k, v in fields.items():
+            if hasattr(h, k):
+                setattr(h, k, v)
+            else:
+                h.extra[k] = v
+        self.notify(name, h)
+        return h
+
+
+class LogModel(Observable):
+    """Application log lines (level, text, wall time); notifies each new line."""
+
+    def __init__(self, max_lines: int = 2000) -> None:
+        super().__init__()
+        self.lines: list[tuple[float, str, str]] = []
+        self.max_lines = max_lines
+
+    def log(self, level: str, text: str) -> None:
+        item = (time.time(), level, text)
+        self.lines.append(item)
+        del self.lines[:-self.max_lines]
+        self.notify(item)
+
+    def info(self, text: str) -> None:
+        self.log("INFO", text)
+
+    def warning(self, text: str) -> None:
+        self.log("WARNING", text)
+
+    def error(self, text: str) -> None:
+        self.log("ERROR", text)
+
+
+# ---------------------------------------------------------------------------
+# Parameter table
+# ---------------------------------------------------------------------------
+@dataclass
+class ParamRow:
+    key: str
+    section: str
+    param: Param
+    value: Any = None  # the value in the settings store
+    device_value: Any = None  # the value read back from the device (None: not read)
+    pending: Any = None  # an edited, validated value not yet sent
+    has_pending: bool = False
+    status: str = ""  # "", "pending", "sending", "confirmed", "error"
+    message: str = ""
+
+    @property
+    def display_value(self) -> Any:
+        if self.has_pending:
+            return self.pending
+        return self.device_value if self.device_value is not None else self.value
+
+
+def text_to_value(param: Param, text: str) -> Any:
+    """Parse an edited cell for a parameter; raises SettingsError naming the key."""
+    return param.validate(text.strip() if isinstance(text, str) else text)
+
+
+class ParameterModel(Observable):
+    """The rows of the parameter table, generated from the settings schema.
+
+    Device rows (``Param.device``) show the value read back from the device;
+    edits are validated by type and range at once and held as pending until
+    ``send``. Extra rows (the vehicle's MAVLink parameters) are added from the
+    device's read-back. Notifies ``(key,)`` on every row change, ``()`` on a
+    structural change.
+    """
+
+    VEHICLE_SECTION = "ardusub"
+
+    def __init__(self, settings) -> None:
+        super().__init__()
+        self.settings = settings
+        self.rows: dict[str, ParamRow] = {}
+        self.section_titles: dict[str, str] = {}
+        for section in schema().values():
+            self.section_titles[section.name] = section.title
+            for p in section.params:
+                key = f"{section.name}.{p.name}"
+                self.rows[key] = ParamRow(key, section.name, p, value=settings.get(key))
+        self.section_titles[self.VEHICLE_SECTION] = "Vehicle parameters (MAVLink)"
+        self._lock = threading.RLock()
+
+    def keys(self) -> list[str]:
+        return list(self.rows)
+
+    def row(self, key: str) -> ParamRow:
+        try:
+            return self.rows[key]
+        except KeyError:
+            raise SettingsError(f"{key}: no such parameter in the table") from None
+
+    def edit(self, key: str, text: Any) -> Any:
+        """Validate an edit; on success it becomes pending (raises SettingsError otherwise)."""
+        row = self.row(key)
+        try:
+            value = text_to_value(row.param, text)
+        except SettingsError as exc:
+            row.status, row.message = "error", str(exc).replace(row.param.name, key, 1)
+            self.notify(key)
+            raise SettingsError(row.message) from None
+        row.pending, row.has_pending = value, True
+        row.status, row.message = "pending", "edited, not sent"
+        self.notify(key)
+        return value
+
+    def discard(self) -> None:
+        for row in self.rows.values():
+            if row.has_pending:
+                row.has_pending, row.pending, row.status, row.message = False, None, "", ""
+                self.notify(row.key)
+
+    def pending(self) -> dict[str, Any]:
+        return {k: r.pending for k, r in self.rows.items() if r.has_pending}
+
+    def mark_sending(self, keys: Iterable[str]) -> None:
+        for k in keys:
+            row = self.rows[k]
+            row.status, row.message = "sending", "sent, waiting for confirmation"
+            self.notify(k)
+
+    def result(self, key: str, ok: bool, message: str, confirmed_value: Any = None) -> None:
+        """A device's answer to a sent value: confirmation (with its value) or error."""
+        with self._lock:
+            row = self.rows.get(key)
+            if row is None:
+                return
+            if ok:
+                value = row.pending if confirmed_value is None else confirmed_value
+                row.value = value
+                if row.param.device or row.section == self.VEHICLE_SECTION:
+                    row.device_value = value
+                row.status, row.message = "confirmed", message or "confirmed"
+                row.has_pending, row.pending = False, None
+            else:
+                row.status, row.message = "error", message or "rejected"
+        self.notify(key)
+
+    def read_back(self, values: dict[str, Any]) -> None:
+        """Current values reported by a device/module (keys 'section.name')."""
+        structural = False
+        with self._lock:
+            for key, value in values.items():
+                row = self.rows.get(key)
+                if row is None:
+                    section, _, name = key.partition(".")
+                    if section != self.VEHICLE_SECTION:
+                        continue
+                    p = Param(name, float, value, "vehicle parameter (MAVLink PARAM_VALUE)", device=True)
+                    row = self.rows[key] = ParamRow(key, section, p)
+                    structural = True
+                row.device_value = value
+        if structural:
+            self.notify()
+        for key in values:
+            if key in self.rows:
+                self.notify(key)
+
+    def settings_changed(self, key: str, value: Any) -> None:
+        row = self.rows.get(key)
+        if row is not None:
+            row.value = value
+            self.notify(key)
+
+    def by_section(self) -> dict[str, list[ParamRow]]:
+        out: dict[str, list[ParamRow]] = {}
+        for row in self.rows.values():
+            out.setdefault(row.section, []).append(row)
+        return out
+
+
+# ---------------------------------------------------------------------------
+# Telemetry
+# ---------------------------------------------------------------------------
+class TelemetryModel(Observable):
+    """The latest vehicle state (a sensors.mavlink VehicleState or a dict)."""
+
+    FIELDS = ("mode", "armed", "roll_deg", "pitch_deg", "yaw_deg", "heading_deg", "depth_m", "battery_v")
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.state: dict[str, Any] = {}
+        self.meter = RateMeter()
+
+    def update(self, state: Any) -> None:
+        if not isinstance(state, dict):
+            state = {k: getattr(state, k) for k in dir(state)
+                     if not k.startswith("_") and not callable(getattr(state, k, None))}
+        self.state = state
+        self.meter.tick()
+        self.notify(state)
+
+
+# ---------------------------------------------------------------------------
+# Marks (click-to-mark and candidates) shared by sonar and stereo panes
+# ---------------------------------------------------------------------------
+@dataclass
+class SonarMark:
+    range_m: float
+    azimuth_deg: float
+    time_s: float = 0.0  # host wall time of the ping
+    ping_id: int = -1
+    target_id: int | None = None
+    source: str = "click"  # click | candidate
+    confirmed: bool = True
+    intensity: float = 0.0
+
+    @property
+    def xy(self) -> tuple[float, float]:
+        a = math.radians(self.azimuth_deg)
+        return self.range_m * math.sin(a), self.range_m * math.cos(a)
+
+
+@dataclass
+class StereoMark:
+    left_px: tuple[float, float]
+    right_px: tuple[float, float] | None = None
+    point_camera: tuple[float, float, float] | None = None  # triangulated, left camera (OpenCV), m
+    time_s: float = 0.0
+    frame_index: int = -1
+    target_id: int | None = None
+    source: str = "click"
+    confirmed: bool = True
+
+
+class MarksModel(Observable):
+    """Sonar and stereo marks plus the automatic candidates awaiting confirmation.
+
+    Notifies ``(kind,)`` with kind in {"sonar", "stereo"} on any change.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.sonar: list[SonarMark] = []
+        self.stereo: list[StereoMark] = []
+        self.sonar_candidates: list[SonarMark] = []
+        self.stereo_candidates: list[StereoMark] = []
+
+    def add_sonar(self, mark: SonarMark) -> SonarMark:
+        self.sonar.append(mark)
+        self.notify("sonar")
+        return mark
+
+    def add_stereo(self, mark: StereoMark) -> StereoMark:
+        self.stereo.append(mark)
+        self.notify("stereo")
+        return mark
+
+    def set_sonar_candidates(self, marks: list[SonarMark]) -> None:
+        self.sonar_candidates = list(marks)
+        self.notify("sonar")
+
+    def set_stereo_candidates(self, marks: list[StereoMark]) -> None:
+        self.stereo_candidates = list(marks)
+        self.notify("stereo")
+
+    def confirm_sonar_candidate(self, index: int) -> SonarMark:
+        m = self.sonar_candidates.pop(index)
+        m.confirmed = True
+        return self.add_sonar(m)
+
+    def confirm_stereo_candidate(self, index: int) -> StereoMark:
+        m = self.stereo_candidates.pop(index)
+        m.confirmed = True
+        return self.add_stereo(m)
+
+    def clear(self) -> None:
+        self.sonar.clear()
+        self.stereo.clear()
+        self.sonar_candidates.clear()
+        self.stereo_candidates.clear()
+        self.notify("sonar")
+        self.notify("stereo")
+
+    def to_dict(self) -> dict:
+        from dataclasses import asdict
+
+        return {"schema_version": 1, "sonar": [asdict(m) for m in self.sonar],
+                "stereo": [asdict(m) for m in self.stereo]}
+
+
+# ---------------------------------------------------------------------------
+# Recording
+# ---------------------------------------------------------------------------
+@dataclass
+class RecordingStatus:
+    recording: bool = False
+    root: str = ""
+    elapsed_s: float = 0.0
+    frames: dict = field(default_factory=dict)  # sensor -> count written
+    drops: dict = field(default_factory=dict)  # sensor -> count dropped
+    bytes_written: int = 0
+    disk_rate_mb_s: float = 0.0
+    free_mb: float = float("nan")
+    low_disk: bool = False
+    message: str = ""
+
+
+class RecordingModel(Observable):
+    def __init__(self) -> None:
+        super().__init__()
+        self.status = RecordingStatus()
+
+    def update(self, status: RecordingStatus) -> None:
+        self.status = status
+        self.notify(status)
+
+
+# ---------------------------------------------------------------------------
+# 3D scene and its camera (orbit / pan / zoom maths, Qt-free)
+# ---------------------------------------------------------------------------
+@dataclass
+class OrbitCamera:
+    """A turntable camera about a centre: azimuth/elevation in degrees, distance in m."""
+
+    center: np.ndarray = field(default_factory=lambda: np.array([1.1, 0.75, 0.0]))
+    azimuth_deg: float = -60.0
+    elevation_deg: float = 35.0
+    distance_m: float = 3.5
+    fov_deg: float = 60.0
+
+    def eye(self) -> np.ndarray:
+        a, e = math.radians(self.azimuth_deg), math.radians(self.elevation_deg)
+        d = np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
+        return np.asarray(self.center, float) + self.distance_m * d
+
+    def up(self) -> np.ndarray:
+        return np.array([0.0, 0.0, 1.0])
+
+    def orbit(self, dx_px: float, dy_px: float, deg_per_px: float = 0.4) -> None:
+        self.azimuth_deg = (self.azimuth_deg - dx_px * deg_per_px) % 360.0
+        self.elevation_deg = float(np.clip(self.elevation_deg + dy_px * deg_per_px, -89.0, 89.0))
+
+    def pan(self, dx_px: float, dy_px: float, height_px: float) -> None:
+        """Move the centre in the view plane so the scene follows the mouse."""
+        eye = self.eye()
+        forward = np.asarray(self.center, float) - eye
+        forward /= np.linalg.norm(forward)
+        right = np.cross(forward, self.up())
+        right /= max(np.linalg.norm(right), 1e-9)
+        up = np.cross(right, forward)
+        m_per_px = 2 * self.distance_m * math.tan(math.radians(self.fov_deg) / 2) / max(height_px, 1)
+        self.center = np.asarray(self.center, float) - right * dx_px * m_per_px + up * dy_px * m_per_px
+
+    def zoom(self, steps: float) -> None:
+        self.distance_m = float(np.clip(self.distance_m * (0.9 ** steps), 0.05, 100.0))
+
+    def key(self) -> tuple:
+        return (tuple(np.round(self.center, 6)), round(self.azimuth_deg, 4), round(self.elevation_deg, 4),
+                round(self.distance_m, 5), self.fov_deg)
+
+
+class SceneModel(Observable):
+    """What the 3D viewer shows, in world coordinates (ENU pool frame).
+
+    ``version`` increases on every change so the renderer re-renders only on
+    demand (scene changed or view moved), not for every sensor frame.
+    """
+
+    MAX_TRAJECTORY = 2000
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.version = 0
+        self.points: np.ndarray = np.zeros((0, 3))
+        self.point_colors: np.ndarray | None = None
+        self.camera_poses: list[np.ndarray] = []  # camera_to_world 4x4 (keyframes)
+        self.current_pose: np.ndarray | None = None  # camera_to_world 4x4
+        self.trajectory: list[np.ndarray] = []  # camera positions in world
+        self.targets: np.ndarray = np.zeros((0, 3))
+        self.fan_footprint: np.ndarray = np.zeros((0, 3))  # closed polyline in world
+        self.plate: np.ndarray = np.zeros((0, 3))  # closed polyline (plate outline)
+        self._lock = threading.Lock()
+
+    def _changed(self) -> None:
+        self.version += 1
+        self.notify(self.version)
+
+    def set_static(self, *, targets: np.ndarray | None = None, plate: np.ndarray | None = None,
+                   points: np.ndarray | None = None, point_colors: np.ndarray | None = None) -> None:
+        with self._lock:
+            if targets is not None:
+                self.targets = np.asarray(targets, float).reshape(-1, 3)
+            if plate is not None:
+                self.plate = np.asarray(plate, float).reshape(-1, 3)
+            if points is not None:
+                self.points = np.asarray(points, float).reshape(-1, 3)
+                self.point_colors = point_colors
+        self._changed()
+
+    def set_pose(self, camera_to_world: np.ndarray, fan_footprint_world: np.ndarray | None = None,
+                 min_step_m: float = 0.01) -> bool:
+        """A new current camera pose; returns False (no re-render) if it barely moved."""
+        m = np.asarray(camera_to_world, float)
+        with self._lock:
+            if self.current_pose is not None:
+                dt = np.linalg.norm(m[:3, 3] - self.current_pose[:3, 3])
+                dr = np.linalg.norm(m[:3, :3] - self.current_pose[:3, :3])
+                if dt < min_step_m and dr < 0.01:
+                    return False
+            self.current_pose = m
+            self.trajectory.append(m[:3, 3].copy())
+            del self.trajectory[:-self.MAX_TRAJECTORY]
+            if fan_footprint_world is not None:
+                self.fan_footprint = np.asarray(fan_footprint_world, float)
+        self._changed()
+        return True
+
+    def add_keyframe(self, camera_to_world: np.ndarray) -> None:
+        with self._lock:
+            self.camera_poses.append(np.asarray(camera_to_world, float))
+        self._changed()
+
+    def snapshot(self) -> dict:
+        """A consistent copy for the render thread."""
+        with self._lock:
+            return {
+                "version": self.version,
+                "points": self.points.copy(),
+                "point_colors": None if self.point_colors is None else np.array(self.point_colors),
+                "camera_poses": [p.copy() for p in self.camera_poses],
+                "current_pose": None if self.current_pose is None else self.current_pose.copy(),
+                "trajectory": np.array(self.trajectory).reshape(-1, 3),
+                "targets": self.targets.copy(),
+                "fan_footprint": self.fan_footprint.copy(),
+                "plate": self.plate.copy(),
+            }
+
+
+def frustum_lines(camera_to_world: np.ndarray, size_m: float = 0.12, aspect: float = 16 / 9,
+                  fov_deg: float = 90.0) -> tuple[np.ndarray, np.ndarray]:
+    """A camera frustum (OpenCV camera: z forward) as line-set points and index pairs, world frame."""
+    half_w = size_m * math.tan(math.radians(fov_deg) / 2)
+    half_h = half_w / aspect
+    corners_camera = np.array([[0, 0, 0], [-half_w, -half_h, size_m], [half_w, -half_h, size_m],
+                               [half_w, half_h, size_m], [-half_w, half_h, size_m]], float)
+    m = np.asarray(camera_to_world, float)
+    corners_world = corners_camera @ m[:3, :3].T + m[:3, 3]
+    lines = np.array([[0, 1], [0, 2], [0, 3], [0, 4], [1, 2], [2, 3], [3, 4], [4, 1]])
+    return corners_world, lines
+
+
+def fan_footprint_sonar(range_m: float, aperture_deg: float, n: int = 24) -> np.ndarray:
+    """The fan's outline in the sonar frame's XY plane (S: X right, Y forward), closed."""
+    half = math.radians(aperture_deg) / 2
+    az = np.linspace(-half, half, n)
+    arc = np.stack([range_m * np.sin(az), range_m * np.cos(az), np.zeros(n)], axis=1)
+    return np.vstack([[0, 0, 0], arc, [0, 0, 0]])
+
+
+# ---------------------------------------------------------------------------
+# Colour maps with gain and contrast folded into one 256-entry table
+# ---------------------------------------------------------------------------
+def sonar_lut(colormap: str, gain: float = 1.0, contrast: float = 1.0) -> np.ndarray:
+    """A (256, 3) uint8 table: display value = cmap((gain * v) ** contrast), v in [0, 1].
+
+    Gain and contrast fold into the table, so redrawing a ping costs one table
+    look-up per pixel whatever the settings.
+    """
+    v = np.linspace(0.0, 1.0, 256)
+    v = np.clip(gain * v, 0.0, 1.0) ** contrast
+    if colormap == "gray":
+        rgb = np.stack([v, v, v], axis=1)
+    elif colormap == "copper":
+        rgb = np.stack([np.clip(1.25 * v, 0, 1), 0.7812 * v, 0.4975 * v], axis=1)
+    elif colormap == "ocean":
+        rgb = np.stack([np.clip(3 * v - 2, 0, 1), np.abs((3 * v - 1) / 2), v], axis=1)
+    else:
+        import matplotlib
+
+        try:
+            cmap = matplotlib.colormaps[colormap]
+        except KeyError:
+            raise SettingsError(f"display.sonar_colormap: unknown colour map {colormap!r}") from None
+        rgb = cmap(v)[:, :3]
+    return np.clip(np.round(rgb * 255), 0, 255).astype(np.uint8)
+
+
+def to_uint8(image: np.ndarray) -> np.ndarray:
+    """Sonar samples of any bit depth as uint8 for display (16/32-bit scaled down)."""
+    if image.dtype == np.uint8:
+        return image
+    if image.dtype == np.uint16:
+        return (image >> 8).astype(np.uint8)
+    if image.dtype == np.uint32:
+        return (image >> 24).astype(np.uint8)
+    a = np.asarray(image, float)
+    hi = float(a.max()) if a.size else 1.0
+    return np.clip(a / (hi if hi > 0 else 1.0) * 255, 0, 255).astype(np.uint8)

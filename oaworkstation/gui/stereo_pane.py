@@ -1,0 +1,175 @@
+"""Stereo panes: left and right, raw or rectified; click-to-mark in the left image
+(refined, matched in the right, triangulated, 3D read-out); candidates; and, once
+an opto-acoustic calibration exists, every sonar mark drawn in the left image as
+its elevation arc.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pyqtgraph as pg
+from PyQt5.QtCore import QPointF, Qt, pyqtSignal
+from PyQt5.QtWidgets import QCheckBox, QHBoxLayout, QLabel, QVBoxLayout, QWidget
+
+from oaworkstation.gui.marks_logic import LiveMarks, elevation_arc_pixels, stereo_mark
+from oaworkstation.gui.models import RateMeter
+
+
+class StereoPane(QWidget):
+    markAdded = pyqtSignal(object, object)  # left Mark, point in the left camera frame (3,)
+
+    def __init__(self, settings, marks: LiveMarks, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.settings = settings
+        self.marks = marks
+        self.calibration = None  # sensors.zed.calibration.StereoCalibration
+        self.sonar_to_camera = None  # geometry Transform once an opto-acoustic calibration exists
+        self.vertical_aperture_deg = 20.0
+        self.frame = None
+        self.meter = RateMeter()
+        self.draws = 0
+        self._rect_size: tuple | None = None
+
+        pg.setConfigOptions(imageAxisOrder="row-major")
+        self.glw = pg.GraphicsLayoutWidget()
+        self.glw.setBackground((12, 14, 20))
+        self.view_l = self.glw.addViewBox(lockAspect=True, enableMenu=False, invertY=True)
+        self.view_r = self.glw.addViewBox(lockAspect=True, enableMenu=False, invertY=True)
+        self.view_r.setXLink(self.view_l)
+        self.view_r.setYLink(self.view_l)
+        self.img_l, self.img_r = pg.ImageItem(), pg.ImageItem()
+        self.view_l.addItem(self.img_l)
+        self.view_r.addItem(self.img_r)
+        pen = pg.mkPen((255, 60, 60), width=2)
+        self.marks_l = pg.ScatterPlotItem(size=14, pen=pen, brush=None, symbol="+")
+        self.marks_r = pg.ScatterPlotItem(size=14, pen=pen, brush=None, symbol="+")
+        self.cands_l = pg.ScatterPlotItem(size=16, pen=pg.mkPen((80, 220, 255), width=2), brush=None)
+        self.view_l.addItem(self.marks_l)
+        self.view_r.addItem(self.marks_r)
+        self.view_l.addItem(self.cands_l)
+        self.arc_items: list[Any] = []
+
+        self.rectified = QCheckBox("rectified")
+        self.rectified.setChecked(bool(settings["display.rectified"]))
+        self.rectified.toggled.connect(self._toggle_rectified)
+        self.readout = QLabel("click the left image to mark a target")
+        self.status_label = QLabel("stereo: waiting for frames")
+        self.status_label.setWordWrap(True)
+        bar = QHBoxLayout()
+        bar.addWidget(self.rectified)
+        bar.addWidget(self.readout, 1)
+        lay = QVBoxLayout(self)
+        lay.setContentsMargins(2, 2, 2, 2)
+        lay.addLayout(bar)
+        lay.addWidget(self.glw, 1)
+        lay.addWidget(self.status_label)
+        self.glw.scene().sigMouseClicked.connect(self._on_click)
+        self.marks.subscribe(self._on_marks_changed)
+
+    # configuration ------------------------------------------------------------
+    def set_calibration(self, calibration: Any) -> None:
+        self.calibration = calibration
+        self._on_marks_changed()
+
+    def set_opto_acoustic(self, sonar_to_camera: Any, vertical_aperture_deg: float = 20.0) -> None:
+        """Once a calibration exists, sonar marks are drawn as elevation arcs in the left image."""
+        self.sonar_to_camera = sonar_to_camera
+        self.vertical_aperture_deg = vertical_aperture_deg
+        self._draw_arcs()
+
+    def set_unavailable(self, message: str) -> None:
+        self.status_label.setText(message if message.startswith("stereo") else f"stereo not available: {message}")
+        self.status_label.setStyleSheet("color: #e0b050")
+
+    def _toggle_rectified(self, on: bool) -> None:
+        self.settings.set("display.rectified", bool(on))
+        if self.frame is not None:
+            self.show_frame(self.frame)
+
+    # drawing ----------------------------------------------------------------
+    def _images(self, frame: Any) -> tuple[np.ndarray, np.ndarray]:
+        left, right = frame.left, frame.right
+        if self.rectified.isChecked() and self.calibration is not None:
+            maps = self.calibration.rectification_maps()
+            if tuple(maps.image_size) == (left.shape[1], left.shape[0]):
+                left, right = maps.rectify(left, right)
+        return left[..., ::-1], right[..., ::-1]  # BGR -> RGB views (pyqtgraph copies on upload)
+
+    def show_frame(self, frame: Any) -> None:
+        self.frame = frame
+        left, right = self._images(frame)
+        self.img_l.setImage(np.ascontiguousarray(left), autoLevels=False, levels=(0, 255))
+        self.img_r.setImage(np.ascontiguousarray(right), autoLevels=False, levels=(0, 255))
+        size = left.shape[:2]
+        if size != self._rect_size:
+            self._rect_size = size
+            self.view_l.setRange(xRange=(0, size[1]), yRange=(0, size[0]), padding=0)
+            self._on_marks_changed()
+        self.draws += 1
+        self.meter.tick()
+        self.status_label.setStyleSheet("")
+        self.status_label.setText(f"frame {getattr(frame, 'index', -1)}  {left.shape[1]}x{left.shape[0]}  "
+                                  f"{self.meter.rate():.1f} fps"
+                                  + ("" if self.calibration is not None else "  (no stereo calibration)"))
+
+    def _on_click(self, event) -> None:
+        if event.button() != Qt.LeftButton or self.frame is None:
+            return
+        if not self.view_l.sceneBoundingRect().contains(event.scenePos()):
+            return
+        p = self.view_l.mapSceneToView(event.scenePos())
+        self.mark_at(p.x(), p.y())
+
+    def mark_at(self, u: float, v: float):
+        """Mark the left-image point (u, v) in raw pixels; returns (left mark, 3D point) or None."""
+        if self.calibration is None:
+            self.readout.setText("no stereo calibration: cannot triangulate")
+            return None
+        if self.rectified.isChecked():
+            self.readout.setText("marks are made in the raw images: untick 'rectified' to mark")
+            return None
+        try:
+            ml, mr, point, score = stereo_mark(self.frame, (u, v), self.calibration,
+                                               self.marks.next_target("left"))
+        except ValueError as exc:
+            self.readout.setText(f"mark failed: {exc}")
+            return None
+        self.marks.add(mr)
+        self.marks.add(ml, point_camera=point)
+        self.readout.setText(f"target {ml.target}: X {point[0]:+.3f}  Y {point[1]:+.3f}  Z {point[2]:+.3f} m "
+                             f"(left camera)  match {score:.2f}")
+        self.markAdded.emit(ml, point)
+        return ml, point
+
+    def _on_marks_changed(self, *_: Any) -> None:
+        lm = [m.best for m in self.marks.marks("left")]
+        rm = [m.best for m in self.marks.marks("right")]
+        self.marks_l.setData(pos=lm) if lm else self.marks_l.clear()
+        self.marks_r.setData(pos=rm) if rm else self.marks_r.clear()
+        cl = [m.best for m in self.marks.candidates("left")]
+        self.cands_l.setData(pos=cl) if cl else self.cands_l.clear()
+        self._draw_arcs()
+
+    def arcs(self) -> list[np.ndarray]:
+        """Left-image polylines of every sonar mark and candidate (empty without calibration)."""
+        if self.sonar_to_camera is None or self.calibration is None:
+            return []
+        out = []
+        for m in self.marks.marks("sonar") + self.marks.candidates("sonar"):
+            px = elevation_arc_pixels(m.best[0], m.best[1], self.sonar_to_camera, self.calibration.left,
+                                      self.vertical_aperture_deg)
+            if len(px) >= 2:
+                out.append(px)
+        return out
+
+    def _draw_arcs(self) -> None:
+        for item in self.arc_items:
+            self.view_l.removeItem(item)
+        self.arc_items = []
+        for px in self.arcs():
+            item = pg.PlotCurveItem(px[:, 0], px[:, 1], pen=pg.mkPen((255, 210, 40), width=2))
+            self.view_l.addItem(item)
+            self.arc_items.append(item)
