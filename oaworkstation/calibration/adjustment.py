@@ -1,0 +1,798 @@
+"""The opto-acoustic seven-parameter adjustment with one unknown elevation per observation.
+
+Model (geometry.md, eq. 2 corrected): X_C = lambda R(omega, phi, kappa) P_S(rho, alpha, delta) + T,
+R = Rx(omega) Ry(phi) Rz(kappa), P_S from eq. 1.
+
+Formulation. Every observation i has five observed quantities, range rho_i,
+azimuth alpha_i and the target's camera coordinates X_i, all with a-priori
+sigmas. It is the Gauss-Helmert model f(l, x) = 0 written in its equivalent
+Gauss-Markov form: the true range, azimuth and the unknown elevation of each
+observation are extra unknowns u_i = (rho_i, alpha_i, delta_i), and
+    rho_obs = rho_i,  alpha_obs = alpha_i,  X_obs = lambda R P_S(u_i) + T.
+That is 5 n observations for 7 + 3 n unknowns: 2 n - 7 degrees of freedom, the
+same redundancy as geometry.md counts. The normal equations are block-sparse
+(one 3 x 3 block per observation coupled to the 7 parameters); they are solved
+by reducing the per-observation blocks onto the 7 x 7 system (Schur
+complement), so the cost grows linearly with n and no dense (3n x 3n) matrix
+is ever formed. Damped Gauss-Newton (Levenberg-Marquardt) iterates; the
+elevations are held inside the vertical aperture (an active set: an elevation
+that would leave it is fixed at the edge and released when the gradient points
+back inside).
+
+Starting values need no user input: a closed-form similarity (Umeyama/Horn,
+scipy's Kabsch) of the elevation-0 points to the camera points, refined by
+alternating elevations and similarity, from several elevation guesses; a
+user-supplied start (any rotation) is tried as well and the lowest cost wins.
+
+Statistics: s0^2 = v^T P v / r with its chi-square test, the covariance
+s0^2 (J^T P J)^-1 of the parameters (the 7 x 7 block of the full inverse),
+standard deviations and the correlation matrix, residuals of every observed
+quantity, redundancy numbers (diag Q_vv P), Baarda's w-test with iterative
+rejection of the worst observation while it fails, the correlation of each
+rotation angle with the elevations, and weak-geometry warnings that say which
+kind of extra view would help.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+from scipy import stats as _stats
+from scipy.spatial.transform import Rotation
+
+from oaworkstation.calibration.observations import (
+    CONVENTION_TEXT, MIN_TARGETS, Id, ObservationError, ObservationSet,
+)
+from oaworkstation.geometry.rotations import (
+    OPENCV_FROM_PHOTOGRAMMETRIC, matrix_to_opk, opk_to_matrix, rot_x, rot_y, rot_z,
+)
+from oaworkstation.geometry.sonar import polar_to_sonar, sonar_to_polar
+from oaworkstation.geometry.transforms import Transform
+
+PARAMETER_NAMES = ("tx_m", "ty_m", "tz_m", "omega_deg", "phi_deg", "kappa_deg", "scale")
+COMPONENTS = ("range", "azimuth", "x", "y", "z")
+# internal radians -> reported degrees, per parameter
+_TO_REPORTED = np.array([1.0, 1.0, 1.0, 180.0 / math.pi, 180.0 / math.pi, 180.0 / math.pi, 1.0])
+ROTATION_IDX = (3, 4, 5)
+SCALE_IDX = 6
+
+
+@dataclass
+class CalibrationOptions:
+    """How to weight, bound and test the adjustment (defaults = calibration settings)."""
+
+    sigma_range_m: float = 0.004
+    sigma_azimuth_deg: float = 0.3
+    sigma_xyz_m: float = 0.003
+    vertical_aperture_deg: float = 20.0
+    fix_scale: bool = False
+    bound_elevations: bool = True
+    reject_outliers: bool = True
+    critical_w: float = 3.29  # Baarda, alpha = 0.001 two-sided
+    max_rejections: int | None = None  # None: up to 20 % of the observations
+    chi2_alpha: float = 0.05  # two-sided global test of the variance factor
+    initial: Sequence[float] | dict | None = None  # 7 values in PARAMETER_NAMES order (degrees) or a dict
+    multi_start: bool = True
+    max_iterations: int = 200
+    correlation_warning: float = 0.9
+
+    def __post_init__(self) -> None:
+        for name in ("sigma_range_m", "sigma_azimuth_deg", "sigma_xyz_m", "vertical_aperture_deg", "critical_w"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not 0 < self.vertical_aperture_deg < 180:
+            raise ValueError(f"vertical_aperture_deg must lie in (0, 180), got {self.vertical_aperture_deg}")
+
+    @property
+    def n_parameters(self) -> int:
+        return 6 if self.fix_scale else 7
+
+    def initial_vector(self) -> np.ndarray | None:
+        """The user start as internal values (radians), or None."""
+        if self.initial is None:
+            return None
+        if isinstance(self.initial, dict):
+            try:
+                v = np.array([float(self.initial[k]) if k in self.initial else (1.0 if k == "scale" else 0.0)
+                              for k in PARAMETER_NAMES])
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"initial: {exc}") from None
+        else:
+            v = np.asarray(self.initial, dtype=float).reshape(-1)
+            if v.size == 6:
+                v = np.append(v, 1.0)
+            if v.size != 7:
+                raise ValueError(f"initial needs 7 values ({', '.join(PARAMETER_NAMES)}), got {v.size}")
+        if not np.all(np.isfinite(v)) or v[SCALE_IDX] <= 0:
+            raise ValueError("initial values must be finite with a positive scale")
+        return v / _TO_REPORTED
+
+
+@dataclass
+class ObservationResult:
+    """Everything the adjustment says about one row (including a rejected one)."""
+
+    frame: Id
+    target: Id
+    range_m: float
+    azimuth_deg: float
+    xyz_m: np.ndarray
+    elevation_deg: float
+    elevation_std_deg: float
+    residual_range_m: float
+    residual_azimuth_deg: float
+    residual_xyz_m: np.ndarray
+    w_tests: np.ndarray  # (5,) range, azimuth, x, y, z
+    redundancy: np.ndarray  # (5,)
+    inside_aperture: bool
+    at_bound: bool
+    rejected: bool = False
+    rejection_round: int | None = None
+
+    @property
+    def w_test(self) -> float:
+        """The component with the largest |w| (signed)."""
+        k = int(np.argmax(np.abs(self.w_tests)))
+        return float(self.w_tests[k])
+
+    @property
+    def w_component(self) -> str:
+        return COMPONENTS[int(np.argmax(np.abs(self.w_tests)))]
+
+
+@dataclass(frozen=True)
+class Rejection:
+    round: int
+    frame: Id
+    target: Id
+    component: str
+    w_test: float
+    residual: float  # of that component (m or deg)
+    unit: str
+
+    def text(self) -> str:
+        return (f"round {self.round}: rejected frame {self.frame}, target {self.target}: "
+                f"w-test {self.w_test:+.2f} on {self.component} (residual {self.residual:+.4g} {self.unit})")
+
+
+@dataclass
+class CalibrationResult:
+    """The estimate with its full statistics; :meth:`to_json` is calibration.json."""
+
+    parameters: np.ndarray  # (7,) reported units: m, deg, unitless
+    stds: np.ndarray  # (7,)
+    covariance: np.ndarray  # (7, 7) reported units
+    correlation: np.ndarray  # (7, 7)
+    variance_factor: float  # s0^2
+    dof: int
+    chi2: float  # v^T P v with the a-priori sigmas
+    chi2_bounds: tuple[float, float]
+    chi2_test_passed: bool
+    observations: list[ObservationResult]
+    rejections: list[Rejection]
+    warnings: list[str]
+    convention: str
+    options: CalibrationOptions
+    iterations: int
+    converged: bool
+    elevation_correlation: dict[str, float]  # rotation angle -> max |corr| with an elevation
+    observation_set: ObservationSet | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def sigma0(self) -> float:
+        return math.sqrt(self.variance_factor)
+
+    @property
+    def n_used(self) -> int:
+        return sum(not o.rejected for o in self.observations)
+
+    def value(self, name: str) -> float:
+        return float(self.parameters[PARAMETER_NAMES.index(name)])
+
+    def std(self, name: str) -> float:
+        return float(self.stds[PARAMETER_NAMES.index(name)])
+
+    @property
+    def sonar_to_camera(self) -> Transform:
+        """In the result's camera convention."""
+        p = self.parameters
+        return Transform(opk_to_matrix(p[3], p[4], p[5], degrees=True), p[:3], p[6])
+
+    def sonar_to_camera_opencv(self) -> Transform:
+        t = self.sonar_to_camera
+        if self.convention == "opencv":
+            return t
+        d = OPENCV_FROM_PHOTOGRAMMETRIC
+        return Transform(d @ t.rotation, d @ t.translation, t.scale)
+
+    def to_json(self) -> dict[str, Any]:
+        """calibration.json, exactly the keys of issue 6."""
+        def num(x: float) -> float:
+            return float(x) if math.isfinite(x) else None  # type: ignore[return-value]
+
+        return {
+            "parameters": {name: {"value": num(self.parameters[k]), "std": num(self.stds[k])}
+                           for k, name in enumerate(PARAMETER_NAMES)},
+            "sigma0": num(self.sigma0),
+            "dof": int(self.dof),
+            "chi2_test_passed": bool(self.chi2_test_passed),
+            "correlation": [[num(c) for c in row] for row in self.correlation],
+            "observations": [{
+                "frame": o.frame, "target": o.target, "elevation_deg": num(o.elevation_deg),
+                "residual_range_m": num(o.residual_range_m), "residual_azimuth_deg": num(o.residual_azimuth_deg),
+                "w_test": num(o.w_test), "rejected": bool(o.rejected)} for o in self.observations],
+            "warnings": list(self.warnings),
+            "convention": CONVENTION_TEXT[self.convention],
+        }
+
+
+# ---------------------------------------------------------------------------
+# the model
+# ---------------------------------------------------------------------------
+def _rotation_with_derivatives(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R and its derivatives (3, 3, 3) by omega, phi, kappa."""
+    om, ph, ka = g[3], g[4], g[5]
+    rx, ry, rz = rot_x(om), rot_y(ph), rot_z(ka)
+    c, s = math.cos(om), math.sin(om)
+    drx = np.array([[0.0, 0.0, 0.0], [0.0, -s, -c], [0.0, c, -s]])
+    c, s = math.cos(ph), math.sin(ph)
+    dry = np.array([[-s, 0.0, c], [0.0, 0.0, 0.0], [-c, 0.0, -s]])
+    c, s = math.cos(ka), math.sin(ka)
+    drz = np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]])
+    r = rx @ ry @ rz
+    d = np.stack([drx @ ry @ rz, rx @ dry @ rz, rx @ ry @ drz])
+    return r, d
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+class _Problem:
+    """Observed arrays and weights of the rows in use."""
+
+    def __init__(self, arrays: dict[str, np.ndarray]):
+        self.rho = arrays["range_m"]
+        self.alpha = arrays["azimuth_rad"]
+        self.xyz = arrays["xyz_m"]
+        self.s_r = arrays["sigma_range_m"]
+        self.s_a = arrays["sigma_azimuth_rad"]
+        self.cov_xyz = arrays["cov_xyz_m2"]
+        self.p_r = 1.0 / self.s_r ** 2
+        self.p_a = 1.0 / self.s_a ** 2
+        self.w_xyz = np.linalg.inv(self.cov_xyz)
+        self.n = self.rho.size
+
+    def subset(self, keep: np.ndarray) -> "_Problem":
+        return _Problem({"range_m": self.rho[keep], "azimuth_rad": self.alpha[keep], "xyz_m": self.xyz[keep],
+                         "sigma_range_m": self.s_r[keep], "sigma_azimuth_rad": self.s_a[keep],
+                         "cov_xyz_m2": self.cov_xyz[keep]})
+
+    def misclosure(self, g: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """e = l - f(g, u): range (n,), azimuth (n,), xyz (n, 3)."""
+        r = opk_to_matrix(g[3], g[4], g[5])
+        p = polar_to_sonar(u[:, 0], u[:, 1], u[:, 2])
+        pred = g[6] * p @ r.T + g[:3]
+        return self.rho - u[:, 0], _wrap(self.alpha - u[:, 1]), self.xyz - pred
+
+    def cost(self, e: tuple[np.ndarray, np.ndarray, np.ndarray]) -> float:
+        er, ea, e3 = e
+        return float(np.sum(self.p_r * er ** 2) + np.sum(self.p_a * ea ** 2)
+                     + np.einsum("ni,nij,nj->", e3, self.w_xyz, e3))
+
+    def jacobians(self, g: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Of the xyz rows: by the 7 parameters A (n, 3, 7) and by u_i B (n, 3, 3)."""
+        r, dr = _rotation_with_derivatives(g)
+        lam = g[6]
+        rho, al, de = u[:, 0], u[:, 1], u[:, 2]
+        ca, sa, cd, sd = np.cos(al), np.sin(al), np.cos(de), np.sin(de)
+        p = np.stack([rho * cd * sa, rho * cd * ca, rho * sd], axis=1)
+        n = p.shape[0]
+        a = np.empty((n, 3, 7))
+        a[:, :, :3] = np.eye(3)
+        for k in range(3):
+            a[:, :, 3 + k] = lam * p @ dr[k].T
+        a[:, :, 6] = p @ r.T
+        dp = np.empty((n, 3, 3))  # columns: d/drho, d/dalpha, d/ddelta
+        dp[:, :, 0] = np.stack([cd * sa, cd * ca, sd], axis=1)
+        dp[:, :, 1] = np.stack([rho * cd * ca, -rho * cd * sa, np.zeros(n)], axis=1)
+        dp[:, :, 2] = np.stack([-rho * sd * sa, -rho * sd * ca, rho * cd], axis=1)
+        b = lam * np.einsum("ij,njk->nik", r, dp)
+        return a, b
+
+
+@dataclass
+class _Normals:
+    n_gg: np.ndarray
+    n_gl: np.ndarray
+    n_ll: np.ndarray
+    b_g: np.ndarray
+    b_l: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+
+
+def _normals(pb: _Problem, g: np.ndarray, u: np.ndarray, e, free_g: np.ndarray,
+             fixed_el: np.ndarray) -> _Normals:
+    a, b = pb.jacobians(g, u)
+    a[:, :, ~free_g] = 0.0
+    b[fixed_el, :, 2] = 0.0
+    er, ea, e3 = e
+    wa = np.einsum("nij,njk->nik", pb.w_xyz, a)
+    wb = np.einsum("nij,njk->nik", pb.w_xyz, b)
+    n_gg = np.einsum("nji,njk->ik", a, wa)
+    n_gl = np.einsum("nji,njk->nik", a, wb)
+    n_ll = np.einsum("nji,njk->nik", b, wb)
+    n_ll[:, 0, 0] += pb.p_r
+    n_ll[:, 1, 1] += pb.p_a
+    b_g = np.einsum("nji,nj->i", wa, e3)
+    b_l = np.einsum("nji,nj->ni", wb, e3)
+    b_l[:, 0] += pb.p_r * er
+    b_l[:, 1] += pb.p_a * ea
+    # fixed parameters and fixed elevations: identity rows, zero right-hand side
+    for k in np.flatnonzero(~free_g):
+        n_gg[k, :] = 0.0
+        n_gg[:, k] = 0.0
+        n_gg[k, k] = 1.0
+    n_ll[fixed_el, 2, :] = 0.0
+    n_ll[fixed_el, :, 2] = 0.0
+    n_ll[fixed_el, 2, 2] = 1.0
+    b_l[fixed_el, 2] = 0.0
+    return _Normals(n_gg, n_gl, n_ll, b_g, b_l, a, b)
+
+
+def _solve_step(nm: _Normals, mu: float) -> tuple[np.ndarray, np.ndarray]:
+    n_ll = nm.n_ll.copy()
+    n_gg = nm.n_gg.copy()
+    if mu > 0:
+        idx = np.arange(3)
+        n_ll[:, idx, idx] *= 1.0 + mu
+        d = np.arange(7)
+        n_gg[d, d] *= 1.0 + mu
+    inv_ll = np.linalg.inv(n_ll)
+    k = np.einsum("nij,njk->nik", nm.n_gl, inv_ll)  # N_gl N_ll^-1
+    s = n_gg - np.einsum("nij,nkj->ik", k, nm.n_gl)
+    rhs = nm.b_g - np.einsum("nij,nj->i", k, nm.b_l)
+    dg = np.linalg.solve(s, rhs)
+    du = np.einsum("nij,nj->ni", inv_ll, nm.b_l - np.einsum("nji,j->ni", nm.n_gl, dg))
+    return dg, du
+
+
+def _elevations_from(pb: _Problem, g: np.ndarray) -> np.ndarray:
+    """Elevation of each target in the sonar frame of the transform g (its best single guess)."""
+    r = opk_to_matrix(g[3], g[4], g[5])
+    p_s = (pb.xyz - g[:3]) @ r / g[6]
+    return sonar_to_polar(p_s)[2]
+
+
+@dataclass
+class _Fit:
+    g: np.ndarray
+    u: np.ndarray
+    fixed_el: np.ndarray
+    cost: float
+    iterations: int
+    converged: bool
+
+
+def _levenberg_marquardt(pb: _Problem, g0: np.ndarray, u0: np.ndarray, free_g: np.ndarray, half_ap: float | None,
+                         max_iter: int, fixed_el: np.ndarray | None = None) -> _Fit:
+    g, u = g0.copy(), u0.copy()
+    if half_ap is not None:
+        u[:, 2] = np.clip(u[:, 2], -half_ap, half_ap)
+    fixed = np.zeros(pb.n, bool) if fixed_el is None else fixed_el.copy()
+    if half_ap is not None:
+        fixed |= np.abs(u[:, 2]) >= half_ap
+    e = pb.misclosure(g, u)
+    cost = pb.cost(e)
+    mu = 1e-4
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        nm = _normals(pb, g, u, e, free_g, fixed)
+        if half_ap is not None and fixed.any():
+            # release elevations held at the edge whose gradient points back inside
+            grad = nm.b_l[:, 2]  # recomputed below without the fixing
+            _, b_free = pb.jacobians(g, u)
+            wb = np.einsum("nij,nj->ni", pb.w_xyz, e[2])
+            grad = np.einsum("ni,ni->n", b_free[:, :, 2], wb)  # -d(cost/2)/d(delta)
+            release = fixed & (np.sign(u[:, 2]) * grad < 0)
+            if release.any():
+                fixed &= ~release
+                nm = _normals(pb, g, u, e, free_g, fixed)
+        accepted = False
+        for _ in range(30):
+            dg, du = _solve_step(nm, mu)
+            g_new, u_new = g + dg, u + du
+            new_fixed = fixed.copy()
+            if half_ap is not None:
+                out = np.abs(u_new[:, 2]) > half_ap
+                u_new[:, 2] = np.clip(u_new[:, 2], -half_ap, half_ap)
+                new_fixed |= out
+            if g_new[6] <= 0:
+                mu *= 10.0
+                continue
+            e_new = pb.misclosure(g_new, u_new)
+            cost_new = pb.cost(e_new)
+            if cost_new <= cost * (1 + 1e-12) + 1e-300:
+                accepted = True
+                break
+            mu *= 10.0
+        if not accepted:
+            converged = True  # no descent direction left at machine precision
+            break
+        small = (np.max(np.abs(dg[:3])) < 1e-10 and np.max(np.abs(dg[3:])) < 1e-11
+                 and np.max(np.abs(du)) < 1e-10)
+        rel = (cost - cost_new) / max(cost, 1e-300)
+        g, u, e, fixed = g_new, u_new, e_new, new_fixed
+        cost = cost_new
+        mu = max(mu / 10.0, 1e-12)
+        if small or (rel < 1e-14 and mu < 1e-6):
+            converged = True
+            break
+    return _Fit(g, u, fixed, cost, it, converged)
+
+
+def _similarity(src: np.ndarray, dst: np.ndarray, fix_scale: bool) -> tuple[np.ndarray, float, np.ndarray]:
+    """dst ~ lam R src + t in closed form (Kabsch rotation, least-squares scale)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    a, b = dst - cd, src - cs
+    rot, _ = Rotation.align_vectors(a, b)
+    r = rot.as_matrix()
+    lam = 1.0 if fix_scale else float(np.sum(a * (b @ r.T)) / max(np.sum(b * b), 1e-300))
+    if lam <= 0:
+        lam = 1.0
+    return r, lam, cd - lam * r @ cs
+
+
+def _closed_form_start(pb: _Problem, delta0: float, half_ap: float | None, fix_scale: bool,
+                       iterations: int = 8) -> np.ndarray:
+    """Similarity of the sonar points at assumed elevations, alternating with the elevations it implies."""
+    delta = np.full(pb.n, delta0)
+    g = np.zeros(7)
+    for _ in range(iterations):
+        r, lam, t = _similarity(polar_to_sonar(pb.rho, pb.alpha, delta), pb.xyz, fix_scale)
+        g = np.concatenate([t, matrix_to_opk(r), [lam]])
+        new = _elevations_from(pb, g)
+        if half_ap is not None:
+            new = np.clip(new, -half_ap, half_ap)
+        if np.max(np.abs(new - delta)) < 1e-9:
+            break
+        delta = new
+    return g
+
+
+def _normalise_angles(g: np.ndarray) -> np.ndarray:
+    out = g.copy()
+    out[3:6] = matrix_to_opk(opk_to_matrix(g[3], g[4], g[5]))
+    return out
+
+
+def _fit(pb: _Problem, options: CalibrationOptions, warm: _Fit | None = None) -> _Fit:
+    half_ap = math.radians(options.vertical_aperture_deg) / 2 if options.bound_elevations else None
+    free_g = np.ones(7, bool)
+    free_g[SCALE_IDX] = not options.fix_scale
+    starts: list[tuple[np.ndarray, np.ndarray | None]] = []
+    user = options.initial_vector()
+    if warm is not None:
+        starts.append((warm.g, warm.u))
+    elif user is not None:
+        if options.fix_scale:
+            user[SCALE_IDX] = 1.0
+        starts.append((user, None))
+    best: _Fit | None = None
+
+    def run(g0: np.ndarray, u0: np.ndarray | None) -> None:
+        nonlocal best
+        if u0 is None:
+            u0 = np.stack([pb.rho, pb.alpha, _elevations_from(pb, g0)], axis=1)
+        f = _levenberg_marquardt(pb, g0, u0, free_g, half_ap, options.max_iterations,
+                                 warm.fixed_el if warm is not None else None)
+        if best is None or f.cost < best.cost * (1 - 1e-9):
+            best = f
+
+    for g0, u0 in starts:
+        run(g0, u0)
+    if warm is None and (user is None or options.multi_start):
+        # closed-form starts; more elevation guesses only when the fit is poor (a wrong basin)
+        run(_closed_form_start(pb, 0.0, half_ap, options.fix_scale), None)
+        dof = max(2 * pb.n - options.n_parameters, 1)
+        if options.multi_start and best.cost > _stats.chi2.ppf(0.999, dof):
+            h = half_ap if half_ap is not None else math.radians(10.0)
+            for d0 in (0.5 * h, -0.5 * h):
+                run(_closed_form_start(pb, d0, half_ap, options.fix_scale), None)
+    assert best is not None
+    best.g = _normalise_angles(best.g)
+    return best
+
+
+# ---------------------------------------------------------------------------
+# statistics
+# ---------------------------------------------------------------------------
+@dataclass
+class _Stats:
+    q_gg: np.ndarray  # cofactor (7, 7), internal units
+    cost: float
+    dof: int
+    v_r: np.ndarray
+    v_a: np.ndarray
+    v_xyz: np.ndarray
+    w: np.ndarray  # (n, 5)
+    redundancy: np.ndarray  # (n, 5)
+    el_std: np.ndarray  # cofactor sqrt of each elevation (radians, unscaled)
+    el_corr: np.ndarray  # (n, 3) correlation of omega, phi, kappa with each elevation
+
+
+def _statistics(pb: _Problem, fit: _Fit, options: CalibrationOptions) -> _Stats:
+    free_g = np.ones(7, bool)
+    free_g[SCALE_IDX] = not options.fix_scale
+    e = pb.misclosure(fit.g, fit.u)
+    # The aperture is an inequality: an elevation held at the edge is still an unknown for the
+    # covariance (treating it as known would make the rotation stds falsely small).
+    no_fixed = np.zeros(pb.n, bool)
+    nm = _normals(pb, fit.g, fit.u, e, free_g, no_fixed)
+    inv_ll = np.linalg.inv(nm.n_ll)
+    k = np.einsum("nij,njk->nik", nm.n_gl, inv_ll)
+    s = nm.n_gg - np.einsum("nij,nkj->ik", k, nm.n_gl)
+    q_gg = np.linalg.inv(s)
+    q_gg[~free_g, :] = 0.0
+    q_gg[:, ~free_g] = 0.0
+    q_gl = -np.einsum("ij,njk->nik", q_gg, k)  # (n, 7, 3)
+    q_ll = inv_ll + np.einsum("nji,jk,nkl->nil", k, q_gg, k)  # (n, 3, 3)
+    n = pb.n
+    # full 5 x 10 Jacobian rows of each observation: [A | B]
+    a5 = np.zeros((n, 5, 7))
+    a5[:, 2:, :] = nm.a
+    b5 = np.zeros((n, 5, 3))
+    b5[:, 0, 0] = 1.0
+    b5[:, 1, 1] = 1.0
+    b5[:, 2:, :] = nm.b
+    q_hat = (np.einsum("nij,jk,nlk->nil", a5, q_gg, a5)
+             + np.einsum("nij,njk,nlk->nil", a5, q_gl, b5)
+             + np.einsum("nij,nkj,nlk->nil", b5, q_gl, a5)
+             + np.einsum("nij,njk,nlk->nil", b5, q_ll, b5))
+    q_l = np.zeros((n, 5, 5))
+    q_l[:, 0, 0] = pb.s_r ** 2
+    q_l[:, 1, 1] = pb.s_a ** 2
+    q_l[:, 2:, 2:] = pb.cov_xyz
+    p = np.zeros((n, 5, 5))
+    p[:, 0, 0] = pb.p_r
+    p[:, 1, 1] = pb.p_a
+    p[:, 2:, 2:] = pb.w_xyz
+    q_vv = q_l - q_hat
+    redundancy = np.einsum("nij,nji->ni", q_vv, p)
+    er, ea, e3 = e
+    v = np.concatenate([-er[:, None], -ea[:, None], -e3], axis=1)  # v = adjusted - observed
+    pv = np.einsum("nij,nj->ni", p, v)
+    denom = np.einsum("nij,njk,nki->ni", p, q_vv, p)
+    ok = denom > 1e-10 * np.einsum("nii->ni", p)
+    w = np.where(ok, pv / np.sqrt(np.where(ok, denom, 1.0)), 0.0)
+    n_free = int(free_g.sum())
+    dof = 5 * n - (n_free + 3 * n)
+    el_var = q_ll[:, 2, 2]
+    el_std = np.sqrt(np.maximum(el_var, 0.0))
+    rot_std = np.sqrt(np.maximum(np.diag(q_gg)[3:6], 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        el_corr = q_gl[:, 3:6, 2] / (rot_std[None, :] * el_std[:, None])
+    el_corr = np.nan_to_num(el_corr)
+    return _Stats(q_gg, pb.cost(e), dof, v[:, 0], v[:, 1], v[:, 2:], w, redundancy, el_std, el_corr)
+
+
+# ---------------------------------------------------------------------------
+# the solver
+# ---------------------------------------------------------------------------
+def solve(observations: ObservationSet, options: CalibrationOptions | None = None) -> CalibrationResult:
+    """Adjust the 7 parameters (6 with fix_scale) with all statistics and w-test data snooping.
+
+    Raises ObservationError when the set cannot be adjusted (too few targets or degrees of freedom).
+    """
+    options = options or CalibrationOptions()
+    n_par = options.n_parameters
+    observations.validate(n_parameters=n_par)
+    arrays = observations.arrays(options.sigma_range_m, options.sigma_azimuth_deg, options.sigma_xyz_m)
+    full = _Problem(arrays)
+    n_all = full.n
+    rows = observations.observations
+    targets = np.array([str(o.target) for o in rows])
+    keep = np.ones(n_all, bool)
+    max_rej = options.max_rejections if options.max_rejections is not None else max(1, int(0.2 * n_all))
+    rejections: list[Rejection] = []
+    rejected_w: dict[int, np.ndarray] = {}
+    warnings: list[str] = []
+    fit = _fit(full, options)
+    total_iter = fit.iterations
+    stats = _statistics(full, fit, options)
+    while options.reject_outliers:
+        idx_used = np.flatnonzero(keep)
+        score = np.max(np.abs(stats.w), axis=1)
+        worst = int(np.argmax(score))
+        if score[worst] <= options.critical_w:
+            break
+        row = int(idx_used[worst])
+        comp = int(np.argmax(np.abs(stats.w[worst])))
+        o = rows[row]
+        trial = keep.copy()
+        trial[row] = False
+        n_left = int(trial.sum())
+        enough = (len(set(targets[trial])) >= MIN_TARGETS and 2 * n_left - n_par >= 1)
+        if len(rejections) >= max_rej or not enough:
+            why = ("the rejection limit of %d is reached" % max_rej if enough
+                   else "too few observations would remain")
+            warnings.append(f"frame {o.frame}, target {o.target} fails the w-test ({stats.w[worst, comp]:+.2f} on "
+                            f"{COMPONENTS[comp]}) but was kept: {why}; check it by hand")
+            break
+        res = [stats.v_r[worst], math.degrees(stats.v_a[worst]), *stats.v_xyz[worst]][comp]
+        rejections.append(Rejection(len(rejections) + 1, o.frame, o.target, COMPONENTS[comp],
+                                    float(stats.w[worst, comp]), float(res), "deg" if comp == 1 else "m"))
+        rejected_w[row] = stats.w[worst].copy()
+        keep = trial
+        pb = full.subset(keep)
+        mask_in_used = np.ones(len(idx_used), bool)
+        mask_in_used[worst] = False
+        warm = _Fit(fit.g, fit.u[mask_in_used], fit.fixed_el[mask_in_used], fit.cost, 0, False)
+        fit = _fit(pb, options, warm=warm)
+        total_iter += fit.iterations
+        stats = _statistics(pb, fit, options)
+    pb = full.subset(keep)
+    return _assemble(observations, options, full, pb, keep, fit, stats, rejections, rejected_w, warnings, total_iter)
+
+
+def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _Problem, pb: _Problem,
+              keep: np.ndarray, fit: _Fit, st: _Stats, rejections: list[Rejection],
+              rejected_w: dict[int, np.ndarray], warnings: list[str], iterations: int) -> CalibrationResult:
+    s02 = st.cost / st.dof if st.dof > 0 else float("nan")
+    cov_int = s02 * st.q_gg
+    scale = np.outer(_TO_REPORTED, _TO_REPORTED)
+    cov = cov_int * scale
+    stds = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        corr = cov / np.outer(stds, stds)
+    corr = np.nan_to_num(corr)
+    np.fill_diagonal(corr, 1.0)
+    params = fit.g * _TO_REPORTED
+    lo = float(_stats.chi2.ppf(options.chi2_alpha / 2, st.dof))
+    hi = float(_stats.chi2.ppf(1 - options.chi2_alpha / 2, st.dof))
+    passed = bool(lo <= st.cost <= hi)
+    half_ap_deg = options.vertical_aperture_deg / 2
+    # rejected rows: their elevation and residuals against the final transform
+    el_all = np.degrees(_elevations_from(full, fit.g))
+    r = opk_to_matrix(fit.g[3], fit.g[4], fit.g[5])
+    p_s = (full.xyz - fit.g[:3]) @ r / fit.g[6]
+    rho_hat, az_hat, _ = sonar_to_polar(p_s)
+    used_pos = {int(i): k for k, i in enumerate(np.flatnonzero(keep))}
+    round_of = {}
+    for rj in rejections:
+        for i, o in enumerate(observations.observations):
+            if o.frame == rj.frame and o.target == rj.target:
+                round_of[i] = rj.round
+    results: list[ObservationResult] = []
+    for i, o in enumerate(observations.observations):
+        if i in used_pos:
+            k = used_pos[i]
+            el = math.degrees(fit.u[k, 2])
+            results.append(ObservationResult(
+                o.frame, o.target, o.range_m, o.azimuth_deg, np.asarray(o.xyz_m, float), el,
+                math.degrees(st.el_std[k] * math.sqrt(max(s02, 0.0))), float(st.v_r[k]),
+                math.degrees(st.v_a[k]), st.v_xyz[k].copy(), st.w[k].copy(), st.redundancy[k].copy(),
+                bool(abs(el) <= half_ap_deg + 1e-9), bool(fit.fixed_el[k])))
+        else:
+            el = float(el_all[i])
+            results.append(ObservationResult(
+                o.frame, o.target, o.range_m, o.azimuth_deg, np.asarray(o.xyz_m, float), el, float("nan"),
+                float(rho_hat[i] - o.range_m), math.degrees(float(_wrap(az_hat[i] - math.radians(o.azimuth_deg)))),
+                np.full(3, np.nan), rejected_w[i], np.zeros(5), bool(abs(el) <= half_ap_deg + 1e-9), False,
+                rejected=True, rejection_round=round_of.get(i)))
+    el_corr_max = {name: float(np.max(np.abs(st.el_corr[:, j]))) if st.el_corr.size else 0.0
+                   for j, name in enumerate(("omega", "phi", "kappa"))}
+    result = CalibrationResult(
+        parameters=params, stds=stds, covariance=cov, correlation=corr, variance_factor=s02, dof=st.dof,
+        chi2=st.cost, chi2_bounds=(lo, hi), chi2_test_passed=passed, observations=results,
+        rejections=rejections, warnings=[], convention=observations.convention, options=options,
+        iterations=iterations, converged=fit.converged, elevation_correlation=el_corr_max,
+        observation_set=observations, notes=list(observations.notes))
+    result.warnings = geometry_warnings(result, pb) + warnings
+    return result
+
+
+# ---------------------------------------------------------------------------
+# weak geometry
+# ---------------------------------------------------------------------------
+_VIEW_HINT = {
+    "tilt": "views with the vehicle pitched up or down (tilt)",
+    "height": "views from other heights above the targets",
+    "azimuth": "views with the targets spread across the fan (azimuth spread)",
+    "range": "views at other ranges (nearer and farther)",
+}
+
+
+def _hint(*kinds: str) -> str:
+    return "add " + " and ".join(_VIEW_HINT[k] for k in kinds)
+
+
+def _pair_hint(a: str, b: str) -> str:
+    pair = {a, b}
+    if "scale" in pair:
+        return _hint("range")
+    if pair & {"omega_deg"} or pair == {"ty_m", "tz_m"}:
+        return _hint("tilt", "height")
+    if pair & {"phi_deg"}:
+        return _hint("azimuth", "tilt")
+    if pair & {"kappa_deg", "tx_m"}:
+        return _hint("azimuth")
+    return _hint("tilt", "height", "azimuth", "range")
+
+
+def geometry_warnings(result: CalibrationResult, pb: _Problem | None = None) -> list[str]:
+    """Plain-language warnings, each naming the kind of extra view that would help."""
+    out: list[str] = []
+    opt = result.options
+    if not result.converged:
+        out.append("the adjustment did not converge within the iteration limit: the estimates are not reliable")
+    if not result.chi2_test_passed:
+        lo, hi = result.chi2_bounds
+        side = "too optimistic (or the model does not fit: marks, target ids, camera-frame convention)" \
+            if result.chi2 > hi else "too pessimistic"
+        out.append(f"the variance factor test failed: s0^2 = {result.variance_factor:.3g} "
+                   f"(chi-square {result.chi2:.1f} outside [{lo:.1f}, {hi:.1f}] for {result.dof} degrees of "
+                   f"freedom): the a-priori sigmas (range {opt.sigma_range_m * 1000:g} mm, azimuth "
+                   f"{opt.sigma_azimuth_deg:g} deg, target {opt.sigma_xyz_m * 1000:g} mm) look {side}")
+    hints = {"omega": ("tilt", "height"), "phi": ("azimuth", "tilt"), "kappa": ("azimuth",)}
+    for name, c in result.elevation_correlation.items():
+        if c > opt.correlation_warning:
+            out.append(f"{name} is strongly correlated with the unknown elevations (max |r| = {c:.2f}): "
+                       f"{_hint(*hints[name])}, so that the targets lie at different elevations in the fan")
+    names = PARAMETER_NAMES
+    free = [k for k in range(7) if result.stds[k] > 0]
+    for i_, a in enumerate(free):
+        for b in free[i_ + 1:]:
+            c = result.correlation[a, b]
+            if abs(c) > opt.correlation_warning:
+                out.append(f"{names[a]} and {names[b]} are strongly correlated (r = {c:+.2f}): "
+                           f"{_pair_hint(names[a], names[b])}")
+    for k in ROTATION_IDX:
+        if result.stds[k] > 0.5:
+            out.append(f"{names[k]} is weakly determined (std {result.stds[k]:.2f} deg > 0.5 deg): "
+                       f"{_hint('tilt', 'height') if k != 5 else _hint('azimuth')}")
+    for k in range(3):
+        if result.stds[k] > 0.02:
+            out.append(f"{names[k]} is weakly determined (std {result.stds[k] * 100:.1f} cm > 2 cm): "
+                       f"{_hint('range', 'azimuth')}")
+    used = [o for o in result.observations if not o.rejected]
+    if used:
+        el = np.array([o.elevation_deg for o in used])
+        az = np.array([o.azimuth_deg for o in used])
+        rg = np.array([o.range_m for o in used])
+        if np.std(el) < 0.15 * opt.vertical_aperture_deg:
+            out.append(f"the targets lie close to one elevation (std {np.std(el):.1f} deg of a "
+                       f"{opt.vertical_aperture_deg:g} deg aperture): {_hint('tilt', 'height')}")
+        if np.ptp(az) < 30.0:
+            out.append(f"the azimuths span only {np.ptp(az):.0f} deg: {_hint('azimuth')}")
+        if not opt.fix_scale and np.ptp(rg) < 0.25 * np.median(rg):
+            out.append(f"the ranges span only {np.ptp(rg):.2f} m around {np.median(rg):.2f} m: "
+                       f"{_hint('range')} (or fix the scale with --fix-scale if the sound speed is right)")
+        n_frames = len({o.frame for o in used})
+        if n_frames < 3:
+            out.append(f"only {n_frames} sonar view(s) are used: {_hint('tilt', 'height', 'azimuth')}")
+        for o in used:
+            if o.at_bound:
+                out.append(f"frame {o.frame}, target {o.target}: the elevation is held at the aperture edge "
+                           f"({o.elevation_deg:+.1f} deg of +-{opt.vertical_aperture_deg / 2:g}): check the mark, "
+                           f"the target id and the vertical aperture")
+    for o in result.observations:
+        if o.rejected and not o.inside_aperture:
+            out.append(f"rejected frame {o.frame}, target {o.target} would lie at elevation "
+                       f"{o.elevation_deg:+.1f} deg, outside the +-{opt.vertical_aperture_deg / 2:g} deg aperture")
+    return out
+
+
+def check_initial(values: Sequence[float]) -> np.ndarray:
+    """Validate a user start (7 reported values) for the CLI."""
+    try:
+        return CalibrationOptions(initial=list(values)).initial_vector()  # type: ignore[return-value]
+    except ValueError as exc:
+        raise ObservationError(str(exc)) from None
