@@ -274,11 +274,14 @@ class VehicleLink:
         if self._recorder is not None:
             self._recorder.write(raw if raw is not None else msg.get_msgbuf(), time_unix)
         with self._state_lock:
-            snapshot = self._decoder.feed(msg, time_unix)
-            from_vehicle = self._decoder.locked and msg.get_srcSystem() == self._decoder.vehicle_system \
-                and msg.get_srcComponent() == self._decoder.vehicle_component
-            if from_vehicle and msg.get_type() in self._decoder._handlers:
-                self._latest = self._decoder.state.copy()
+            dec = self._decoder
+            snapshot = dec.feed(msg, time_unix)
+            if dec.last_accepted:
+                from_vehicle = True
+                self._latest = snapshot if snapshot is not None else dec.state.copy()
+            else:  # messages the decoder does not fold in (PARAM_VALUE, COMMAND_ACK): the locked vehicle's only
+                from_vehicle = dec.locked and msg.get_srcSystem() == dec.vehicle_system \
+                    and msg.get_srcComponent() == dec.vehicle_component and mtype not in dec._handlers
         if not from_vehicle:
             return
         self._vehicle_messages += 1

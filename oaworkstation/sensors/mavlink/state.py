@@ -154,6 +154,7 @@ class StateDecoder:
         self.locked = vehicle_system is not None
         self.state = VehicleState()
         self.ignored = 0          # messages from other systems/components
+        self.last_accepted = False  # whether the last message fed was the vehicle's
         self.accepted = 0
         self.last_heartbeat_unix: float | None = None
         self._heading_from_yaw = False  # heading follows yaw until the first VFR_HUD
@@ -184,10 +185,13 @@ class StateDecoder:
     def feed(self, msg: Any, time_unix: float) -> VehicleState | None:
         handler = self._handlers.get(msg.get_type())
         if handler is None:
+            self.last_accepted = False
             return None
         if not self.is_vehicle(msg):
             self.ignored += 1
+            self.last_accepted = False
             return None
+        self.last_accepted = True
         self.accepted += 1
         st = self.state
         st.time_unix = time_unix
