@@ -15,6 +15,7 @@ from __future__ import annotations
 import importlib
 import socket
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -68,31 +69,54 @@ class DeviceAdapter:
 
 
 # ---------------------------------------------------------------------------
-SONAR_KEYS = ("mode", "range_m", "gain_percent", "gamma", "ping_rate", "data_bits", "beams",
-              "speed_of_sound", "salinity_ppt")
+def _sonar_section_keys() -> tuple[str, ...]:
+    from oaworkstation.settings.schema import schema
+
+    return tuple(p.name for p in schema()["sonar"].params)
+
+
+# What a ping tells about the fire settings it answered: key -> (ping attribute, tolerance)
+PING_CONFIRMS = {"range_m": ("range_m", 0.02), "gain_percent": ("gain_percent", 0.6),
+                 "data_bits": ("data_bits", 0), "beams": ("n_beams", 0), "mode": ("master_mode", 0)}
 
 
 class SonarAdapter(DeviceAdapter):
-    """The Oculus TCP link (sensors.oculus.client.SonarClient)."""
+    """The Oculus TCP link (sensors.oculus.client.SonarClient).
+
+    A changed fire setting counts as confirmed when a ping fired with it
+    arrives (range, gain, bit depth, beams and mode are in every ping header);
+    the other settings are confirmed by the client's accepted fire message.
+    """
 
     name = "sonar"
     section = "sonar"
 
     def __init__(self, settings, host: str | None = None, port: int | None = None,
-                 status_port: int | None = None) -> None:
+                 status_port: int | None = None, confirm_timeout_s: float = 4.0) -> None:
         self.settings = settings
         self.host = host if host is not None else (settings["sonar.host"] or None)
         self.port = int(port if port is not None else settings["sonar.port"])
         self.status_port = int(status_port if status_port is not None else settings["sonar.status_port"])
+        self.confirm_timeout_s = confirm_timeout_s
         self.client = None
+        self._latest = None
+        self._cond = threading.Condition()
 
     def fire_settings(self) -> dict:
-        return {k: self.settings[f"sonar.{k}"] for k in SONAR_KEYS}
+        out = {k: self.settings[f"sonar.{k}"] for k in _sonar_section_keys()}
+        out.update(host=self.host or "", port=self.port, status_port=self.status_port)
+        return out
+
+    def _on_ping(self, received: Any) -> None:
+        with self._cond:
+            self._latest = received
+            self._cond.notify_all()
 
     def start(self, on_data: Callable[[Any], None]) -> None:
         SonarClient = _import("oaworkstation.sensors.oculus.client", "SonarClient", "sonar")
         self.client = SonarClient(host=self.host, port=self.port, status_port=self.status_port,
                                   settings=self.fire_settings())
+        self.client.add_ping_callback(self._on_ping)
         self.client.add_ping_callback(on_data)
         self.client.start()
 
@@ -107,21 +131,54 @@ class SonarAdapter(DeviceAdapter):
     def read_back(self) -> dict[str, Any]:
         if self.client is None:
             return {}
-        cur = self.client.current_settings()
-        return {f"sonar.{k}": v for k, v in cur.items() if k in SONAR_KEYS}
+        return {f"sonar.{k}": v for k, v in self.client.current_settings().items()}
+
+    @staticmethod
+    def _ping_value(ping: Any, name: str) -> Any:
+        attr = PING_CONFIRMS[name][0]
+        v = getattr(ping, attr, None)
+        if name == "mode" and v is not None:
+            return {1: "LF", 2: "HF"}.get(int(v), v)
+        return v
+
+    def wait_for_ping_with(self, name: str, value: Any, timeout_s: float) -> Any:
+        """Block until a ping shows ``name == value``; returns the ping's value or raises."""
+        tol = PING_CONFIRMS[name][1]
+        end = time.monotonic() + timeout_s
+        seen = None
+        with self._cond:
+            while True:
+                if self._latest is not None:
+                    seen = self._ping_value(self._latest.ping, name)
+                    ok = (seen == value) if tol == 0 or isinstance(value, str) else \
+                        (seen is not None and abs(float(seen) - float(value)) <= tol * max(1.0, abs(float(value))))
+                    if ok:
+                        return seen
+                left = end - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"no ping with {name} = {value} within {timeout_s:g} s (last ping: {seen})")
+                self._cond.wait(left)
 
     def apply(self, key: str, value: Any) -> ApplyResult:
         section, _, name = key.partition(".")
-        if section != "sonar" or name not in SONAR_KEYS:
-            return False, f"{key}: not a sonar fire setting", None
+        if section != "sonar" or name not in _sonar_section_keys():
+            return False, f"{key}: not a sonar setting", None
         if self.client is None:
             return False, f"{key}: the sonar is not connected", None
         try:
-            self.client.apply_settings(**{name: value})
+            with self._cond:
+                self._latest = None  # confirmation must come from a ping fired after the change
+            applied = self.client.apply_settings(**{name: value})
         except Exception as exc:  # the client's validation or link error, shown to the user
             return False, f"{key}: sonar rejected {value!r}: {exc}", None
-        confirmed = self.client.current_settings().get(name, value)
-        return True, f"sonar confirmed {name} = {confirmed}", confirmed
+        confirmed = applied.get(name, value)
+        if name in PING_CONFIRMS:
+            try:
+                seen = self.wait_for_ping_with(name, confirmed, self.confirm_timeout_s)
+            except TimeoutError as exc:
+                return False, f"{key}: sent, but {exc}", None
+            return True, f"sonar confirmed {name} = {seen} (ping header)", confirmed
+        return True, f"sonar accepted {name} = {confirmed}", confirmed
 
 
 # ---------------------------------------------------------------------------
@@ -241,6 +298,23 @@ class VehicleAdapter(DeviceAdapter):
 
     def health(self) -> dict:
         return dict(self.link.health()) if self.link is not None else {}
+
+    def set_tlog(self, writer: Any) -> bool:
+        """Have the link append every raw packet it receives to ``writer`` (a TlogWriter), or stop.
+
+        Uses the link's public hook when it has one; otherwise its recorder slot
+        (the same writer the link uses for ``record=``).
+        """
+        if self.link is None:
+            return False
+        hook = getattr(self.link, "set_recorder", None)
+        if callable(hook):
+            hook(writer)
+            return True
+        if hasattr(self.link, "_recorder"):
+            self.link._recorder = writer
+            return True
+        return False
 
     def read_back(self, timeout: float = 5.0) -> dict[str, Any]:
         if self.link is None:

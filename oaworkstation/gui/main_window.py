@@ -333,19 +333,14 @@ class MainWindow(QMainWindow):
         self.recording.update(self.recorder.status())
 
     def _attach_mavlink_recorder(self, on: bool) -> None:
-        """The tlog needs raw MAVLink packets: hook the link's raw-packet callback if it has one."""
+        """The tlog gets the vehicle link's raw packets while recording."""
         w = self.workers.get("vehicle")
-        link = getattr(getattr(w, "adapter", None), "link", None)
-        if link is None:
+        adapter = getattr(w, "adapter", None)
+        if adapter is None or not hasattr(adapter, "set_tlog"):
             return
-        add = getattr(link, "add_raw_callback", None) or getattr(link, "add_packet_callback", None)
-        remove = getattr(link, "remove_raw_callback", None) or getattr(link, "remove_packet_callback", None)
-        if on and add is not None:
-            add(self.recorder.sink_mavlink)
-        elif not on and remove is not None:
-            remove(self.recorder.sink_mavlink)
-        elif on and add is None:
-            self.log.warning("telemetry: the vehicle link offers no raw packets; tlog not recorded")
+        ok = adapter.set_tlog(self.recorder.tlog if on else None)
+        if on and not ok:
+            self.log.warning("telemetry: the vehicle link cannot record raw packets; tlog left empty")
 
     # playback ------------------------------------------------------------------
     def open_playback(self, root: str) -> None:

@@ -169,6 +169,10 @@ class Recorder:
         except OSError:
             free_mb = float("nan")
         if self.active:
+            if self.tlog is not None:
+                self.counts["telemetry"] = self.tlog.records
+            if self.sonar_log is not None:
+                self._bytes = max(self._bytes, 0)
             if self.stereo is not None:
                 st = self.stereo.stats()
                 self.drops["stereo"] = max(self.drops["stereo"], int(st.get("dropped", 0) or 0))

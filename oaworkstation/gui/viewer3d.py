@@ -22,6 +22,10 @@ from PyQt5.QtWidgets import QWidget
 from oaworkstation.gui.models import OrbitCamera, SceneModel, frustum_lines
 
 
+_RENDERER_LOCK = threading.Lock()
+_RENDERERS_CREATED = 0  # open3d allows one OffscreenRenderer per process (a second one crashes)
+
+
 class RenderWorker(QObject):
     """Owns the OffscreenRenderer; all rendering happens in this worker's thread."""
 
@@ -60,6 +64,11 @@ class RenderWorker(QObject):
             self.unavailable.emit(self.error)
 
     def _create(self, w: int, h: int) -> None:
+        global _RENDERERS_CREATED
+        with _RENDERER_LOCK:
+            if _RENDERERS_CREATED:
+                raise RuntimeError("open3d supports one offscreen renderer per process and it is in use")
+            _RENDERERS_CREATED += 1
         self.renderer = self._rendering.OffscreenRenderer(int(w), int(h))
         self.renderer.scene.set_background([0.08, 0.10, 0.14, 1.0])
         self.size = (w, h)

@@ -1,0 +1,159 @@
+"""Qt-free logic of the workstation: models, parameter validation, fan geometry, echo snapping."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from oaworkstation.geometry.sonar import oculus_like_bearings, polar_to_sonar
+from oaworkstation.gui.marks_logic import LiveMarks, elevation_arc_pixels, snap_to_echo
+from oaworkstation.gui.models import (LatestSlot, OrbitCamera, ParameterModel, SceneModel, frustum_lines,
+                                      sonar_lut, to_uint8)
+from oaworkstation.settings import Settings, SettingsError
+
+
+def test_latest_slot_wakes_once_and_counts_skips():
+    slot = LatestSlot()
+    assert slot.put(1) is True
+    assert slot.put(2) is False and slot.put(3) is False
+    assert slot.take() == 3 and slot.take() is None
+    assert (slot.received, slot.skipped, slot.taken) == (3, 2, 1)
+    # many producers: every put is counted, the consumer sees the newest
+    def produce(k):
+        for i in range(500):
+            slot.put((k, i))
+    ts = [threading.Thread(target=produce, args=(k,)) for k in range(4)]
+    [t.start() for t in ts]
+    [t.join() for t in ts]
+    assert slot.received == 3 + 2000
+    assert slot.take()[1] == 499
+
+
+def test_parameter_model_generated_from_schema_validates_and_confirms():
+    settings = Settings()
+    model = ParameterModel(settings)
+    assert "sonar.range_m" in model.rows and "camera.fps" in model.rows and "display.sonar_gain" in model.rows
+    with pytest.raises(SettingsError, match="sonar.range_m"):
+        model.edit("sonar.range_m", "abc")
+    assert model.rows["sonar.range_m"].status == "error"
+    with pytest.raises(SettingsError, match="above the maximum"):
+        model.edit("sonar.range_m", "500")
+    with pytest.raises(SettingsError, match="not one of"):
+        model.edit("sonar.mode", "XF")
+    assert model.edit("sonar.range_m", " 3.5 ") == 3.5
+    assert model.pending() == {"sonar.range_m": 3.5}
+    model.result("sonar.range_m", False, "sonar said no")
+    assert model.rows["sonar.range_m"].status == "error" and model.pending() == {"sonar.range_m": 3.5}
+    model.result("sonar.range_m", True, "ok", 3.5)
+    row = model.rows["sonar.range_m"]
+    assert row.status == "confirmed" and row.device_value == 3.5 and not model.pending()
+
+
+def test_parameter_model_adds_vehicle_parameters_from_read_back():
+    model = ParameterModel(Settings())
+    events = []
+    model.subscribe(lambda *a: events.append(a))
+    model.read_back({"ardusub.PILOT_SPEED": 200.0, "sonar.range_m": 2.0, "nonsense.key": 1})
+    assert model.rows["ardusub.PILOT_SPEED"].device_value == 200.0
+    assert model.rows["sonar.range_m"].device_value == 2.0
+    assert "nonsense.key" not in model.rows
+    assert () in events  # structural change: the table rebuilds
+    assert model.edit("ardusub.PILOT_SPEED", "150") == 150.0
+
+
+def test_orbit_camera_orbit_pan_zoom():
+    cam = OrbitCamera(center=np.zeros(3), azimuth_deg=0, elevation_deg=0, distance_m=2)
+    assert np.allclose(cam.eye(), [2, 0, 0])
+    cam.orbit(0, 100, deg_per_px=0.9)
+    assert cam.elevation_deg == pytest.approx(89.0)  # clamped below the pole
+    cam.elevation_deg = 0
+    cam.zoom(1)
+    assert cam.distance_m == pytest.approx(1.8)
+    before = cam.center.copy()
+    cam.pan(10, 0, 100)
+    moved = cam.center - before
+    assert abs(moved[2]) < 1e-9 and np.linalg.norm(moved) > 0  # moved sideways in the view plane
+
+
+def test_scene_pose_rerenders_only_when_moved():
+    scene = SceneModel()
+    pose = np.eye(4)
+    assert scene.set_pose(pose)
+    v = scene.version
+    assert not scene.set_pose(pose)  # unchanged: no new render
+    pose2 = pose.copy()
+    pose2[0, 3] = 0.05
+    assert scene.set_pose(pose2) and scene.version == v + 1
+    pts, lines = frustum_lines(pose2, 0.1)
+    assert np.allclose(pts[0], [0.05, 0, 0]) and np.all(pts[1:, 2] == pytest.approx(0.1))
+
+
+def test_sonar_lut_gain_contrast_and_depths():
+    lut = sonar_lut("gray", 1.0, 1.0)
+    assert lut.shape == (256, 3) and lut[0].tolist() == [0, 0, 0] and lut[255].tolist() == [255, 255, 255]
+    assert sonar_lut("gray", 2.0, 1.0)[128, 0] == 255  # gain saturates
+    assert sonar_lut("gray", 1.0, 2.0)[128, 0] < lut[128, 0]  # contrast (gamma) darkens mid-tones
+    assert sonar_lut("viridis").shape == (256, 3)
+    with pytest.raises(SettingsError):
+        sonar_lut("nope")
+    assert to_uint8(np.array([[65535]], np.uint16))[0, 0] == 255
+
+
+def test_fan_raster_is_exact():
+    cv2 = pytest.importorskip("cv2")  # noqa: F841
+    from oaworkstation.gui.sonar_pane import FanRaster, polar_of
+
+    bearings = oculus_like_bearings(512, 130.0)
+    res, n = 0.004, 500
+    fr = FanRaster(bearings, res, n, height_px=800)
+    for i, j in [(100, 60), (420, 256), (300, 480)]:
+        img = np.zeros((n, 512), np.uint8)
+        img[i - 1:i + 2, j - 1:j + 2] = 255
+        out = fr.raster(img)
+        row, col = np.unravel_index(np.argmax(out), out.shape)
+        x = -fr.x_half_m + (col + 0.5) * fr.m_per_px
+        y = (row + 0.5) * fr.m_per_px
+        rng, az = polar_of(x, y)
+        assert rng == pytest.approx((i + 0.5) * res, abs=1.5 * fr.m_per_px)
+        assert az == pytest.approx(bearings[j], abs=math.degrees(1.5 * fr.m_per_px / rng) + 0.3)
+
+
+def test_snap_to_echo_finds_the_centroid():
+    bearings = oculus_like_bearings(256, 130.0)
+    ranges = (np.arange(400) + 0.5) * 0.005
+    img = np.zeros((400, 256), np.uint8)
+    img[200:203, 120:123] = 200  # echo centred on bin 201, beam 121
+    r, a, peak = snap_to_echo(img, ranges, bearings, 1.0 - 0.03, bearings[121] + 1.5)
+    assert r == pytest.approx(ranges[201], abs=1e-6)
+    assert a == pytest.approx(bearings[121], abs=1e-3)  # asin-spaced beams: mean of 3 bearings
+    assert peak == pytest.approx(200 / 255)
+
+
+def test_elevation_arc_contains_the_true_point():
+    from oaworkstation.geometry.camera import project
+    from oaworkstation.sim.rig import Rig
+
+    rig = Rig()
+    left, _ = rig.underwater_intrinsics("VGA")
+    sonar_to_camera = rig.sonar_to_camera
+    p_sonar = polar_to_sonar(1.5, math.radians(10), math.radians(4))
+    px_true = project(sonar_to_camera.apply(p_sonar[None]), left)[0]
+    arc = elevation_arc_pixels(1.5, 10.0, sonar_to_camera, left, 20.0, n=201)
+    assert len(arc) > 10
+    assert np.min(np.linalg.norm(arc - px_true, axis=1)) < 1.0
+
+
+def test_live_marks_candidates_confirm():
+    from oaworkstation.vision.marks import Mark
+
+    marks = LiveMarks()
+    seen = []
+    marks.subscribe(lambda s: seen.append(s))
+    marks.set_candidates("sonar", [Mark(3, 0, "sonar", (1.2, 5.0), source="detected", score=0.8)])
+    assert marks.candidates("sonar") and not marks.marks("sonar")
+    m = marks.confirm_candidate("sonar", 0)
+    assert m.confirmed and marks.marks("sonar")[0].target == 3 and not marks.candidates("sonar")
+    assert marks.next_target("sonar") == 4 and "sonar" in seen
