@@ -28,7 +28,8 @@ How a ping is formed (all vectorised, no Python loop over pixels):
    plane of the hit), accumulated exactly per bin with a second-difference
    splat and two cumulative sums. So no bin is skipped however steep the
    incidence: nothing aliases in range whatever the elevation step.
-5. Cylinder tops: distributed scatterers (see ``_disk_scatterers``).
+5. Cylinder tops: a strong scatterer distributed symmetrically over the top disk,
+   integrated in closed form (see ``SonarRenderer._disk_echoes`` for why).
 6. Beams: the column image is multiplied by speckle (seeded, exponential, so
    that after the beam pattern it is correlated over a resolution cell), then
    summed across columns with the horizontal beam pattern (a sparse matrix),
@@ -61,7 +62,7 @@ FLOOR_EXPONENT = 3.0
 FLOOR_TEXTURE_SIGMA = 0.30
 WALL_MU = 0.12
 WALL_EXPONENT = 3.0
-CYLINDER_TOP_SIGMA = 3.0  # aluminium top/rim, per unit area: a strong, compact echo
+CYLINDER_TOP_SIGMA = 1.5  # aluminium top/rim, per unit area: a strong, compact echo
 CYLINDER_SIDE_MU = 0.03   # machined side: smooth metal, little diffuse return
 NOISE_POWER = 4.0e-8      # additive receiver noise power (before TVG), relative units
 REFERENCE_POWER = 3.3e-5   # power (after TVG, gain 50 %) that maps to amplitude 1
@@ -70,7 +71,7 @@ VERTICAL_SPAN = 0.8       # elevation rays over +-0.8 x the vertical aperture
 ELEVATION_STEP_DEG = 0.3
 FINE_ELEVATION_FACTOR = 8
 COLUMNS_PER_BEAMWIDTH = 3
-N_DISK_SCATTERERS = 256
+DISK_TAPER_SIGMA = 0.4    # Gaussian taper of the top-disk scatterers, in radii
 
 
 def absorption_db_per_m(frequency_hz: float) -> float:
@@ -181,8 +182,9 @@ class _FanGeometry:
     blur_sigma_bins: float
     absorption_np_per_m: float   # two-way power loss exponent: exp(-k r)
     vertical_half_rad: float
-    disk_uv: np.ndarray          # (N, 2) unit-disk scatterer positions
-    disk_w: np.ndarray           # (N,) taper weights * area fraction (sum = effective area / (pi R^2))
+    beam_sin: np.ndarray         # (n_beams,) sin(bearing), uniform (asin-spaced table)
+    beam_bw_sin: float           # two-way -3 dB beam width at broadside, in sin(azimuth)
+    beam_gain: float             # directivity factor of the mode (1 deg / beam width)
 
     @property
     def n_cols(self) -> int:
@@ -202,30 +204,6 @@ def vertical_pattern(delta_rad: np.ndarray, vertical_aperture_deg: float) -> np.
 def _horizontal_pattern(ds: np.ndarray, fwhm_sin: float) -> np.ndarray:
     """Two-way horizontal pattern of a line array vs. sin(azimuth) offset (Gaussian main lobe)."""
     return np.exp(-4.0 * math.log(2.0) * (ds / fwhm_sin) ** 2)
-
-
-def _disk_scatterers(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Scatterer positions on the unit disk (Fermat spiral: even areal coverage) and weights.
-
-    Why distributed and symmetric: the calibration uses the cylinder's top centre as
-    the target point and the operator/detector marks the middle of the blob, so the
-    echo must peak and have its centroid at the top centre. A 90 mm aluminium disk at
-    1-2 m is only a few beams wide and ~20 range bins deep, and the beam pattern and
-    the pulse merge its rim glints into one spot. A single near-edge glint (the rim
-    facing the sonar) would put the echo ~R cos(grazing) ~ 35 mm (about 9 bins) short
-    of the top centre and bias the calibration's translation by that much. So the top
-    is a strong scatterer spread over the disk with a raised-cosine (Hann) taper in
-    radius, symmetric about the centre: its range profile has one maximum, at the
-    centre's range, and its centroid is there too (up to the small gradients of the
-    beam pattern and spreading across the disk, well under a bin).
-    """
-    k = np.arange(n) + 0.5
-    rho = np.sqrt(k / n)
-    theta = k * math.pi * (3.0 - math.sqrt(5.0))
-    uv = np.stack([rho * np.cos(theta), rho * np.sin(theta)], axis=1)
-    w = np.cos(0.5 * math.pi * rho) ** 2
-    w = w / n  # each point stands for pi R^2 / n of area; weights relative to pi R^2
-    return uv, w
 
 
 def _build_geometry(config: SonarRenderConfig) -> _FanGeometry:
@@ -271,7 +249,8 @@ def _build_geometry(config: SonarRenderConfig) -> _FanGeometry:
     cols_c = np.clip(cols, 0, n_cols - 1)
     # x (1 deg / beam width): the narrower HF beam has the higher directivity gain, so
     # the bottom (an extended target) looks as bright in both modes
-    vals = _horizontal_pattern(col_sin[cols_c] - beam_sin[:, None], bw) * valid * (1.0 / mode.angular_resolution_deg)
+    beam_gain = 1.0 / mode.angular_resolution_deg
+    vals = _horizontal_pattern(col_sin[cols_c] - beam_sin[:, None], bw) * valid * beam_gain
     rows = np.repeat(np.arange(config.n_beams), offs.size)
     beam_matrix = sp.csr_matrix((vals.ravel().astype(np.float32), (rows, cols_c.ravel())),
                                 shape=(config.n_beams, n_cols))
@@ -282,13 +261,12 @@ def _build_geometry(config: SonarRenderConfig) -> _FanGeometry:
     tvg = r * r * 10.0 ** (2.0 * alpha_db * r / 10.0)
     blur_sigma = (mode.range_resolution_m / bin_m) / (2.0 * math.sqrt(2.0 * math.log(2.0)))
 
-    uv, w = _disk_scatterers(N_DISK_SCATTERERS)
     return _FanGeometry(
         n_ranges=n_ranges, bin_m=bin_m, bearings_deg=bearings, col_sin=col_sin, col_step=col_step,
         col_alpha=col_alpha, delta=delta, d_delta=d_delta, dirs_sonar=dirs, ddirs_sonar=ddirs, adirs_sonar=adirs,
         ray_col=ray_col, ray_weight=weight, beam_matrix=beam_matrix, tvg=tvg, blur_sigma_bins=blur_sigma,
         absorption_np_per_m=2.0 * alpha_db * math.log(10.0) / 10.0, vertical_half_rad=v_half,
-        disk_uv=uv, disk_w=w)
+        beam_sin=beam_sin, beam_bw_sin=bw, beam_gain=beam_gain)
 
 
 # --- backscatter texture of the bottom (part of the world) ---------------------------
@@ -538,15 +516,13 @@ class SonarRenderer:
             fh = self._trace(origin, fd, fdd, fda, fw, max_range, g.absorption_np_per_m, True)
             strips.append((np.repeat(ci, k)[fh.index], fh.t, fh.extent, fh.energy))
 
-        strips.extend(self._disk_strips(g, config, world_to_sonar, origin))
         column_power = self._accumulate(g, strips)  # (n_cols, n_ranges) float32
-
         if config.speckle:
             column_power *= self._rng.standard_exponential(column_power.shape, dtype=np.float32)
-        if g.blur_sigma_bins > 0.05:  # the pulse: range resolution of the datasheet
-            column_power = ndi.gaussian_filter1d(column_power, g.blur_sigma_bins, axis=1, mode="constant",
-                                                 truncate=3.0)
         beams = np.asarray(g.beam_matrix @ column_power)  # (n_beams, n_ranges)
+        beams += self._disk_echoes(g, config, world_to_sonar, origin)
+        if g.blur_sigma_bins > 0.05:  # the pulse: range resolution of the datasheet
+            beams = ndi.gaussian_filter1d(beams, g.blur_sigma_bins, axis=1, mode="constant", truncate=3.0)
         if config.noise:
             beams += np.float32(NOISE_POWER) * self._rng.standard_exponential(beams.shape, dtype=np.float32)
         gain = 10.0 ** ((config.gain_percent - 50.0) * GAIN_DB_PER_PERCENT / 10.0)
@@ -557,35 +533,74 @@ class SonarRenderer:
         np.negative(beams, out=beams)  # soft knee 1 - exp(-a): monotonic, so peaks stay where they are
         return SonarImage(np.ascontiguousarray(beams.T), g.bearings_deg.copy(), g.bin_m, config.mode)
 
-    def _disk_strips(self, g: _FanGeometry, config: SonarRenderConfig, world_to_sonar: Transform,
-                     origin: np.ndarray) -> list[tuple]:
-        """Distributed scatterers over each cylinder's top disk (see ``_disk_scatterers``)."""
-        if not self._cyl_top.size:
-            return []
-        m = self._cyl_top.shape[0]
-        n = g.disk_uv.shape[0]
-        pts = np.empty((m, n, 3))
-        pts[:, :, 0] = self._cyl_top[:, None, 0] + self._cyl_r[:, None] * g.disk_uv[None, :, 0]
-        pts[:, :, 1] = self._cyl_top[:, None, 1] + self._cyl_r[:, None] * g.disk_uv[None, :, 1]
-        pts[:, :, 2] = self._cyl_top[:, None, 2]
-        area = (np.pi * self._cyl_r ** 2)[:, None] * g.disk_w[None, :]
-        visible = np.broadcast_to((origin[2] > self._cyl_top[:, 2])[:, None], (m, n))  # top seen from above
-        ps = world_to_sonar.apply(pts.reshape(-1, 3))
-        r = np.linalg.norm(ps, axis=1)
-        horiz = np.hypot(ps[:, 0], ps[:, 1])
-        s = ps[:, 0] / np.maximum(horiz, 1e-12)
-        delta = np.arctan2(ps[:, 2], horiz)
-        bv = vertical_pattern(delta, config.mode.vertical_aperture_deg)
-        bv = np.where((np.abs(delta) <= VERTICAL_SPAN * math.radians(config.mode.vertical_aperture_deg))
-                      & (ps[:, 1] > 0) & visible.reshape(-1), bv, 0.0)
-        e = CYLINDER_TOP_SIGMA * area.reshape(-1) * bv / r ** 4 * np.exp(-g.absorption_np_per_m * r)
-        cpos = (s - g.col_sin[0]) / g.col_step
-        c0 = np.floor(cpos).astype(np.intp)
-        fc = cpos - c0
-        ok = (c0 >= 0) & (c0 + 1 < g.n_cols) & (e > 0)
-        c0, fc, r, e = c0[ok], fc[ok], r[ok], e[ok]
-        ext = np.full(r.shape, g.bin_m)  # a point: a one-bin box = linear interpolation between bins
-        return [(c0, r, ext, e * (1.0 - fc)), (c0 + 1, r, ext, e * fc)]
+    def _disk_echoes(self, g: _FanGeometry, config: SonarRenderConfig, world_to_sonar: Transform,
+                     origin: np.ndarray) -> np.ndarray:
+        """(n_beams, n_ranges) echoes of the cylinders' top disks (before the pulse blur).
+
+        Why this model: the calibration uses a cylinder's top centre as the target
+        point and the operator/detector marks the middle of the blob, so the echo must
+        peak and have its centroid at the top centre's (range, azimuth). A single
+        near-edge glint (the rim facing the sonar) would put the echo R cos(grazing),
+        about 35 mm or 9 range bins, short of the top centre and bias the calibration's
+        translation by as much. At 1-2 m a 90 mm aluminium disk is a few beams wide and
+        ~20 bins deep, and the beam pattern and the pulse merge its rim glints into
+        one bright spot; we model the top (face and rim) as a strong scatterer
+        distributed over the disk with a Gaussian taper in radius (sigma = 0.4 R),
+        symmetric about the centre. Rather than sampling that density with points
+        (a few hundred points leave a ripple of a few percent on the blob's flat top,
+        enough to move its peak by a bin or two), it is integrated in closed form: the
+        disk's Gaussian, mapped into (range, sin azimuth) by the Jacobian at the top
+        centre, is a 2-D Gaussian there; the horizontal beam pattern (Gaussian in sin
+        azimuth) adds its variance. Spreading, absorption and the vertical pattern are
+        taken at the top centre, so the echo is exactly symmetric about it. With
+        speckle on, each echo's power fluctuates from ping to ping (Gamma, 8 looks:
+        a strong, steady target) without moving.
+        """
+        out = np.zeros((config.n_beams, g.n_ranges), dtype=np.float32)
+        rot_ws = world_to_sonar.rotation
+        step = g.beam_sin[1] - g.beam_sin[0]
+        sigma_b = g.beam_bw_sin / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+        for top, rad in zip(self._cyl_top, self._cyl_r):
+            if origin[2] <= top[2]:
+                continue  # the top is seen only from above
+            q = world_to_sonar.apply(top)
+            r_c = float(np.linalg.norm(q))
+            h = math.hypot(q[0], q[1])
+            if q[1] <= 0 or h < 1e-9 or r_c >= config.range_m + 5 * rad:
+                continue
+            delta_c = math.atan2(q[2], h)
+            if abs(delta_c) > VERTICAL_SPAN * math.radians(config.mode.vertical_aperture_deg):
+                continue
+            s_c = q[0] / h
+            # Jacobian of (range, sin azimuth) w.r.t. world (x, y) on the disk
+            dq = rot_ws[:, :2]  # dq/d(x, y)
+            dr = (q / r_c) @ dq
+            ds = np.array([q[1] ** 2, -q[0] * q[1], 0.0]) / h ** 3 @ dq
+            jac = np.vstack([dr, ds])
+            cov = (DISK_TAPER_SIGMA * rad) ** 2 * (jac @ jac.T)
+            cov[1, 1] += sigma_b ** 2
+            inv = np.linalg.inv(cov)
+            norm = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(cov)))
+            area = 2.0 * math.pi * (DISK_TAPER_SIGMA * rad) ** 2  # integral of the taper over the plane
+            e = (CYLINDER_TOP_SIGMA * area * float(vertical_pattern(delta_c, config.mode.vertical_aperture_deg))
+                 / r_c ** 4 * math.exp(-g.absorption_np_per_m * r_c) * g.beam_gain)
+            if config.speckle:
+                e *= float(self._rng.gamma(8.0, 1.0 / 8.0))
+            # window of +-4.5 sigma in beams and bins
+            sr, ss = math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1])
+            i0 = max(int(math.floor((r_c - 4.5 * sr) / g.bin_m)), 0)
+            i1 = min(int(math.ceil((r_c + 4.5 * sr) / g.bin_m)), g.n_ranges - 1)
+            k0 = max(int(math.floor((s_c - 4.5 * ss - g.beam_sin[0]) / step)), 0)
+            k1 = min(int(math.ceil((s_c + 4.5 * ss - g.beam_sin[0]) / step)), config.n_beams - 1)
+            if i0 > i1 or k0 > k1:
+                continue
+            dr_ = (np.arange(i0, i1 + 1) + 0.5) * g.bin_m - r_c
+            ds_ = g.beam_sin[k0:k1 + 1] - s_c
+            quad = (inv[0, 0] * dr_[None, :] ** 2 + 2.0 * inv[0, 1] * ds_[:, None] * dr_[None, :]
+                    + inv[1, 1] * ds_[:, None] ** 2)
+            amp = e * g.bin_m * math.sqrt(2.0 * math.pi) * sigma_b * norm
+            out[k0:k1 + 1, i0:i1 + 1] += (amp * np.exp(-0.5 * quad)).astype(np.float32)
+        return out
 
     @staticmethod
     def _accumulate(g: _FanGeometry, strips: list[tuple]) -> np.ndarray:
