@@ -17,6 +17,7 @@ import os
 import socket
 import threading
 import time
+import zlib
 from collections import deque
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -50,6 +51,7 @@ class SentPing:
     ping_id: int
     connection: int  # serial number of the TCP connection it went out on
     sent_ns: int  # host monotonic time just after the last byte was handed to the kernel
+    crc32: int  # of the whole message, to check it arrived intact
 
 
 def _is_loopback(host: str) -> bool:
@@ -330,8 +332,9 @@ class SimulatedSonar:
                     time.sleep(f.latency_s)
                 conn.settimeout(10.0)
                 conn.sendall(msg)
+                t_sent = time.monotonic_ns()
                 conn.settimeout(0.2)
-                self.sent.append(SentPing(_ping_id_of(msg), serial, time.monotonic_ns()))
+                self.sent.append(SentPing(_ping_id_of(msg), serial, t_sent, zlib.crc32(msg)))
                 self.counters["pings"] += 1
                 sent_here += 1
                 if f.garbage_every and sent_here % f.garbage_every == 0:
