@@ -1,0 +1,657 @@
+"""Stereo renderer of the simulated pool: ZED2 left/right images with the true in-water optics.
+
+Why this design: the simulator must drive the live GUI in real time (a VGA pair in
+<= 20 ms on two cores), yet coded-target centroids must be exact to a fraction of a
+pixel. Everything in the scene except the cylinders is planar, so each plane is
+drawn as a homography from the cached undistorted pixel coordinates (the camera's
+OpenCV distortion is inverted once per resolution, geometry.camera.image_rays)
+to texel coordinates, sampled with cv2.remap from a Gaussian texture pyramid with
+per-pixel trilinear level blending (no aliasing far away, exact geometry close).
+The cylinders are intersected analytically (ray-cylinder, top disk) only in their
+projected bounding boxes, 2 x 2 supersampled. The walls and the water surface are
+smooth and far, so they are ray cast at a quarter resolution and upsampled. The
+water (attenuation per colour channel, backscatter veil), vignetting and noise are
+applied with look-up tables on quantised range.
+
+Frames: camera = OpenCV (x right, y down, z forward), left ZED2 camera; the right
+camera is at ``camera_to_world @ rig.right_from_left.inverse()``. World: plate
+corner origin, plate top z = 0 (see sim/world.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from oaworkstation.geometry.camera import CameraIntrinsics, image_rays, project
+from oaworkstation.geometry.transforms import Transform
+from oaworkstation.sim.plate_texture import (FLOOR_PX_PER_M, PLATE_PX_PER_M, PlanarTexture,
+                                             floor_texture_for, plate_texture_for)
+from oaworkstation.sim.rig import ZED_RESOLUTIONS, Rig
+from oaworkstation.sim.world import PoolWorld
+
+MAX_RANGE_M = 8.0  # range look-up tables span 0..MAX_RANGE_M (sqrt-spaced: finer close by)
+_ANISO = 0.35  # pyramid level = isotropic footprint + this x log2(1 / cos(incidence))
+_BG_STEP = 4  # walls/surface are ray cast every _BG_STEP pixels
+
+
+# ---------------------------------------------------------------------------------------------
+# scene elements and parameters
+@dataclass(frozen=True)
+class WaterModel:
+    """Optical water and sensor parameters (channels in B, G, R order).
+
+    The image model is I = V (E J T(d) + B_inf (1 - exp(-b d))) + noise, with J the
+    albedo (texture), E the downwelling light at the bottom, T(d) = exp(-c d) the
+    direct transmission along the line of sight of length d, B_inf the veiling light
+    and V the vignetting. Red fades first; far things take the blue-green water colour.
+    """
+
+    attenuation_per_m: tuple[float, float, float] = (0.16, 0.11, 0.55)
+    downwelling_per_m: tuple[float, float, float] = (0.10, 0.07, 0.38)
+    veil_bgr: tuple[float, float, float] = (152.0, 128.0, 52.0)
+    backscatter_per_m: tuple[float, float, float] = (0.30, 0.28, 0.30)
+    exposure: float = 1.0
+    vignetting: float = 0.30  # relative illumination loss at the image corners
+    read_noise_dn: float = 1.6
+    shot_noise_dn2_per_dn: float = 0.05  # variance added per DN of signal
+
+
+@dataclass(frozen=True)
+class TexturedPlane:
+    """A textured rectangle (e.g. a calibration board) in the scene.
+
+    The plane is z = 0 of its own frame; x runs along the texture's width (columns),
+    y along its height (rows), origin at the corner of texel (0, 0). ``size_m`` is
+    the physical size (width, height) covered by the whole texture. The texture is
+    seen from both sides and lit by the downwelling light.
+    """
+
+    texture_bgr: np.ndarray
+    size_m: tuple[float, float]
+    plane_to_world: Transform
+
+    def __post_init__(self) -> None:
+        tex = np.asarray(self.texture_bgr)
+        if tex.dtype != np.uint8 or tex.ndim not in (2, 3):
+            raise ValueError("texture_bgr must be a uint8 image (H, W) or (H, W, 3)")
+        if tex.ndim == 2:
+            tex = cv2.cvtColor(tex, cv2.COLOR_GRAY2BGR)
+        if tex.shape[2] != 3:
+            raise ValueError(f"texture_bgr must have 3 channels, got {tex.shape[2]}")
+        w, h = (float(v) for v in self.size_m)
+        if not (w > 0 and h > 0):
+            raise ValueError(f"size_m must be positive, got {self.size_m}")
+        if not isinstance(self.plane_to_world, Transform):
+            object.__setattr__(self, "plane_to_world", Transform.from_matrix(np.asarray(self.plane_to_world)))
+        object.__setattr__(self, "texture_bgr", np.ascontiguousarray(tex))
+        object.__setattr__(self, "size_m", (w, h))
+
+    def moved(self, plane_to_world: Transform) -> "TexturedPlane":
+        """The same board at another pose (shares the texture and its cached pyramid)."""
+        return TexturedPlane(self.texture_bgr, self.size_m, plane_to_world)
+
+    @property
+    def px_per_m(self) -> tuple[float, float]:
+        h, w = self.texture_bgr.shape[:2]
+        return (w / self.size_m[0], h / self.size_m[1])
+
+
+@dataclass(frozen=True)
+class MotionBlur:
+    """Camera motion during the exposure.
+
+    Either ``end_camera_to_world`` (the left camera's pose when the exposure ends; it
+    starts at the pose given to render) or velocities (world linear velocity in m/s,
+    camera-frame angular velocity in rad/s) with the exposure centred on the render
+    pose. ``samples`` sub-frames are averaged.
+    """
+
+    end_camera_to_world: Transform | None = None
+    linear_velocity_world: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    angular_velocity_camera: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    exposure_s: float = 0.02
+    samples: int = 6
+
+    def poses(self, camera_to_world: Transform) -> list[Transform]:
+        n = int(self.samples)
+        if n < 1:
+            raise ValueError(f"motion blur needs at least one sample, got {self.samples}")
+        fr = (np.arange(n) + 0.5) / n
+        if self.end_camera_to_world is not None:
+            return [_interpolate_pose(camera_to_world, self.end_camera_to_world, s) for s in fr]
+        if not self.exposure_s >= 0:
+            raise ValueError(f"exposure_s must be >= 0, got {self.exposure_s}")
+        v = np.asarray(self.linear_velocity_world, float)
+        w = np.asarray(self.angular_velocity_camera, float)
+        out = []
+        for s in fr:
+            tau = (s - 0.5) * self.exposure_s
+            rot = cv2.Rodrigues(w * tau)[0]
+            out.append(Transform(camera_to_world.rotation @ rot, camera_to_world.translation + v * tau))
+        return out
+
+
+def _interpolate_pose(a: Transform, b: Transform, s: float) -> Transform:
+    rel = a.rotation.T @ b.rotation
+    rvec = cv2.Rodrigues(rel)[0].ravel()
+    rot = a.rotation @ cv2.Rodrigues(rvec * s)[0]
+    return Transform(rot, (1 - s) * a.translation + s * b.translation)
+
+
+# ---------------------------------------------------------------------------------------------
+# texture pyramids and trilinear sampling
+def build_pyramid(bgr: np.ndarray, min_size: int = 8, max_levels: int = 12) -> list[np.ndarray]:
+    """Gaussian pyramid; texel i of level l sits at level-0 coordinate i * 2**l (cv2.pyrDown)."""
+    levels = [np.ascontiguousarray(bgr)]
+    while min(levels[-1].shape[:2]) > min_size and len(levels) < max_levels:
+        levels.append(cv2.pyrDown(levels[-1]))
+    if len(levels) < 2:
+        levels.append(cv2.pyrDown(levels[-1]))
+    return levels
+
+
+@dataclass
+class MipAtlas:
+    """All pyramid levels of a texture packed in one image, so one cv2.remap samples any level.
+
+    Level l's texel (0, 0) sits at atlas pixel ``offsets[l]``; a level-0 texel
+    coordinate u maps to ``u * 2**-l + offsets[l]`` (cv2.pyrDown centres level-l texel
+    i on level-0 texel i * 2**l). Each level has a replicated border of ``PAD`` texels
+    so bilinear samples never bleed between levels.
+    """
+
+    image: np.ndarray
+    offsets: np.ndarray  # (L, 2) float32 atlas position of each level's texel (0, 0)
+    scales: np.ndarray  # (L,) float32 2**-l
+
+    PAD = 2
+
+    @classmethod
+    def build(cls, bgr: np.ndarray) -> "MipAtlas":
+        levels = build_pyramid(bgr)
+        pad = cls.PAD
+        h0, w0 = levels[0].shape[:2]
+        col_w = max(lv.shape[1] for lv in levels[1:]) + 2 * pad
+        col_h = sum(lv.shape[0] + 2 * pad for lv in levels[1:])
+        height = max(h0 + 2 * pad, col_h)
+        atlas = np.zeros((height, w0 + 2 * pad + col_w) + levels[0].shape[2:], np.uint8)
+        offsets = []
+        y = 0
+        for i, lv in enumerate(levels):
+            padded = cv2.copyMakeBorder(lv, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+            if i == 0:
+                x0, y0 = 0, 0
+            else:
+                x0, y0 = w0 + 2 * pad, y
+                y += padded.shape[0]
+            atlas[y0:y0 + padded.shape[0], x0:x0 + padded.shape[1]] = padded
+            offsets.append((x0 + pad, y0 + pad))
+        if atlas.shape[1] >= 32767 or atlas.shape[0] >= 32767:
+            raise ValueError(f"texture {bgr.shape[1]} x {bgr.shape[0]} is too large for cv2.remap")
+        n = len(levels)
+        return cls(np.ascontiguousarray(atlas), np.asarray(offsets, np.float32),
+                   (0.5 ** np.arange(n)).astype(np.float32))
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.scales)
+
+    @property
+    def _luts(self) -> tuple[np.ndarray, np.ndarray]:
+        """(scale, offset) look-up tables (1, 256, 2) float32 from a uint8 level (clamped to the top)."""
+        cached = self.__dict__.get("_lut_cache")
+        if cached is None:
+            lv = np.minimum(np.arange(256), self.n_levels - 1)
+            sc = np.repeat(self.scales[lv][:, None], 2, axis=1).reshape(1, 256, 2).astype(np.float32)
+            off = self.offsets[lv].reshape(1, 256, 2).astype(np.float32)
+            cached = (sc, off)
+            self.__dict__["_lut_cache"] = cached
+        return cached
+
+    def coords(self, uv: np.ndarray, level8: np.ndarray) -> np.ndarray:
+        """Atlas coordinates (H, W, 2) float32 of level-0 texel coordinates at uint8 levels."""
+        sc, off = self._luts
+        lv2 = cv2.merge([level8, level8])
+        return cv2.add(cv2.multiply(uv, cv2.LUT(lv2, sc)), cv2.LUT(lv2, off))
+
+    def sample(self, uv: np.ndarray, lod: np.ndarray, dither: np.ndarray | None) -> np.ndarray:
+        """Sample at fractional pyramid level ``lod`` (float32, modified in place).
+
+        With ``dither`` (a fixed uniform [0, 1) pattern) each pixel takes level
+        floor(lod + dither): stochastic trilinear filtering with one remap and no seams
+        between levels (the real-time path). Without it, the two nearest levels are
+        blended (two remaps).
+        """
+        np.maximum(lod, 0.0, out=lod)
+        if dither is not None:
+            lod += dither
+            level8 = cv2.convertScaleAbs(lod, alpha=1.0, beta=-0.5)  # floor (lod >= 0)
+            return cv2.remap(self.image, self.coords(uv, level8), None, cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REPLICATE)
+        np.minimum(lod, self.n_levels - 1 - 1e-3, out=lod)
+        lo = cv2.convertScaleAbs(lod, alpha=1.0, beta=-0.5)
+        frac = lod - lo
+        a = cv2.remap(self.image, self.coords(uv, lo), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        b = cv2.remap(self.image, self.coords(uv, lo + 1), None, cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REPLICATE)
+        return cv2.blendLinear(a, b, 1.0 - frac, frac)
+
+
+_ATLASES: dict[int, tuple[np.ndarray, MipAtlas]] = {}
+
+
+def atlas_of(bgr: np.ndarray) -> MipAtlas:
+    """Cached MipAtlas of a texture array (keyed by identity; the array is kept alive)."""
+    key = id(bgr)
+    hit = _ATLASES.get(key)
+    if hit is not None and hit[0] is bgr:
+        return hit[1]
+    if len(_ATLASES) > 16:
+        _ATLASES.clear()
+    atlas = MipAtlas.build(bgr)
+    _ATLASES[key] = (bgr, atlas)
+    return atlas
+
+
+def _texel_matrix(px_per_m: tuple[float, float], origin_xy=(0.0, 0.0)) -> np.ndarray:
+    """Plane metres (x, y, 1) -> level-0 texel coordinates (texel centres at integers)."""
+    sx, sy = px_per_m
+    return np.array([[sx, 0.0, -sx * origin_xy[0] - 0.5], [0.0, sy, -sy * origin_xy[1] - 0.5],
+                     [0.0, 0.0, 1.0]])
+
+
+# ---------------------------------------------------------------------------------------------
+# per-resolution camera caches
+@dataclass
+class _EyeCache:
+    intr: CameraIntrinsics
+    pts: np.ndarray  # (H, W, 2) float32 undistorted normalised coordinates of pixel centres
+    xn: np.ndarray
+    yn: np.ndarray
+    nrm: np.ndarray  # |(xn, yn, 1)|: range along the ray = nrm * depth
+    lod_base: np.ndarray  # 0.5 log2(pixel area in normalised units) + _ANISO log2(nrm)
+    dither: np.ndarray  # fixed uniform [0, 1) pattern for stochastic level selection
+    vignette: np.ndarray  # (H, W, 3) uint8, 255 = no loss
+    bg_pts: np.ndarray  # (h, w, 3) float32 normalised rays every _BG_STEP pixels
+
+
+@lru_cache(maxsize=8)
+def _eye_cache(intr: CameraIntrinsics, vignetting: float) -> _EyeCache:
+    rays = image_rays(intr)
+    xn = (rays[..., 0] / rays[..., 2]).astype(np.float32)
+    yn = (rays[..., 1] / rays[..., 2]).astype(np.float32)
+    del rays
+    pts = np.ascontiguousarray(np.stack([xn, yn], axis=-1))
+    nrm = np.sqrt(xn * xn + yn * yn + 1.0).astype(np.float32)
+    gxu, gxv = np.gradient(xn, axis=1), np.gradient(xn, axis=0)
+    gyu, gyv = np.gradient(yn, axis=1), np.gradient(yn, axis=0)
+    area = np.abs(gxu * gyv - gxv * gyu)
+    del gxu, gxv, gyu, gyv
+    lod_base = (0.5 * np.log2(area) + _ANISO * np.log2(nrm)).astype(np.float32)
+    dither = np.random.default_rng(20240611).random(xn.shape, dtype=np.float32)
+    # vignetting: smooth radial fall-off reaching the requested loss in the corners
+    u, v = np.meshgrid(np.arange(intr.width, dtype=np.float32) - np.float32(intr.cx),
+                       np.arange(intr.height, dtype=np.float32) - np.float32(intr.cy))
+    corner2 = max(intr.cx, intr.width - intr.cx) ** 2 + max(intr.cy, intr.height - intr.cy) ** 2
+    gain = 1.0 - vignetting * ((u * u + v * v) / np.float32(corner2)) ** 1.5
+    vig = cv2.merge([np.clip(gain * 255.0 + 0.5, 0, 255).astype(np.uint8)] * 3)
+    k = _BG_STEP
+    bg = np.stack([xn[k // 2::k, k // 2::k], yn[k // 2::k, k // 2::k], np.ones_like(xn[k // 2::k, k // 2::k])],
+                  axis=-1).astype(np.float32)
+    return _EyeCache(intr, pts, xn, yn, nrm, lod_base, dither, vig, bg)
+
+
+# ---------------------------------------------------------------------------------------------
+class StereoRenderer:
+    """Renders the ZED2's left and right images of the pool from a left-camera pose.
+
+    ``resolution`` is a ZED2 mode of rig.ZED_RESOLUTIONS. Images follow the true
+    in-water intrinsics ``rig.underwater_intrinsics(resolution)``. The noise of frame
+    k is drawn from a generator seeded by (seed, k): two renderers with one seed
+    produce identical sequences. ``trilinear=True`` blends pyramid levels exactly
+    (two texture fetches, slower) instead of the real-time stochastic level choice.
+    """
+
+    def __init__(self, world: PoolWorld, rig: Rig, resolution: str = "VGA", *, seed: int = 0,
+                 noise: bool = True, backscatter: bool = True, water: WaterModel | None = None,
+                 plate_px_per_m: float | None = None, trilinear: bool = False) -> None:
+        if resolution not in ZED_RESOLUTIONS:
+            raise ValueError(f"unknown ZED2 resolution {resolution!r}; choose one of "
+                             f"{', '.join(ZED_RESOLUTIONS)}")
+        self.world = world
+        self.rig = rig
+        self.resolution = resolution
+        self.seed = int(seed)
+        self.noise = bool(noise)
+        self.backscatter = bool(backscatter)
+        self.trilinear = bool(trilinear)
+        self.water = water or WaterModel()
+        self.left_intrinsics, self.right_intrinsics = rig.underwater_intrinsics(resolution)
+        self.image_size = self.left_intrinsics.size
+        self._eyes = (_eye_cache(self.left_intrinsics, self.water.vignetting),
+                      _eye_cache(self.right_intrinsics, self.water.vignetting))
+        ppm = float(plate_px_per_m or PLATE_PX_PER_M[resolution])
+        self._plate: PlanarTexture = plate_texture_for(world, ppm)
+        self._plate_atlas = atlas_of(self._plate.bgr)
+        self._floor: PlanarTexture = floor_texture_for(world, FLOOR_PX_PER_M)
+        self._k_plate = _texel_matrix((self._plate.px_per_m,) * 2)
+        self._k_floor = _texel_matrix((self._floor.px_per_m,) * 2, self._floor.origin_world_xy)
+        self._plate_to_floor = (self._k_floor @ np.linalg.inv(self._k_plate))[:2].astype(np.float32)
+        self._frame = 0
+        self._build_luts()
+        self._noise_bank: np.ndarray | None = None
+
+    # -- water look-up tables ---------------------------------------------------------------
+    def _build_luts(self) -> None:
+        wm = self.water
+        q = np.arange(256) / 255.0 * MAX_RANGE_M  # range of each index
+        c = np.asarray(wm.attenuation_per_m)[None, :]
+        e = np.exp(-np.asarray(wm.downwelling_per_m) * self.world.water_surface_z_m)[None, :]
+        trans = np.exp(-c * q[:, None]) * e * wm.exposure
+        self._lut_t = np.clip(trans * 255.0 + 0.5, 0, 255).astype(np.uint8).reshape(1, 256, 3)
+        if self.backscatter:
+            b = np.asarray(wm.veil_bgr)[None, :] * (1.0 - np.exp(-np.asarray(wm.backscatter_per_m)[None, :] * q[:, None]))
+        else:
+            b = np.zeros((256, 3))
+        self._lut_b = np.clip(b + 0.5, 0, 255).astype(np.uint8).reshape(1, 256, 3)
+        sig = np.sqrt(wm.read_noise_dn ** 2 + wm.shot_noise_dn2_per_dn * np.arange(256.0))
+        self._lut_sigma = np.clip(sig * 16.0 + 0.5, 0, 255).astype(np.uint8)  # x16 fixed point
+
+    # -- public API ---------------------------------------------------------------------------
+    def render(self, camera_to_world: Transform, extra_planes=(), motion=None) -> tuple[np.ndarray, np.ndarray]:
+        """(left_bgr, right_bgr) uint8 (H, W, 3) for the left camera at ``camera_to_world``.
+
+        ``extra_planes``: TexturedPlane objects (calibration boards). ``motion``: None,
+        a MotionBlur, or a Transform (left camera pose at the end of the exposure).
+        """
+        if not isinstance(camera_to_world, Transform):
+            camera_to_world = Transform.from_matrix(np.asarray(camera_to_world, dtype=float))
+        planes = tuple(extra_planes or ())
+        for p in planes:
+            if not isinstance(p, TexturedPlane):
+                raise TypeError(f"extra_planes must hold TexturedPlane objects, got {type(p).__name__}")
+        if motion is not None and isinstance(motion, Transform):
+            motion = MotionBlur(end_camera_to_world=motion)
+        if motion is not None and not isinstance(motion, MotionBlur):
+            raise TypeError("motion must be None, a MotionBlur or a Transform (end pose)")
+        frame = self._frame
+        self._frame += 1
+        left_from_right = self.rig.right_from_left.inverse()
+        poses = [camera_to_world] if motion is None else motion.poses(camera_to_world)
+        out = []
+        for eye in (0, 1):
+            if len(poses) == 1:
+                pose = poses[0] if eye == 0 else poses[0] @ left_from_right
+                img = self._render_eye(eye, pose, planes)
+            else:
+                acc = np.zeros(self.image_size[::-1] + (3,), np.float32)
+                for p in poses:
+                    pose = p if eye == 0 else p @ left_from_right
+                    acc += self._render_eye(eye, pose, planes)
+                img = np.clip(acc / len(poses) + 0.5, 0, 255).astype(np.uint8)
+            if self.noise:
+                img = self._add_noise(img, frame, eye)
+            out.append(img)
+        return out[0], out[1]
+
+    def project(self, points_world: np.ndarray, camera_to_world: Transform, eye: str = "left") -> np.ndarray:
+        """Ground-truth pixels (N, 2) of world points in the left or right image."""
+        if eye not in ("left", "right"):
+            raise ValueError(f"eye must be 'left' or 'right', got {eye!r}")
+        pose = camera_to_world if eye == "left" else camera_to_world @ self.rig.right_from_left.inverse()
+        intr = self.left_intrinsics if eye == "left" else self.right_intrinsics
+        return project(pose.inverse().apply(np.asarray(points_world, float).reshape(-1, 3)), intr)
+
+    # -- one eye ------------------------------------------------------------------------------
+    def _sample(self, atlas: MipAtlas, uv: np.ndarray, lod: np.ndarray, dither: np.ndarray) -> np.ndarray:
+        return atlas.sample(uv, lod, None if self.trilinear else dither)
+
+    def _plane_lod(self, cache: _EyeCache, r0: int, r1: int, log_wz: np.ndarray, hp: np.ndarray,
+                   plane_distance: float) -> np.ndarray:
+        """Pyramid level per pixel for rows r0:r1 (texel footprint from the homography)."""
+        c1 = 0.5 * np.log2(abs(np.linalg.det(hp))) - _ANISO * np.log2(max(plane_distance, 1e-3))
+        k = -(1.5 + _ANISO) / np.log(2.0)  # log_wz is a natural log
+        return cv2.scaleAdd(log_wz[r0:r1], k, cache.lod_base[r0:r1]) + np.float32(c1)
+
+    def _render_eye(self, eye: int, camera_to_world: Transform, planes) -> np.ndarray:
+        cache = self._eyes[eye]
+        h, w = cache.xn.shape
+        n_px = h * w
+        world_to_camera = camera_to_world.inverse()
+        wr, wt = world_to_camera.rotation, world_to_camera.translation
+        # bottom plane z = 0: normalised (xn, yn, 1) -> (x, y, 1) / depth
+        ginv = np.linalg.inv(np.column_stack([wr[:, 0], wr[:, 1], wt]))
+        wz = cv2.addWeighted(cache.xn, float(ginv[2, 0]), cache.yn, float(ginv[2, 1]), float(ginv[2, 2]))
+        ahead = cv2.compare(wz, 1e-6, cv2.CMP_GT)
+        safe_wz = cv2.max(wz, 1e-6)
+        depth = cv2.divide(cache.nrm, safe_wz)
+        hp = self._k_plate @ ginv
+        uv_plate = cv2.perspectiveTransform(cache.pts.reshape(-1, 1, 2), hp).reshape(h, w, 2)
+        ph, pw = self._plate.bgr.shape[:2]
+        on_plate = cv2.bitwise_and(cv2.inRange(uv_plate, (-0.5, -0.5), (pw - 0.5, ph - 0.5)), ahead)
+        n_plate = cv2.countNonZero(on_plate)
+        img = None
+        if n_plate < n_px:
+            fl = self._floor
+            uv_floor = cv2.transform(uv_plate, self._plate_to_floor)
+            fh, fw = fl.bgr.shape[:2]
+            floor_ok = cv2.bitwise_and(cv2.inRange(uv_floor, (-0.5, -0.5), (fw - 0.5, fh - 0.5)), ahead)
+            n_floor = cv2.countNonZero(floor_ok)
+            if n_floor < n_px:
+                img, bg_depth = self._background(cache, camera_to_world, (w, h))
+                depth = cv2.copyTo(depth, floor_ok, bg_depth)
+            if n_floor > n_plate:
+                floor_img = cv2.remap(fl.bgr, uv_floor, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                img = floor_img if img is None else cv2.copyTo(floor_img, floor_ok, img)
+        if n_plate:
+            rows = np.flatnonzero(cv2.reduce(on_plate, 1, cv2.REDUCE_MAX).ravel())
+            r0, r1 = int(rows[0]), int(rows[-1]) + 1
+            lod = self._plane_lod(cache, r0, r1, cv2.log(safe_wz), hp, abs(float(camera_to_world.translation[2])))
+            plate_img = self._sample(self._plate_atlas, uv_plate[r0:r1], lod, cache.dither[r0:r1])
+            if img is None and r0 == 0 and r1 == h:
+                img = plate_img
+            else:
+                if img is None:
+                    img = np.zeros((h, w, 3), np.uint8)
+                cv2.copyTo(plate_img, on_plate[r0:r1], img[r0:r1])
+        if img is None:  # nothing visible at all (cannot happen inside the closed tank)
+            img = np.zeros((h, w, 3), np.uint8)
+        if self.world.cylinders:
+            self._draw_cylinders(cache, camera_to_world, img, depth)
+        for plane in planes:
+            self._draw_plane(cache, world_to_camera, plane, img, depth)
+        # water: direct transmission and veiling light by range, then vignetting
+        idx3 = cv2.merge([cv2.convertScaleAbs(depth, alpha=255.0 / MAX_RANGE_M)] * 3)
+        lit = cv2.multiply(img, cv2.LUT(idx3, self._lut_t), scale=1.0 / 255.0)
+        if self.backscatter:
+            lit = cv2.add(lit, cv2.LUT(idx3, self._lut_b))
+        return cv2.multiply(lit, cache.vignette, scale=1.0 / 255.0)
+
+    def _background(self, cache: _EyeCache, camera_to_world: Transform, size: tuple[int, int]):
+        """Tank walls and water surface, ray cast every _BG_STEP pixels and upsampled."""
+        world = self.world
+        rays = cache.bg_pts @ camera_to_world.rotation.T.astype(np.float32)  # world directions (z_c = 1)
+        o = camera_to_world.translation
+        dx, dy, dz = rays[..., 0], rays[..., 1], rays[..., 2]
+        lo, hi = world.tank_min_xy, world.tank_max_xy
+        zs = world.water_surface_z_m
+        big = np.float32(1e9)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tx = np.where(dx > 0, (hi[0] - o[0]) / dx, np.where(dx < 0, (lo[0] - o[0]) / dx, big))
+            ty = np.where(dy > 0, (hi[1] - o[1]) / dy, np.where(dy < 0, (lo[1] - o[1]) / dy, big))
+            tz = np.where(dz > 0, (zs - o[2]) / dz, big)
+        tx, ty, tz = (np.where(t > 0, t, big) for t in (tx, ty, tz))
+        t_wall = np.minimum(tx, ty)
+        t = np.minimum(t_wall, tz)
+        n_ray = np.sqrt(dx * dx + dy * dy + dz * dz)
+        zc = np.clip(o[2] + t * dz, 0.0, zs)
+        # walls: the pale liner, lit from above (brighter towards the surface), darker at the foot
+        k_down = np.asarray(self.water.downwelling_per_m, np.float32)
+        light = np.exp(-k_down * ((zs - zc)[..., None] * 0.6 - zs))  # relative to the bottom's light
+        wall = np.array([196.0, 192.0, 178.0], np.float32) * 0.78 * light
+        wall *= (1.0 - 0.3 * np.exp(-zc / 0.05))[..., None]
+        # surface from below: Snell's window bright, total internal reflection dimmer
+        inside = (dz / n_ray) > np.float32(np.cos(np.radians(48.6)))
+        surf = np.where(inside[..., None], np.array([255.0, 250.0, 225.0], np.float32),
+                        np.array([150.0, 140.0, 110.0], np.float32))
+        col = np.where(((tz <= t_wall) & (dz > 0))[..., None], surf, wall)
+        small = np.clip(col, 0, 255).astype(np.uint8)
+        img = cv2.resize(small, size, interpolation=cv2.INTER_LINEAR)
+        dep = cv2.resize(np.minimum(t * n_ray, MAX_RANGE_M).astype(np.float32), size,
+                         interpolation=cv2.INTER_LINEAR)
+        return img, dep
+
+    def _draw_cylinders(self, cache: _EyeCache, camera_to_world: Transform, img: np.ndarray,
+                        depth: np.ndarray) -> None:
+        """Analytic ray-cylinder intersection, 2 x 2 supersampled, in each projected box.
+
+        The rays of all boxes are intersected in one vectorised call; boxes are then
+        composited far to near so nearer cylinders cover farther ones.
+        """
+        h, w = cache.xn.shape
+        world_to_camera = camera_to_world.inverse()
+        o = camera_to_world.translation
+        rot = camera_to_world.rotation
+        order = sorted(self.world.cylinders, key=lambda c: -np.linalg.norm(c.top_center_world - o))
+        boxes, xs, ys, params = [], [], [], []
+        sub = np.array([[-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]])
+        for cyl in order:
+            r, ht = cyl.radius_m, cyl.height_m
+            base = cyl.base_center_world
+            corners = np.array([[base[0] + sx * r, base[1] + sy * r, base[2] + sz * ht]
+                                for sx in (-1, 1) for sy in (-1, 1) for sz in (0, 1)])
+            pc = world_to_camera.apply(corners)
+            if np.all(pc[:, 2] <= 0.01):
+                continue
+            if np.any(pc[:, 2] <= 0.01):
+                c0, r0, c1, r1 = 0, 0, w, h
+            else:
+                px = project(pc, cache.intr)
+                c0 = max(0, int(np.floor(px[:, 0].min())) - 2); c1 = min(w, int(np.ceil(px[:, 0].max())) + 3)
+                r0 = max(0, int(np.floor(px[:, 1].min())) - 2); r1 = min(h, int(np.ceil(px[:, 1].max())) + 3)
+            if c1 - c0 < 2 or r1 - r0 < 2:
+                continue
+            xn = cache.xn[r0:r1, c0:c1].astype(np.float64)
+            yn = cache.yn[r0:r1, c0:c1].astype(np.float64)
+            gxv, gxu = np.gradient(xn)
+            gyv, gyu = np.gradient(yn)
+            xs.append((xn[None] + sub[:, 0, None, None] * gxu + sub[:, 1, None, None] * gxv).ravel())
+            ys.append((yn[None] + sub[:, 0, None, None] * gyu + sub[:, 1, None, None] * gyv).ravel())
+            boxes.append((r0, r1, c0, c1))
+            params.append(np.repeat([[base[0], base[1], base[2], r, ht]], xs[-1].size, axis=0))
+        if not boxes:
+            return
+        sx, sy = np.concatenate(xs), np.concatenate(ys)
+        d = np.stack([rot[i, 0] * sx + rot[i, 1] * sy + rot[i, 2] for i in range(3)], axis=-1)
+        prm = np.concatenate(params)
+        hit, rng, colour = _cylinder_hit(o, d, prm[:, :3], prm[:, 3], prm[:, 4])
+        start = 0
+        for (r0, r1, c0, c1) in boxes:
+            shape = (4, r1 - r0, c1 - c0)
+            n = int(np.prod(shape))
+            hb = hit[start:start + n].reshape(shape)
+            rb = rng[start:start + n].reshape(shape)
+            cb = colour[start:start + n].reshape(shape + (3,))
+            start += n
+            n_hit = hb.sum(axis=0)
+            if not n_hit.any():
+                continue
+            cov = n_hit / 4.0
+            safe = np.maximum(n_hit, 1)
+            mean_col = np.where(hb[..., None], cb, 0.0).sum(axis=0) / safe[..., None]
+            mean_rng = np.where(hb, rb, 0.0).sum(axis=0) / safe
+            region = img[r0:r1, c0:c1].astype(np.float64)
+            img[r0:r1, c0:c1] = np.clip(region * (1 - cov[..., None]) + mean_col * cov[..., None] + 0.5,
+                                        0, 255).astype(np.uint8)
+            dreg = depth[r0:r1, c0:c1]
+            m = n_hit > 0
+            dreg[m] = (mean_rng[m] * cov[m] + dreg[m] * (1 - cov[m])).astype(np.float32)
+
+    def _draw_plane(self, cache: _EyeCache, world_to_camera: Transform, plane: TexturedPlane,
+                    img: np.ndarray, depth: np.ndarray) -> None:
+        h, w = cache.xn.shape
+        plane_to_camera = world_to_camera @ plane.plane_to_world
+        pr, pt = plane_to_camera.rotation, plane_to_camera.translation
+        g = np.column_stack([pr[:, 0], pr[:, 1], pt])
+        if abs(np.linalg.det(g)) < 1e-12:
+            return  # seen exactly edge-on
+        ginv = np.linalg.inv(g)
+        hp = _texel_matrix(plane.px_per_m) @ ginv
+        wz = cv2.addWeighted(cache.xn, float(ginv[2, 0]), cache.yn, float(ginv[2, 1]), float(ginv[2, 2]))
+        th, tw = plane.texture_bgr.shape[:2]
+        uv = cv2.perspectiveTransform(cache.pts.reshape(-1, 1, 2), hp).reshape(h, w, 2)
+        safe_wz = cv2.max(wz, 1e-6)
+        prange = cv2.divide(cache.nrm, safe_wz)
+        vis = cv2.inRange(uv, (-0.5, -0.5), (tw - 0.5, th - 0.5))
+        vis = cv2.bitwise_and(vis, cv2.compare(wz, 1e-6, cv2.CMP_GT))
+        vis = cv2.bitwise_and(vis, cv2.compare(prange, depth, cv2.CMP_LT))
+        if not cv2.countNonZero(vis):
+            return
+        rows = np.flatnonzero(cv2.reduce(vis, 1, cv2.REDUCE_MAX).ravel())
+        r0, r1 = int(rows[0]), int(rows[-1]) + 1
+        lod = self._plane_lod(cache, r0, r1, cv2.log(safe_wz), hp, abs(float(pr[:, 2] @ pt)))
+        sampled = self._sample(atlas_of(plane.texture_bgr), uv[r0:r1], lod, cache.dither[r0:r1])
+        normal_world_z = abs(float(plane.plane_to_world.rotation[2, 2]))
+        shade = 0.6 + 0.4 * normal_world_z  # lit from above by the downwelling light
+        sampled = cv2.convertScaleAbs(sampled, alpha=shade)
+        cv2.copyTo(sampled, vis[r0:r1], img[r0:r1])
+        cv2.copyTo(prange[r0:r1], vis[r0:r1], depth[r0:r1])
+
+    # -- sensor noise ---------------------------------------------------------------------------
+    def _add_noise(self, img: np.ndarray, frame: int, eye: int) -> np.ndarray:
+        """Read + shot noise: unit Gaussian samples (a seeded bank, per-frame offset) x sigma(I)."""
+        n = img.size
+        if self._noise_bank is None:
+            bank = np.random.default_rng([self.seed, 55511]).standard_normal(n + n // 2 + 1, dtype=np.float32)
+            self._noise_bank = np.clip(np.round(bank * 16.0), -127, 127).astype(np.int16)
+        rng = np.random.default_rng([self.seed, int(frame), eye])
+        off = int(rng.integers(0, n // 2))
+        unit = self._noise_bank[off:off + n].reshape(img.shape)
+        sigma = cv2.LUT(img, self._lut_sigma).astype(np.int16)
+        noise = cv2.multiply(unit, sigma, scale=1.0 / 256.0, dtype=cv2.CV_16S)
+        return cv2.add(img, noise, dtype=cv2.CV_8U)
+
+
+def _cylinder_hit(o: np.ndarray, d: np.ndarray, base: np.ndarray, radius, height):
+    """First hit of rays o + t d (d: (N, 3)) with vertical cylinders (side + top disk).
+
+    ``base`` (N, 3) or (3,), ``radius`` and ``height`` scalars or (N,): one cylinder per ray.
+    Returns (hit bool, range along the ray in metres, colour BGR before the water).
+    """
+    base = np.asarray(base, float)
+    ox, oy, oz = o[0] - base[..., 0], o[1] - base[..., 1], o[2] - base[..., 2]
+    dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+    big = np.inf
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        t_top = np.where(dz < 0, (height - oz) / dz, big)
+        xt, yt = ox + t_top * dx, oy + t_top * dy
+        top_ok = (t_top > 0) & (xt * xt + yt * yt <= radius * radius)
+        a = dx * dx + dy * dy
+        b = ox * dx + oy * dy
+        c = ox * ox + oy * oy - radius * radius
+        disc = b * b - a * c
+        t_side = (-b - np.sqrt(np.maximum(disc, 0))) / a
+        zs = oz + t_side * dz
+        side_ok = (disc >= 0) & (a > 0) & (t_side > 0) & (zs >= 0) & (zs <= height)
+    t_top = np.where(top_ok, t_top, big)
+    t_side = np.where(side_ok, t_side, 0.0)
+    is_top = top_ok & ~(side_ok & (t_side < t_top))
+    hit = top_ok | side_ok
+    t = np.where(is_top, t_top, t_side)
+    dn = np.sqrt(dx * dx + dy * dy + dz * dz)
+    # top: aluminium lit from above, a bright bevel at the rim
+    rt = np.sqrt(np.where(top_ok, xt * xt + yt * yt, 0.0)) / radius
+    top_col = np.where((rt > 0.93)[..., None], np.array([245.0, 245.0, 242.0]), np.array([222.0, 221.0, 214.0]))
+    # side: diffuse downwelling light plus the mirrored plate below (a horizontal normal keeps
+    # the view ray's downward component, so the side reflects the bright bottom)
+    nx, ny = (ox + t_side * dx) / radius, (oy + t_side * dy) / radius
+    down = np.clip(-dz / dn, 0.0, 1.0)
+    rim = np.clip(1.0 + (dx * nx + dy * ny) / dn, 0.0, 1.0)  # grazing parts reflect more
+    side_level = 75.0 + 70.0 * down + 45.0 * rim + 18.0 * np.clip(nx * 0.6 + ny * 0.8, 0, 1)
+    side_col = side_level[..., None] * np.array([1.0, 1.0, 0.97])
+    colour = np.where(is_top[..., None], top_col, side_col)
+    return hit, np.where(hit, t * dn, 0.0), colour
