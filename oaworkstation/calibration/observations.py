@@ -150,6 +150,18 @@ class ObservationSet:
         return {"range_m": rng, "azimuth_rad": az, "xyz_m": xyz, "sigma_range_m": s_r,
                 "sigma_azimuth_rad": s_a, "cov_xyz_m2": cov}
 
+    def to_convention(self, convention: str) -> "ObservationSet":
+        """The same rows with xyz (and its covariance) in the other camera frame (diag(1, -1, -1))."""
+        if convention not in CONVENTIONS:
+            raise ObservationError(f"camera frame convention {convention!r} is not one of {', '.join(CONVENTIONS)}")
+        if convention == self.convention:
+            return self
+        d = np.diag([1.0, -1.0, -1.0])
+        rows = [replace(o, xyz_m=(o.xyz_m[0], -o.xyz_m[1], -o.xyz_m[2]),
+                        cov_xyz_m2=None if o.cov_xyz_m2 is None else d @ np.asarray(o.cov_xyz_m2) @ d)
+                for o in self.observations]
+        return replace(self, observations=rows, convention=convention)
+
     def subset(self, keep: Sequence[bool] | np.ndarray) -> "ObservationSet":
         keep = np.asarray(keep, dtype=bool)
         return replace(self, observations=[o for o, k in zip(self.observations, keep) if k])
