@@ -405,6 +405,8 @@ class SimulatedArduSub:
                 self._streams[n][1] = nd + iv if nd + iv > now else now + iv  # no burst after a stall
         if not due:
             return
+        # HEARTBEAT first, ATTITUDE last: the state a ground station shows for that ATTITUDE is complete
+        due.sort(key=lambda n: (n != "HEARTBEAT", n == "ATTITUDE"))
         t = self.scenario.live_time()
         t_boot = now - self._boot
         kin = None
@@ -427,6 +429,10 @@ class SimulatedArduSub:
                 continue
             if self.kind == "udpin" and addr not in self._peers:
                 self._peers.append(addr)
+                with self._lock:  # a new ground station gets every stream now, HEARTBEAT first
+                    for stream in self._streams.values():
+                        if stream[0] > 0:
+                            stream[1] = time.monotonic()
             for msg in self._parser.parse_buffer(data) or []:
                 if msg.get_type() == "BAD_DATA":
                     self.counters.bad_received += 1
