@@ -56,13 +56,13 @@ from oaworkstation.sim.world import PoolWorld
 # --- acoustic model constants (relative units; the image is normalised) -------------
 PLATE_MU = 0.30           # plate backscatter strength (rough painted sheet: bright)
 PLATE_EXPONENT = 2.0      # Lambert: sigma0 ~ cos^2
-PLATE_TEXTURE_SIGMA = 0.55  # log-normal texture strength of the plate
+PLATE_TEXTURE_SIGMA = 0.45  # log-normal texture strength of the plate
 FLOOR_MU = 0.10           # tank floor (smoother concrete/liner: darker)
 FLOOR_EXPONENT = 3.0
 FLOOR_TEXTURE_SIGMA = 0.30
 WALL_MU = 0.12
 WALL_EXPONENT = 3.0
-CYLINDER_TOP_SIGMA = 1.5  # aluminium top/rim, per unit area: a strong, compact echo
+CYLINDER_TOP_SIGMA = 4.0  # aluminium top/rim, per unit area: a strong, compact echo
 CYLINDER_SIDE_MU = 0.03   # machined side: smooth metal, little diffuse return
 NOISE_POWER = 4.0e-8      # additive receiver noise power (before TVG), relative units
 REFERENCE_POWER = 3.3e-5   # power (after TVG, gain 50 %) that maps to amplitude 1
@@ -553,7 +553,7 @@ class SonarRenderer:
         centre, is a 2-D Gaussian there; the horizontal beam pattern (Gaussian in sin
         azimuth) adds its variance. Spreading, absorption and the vertical pattern are
         taken at the top centre, so the echo is exactly symmetric about it. With
-        speckle on, each echo's power fluctuates from ping to ping (Gamma, 8 looks:
+        speckle on, each echo's power fluctuates from ping to ping (Gamma, 16 looks:
         a strong, steady target) without moving.
         """
         out = np.zeros((config.n_beams, g.n_ranges), dtype=np.float32)
@@ -585,7 +585,7 @@ class SonarRenderer:
             e = (CYLINDER_TOP_SIGMA * area * float(vertical_pattern(delta_c, config.mode.vertical_aperture_deg))
                  / r_c ** 4 * math.exp(-g.absorption_np_per_m * r_c) * g.beam_gain)
             if config.speckle:
-                e *= float(self._rng.gamma(8.0, 1.0 / 8.0))
+                e *= float(self._rng.gamma(16.0, 1.0 / 16.0))
             # window of +-4.5 sigma in beams and bins
             sr, ss = math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1])
             i0 = max(int(math.floor((r_c - 4.5 * sr) / g.bin_m)), 0)
