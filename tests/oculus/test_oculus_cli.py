@@ -1,0 +1,92 @@
+"""`oaw sonar info|listen|serve` as a user runs them: separate processes on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from oaworkstation.sensors.oculus.log import read_pings
+
+KEYS = ["ping_id", "msg_version", "master_mode", "frequency_hz", "range_m", "gain_percent", "speed_of_sound_used",
+        "range_resolution_m", "n_ranges", "n_beams", "data_bits", "has_gain", "bearing_first_deg", "bearing_last_deg",
+        "image_sha256", "image_mean"]
+
+
+def oaw(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "oaworkstation", *args], capture_output=True, text=True,
+                          timeout=kw.pop("timeout", 120), **kw)
+
+
+def test_info_on_the_real_capture(shared_data):
+    out = oaw("sonar", "info", str(shared_data / "oculus" / "three_pings_8bit.raw"))
+    assert out.returncode == 0, out.stderr
+    rows = [json.loads(line) for line in out.stdout.splitlines()]
+    assert [r["ping_id"] for r in rows] == [415323, 415324, 415325]
+    assert all(list(r) == KEYS for r in rows)
+    r = rows[0]
+    assert (r["msg_version"], r["master_mode"], r["n_ranges"], r["n_beams"], r["data_bits"], r["has_gain"]) == \
+        (0, 2, 703, 256, 8, False)
+    assert r["range_resolution_m"] == 0.0028421889710794315 and r["bearing_first_deg"] == -30.0
+
+
+def test_user_errors_exit_2(tmp_path):
+    assert oaw("sonar", "info", str(tmp_path / "missing.oculus")).returncode == 2
+    bad = tmp_path / "bad.oculus"
+    bad.write_bytes(b"\x44\x33\x22\x11 too short")
+    r = oaw("sonar", "info", str(bad))
+    assert r.returncode == 2 and "bad.oculus" in r.stderr
+    assert oaw("sonar", "listen", "--host", "127.0.0.1", "--count", "0").returncode == 2
+    assert oaw("sonar", "serve", "--replay", str(tmp_path / "nope.raw")).returncode == 2
+    assert oaw("sonar", "listen", "--host", "127.0.0.1", "--port", "70000").returncode == 2
+
+
+def _serve(args, env=None):
+    p = subprocess.Popen([sys.executable, "-m", "oaworkstation", "sonar", "serve", *args], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=env)
+    line = p.stderr.readline()  # {"serving": ...} once listening
+    assert "serving" in line, line + p.stderr.read()
+    return p
+
+
+def test_serve_sim_and_listen_in_two_processes(tcp_port, udp_port, tmp_path):
+    server = _serve(["--sim", "--port", str(tcp_port), "--status-port", str(udp_port)])
+    try:
+        rec = tmp_path / "listen.oculus"
+        out = oaw("sonar", "listen", "--port", str(tcp_port), "--status-port", str(udp_port), "--count", "30",
+                  "--record", str(rec), "--timeout", "90", timeout=120)
+        assert out.returncode == 0, out.stderr
+        rows = [json.loads(line) for line in out.stdout.splitlines()]
+        assert len(rows) == 30 and all(list(r) == KEYS for r in rows)
+        ids = [r["ping_id"] for r in rows]
+        assert ids == sorted(ids) and len(set(ids)) == 30
+        assert {(r["master_mode"], r["n_beams"], r["n_ranges"], r["data_bits"]) for r in rows} == {(1, 512, 500, 8)}
+        assert len(set(r["image_sha256"] for r in rows)) == 30  # live, fresh speckle every ping
+        logged = list(read_pings(rec))
+        assert [x.ping.ping_id for x in logged][:30] == ids
+    finally:
+        server.send_signal(signal.SIGINT)
+        rc = server.wait(timeout=30)
+    assert rc == 0
+    assert "stopped" in server.stderr.read()
+
+
+def test_serve_replay_listen_with_times(tcp_port, udp_port, shared_data):
+    server = _serve(["--replay", str(shared_data / "oculus" / "three_pings_8bit.raw"), "--port", str(tcp_port),
+                     "--status-port", str(udp_port)])
+    try:
+        out = oaw("sonar", "listen", "--host", "127.0.0.1", "--port", str(tcp_port), "--status-port",
+                  str(udp_port), "--count", "4", "--times", "--timeout", "60")
+        assert out.returncode == 0, out.stderr
+        rows = [json.loads(line) for line in out.stdout.splitlines()]
+        assert len(rows) == 4 and rows[0]["n_ranges"] == 703
+        assert all(abs(r["host_wall_ns"] * 1e-9 - time.time()) < 60 for r in rows)
+        assert all(r["host_monotonic_ns"] > 0 and "ping_start_time" in r for r in rows)
+    finally:
+        server.terminate()
+        assert server.wait(timeout=30) == 0
