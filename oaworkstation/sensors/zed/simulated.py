@@ -31,7 +31,11 @@ def _make_renderer(scenario, resolution: str, seed: int, noise: bool = True):
     return StereoRenderer(scenario.world, scenario.rig, resolution, seed=seed, noise=noise)
 
 
-def _render(renderer, camera_to_world) -> tuple[np.ndarray, np.ndarray]:
+def _render(renderer, camera_to_world, frame: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    if frame is not None and hasattr(renderer, "_frame"):
+        # The renderer draws frame k's noise from (seed, k) with k its own render count; set k so a
+        # frame's pixels do not depend on which worker process rendered it.
+        renderer._frame = int(frame)
     left, right = renderer.render(camera_to_world)
     return np.ascontiguousarray(left, dtype=np.uint8), np.ascontiguousarray(right, dtype=np.uint8)
 
@@ -166,20 +170,21 @@ def _worker_init(scenario, resolution: str, seed: int) -> None:
 def _worker_render(k: int, camera_to_world) -> tuple[int, np.ndarray, np.ndarray]:
     from oaworkstation.geometry.transforms import Transform
 
-    left, right = _render(_WORKER["renderer"], Transform.from_matrix(camera_to_world))
+    left, right = _render(_WORKER["renderer"], Transform.from_matrix(camera_to_world), k)
     return k, left, right
 
 
 def record_simulated(scenario, session, *, rate_hz: float, clock, seed: int = 0, resolution: str = "VGA",
-                     jpeg_quality: int = 90, workers: int | None = None, renderer=None,
-                     progress=None) -> dict:
+                     jpeg_quality: int = 90, workers: int | None = None, parallel: bool | None = None,
+                     renderer=None, progress=None) -> dict:
     """Render and write the stereo stream of a simulated session (``oaw simulate``).
 
     Frames at t_k = k / rate_hz over the scenario, stamped ``clock.stamp(t_k)``;
     writes stereo/left|right/NNNNNN.jpg, stereo/index.csv, stereo/calibration.json
     (the true in-water calibration) and stereo/SN<serial>.conf (factory, in air),
     then registers the sensor. Rendering runs in ``workers`` processes when it is
-    slow enough to pay for them; JPEG encoding and writing go through the writer
+    slow enough to pay for them (``parallel`` None: decide from the first frame's time);
+    each frame's noise depends only on (seed, k), so the result is the same either way. JPEG encoding and writing go through the writer
     pool (policy ``block``: a simulated session never drops a frame).
     """
     from oaworkstation.recording.stereo_session import StereoSessionWriter
@@ -199,7 +204,7 @@ def record_simulated(scenario, session, *, rate_hz: float, clock, seed: int = 0,
     poses = scenario.camera_to_world_matrices(ts) if n else np.zeros((0, 4, 4))
     camera = {"make": "Stereolabs", "model": "ZED2", "serial_number": int(rig.serial_number),
               "resolution": resolution, "fps": float(rate_hz), "backend": "sim"}
-    exposure = {"exposure_time_s": 0.5 / rate_hz if rate_hz > 2 else 0.25, "exposure_percent": -1,
+    exposure = {"exposure_time_s": min(0.5 / rate_hz, 1 / 60), "exposure_percent": -1,
                 "gain_percent": -1}
 
     from oaworkstation.recording.exif import build_metadata
@@ -223,10 +228,11 @@ def record_simulated(scenario, session, *, rate_hz: float, clock, seed: int = 0,
         if n:
             local = renderer or _make_renderer(scenario, resolution, seed)
             t0 = time.perf_counter()
-            submit(0, *_render(local, Transform.from_matrix(poses[0])))
+            submit(0, *_render(local, Transform.from_matrix(poses[0]), 0))
             per_frame = time.perf_counter() - t0
             n_workers = workers if workers is not None else min(2, os.cpu_count() or 1)
-            if renderer is None and n_workers > 1 and per_frame * (n - 1) > 8.0:
+            use_processes = per_frame * (n - 1) > 8.0 if parallel is None else parallel
+            if renderer is None and n_workers > 1 and n > 1 and use_processes:
                 mode = f"{n_workers} processes"
                 ctx = multiprocessing.get_context("spawn")  # no fork of a threaded parent
                 with cf.ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_worker_init,
@@ -241,7 +247,7 @@ def record_simulated(scenario, session, *, rate_hz: float, clock, seed: int = 0,
             else:
                 mode = "in process"
                 for k in range(1, n):
-                    submit(k, *_render(local, Transform.from_matrix(poses[k])))
+                    submit(k, *_render(local, Transform.from_matrix(poses[k]), k))
     finally:
         stats = writer.close()
     elapsed = time.perf_counter() - t_start
