@@ -28,7 +28,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from oaworkstation.sensors.mavlink.state import StateDecoder, VehicleState
-from oaworkstation.sensors.mavlink.tlog import TlogReader, TlogWriter
+from oaworkstation.sensors.mavlink.tlog import TlogReader, TlogWriter, packet_length
 
 M = mavlink2
 GCS_SYSTEM_ID = 255
@@ -37,6 +37,7 @@ DEFAULT_MESSAGE_RATES_HZ: dict[str, float] = {
     "ATTITUDE": 10.0, "VFR_HUD": 5.0, "GLOBAL_POSITION_INT": 5.0, "SYS_STATUS": 2.0,
     "BATTERY_STATUS": 2.0, "SCALED_PRESSURE2": 5.0,
 }
+_VEHICLE_REPLIES = frozenset({"PARAM_VALUE", "COMMAND_ACK"})
 _INT_TYPES = {M.MAV_PARAM_TYPE_UINT8, M.MAV_PARAM_TYPE_INT8, M.MAV_PARAM_TYPE_UINT16, M.MAV_PARAM_TYPE_INT16,
               M.MAV_PARAM_TYPE_UINT32, M.MAV_PARAM_TYPE_INT32}
 
@@ -110,7 +111,6 @@ class VehicleLink:
         self._cv = threading.Condition()
         self._callbacks: list[Callable[[VehicleState], None]] = []
         self._link_callbacks: list[Callable[[str], None]] = []
-        self._latest: VehicleState = VehicleState()
         # link health
         self._link_state = "waiting"
         self._last_vehicle_hb: float | None = None  # on the link clock (monotonic, or file time in replay)
@@ -120,7 +120,9 @@ class VehicleLink:
         self._states = 0
         self._losses = 0
         self._recoveries = 0
-        self._recent: deque[float] = deque(maxlen=4096)  # monotonic receive times of vehicle messages
+        self._rate_marks: deque[tuple[float, int]] = deque(maxlen=16)  # (monotonic, vehicle_messages)
+        self._last_seq: int | None = None
+        self._seq_lost = 0  # gaps in the vehicle's sequence numbers
         self._interval_pending: dict[str, tuple[float, int]] = {}  # name -> (sent at, tries)
         self.interval_results: dict[str, int] = {}  # name -> MAV_RESULT of the COMMAND_ACK
         self._next_heartbeat = 0.0
@@ -201,7 +203,7 @@ class VehicleLink:
     def state(self) -> VehicleState:
         """The latest vehicle state (a copy, updated by every vehicle message)."""
         with self._state_lock:
-            return self._latest.copy()
+            return self._decoder.state.copy()
 
     def add_state_callback(self, cb: Callable[[VehicleState], None]) -> None:
         """``cb(state)`` from the link thread after each vehicle ATTITUDE; keep it short."""
@@ -212,16 +214,23 @@ class VehicleLink:
         self._link_callbacks.append(cb)
 
     @property
+    def packets_received(self) -> int:
+        """Packets heard so far, good and bad (cheap, for polling)."""
+        return self._packets + self._bad_packets
+
+    @property
     def vehicle_system(self) -> int | None:
         return self._decoder.vehicle_system if self._decoder.locked else None
 
     def health(self) -> dict[str, Any]:
         """Link state and counters for the GUI's status bar."""
         now = time.monotonic()
-        with self._cv:
-            recent = [t for t in self._recent if now - t <= 2.0]
-        rate = len(recent) / 2.0 if recent else 0.0
-        lost_seq = int(getattr(self._conn, "mav_loss", 0) or 0) if self._conn is not None else 0
+        marks = list(self._rate_marks)
+        rate = 0.0
+        if marks:
+            t_old, n_old = next(((t, n) for t, n in marks if now - t <= 2.5), marks[-1])
+            if now - t_old > 0.2:
+                rate = (self._vehicle_messages - n_old) / (now - t_old)
         age = None
         if self._last_vehicle_hb is not None:
             age = (self._clock() - self._last_vehicle_hb)
@@ -234,7 +243,7 @@ class VehicleLink:
             "vehicle_messages": self._vehicle_messages,
             "ignored_messages": self._decoder.ignored,
             "bad_packets": self._bad_packets + (rs.bad_packets if rs else 0),
-            "dropped": lost_seq,
+            "dropped": self._seq_lost,
             "message_rate_hz": rate,
             "states": self._states,
             "heartbeat_age_s": age,
@@ -248,7 +257,7 @@ class VehicleLink:
     # receive side ---------------------------------------------------------------------
     def _clock(self) -> float:
         if self.is_replay:
-            return self._latest.time_unix
+            return self._decoder.state.time_unix
         return time.monotonic()
 
     def _set_link_state(self, new: str) -> None:
@@ -265,28 +274,27 @@ class VehicleLink:
             except Exception:  # an observer's bug must not stop the link
                 pass
 
-    def _on_message(self, msg: Any, time_unix: float, raw: bytes | None = None) -> None:
+    def _on_message(self, msg: Any, time_unix: float) -> None:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             self._bad_packets += 1
             return
         self._packets += 1
         if self._recorder is not None:
-            self._recorder.write(raw if raw is not None else msg.get_msgbuf(), time_unix)
+            self._recorder.write(msg.get_msgbuf(), time_unix)
+        dec = self._decoder
         with self._state_lock:
-            dec = self._decoder
             snapshot = dec.feed(msg, time_unix)
-            if dec.last_accepted:
-                from_vehicle = True
-                self._latest = snapshot if snapshot is not None else dec.state.copy()
-            else:  # messages the decoder does not fold in (PARAM_VALUE, COMMAND_ACK): the locked vehicle's only
-                from_vehicle = dec.locked and msg.get_srcSystem() == dec.vehicle_system \
-                    and msg.get_srcComponent() == dec.vehicle_component and mtype not in dec._handlers
-        if not from_vehicle:
-            return
+        if not dec.last_accepted:
+            # PARAM_VALUE and COMMAND_ACK are not folded into the state: the locked vehicle's only
+            if mtype not in _VEHICLE_REPLIES or not dec.locked or msg.get_srcSystem() != dec.vehicle_system \
+                    or msg.get_srcComponent() != dec.vehicle_component:
+                return
         self._vehicle_messages += 1
-        with self._cv:
-            self._recent.append(time.monotonic())
+        seq = msg.get_seq()
+        if self._last_seq is not None:
+            self._seq_lost += (seq - self._last_seq - 1) % 256
+        self._last_seq = seq
         if mtype == "HEARTBEAT":
             self._last_vehicle_hb = self._clock()
             if self._link_state != "connected":
@@ -299,30 +307,71 @@ class VehicleLink:
             self._on_interval_ack(msg)
         if snapshot is not None:
             self._states += 1
-            for cb in list(self._callbacks):
+            for cb in self._callbacks:
                 try:
                     cb(snapshot)
-                except Exception:
+                except Exception:  # an observer's bug must not stop the link
                     pass
 
     def _run_live(self) -> None:
+        """Read what the transport has, parse it with pymavlink's stream parser, fold it in."""
+        from pymavlink import mavutil
+
         conn = self._conn
+        parse = conn.mav.parse_buffer
+        if isinstance(conn, mavutil.mavudp):  # datagrams hold whole packets: frame them, decode directly
+            parse = self._datagram_parser(conn.mav)
         while not self._stop.is_set():
             try:
-                msg = conn.recv_match(blocking=True, timeout=0.05)
-            except Exception:  # a serial device unplugged, a TCP reset: pymavlink reconnects
+                conn.select(0.05)
+            except Exception:
                 time.sleep(0.05)
-                msg = None
-            while msg is not None:
-                self._on_message(msg, time.time())
+            for _ in range(512):  # drain what is there, then do the periodic work
                 try:
-                    msg = conn.recv_match(blocking=False)
-                except Exception:
-                    msg = None
+                    data = conn.recv(4096)
+                except Exception:  # a serial device unplugged, a TCP reset: pymavlink reconnects
+                    time.sleep(0.05)
+                    break
+                if not data:
+                    break
+                now = time.time()
+                for msg in parse(data) or ():
+                    self._on_message(msg, now)
             self._periodic()
+
+    @staticmethod
+    def _datagram_parser(mav: Any) -> Callable[[bytes], list]:
+        """Parse a UDP datagram by MAVLink framing (2x pymavlink's byte-wise parser).
+
+        A datagram that does not frame cleanly goes to pymavlink's stream parser,
+        which resynchronises and reports BAD_DATA.
+        """
+        decode = mav.decode
+        stream = mav.parse_buffer
+        bad = M.MAVLink_bad_data
+
+        def parse(data: bytes) -> list:
+            out = []
+            n = len(data)
+            pos = 0
+            while pos < n:
+                length = packet_length(data, pos) if n - pos >= 3 else 0
+                if not length or pos + length > n:
+                    out.extend(stream(bytes(data[pos:])) or ())
+                    break
+                try:
+                    out.append(decode(bytearray(data[pos:pos + length])))
+                except Exception as exc:  # bad CRC, unknown id
+                    out.append(bad(bytearray(data[pos:pos + length]), str(exc)))
+                pos += length
+            return out
+
+        return parse
 
     def _periodic(self) -> None:
         now = time.monotonic()
+        if not self._rate_marks or now - self._rate_marks[-1][0] >= 0.25:
+            self._rate_marks.append((now, self._vehicle_messages))
         if self.heartbeat_hz > 0 and now >= self._next_heartbeat:
             self._next_heartbeat = now + 1.0 / self.heartbeat_hz
             self._send(self._conn.mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 192, 0,
@@ -354,6 +403,10 @@ class VehicleLink:
                     if delay > 0 and self._stop.wait(delay):
                         return
                 self._on_message(msg, t)
+                if self._packets % 256 == 0:
+                    now = time.monotonic()
+                    if not self._rate_marks or now - self._rate_marks[-1][0] >= 0.25:
+                        self._rate_marks.append((now, self._vehicle_messages))
                 if self._link_state == "connected" and self._last_vehicle_hb is not None \
                         and t - self._last_vehicle_hb > self.link_timeout_s:
                     self._set_link_state("lost")
