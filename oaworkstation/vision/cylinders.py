@@ -1,0 +1,326 @@
+"""The opto-acoustic targets in the stereo images: bright cylinder tops seen as ellipses.
+
+A 90 mm aluminium cylinder's top face is the brightest compact thing on the
+plate; seen obliquely it is an ellipse. Candidates are maximally stable bright
+regions, kept when solid (a coded target's white ring is not), elliptical and
+uniform inside (the plate's bright blotches are textured); each is then
+refined to sub-pixel by fitting an ellipse to the iso-contour halfway between
+the top face and its surroundings in an upsampled patch. The centre of the
+fitted ellipse is the measurement; the small perspective offset between it
+and the projection of the disk's centre is modelled where the targets are
+triangulated (vision/survey.py), not here.
+
+Left/right candidates are paired on the rectified epipolar line and checked
+by the target's physical size after triangulation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from oaworkstation.geometry.camera import CameraIntrinsics
+
+CYLINDER_DIAMETER_M = 0.090
+
+
+@dataclass(frozen=True)
+class Ellipse:
+    """A fitted ellipse in pixels: centre, full axes (major >= minor), angle (deg)."""
+
+    center: tuple[float, float]
+    major_px: float
+    minor_px: float
+    angle_deg: float
+    contrast: float = 0.0  # top level minus surroundings (grey levels)
+    fill: float = 1.0  # blob pixels / ellipse area
+    sigma_px: float = 0.3  # centre uncertainty
+
+    @property
+    def axis_ratio(self) -> float:
+        return self.minor_px / max(self.major_px, 1e-9)
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+def _fit_ellipse_points(pts: np.ndarray) -> tuple[np.ndarray, float, float, float] | None:
+    import cv2
+
+    if len(pts) < 6:
+        return None
+    (ex, ey), (a1, a2), ang = cv2.fitEllipse(pts.astype(np.float32))
+    if not (a1 > 0 and a2 > 0):
+        return None
+    if a1 >= a2:
+        return np.array([ex, ey]), a1, a2, ang
+    return np.array([ex, ey]), a2, a1, ang + 90.0
+
+
+def _ellipse_radius(theta: np.ndarray, major: float, minor: float, angle_deg: float) -> np.ndarray:
+    """Distance from the centre to an ellipse (full axes) along image directions theta."""
+    phi = theta - np.radians(angle_deg)
+    a, b = major / 2, minor / 2
+    return a * b / np.sqrt((b * np.cos(phi)) ** 2 + (a * np.sin(phi)) ** 2)
+
+
+def refine_ellipse(image: np.ndarray, center: tuple[float, float], size_px: float,
+                   initial: tuple[float, float, float] | None = None, n_rays: int = 72) -> Ellipse | None:
+    """Sub-pixel ellipse of the bright blob around ``center`` (about ``size_px`` across).
+
+    Edge points are, along ``n_rays`` rays from the centre (bilinear samples
+    every 0.1 px), the steepest fall of grey level that crosses the level
+    halfway between the blob's core and its surroundings, searched near the
+    rough ellipse (the rim is a sharp step; the plate's blotches are soft and
+    a bright neighbour touching the rim does not pull the edge). An ellipse is
+    fitted to them, rays whose edge disagrees (a bright neighbour touching the
+    rim) are dropped, and it is fitted again. ``initial`` = (major, minor,
+    angle_deg) of a rough ellipse shapes the rays; None when there is no blob.
+    """
+    import cv2
+
+    gray = _gray(image).astype(np.float32)
+    h, w = gray.shape
+    major0, minor0, ang0 = initial if initial is not None else (size_px, size_px, 0.0)
+    c = np.asarray(center, dtype=float)
+    if not (0 <= c[0] < w and 0 <= c[1] < h):
+        return None
+    theta = np.linspace(0, 2 * np.pi, n_rays, endpoint=False)
+    rad0 = _ellipse_radius(theta, major0, minor0, ang0)
+    t = np.arange(0.0, 1.8 * float(rad0.max()) + 0.1, 0.1)  # pixels along each ray
+    frac = t[None, :] / rad0[:, None]  # the same in units of each ray's rough radius
+    dirs = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    pts = c[None, None, :] + t[None, :, None] * dirs[:, None, :]
+    reach = c[None, :] + 1.8 * rad0[:, None] * dirs
+    if reach[:, 0].min() < 0 or reach[:, 1].min() < 0 or reach[:, 0].max() > w - 1 or reach[:, 1].max() > h - 1:
+        return None
+    prof = cv2.remap(gray, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+    inner = prof[frac <= 0.5]
+    ring = prof[(frac >= 1.25) & (frac <= 1.6)]
+    top = float(np.median(inner))
+    bg = float(np.median(ring))
+    if top - bg < 10:
+        return None
+    level = bg + 0.5 * (top - bg)
+    edge_r = np.full(n_rays, np.nan)
+    grad = -np.gradient(prof, axis=1)
+    lo_s, hi_s = (0.7, 1.3) if initial is not None else (0.2, 1.6)
+    n_t = len(t)
+    for k in range(n_rays):
+        # the rim is the steepest fall in the search band that crosses the half level
+        band = np.flatnonzero((frac[k] >= lo_s) & (frac[k] <= hi_s))
+        if band.size == 0:
+            continue
+        g = grad[k, band]
+        for j in np.argsort(-g)[:6]:
+            i = int(band[j])
+            if g[j] <= 0 or not (prof[k, max(i - 8, 0)] > level > prof[k, min(i + 8, n_t - 1)]):
+                continue
+            off = 0.0
+            if 0 < i < n_t - 1:
+                a_, b_, c_ = grad[k, i - 1], grad[k, i], grad[k, i + 1]
+                den = a_ - 2 * b_ + c_
+                off = float(np.clip(0.5 * (a_ - c_) / den, -0.5, 0.5)) if den < 0 else 0.0
+            edge_r[k] = t[i] + off * 0.1
+            break
+    ok = np.isfinite(edge_r)
+    if ok.sum() < 0.6 * n_rays:
+        return None
+    for _ in range(3):
+        epts = c + edge_r[ok, None] * dirs[ok]
+        fit = _fit_ellipse_points(epts)
+        if fit is None:
+            return None
+        ec, major, minor, ang = fit
+        # radial residual of each edge point about the fitted ellipse (seen from its centre)
+        d = c + edge_r[:, None] * dirs - ec
+        th = np.arctan2(d[:, 1], d[:, 0])
+        resid = np.hypot(d[:, 0], d[:, 1]) - _ellipse_radius(th, major, minor, ang)
+        mad = float(np.median(np.abs(resid[ok]))) + 0.05
+        new_ok = np.isfinite(edge_r) & (np.abs(resid) < 3.5 * 1.4826 * mad)
+        if new_ok.sum() < 0.5 * n_rays:
+            return None
+        if np.array_equal(new_ok, ok):
+            break
+        ok = new_ok
+    if major < 2 or minor < 1:
+        return None
+    rms = float(np.sqrt(np.mean(resid[ok] ** 2)))
+    sigma = float(np.clip(rms * np.sqrt(2.0 / ok.sum()) * 2.0, 0.03, 2.0))
+    fill = float(ok.sum()) / n_rays  # share of the rim that fits the ellipse
+    return Ellipse((float(ec[0]), float(ec[1])), float(major), float(minor), float(ang % 180.0),
+                   contrast=top - bg, fill=fill, sigma_px=sigma)
+
+
+def detect_cylinder_tops(image: np.ndarray, *, min_major_px: float = 8.0, max_major_px: float = 110.0,
+                         min_contrast: float = 25.0, min_axis_ratio: float = 0.15, max_interior_std: float = 9.0,
+                         min_surround_ratio: float = 0.4, max_candidates: int = 40) -> list[Ellipse]:
+    """Bright, solid, uniform ellipses (cylinder tops) in one image, largest first.
+
+    Candidates are maximally stable bright regions (MSER): the top face is a
+    plateau with a sharp rim, stable over many thresholds. A region is kept when
+    it is elliptical and solid (a coded target's white ring is not), its inside
+    is uniform (the plate's bright blotches are textured), and it stands out from
+    its surroundings; the survivors are refined to sub-pixel ellipses.
+    """
+    import cv2
+
+    gray = _gray(image)
+    max_area = int(np.pi / 4 * max_major_px ** 2)
+    min_area = max(12, int(np.pi / 4 * min_major_px ** 2 * min_axis_ratio))
+    mser = cv2.MSER_create(5, min_area, max_area, 0.25, 0.2)
+    regions, _ = mser.detectRegions(gray)
+    h, w = gray.shape
+    scored = []
+    for reg in regions:
+        if len(reg) < min_area:
+            continue
+        x0, y0 = reg.min(axis=0)
+        x1, y1 = reg.max(axis=0)
+        if x0 <= 1 or y0 <= 1 or x1 >= w - 2 or y1 >= h - 2:
+            continue
+        mask = np.zeros((y1 - y0 + 3, x1 - x0 + 3), np.uint8)
+        mask[reg[:, 1] - y0 + 1, reg[:, 0] - x0 + 1] = 1
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        c = max(contours, key=len)
+        if len(c) < 8:
+            continue
+        (ex, ey), (a1, a2), ang_fit = cv2.fitEllipse(c.astype(np.float32))
+        major, minor = max(a1, a2), min(a1, a2)
+        ang_major = ang_fit if a1 >= a2 else ang_fit + 90.0
+        if not (min_major_px <= major <= max_major_px) or minor / major < min_axis_ratio:
+            continue
+        fill = len(reg) / (np.pi * major * minor / 4)
+        hull = cv2.convexHull(c)
+        solidity = cv2.contourArea(c) / max(cv2.contourArea(hull), 1.0)
+        if not (0.8 < fill < 1.25) or solidity < 0.9:
+            continue
+        inner = cv2.erode(mask, np.ones((3, 3), np.uint8))
+        vals = gray[y0 - 1:y1 + 2, x0 - 1:x1 + 2][inner > 0]
+        if vals.size < 6 or float(np.std(vals)) > max_interior_std:
+            continue
+        scored.append((len(reg), (x0 + ex - 1, y0 + ey - 1), major, minor, ang_major))
+    # nested MSERs of one top: keep the largest (the whole face), refine it
+    scored.sort(key=lambda t: -t[0])
+    out: list[Ellipse] = []
+    for _, centre, major, minor, ang in scored:
+        if any(np.hypot(centre[0] - o.center[0], centre[1] - o.center[1]) < 0.5 * o.major_px for o in out):
+            continue
+        ell = refine_ellipse(gray, centre, major, initial=(major, minor, ang))
+        if ell is None or ell.contrast < min_contrast or ell.fill < 0.7 or ell.axis_ratio < min_axis_ratio:
+            continue
+        # the targets stand on the plate: mid-grey around them, while a coded target's
+        # white dot or ring sits on a black disk (surroundings far darker than the top)
+        top_level = ell.contrast + _surround(gray, ell)
+        if _surround(gray, ell) < min_surround_ratio * top_level:
+            continue
+        if abs(ell.major_px / major - 1) > 0.35:
+            continue
+        if any(np.hypot(ell.center[0] - o.center[0], ell.center[1] - o.center[1]) < 0.5 * o.major_px for o in out):
+            continue
+        out.append(ell)
+    out.sort(key=lambda e: -e.major_px)
+    return out[:max_candidates]
+
+
+def _surround(gray: np.ndarray, ell: Ellipse) -> float:
+    """Median grey level in a ring 1.25 to 1.6 times the ellipse around it."""
+    import cv2
+
+    theta = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    r = _ellipse_radius(theta, ell.major_px, ell.minor_px, ell.angle_deg)
+    s = np.array([1.25, 1.4, 1.6])
+    px = ell.center[0] + r[:, None] * s[None] * np.cos(theta)[:, None]
+    py = ell.center[1] + r[:, None] * s[None] * np.sin(theta)[:, None]
+    vals = cv2.remap(gray.astype(np.float32), px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+    return float(np.median(vals))
+
+
+@dataclass(frozen=True)
+class StereoCandidate:
+    """A cylinder top seen in both images, triangulated in the left camera frame."""
+
+    left: Ellipse
+    right: Ellipse
+    xyz_camera: np.ndarray  # (3,) metres, left camera (OpenCV)
+    diameter_m: float  # estimated from the major axis and depth
+    row_error_px: float  # rectified row difference
+
+
+def match_stereo(left: list[Ellipse], right: list[Ellipse], calibration, *,
+                 diameter_m: float = CYLINDER_DIAMETER_M, max_row_error_px: float = 2.5,
+                 size_tolerance: float = 0.3, min_depth_m: float = 0.15,
+                 max_depth_m: float = 4.0) -> list[StereoCandidate]:
+    """Pair left/right ellipses on the epipolar line; keep those of the target's size.
+
+    ``calibration`` is a sensors.zed.calibration.StereoCalibration (x_right = R x_left + T).
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    from oaworkstation.geometry.triangulation import triangulate_stereo
+
+    if not left or not right:
+        return []
+    pl = np.array([e.center for e in left])
+    pr = np.array([e.center for e in right])
+    rl = calibration.rectify_points(pl, "left")
+    rr = calibration.rectify_points(pr, "right")
+    intr_l: CameraIntrinsics = calibration.left
+    cost = np.full((len(left), len(right)), 1e6)
+    cands: dict[tuple[int, int], StereoCandidate] = {}
+    for i in range(len(left)):
+        for j in range(len(right)):
+            dy = abs(rl[i, 1] - rr[j, 1])
+            disp = rl[i, 0] - rr[j, 0]
+            if dy > max_row_error_px or disp <= 0:
+                continue
+            xyz = triangulate_stereo(pl[i:i + 1], pr[j:j + 1], calibration.left, calibration.right,
+                                     calibration.rotation, calibration.translation_m)[0]
+            z = float(xyz[2])
+            if not (min_depth_m <= z <= max_depth_m):
+                continue
+            dist = float(np.linalg.norm(xyz))
+            d_est = left[i].major_px * dist / intr_l.fx
+            if abs(d_est / diameter_m - 1) > size_tolerance:
+                continue
+            ratio = left[i].axis_ratio / max(right[j].axis_ratio, 1e-6)
+            if not 0.6 < ratio < 1.66:
+                continue
+            cost[i, j] = dy + 5 * abs(np.log(d_est / diameter_m))
+            cands[(i, j)] = StereoCandidate(left[i], right[j], xyz, float(d_est), float(dy))
+    rows, cols = linear_sum_assignment(cost)
+    return [cands[(i, j)] for i, j in zip(rows, cols) if (i, j) in cands]
+
+
+def projected_disk_center(center_world: np.ndarray, normal_world: np.ndarray, radius_m: float,
+                          world_to_camera, intrinsics: CameraIntrinsics, n: int = 72) -> np.ndarray:
+    """Centre (u, v) of the ellipse a 3D disk projects to (through the lens distortion).
+
+    Not the projection of the disk's centre: perspective shifts the ellipse
+    centre towards the disk's far side. The detector measures this ellipse
+    centre, so the survey compares like with like.
+    """
+    import cv2
+
+    from oaworkstation.geometry.camera import project
+
+    nrm = np.asarray(normal_world, float)
+    nrm = nrm / np.linalg.norm(nrm)
+    a = np.cross(nrm, [1.0, 0.0, 0.0])
+    if np.linalg.norm(a) < 1e-6:
+        a = np.cross(nrm, [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(nrm, a)
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    pts = np.asarray(center_world, float) + radius_m * (np.cos(t)[:, None] * a + np.sin(t)[:, None] * b)
+    px = project(world_to_camera.apply(pts), intrinsics)
+    if not np.all(np.isfinite(px)):
+        return np.full(2, np.nan)
+    (ex, ey), _, _ = cv2.fitEllipse(px.astype(np.float32))
+    return np.array([ex, ey], dtype=float)
