@@ -138,9 +138,10 @@ def write_calib_copy(result, source: str, directory: Path | None = None) -> Path
     return path
 
 
-def print_summary(result, out=sys.stdout) -> None:
+def print_summary(result, out=None) -> None:
     from oaworkstation.calibration.report import summary_lines, table4_rows
 
+    out = sys.stdout if out is None else out
     print(f"{'parameter':>9} {'unit':>4} {'value':>10} {'std':>9}   paper", file=out)
     for lab, unit, v, s, pv, ps in table4_rows(result):
         print(f"{lab:>9} {unit:>4} {v:>10} {s:>9}   {pv} +- {ps}", file=out)
