@@ -261,3 +261,67 @@ def test_bad_connection_strings(tmp_path):
         VehicleLink("udpin:127.0.0.1:0", message_rates_hz={"NOT_A_MESSAGE": 1.0})
     with pytest.raises(ValueError, match="udpout:HOST:PORT"):
         SimulatedArduSub(None, out="tcp:127.0.0.1")
+
+
+def test_tcp_stream_link_uses_the_stream_parser(shared_data):
+    """A tcp: connection string: the real log's packets as one byte stream (split mid-packet), plus junk."""
+    import socket
+
+    from oaworkstation.sensors.mavlink.tlog import TlogReader
+
+    raw = b"".join(r for _us, r in list(TlogReader(shared_data / "mavlink" / "ardusub_small.tlog").raw_records())[:2000])
+    stream = raw[:5000] + b"\x00junk\xfd\x03" + raw[5000:]
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    port = server.getsockname()[1]
+
+    def serve():
+        conn, _ = server.accept()
+        for i in range(0, len(stream), 777):  # chunks that cut packets in two
+            conn.sendall(stream[i:i + 777])
+            time.sleep(0.0005)
+        time.sleep(2.0)
+        conn.close()
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    link = VehicleLink(f"tcp:127.0.0.1:{port}", heartbeat_hz=0.0)
+    states = []
+    link.add_state_callback(states.append)
+    link.start()
+    try:
+        assert wait_for(lambda: link.health()["packets"] >= 1990, 10), link.health()
+        assert states and states[0].heading_deg == 225 and states[0].battery_v == pytest.approx(16.233)
+        assert link.health()["bad_packets"] >= 1
+    finally:
+        link.stop()
+        server.close()
+
+
+def test_datagram_parser_frames_several_packets():
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    a = bytes(mav.attitude_encode(1, 0.1, 0.2, 0.3, 0, 0, 0).pack(mav))
+    b = bytearray(mav.vfr_hud_encode(0, 0, 90, 0, -1.0, 0).pack(mav))
+    b[-1] ^= 0xFF  # bad checksum
+    c = bytes(mav.heartbeat_encode(12, 3, 81, 19, 3).pack(mav))
+    parse = VehicleLink._datagram_parser(mavlink2.MAVLink(None))
+    types = [m.get_type() for m in parse(a + bytes(b) + c)]
+    assert types == ["ATTITUDE", "BAD_DATA", "HEARTBEAT"]
+    # a cut packet at the end goes to the stream parser (which waits for the rest)
+    assert [m.get_type() for m in parse(a + c[:5])] == ["ATTITUDE"]
+
+
+def test_link_from_settings():
+    from oaworkstation.settings import Settings
+
+    s = Settings()
+    s.set("vehicle.telemetry_rate_hz", 20.0)
+    s.set("vehicle.vehicle_system", 3)
+    link = VehicleLink.from_settings(s, connection="udpin:127.0.0.1:0")
+    assert link.connection == "udpin:127.0.0.1:0"
+    assert link.message_rates_hz["ATTITUDE"] == 20.0 and link.link_timeout_s == 3.0
+    assert link._decoder.vehicle_system == 3 and link._decoder.locked
+    assert VehicleLink.from_settings(Settings()).connection == "udpin:0.0.0.0:14550"

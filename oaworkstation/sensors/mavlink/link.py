@@ -139,6 +139,20 @@ class VehicleLink:
         self._param_events = 0
         self._last_param_time = 0.0
 
+    @classmethod
+    def from_settings(cls, settings: Any, **overrides: Any) -> "VehicleLink":
+        """A link configured from the ``vehicle.*`` settings (see params.py)."""
+        rate = float(settings["vehicle.telemetry_rate_hz"])
+        rates = dict(DEFAULT_MESSAGE_RATES_HZ)
+        rates["ATTITUDE"] = rate
+        rates["VFR_HUD"] = min(rate, DEFAULT_MESSAGE_RATES_HZ["VFR_HUD"])
+        kwargs: dict[str, Any] = {
+            "heartbeat_hz": settings["vehicle.heartbeat_hz"], "link_timeout_s": settings["vehicle.link_timeout_s"],
+            "vehicle_system": settings["vehicle.vehicle_system"] or None, "message_rates_hz": rates}
+        connection = overrides.pop("connection", settings["vehicle.connection"])
+        kwargs.update(overrides)
+        return cls(connection, **kwargs)
+
     # lifecycle -------------------------------------------------------------------
     def start(self) -> "VehicleLink":
         if self._thread is not None:
