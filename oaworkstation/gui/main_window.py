@@ -60,6 +60,8 @@ class MainWindow(QMainWindow):
         self.device_factories = devices or {}
         self.qsettings = qsettings or QSettings("oaworkstation", "workstation")
         self._closed = False
+        self.started_at = time.monotonic()
+        self.first_data: dict[str, float] = {}  # pane -> seconds after start of its first draw
         self.mode = "live"
 
         # models
@@ -212,8 +214,10 @@ class MainWindow(QMainWindow):
 
     # devices -----------------------------------------------------------------
     def start_devices(self) -> None:
-        for name, factory in self.device_factories.items():
-            self.add_device(name, factory)
+        # the camera takes longest to open (renderer caches): start it first
+        order = sorted(self.device_factories, key=lambda n: (n != "stereo", n))
+        for name in order:
+            self.add_device(name, self.device_factories[name])
 
     def add_device(self, name: str, factory) -> DeviceWorker:
         w = DeviceWorker(name, factory)
@@ -230,20 +234,37 @@ class MainWindow(QMainWindow):
         max_fps = float(self.settings["display.max_fps"])
         if name == "sonar":
             w.sinks.append(self.recorder.sink_sonar)
-            t = FrameThrottle(w.latest, self._draw_ping, max_fps, self)
+            draw = self._draw_ping
         elif name == "stereo":
             w.sinks.append(self.recorder.sink_stereo)
-            t = FrameThrottle(w.latest, self.stereo_pane.show_frame, max_fps, self)
+            draw = self._draw_frame
         else:
-            t = FrameThrottle(w.latest, self.telemetry.update, max_fps, self)
+            draw = self._draw_state
+        t = FrameThrottle(w.latest, draw, max_fps, self)
         w.frameReady.connect(t.wake)
         self.throttles[name] = t
         self.host.add(name, w)
         return w
 
+    def _first(self, name: str) -> None:
+        if name not in self.first_data:
+            self.first_data[name] = time.monotonic() - self.started_at
+            self.log.info(f"{name}: first data on screen {self.first_data[name]:.1f} s after start")
+
     def _draw_ping(self, received: Any) -> None:
         if self.mode == "live":
             self.sonar_pane.show_ping(received, self.workers["sonar"].latest.received - 1)
+            self._first("sonar")
+
+    def _draw_frame(self, frame: Any) -> None:
+        if self.mode == "live":
+            self.stereo_pane.show_frame(frame)
+            self._first("stereo")
+
+    def _draw_state(self, state: Any) -> None:
+        if self.mode == "live":
+            self.telemetry.update(state)
+            self._first("vehicle")
 
     def _device_state(self, name: str, state: str, message: str) -> None:
         self.health.update(name, state=state, message=message)

@@ -153,7 +153,7 @@ def _gray(img: np.ndarray) -> np.ndarray:
 
 
 def match_right(left: np.ndarray, right: np.ndarray, left_px: tuple[float, float], calibration: Any,
-                half: int = 12, max_disparity: int = 256) -> tuple[tuple[float, float], float]:
+                half: int = 28, max_disparity: int = 256) -> tuple[tuple[float, float], float]:
     """The right-image pixel of a left-image point, by normalised cross-correlation.
 
     Searches along the epipolar line (from the stereo calibration: the right

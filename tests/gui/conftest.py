@@ -1,0 +1,69 @@
+"""GUI fixtures: the workstation on the simulated pool with free loopback ports.
+
+The live window is shared by the tests of one module (starting the simulated
+sonar, camera and vehicle costs seconds on this 2-core machine); its teardown
+checks that closing stopped every worker thread and released every socket.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import threading
+import time
+
+import pytest
+
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+
+
+def _leftover_threads(before: set[int], timeout_s: float = 5.0) -> list[str]:
+    end = time.monotonic() + timeout_s
+    while True:
+        # Python lists each QThread that ran Python code as a never-ending "Dummy-N": the
+        # QThreads themselves are checked by WorkerHost.stop_all (it reports any that hung)
+        extra = [t for t in threading.enumerate() if t.ident not in before and t.is_alive()
+                 and not isinstance(t, threading._DummyThread)]
+        if not extra or time.monotonic() > end:
+            return [t.name for t in extra]
+        time.sleep(0.05)
+
+
+def make_settings(tmp_dir, *extra: str):
+    from oaworkstation.settings import Settings
+
+    return Settings.load(None, [f"recording.directory={tmp_dir}/sessions", "recording.low_disk_mb=0", *extra])
+
+
+def make_window(tmp_dir, *, render3d: bool = False, devices: tuple = ("sonar", "stereo", "vehicle"),
+                settings_overrides: tuple = ()):
+    from PyQt5.QtCore import QSettings
+
+    from oaworkstation.gui.app import build_devices
+    from oaworkstation.gui.main_window import MainWindow
+
+    settings = make_settings(tmp_dir, *settings_overrides)
+    pool, factories = build_devices(settings, free_ports=True, sonar="sonar" in devices,
+                                    stereo="stereo" in devices, vehicle="vehicle" in devices)
+    qs = QSettings(str(tmp_dir / "layout.ini"), QSettings.IniFormat)
+    win = MainWindow(settings, pool=pool, devices=factories, qsettings=qs, render3d=render3d)
+    win.resize(1400, 900)
+    win.show()
+    return win
+
+
+@pytest.fixture(scope="module")
+def live(qapp, tmp_path_factory):
+    """The main window live on the simulated pool (sonar, stereo, vehicle), shared by a module."""
+    before = {t.ident for t in threading.enumerate()}
+    tmp = tmp_path_factory.mktemp("live")
+    win = make_window(tmp)
+    yield win
+    hung = win.shutdown()
+    win.close()
+    win.deleteLater()
+    qapp.processEvents()
+    gc.collect()
+    assert not hung, f"workers did not stop: {hung}"
+    left = _leftover_threads(before)
+    assert not left, f"threads left running after close: {left}"

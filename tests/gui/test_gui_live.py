@@ -1,0 +1,191 @@
+"""The workstation live on the simulated pool: every pane gets data, clicks give marks at the
+true cylinder positions, the parameter table changes the sonar range, a recording reads back.
+
+All devices are the real simulated twins on free loopback ports (sonar over TCP,
+vehicle over UDP MAVLink, camera rendering the pool), driven by the real clients.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from PyQt5.QtCore import QPoint, QPointF, Qt
+
+from oaworkstation.geometry.sonar import sonar_to_polar
+
+
+def wait_until(qtbot, predicate, timeout_s: float, what: str) -> None:
+    try:
+        qtbot.waitUntil(predicate, timeout=int(timeout_s * 1000))
+    except AssertionError:
+        raise AssertionError(f"timed out after {timeout_s:.1f} s waiting for {what}") from None
+
+
+def visible_cylinder(scenario, t: float, range_m: float):
+    """(id, range, azimuth deg) of a cylinder well inside the fan at time t, or None."""
+    ids, tops = scenario.world.cylinder_array()
+    world_to_sonar = scenario.sonar_to_world(t).inverse()
+    rng, az, el = sonar_to_polar(world_to_sonar.apply(tops))
+    az, el = np.degrees(az), np.degrees(el)
+    ok = (rng > 0.3) & (rng < range_m - 0.15) & (np.abs(az) < 50) & (np.abs(el) < 8)
+    if not ok.any():
+        return None
+    i = int(np.nonzero(ok)[0][0])
+    return int(ids[i]), float(rng[i]), float(az[i])
+
+
+def test_every_pane_receives_data_within_5_s(live, qtbot):
+    # wait a little longer than 5 s so a failure reports the figure, then hold the 5 s bound
+    wait_until(qtbot, lambda: len(live.first_data) == 3, 8.0, f"data in every pane (so far {live.first_data})")
+    assert max(live.first_data.values()) <= 5.0, f"seconds from start to first data: {live.first_data}"
+    assert live.sonar_pane.draws > 0 and live.stereo_pane.draws > 0 and live.telemetry.state
+    for name in ("sonar", "stereo", "vehicle"):
+        assert live.health.devices[name].state == "live", (name, live.health.devices[name])
+    # the parameter table shows the values read back from the devices
+    wait_until(qtbot, lambda: live.params.rows["sonar.range_m"].device_value is not None, 3.0, "sonar read-back")
+    assert "depth_m" in live.telemetry.state
+    # the UI drew the newest frames only: display throttle at most the screen rate
+    assert live.throttles["sonar"].draws <= live.workers["sonar"].latest.received
+
+
+def _ping_time(received, scenario) -> float:
+    return (received.stamp.wall_ns * 1e-9) % scenario.duration
+
+
+def test_click_a_cylinder_in_the_sonar_pane(live, qtbot):
+    pane = live.sonar_pane
+    sc = live.pool.scenario
+    found = {}
+
+    def ready():
+        if pane.ping is None:
+            return False
+        t = _ping_time(pane.ping, sc)
+        if not (sc.is_still(t) and sc.is_still(t + 0.4) and sc.is_still(max(t - 0.4, 0))):
+            return False
+        hit = visible_cylinder(sc, t, pane.ping.ping.range_m)
+        if hit is not None:
+            found["hit"] = hit
+            return True
+        return False
+
+    wait_until(qtbot, ready, 15.0, "a still station with a cylinder in the fan")
+    cyl_id, rng, az = found["hit"]
+    # click 2.5 cm beyond and 1.5 deg beside the true echo: the mark must snap onto it
+    a = math.radians(az + 1.5)
+    x, y = (rng + 0.025) * math.sin(a), (rng + 0.025) * math.cos(a)
+    scene_pt = pane.fan_to_scene(x, y)
+    widget_pt = pane.glw.mapFromScene(scene_pt)
+    n_before = len(live.marks.marks("sonar"))
+    qtbot.mouseClick(pane.glw.viewport(), Qt.LeftButton, pos=widget_pt)
+    wait_until(qtbot, lambda: len(live.marks.marks("sonar")) > n_before, 2.0, "a sonar mark")
+    mark = live.marks.marks("sonar")[-1]
+    r_ref, a_ref = mark.refined
+    assert r_ref == pytest.approx(rng, abs=0.02), (mark, rng, az)
+    assert a_ref == pytest.approx(az, abs=1.2), (mark, rng, az)
+    # the cursor read-out is exact at the clicked point
+    pane._on_mouse_moved(scene_pt)
+    assert f"{rng + 0.025:.2f}"[:-1] in pane.cursor_label.text()
+
+
+def test_click_a_cylinder_in_the_left_image(live, qtbot):
+    from oaworkstation.geometry.camera import project
+
+    pane = live.stereo_pane
+    wait_until(qtbot, lambda: pane.frame is not None and pane.calibration is not None, 8.0, "a stereo frame")
+    sc = live.pool.scenario
+    found = {}
+
+    def ready():
+        f = pane.frame
+        md = f.metadata
+        sim = md.get("sim") or {}
+        pose = (md.get("sdk_pose") or {}).get("camera_to_world")
+        if pose is None or sim.get("station", -1) < 0:
+            return False
+        camera_to_world = np.asarray(pose)
+        world_to_camera = np.linalg.inv(camera_to_world)
+        _, cyl = sc.world.cylinder_array()
+        pc = cyl @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
+        px = project(pc, pane.calibration.left)
+        w, h = pane.calibration.left.size
+        ok = (pc[:, 2] > 0.2) & (px[:, 0] > 40) & (px[:, 0] < w - 40) & (px[:, 1] > 40) & (px[:, 1] < h - 40)
+        if not ok.any():
+            return False
+        i = int(np.nonzero(ok)[0][0])
+        found.update(frame=f, px=px[i], pc=pc[i])
+        return True
+
+    wait_until(qtbot, ready, 15.0, "a frame at a station with a cylinder in view")
+    live.stereo_pane.frame = found["frame"]  # mark the frame we computed the truth for
+    u, v = found["px"]
+    scene_pt = pane.view_l.mapViewToScene(QPointF(u, v))
+    widget_pt = pane.glw.mapFromScene(scene_pt)
+    live.mode = "playback"  # hold the frame still while clicking (no live redraw)
+    try:
+        qtbot.mouseClick(pane.glw.viewport(), Qt.LeftButton, pos=widget_pt)
+        wait_until(qtbot, lambda: len(live.marks.marks("left")) > 0, 2.0, "a stereo mark")
+    finally:
+        live.mode = "live"
+    ml = live.marks.marks("left")[-1]
+    point = live.marks.points_camera[ml.key]
+    assert np.linalg.norm(point - found["pc"]) < 0.03, (point, found["pc"])
+    assert "X" in pane.readout.text() and "left camera" in pane.readout.text()
+    mr = live.marks.marks("right")[-1]
+    assert mr.target == ml.target and mr.position[0] < ml.position[0]  # positive disparity
+
+
+def test_parameter_table_changes_the_sonar_range(live, qtbot):
+    wait_until(qtbot, lambda: live.sonar_pane.ping is not None, 5.0, "pings")
+    table = live.param_table
+    assert table.edit("sonar.range_m", "3.0")
+    table.send()
+    row = live.params.rows["sonar.range_m"]
+    wait_until(qtbot, lambda: row.status in ("confirmed", "error"), 8.0, "the sonar's confirmation")
+    assert row.status == "confirmed", row.message
+    wait_until(qtbot, lambda: abs(live.sonar_pane.ping.ping.range_m - 3.0) < 0.05, 3.0, "pings at 3 m")
+    assert live.sonar_pane.raster.max_range_m == pytest.approx(3.0, abs=0.01)
+    # a value out of range is refused in the table and never sent
+    assert not table.edit("sonar.range_m", "1000")
+    assert live.params.rows["sonar.range_m"].status == "error"
+    live.params.discard()
+    assert table.edit("sonar.range_m", "2.0")
+    table.send()
+    wait_until(qtbot, lambda: row.status == "confirmed" and row.device_value == 2.0, 8.0, "back to 2 m")
+
+
+def test_record_10_s_and_read_the_session_back(live, qtbot):
+    from oaworkstation.recording.session import Session
+
+    wait_until(qtbot, lambda: live.stereo_pane.draws > 0 and live.sonar_pane.draws > 0, 5.0, "live data")
+    received0 = live.workers["sonar"].latest.received
+    live.session_bar.record_button.setChecked(True)
+    assert live.recorder.active
+    wait_until(qtbot, lambda: live.recorder.status().elapsed_s >= 10.0, 12.0, "10 s of recording")
+    st = live.recorder.status()
+    assert st.recording and st.frames["sonar"] > 0 and st.frames["telemetry"] > 0 and st.frames["stereo"] > 0
+    live.session_bar.record_button.setChecked(False)
+    received = live.workers["sonar"].latest.received - received0
+    root = live.recorder.root
+    assert not live.recorder.active
+    s = Session(root)
+    assert set(s.sensors) == {"stereo", "sonar", "telemetry"}
+    pings = list(s.sonar_pings())
+    # the recorder gets every ping the client received while recording (the display only the latest)
+    assert received - 2 <= len(pings) <= received, (len(pings), received)
+    assert len(pings) > 10 * 3
+    stereo = s.stereo()
+    assert len(stereo) >= 20 and stereo.load(0).left.shape[:2] == (376, 672)
+    states = list(s.telemetry())
+    assert len(states) > 20
+    span = s.time_s(pings[-1].stamp.monotonic_ns) - s.time_s(pings[0].stamp.monotonic_ns)
+    assert span == pytest.approx(10.0, abs=1.0)
+    assert s.manifest.get("finished")
+    # and it plays back through the same panes
+    live.open_playback(str(root))
+    wait_until(qtbot, lambda: live.session_bar.play_button.isEnabled(), 5.0, "playback opened")
+    assert live.session_bar.duration_s == pytest.approx(10.0, abs=1.5)
+    live.back_to_live()
