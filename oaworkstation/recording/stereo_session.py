@@ -106,6 +106,13 @@ class StereoSessionWriter:
             self._write_pair, threads=threads, queue_size=queue_frames, policy=policy,
             on_done=self._append_index, on_error=self._failed, on_drop=self._dropped, name="stereo-writer")
 
+    @classmethod
+    def from_settings(cls, session_root: str | Path, settings, camera: dict | None = None) -> "StereoSessionWriter":
+        """A writer configured by the ``recording.*`` settings (recording/params.py)."""
+        return cls(session_root, jpeg_quality=settings["recording.jpeg_quality"],
+                   threads=settings["recording.writer_threads"], queue_frames=settings["recording.queue_frames"],
+                   policy=settings["recording.drop_policy"], fsync=settings["recording.fsync"], camera=camera)
+
     @property
     def sensor_dir(self) -> str:
         return self.dir.relative_to(self.root).as_posix()

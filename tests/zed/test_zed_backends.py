@@ -221,3 +221,53 @@ def test_public_methods_validate():
 def test_zed_sdk_backend_without_pyzed_says_so():
     with pytest.raises(CameraError, match="ZED SDK .pyzed. is not available"):
         open_camera("zed", resolution="VGA", fps=15)
+
+
+def test_settings_build_camera_and_writer(tmp_path):
+    from oaworkstation.settings import Settings
+    from oaworkstation.sensors.zed.camera import open_camera_from_settings
+    from oaworkstation.sensors.zed.playback import PlaybackStereoCamera
+
+    _session(tmp_path / "s", n=3)
+    settings = Settings()
+    settings.set("camera.backend", "playback")
+    settings.set("camera.playback_session", str(tmp_path / "s"))
+    settings.set("camera.playback_speed", 0.0)
+    cam = open_camera_from_settings(settings)
+    assert isinstance(cam, PlaybackStereoCamera) and cam.speed is None and cam.loop
+    settings.set("recording.drop_policy", "drop-oldest")
+    settings.set("recording.jpeg_quality", 70)
+    w = StereoSessionWriter.from_settings(tmp_path / "out", settings)
+    assert w.quality == 70 and w._pool.policy == "drop-oldest"
+    w.close()
+
+
+def test_oaw_zed_cli_record_frames_rebuild(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    def oaw(*args):
+        return subprocess.run([sys.executable, "-m", "oaworkstation", "zed", *args], capture_output=True,
+                              text=True, timeout=120)
+
+    src = tmp_path / "src"
+    _session(src, n=5)
+    out = tmp_path / "copy"
+    r = oaw("record", str(out), "--backend", "playback", "--source", str(src), "--seconds", "3")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["written"] == 5 and summary["dropped"] == 0
+    r = oaw("frames", str(out), "--check")
+    assert r.returncode == 0, r.stderr
+    rows = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [row["frame_index"] for row in rows] == list(range(5)) and "5 usable" in r.stderr
+    (out / "stereo" / "index.csv").unlink()
+    bad = out / "stereo" / "left" / "000002.jpg"
+    bad.write_bytes(bad.read_bytes()[:300])
+    r = oaw("frames", str(out), "--check")
+    assert r.returncode == 1 and "000002.jpg" in r.stderr
+    r = oaw("rebuild-index", str(out))
+    assert r.returncode == 0 and json.loads(r.stdout)["frames"] == 4 and "000002.jpg" in r.stderr
+    assert oaw("frames", str(tmp_path / "none")).returncode == 2
+    assert oaw("record", str(tmp_path / "x"), "--backend", "uvc", "--source", "/nonexistent.avi").returncode == 2

@@ -214,7 +214,9 @@ def open_camera_from_settings(settings, scenario=None) -> StereoCamera:
     common = {"resolution": settings["camera.resolution"], "fps": settings["camera.fps"]}
     cal_file = settings["camera.calibration_file"]
     if backend == "playback":
-        return open_camera("playback", session=settings["camera.playback_session"])
+        speed = settings["camera.playback_speed"]
+        return open_camera("playback", session=settings["camera.playback_session"], speed=speed or None,
+                           loop=settings["camera.playback_loop"])
     if backend == "sim":
         return open_camera("sim", scenario=scenario, **common)
     cal = load_calibration(cal_file, common["resolution"]) if cal_file else None

@@ -83,6 +83,7 @@ def _frames(args, UsageError) -> int:
         print(f"oaw zed frames: {n} usable, {bad} skipped of {len(reader)}", file=sys.stderr)
     for p in reader.problems:
         print(f"oaw zed frames: {p}", file=sys.stderr)
+    bad += sum("skipped" in p for p in reader.problems)
     return 1 if bad else 0
 
 

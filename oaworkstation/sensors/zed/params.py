@@ -11,4 +11,6 @@ SECTION = declare("camera", "ZED2 stereo camera", [
     Param("device_index", int, 0, "UVC video device index", minimum=0, maximum=63),
     Param("calibration_file", str, "", "stereo calibration (SN<serial>.conf or our JSON); empty: built-in"),
     Param("playback_session", str, "", "session folder for the playback backend"),
+    Param("playback_speed", float, 1.0, "playback speed (x real time; 0: as fast as possible)", "x", 0.0, 100.0),
+    Param("playback_loop", bool, True, "restart playback at the end of the session"),
 ])
