@@ -325,3 +325,40 @@ def test_link_from_settings():
     assert link.message_rates_hz["ATTITUDE"] == 20.0 and link.link_timeout_s == 3.0
     assert link._decoder.vehicle_system == 3 and link._decoder.locked
     assert VehicleLink.from_settings(Settings()).connection == "udpin:0.0.0.0:14550"
+
+
+def _soak(scenario, seconds: float, drop_every_s: float) -> None:
+    link = VehicleLink("udpin:127.0.0.1:0", link_timeout_s=1.0)
+    states = []
+    link.add_state_callback(states.append)
+    link.start()
+    sim = SimulatedArduSub(scenario, out=f"udpout:127.0.0.1:{link.local_address[1]}", loss=0.1, corrupt=0.05,
+                           latency_s=0.05, seed=11).start()
+    try:
+        end = time.monotonic() + seconds
+        drops = 0
+        next_drop = time.monotonic() + drop_every_s
+        while time.monotonic() < end:
+            if time.monotonic() >= next_drop and end - time.monotonic() > 2.5:  # room to be seen lost
+                sim.drop_link(1.6)
+                drops += 1
+                next_drop += drop_every_s
+            time.sleep(0.05)
+        assert wait_for(lambda: link.health()["state"] == "connected", 5.0)
+        h = link.health()
+        assert h["losses"] == drops and h["recoveries"] == drops
+        assert h["bad_packets"] > 0 and h["dropped"] > 0
+        assert len(states) > 4 * seconds  # 10 Hz minus losses and link drops
+        assert len(link.request_all_params(timeout=30)) == 887
+    finally:
+        sim.stop()
+        link.stop()
+
+
+def test_soak_faults_small(scenario):
+    _soak(scenario, 5.0, drop_every_s=2.0)
+
+
+@pytest.mark.slow
+def test_soak_faults_long(scenario):
+    _soak(scenario, 60.0, drop_every_s=8.0)
