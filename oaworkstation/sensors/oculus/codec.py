@@ -403,7 +403,7 @@ class SimplePing:
         if with_gain:
             rows = np.frombuffer(data, dtype=np.uint8, count=img_size, offset=img_off).reshape(n_r, row_plain + 4)
             gains = np.ascontiguousarray(rows[:, :4]).view("<u4").reshape(n_r)
-            body = np.ascontiguousarray(rows[:, 4:])
+            body = rows[:, 4:]  # a strided view: rows keep their gain word, no copy
         else:
             body = np.frombuffer(data, dtype=np.uint8, count=img_size, offset=img_off).reshape(n_r, row_plain)
         if bps == 3:
@@ -412,7 +412,7 @@ class SimplePing:
             wide[:, :, :3] = body.reshape(n_r, n_b, 3)
             image = wide.view("<u4").reshape(n_r, n_b)
         else:
-            image = body.view(_DTYPES[bps]).reshape(n_r, n_b)
+            image = body.view(_DTYPES[bps])
         gap = bytes(data[bear_end:img_off])
         trailer = bytes(data[img_off + img_size:total])
         return cls(fire, ping_id, status, freq, temp, press, sos_used, t0, dsize, res, n_r, n_b, img_off,

@@ -231,17 +231,18 @@ class OculusLogWriter:
                                  start.wall_ns * 1e-9)
         self._write(header)
 
-    def _write(self, data: bytes) -> None:
+    def _write(self, *parts: bytes | bytearray) -> None:
         if self._fh is None:
             raise ValueError(f"{self.path}: log already closed")
-        self._fh.write(data)
+        for data in parts:
+            self._fh.write(data)
+            self.bytes += len(data)
         self._fh.flush()
-        self.bytes += len(data)
         if self._fsync_interval is not None and time.monotonic() - self._last_sync > self._fsync_interval:
             os.fsync(self._fh.fileno())
             self._last_sync = time.monotonic()
 
-    def write_message(self, message: bytes, stamp: Stamp | None = None, record_type: int = RT_OCULUS_SONAR) -> None:
+    def write_message(self, message: bytes | bytearray, stamp: Stamp | None = None, record_type: int = RT_OCULUS_SONAR) -> None:
         """One network message (or other record payload) with its host receive time."""
         if stamp is None:
             stamp = Stamp(time.monotonic_ns(), time.time_ns())
@@ -249,7 +250,7 @@ class OculusLogWriter:
         wall_ns = self.start.wall_ns + (stamp.monotonic_ns - self.start.monotonic_ns)
         item = LOG_ITEM.pack(ITEM_MAGIC, LOG_ITEM.size, record_type, 1, wall_ns * 1e-9, 0, len(message),
                              len(message))
-        self._write(item + bytes(message))
+        self._write(item, message)
         self.records += 1
 
     def close(self) -> None:

@@ -21,6 +21,8 @@ from oaworkstation.sensors.oculus.codec import (FIRE_V1_SIZE, FIRE_V2_SIZE, HEAD
 # Largest payload we accept for messages we do not decode (logs, user config, the full ping).
 MAX_OTHER_PAYLOAD = 4 * 1024 * 1024
 MAX_DUMMY_PAYLOAD = 64 * 1024
+# Messages at least this big are filled in place (one copy) instead of through the buffer.
+LARGE_MESSAGE = 128 * 1024
 
 
 @dataclass
@@ -42,7 +44,7 @@ class RawMessage:
     """One whole message as received: its header and its exact bytes."""
 
     header: Header
-    data: bytes
+    data: bytes | bytearray  # large messages come as the bytearray they were assembled in
     decoded: codec.Message | None = None  # set by the parser for pings (it validated them)
 
     def decode(self) -> codec.Message:
@@ -59,20 +61,41 @@ class StreamParser:
         self.keep_dummy = keep_dummy
         self.stats = ParserStats()
         self._buf = bytearray()
+        self._msg: bytearray | None = None  # a large message being filled in place
+        self._msg_view = memoryview(b"")
+        self._msg_header: Header | None = None
+        self._fill = 0
 
     @property
     def pending_bytes(self) -> int:
         """Bytes held while waiting for the rest of a message (bounded by max_payload + a chunk)."""
-        return len(self._buf)
+        return len(self._buf) + (self._fill if self._msg is not None else 0)
 
     def reset(self) -> None:
         """Forget partial data (after a reconnect the new stream starts at a message boundary)."""
         self._buf.clear()
+        self._msg = None
 
     def feed(self, chunk: bytes | bytearray | memoryview) -> list[RawMessage]:
-        self.stats.bytes_in += len(chunk)
-        self._buf += chunk
-        return list(self._drain())
+        """Take any number of bytes; return the messages they complete (never raises on content)."""
+        mv = memoryview(chunk).cast("B") if not isinstance(chunk, (bytes, bytearray)) else memoryview(chunk)
+        self.stats.bytes_in += len(mv)
+        out: list[RawMessage] = []
+        if self._msg is not None:
+            # a large message is being filled in place: one copy of its bytes, no regrowing buffer
+            take = min(len(self._msg) - self._fill, len(mv))
+            self._msg_view[self._fill:self._fill + take] = mv[:take]
+            self._fill += take
+            if self._fill < len(self._msg):
+                return out
+            data, h = self._msg, self._msg_header
+            self._msg = None
+            self._msg_view.release()
+            out.extend(self._finish(h, data))
+            mv = mv[take:]
+        self._buf += mv
+        out.extend(self._drain())
+        return out
 
     def feed_all(self, chunks: Iterable[bytes]) -> Iterator[RawMessage]:
         for c in chunks:
@@ -102,6 +125,9 @@ class StreamParser:
                 # Blueprint's own check: payloadSize + 16 == imageOffset + imageSize
                 if off + isz != total or n_r * n_b == 0 or size + 2 * n_b > off:
                     return "ping layout inconsistent with payloadSize"
+                row = n_b * (dsize + 1)
+                if isz != n_r * row and isz != n_r * (row + 4):
+                    return "ping imageSize inconsistent with nRanges x nBeams"
         elif mid == MSG_SIMPLE_FIRE:
             if total not in (FIRE_V1_SIZE, FIRE_V2_SIZE):
                 return f"fire payloadSize {h.payload_size}"
@@ -150,26 +176,38 @@ class StreamParser:
                 continue
             total = h.total_size
             if len(buf) < total:
+                if total >= LARGE_MESSAGE:
+                    self._msg = bytearray(total)
+                    self._msg_view = memoryview(self._msg)
+                    self._msg_view[:len(buf)] = buf
+                    self._fill = len(buf)
+                    self._msg_header = h
+                    buf.clear()
                 return
-            data = bytes(buf[:total])
+            data = buf[:total] if total >= LARGE_MESSAGE else bytes(buf[:total])
             del buf[:total]
-            if mid == MSG_DUMMY:
-                st.dummy += 1
-                if not self.keep_dummy:
-                    continue
-            decoded = None
-            if mid == MSG_SIMPLE_PING_RESULT:
-                try:
-                    decoded = codec.SimplePing.decode(data, h)
-                except codec.ProtocolError:
-                    st.malformed += 1
-                    # the header lied: rescan inside what we took for its body
-                    buf[:0] = data[2:]
-                    st.garbage_bytes += 2
-                    continue
-                st.pings += 1
-            st.messages += 1
-            yield RawMessage(h, data, decoded)
+            yield from self._finish(h, data)
+
+    def _finish(self, h: Header, data: bytes | bytearray) -> list[RawMessage]:
+        """Account for one whole framed message; a ping that does not decode is rescanned."""
+        st = self.stats
+        if h.msg_id == MSG_DUMMY:
+            st.dummy += 1
+            if not self.keep_dummy:
+                return []
+        decoded = None
+        if h.msg_id == MSG_SIMPLE_PING_RESULT:
+            try:
+                decoded = codec.SimplePing.decode(data, h)
+            except codec.ProtocolError:
+                st.malformed += 1
+                # the header lied: rescan inside what we took for its body
+                self._buf[:0] = memoryview(data)[2:]
+                st.garbage_bytes += 2
+                return []
+            st.pings += 1
+        st.messages += 1
+        return [RawMessage(h, data, decoded)]
 
 
 def iter_raw_messages(data: bytes, chunk: int = 1 << 20) -> Iterator[RawMessage]:
