@@ -4,7 +4,7 @@ Why this design: the simulator must drive the live GUI in real time (a VGA pair 
 <= 20 ms on two cores), yet coded-target centroids must be exact to a fraction of a
 pixel. Everything in the scene except the cylinders is planar, so each plane is
 drawn as a homography from the cached undistorted pixel coordinates (the camera's
-OpenCV distortion is inverted once per resolution, geometry.camera.image_rays)
+OpenCV distortion is inverted once per resolution, sim/render_rays.py)
 to texel coordinates, sampled with cv2.remap from a Gaussian texture pyramid with
 per-pixel trilinear level blending (no aliasing far away, exact geometry close).
 The cylinders are intersected analytically (ray-cylinder, top disk) only in their
@@ -26,10 +26,11 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from oaworkstation.geometry.camera import CameraIntrinsics, image_rays, project
+from oaworkstation.geometry.camera import CameraIntrinsics, project
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.plate_texture import (FLOOR_PX_PER_M, PLATE_PX_PER_M, PlanarTexture,
                                              floor_texture_for, plate_texture_for)
+from oaworkstation.sim.render_rays import undistorted_pixel_grid
 from oaworkstation.sim.rig import ZED_RESOLUTIONS, Rig
 from oaworkstation.sim.world import PoolWorld
 
@@ -281,10 +282,9 @@ class _EyeCache:
 
 @lru_cache(maxsize=8)
 def _eye_cache(intr: CameraIntrinsics, vignetting: float) -> _EyeCache:
-    rays = image_rays(intr)
-    xn = (rays[..., 0] / rays[..., 2]).astype(np.float32)
-    yn = (rays[..., 1] / rays[..., 2]).astype(np.float32)
-    del rays
+    xn64, yn64 = undistorted_pixel_grid(intr)  # == geometry.camera.image_rays, much faster
+    xn, yn = xn64.astype(np.float32), yn64.astype(np.float32)
+    del xn64, yn64
     pts = np.ascontiguousarray(np.stack([xn, yn], axis=-1))
     nrm = np.sqrt(xn * xn + yn * yn + 1.0).astype(np.float32)
     gxu, gxv = np.gradient(xn, axis=1), np.gradient(xn, axis=0)
@@ -507,18 +507,18 @@ class StereoRenderer:
 
     def _draw_cylinders(self, cache: _EyeCache, camera_to_world: Transform, img: np.ndarray,
                         depth: np.ndarray) -> None:
-        """Analytic ray-cylinder intersection, 2 x 2 supersampled, in each projected box.
+        """Analytic ray-cylinder intersection in each projected box, edges 2 x 2 supersampled.
 
-        The rays of all boxes are intersected in one vectorised call; boxes are then
-        composited far to near so nearer cylinders cover farther ones.
+        Pixel-centre rays of all boxes are intersected in one vectorised call; pixels
+        at an outline (hit differs within 3 x 3) are then resampled with four sub-pixel
+        rays each. Boxes are composited far to near so nearer cylinders cover farther ones.
         """
         h, w = cache.xn.shape
         world_to_camera = camera_to_world.inverse()
         o = camera_to_world.translation
         rot = camera_to_world.rotation
         order = sorted(self.world.cylinders, key=lambda c: -np.linalg.norm(c.top_center_world - o))
-        boxes, xs, ys, params = [], [], [], []
-        sub = np.array([[-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]])
+        boxes = []
         for cyl in order:
             r, ht = cyl.radius_m, cyl.height_m
             base = cyl.base_center_world
@@ -533,43 +533,68 @@ class StereoRenderer:
                 px = project(pc, cache.intr)
                 c0 = max(0, int(np.floor(px[:, 0].min())) - 2); c1 = min(w, int(np.ceil(px[:, 0].max())) + 3)
                 r0 = max(0, int(np.floor(px[:, 1].min())) - 2); r1 = min(h, int(np.ceil(px[:, 1].max())) + 3)
-            if c1 - c0 < 2 or r1 - r0 < 2:
-                continue
+            if c1 - c0 >= 3 and r1 - r0 >= 3:
+                boxes.append((r0, r1, c0, c1, np.array([base[0], base[1], base[2], r, ht])))
+        if not boxes:
+            return
+
+        def cast(xs, ys, prm):
+            d = np.stack([rot[i, 0] * xs + rot[i, 1] * ys + rot[i, 2] for i in range(3)], axis=-1)
+            return _cylinder_hit(o, d, prm[:, :3], prm[:, 3], prm[:, 4])
+
+        # pass 1: pixel centres
+        xs = [cache.xn[r0:r1, c0:c1].astype(np.float64).ravel() for r0, r1, c0, c1, _ in boxes]
+        ys = [cache.yn[r0:r1, c0:c1].astype(np.float64).ravel() for r0, r1, c0, c1, _ in boxes]
+        prm = np.concatenate([np.repeat(b[4][None], x.size, axis=0) for b, x in zip(boxes, xs)])
+        hit, rng, colour = cast(np.concatenate(xs), np.concatenate(ys), prm)
+        # pass 2: four sub-pixel rays at outline pixels
+        sub = np.array([[-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]])
+        kernel = np.ones((3, 3), np.uint8)
+        per_box, ex, ey, ep = [], [], [], []
+        start = 0
+        for (r0, r1, c0, c1, p) in boxes:
+            shape = (r1 - r0, c1 - c0)
+            n = shape[0] * shape[1]
+            hb = hit[start:start + n].reshape(shape)
+            m8 = hb.view(np.uint8)
+            edge = (cv2.dilate(m8, kernel) != cv2.erode(m8, kernel))
+            rr, cc = np.nonzero(edge)
             xn = cache.xn[r0:r1, c0:c1].astype(np.float64)
             yn = cache.yn[r0:r1, c0:c1].astype(np.float64)
             gxv, gxu = np.gradient(xn)
             gyv, gyu = np.gradient(yn)
-            xs.append((xn[None] + sub[:, 0, None, None] * gxu + sub[:, 1, None, None] * gxv).ravel())
-            ys.append((yn[None] + sub[:, 0, None, None] * gyu + sub[:, 1, None, None] * gyv).ravel())
-            boxes.append((r0, r1, c0, c1))
-            params.append(np.repeat([[base[0], base[1], base[2], r, ht]], xs[-1].size, axis=0))
-        if not boxes:
-            return
-        sx, sy = np.concatenate(xs), np.concatenate(ys)
-        d = np.stack([rot[i, 0] * sx + rot[i, 1] * sy + rot[i, 2] for i in range(3)], axis=-1)
-        prm = np.concatenate(params)
-        hit, rng, colour = _cylinder_hit(o, d, prm[:, :3], prm[:, 3], prm[:, 4])
-        start = 0
-        for (r0, r1, c0, c1) in boxes:
-            shape = (4, r1 - r0, c1 - c0)
-            n = int(np.prod(shape))
-            hb = hit[start:start + n].reshape(shape)
-            rb = rng[start:start + n].reshape(shape)
-            cb = colour[start:start + n].reshape(shape + (3,))
+            for du, dv in sub:
+                ex.append(xn[rr, cc] + du * gxu[rr, cc] + dv * gxv[rr, cc])
+                ey.append(yn[rr, cc] + du * gyu[rr, cc] + dv * gyv[rr, cc])
+                ep.append(np.repeat(p[None], rr.size, axis=0))
+            per_box.append((start, n, shape, rr, cc))
             start += n
-            n_hit = hb.sum(axis=0)
-            if not n_hit.any():
+        if ex:
+            shit, srng, scol = cast(np.concatenate(ex), np.concatenate(ey), np.concatenate(ep))
+        s0 = 0
+        for (r0, r1, c0, c1, _), (start, n, shape, rr, cc) in zip(boxes, per_box):
+            cov = hit[start:start + n].reshape(shape).astype(np.float64)
+            col = colour[start:start + n].reshape(shape + (3,))
+            rg = rng[start:start + n].reshape(shape)
+            k = rr.size
+            if k:
+                sh = np.stack([shit[s0 + j * k:s0 + (j + 1) * k] for j in range(4)])
+                sc = np.stack([scol[s0 + j * k:s0 + (j + 1) * k] for j in range(4)])
+                sr = np.stack([srng[s0 + j * k:s0 + (j + 1) * k] for j in range(4)])
+                s0 += 4 * k
+                nh = sh.sum(axis=0)
+                safe = np.maximum(nh, 1)
+                cov[rr, cc] = nh / 4.0
+                col[rr, cc] = np.where(sh[..., None], sc, 0.0).sum(axis=0) / safe[:, None]
+                rg[rr, cc] = np.where(sh, sr, 0.0).sum(axis=0) / safe
+            if not cov.any():
                 continue
-            cov = n_hit / 4.0
-            safe = np.maximum(n_hit, 1)
-            mean_col = np.where(hb[..., None], cb, 0.0).sum(axis=0) / safe[..., None]
-            mean_rng = np.where(hb, rb, 0.0).sum(axis=0) / safe
             region = img[r0:r1, c0:c1].astype(np.float64)
-            img[r0:r1, c0:c1] = np.clip(region * (1 - cov[..., None]) + mean_col * cov[..., None] + 0.5,
+            img[r0:r1, c0:c1] = np.clip(region * (1 - cov[..., None]) + col * cov[..., None] + 0.5,
                                         0, 255).astype(np.uint8)
             dreg = depth[r0:r1, c0:c1]
-            m = n_hit > 0
-            dreg[m] = (mean_rng[m] * cov[m] + dreg[m] * (1 - cov[m])).astype(np.float32)
+            m = cov > 0
+            dreg[m] = (rg[m] * cov[m] + dreg[m] * (1 - cov[m])).astype(np.float32)
 
     def _draw_plane(self, cache: _EyeCache, world_to_camera: Transform, plane: TexturedPlane,
                     img: np.ndarray, depth: np.ndarray) -> None:
