@@ -237,14 +237,17 @@ def read_index(path: Path, stereo_dir: Path) -> tuple[list[StereoIndexEntry], li
     return [by_index[k] for k in sorted(by_index)], problems
 
 
-def scan_frames(stereo_dir: Path) -> tuple[list[StereoIndexEntry], list[str]]:
-    """Finished frame pairs found in left/ and right/, stamped from their EXIF."""
+def _frame_names(left_dir: Path) -> set[str]:
+    return {p.name for p in left_dir.glob("*.jpg") if _FRAME_NAME.match(p.name)} if left_dir.is_dir() else set()
+
+
+def scan_frames(stereo_dir: Path, names: set[str] | None = None) -> tuple[list[StereoIndexEntry], list[str]]:
+    """Finished frame pairs found in left/ and right/ (or only ``names``), stamped from their EXIF."""
     stereo_dir = Path(stereo_dir)
     problems: list[str] = []
     entries: list[StereoIndexEntry] = []
     left_dir, right_dir = stereo_dir / "left", stereo_dir / "right"
-    names = sorted(p.name for p in left_dir.glob("*.jpg")) if left_dir.is_dir() else []
-    for name in names:
+    for name in sorted(_frame_names(left_dir) if names is None else names):
         m = _FRAME_NAME.match(name)
         if not m:
             continue
@@ -317,6 +320,16 @@ class StereoSessionReader:
             raise MetadataError(f"{self.dir}: the session has no stereo folder")
         if self.index_path.is_file():
             self.entries, probs = read_index(self.index_path, self.dir)
+            # Frames finished after the last index row (a crash) are still listed, from their EXIF.
+            extra = _frame_names(self.left_dir) - {e.left.name for e in self.entries}
+            if extra:
+                found, more = scan_frames(self.dir, extra)
+                if found:
+                    probs.append(f"{self.index_path}: {len(found)} finished frames are not in the index "
+                                 f"(interrupted recording?); listed from their EXIF; "
+                                 f"`oaw zed rebuild-index` rewrites it")
+                probs.extend(more)
+                self.entries = sorted(self.entries + found, key=lambda e: e.frame_index)
         else:
             self.entries, probs = scan_frames(self.dir)
             probs.insert(0, f"{self.index_path}: missing; frames listed from the image files")

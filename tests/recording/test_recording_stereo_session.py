@@ -118,6 +118,16 @@ def test_bad_frames_are_reported_by_name_and_skipped(tmp_path):
     assert n == 6 and any("000004.jpg" in p for p in problems)  # the truncated image keeps its EXIF head
 
 
+def test_reader_lists_finished_frames_missing_from_the_index(tmp_path):
+    _record(tmp_path, 6)
+    index = tmp_path / "stereo" / "index.csv"
+    index.write_text("".join(index.read_text().splitlines(keepends=True)[:4]))  # rows of frames 0..2 only
+    reader = StereoSessionReader(tmp_path)
+    assert reader.frame_indices.tolist() == list(range(6)) and "3 finished frames are not in the index" in \
+        reader.problems[0]
+    assert [e.stamp for e in reader.entries] == [_frame(i).stamp for i in range(6)]
+
+
 def test_reader_errors(tmp_path):
     with pytest.raises(MetadataError, match="no stereo folder"):
         StereoSessionReader(tmp_path)
@@ -129,7 +139,8 @@ def test_reader_errors(tmp_path):
         "frame_index,monotonic_ns,wall_ns,left,right\nx,1,2,left/000000.jpg,right/000000.jpg\n"
         "1,1,2,left/000001.jpg,right/000001.jpg\n")
     r = StereoSessionReader(tmp_path)
-    assert len(r) == 1 and "row 2" in r.problems[0]
+    assert "row 2" in r.problems[0]
+    assert len(r) == 2 and "1 finished frames are not in the index" in r.problems[1]  # frame 0 from its EXIF
 
 
 CRASH_SCRIPT = r"""
@@ -177,6 +188,8 @@ def test_kill_9_during_recording_leaves_finished_frames_readable(tmp_path):
         read_jpeg(stereo / "right" / p.name)
     indexed, _ = read_index(stereo / "index.csv", stereo)  # the live index: whole rows (maybe one torn)
     assert {e.left.name for e in indexed} <= {p.name for p in pairs}
+    before = StereoSessionReader(root)  # without a rebuild: unindexed finished frames are listed too
+    assert {e.left.name for e in before.entries} == {p.name for p in pairs}
     n, problems = rebuild_index(root)
     assert n == len(pairs) and not problems
     reader = StereoSessionReader(root)

@@ -271,3 +271,11 @@ def test_oaw_zed_cli_record_frames_rebuild(tmp_path):
     assert r.returncode == 0 and json.loads(r.stdout)["frames"] == 4 and "000002.jpg" in r.stderr
     assert oaw("frames", str(tmp_path / "none")).returncode == 2
     assert oaw("record", str(tmp_path / "x"), "--backend", "uvc", "--source", "/nonexistent.avi").returncode == 2
+
+
+def test_calibration_file_option_and_device_index_alias(tmp_path, repo_root):
+    cam = open_camera("uvc", device_index=3, resolution="VGA", fps=30,
+                      calibration_file=str(repo_root / "calib" / "SN28145137.conf"))
+    assert cam.source == 3 and cam.calibration().image_size == (672, 376)
+    with pytest.raises(CameraError, match="camera calibration: .*no such|camera calibration: .*cannot read"):
+        open_camera("uvc", device_index=0, calibration_file=str(tmp_path / "missing.json"))

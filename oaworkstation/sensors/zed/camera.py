@@ -36,8 +36,16 @@ class StereoCamera(ABC):
     strict_modes = True  # hardware only runs the ZED2 frame rates of each mode
 
     def __init__(self, resolution: str = "VGA", fps: float = 15, *, serial_number: int | None = None,
-                 exposure_percent: int = -1, gain_percent: int = -1, calibration=None):
+                 exposure_percent: int = -1, gain_percent: int = -1, calibration=None,
+                 calibration_file: str | None = None):
         resolution_size(resolution)
+        if calibration is None and calibration_file:
+            from oaworkstation.sensors.zed.calibration import CalibrationError, load_calibration
+
+            try:
+                calibration = load_calibration(calibration_file, resolution)
+            except CalibrationError as exc:
+                raise CameraError(f"camera calibration: {exc}") from None
         self.resolution = resolution
         self.fps = self._check_fps(resolution, fps)
         self.serial_number = serial_number

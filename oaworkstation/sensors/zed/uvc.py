@@ -32,7 +32,9 @@ class UvcStereoCamera(StereoCamera):
 
     def __init__(self, source: int | str | Path = 0, resolution: str | None = "VGA", fps: float = 15, *,
                  realtime: bool | None = None, loop: bool = False, api_preference: int | None = None,
-                 **kwargs: Any):
+                 device_index: int | None = None, **kwargs: Any):
+        if device_index is not None:  # the settings' name for a /dev/videoN source
+            source = int(device_index)
         self.source = source if isinstance(source, int) else str(source)
         self._is_file = not isinstance(source, int)
         if self._is_file and not Path(self.source).exists() and "://" not in self.source:
