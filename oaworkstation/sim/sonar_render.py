@@ -14,7 +14,7 @@ How a ping is formed (all vectorised, no Python loop over pixels):
 2. First hit of each ray on the plate / tank floor (z = 0), the tank walls
    and the five cylinders (analytic ray-disk and ray-cylinder intersection).
    Cylinders are tested only for the rays inside their angular window, and those
-   rays are re-cast 8 times finer in elevation so that the acoustic shadow edges
+   rays are re-cast 6 times finer in elevation so that the acoustic shadow edges
    are sharp. A ray blocked by a cylinder returns nothing from the plate behind
    it: that is the shadow.
 3. Energy. A surface element returns ``B(delta) sigma0(theta) dA / r^4``;
@@ -31,10 +31,10 @@ How a ping is formed (all vectorised, no Python loop over pixels):
 5. Cylinder tops: a strong scatterer distributed symmetrically over the top disk,
    integrated in closed form (see ``SonarRenderer._disk_echoes`` for why).
 6. Beams: the column image is multiplied by speckle (seeded, exponential, so
-   that after the beam pattern it is correlated over a resolution cell), then
-   summed across columns with the horizontal beam pattern (a sparse matrix),
+   that after the beam pattern it is correlated over a resolution cell),
    blurred along range by the pulse (Gaussian of FWHM = the datasheet range
-   resolution), plus additive noise power, then TVG (20 log r + 2 alpha r),
+   resolution), summed across columns with the horizontal beam pattern (a
+   sparse matrix), plus additive noise power, then TVG (20 log r + 2 alpha r),
    the gain and a soft compression to [0, 1).
 """
 
@@ -64,13 +64,15 @@ WALL_MU = 0.12
 WALL_EXPONENT = 3.0
 CYLINDER_TOP_SIGMA = 4.0  # aluminium top/rim, per unit area: a strong, compact echo
 CYLINDER_SIDE_MU = 0.03   # machined side: smooth metal, little diffuse return
+CYLINDER_SIDE_EXPONENT = 2.0
 NOISE_POWER = 4.0e-8      # additive receiver noise power (before TVG), relative units
 REFERENCE_POWER = 3.3e-5   # power (after TVG, gain 50 %) that maps to amplitude 1
 GAIN_DB_PER_PERCENT = 0.4  # gain_percent 0..100 -> -20..+20 dB around 50 %
 VERTICAL_SPAN = 0.8       # elevation rays over +-0.8 x the vertical aperture
 ELEVATION_STEP_DEG = 0.3
-FINE_ELEVATION_FACTOR = 8
+FINE_ELEVATION_FACTOR = 6
 COLUMNS_PER_BEAMWIDTH = 3
+NOISE_BANK_SIZE = 1 << 21
 DISK_TAPER_SIGMA = 0.4    # Gaussian taper of the top-disk scatterers, in radii
 
 
@@ -176,6 +178,11 @@ class _FanGeometry:
     ddirs_sonar: np.ndarray      # (n_cols * n_elev, 3) d(direction)/d(elevation) * d(elevation) in S
     adirs_sonar: np.ndarray      # (n_cols * n_elev, 3) d(direction)/d(azimuth) * d(azimuth) in S
     ray_col: np.ndarray          # (n_cols * n_elev,) column index of each ray
+    col_sa: np.ndarray           # (n_cols,) sin / cos of the column azimuths, d(azimuth) per column
+    col_ca: np.ndarray
+    col_dalpha: np.ndarray
+    sin_delta: np.ndarray        # (n_elev,) sin / cos of the elevation rows
+    cos_delta: np.ndarray
     ray_weight: np.ndarray       # (n_cols * n_elev,) B_v(delta) * dOmega
     beam_matrix: sp.csr_matrix   # (n_beams, n_cols): horizontal two-way beam pattern
     tvg: np.ndarray              # (n_ranges,) 20 log r + 2 alpha r, on power
@@ -198,7 +205,8 @@ class _FanGeometry:
 def vertical_pattern(delta_rad: np.ndarray, vertical_aperture_deg: float) -> np.ndarray:
     """Two-way vertical beam pattern: flat-topped (super-Gaussian), -3 dB at +-aperture/2."""
     half = math.radians(vertical_aperture_deg) / 2.0
-    return np.exp(-math.log(2.0) * (np.asarray(delta_rad) / half) ** 4)
+    x2 = (np.asarray(delta_rad) / half) ** 2
+    return np.exp(-math.log(2.0) * x2 * x2)
 
 
 def _horizontal_pattern(ds: np.ndarray, fwhm_sin: float) -> np.ndarray:
@@ -264,7 +272,8 @@ def _build_geometry(config: SonarRenderConfig) -> _FanGeometry:
     return _FanGeometry(
         n_ranges=n_ranges, bin_m=bin_m, bearings_deg=bearings, col_sin=col_sin, col_step=col_step,
         col_alpha=col_alpha, delta=delta, d_delta=d_delta, dirs_sonar=dirs, ddirs_sonar=ddirs, adirs_sonar=adirs,
-        ray_col=ray_col, ray_weight=weight, beam_matrix=beam_matrix, tvg=tvg, blur_sigma_bins=blur_sigma,
+        ray_col=ray_col, col_sa=np.sin(col_alpha), col_ca=np.cos(col_alpha), col_dalpha=d_alpha,
+        sin_delta=np.sin(delta), cos_delta=np.cos(delta), ray_weight=weight, beam_matrix=beam_matrix, tvg=tvg, blur_sigma_bins=blur_sigma,
         absorption_np_per_m=2.0 * alpha_db * math.log(10.0) / 10.0, vertical_half_rad=v_half,
         beam_sin=beam_sin, beam_bw_sin=bw, beam_gain=beam_gain)
 
@@ -318,6 +327,9 @@ class SonarRenderer:
         self.world = world
         self.seed = int(seed)
         self._rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x50A4]))
+        # a bank of unit-mean exponential variates; each ping reads speckle and noise at
+        # random offsets (drawing ~0.6 M fresh variates a ping would cost ~2 ms)
+        self._bank = self._rng.standard_exponential(NOISE_BANK_SIZE, dtype=np.float32)
         tex_rng = np.random.default_rng(np.random.SeedSequence([int(world.seed), 0x7E47]))
         self._plate_tex = _make_texture(tex_rng, (0.0, 0.0), world.plate_size_m, 0.005, PLATE_TEXTURE_SIGMA)
         self._floor_tex = _make_texture(tex_rng, world.tank_min_xy, world.tank_size_m[:2], 0.01,
@@ -328,6 +340,14 @@ class SonarRenderer:
         self._cyl_h = np.array([c.height_m for c in world.cylinders], dtype=float)
         self._geometry: dict[tuple, _FanGeometry] = {}
 
+    def _exponential(self, shape: tuple[int, int]) -> np.ndarray:
+        """Unit-mean exponential variates of ``shape`` (a fresh copy, from the seeded bank)."""
+        n = shape[0] * shape[1]
+        if n > self._bank.size // 2:
+            return self._rng.standard_exponential(shape, dtype=np.float32)
+        off = int(self._rng.integers(0, self._bank.size - n))
+        return self._bank[off:off + n].reshape(shape).copy()
+
     # geometry cache ---------------------------------------------------------------
     def geometry(self, config: SonarRenderConfig) -> _FanGeometry:
         key = (config.mode, config.range_m, config.n_beams, config.resolved_n_ranges)
@@ -337,15 +357,17 @@ class SonarRenderer:
         return g
 
     # ray tracing ------------------------------------------------------------------
-    def _trace(self, origin: np.ndarray, dirs: np.ndarray, ddirs: np.ndarray, adirs: np.ndarray,
-               weight: np.ndarray, max_range: float, absorb: float, with_cylinders: bool,
-               keep: np.ndarray | None = None) -> _Hits:
-        """First hit of rays (world frame) on bottom, walls and (optionally) cylinders.
+    def _trace(self, origin: np.ndarray, dirs: np.ndarray, derivs, weight: np.ndarray, max_range: float,
+               absorb: float, keep: np.ndarray | None = None, occluders: tuple | None = None) -> _Hits:
+        """First hit of rays (world frame) on the bottom and walls, or on ``occluders``.
 
-        ``ddirs``/``adirs``: the change of direction across the ray's elevation and
-        azimuth cell; they give the strip's range extent on the local plane of the
-        hit. Rays that escape (water surface), fall beyond ``max_range`` or are not in
-        ``keep`` are dropped: the result is compacted and ``index`` says which rays remain.
+        ``derivs(index) -> (ddirs, adirs)``: the change of direction across the ray's
+        elevation and azimuth cell, for the rays ``index``; they give the strip's range
+        extent on the local plane of the hit. ``occluders``: per-ray cylinder hits (t, n.d, n.dd, n.da, top?) from
+        ``_cylinder_hits``; a ray that meets a cylinder first returns nothing from the
+        plate behind it (the shadow). Rays that escape (water surface), fall beyond
+        ``max_range`` or are not in ``keep`` are dropped: the result is compacted and
+        ``index`` says which rays remain.
         """
         w = self.world
         ox, oy, oz = origin
@@ -361,6 +383,10 @@ class SonarRenderer:
         hit_floor = (dz < 0) & (tz <= t_wall)
         t = np.where(hit_floor, tz, t_wall)
         alive = hit_floor | (t_wall < tz)  # otherwise the ray leaves through the water surface
+        if occluders is not None:
+            blocked_all = occluders[0] < np.where(alive, t, np.inf)
+            t = np.where(blocked_all, occluders[0], t)
+            alive |= blocked_all
         alive &= t < max_range
         if keep is not None:
             alive &= keep
@@ -368,8 +394,7 @@ class SonarRenderer:
         t = t[index]
         hit_floor = hit_floor[index]
         d = dirs[index]
-        dd = ddirs[index]
-        da = adirs[index]
+        dd, da = derivs(index)
         wall_x = (tx <= ty)[index]
         # n . d, n . dd, n . da for the hit surface's normal (z for the floor, x or y for a wall)
         axis = np.where(hit_floor, 2, np.where(wall_x, 0, 1))
@@ -388,33 +413,48 @@ class SonarRenderer:
         tex[on_plate] = self._plate_tex.lookup(px[on_plate], py[on_plate])
         tex[on_floor] = self._floor_tex.lookup(px[on_floor], py[on_floor])
 
-        if with_cylinders and self._cyl_top.size:
-            t_cyl, c_nd, c_ndd, c_nda, top_hit = self._cylinder_hits(origin, d, dd, da)
-            blocked = t_cyl < t
-            t = np.where(blocked, t_cyl, t)
+        if occluders is not None:
+            blocked = blocked_all[index]
+            c_nd, c_ndd, c_nda, top_hit = (a[index] for a in occluders[1:])
             nd = np.where(blocked, c_nd, nd)
             ndd = np.where(blocked, c_ndd, ndd)
             nda = np.where(blocked, c_nda, nda)
-            # the top disk's echo is the distributed-scatterer model; the side returns weakly
+            # the top disk's echo is the closed-form model (_disk_echoes); the side returns weakly
             mu = np.where(blocked, np.where(top_hit, 0.0, CYLINDER_SIDE_MU), mu)
-            expo = np.where(blocked, 2.0, expo)
+            expo = np.where(blocked, CYLINDER_SIDE_EXPONENT, expo)
             tex = np.where(blocked, 1.0, tex)
 
         cos_inc = np.clip(np.abs(nd), 1e-6, 1.0)
-        energy = weight[index] * mu * tex * cos_inc ** (expo - 1.0) * np.exp(-absorb * t) / (t * t)
+        # sigma0 / cos(theta) = mu cos^(n - 1): integer powers, cheaper than a float pow
+        lambert = np.ones_like(cos_inc)
+        for p in range(1, int(expo.max(initial=1.0))):
+            lambert *= np.where(expo > p, cos_inc, 1.0)
+        energy = weight[index] * mu * tex * lambert * np.exp(-absorb * t) / (t * t)
         extent = t / cos_inc * np.hypot(ndd, nda)
         return _Hits(index, t, extent, energy)
 
-    def _cylinder_hits(self, origin: np.ndarray, dirs: np.ndarray, ddirs: np.ndarray, adirs: np.ndarray):
-        """Nearest ray-cylinder hit (top disk or side) over all cylinders: t, n.d, n.dd, n.da, top?"""
-        c = self._cyl_top  # (m, 3)
-        rad = self._cyl_r[None, :]
-        z_top = c[None, :, 2]
-        z_base = z_top - self._cyl_h[None, :]
-        ox = origin[0] - c[None, :, 0]
-        oy = origin[1] - c[None, :, 1]
+    def _cylinder_hits(self, origin: np.ndarray, dirs: np.ndarray, ddirs: np.ndarray, adirs: np.ndarray,
+                       candidates: np.ndarray) -> tuple:
+        """Nearest ray-cylinder hit (top disk or side) per ray: t, n.d, n.dd, n.da, top?
+
+        ``candidates`` (n_rays, m) bool: the cylinders whose angular window holds the
+        ray; only those (ray, cylinder) pairs are intersected.
+        """
+        n = dirs.shape[0]
+        t_best = np.full(n, np.inf)
+        out = [t_best, np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool)]
+        ray, cyl = np.nonzero(candidates)
+        if ray.size == 0:
+            return tuple(out)
+        c = self._cyl_top[cyl]
+        rad = self._cyl_r[cyl]
+        z_top = c[:, 2]
+        z_base = z_top - self._cyl_h[cyl]
+        ox = origin[0] - c[:, 0]
+        oy = origin[1] - c[:, 1]
         oz = origin[2]
-        dx, dy, dz = dirs[:, 0:1], dirs[:, 1:2], dirs[:, 2:3]
+        d = dirs[ray]
+        dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
         inf = np.inf
         with np.errstate(divide="ignore", invalid="ignore"):
             t_top = np.where(dz < -1e-12, (z_top - oz) / dz, inf)
@@ -428,36 +468,43 @@ class SonarRenderer:
             z_side = oz + t_side * dz
             side_ok = (t_side > 0) & (z_side >= z_base) & (z_side <= z_top)
             t_side = np.where(side_ok, t_side, inf)
-        top_first = t_top <= t_side
-        t_each = np.minimum(t_top, t_side)  # (n, m)
-        k = np.argmin(t_each, axis=1)
-        rows = np.arange(dirs.shape[0])
-        t_best = t_each[rows, k]
-        top_hit = top_first[rows, k]
-        # side normal: radial, horizontal, at the hit point
-        tb = np.where(np.isfinite(t_best), t_best, 0.0)
-        nx = (ox[0, k] + tb * dirs[:, 0]) / self._cyl_r[k]
-        ny = (oy[0, k] + tb * dirs[:, 1]) / self._cyl_r[k]
+        top = t_top <= t_side
+        t_pair = np.minimum(t_top, t_side)
+        hit = np.isfinite(t_pair)
+        if not np.any(hit):
+            return tuple(out)
+        ray, cyl, t_pair, top, d = ray[hit], cyl[hit], t_pair[hit], top[hit], d[hit]
+        ox, oy, rad = ox[hit], oy[hit], rad[hit]
+        # nearest pair per ray (another cylinder may stand in front)
+        order = np.lexsort((t_pair, ray))
+        first = order[np.unique(ray[order], return_index=True)[1]]
+        ray, t_pair, top, d = ray[first], t_pair[first], top[first], d[first]
+        nx = (ox[first] + t_pair * d[:, 0]) / rad[first]  # side normal: radial, horizontal
+        ny = (oy[first] + t_pair * d[:, 1]) / rad[first]
 
         def dot(v: np.ndarray) -> np.ndarray:
-            return np.where(top_hit, v[:, 2], nx * v[:, 0] + ny * v[:, 1])
+            return np.where(top, v[:, 2], nx * v[:, 0] + ny * v[:, 1])
 
-        return t_best, dot(dirs), dot(ddirs), dot(adirs), top_hit
+        t_best[ray] = t_pair
+        out[1][ray] = dot(d)
+        out[2][ray] = dot(ddirs[ray])
+        out[3][ray] = dot(adirs[ray])
+        out[4][ray] = top
+        return tuple(out)
 
-    def _cylinder_window_mask(self, g: _FanGeometry, world_to_sonar: Transform) -> np.ndarray:
-        """(n_cols, n_elev) cells whose rays may hit a cylinder (angular box + margin)."""
-        mask = np.zeros((g.n_cols, g.n_elev), dtype=bool)
-        if not self._cyl_top.size:
-            return mask
+    def _cylinder_windows(self, g: _FanGeometry, world_to_sonar: Transform) -> np.ndarray:
+        """(m, n_cols, n_elev) cells whose rays may hit each cylinder (angular box + margin)."""
+        m = self._cyl_top.shape[0]
+        mask = np.zeros((m, g.n_cols, g.n_elev), dtype=bool)
         ang = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
         ring = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (16, 2)
-        for top, r, h in zip(self._cyl_top, self._cyl_r, self._cyl_h):
+        for j, (top, r, h) in enumerate(zip(self._cyl_top, self._cyl_r, self._cyl_h)):
             rims = [np.column_stack([top[0] + 1.05 * r * ring[:, 0], top[1] + 1.05 * r * ring[:, 1],
                                      np.full(16, z)]) for z in (top[2], top[2] - h)]
             ps = world_to_sonar.apply(np.vstack(rims))
             rng_ = np.linalg.norm(ps, axis=1)
-            if np.any(rng_ < 1e-3) or np.all(ps[:, 1] <= 0):
-                continue
+            if np.any(rng_ < 1e-3) or np.any(ps[:, 1] <= 0):
+                continue  # at or behind the sonar's plane: outside the fan
             s = ps[:, 0] / np.hypot(ps[:, 0], ps[:, 1])
             el = np.arcsin(np.clip(ps[:, 2] / rng_, -1, 1))
             c0 = int(np.floor((s.min() - g.col_sin[0]) / g.col_step)) - 1
@@ -467,7 +514,7 @@ class SonarRenderer:
             c0, c1 = max(c0, 0), min(c1, g.n_cols - 1)
             e0, e1 = max(e0, 0), min(e1, g.n_elev - 1)
             if c0 <= c1 and e0 <= e1:
-                mask[c0:c1 + 1, e0:e1 + 1] = True
+                mask[j, c0:c1 + 1, e0:e1 + 1] = True
         return mask
 
     # rendering --------------------------------------------------------------------
@@ -490,12 +537,21 @@ class SonarRenderer:
         max_range = config.range_m + g.bin_m
 
         # coarse pass: every ray but those near cylinders, which are re-cast finer below
-        mask = self._cylinder_window_mask(g, world_to_sonar)
-        dirs = g.dirs_sonar @ rot.T
-        ddirs = g.ddirs_sonar @ rot.T
-        adirs = g.adirs_sonar @ rot.T
-        hits = self._trace(origin, dirs, ddirs, adirs, g.ray_weight, max_range, g.absorption_np_per_m,
-                           False, keep=~mask.reshape(-1))
+        windows = self._cylinder_windows(g, world_to_sonar)  # (m, n_cols, n_elev)
+        mask = windows.any(axis=0)
+        # world directions from the cached separable grid: d = cos(delta) h(alpha) + sin(delta) z_S
+        x_s, y_s, z_s = rot[:, 0], rot[:, 1], rot[:, 2]
+        h = g.col_sa[:, None] * x_s + g.col_ca[:, None] * y_s  # (n_cols, 3)
+        h_da = (g.col_ca[:, None] * x_s - g.col_sa[:, None] * y_s) * g.col_dalpha[:, None]
+        dirs = (g.cos_delta[None, :, None] * h[:, None, :] + g.sin_delta[None, :, None] * z_s).reshape(-1, 3)
+
+        def coarse_derivs(index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            c, e = np.divmod(index, g.n_elev)
+            dd = (g.cos_delta[e, None] * z_s - g.sin_delta[e, None] * h[c]) * g.d_delta
+            return dd, g.cos_delta[e, None] * h_da[c]
+
+        hits = self._trace(origin, dirs, coarse_derivs, g.ray_weight, max_range, g.absorption_np_per_m,
+                           keep=~mask.reshape(-1))
         strips = [(g.ray_col[hits.index], hits.t, hits.extent, hits.energy)]
 
         # fine pass inside the cylinders' angular windows, with the cylinders
@@ -513,18 +569,25 @@ class SonarRenderer:
             fdd = np.column_stack([-sd * sa * step, -sd * ca * step, cd * step]) @ rot.T
             fda = np.column_stack([cd * ca * d_alpha, -cd * sa * d_alpha, np.zeros_like(cd)]) @ rot.T
             fw = vertical_pattern(delta, config.mode.vertical_aperture_deg) * cd * step * d_alpha
-            fh = self._trace(origin, fd, fdd, fda, fw, max_range, g.absorption_np_per_m, True)
+            candidates = np.repeat(windows.reshape(windows.shape[0], -1)[:, cells].T, k, axis=0)
+            occ = self._cylinder_hits(origin, fd, fdd, fda, candidates)
+            fh = self._trace(origin, fd, lambda i: (fdd[i], fda[i]), fw, max_range, g.absorption_np_per_m,
+                             occluders=occ)
             strips.append((np.repeat(ci, k)[fh.index], fh.t, fh.extent, fh.energy))
 
         column_power = self._accumulate(g, strips)  # (n_cols, n_ranges) float32
         if config.speckle:
-            column_power *= self._rng.standard_exponential(column_power.shape, dtype=np.float32)
+            column_power *= self._exponential(column_power.shape)
+        if g.blur_sigma_bins > 0.05:  # the pulse: range resolution of the datasheet (linear, so
+            # blurring the columns before the beam sum is the same as blurring the beams)
+            column_power = ndi.gaussian_filter1d(column_power, g.blur_sigma_bins, axis=1, mode="constant",
+                                                 truncate=3.0)
         beams = np.asarray(g.beam_matrix @ column_power)  # (n_beams, n_ranges)
-        beams += self._disk_echoes(g, config, world_to_sonar, origin)
-        if g.blur_sigma_bins > 0.05:  # the pulse: range resolution of the datasheet
-            beams = ndi.gaussian_filter1d(beams, g.blur_sigma_bins, axis=1, mode="constant", truncate=3.0)
+        beams += self._disk_echoes(g, config, world_to_sonar, origin)  # the pulse is in their variance
         if config.noise:
-            beams += np.float32(NOISE_POWER) * self._rng.standard_exponential(beams.shape, dtype=np.float32)
+            noise = self._exponential(beams.shape)
+            noise *= np.float32(NOISE_POWER)
+            beams += noise
         gain = 10.0 ** ((config.gain_percent - 50.0) * GAIN_DB_PER_PERCENT / 10.0)
         np.maximum(beams, 0.0, out=beams)
         beams *= (g.tvg * (gain / REFERENCE_POWER)).astype(np.float32)[None, :]
@@ -552,7 +615,8 @@ class SonarRenderer:
         disk's Gaussian, mapped into (range, sin azimuth) by the Jacobian at the top
         centre, is a 2-D Gaussian there; the horizontal beam pattern (Gaussian in sin
         azimuth) adds its variance. Spreading, absorption and the vertical pattern are
-        taken at the top centre, so the echo is exactly symmetric about it. With
+        taken at the top centre, so the echo is exactly symmetric about it (the pulse's
+        blur adds its variance in range). With
         speckle on, each echo's power fluctuates from ping to ping (Gamma, 16 looks:
         a strong, steady target) without moving.
         """
@@ -579,6 +643,7 @@ class SonarRenderer:
             jac = np.vstack([dr, ds])
             cov = (DISK_TAPER_SIGMA * rad) ** 2 * (jac @ jac.T)
             cov[1, 1] += sigma_b ** 2
+            cov[0, 0] += (g.blur_sigma_bins * g.bin_m) ** 2  # the pulse
             inv = np.linalg.inv(cov)
             norm = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(cov)))
             area = 2.0 * math.pi * (DISK_TAPER_SIGMA * rad) ** 2  # integral of the taper over the plane
