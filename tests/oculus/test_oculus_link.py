@@ -150,3 +150,33 @@ def test_standby_sends_dummies_until_fired(tcp_port, three_raw):
             assert parser.feed(s.recv(4096)) == []
         s.close()
     assert parser.stats.dummy >= 3
+
+
+@pytest.mark.parametrize("settings, version, bits", [({"fire_version": 1, "data_bits": 16}, 1, 16),
+                                                     ({"fire_version": 2, "data_bits": 32}, 2, 32)])
+def test_fire_versions_and_sample_depths(scenario, tcp_port, settings, version, bits):
+    got = Collector()
+    with SimulatedSonar(scenario, port=tcp_port, status_port=0, rate_hz=20) as srv:
+        with SonarClient("127.0.0.1", tcp_port, 0, {**settings, "beams": 256, "range_m": 1.0}) as cl:
+            cl.add_ping_callback(got)
+            assert cl.wait_for_pings(2, 20), cl.health()
+    p = got.pings[-1].ping
+    assert p.version == version and p.msg_version == (0 if version == 1 else 2)  # v1 replies say 0, like the captures
+    assert p.data_bits == bits and p.image.dtype == {16: np.uint16, 32: np.uint32}[bits]
+    assert p.n_beams == 256 and p.n_ranges == 250 and p.range_m == 1.0
+    assert srv.counters["fires"] >= 1
+
+
+def test_speed_of_sound_change_takes_effect_later(scenario, tcp_port):
+    got = Collector()
+    with SimulatedSonar(scenario, port=tcp_port, status_port=0, rate_hz=25, sound_speed_delay_s=1.0):
+        with SonarClient("127.0.0.1", tcp_port, 0, {"speed_of_sound": 1500.0, "beams": 256}) as cl:
+            cl.add_ping_callback(got)
+            assert cl.wait_for_pings(2, 20)
+            assert got.pings[-1].ping.speed_of_sound_used == 1500.0
+            cl.apply_settings(speed_of_sound=1450.0)
+            t_change = time.monotonic()
+            assert wait_for(lambda: got.pings[-1].ping.speed_of_sound_used == 1450.0, 10)
+            assert time.monotonic() - t_change > 0.8
+            cl.apply_settings(speed_of_sound=0.0, salinity_ppt=35.0)  # 0: the sonar computes it from salinity
+            assert wait_for(lambda: got.pings[-1].ping.speed_of_sound_used > 1515.0, 10)

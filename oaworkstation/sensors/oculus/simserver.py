@@ -70,7 +70,7 @@ class SimulatedSonar:
                  status_interval_s: float = 1.0, dummy_interval_s: float = 0.25, faults: Faults | None = None,
                  rate_hz: float | None = None, seed: int = 0, status_host: str | None = None,
                  drop_every: int = 0, stall_every: int = 0, stall_s: float = 0.0, garbage_every: int = 0,
-                 latency_s: float = 0.0):
+                 latency_s: float = 0.0, sound_speed_delay_s: float = SOUND_SPEED_DELAY_S):
         self.scenario = scenario
         self.host = host
         self._requested_port = int(port)
@@ -83,6 +83,7 @@ class SimulatedSonar:
         self.faults = faults or Faults(drop_every, stall_every, stall_s, garbage_every, latency_s)
         self.rate_hz = rate_hz  # test knob: pace pings at this rate instead of the fire's pingRate
         self.seed = seed
+        self.sound_speed_delay_s = sound_speed_delay_s  # the device takes ~6 s to apply a new speed of sound
         self.status_host = status_host or ("127.0.0.1" if _is_loopback(host) else "255.255.255.255")
         self.sent: deque[SentPing] = deque(maxlen=200_000)
         self.counters = {"connections": 0, "fires": 0, "pings": 0, "drops": 0, "garbage": 0, "stalls": 0,
@@ -300,7 +301,7 @@ class SimulatedSonar:
             if first:
                 self._sos_used = req.speed_of_sound
             elif abs(req.speed_of_sound - self._sos_used) > 1e-9:
-                self._sos_pending = (req.speed_of_sound, time.monotonic() + SOUND_SPEED_DELAY_S)
+                self._sos_pending = (req.speed_of_sound, time.monotonic() + self.sound_speed_delay_s)
 
     def _serve(self, conn: socket.socket, serial: int) -> None:
         closed = threading.Event()
