@@ -227,18 +227,22 @@ def record_simulated(scenario, session, *, rate_hz: float, clock, seed: int = 0,
     try:
         if n:
             local = renderer or _make_renderer(scenario, resolution, seed)
-            t0 = time.perf_counter()
-            submit(0, *_render(local, Transform.from_matrix(poses[0]), 0))
-            per_frame = time.perf_counter() - t0
+            submit(0, *_render(local, Transform.from_matrix(poses[0]), 0))  # warms the renderer's caches
+            first = 1
+            per_frame = 0.0
+            if n > 1:
+                t0 = time.perf_counter()
+                submit(1, *_render(local, Transform.from_matrix(poses[1]), 1))
+                per_frame, first = time.perf_counter() - t0, 2
             n_workers = workers if workers is not None else min(2, os.cpu_count() or 1)
-            use_processes = per_frame * (n - 1) > 8.0 if parallel is None else parallel
-            if renderer is None and n_workers > 1 and n > 1 and use_processes:
+            use_processes = per_frame * (n - first) > 12.0 if parallel is None else parallel
+            if renderer is None and n_workers > 1 and n > first and use_processes:
                 mode = f"{n_workers} processes"
                 ctx = multiprocessing.get_context("spawn")  # no fork of a threaded parent
                 with cf.ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_worker_init,
                                             initargs=(scenario, resolution, seed)) as pool:
                     pending: deque = deque()
-                    for k in range(1, n):
+                    for k in range(first, n):
                         pending.append(pool.submit(_worker_render, k, poses[k]))
                         if len(pending) >= 2 * n_workers:
                             submit(*pending.popleft().result())
@@ -246,7 +250,7 @@ def record_simulated(scenario, session, *, rate_hz: float, clock, seed: int = 0,
                         submit(*pending.popleft().result())
             else:
                 mode = "in process"
-                for k in range(1, n):
+                for k in range(first, n):
                     submit(k, *_render(local, Transform.from_matrix(poses[k]), k))
     finally:
         stats = writer.close()
