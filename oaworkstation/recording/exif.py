@@ -108,14 +108,15 @@ def exif_bytes(metadata: dict) -> bytes:
 
 
 def insert_exif(jpeg: bytes, exif: bytes) -> bytes:
-    """Put an EXIF APP1 segment right after SOI (replacing any JFIF APP0, as cameras do)."""
+    """Put an EXIF APP1 segment right after SOI, replacing a leading JFIF APP0 (EXIF and JFIF
+    are exclusive, as in camera files) and any EXIF block already there."""
     if jpeg[:2] != b"\xff\xd8":
         raise MetadataError("not a JPEG stream (no SOI marker)")
-    app1 = b"\xff\xe1" + (len(exif) + 2).to_bytes(2, "big") + exif
     if len(exif) + 2 > 0xFFFF:
         raise MetadataError(f"EXIF block of {len(exif)} bytes is larger than one APP1 segment")
+    app1 = b"\xff\xe1" + (len(exif) + 2).to_bytes(2, "big") + exif
     rest = jpeg[2:]
-    if rest[:2] == b"\xff\xe0":  # drop the encoder's JFIF APP0: EXIF and JFIF are exclusive
+    while rest[:2] == b"\xff\xe0" or (rest[:2] == b"\xff\xe1" and rest[4:10] == b"Exif\x00\x00"):
         rest = rest[2 + int.from_bytes(rest[2:4], "big"):]
     return b"\xff\xd8" + app1 + rest
 

@@ -104,3 +104,39 @@ def test_corrupt_and_truncated_jpeg(tmp_path):
 def test_exif_is_small_and_first():
     data = encode_jpeg(_image(), _metadata())
     assert data[:4] == b"\xff\xd8\xff\xe1" and len(exif_bytes(_metadata())) < 4000
+
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+_json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**53, 2**53) | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(max_size=20),
+    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4),
+    max_leaves=20)
+
+
+@settings(max_examples=60, deadline=None)
+@given(extra=st.dictionaries(st.text(min_size=1, max_size=10).filter(lambda k: k not in _metadata()), _json_values,
+                             max_size=5),
+       wall_ns=st.integers(0, 4_000_000_000 * 10**9), index=st.integers(0, 10**7))
+def test_any_json_metadata_round_trips(extra, wall_ns, index):
+    md = build_metadata(index, Stamp(1, wall_ns), camera={"serial_number": "SN-é"}, **extra)
+    data = insert_exif(_JPEG, exif_bytes(md))
+    assert parse_metadata(data) == json.loads(json.dumps(md))
+
+
+_JPEG = encode_jpeg(np.zeros((16, 16, 3), np.uint8), build_metadata(0, Stamp(0, 0)))
+
+
+def test_oversized_metadata_is_refused():
+    md = build_metadata(0, Stamp(0, 0), blob="x" * 70000)
+    with pytest.raises(MetadataError, match="larger than one APP1 segment"):
+        insert_exif(_JPEG, exif_bytes(md))
+
+
+def test_insert_exif_replaces_an_existing_block():
+    first = insert_exif(_JPEG, exif_bytes(build_metadata(1, Stamp(0, 0))))
+    second = insert_exif(first, exif_bytes(build_metadata(2, Stamp(0, 0))))
+    assert parse_metadata(second)["frame_index"] == 2 and second.count(b"Exif\x00\x00") == 1
+    assert decode_jpeg(second).shape == (16, 16, 3)
