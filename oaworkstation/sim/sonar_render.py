@@ -7,10 +7,13 @@ The image is (n_ranges, n_beams): range bin i has its centre at
 How a ping is formed (all vectorised, no Python loop over pixels):
 
 1. Rays. The fan is sampled on a grid of azimuth columns (uniform in sin(azimuth),
-   a quarter of the beam width apart, as a line array forms its beams) times
-   elevation rows over the vertical aperture (about 0.2 degree apart). Each ray
-   carries its solid angle and the two-way vertical beam pattern. This grid
-   depends only on the config and is cached.
+   a third of the beam width apart, as a line array forms its beams: these are the
+   azimuth sub-samples within each beam, shared by neighbouring beams) times
+   elevation rows over +-0.8 x the vertical aperture (0.3 degree apart). Each ray
+   carries its solid angle and the two-way vertical beam pattern. This grid (as
+   sines and cosines, separable in azimuth and elevation), the beam pattern
+   matrix, the TVG curve and the pulse kernel depend only on the config and are
+   cached; a ping only rotates the grid into the world.
 2. First hit of each ray on the plate / tank floor (z = 0), the tank walls
    and the five cylinders (analytic ray-disk and ray-cylinder intersection).
    Cylinders are tested only for the rays inside their angular window, and those
@@ -82,6 +85,20 @@ def absorption_db_per_m(frequency_hz: float) -> float:
     return 4.9e-4 * f_khz * f_khz / 1e3
 
 
+def _as_float(value, name: str) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"SonarRenderConfig.{name} must be a number, got {value!r}") from None
+
+
+def _is_int(value) -> bool:
+    try:
+        return not isinstance(value, bool) and int(value) == value
+    except (TypeError, ValueError):
+        return False
+
+
 @dataclass(frozen=True)
 class SonarRenderConfig:
     """What the sonar is set to for one ping (hashable: the geometry cache key)."""
@@ -97,20 +114,20 @@ class SonarRenderConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.mode, SonarMode):
             raise ValueError(f"SonarRenderConfig.mode must be a SonarMode (M750D_LF or M750D_HF), got {self.mode!r}")
-        r = float(self.range_m)
+        r = _as_float(self.range_m, "range_m")
         if not (math.isfinite(r) and self.mode.min_range_m <= r <= self.mode.max_range_m):
             raise ValueError(f"SonarRenderConfig.range_m = {self.range_m} m is outside the {self.mode.name} mode's "
                              f"{self.mode.min_range_m}..{self.mode.max_range_m} m")
         object.__setattr__(self, "range_m", r)
-        if isinstance(self.n_beams, bool) or int(self.n_beams) != self.n_beams or not 2 <= int(self.n_beams) <= 4096:
+        if not _is_int(self.n_beams) or not 2 <= int(self.n_beams) <= 4096:
             raise ValueError(f"SonarRenderConfig.n_beams must be an integer in 2..4096, got {self.n_beams!r}")
         object.__setattr__(self, "n_beams", int(self.n_beams))
         if self.n_ranges is not None:
-            if isinstance(self.n_ranges, bool) or int(self.n_ranges) != self.n_ranges or not 2 <= int(self.n_ranges) <= 20000:
+            if not _is_int(self.n_ranges) or not 2 <= int(self.n_ranges) <= 20000:
                 raise ValueError(f"SonarRenderConfig.n_ranges must be None or an integer in 2..20000, "
                                  f"got {self.n_ranges!r}")
             object.__setattr__(self, "n_ranges", int(self.n_ranges))
-        g = float(self.gain_percent)
+        g = _as_float(self.gain_percent, "gain_percent")
         if not (math.isfinite(g) and 0.0 <= g <= 100.0):
             raise ValueError(f"SonarRenderConfig.gain_percent must be in 0..100, got {self.gain_percent!r}")
         object.__setattr__(self, "gain_percent", g)
@@ -174,10 +191,7 @@ class _FanGeometry:
     col_alpha: np.ndarray        # (n_cols,) azimuth, rad
     delta: np.ndarray            # (n_elev,) elevation rows, rad
     d_delta: float
-    dirs_sonar: np.ndarray       # (n_cols * n_elev, 3) unit ray directions in S
-    ddirs_sonar: np.ndarray      # (n_cols * n_elev, 3) d(direction)/d(elevation) * d(elevation) in S
-    adirs_sonar: np.ndarray      # (n_cols * n_elev, 3) d(direction)/d(azimuth) * d(azimuth) in S
-    ray_col: np.ndarray          # (n_cols * n_elev,) column index of each ray
+    ray_col: np.ndarray          # (n_cols * n_elev,) column of each ray; ray index = column * n_elev + row
     col_sa: np.ndarray           # (n_cols,) sin / cos of the column azimuths, d(azimuth) per column
     col_ca: np.ndarray
     col_dalpha: np.ndarray
@@ -188,7 +202,6 @@ class _FanGeometry:
     tvg: np.ndarray              # (n_ranges,) 20 log r + 2 alpha r, on power
     blur_sigma_bins: float
     absorption_np_per_m: float   # two-way power loss exponent: exp(-k r)
-    vertical_half_rad: float
     beam_sin: np.ndarray         # (n_beams,) sin(bearing), uniform (asin-spaced table)
     beam_bw_sin: float           # two-way -3 dB beam width at broadside, in sin(azimuth)
     beam_gain: float             # directivity factor of the mode (1 deg / beam width)
@@ -228,21 +241,13 @@ def _build_geometry(config: SonarRenderConfig) -> _FanGeometry:
     col_step = float(col_sin[1] - col_sin[0])
     col_alpha = np.arcsin(col_sin)
 
-    v_half = math.radians(mode.vertical_aperture_deg) / 2.0
     span = 2.0 * VERTICAL_SPAN * math.radians(mode.vertical_aperture_deg)
     n_elev = int(math.ceil(span / math.radians(ELEVATION_STEP_DEG)))
     d_delta = span / n_elev
     delta = -span / 2.0 + (np.arange(n_elev) + 0.5) * d_delta
 
-    a = col_alpha[:, None]
-    d = delta[None, :]
-    cd, sd = np.cos(d), np.sin(d)
-    sa, ca = np.sin(a), np.cos(a)
-    dirs = np.stack(np.broadcast_arrays(cd * sa, cd * ca, sd), axis=-1).reshape(-1, 3)
-    ddirs = np.stack(np.broadcast_arrays(-sd * sa, -sd * ca, cd), axis=-1).reshape(-1, 3) * d_delta
+    # ray (column c, row e) looks along cos(delta_e) (sin a_c X + cos a_c Y) + sin(delta_e) Z in S
     d_alpha = col_step / np.cos(col_alpha)  # uniform in sin -> d alpha = d s / cos alpha
-    da = d_alpha[:, None]
-    adirs = np.stack(np.broadcast_arrays(cd * ca * da, -cd * sa * da, 0.0 * cd * da), axis=-1).reshape(-1, 3)
     weight = (vertical_pattern(delta, mode.vertical_aperture_deg)[None, :] * np.cos(delta)[None, :]
               * d_delta * d_alpha[:, None]).reshape(-1)
     ray_col = np.repeat(np.arange(n_cols), n_elev)
@@ -271,10 +276,10 @@ def _build_geometry(config: SonarRenderConfig) -> _FanGeometry:
 
     return _FanGeometry(
         n_ranges=n_ranges, bin_m=bin_m, bearings_deg=bearings, col_sin=col_sin, col_step=col_step,
-        col_alpha=col_alpha, delta=delta, d_delta=d_delta, dirs_sonar=dirs, ddirs_sonar=ddirs, adirs_sonar=adirs,
-        ray_col=ray_col, col_sa=np.sin(col_alpha), col_ca=np.cos(col_alpha), col_dalpha=d_alpha,
-        sin_delta=np.sin(delta), cos_delta=np.cos(delta), ray_weight=weight, beam_matrix=beam_matrix, tvg=tvg, blur_sigma_bins=blur_sigma,
-        absorption_np_per_m=2.0 * alpha_db * math.log(10.0) / 10.0, vertical_half_rad=v_half,
+        col_alpha=col_alpha, delta=delta, d_delta=d_delta, ray_col=ray_col, col_sa=np.sin(col_alpha),
+        col_ca=np.cos(col_alpha), col_dalpha=d_alpha, sin_delta=np.sin(delta), cos_delta=np.cos(delta),
+        ray_weight=weight, beam_matrix=beam_matrix, tvg=tvg, blur_sigma_bins=blur_sigma,
+        absorption_np_per_m=2.0 * alpha_db * math.log(10.0) / 10.0,
         beam_sin=beam_sin, beam_bw_sin=bw, beam_gain=beam_gain)
 
 

@@ -167,7 +167,8 @@ def test_no_shadow_without_cylinders(scenario, station_times):
     rng, az, _ = sonar_to_polar(sonar_to_world.inverse().apply(tops[0]))
     b = int(round(np.interp(np.degrees(az), with_cyl.bearings_deg, np.arange(with_cyl.n_beams))))
     i = int((rng + 0.055) / with_cyl.range_resolution_m)
-    assert with_cyl.intensity[i - 1:i + 2, b - 2:b + 3].mean() < 0.5 * without.intensity[i - 1:i + 2, b - 2:b + 3].mean()
+    patch = (slice(i - 1, i + 2), slice(b - 2, b + 3))
+    assert with_cyl.intensity[patch].mean() < 0.5 * without.intensity[patch].mean()
 
 
 # --- image structure ------------------------------------------------------------------
@@ -301,3 +302,25 @@ def test_range_accumulation_is_exact():
     np.testing.assert_allclose(power[5, 48:52], [0.0, 1.5, 1.5, 0.0], atol=1e-6)  # box [49.5, 50.5]
     centred = r._accumulate(g, [(np.array([7]), np.array([20.5 * b]), np.array([0.0]), np.array([1.0]))])
     np.testing.assert_allclose(centred[7, 19:22], [0.0, 1.0, 0.0], atol=1e-6)  # a point at a bin centre
+
+
+def test_save_png_polar_and_fan(tmp_path, scenario, station_times, renderer):
+    import cv2
+
+    image = renderer.render(scenario.sonar_to_world(station_times[0]), SonarRenderConfig())
+    polar = cv2.imread(str(save_png(image, tmp_path / "polar.png")), cv2.IMREAD_GRAYSCALE)
+    assert polar.shape == (image.n_ranges, image.n_beams)
+    np.testing.assert_array_equal(polar[::-1], image.samples(8))  # far range at the top
+    fan = polar_to_fan_image(image, width_px=400)
+    assert fan.dtype == np.uint8 and fan.shape[1] == 400
+    assert fan[-1, 0] == 0 and fan[-1, -1] == 0  # outside the fan
+    save_png(image, tmp_path / "fan.png", fan=True)
+    assert cv2.imread(str(tmp_path / "fan.png")) is not None
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fan.png", "polar.png"]  # no .part left
+
+
+def test_main_writes_a_png(tmp_path):
+    from oaworkstation.sim.sonar_render import main
+
+    assert main([str(tmp_path / "ping.png"), "--station", "2", "--mode", "HF", "--clean"]) == 0
+    assert (tmp_path / "ping.png").stat().st_size > 1000
