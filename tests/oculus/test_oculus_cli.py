@@ -90,3 +90,17 @@ def test_serve_replay_listen_with_times(tcp_port, udp_port, shared_data):
     finally:
         server.terminate()
         assert server.wait(timeout=30) == 0
+
+
+def test_discover_lists_the_simulated_sonar(tcp_port, udp_port, shared_data):
+    server = _serve(["--replay", str(shared_data / "oculus" / "one_ping_8bit.raw"), "--port", str(tcp_port),
+                     "--status-port", str(udp_port)])
+    try:
+        out = oaw("sonar", "discover", "--status-port", str(udp_port), "--timeout", "2.5")
+        assert out.returncode == 0, out.stderr
+        rows = [json.loads(line) for line in out.stdout.splitlines()]
+        assert len(rows) == 1 and rows[0]["ip"] == "127.0.0.1" and rows[0]["model"] == "M750d"
+        assert rows[0]["device_id"] == 7892 and rows[0]["part_number"] == 1032
+    finally:
+        server.terminate()
+        assert server.wait(timeout=30) == 0

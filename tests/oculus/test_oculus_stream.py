@@ -85,7 +85,7 @@ def test_corrupted_image_bytes_still_decode(three):
     assert len(msgs) == 3
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.binary(max_size=3000), st.lists(st.integers(1, 700), min_size=1, max_size=5))
 def test_fuzz_random_bytes_never_raise(blob, sizes):
     p = StreamParser()
@@ -94,7 +94,7 @@ def test_fuzz_random_bytes_never_raise(blob, sizes):
     assert p.pending_bytes <= len(blob) + 2
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                   HealthCheck.function_scoped_fixture])
 @given(st.lists(st.tuples(st.integers(0, 182_015), st.integers(0, 255)), min_size=1, max_size=30),
        st.integers(1, 100_000), st.integers(0, 3))

@@ -20,6 +20,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     i.add_argument("file", type=Path, metavar="FILE")
     i.set_defaults(func=run)
 
+    di = ss.add_parser("discover", help="list the sonars broadcasting status (one JSON line each)")
+    di.add_argument("--status-port", type=int, default=52102)
+    di.add_argument("--timeout", type=float, default=3.0, metavar="SECONDS", help="how long to listen")
+    di.set_defaults(func=run)
+
     li = ss.add_parser("listen", help="connect (discover when no --host), fire, print one JSON line per ping")
     li.add_argument("--host", default=None, help="sonar IP; default: the first sonar heard on --status-port")
     li.add_argument("--port", type=int, default=52100)
@@ -50,7 +55,27 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    return {"info": _info, "listen": _listen, "serve": _serve}[args.sonar_command](args)
+    return {"info": _info, "discover": _discover, "listen": _listen, "serve": _serve}[args.sonar_command](args)
+
+
+def _discover(args: argparse.Namespace) -> int:
+    from oaworkstation.cli import UsageError
+    from oaworkstation.sensors.oculus.discovery import discover
+
+    _check_port("--status-port", args.status_port)
+    if not args.timeout > 0:
+        raise UsageError("--timeout must be positive")
+    try:
+        infos = discover(args.status_port, args.timeout)
+    except OSError as exc:
+        raise UsageError(str(exc)) from None
+    for info in infos:
+        _print(info.as_dict())
+    if not infos:
+        print(f"oaw sonar discover: no sonar heard on UDP port {args.status_port} in {args.timeout:g} s",
+              file=sys.stderr)
+        return 1
+    return 0
 
 
 def _print(obj: dict) -> None:

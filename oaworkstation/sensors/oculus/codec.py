@@ -413,6 +413,9 @@ class SimplePing:
             image = wide.view("<u4").reshape(n_r, n_b)
         else:
             image = body.view(_DTYPES[bps])
+        # views into the received bytes are read-only, so no consumer can alter what gets recorded
+        image.flags.writeable = False
+        bearings.flags.writeable = False
         gap = bytes(data[bear_end:img_off])
         trailer = bytes(data[img_off + img_size:total])
         return cls(fire, ping_id, status, freq, temp, press, sos_used, t0, dsize, res, n_r, n_b, img_off,
