@@ -261,6 +261,8 @@ def test_bad_connection_strings(tmp_path):
         VehicleLink("udpin:127.0.0.1:0", message_rates_hz={"NOT_A_MESSAGE": 1.0})
     with pytest.raises(ValueError, match="udpout:HOST:PORT"):
         SimulatedArduSub(None, out="tcp:127.0.0.1")
+    with pytest.raises(LinkError, match="udpin:127.0.0.1:notaport"):
+        VehicleLink("udpin:127.0.0.1:notaport").start()
 
 
 def test_tcp_stream_link_uses_the_stream_parser(shared_data):
@@ -346,7 +348,8 @@ def _soak(scenario, seconds: float, drop_every_s: float) -> None:
             time.sleep(0.05)
         assert wait_for(lambda: link.health()["state"] == "connected", 5.0)
         h = link.health()
-        assert h["losses"] == drops and h["recoveries"] == drops
+        # every drop is seen as a loss and recovered; 10 % packet loss can cost a few more heartbeats
+        assert h["losses"] >= drops >= 1 and h["recoveries"] == h["losses"]
         assert h["bad_packets"] > 0 and h["dropped"] > 0
         assert len(states) > 4 * seconds  # 10 Hz minus losses and link drops
         assert len(link.request_all_params(timeout=30)) == 887

@@ -173,6 +173,9 @@ class VehicleLink:
                 self._conn = mavutil.mavlink_connection(
                     self.connection, source_system=GCS_SYSTEM_ID, source_component=GCS_COMPONENT_ID,
                     dialect="ardupilotmega", robust_parsing=True, autoreconnect=True, baud=self.baud)
+            except ImportError as exc:  # pymavlink's serial support needs pyserial
+                raise LinkError(f"cannot open MAVLink connection {self.connection!r}: {exc} "
+                                "(serial links need the pyserial package)") from None
             except Exception as exc:  # bad address, busy port, missing serial device
                 raise LinkError(f"cannot open MAVLink connection {self.connection!r}: {exc}") from None
             port = getattr(self._conn, "port", None)
