@@ -1,0 +1,247 @@
+"""Stereo renderer: sub-pixel geometry, both eyes consistent, cylinders, water, reproducibility, modes."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+from oaworkstation.geometry.camera import image_rays, project
+from oaworkstation.geometry.transforms import Transform
+from oaworkstation.sim.render_rays import undistorted_pixel_grid
+from oaworkstation.sim.rig import ZED_RESOLUTIONS
+from oaworkstation.sim.scenario import PoolScenario
+from oaworkstation.sim.stereo_render import MotionBlur, StereoRenderer, TexturedPlane
+
+
+@pytest.fixture(scope="module")
+def scenario() -> PoolScenario:
+    return PoolScenario.from_preset("pool-calibration", seed=0)
+
+
+@pytest.fixture(scope="module")
+def clean(scenario) -> StereoRenderer:
+    return StereoRenderer(scenario.world, scenario.rig, "VGA", noise=False, backscatter=False)
+
+
+def _station_poses(scenario, n=3):
+    return [scenario.camera_to_world((a + b) / 2) for _, a, b in scenario.trajectory.station_intervals()[:n]]
+
+
+def dot_centroid(img: np.ndarray, world_xyz: np.ndarray, pose: Transform, intr) -> np.ndarray | None:
+    """Intensity centroid of a target's white dot inside the projected black gap (9.5 mm)."""
+    w2c = pose.inverse()
+    p0 = project(w2c.apply(world_xyz[None]), intr)[0]
+    e = 1e-3
+    jac = np.column_stack([(project(w2c.apply((world_xyz + d)[None]), intr)[0] - p0) / e
+                           for d in (np.array([e, 0, 0]), np.array([0, e, 0]))])  # px per metre
+    to_plate = np.linalg.inv(jac)
+    a = np.abs(jac).max() * 0.0095
+    x0, x1 = int(p0[0] - a - 2), int(p0[0] + a + 3)
+    y0, y1 = int(p0[1] - a - 2), int(p0[1] + a + 3)
+    h, w = img.shape[:2]
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        return None
+    grey = img[y0:y1, x0:x1].astype(float).mean(axis=2)
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    off = np.stack([xx - p0[0], yy - p0[1]], axis=-1) @ to_plate.T
+    inside = (off ** 2).sum(axis=-1) <= 0.0095 ** 2
+    wgt = np.clip(grey - np.percentile(grey[inside], 10), 0, None) * inside
+    if wgt.sum() <= 0:
+        return None
+    return np.array([(wgt * xx).sum(), (wgt * yy).sum()]) / wgt.sum()
+
+
+def _clear_targets(scenario, pose, intr, max_range=1.1, margin=15):
+    """Targets close enough to measure, inside the image, away from the cylinders."""
+    ids, xyz = scenario.world.coded_target_array()
+    _, tops = scenario.world.cylinder_array()
+    pc = pose.inverse().apply(xyz)
+    px = project(pc, intr)
+    far_from_cyl = np.min(np.linalg.norm(xyz[:, None, :2] - tops[None, :, :2], axis=2), axis=1) > 0.12
+    ok = ((np.linalg.norm(pc, axis=1) < max_range) & (px[:, 0] > margin) & (px[:, 0] < intr.width - margin)
+          & (px[:, 1] > margin) & (px[:, 1] < intr.height - margin) & far_from_cyl)
+    return np.flatnonzero(ok), xyz, px
+
+
+def test_fast_pixel_grid_equals_geometry_image_rays(scenario):
+    intr = scenario.rig.underwater_intrinsics("VGA")[1]
+    rays = image_rays(intr)
+    xn, yn = undistorted_pixel_grid(intr)
+    assert np.abs(xn - rays[..., 0] / rays[..., 2]).max() * intr.fx < 1e-6
+    assert np.abs(yn - rays[..., 1] / rays[..., 2]).max() * intr.fy < 1e-6
+
+
+def test_coded_target_centroids_lie_on_their_projections(scenario, clean):
+    errors, columns = [], []
+    for pose in _station_poses(scenario):
+        left, right = clean.render(pose)
+        for img, eye_pose, intr in ((left, pose, clean.left_intrinsics),
+                                    (right, pose @ scenario.rig.right_from_left.inverse(), clean.right_intrinsics)):
+            idx, xyz, px = _clear_targets(scenario, eye_pose, intr)
+            for k in idx:
+                c = dot_centroid(img, xyz[k], eye_pose, intr)
+                assert c is not None
+                errors.append(np.linalg.norm(c - px[k]))
+                columns.append(px[k, 0])
+    errors = np.array(errors)
+    assert len(errors) >= 30
+    # several targets across the image: left, middle and right thirds
+    thirds = np.digitize(columns, [672 / 3, 2 * 672 / 3])
+    assert set(thirds) == {0, 1, 2}
+    assert errors.max() < 0.5, f"max centroid error {errors.max():.3f} px"
+    assert np.median(errors) < 0.15
+
+
+def test_both_eyes_agree_after_rectification(scenario, clean):
+    rig = scenario.rig
+    kl, kr = clean.left_intrinsics, clean.right_intrinsics
+    r1, r2, p1, p2, *_ = cv2.stereoRectify(kl.matrix, kl.dist_coeffs, kr.matrix, kr.dist_coeffs, kl.size,
+                                           np.asarray(rig.stereo_rotation, float),
+                                           np.asarray(rig.stereo_translation_m, float).reshape(3, 1), alpha=0)
+    dy = []
+    for pose in _station_poses(scenario, 2):
+        left, right = clean.render(pose)
+        pose_r = pose @ rig.right_from_left.inverse()
+        idx_l, xyz, _ = _clear_targets(scenario, pose, kl)
+        idx_r, _, _ = _clear_targets(scenario, pose_r, kr)
+        for k in np.intersect1d(idx_l, idx_r):
+            cl = dot_centroid(left, xyz[k], pose, kl)
+            cr = dot_centroid(right, xyz[k], pose_r, kr)
+            rl = cv2.undistortPoints(cl.reshape(1, 1, 2), kl.matrix, kl.dist_coeffs, R=r1, P=p1).ravel()
+            rr = cv2.undistortPoints(cr.reshape(1, 1, 2), kr.matrix, kr.dist_coeffs, R=r2, P=p2).ravel()
+            dy.append(rl[1] - rr[1])
+            assert rl[0] > rr[0]  # positive disparity: the point is in front of the rig
+    assert len(dy) >= 10
+    assert np.abs(dy).max() < 0.5
+
+
+def test_cylinders_appear_where_they_project(scenario, clean):
+    bare_world = dataclasses.replace(scenario.world, cylinders=[])
+    bare = StereoRenderer(bare_world, scenario.rig, "VGA", noise=False, backscatter=False)
+    for pose in _station_poses(scenario, 2):
+        with_c, _ = clean.render(pose)
+        without, _ = bare.render(pose)
+        diff = np.abs(with_c.astype(int) - without.astype(int)).max(axis=2) > 3
+        allowed = np.zeros(diff.shape, bool)
+        w2c = pose.inverse()
+        for cyl in scenario.world.cylinders:
+            # outline: points around the top and bottom rims
+            a = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+            rim = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1) * cyl.radius_m
+            pts = np.concatenate([cyl.top_center_world + rim, cyl.base_center_world + rim])
+            px = project(w2c.apply(pts), clean.left_intrinsics)
+            hull = cv2.convexHull(np.round(px).astype(np.int32))
+            mask = np.zeros(diff.shape, np.uint8)
+            cv2.fillConvexPoly(mask, hull, 1)
+            inner = cv2.erode(mask, np.ones((5, 5), np.uint8)) > 0
+            # the cylinder covers its projected silhouette (minus a 2 px rim) ...
+            assert inner.sum() > 20
+            assert diff[inner].mean() > 0.95
+            # ... and the top centre shows the bright top disk
+            u, v = np.round(project(w2c.apply(cyl.top_center_world[None]), clean.left_intrinsics)[0]).astype(int)
+            assert with_c[v, u].mean() > without[v, u].mean()
+            # the faint contact shadow printed around the base (3 cm) may differ too
+            shadow = project(w2c.apply(cyl.base_center_world + rim * (1 + 0.03 / cyl.radius_m)),
+                             clean.left_intrinsics)
+            cv2.fillConvexPoly(mask, cv2.convexHull(np.round(shadow).astype(np.int32)), 1)
+            allowed |= cv2.dilate(mask, np.ones((5, 5), np.uint8)) > 0
+        # nothing changes outside the silhouettes
+        assert not (diff & ~allowed).any()
+
+
+def test_water_reddens_near_and_veils_far(scenario):
+    pose = _station_poses(scenario, 1)[0]
+    clean_bs = StereoRenderer(scenario.world, scenario.rig, "VGA", noise=False, backscatter=True)
+    no_bs = StereoRenderer(scenario.world, scenario.rig, "VGA", noise=False, backscatter=False)
+    img, _ = clean_bs.render(pose)
+    img0, _ = no_bs.render(pose)
+    near, far = img[-60:].reshape(-1, 3).astype(float), img[130:170].reshape(-1, 3).astype(float)
+    # red fades first: the red/blue ratio drops with range
+    assert near[:, 2].mean() / near[:, 0].mean() > 1.15 * far[:, 2].mean() / far[:, 0].mean()
+    # backscatter adds veiling light, most of it far away, and lowers contrast there
+    gain_far = img[130:170].astype(float).mean() - img0[130:170].astype(float).mean()
+    gain_near = img[-60:].astype(float).mean() - img0[-60:].astype(float).mean()
+    assert gain_far > gain_near > 0
+    # blue-green water: the veil is blue/green, not red
+    veil = img[130:170].astype(float).mean(axis=(0, 1)) - img0[130:170].astype(float).mean(axis=(0, 1))
+    assert veil[0] > veil[2] and veil[1] > veil[2]
+
+
+def test_reproducible_with_a_seed(scenario):
+    poses = _station_poses(scenario, 2)
+    a = StereoRenderer(scenario.world, scenario.rig, "VGA", seed=5)
+    b = StereoRenderer(scenario.world, scenario.rig, "VGA", seed=5)
+    c = StereoRenderer(scenario.world, scenario.rig, "VGA", seed=6)
+    for pose in poses:
+        la, ra = a.render(pose)
+        lb, rb = b.render(pose)
+        lc, _ = c.render(pose)
+        assert np.array_equal(la, lb) and np.array_equal(ra, rb)
+        assert not np.array_equal(la, lc)
+    # successive frames have fresh noise; noise is zero-mean, a few DN
+    l1, _ = a.render(poses[0])
+    l2, _ = a.render(poses[0])
+    d = l1.astype(float) - l2.astype(float)
+    assert 1.0 < d.std() < 8.0 and abs(d.mean()) < 0.3
+
+
+def test_motion_blur_smears_along_the_motion(scenario, clean):
+    pose = _station_poses(scenario, 1)[0]
+    still, _ = clean.render(pose)
+    same, _ = clean.render(pose, motion=MotionBlur(exposure_s=0.02))
+    assert np.abs(still.astype(int) - same.astype(int)).max() <= 1
+    # 0.5 m/s along the camera's x for 20 ms: 10 mm of travel, a few pixels of smear
+    v = pose.rotation @ np.array([0.5, 0.0, 0.0])
+    moved, _ = clean.render(pose, motion=MotionBlur(linear_velocity_world=tuple(v), exposure_s=0.02))
+    end, _ = clean.render(pose, motion=Transform(pose.rotation, pose.translation + v * 0.02))
+    g = lambda im, ax: np.abs(np.diff(im.astype(float).mean(axis=2), axis=ax)).mean()
+    assert g(moved, 1) < 0.85 * g(still, 1)  # horizontal detail is smeared
+    assert g(moved, 0) > 0.9 * g(moved, 1) * g(still, 0) / g(still, 1)  # vertical much less
+    assert g(end, 1) < 0.85 * g(still, 1)
+
+
+def test_extra_plane_occludes_the_plate_and_respects_depth(scenario, clean):
+    pose = _station_poses(scenario, 1)[0]
+    tex = np.zeros((100, 100, 3), np.uint8)
+    tex[:] = (0, 0, 255)  # pure red: unmistakable
+    front = Transform(pose.rotation, pose.apply(np.array([-0.1, -0.1, 0.5])))
+    behind = Transform(pose.rotation, pose.apply(np.array([-0.1, -0.1, -0.5])))
+    base, _ = clean.render(pose)
+    shown, _ = clean.render(pose, extra_planes=[TexturedPlane(tex, (0.2, 0.2), front)])
+    hidden, _ = clean.render(pose, extra_planes=[TexturedPlane(tex, (0.2, 0.2), behind)])
+    centre = shown[clean.left_intrinsics.height // 2 - 5:clean.left_intrinsics.height // 2 + 5,
+                   clean.left_intrinsics.width // 2 - 5:clean.left_intrinsics.width // 2 + 5].astype(float)
+    assert centre[..., 2].mean() > 2 * centre[..., 0].mean()
+    assert np.array_equal(hidden, base)
+
+
+def test_bad_arguments_are_refused(scenario, clean):
+    with pytest.raises(ValueError, match="VGA"):
+        StereoRenderer(scenario.world, scenario.rig, "4K")
+    pose = _station_poses(scenario, 1)[0]
+    with pytest.raises(TypeError, match="TexturedPlane"):
+        clean.render(pose, extra_planes=[np.zeros((3, 3))])
+    with pytest.raises(TypeError, match="motion"):
+        clean.render(pose, motion=0.02)
+    with pytest.raises(ValueError, match="uint8"):
+        TexturedPlane(np.zeros((4, 4, 3)), (1.0, 1.0), Transform())
+    with pytest.raises(ValueError, match="size_m"):
+        TexturedPlane(np.zeros((4, 4, 3), np.uint8), (0.0, 1.0), Transform())
+
+
+def test_every_zed_mode_renders(scenario):
+    pose = scenario.camera_to_world(scenario.trajectory.station_intervals()[0][1] + 0.5)
+    for mode, (w, h, _) in ZED_RESOLUTIONS.items():
+        r = StereoRenderer(scenario.world, scenario.rig, mode, seed=1)
+        left, right = r.render(pose)
+        for img in (left, right):
+            assert img.shape == (h, w, 3) and img.dtype == np.uint8
+            assert img.std() > 10
+        assert not np.array_equal(left, right)
+        # the cylinders project at the same place at every resolution (scaled)
+        top = scenario.world.cylinders[0].top_center_world
+        u, v = np.round(r.project(top, pose)[0]).astype(int)
+        assert left[v, u].mean() > np.median(left)
