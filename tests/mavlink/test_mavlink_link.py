@@ -365,3 +365,20 @@ def test_soak_faults_small(scenario):
 @pytest.mark.slow
 def test_soak_faults_long(scenario):
     _soak(scenario, 60.0, drop_every_s=8.0)
+
+
+def test_recording_started_and_stopped_while_running(pair, tmp_path):
+    sim, link, states = pair()
+    assert wait_for(lambda: len(states) >= 3, 3.0)
+    rec = tmp_path / "session" / "telemetry" / "telemetry.tlog"
+    link.start_recording(rec)
+    assert link.recording == rec
+    n0 = len(states)
+    time.sleep(1.2)
+    link.stop_recording()
+    n1 = len(states)
+    assert link.recording is None
+    time.sleep(0.3)
+    replayed = list(replay_states(rec))
+    assert n1 - n0 - 2 <= len(replayed) <= n1 - n0 + 2
+    assert replayed[-1].mode == "MANUAL"  # a vehicle HEARTBEAT (1 Hz) was recorded

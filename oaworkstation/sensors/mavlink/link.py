@@ -103,6 +103,7 @@ class VehicleLink:
         self._decoder = StateDecoder(vehicle_system=vehicle_system)
         self._record_path = Path(record) if record is not None else None
         self._recorder: TlogWriter | None = None
+        self._rec_lock = threading.Lock()
         self._conn: Any = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -158,7 +159,7 @@ class VehicleLink:
         if self._thread is not None:
             return self
         if self._record_path is not None:
-            self._recorder = TlogWriter(self._record_path, append=True)
+            self.start_recording(self._record_path)
         self._stop.clear()
         if self.is_replay:
             path = Path(self.connection)
@@ -200,15 +201,38 @@ class VehicleLink:
             except Exception:
                 pass
             self._conn = None
-        if self._recorder is not None:
-            self._recorder.close()
-            self._recorder = None
+        self.stop_recording()
 
     def __enter__(self) -> "VehicleLink":
         return self.start()
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+    # recording -------------------------------------------------------------------------
+    def start_recording(self, path: str | os.PathLike) -> None:
+        """Append every packet heard and sent to the .tlog ``path`` (until :meth:`stop_recording`)."""
+        writer = TlogWriter(path, append=True)
+        with self._rec_lock:
+            old, self._recorder = self._recorder, writer
+        if old is not None:
+            old.close()
+
+    def stop_recording(self) -> None:
+        with self._rec_lock:
+            old, self._recorder = self._recorder, None
+        if old is not None:
+            old.close()
+
+    @property
+    def recording(self) -> Path | None:
+        rec = self._recorder
+        return rec.path if rec is not None else None
+
+    def _record(self, raw: bytes, time_unix: float) -> None:
+        with self._rec_lock:
+            if self._recorder is not None and raw:
+                self._recorder.write(raw, time_unix)
 
     @property
     def local_address(self) -> tuple[str, int] | None:
@@ -298,7 +322,7 @@ class VehicleLink:
             return
         self._packets += 1
         if self._recorder is not None:
-            self._recorder.write(msg.get_msgbuf(), time_unix)
+            self._record(msg.get_msgbuf(), time_unix)
         dec = self._decoder
         with self._state_lock:
             snapshot = dec.feed(msg, time_unix)
@@ -443,7 +467,7 @@ class VehicleLink:
             except OSError:  # UDP: no peer yet; the next heartbeat tries again
                 return
             if self._recorder is not None:
-                self._recorder.write(msg.get_msgbuf())
+                self._record(msg.get_msgbuf(), time.time())
 
     def _target(self) -> tuple[int, int]:
         if not self._decoder.locked:
