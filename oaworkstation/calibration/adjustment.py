@@ -73,6 +73,7 @@ class CalibrationOptions:
     reject_outliers: bool = True
     critical_w: float = 3.29  # Baarda, alpha = 0.001 two-sided
     max_rejections: int | None = None  # None: up to 20 % of the observations
+    batch_threshold: int = 1000  # above this many observations, one rejection per frame and round
     chi2_alpha: float = 0.05  # two-sided global test of the variance factor
     initial: Sequence[float] | dict | None = None  # 7 values in PARAMETER_NAMES order (degrees) or a dict
     multi_start: bool = True
@@ -346,21 +347,25 @@ def _normals(pb: _Problem, g: np.ndarray, u: np.ndarray, e, free_g: np.ndarray,
     return _Normals(n_gg, n_gl, n_ll, b_g, b_l, a, b)
 
 
-def _solve_step(nm: _Normals, mu: float) -> tuple[np.ndarray, np.ndarray]:
+def _solve_step(nm: _Normals, mu: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Damped step (N + mu diag N) dx = b by reduction onto the 7 parameters; also the predicted reduction."""
     n_ll = nm.n_ll.copy()
     n_gg = nm.n_gg.copy()
-    if mu > 0:
-        idx = np.arange(3)
-        n_ll[:, idx, idx] *= 1.0 + mu
-        d = np.arange(7)
-        n_gg[d, d] *= 1.0 + mu
+    idx = np.arange(3)
+    d = np.arange(7)
+    dl = nm.n_ll[:, idx, idx] * mu
+    dgg = nm.n_gg[d, d] * mu
+    n_ll[:, idx, idx] += dl
+    n_gg[d, d] += dgg
     inv_ll = np.linalg.inv(n_ll)
     k = np.einsum("nij,njk->nik", nm.n_gl, inv_ll)  # N_gl N_ll^-1
     s = n_gg - np.einsum("nij,nkj->ik", k, nm.n_gl)
     rhs = nm.b_g - np.einsum("nij,nj->i", k, nm.b_l)
     dg = np.linalg.solve(s, rhs)
     du = np.einsum("nij,nj->ni", inv_ll, nm.b_l - np.einsum("nji,j->ni", nm.n_gl, dg))
-    return dg, du
+    # reduction of e'Pe predicted by the linear model: dx'(b + mu D dx) (times 1: cost is e'Pe, b = J'Pe)
+    pred = float(dg @ (nm.b_g + dgg * dg) + np.sum(du * (nm.b_l + dl * du)))
+    return dg, du, pred
 
 
 def _elevations_from(pb: _Problem, g: np.ndarray) -> np.ndarray:
@@ -381,7 +386,8 @@ class _Fit:
 
 
 def _levenberg_marquardt(pb: _Problem, g0: np.ndarray, u0: np.ndarray, free_g: np.ndarray, half_ap: float | None,
-                         max_iter: int, fixed_el: np.ndarray | None = None) -> _Fit:
+                         max_iter: int, fixed_el: np.ndarray | None = None, mu0: float = 1e-3) -> _Fit:
+    """Levenberg-Marquardt with Nielsen's damping update and an active set for the elevation bounds."""
     g, u = g0.copy(), u0.copy()
     if half_ap is not None:
         u[:, 2] = np.clip(u[:, 2], -half_ap, half_ap)
@@ -390,51 +396,49 @@ def _levenberg_marquardt(pb: _Problem, g0: np.ndarray, u0: np.ndarray, free_g: n
         fixed |= np.abs(u[:, 2]) >= half_ap
     e = pb.misclosure(g, u)
     cost = pb.cost(e)
-    mu = 1e-4
+    mu, nu = mu0, 2.0
     converged = False
     it = 0
+    nm = None
     for it in range(1, max_iter + 1):
-        nm = _normals(pb, g, u, e, free_g, fixed)
-        if half_ap is not None and fixed.any():
-            # release elevations held at the edge whose gradient points back inside
-            grad = nm.b_l[:, 2]  # recomputed below without the fixing
-            _, b_free = pb.jacobians(g, u)
-            wb = np.einsum("nij,nj->ni", pb.w_xyz, e[2])
-            grad = np.einsum("ni,ni->n", b_free[:, :, 2], wb)  # -d(cost/2)/d(delta)
-            release = fixed & (np.sign(u[:, 2]) * grad < 0)
-            if release.any():
-                fixed &= ~release
-                nm = _normals(pb, g, u, e, free_g, fixed)
-        accepted = False
-        for _ in range(30):
-            dg, du = _solve_step(nm, mu)
-            g_new, u_new = g + dg, u + du
-            new_fixed = fixed.copy()
-            if half_ap is not None:
-                out = np.abs(u_new[:, 2]) > half_ap
-                u_new[:, 2] = np.clip(u_new[:, 2], -half_ap, half_ap)
-                new_fixed |= out
-            if g_new[6] <= 0:
-                mu *= 10.0
-                continue
-            e_new = pb.misclosure(g_new, u_new)
-            cost_new = pb.cost(e_new)
-            if cost_new <= cost * (1 + 1e-12) + 1e-300:
-                accepted = True
+        if nm is None:
+            if half_ap is not None and fixed.any():
+                # release elevations held at the edge whose gradient points back inside
+                _, b_free = pb.jacobians(g, u)
+                wb = np.einsum("nij,nj->ni", pb.w_xyz, e[2])
+                grad = np.einsum("ni,ni->n", b_free[:, :, 2], wb)  # -d(cost/2)/d(delta)
+                fixed &= ~(np.sign(u[:, 2]) * grad < 0)
+            nm = _normals(pb, g, u, e, free_g, fixed)
+        dg, du, pred = _solve_step(nm, mu)
+        g_new, u_new = g + dg, u + du
+        new_fixed = fixed.copy()
+        if half_ap is not None:
+            out = np.abs(u_new[:, 2]) > half_ap
+            u_new[:, 2] = np.clip(u_new[:, 2], -half_ap, half_ap)
+            new_fixed |= out
+        if g_new[6] <= 0:
+            mu, nu = mu * nu, nu * 2
+            continue
+        e_new = pb.misclosure(g_new, u_new)
+        cost_new = pb.cost(e_new)
+        gain = (cost - cost_new) / pred if pred > 0 else -1.0
+        step_small = (np.max(np.abs(dg[:3])) < 1e-9 and np.max(np.abs(dg[3:])) < 1e-9
+                      and np.max(np.abs(du)) < 1e-9)
+        if cost_new <= cost:
+            rel = (cost - cost_new) / max(cost, 1e-300)
+            g, u, e, fixed, cost = g_new, u_new, e_new, new_fixed, cost_new
+            nm = None
+            if gain > 0:
+                mu *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
+                nu = 2.0
+            if step_small or (rel < 1e-11 and mu < 1e-3):
+                converged = True
                 break
-            mu *= 10.0
-        if not accepted:
-            converged = True  # no descent direction left at machine precision
-            break
-        small = (np.max(np.abs(dg[:3])) < 1e-10 and np.max(np.abs(dg[3:])) < 1e-11
-                 and np.max(np.abs(du)) < 1e-10)
-        rel = (cost - cost_new) / max(cost, 1e-300)
-        g, u, e, fixed = g_new, u_new, e_new, new_fixed
-        cost = cost_new
-        mu = max(mu / 10.0, 1e-12)
-        if small or (rel < 1e-14 and mu < 1e-6):
-            converged = True
-            break
+        else:
+            if step_small or mu > 1e12:
+                converged = True  # no descent left at machine precision
+                break
+            mu, nu = mu * nu, nu * 2
     return _Fit(g, u, fixed, cost, it, converged)
 
 
@@ -492,7 +496,8 @@ def _fit(pb: _Problem, options: CalibrationOptions, warm: _Fit | None = None) ->
         if u0 is None:
             u0 = np.stack([pb.rho, pb.alpha, _elevations_from(pb, g0)], axis=1)
         f = _levenberg_marquardt(pb, g0, u0, free_g, half_ap, options.max_iterations,
-                                 warm.fixed_el if warm is not None else None)
+                                 warm.fixed_el if warm is not None else None,
+                                 mu0=1e-6 if warm is not None else 1e-3)
         if best is None or f.cost < best.cost * (1 - 1e-9):
             best = f
 
@@ -502,7 +507,8 @@ def _fit(pb: _Problem, options: CalibrationOptions, warm: _Fit | None = None) ->
         # closed-form starts; more elevation guesses only when the fit is poor (a wrong basin)
         run(_closed_form_start(pb, 0.0, half_ap, options.fix_scale), None)
         dof = max(2 * pb.n - options.n_parameters, 1)
-        if options.multi_start and best.cost > _stats.chi2.ppf(0.999, dof):
+        # a wrong basin misfits by centimetres (s0 >> 1); one gross error alone does not trigger this
+        if options.multi_start and best.cost > 25.0 * dof:
             h = half_ap if half_ap is not None else math.radians(10.0)
             for d0 in (0.5 * h, -0.5 * h):
                 run(_closed_form_start(pb, d0, half_ap, options.fix_scale), None)
@@ -543,19 +549,19 @@ def _statistics(pb: _Problem, fit: _Fit, options: CalibrationOptions) -> _Stats:
     q_gg[~free_g, :] = 0.0
     q_gg[:, ~free_g] = 0.0
     q_gl = -np.einsum("ij,njk->nik", q_gg, k)  # (n, 7, 3)
-    q_ll = inv_ll + np.einsum("nji,jk,nkl->nil", k, q_gg, k)  # (n, 3, 3)
+    kt = np.swapaxes(k, 1, 2)  # (n, 3, 7)
+    q_ll = inv_ll + kt @ q_gg @ k  # (n, 3, 3)
     n = pb.n
-    # full 5 x 10 Jacobian rows of each observation: [A | B]
+    # full 5 x 10 Jacobian rows of each observation: [A | B]; J Q J' = C Q_gg C' + B N_ll^-1 B'
+    # with C = A - B N_ll^-1 N_lg (the parameters' influence after the local unknowns adapt)
     a5 = np.zeros((n, 5, 7))
     a5[:, 2:, :] = nm.a
     b5 = np.zeros((n, 5, 3))
     b5[:, 0, 0] = 1.0
     b5[:, 1, 1] = 1.0
     b5[:, 2:, :] = nm.b
-    q_hat = (np.einsum("nij,jk,nlk->nil", a5, q_gg, a5)
-             + np.einsum("nij,njk,nlk->nil", a5, q_gl, b5)
-             + np.einsum("nij,nkj,nlk->nil", b5, q_gl, a5)
-             + np.einsum("nij,njk,nlk->nil", b5, q_ll, b5))
+    c5 = a5 - b5 @ kt
+    q_hat = c5 @ q_gg @ np.swapaxes(c5, 1, 2) + b5 @ inv_ll @ np.swapaxes(b5, 1, 2)
     q_l = np.zeros((n, 5, 5))
     q_l[:, 0, 0] = pb.s_r ** 2
     q_l[:, 1, 1] = pb.s_a ** 2
@@ -565,11 +571,11 @@ def _statistics(pb: _Problem, fit: _Fit, options: CalibrationOptions) -> _Stats:
     p[:, 1, 1] = pb.p_a
     p[:, 2:, 2:] = pb.w_xyz
     q_vv = q_l - q_hat
-    redundancy = np.einsum("nij,nji->ni", q_vv, p)
+    redundancy = np.einsum("nii->ni", q_vv @ p)
     er, ea, e3 = e
     v = np.concatenate([-er[:, None], -ea[:, None], -e3], axis=1)  # v = adjusted - observed
     pv = np.einsum("nij,nj->ni", p, v)
-    denom = np.einsum("nij,njk,nki->ni", p, q_vv, p)
+    denom = np.einsum("nii->ni", p @ q_vv @ p)
     ok = denom > 1e-10 * np.einsum("nii->ni", p)
     w = np.where(ok, pv / np.sqrt(np.where(ok, denom, 1.0)), 0.0)
     n_free = int(free_g.sum())
@@ -607,37 +613,63 @@ def solve(observations: ObservationSet, options: CalibrationOptions | None = Non
     fit = _fit(full, options)
     total_iter = fit.iterations
     stats = _statistics(full, fit, options)
+    frames_all = np.array([str(o.frame) for o in rows])
+    round_no = 0
     while options.reject_outliers:
         idx_used = np.flatnonzero(keep)
         score = np.max(np.abs(stats.w), axis=1)
-        worst = int(np.argmax(score))
-        if score[worst] <= options.critical_w:
+        order = np.argsort(-score)
+        if score[order[0]] <= options.critical_w:
             break
-        row = int(idx_used[worst])
-        comp = int(np.argmax(np.abs(stats.w[worst])))
-        o = rows[row]
-        trial = keep.copy()
-        trial[row] = False
-        n_left = int(trial.sum())
-        enough = (len(set(targets[trial])) >= MIN_TARGETS and 2 * n_left - n_par >= 1)
-        if len(rejections) >= max_rej or not enough:
-            why = ("the rejection limit of %d is reached" % max_rej if enough
-                   else "too few observations would remain")
-            warnings.append(f"frame {o.frame}, target {o.target} fails the w-test ({stats.w[worst, comp]:+.2f} on "
-                            f"{COMPONENTS[comp]}) but was kept: {why}; check it by hand")
+        if len(idx_used) > options.batch_threshold:
+            # Large sets: the worst failing observation of every frame in one round. Residuals of
+            # different frames are correlated only through the 7 parameters, which one rejection
+            # among thousands moves by O(1/n); rows of one frame are still rejected one at a time.
+            picked, seen_frames = [], set()
+            for k in order:
+                if score[k] <= options.critical_w:
+                    break
+                f = frames_all[idx_used[k]]
+                if f not in seen_frames:
+                    seen_frames.add(f)
+                    picked.append(int(k))
+        else:
+            picked = [int(order[0])]
+        round_no += 1
+        stop = False
+        removed = []
+        for worst in picked:
+            row = int(idx_used[worst])
+            comp = int(np.argmax(np.abs(stats.w[worst])))
+            o = rows[row]
+            trial = keep.copy()
+            trial[row] = False
+            n_left = int(trial.sum())
+            enough = (len(set(targets[trial])) >= MIN_TARGETS and 2 * n_left - n_par >= 1)
+            if len(rejections) >= max_rej or not enough:
+                why = ("the rejection limit of %d is reached" % max_rej if enough
+                       else "too few observations would remain")
+                warnings.append(f"frame {o.frame}, target {o.target} fails the w-test ({stats.w[worst, comp]:+.2f} "
+                                f"on {COMPONENTS[comp]}) but was kept: {why}; check it by hand")
+                stop = True
+                break
+            res = [stats.v_r[worst], math.degrees(stats.v_a[worst]), *stats.v_xyz[worst]][comp]
+            rejections.append(Rejection(round_no, o.frame, o.target, COMPONENTS[comp],
+                                        float(stats.w[worst, comp]), float(res), "deg" if comp == 1 else "m"))
+            rejected_w[row] = stats.w[worst].copy()
+            keep = trial
+            removed.append(worst)
+        if not removed:
             break
-        res = [stats.v_r[worst], math.degrees(stats.v_a[worst]), *stats.v_xyz[worst]][comp]
-        rejections.append(Rejection(len(rejections) + 1, o.frame, o.target, COMPONENTS[comp],
-                                    float(stats.w[worst, comp]), float(res), "deg" if comp == 1 else "m"))
-        rejected_w[row] = stats.w[worst].copy()
-        keep = trial
         pb = full.subset(keep)
         mask_in_used = np.ones(len(idx_used), bool)
-        mask_in_used[worst] = False
+        mask_in_used[removed] = False
         warm = _Fit(fit.g, fit.u[mask_in_used], fit.fixed_el[mask_in_used], fit.cost, 0, False)
         fit = _fit(pb, options, warm=warm)
         total_iter += fit.iterations
         stats = _statistics(pb, fit, options)
+        if stop:
+            break
     pb = full.subset(keep)
     return _assemble(observations, options, full, pb, keep, fit, stats, rejections, rejected_w, warnings, total_iter)
 
@@ -665,11 +697,8 @@ def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _
     p_s = (full.xyz - fit.g[:3]) @ r / fit.g[6]
     rho_hat, az_hat, _ = sonar_to_polar(p_s)
     used_pos = {int(i): k for k, i in enumerate(np.flatnonzero(keep))}
-    round_of = {}
-    for rj in rejections:
-        for i, o in enumerate(observations.observations):
-            if o.frame == rj.frame and o.target == rj.target:
-                round_of[i] = rj.round
+    round_by_key = {(rj.frame, rj.target): rj.round for rj in rejections}
+    round_of = {i: round_by_key[o.key] for i, o in enumerate(observations.observations) if o.key in round_by_key}
     results: list[ObservationResult] = []
     for i, o in enumerate(observations.observations):
         if i in used_pos:

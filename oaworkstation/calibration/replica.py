@@ -165,9 +165,30 @@ def make_replica(seed: int, n_views: int = 4, layout: str = "paper", *, sigma_ra
                    gross_error_component if gross_error_sigmas else None)
 
 
-def make_large_replica(seed: int, n_observations: int, **kwargs) -> Replica:
-    """Many observations cheaply: stations are drawn in batches of the spread layout."""
-    n_views = math.ceil(n_observations / 5)
-    rep = make_replica(seed, n_views=n_views, layout="spread", **kwargs)
-    rep.observations.observations = rep.observations.observations[:n_observations]
-    return rep
+def make_large_replica(seed: int, n_observations: int, n_stations: int = 100, *, sigma_range_m: float = 0.004,
+                       sigma_azimuth_deg: float = 0.3, sigma_xyz_m: float = 0.003) -> Replica:
+    """Many observations cheaply: n_stations spread stations, each revisited with fresh noise.
+
+    Every revisit is its own frame (frame ids 1..), as a long recording would give.
+    """
+    rng = np.random.default_rng(seed)
+    rig, world = Rig(), make_pool_world(0)
+    ids, tops = world.cylinder_array()
+    poses = station_poses(rng, n_stations, "spread", world, rig)
+    s2c_inv = rig.sonar_to_camera.inverse()
+    p_c = np.stack([c2w.inverse().apply(tops) for c2w in poses])  # (S, T, 3)
+    rho, az, _ = sonar_to_polar(s2c_inv.apply(p_c.reshape(-1, 3)))
+    n_t = len(ids)
+    n_views = math.ceil(n_observations / n_t)
+    station = np.arange(n_views) % n_stations
+    idx = (station[:, None] * n_t + np.arange(n_t)[None, :]).reshape(-1)[:n_observations]
+    frames = (np.repeat(np.arange(n_views), n_t)[:n_observations] + 1)
+    targets = np.tile(ids, n_views)[:n_observations]
+    r_obs = rho[idx] + rng.normal(0, sigma_range_m, idx.size)
+    a_obs = np.degrees(az[idx]) + rng.normal(0, sigma_azimuth_deg, idx.size)
+    xyz = p_c.reshape(-1, 3)[idx] + rng.normal(0, sigma_xyz_m, (idx.size, 3))
+    rows = [Observation(int(f), int(t), float(r), float(a), (float(x[0]), float(x[1]), float(x[2])))
+            for f, t, r, a, x in zip(frames, targets, r_obs, a_obs, xyz)]
+    obs = ObservationSet(rows, source=f"large replica (seed {seed}, {n_observations} observations)",
+                         vertical_aperture_deg=20.0)
+    return Replica(obs, truth_vector(rig), poses)
