@@ -83,7 +83,7 @@ class StereoSessionWriter:
 
     def __init__(self, session_root: str | Path, *, jpeg_quality: int = 90, threads: int = 2,
                  queue_frames: int = 256, policy: str = "drop-newest", sensor_dir: str = STEREO_DIR,
-                 fsync: bool = False, camera: dict | None = None):
+                 fsync: bool = False, camera: dict | None = None, queue_mb: float | None = 1024.0):
         if not 1 <= int(jpeg_quality) <= 100:
             raise ValueError(f"jpeg_quality must be 1..100, got {jpeg_quality}")
         self.root = Path(session_root)
@@ -104,14 +104,16 @@ class StereoSessionWriter:
         self._closed = False
         self._pool: WriterPool[StereoFrame] = WriterPool(
             self._write_pair, threads=threads, queue_size=queue_frames, policy=policy,
-            on_done=self._append_index, on_error=self._failed, on_drop=self._dropped, name="stereo-writer")
+            on_done=self._append_index, on_error=self._failed, on_drop=self._dropped, name="stereo-writer",
+            cost=lambda f: f.left.nbytes + f.right.nbytes, max_cost=None if queue_mb is None else queue_mb * 2**20)
 
     @classmethod
     def from_settings(cls, session_root: str | Path, settings, camera: dict | None = None) -> "StereoSessionWriter":
         """A writer configured by the ``recording.*`` settings (recording/params.py)."""
         return cls(session_root, jpeg_quality=settings["recording.jpeg_quality"],
                    threads=settings["recording.writer_threads"], queue_frames=settings["recording.queue_frames"],
-                   policy=settings["recording.drop_policy"], fsync=settings["recording.fsync"], camera=camera)
+                   policy=settings["recording.drop_policy"], fsync=settings["recording.fsync"], camera=camera,
+                   queue_mb=settings["recording.queue_mb"])
 
     @property
     def sensor_dir(self) -> str:

@@ -30,14 +30,19 @@ class WriterPool(Generic[T]):
     def __init__(self, work: Callable[[T], Any], *, threads: int = 2, queue_size: int = 256,
                  policy: str = "drop-newest", on_done: Callable[[T, Any], None] | None = None,
                  on_error: Callable[[T, BaseException], None] | None = None,
-                 on_drop: Callable[[T], None] | None = None, name: str = "writer"):
+                 on_drop: Callable[[T], None] | None = None, name: str = "writer",
+                 cost: Callable[[T], float] | None = None, max_cost: float | None = None):
         if policy not in POLICIES:
             raise ValueError(f"drop policy {policy!r} is not one of {', '.join(POLICIES)}")
         if threads < 1 or queue_size < 1:
             raise ValueError("threads and queue_size must be >= 1")
         self._work, self._on_done, self._on_error, self._on_drop = work, on_done, on_error, on_drop
         self.policy, self.queue_size = policy, int(queue_size)
-        self._queue: deque[T] = deque()
+        # Optional second bound, e.g. bytes of queued images: full when either bound is reached
+        # (an item larger than max_cost alone is still accepted into an empty queue).
+        self._cost, self.max_cost = cost, max_cost
+        self._queued_cost = 0.0
+        self._queue: deque[tuple[T, float]] = deque()
         self._cond = threading.Condition()
         self._closed = False
         self._busy = 0
@@ -52,39 +57,48 @@ class WriterPool(Generic[T]):
     # producer side -----------------------------------------------------------
     def submit(self, item: T, timeout: float | None = None) -> bool:
         """Queue one item; False when the drop policy refused it (counted)."""
-        dropped: T | None = None
+        dropped_items: list[T] = []
         refused = False
         with self._cond:
             if self._closed:
                 raise RuntimeError("writer pool is closed")
             self.submitted += 1
-            if len(self._queue) >= self.queue_size:
+            c = float(self._cost(item)) if self._cost is not None else 0.0
+            if self._full(c):
                 if self.policy == "drop-newest":
                     self.dropped += 1
                     refused = True
                 elif self.policy == "drop-oldest":
-                    dropped = self._queue.popleft()
-                    self.dropped += 1
+                    while self._queue and self._full(c):
+                        old, oc = self._queue.popleft()
+                        self._queued_cost -= oc
+                        self.dropped += 1
+                        dropped_items.append(old)
                 else:
                     end = None if timeout is None else time.monotonic() + timeout
-                    while len(self._queue) >= self.queue_size and not self._closed:
+                    while self._full(c) and not self._closed:
                         left = None if end is None else end - time.monotonic()
                         if left is not None and left <= 0:
                             break
                         self._cond.wait(left)
-                    if len(self._queue) >= self.queue_size:
+                    if self._full(c):
                         self.dropped += 1
                         refused = True
             if not refused:
-                self._queue.append(item)
+                self._queue.append((item, c))
+                self._queued_cost += c
                 self.max_queued = max(self.max_queued, len(self._queue))
                 self._cond.notify_all()
         if self._on_drop is not None:
-            if refused:
-                self._on_drop(item)
-            elif dropped is not None:
-                self._on_drop(dropped)
+            for d in ([item] if refused else dropped_items):
+                self._on_drop(d)
         return not refused
+
+    def _full(self, incoming_cost: float) -> bool:
+        if len(self._queue) >= self.queue_size:
+            return True
+        return (self.max_cost is not None and bool(self._queue)
+                and self._queued_cost + incoming_cost > self.max_cost)
 
     @property
     def queued(self) -> int:
@@ -96,6 +110,7 @@ class WriterPool(Generic[T]):
             return {"submitted": self.submitted, "completed": self.completed, "dropped": self.dropped,
                     "failed": self.failed, "queued": len(self._queue), "in_progress": self._busy,
                     "max_queued": self.max_queued, "queue_size": self.queue_size, "policy": self.policy,
+                    "queued_cost": self._queued_cost, "max_cost": self.max_cost,
                     "threads": len(self._threads), "busy_s": round(self.busy_s, 6)}
 
     def flush(self, timeout: float | None = None) -> bool:
@@ -127,7 +142,8 @@ class WriterPool(Generic[T]):
                     self._cond.wait()
                 if not self._queue:
                     return
-                item = self._queue.popleft()
+                item, c = self._queue.popleft()
+                self._queued_cost -= c
                 self._busy += 1
                 self._cond.notify_all()
             t0 = time.perf_counter()

@@ -83,3 +83,19 @@ def test_bad_arguments():
         WriterPool(lambda x: x, policy="lossy")
     with pytest.raises(ValueError):
         WriterPool(lambda x: x, threads=0)
+
+
+def test_cost_bound_applies_with_the_count_bound():
+    gate = threading.Event()
+    pool = WriterPool(lambda item: gate.wait(5), threads=1, queue_size=100, policy="drop-oldest",
+                      cost=lambda item: item[1], max_cost=10.0)
+    pool.submit(("busy", 1.0))
+    time.sleep(0.05)
+    for name in "abc":
+        assert pool.submit((name, 4.0))
+    stats = pool.stats()
+    assert stats["dropped"] == 1 and stats["queued"] == 2 and stats["queued_cost"] == 8.0
+    assert pool.submit(("huge", 50.0))  # larger than the bound: evicts everything, then fits alone
+    assert pool.stats()["queued"] == 1 and pool.stats()["dropped"] == 3
+    gate.set()
+    assert pool.close()["completed"] == 2
