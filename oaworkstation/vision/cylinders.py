@@ -159,14 +159,16 @@ def refine_ellipse(image: np.ndarray, center: tuple[float, float], size_px: floa
 
 def detect_cylinder_tops(image: np.ndarray, *, min_major_px: float = 8.0, max_major_px: float = 110.0,
                          min_contrast: float = 25.0, min_axis_ratio: float = 0.15, max_interior_std: float = 9.0,
-                         min_surround_ratio: float = 0.4, max_candidates: int = 40) -> list[Ellipse]:
+                         min_surround_ratio: float = 0.4, max_refine: int = 16,
+                         max_candidates: int = 40) -> list[Ellipse]:
     """Bright, solid, uniform ellipses (cylinder tops) in one image, largest first.
 
     Candidates are maximally stable bright regions (MSER): the top face is a
     plateau with a sharp rim, stable over many thresholds. A region is kept when
     it is elliptical and solid (a coded target's white ring is not), its inside
     is uniform (the plate's bright blotches are textured), and it stands out from
-    its surroundings; the survivors are refined to sub-pixel ellipses.
+    its surroundings; the ``max_refine`` largest survivors are refined to
+    sub-pixel ellipses (the tops are the largest solid bright blobs in view).
     """
     import cv2
 
@@ -176,48 +178,51 @@ def detect_cylinder_tops(image: np.ndarray, *, min_major_px: float = 8.0, max_ma
     mser = cv2.MSER_create(5, min_area, max_area, 0.25, 0.2)
     regions, _ = mser.detectRegions(gray)
     h, w = gray.shape
+    g32 = gray.astype(np.float32)
     scored = []
     for reg in regions:
-        if len(reg) < min_area:
+        n = len(reg)
+        if n < min_area:
             continue
-        x0, y0 = reg.min(axis=0)
-        x1, y1 = reg.max(axis=0)
-        if x0 <= 1 or y0 <= 1 or x1 >= w - 2 or y1 >= h - 2:
+        xy = reg.astype(np.float64)
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        if lo[0] <= 1 or lo[1] <= 1 or hi[0] >= w - 2 or hi[1] >= h - 2:
             continue
-        mask = np.zeros((y1 - y0 + 3, x1 - x0 + 3), np.uint8)
-        mask[reg[:, 1] - y0 + 1, reg[:, 0] - x0 + 1] = 1
-        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        c = max(contours, key=len)
-        if len(c) < 8:
+        ext = hi - lo + 1
+        if max(ext) > max_major_px or max(ext) < 0.7 * min_major_px:
             continue
-        (ex, ey), (a1, a2), ang_fit = cv2.fitEllipse(c.astype(np.float32))
-        major, minor = max(a1, a2), min(a1, a2)
-        ang_major = ang_fit if a1 >= a2 else ang_fit + 90.0
-        if not (min_major_px <= major <= max_major_px) or minor / major < min_axis_ratio:
+        vals = g32[reg[:, 1], reg[:, 0]]
+        if float(vals.std()) > max_interior_std:  # the plate's bright blotches are textured
             continue
-        fill = len(reg) / (np.pi * major * minor / 4)
-        hull = cv2.convexHull(c)
-        solidity = cv2.contourArea(c) / max(cv2.contourArea(hull), 1.0)
-        if not (0.8 < fill < 1.25) or solidity < 0.9:
+        centre = xy.mean(axis=0)
+        cov = np.cov(xy.T) + np.eye(2) / 12.0
+        ev, evec = np.linalg.eigh(cov)
+        major, minor = 4 * np.sqrt(ev[1]), 4 * np.sqrt(ev[0])
+        if minor / major < min_axis_ratio or not (min_major_px <= major <= max_major_px):
             continue
-        inner = cv2.erode(mask, np.ones((3, 3), np.uint8))
-        vals = gray[y0 - 1:y1 + 2, x0 - 1:x1 + 2][inner > 0]
-        if vals.size < 6 or float(np.std(vals)) > max_interior_std:
+        fill = n / (np.pi * major * minor / 4)  # a ring's moments make it look bigger than it is
+        if not 0.8 < fill < 1.2:
             continue
-        scored.append((len(reg), (x0 + ex - 1, y0 + ey - 1), major, minor, ang_major))
-    # nested MSERs of one top: keep the largest (the whole face), refine it
+        ang = float(np.degrees(np.arctan2(evec[1, 1], evec[0, 1])))
+        scored.append((n, centre, major, minor, ang))
+    # nested MSERs of one top: keep the largest (the whole face)
     scored.sort(key=lambda t: -t[0])
+    kept: list[tuple] = []
+    for item in scored:
+        if any(np.hypot(*(item[1] - k[1])) < 0.4 * k[2] for k in kept):
+            continue
+        kept.append(item)
     out: list[Ellipse] = []
-    for _, centre, major, minor, ang in scored:
-        if any(np.hypot(centre[0] - o.center[0], centre[1] - o.center[1]) < 0.5 * o.major_px for o in out):
-            continue
-        ell = refine_ellipse(gray, centre, major, initial=(major, minor, ang))
-        if ell is None or ell.contrast < min_contrast or ell.fill < 0.7 or ell.axis_ratio < min_axis_ratio:
-            continue
+    for _, centre, major, minor, ang in kept[:max_refine]:
+        rough = Ellipse((float(centre[0]), float(centre[1])), float(major), float(minor), ang)
         # the targets stand on the plate: mid-grey around them, while a coded target's
         # white dot or ring sits on a black disk (surroundings far darker than the top)
-        top_level = ell.contrast + _surround(gray, ell)
-        if _surround(gray, ell) < min_surround_ratio * top_level:
+        core = float(np.median(g32[max(int(centre[1]) - 1, 0):int(centre[1]) + 2,
+                                   max(int(centre[0]) - 1, 0):int(centre[0]) + 2]))
+        if _surround(g32, rough) < min_surround_ratio * core:
+            continue
+        ell = refine_ellipse(gray, (float(centre[0]), float(centre[1])), major, initial=(major, minor, ang))
+        if ell is None or ell.contrast < min_contrast or ell.fill < 0.7 or ell.axis_ratio < min_axis_ratio:
             continue
         if abs(ell.major_px / major - 1) > 0.35:
             continue
@@ -237,7 +242,7 @@ def _surround(gray: np.ndarray, ell: Ellipse) -> float:
     s = np.array([1.25, 1.4, 1.6])
     px = ell.center[0] + r[:, None] * s[None] * np.cos(theta)[:, None]
     py = ell.center[1] + r[:, None] * s[None] * np.sin(theta)[:, None]
-    vals = cv2.remap(gray.astype(np.float32), px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR,
+    vals = cv2.remap(np.asarray(gray, np.float32), px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE)
     return float(np.median(vals))
 

@@ -106,14 +106,23 @@ def triangulate_target(target: int, observations: list[TargetObservation], left:
     if not np.all(np.isfinite(x)):
         raise SurveyError(f"target {target}: the rays do not intersect (all views alike?)")
 
+    offsets = np.zeros((len(observations), 2))
+
+    def update_offsets(point: np.ndarray) -> None:
+        """Ellipse centre minus projected disk centre per view: varies slowly with the point,
+        so it is refreshed between Gauss-Newton rounds, not inside them."""
+        if not model_disk:
+            return
+        for i, o in enumerate(observations):
+            ell = projected_disk_center(point, normal_world, radius_m, poses[i], intr[o.eye])
+            ctr = project(poses[i].apply(point)[None], intr[o.eye])[0]
+            offsets[i] = ell - ctr if np.all(np.isfinite(ell)) else 0.0
+
     def predict(point: np.ndarray, idx: np.ndarray) -> np.ndarray:
         out = np.empty((len(idx), 2))
         for k, i in enumerate(idx):
             o = observations[i]
-            if model_disk:
-                out[k] = projected_disk_center(point, normal_world, radius_m, poses[i], intr[o.eye])
-            else:
-                out[k] = project(poses[i].apply(point)[None], intr[o.eye])[0]
+            out[k] = project(poses[i].apply(point)[None], intr[o.eye])[0] + offsets[i]
         return out
 
     active = np.ones(len(observations), dtype=bool)
@@ -124,7 +133,9 @@ def triangulate_target(target: int, observations: list[TargetObservation], left:
         idx = np.flatnonzero(active)
         if len({observations[i].frame for i in idx}) < 1 or len(idx) < 2:
             raise SurveyError(f"target {target}: too few consistent image marks")
-        for _ in range(max_iterations):
+        for it in range(max_iterations):
+            if it < 3:
+                update_offsets(x)
             p0 = predict(x, idx)
             r = ((obs_px[idx] - p0) / sig[idx, None]).reshape(-1)
             jac = np.empty((len(r), 3))

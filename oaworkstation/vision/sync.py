@@ -55,8 +55,8 @@ class StillnessThresholds:
     rate_deg_s: float = 0.5  # roll/pitch/yaw rate
     depth_rate_m_s: float = 0.01
     image_motion: float = 1.0  # mean absolute grey-level change of blurred, downscaled frames
-    window_s: float = 1.0  # the vehicle must be still over +-window/2 around a sample
-    min_station_s: float = 2.0  # shorter still intervals are not stations
+    window_s: float = 0.6  # the vehicle must be still over +-window/2 around a sample
+    min_station_s: float = 1.0  # shorter still intervals are not stations
 
 
 def _rate(times: np.ndarray, values: np.ndarray) -> np.ndarray:

@@ -1,0 +1,541 @@
+"""The calibration session pipeline: session -> pairs -> marks -> target 3D -> observations.
+
+Steps (architecture.md, "Data flow (calibration)"; issue parts 2 to 4):
+1. Synchronised pairs: each stereo frame with the nearest sonar ping by host
+   stamp (tolerance 50 ms), by default only where the vehicle is still (from
+   telemetry and image motion), one or a few pairs per station.
+2. Marks: the session's marks.json when it has marks; otherwise automatic
+   candidates in both sensors (cylinder tops in the images, cylinder echoes in
+   the sonar) with proposed target ids, saved to marks.json for the operator.
+3. Target world coordinates from every stereo view where a target is marked,
+   with the camera poses of the survey: the simulator's ground truth in
+   simulated sessions, else the ZED SDK pose in the frames' EXIF metadata;
+   with covariance (vision/survey.py).
+4. Per synchronised frame: the target in that frame's camera frame, paired
+   with the sonar mark's (range, azimuth): the rows of OBS.csv, returned as a
+   ``calibration.observations.ObservationSet``.
+
+Sonar ids: the surveyed targets are predicted into the sonar fan through a
+rough ``sonar_to_camera`` (default: the sonar looking where the camera looks,
+at the camera); the detected echoes are matched to them after a rigid 2D
+alignment in the fan plane, which absorbs the prior's error (tens of cm).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from oaworkstation.geometry.rotations import OPENCV_FROM_PHOTOGRAMMETRIC, rot_x
+from oaworkstation.geometry.sonar import M750D_MODES, sonar_to_polar
+from oaworkstation.geometry.transforms import Transform
+from oaworkstation.vision.marks import Mark, MarkSet, SyncPair
+from oaworkstation.vision.survey import SurveyError, TargetEstimate, TargetObservation, cluster_points, triangulate_target
+from oaworkstation.vision.sync import (StillnessThresholds, image_motion, pick_per_station, station_labels,
+                                       still_at, still_from_image_motion, still_from_telemetry, synchronise)
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PRIOR_SONAR_TO_CAMERA = Transform(rot_x(np.pi / 2), np.zeros(3))  # sonar +Y along camera +z
+
+
+class PipelineError(ValueError):
+    """The session cannot give observations; the message says why and what would help."""
+
+
+@dataclass
+class SessionStreams:
+    """What the pipeline reads from a session, once."""
+
+    root: Path
+    session: Any
+    stereo: Any  # StereoSessionReader
+    stereo_frames: np.ndarray  # recorded frame indices
+    stereo_times_s: np.ndarray  # host stamps, seconds since the session epoch
+    sonar_times_s: np.ndarray
+    sonar_ping_count: int
+    calibration: Any  # sensors.zed.calibration.StereoCalibration
+    poses: dict[int, Transform]  # stereo frame -> camera_to_world
+    pose_source: str
+    still: np.ndarray | None  # per stereo frame
+    still_source: str
+    vertical_aperture_deg: float | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+# ------------------------------------------------------------------ reading a session
+def _open(session_root: str | Path):
+    from oaworkstation.recording.session import Session, SessionError
+
+    try:
+        session = Session(session_root)
+    except SessionError as exc:
+        raise PipelineError(str(exc)) from None
+    for sensor in ("stereo", "sonar"):
+        if not session.has(sensor):
+            raise PipelineError(f"{session.root}: the session has no {sensor} stream; a calibration "
+                                f"session needs stereo and sonar")
+    return session
+
+
+def _frame_metadata(stereo, position: int) -> dict:
+    from oaworkstation.recording.exif import MetadataError
+
+    try:
+        return stereo.metadata(position)
+    except MetadataError:
+        return {}
+
+
+def _load_poses(session, stereo, frames: np.ndarray, times_s: np.ndarray,
+                metadata: list[dict]) -> tuple[dict[int, Transform], str]:
+    """camera_to_world per stereo frame: ground truth (simulated), else the SDK pose."""
+    gt = session.ground_truth_trajectory()
+    if gt is not None:
+        ts, mats = gt
+        poses = {}
+        for f, t, md in zip(frames, times_s, metadata):
+            t_true = (md.get("sim") or {}).get("t_s", t)
+            k = int(np.clip(np.searchsorted(ts, t_true), 1, len(ts) - 1))
+            a, b = ts[k - 1], ts[k]
+            s = 0.0 if b <= a else float(np.clip((t_true - a) / (b - a), 0, 1))
+            m = mats[k - 1] if s < 0.5 else mats[k]  # trajectory.csv is 100 Hz; stations are still
+            poses[int(f)] = Transform.from_matrix(m)
+        return poses, "simulator ground truth (ground_truth/trajectory.csv)"
+    poses = {}
+    for f, md in zip(frames, metadata):
+        pose = (md.get("sdk_pose") or {}).get("camera_to_world")
+        if pose is not None:
+            try:
+                poses[int(f)] = Transform.from_matrix(np.asarray(pose, dtype=float))
+            except ValueError:
+                continue
+    if poses:
+        return poses, "ZED SDK pose (EXIF metadata)"
+    raise PipelineError(f"{session.root}: no camera poses: the session is not simulated and its frames carry no "
+                        f"ZED SDK pose (sdk_pose) in their metadata; the target survey needs the camera poses "
+                        f"(record with the ZED SDK, or run SLAM/SfM first)")
+
+
+def _stillness(session, stereo, stereo_times_s: np.ndarray, thresholds: StillnessThresholds,
+               use_image_motion: bool = True) -> tuple[np.ndarray | None, str]:
+    """Per stereo frame: is the vehicle still? Telemetry AND image motion when both exist."""
+    sources, still = [], None
+    if session.has("telemetry"):
+        try:
+            states = [s for s in session.telemetry() if s.roll_deg is not None and s.yaw_deg is not None]
+        except Exception as exc:  # a broken tlog must not stop a calibration that has images
+            log.warning("telemetry unreadable (%s); stillness from images only", exc)
+            states = []
+        if len(states) > 2:
+            t = np.array([(s.time_unix * 1e9 - session.epoch.wall_ns) * 1e-9 for s in states])
+            depth = np.array([s.depth_m if s.depth_m is not None else 0.0 for s in states])
+            st = still_from_telemetry(t, [s.roll_deg for s in states], [s.pitch_deg or 0.0 for s in states],
+                                      [s.yaw_deg for s in states], depth, thresholds)
+            still = still_at(stereo_times_s, t, st)
+            sources.append("telemetry (attitude and depth rates)")
+    if use_image_motion and len(stereo) > 2:
+        import cv2
+
+        frames = []
+        for i in range(len(stereo)):
+            data = stereo.entries[i].left.read_bytes()
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_4)
+            frames.append(img)
+        motion = image_motion(frames)
+        st_img = still_from_image_motion(stereo_times_s, motion, thresholds)
+        still = st_img if still is None else (still & st_img)
+        sources.append("image motion")
+    return still, " and ".join(sources) if sources else "none"
+
+
+def read_streams(session_root: str | Path, *, stereo_calibration: str | Path | None = None,
+                 thresholds: StillnessThresholds = StillnessThresholds(),
+                 use_image_motion: bool = True) -> SessionStreams:
+    """Open a session and read the listings, poses and stillness the pipeline needs."""
+    from oaworkstation.recording.exif import MetadataError
+    from oaworkstation.sensors.zed.calibration import CalibrationError, load_calibration
+
+    session = _open(session_root)
+    try:
+        stereo = session.stereo()
+    except MetadataError as exc:
+        raise PipelineError(str(exc)) from None
+    if len(stereo) == 0:
+        raise PipelineError(f"{stereo.index_path}: no stereo frames")
+    frames = stereo.frame_indices
+    times = stereo.times_s(session.epoch.monotonic_ns)
+    metadata = [_frame_metadata(stereo, i) for i in range(len(stereo))]
+    try:
+        cal = load_calibration(stereo_calibration) if stereo_calibration is not None else stereo.calibration()
+        res = next(((m.get("camera") or {}).get("resolution") for m in metadata if m.get("camera")), None)
+        if res and getattr(cal, "resolution", res) != res:
+            cal = cal.for_resolution(res)
+    except CalibrationError as exc:
+        raise PipelineError(f"stereo calibration: {exc}") from None
+    sonar_times, aperture = [], None
+    try:
+        for rp in session.sonar_pings():
+            sonar_times.append(session.time_s(rp.stamp.monotonic_ns))
+            if aperture is None:
+                mode = M750D_MODES.get(int(rp.ping.master_mode))
+                aperture = mode.vertical_aperture_deg if mode else None
+    except (OSError, ValueError) as exc:
+        raise PipelineError(f"{session.file('sonar', 'log')}: {exc}") from None
+    if not sonar_times:
+        raise PipelineError(f"{session.file('sonar', 'log')}: no sonar pings")
+    poses, pose_source = _load_poses(session, stereo, frames, times, metadata)
+    still, still_source = _stillness(session, stereo, times, thresholds, use_image_motion)
+    return SessionStreams(Path(session_root), session, stereo, frames, times, np.asarray(sonar_times),
+                          len(sonar_times), cal, poses, pose_source, still, still_source, aperture)
+
+
+def session_pairs(streams: SessionStreams, *, tolerance_s: float = 0.050, stations_only: bool = True,
+                  thresholds: StillnessThresholds = StillnessThresholds()) -> list[SyncPair]:
+    """Synchronised pairs (stereo frame numbers, ping positions in the log), labelled by station."""
+    if stations_only and streams.still is None:
+        raise PipelineError(f"{streams.root}: no telemetry or images to tell where the vehicle is still; "
+                            f"use all frames (stations_only=False / --all-frames)")
+    pairs = synchronise(streams.stereo_times_s, streams.sonar_times_s, tolerance_s=tolerance_s,
+                        still=streams.still, stations_only=stations_only, min_station_s=thresholds.min_station_s)
+    # positions in the stereo listing -> recorded frame numbers
+    return [SyncPair(int(streams.stereo_frames[p.stereo_frame]), p.sonar_ping, p.dt_s, p.station) for p in pairs]
+
+
+def _station_frames(streams: SessionStreams, per_station: int,
+                    thresholds: StillnessThresholds) -> list[int]:
+    """Stereo frame numbers for the survey: a few per still station (or spread over all)."""
+    frames = streams.stereo_frames
+    if streams.still is None:
+        idx = np.unique(np.linspace(0, len(frames) - 1, min(len(frames), 8 * per_station)).round().astype(int))
+        return [int(frames[i]) for i in idx]
+    labels = station_labels(streams.stereo_times_s, streams.still, min_station_s=thresholds.min_station_s)
+    out = []
+    for st in sorted(set(labels) - {-1}):
+        members = np.flatnonzero(labels == st)
+        n = min(per_station, len(members))
+        pick = members[np.unique(np.round((np.arange(n) + 0.5) * len(members) / n - 0.5).astype(int))]
+        out.extend(int(frames[i]) for i in pick)
+    return out
+
+
+# ------------------------------------------------------------------ automatic marks
+def _frame_position(streams: SessionStreams) -> dict[int, int]:
+    return {int(f): i for i, f in enumerate(streams.stereo_frames)}
+
+
+def detect_stereo_marks(streams: SessionStreams, frames: list[int], *, min_views: int = 2,
+                        min_view_fraction: float = 0.35) -> tuple[list[Mark], dict[int, np.ndarray]]:
+    """Cylinder tops in the given stereo frames with proposed target ids.
+
+    Ids: the tops triangulated in each frame are put into the world with the
+    frame's pose and clustered; each cluster seen in ``min_views`` frames and in
+    ``min_view_fraction`` of the frames of the most seen cluster is a target (a
+    real target is seen wherever it is in view; a false match comes and goes),
+    numbered by position (north, then east) so that re-runs agree.
+    Returns the left/right marks and the cluster centres (rough world xyz).
+    """
+    from oaworkstation.vision.cylinders import detect_cylinder_tops, match_stereo
+
+    pos = _frame_position(streams)
+    found = []  # (frame, StereoCandidate, xyz_world)
+    for f in frames:
+        if f not in streams.poses:
+            continue
+        frame = streams.stereo.load(pos[f])
+        left = detect_cylinder_tops(frame.left)
+        right = detect_cylinder_tops(frame.right)
+        for cand in match_stereo(left, right, streams.calibration):
+            found.append((f, cand, streams.poses[f].apply(cand.xyz_camera), int(frame.stamp.monotonic_ns)))
+    if not found:
+        return [], {}
+    xyz = np.array([w for _, _, w, _ in found])
+    labels = cluster_points(xyz, radius_m=0.045)
+    clusters = []
+    for k in set(labels):
+        members = np.flatnonzero(labels == k)
+        clusters.append((np.median(xyz[members], axis=0), members, len({found[i][0] for i in members})))
+    most = max(c[2] for c in clusters)
+    clusters = [(c, m) for c, m, n in clusters if n >= max(min_views, min_view_fraction * most)]
+    clusters.sort(key=lambda c: (round(float(c[0][1]), 2), float(c[0][0])))
+    marks, centres = [], {}
+    for tid, (centre, members) in enumerate(clusters, start=1):
+        centres[tid] = centre
+        seen = set()
+        for i in members:
+            f, cand, _, stamp = found[i]
+            if f in seen:  # two candidates of one frame in one cluster: keep the first (largest)
+                continue
+            seen.add(f)
+            for eye, ell in (("left", cand.left), ("right", cand.right)):
+                marks.append(Mark(target=tid, frame=int(f), sensor=eye, position=ell.center, source="detected",
+                                  refined=ell.center, sigma=(ell.sigma_px, ell.sigma_px),
+                                  score=float(min(1.0, ell.fill)), stamp_ns=stamp))
+    return marks, centres
+
+
+def _rigid2d(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation r (2x2) and translation t with dst ~ r src + t (least squares)."""
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    h = (src - ms).T @ (dst - md)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    r = vt.T @ np.diag([1.0, d]) @ u.T
+    return r, md - r @ ms
+
+
+def associate_echoes(predicted_fan: dict[int, np.ndarray], detected_fan: np.ndarray,
+                     gate_m: float = 0.06) -> dict[int, int]:
+    """Target id -> index of the detected echo, after a rigid 2D alignment in the fan plane.
+
+    Every (target, echo) pair seeds a translation; the seed whose refined
+    alignment matches the most targets (then the smallest residual) wins.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    ids = sorted(predicted_fan)
+    if not ids or len(detected_fan) == 0:
+        return {}
+    p = np.array([predicted_fan[i] for i in ids])
+    q = np.asarray(detected_fan, dtype=float).reshape(-1, 2)
+    best: tuple[int, float, dict[int, int]] = (0, np.inf, {})
+    for a in range(len(p)):
+        for b in range(len(q)):
+            r, t = np.eye(2), q[b] - p[a]
+            assign: dict[int, int] = {}
+            for _ in range(4):
+                moved = p @ r.T + t
+                cost = np.linalg.norm(moved[:, None] - q[None], axis=-1)
+                rows, cols = linear_sum_assignment(np.where(cost < gate_m * 2, cost, 1e3))
+                pairs = [(i, j) for i, j in zip(rows, cols) if cost[i, j] < gate_m * 2]
+                if len(pairs) >= 2:
+                    r, t = _rigid2d(p[[i for i, _ in pairs]], q[[j for _, j in pairs]])
+                elif pairs:
+                    i, j = pairs[0]
+                    t = q[j] - p[i] @ r.T
+                moved = p @ r.T + t
+                cost = np.linalg.norm(moved[:, None] - q[None], axis=-1)
+                rows, cols = linear_sum_assignment(np.where(cost < gate_m, cost, 1e3))
+                assign = {ids[i]: int(j) for i, j in zip(rows, cols) if cost[i, j] < gate_m}
+            resid = float(sum(np.linalg.norm((p[ids.index(k)] @ r.T + t) - q[j]) for k, j in assign.items()))
+            if len(assign) > best[0] or (len(assign) == best[0] and resid < best[1]):
+                best = (len(assign), resid, assign)
+    return best[2]
+
+
+def _ping_images(streams: SessionStreams, positions: set[int]) -> dict[int, Any]:
+    """The decoded pings at the given log positions (one pass over the log)."""
+    out = {}
+    if not positions:
+        return out
+    last = max(positions)
+    for k, rp in enumerate(streams.session.sonar_pings()):
+        if k in positions:
+            out[k] = rp
+        if k >= last:
+            break
+    return out
+
+
+def detect_sonar_marks(streams: SessionStreams, pairs: list[SyncPair], targets: dict[int, TargetEstimate], *,
+                       prior_sonar_to_camera: Transform = DEFAULT_PRIOR_SONAR_TO_CAMERA,
+                       gate_m: float = 0.06) -> tuple[list[Mark], dict[int, Any]]:
+    """Cylinder echoes in the paired pings, with the surveyed targets' ids."""
+    from oaworkstation.sonar.detect import detect_cylinder_echoes
+
+    pings = _ping_images(streams, {p.sonar_ping for p in pairs})
+    camera_to_sonar = prior_sonar_to_camera.inverse()
+    marks = []
+    for pair in pairs:
+        rp = pings.get(pair.sonar_ping)
+        pose = streams.poses.get(pair.stereo_frame)
+        if rp is None or pose is None:
+            continue
+        ping = rp.ping
+        cands = detect_cylinder_echoes(ping.image, ping.bearings_deg, ping.range_resolution_m)
+        if not cands:
+            continue
+        pred = {}
+        for tid, est in targets.items():
+            xyz_c = pose.inverse().apply(est.xyz_world)
+            rng, az, _ = sonar_to_polar(camera_to_sonar.apply(xyz_c))
+            pred[tid] = np.array([rng * np.sin(az), rng * np.cos(az)])
+        det = np.array([c.fan_xy for c in cands])
+        for tid, j in associate_echoes(pred, det, gate_m).items():
+            c = cands[j]
+            marks.append(Mark(target=tid, frame=pair.sonar_ping, sensor="sonar",
+                              position=(c.range_m, c.azimuth_deg), source="detected",
+                              refined=(c.range_m, c.azimuth_deg), sigma=(c.sigma_range_m, c.sigma_azimuth_deg),
+                              score=c.score, stamp_ns=int(rp.stamp.monotonic_ns)))
+    return marks, pings
+
+
+# ------------------------------------------------------------------ survey
+def survey_targets(streams: SessionStreams, marks: MarkSet, *, default_sigma_px: float = 0.3,
+                   min_frames: int = 2) -> tuple[dict[int, TargetEstimate], list[str]]:
+    """World coordinates of every target marked in both images of at least ``min_frames`` frames."""
+    cal = streams.calibration
+    right_from_left = Transform(cal.rotation, cal.translation_m)
+    by_target: dict[int, list[TargetObservation]] = {}
+    for m in marks:
+        if m.sensor not in ("left", "right"):
+            continue
+        pose = streams.poses.get(m.frame)
+        if pose is None:
+            continue
+        sig = max(m.sigma[0], 0.25) if m.sigma is not None else default_sigma_px
+        by_target.setdefault(m.target, []).append(TargetObservation(m.frame, m.sensor, m.best, pose, sig))
+    out, notes = {}, []
+    for tid, obs in sorted(by_target.items()):
+        frames = {o.frame for o in obs}
+        if len(frames) < min_frames:
+            notes.append(f"target {tid}: marked in {len(frames)} frame(s), at least {min_frames} needed; skipped")
+            continue
+        try:
+            out[tid] = triangulate_target(tid, obs, cal.left, cal.right, right_from_left)
+        except SurveyError as exc:
+            notes.append(str(exc))
+    return out, notes
+
+
+# ------------------------------------------------------------------ public entry points
+def detect_session_marks(session_root: str | Path, *, tolerance_s: float = 0.050, stations_only: bool = True,
+                         per_station: int = 1, survey_frames_per_station: int = 4,
+                         prior_sonar_to_camera: Transform | None = None, save: bool = False,
+                         streams: SessionStreams | None = None,
+                         stereo_calibration: str | Path | None = None) -> MarkSet:
+    """Automatic marks of a calibration session (both sensors, proposed ids), optionally saved."""
+    streams = streams or read_streams(session_root, stereo_calibration=stereo_calibration)
+    thresholds = StillnessThresholds()
+    pairs = pick_per_station(session_pairs(streams, tolerance_s=tolerance_s, stations_only=stations_only,
+                                           thresholds=thresholds), per_station) if stations_only else \
+        session_pairs(streams, tolerance_s=tolerance_s, stations_only=False)
+    if not pairs:
+        raise PipelineError(f"{streams.root}: no synchronised sonar/stereo pairs"
+                            + (" at still stations" if stations_only else "")
+                            + f" within {tolerance_s * 1000:.0f} ms")
+    frames = sorted(set(_station_frames(streams, survey_frames_per_station, thresholds))
+                    | {p.stereo_frame for p in pairs})
+    stereo_marks, _ = detect_stereo_marks(streams, frames)
+    ms = MarkSet(stereo_marks, pairs=pairs)
+    targets, notes = survey_targets(streams, ms)
+    if not targets:
+        raise PipelineError(f"{streams.root}: no opto-acoustic target found in both images of enough frames")
+    sonar_marks, _ = detect_sonar_marks(streams, pairs, targets,
+                                        prior_sonar_to_camera=prior_sonar_to_camera or DEFAULT_PRIOR_SONAR_TO_CAMERA)
+    # a stereo "target" that never has an echo is not an opto-acoustic target (e.g. a bright
+    # blotch on the plate): drop it, and number the rest 1..n in the same order
+    echoed = sorted({m.target for m in sonar_marks})
+    dropped = sorted(set(targets) - set(echoed))
+    if dropped:
+        notes.append(f"stereo candidate(s) {', '.join(map(str, dropped))} dropped: no sonar echo matched them")
+    renumber = {old: new for new, old in enumerate(echoed, start=1)}
+    ms = MarkSet([replace(m, target=renumber[m.target]) for m in stereo_marks + sonar_marks if m.target in renumber],
+                 pairs=pairs)
+    targets = {renumber[k]: replace(v, target=renumber[k]) for k, v in targets.items() if k in renumber}
+    ms.meta = {"detector": "oaworkstation.vision.pipeline.detect_session_marks", "pose_source": streams.pose_source,
+               "stillness": streams.still_source, "tolerance_s": tolerance_s, "stations_only": stations_only,
+               "targets": {str(k): v.to_dict() for k, v in targets.items()}, "notes": notes}
+    if save:
+        ms.save(streams.session.marks_path)
+    return ms
+
+
+def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, stations_only: bool = True,
+                       per_station: int = 1, convention: str = "opencv", detect: str = "auto",
+                       save_marks: bool = True, prior_sonar_to_camera: Transform | None = None,
+                       stereo_calibration: str | Path | None = None, with_sonar_views: bool = True):
+    """The opto-acoustic observations of a session (rows of OBS.csv plus provenance).
+
+    ``detect``: "auto" detects marks when the session has none (and saves them
+    to marks.json when ``save_marks``), "always" re-detects, "never" needs marks.
+    """
+    from oaworkstation.calibration.observations import Observation, ObservationSet, SonarView
+    from oaworkstation.vision.marks import MarksError
+
+    if detect not in ("auto", "always", "never"):
+        raise ValueError(f"detect must be auto, always or never, got {detect!r}")
+    if convention not in ("opencv", "photogrammetric"):
+        raise PipelineError(f"camera frame convention {convention!r} is not opencv or photogrammetric")
+    streams = read_streams(session_root, stereo_calibration=stereo_calibration)
+    notes = [f"poses: {streams.pose_source}", f"stillness: {streams.still_source}"]
+    marks_path = streams.session.marks_path
+    try:
+        marks = MarkSet.load_or_empty(marks_path) if detect != "always" else MarkSet()
+    except MarksError as exc:
+        raise PipelineError(str(exc)) from None
+    if not marks.select(sensor="sonar"):
+        if detect == "never":
+            raise PipelineError(f"{marks_path}: the session has no sonar marks (mark the targets, or detect them)")
+        marks = detect_session_marks(session_root, tolerance_s=tolerance_s, stations_only=stations_only,
+                                     per_station=per_station, prior_sonar_to_camera=prior_sonar_to_camera,
+                                     streams=streams, save=False)
+        notes.append(f"marks detected automatically ({len(marks.select(sensor='sonar'))} sonar, "
+                     f"{len(marks.select(sensor='left'))} left, {len(marks.select(sensor='right'))} right)")
+        if save_marks:
+            try:
+                marks.save(marks_path)
+                notes.append(f"marks saved to {marks_path} for confirmation")
+            except OSError as exc:
+                notes.append(f"marks not saved ({marks_path}: {exc.strerror})")
+    else:
+        notes.append(f"marks from {marks_path}")
+        confirmed = marks.select(sensor="sonar", confirmed=True)
+        if confirmed:
+            unconfirmed = len(marks.select(sensor="sonar", confirmed=False))
+            if unconfirmed:
+                notes.append(f"{unconfirmed} unconfirmed sonar candidate(s) ignored")
+            marks = MarkSet([m for m in marks if m.sensor != "sonar" or m.confirmed], pairs=marks.pairs,
+                            meta=marks.meta)
+    pairs = marks.pairs or pick_per_station(session_pairs(streams, tolerance_s=tolerance_s,
+                                                          stations_only=stations_only), per_station)
+    targets, survey_notes = survey_targets(streams, marks)
+    notes += survey_notes
+    if not targets:
+        raise PipelineError(f"{streams.root}: no target could be positioned from the stereo marks")
+    ping_to_pair = {p.sonar_ping: p for p in pairs}
+    flip = OPENCV_FROM_PHOTOGRAMMETRIC if convention == "photogrammetric" else np.eye(3)
+    rows, frames, used_pings = [], {}, set()
+    for m in sorted(marks.select(sensor="sonar"), key=lambda m: (m.frame, m.target)):
+        pair = ping_to_pair.get(m.frame)
+        if pair is None:
+            notes.append(f"sonar mark of target {m.target} in ping {m.frame}: not in a synchronised pair; skipped")
+            continue
+        est = targets.get(m.target)
+        pose = streams.poses.get(pair.stereo_frame)
+        if est is None or pose is None:
+            continue
+        xyz_c, cov_c = est.in_camera(pose)
+        xyz_c, cov_c = flip @ xyz_c, flip @ cov_c @ flip.T
+        rows.append(Observation(
+            frame=pair.stereo_frame, target=m.target, range_m=float(m.range_m), azimuth_deg=float(m.azimuth_deg),
+            xyz_m=(float(xyz_c[0]), float(xyz_c[1]), float(xyz_c[2])), cov_xyz_m2=cov_c,
+            source=f"{marks_path.name} sonar mark (ping {m.frame}, target {m.target}, stereo frame "
+                   f"{pair.stereo_frame})"))
+        frames[pair.stereo_frame] = {"sonar_ping": pair.sonar_ping, "dt_s": pair.dt_s, "station": pair.station,
+                                     "camera_to_world": pose.matrix.tolist()}
+        used_pings.add(pair.sonar_ping)
+    views = None
+    if with_sonar_views and rows:
+        views = []
+        pings = _ping_images(streams, used_pings)
+        for ping_pos in sorted(used_pings):
+            rp = pings.get(ping_pos)
+            if rp is None:
+                continue
+            pair = ping_to_pair[ping_pos]
+            mk = {m.target: (float(m.range_m), float(m.azimuth_deg)) for m in marks.select(sensor="sonar", frame=ping_pos)}
+            views.append(SonarView(frame=pair.stereo_frame, intensity=np.asarray(rp.ping.image),
+                                   bearings_deg=np.asarray(rp.ping.bearings_deg, float),
+                                   range_resolution_m=float(rp.ping.range_resolution_m), marks=mk,
+                                   title=f"stereo frame {pair.stereo_frame}, ping {ping_pos}, station {pair.station}"))
+    for tid, est in sorted(targets.items()):
+        s = est.sigma_xyz_m * 1000
+        notes.append(f"target {tid}: world ({est.xyz_world[0]:.4f}, {est.xyz_world[1]:.4f}, {est.xyz_world[2]:.4f}) m "
+                     f"+- ({s[0]:.1f}, {s[1]:.1f}, {s[2]:.1f}) mm from {est.n_views} frames, rms {est.rms_px:.2f} px")
+    return ObservationSet(rows, convention=convention, source=str(streams.root), frames=frames, sonar_views=views,
+                          vertical_aperture_deg=streams.vertical_aperture_deg, notes=notes)
