@@ -92,3 +92,22 @@ def test_atomic_writer_and_errors(tmp_path):
     (tmp_path / "short.oculus").write_bytes(struct.pack("<I", 0x11223344) + b"xx")
     with pytest.raises(olog.LogError, match="short.oculus"):
         list(olog.read_pings(tmp_path / "short.oculus"))
+
+
+def test_append_cuts_a_torn_tail_and_refuses_to_clobber(tmp_path):
+    path = tmp_path / "a.oculus"
+    with olog.OculusLogWriter(path) as w:
+        for k in range(3):
+            w.write_message(_ping(k))
+    with open(path, "ab") as fh:
+        fh.write(struct.pack("<I", 0xAABBCCDD) + b"torn by a crash")
+    with pytest.raises(FileExistsError, match="a.oculus"):
+        olog.OculusLogWriter(path)
+    with olog.OculusLogWriter(path, append=True) as w:
+        assert w.start.monotonic_ns == olog.read_log_header(path).monotonic_ns
+        for k in range(3, 5):
+            w.write_message(_ping(k))
+    assert [p.ping.ping_id for p in olog.read_pings(path)] == [0, 1, 2, 3, 4]
+    (tmp_path / "text.oculus").write_text("not a log at all, just text")
+    with pytest.raises(olog.LogError, match="text.oculus"):
+        olog.OculusLogWriter(tmp_path / "text.oculus", append=True)

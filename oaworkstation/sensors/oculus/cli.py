@@ -30,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     li.add_argument("--port", type=int, default=52100)
     li.add_argument("--status-port", type=int, default=52102)
     li.add_argument("--count", type=int, default=None, metavar="N", help="exit 0 after N pings")
-    li.add_argument("--record", type=Path, default=None, metavar="FILE", help="record every message to an .oculus log")
+    li.add_argument("--record", type=Path, default=None, metavar="FILE", help="record every message to an .oculus log (appends when FILE exists)")
     li.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
                     help="give up (exit 1) when the pings have not arrived by then (default: wait forever)")
     li.add_argument("--times", action="store_true",
@@ -129,6 +129,7 @@ def _listen(args: argparse.Namespace) -> int:
     from oaworkstation.cli import UsageError
     from oaworkstation.sensors.oculus.client import SonarClient
     from oaworkstation.sensors.oculus.codec import ping_summary
+    from oaworkstation.sensors.oculus.log import LogError
     from oaworkstation.settings import SettingsError
 
     _check_port("--port", args.port)
@@ -161,6 +162,8 @@ def _listen(args: argparse.Namespace) -> int:
     client.add_ping_callback(on_ping)
     try:
         client.start()
+    except LogError as exc:
+        raise UsageError(f"--record: {exc}") from None
     except OSError as exc:
         raise UsageError(f"{exc} (give --host to skip discovery)") from None
     print(f"oaw sonar listen: {'discovering on UDP ' + str(args.status_port) if args.host is None else args.host}"

@@ -139,7 +139,7 @@ class SonarClient(ImagingSonar):
         if isinstance(self._record_arg, OculusLogWriter):
             self._writer = self._record_arg
         elif self._record_arg is not None:
-            self._writer = OculusLogWriter(self._record_arg)
+            self._writer = OculusLogWriter(self._record_arg, append=True)  # stop/start continues the file
             self._own_writer = True
         if self.listen_status:
             try:

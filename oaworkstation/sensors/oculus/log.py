@@ -158,6 +158,23 @@ def _resync(fh: BinaryIO, start: int) -> int | None:
         base += len(block)
 
 
+def _whole_records_end(path: Path, size_header: int) -> int:
+    """Byte offset just after the last whole record (where an append must start)."""
+    end = size_header
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        fh.seek(end)
+        while True:
+            item = fh.read(LOG_ITEM.size)
+            if len(item) < LOG_ITEM.size:
+                return end
+            magic, sh, _t, _v, _time, _c, _o, psize = LOG_ITEM.unpack(item)
+            if magic != ITEM_MAGIC or not LOG_ITEM.size <= sh <= 4096 or end + sh + psize > size:
+                return end
+            end += sh + psize
+            fh.seek(end)
+
+
 def read_messages(path: str | Path) -> Iterator[tuple[bytes, Stamp]]:
     """(message bytes, receive stamp) for every network message in a log or raw stream."""
     path = Path(path)
@@ -211,22 +228,36 @@ class OculusLogWriter:
     Each record goes out in one write followed by a flush, so a killed process leaves
     every whole record readable. ``atomic=True`` (batch writers) writes ``name.part``
     and renames it on :meth:`close`, so an unfinished file never has the final name.
+    An existing file is refused unless ``append`` (continue it: a torn tail left by a
+    crash is cut first, the file's own start stamp is kept; monotonic stamps are only
+    meaningful within one boot of the host) or ``overwrite``.
     """
 
     def __init__(self, path: str | Path, *, start: Stamp | None = None, atomic: bool = False,
-                 fsync_interval_s: float | None = 2.0):
+                 fsync_interval_s: float | None = 2.0, append: bool = False, overwrite: bool = False):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.atomic = atomic
         self._target = self.path.with_name(self.path.name + ".part") if atomic else self.path
-        if start is None:
-            start = Stamp(time.monotonic_ns(), time.time_ns())
-        self.start = start
         self.records = 0
         self.bytes = 0
         self._fsync_interval = fsync_interval_s
         self._last_sync = time.monotonic()
-        self._fh: BinaryIO | None = open(self._target, "wb")
+        self._fh: BinaryIO | None = None
+        if append and not atomic and self.path.exists() and self.path.stat().st_size > 0:
+            hdr = read_log_header(self.path)  # raises LogError naming the file if it is not a log
+            self.start = Stamp(hdr.monotonic_ns, int(round(hdr.wall_time_s * 1e9)))
+            end = _whole_records_end(self.path, hdr.size_header)
+            self._fh = open(self.path, "r+b")
+            self._fh.truncate(end)
+            self._fh.seek(end)
+            return
+        if self.path.exists() and not (overwrite or atomic or append):
+            raise FileExistsError(f"{self.path}: exists (append to it or choose another name)")
+        if start is None:
+            start = Stamp(time.monotonic_ns(), time.time_ns())
+        self.start = start
+        self._fh = open(self._target, "wb")
         header = LOG_HEADER.pack(FILE_MAGIC, LOG_HEADER.size, b"Oculus", 1, 0, start.monotonic_ns,
                                  start.wall_ns * 1e-9)
         self._write(header)
