@@ -76,6 +76,20 @@ def record_at_rate(resolution: str, fps: float, seconds: float, root: Path, qual
             "late_ticks": late, "indexed": frames_ok}
 
 
+def max_throughput(resolution: str, n: int, root: Path) -> float:
+    """Pairs per second when frames come as fast as the pool takes them (policy block)."""
+    w, h = resolution_size(resolution)
+    imgs = pool_like_images(w, h)
+    writer = StereoSessionWriter(root, threads=2, queue_frames=32, policy="block")
+    t0 = time.perf_counter()
+    for k in range(n):
+        stamp = Stamp(time.monotonic_ns(), time.time_ns())
+        writer.write(StereoFrame(k, imgs[k % 4], imgs[(k + 1) % 4], stamp, build_metadata(k, stamp, **imu_fields(k))))
+    stats = writer.close()
+    assert stats["written"] == n
+    return n / (time.perf_counter() - t0)
+
+
 def exif_cost(n: int = 2000) -> dict:
     img = pool_like_images(672, 376, 1)[0]
     md = build_metadata(1, Stamp(123, 1_765_000_000_000_000_000), camera={"serial_number": 28145137},
@@ -104,13 +118,16 @@ def main() -> int:
         for res, fps in (("VGA", 100.0), ("HD", 30.0)):
             r = record_at_rate(res, fps, args.seconds, tmp / f"{res}_{int(fps)}")
             w, h = resolution_size(res)
-            headroom = 1.0 / r["worker_busy"] if r["worker_busy"] > 0 else float("inf")
             print(f"{w}x{h} pairs at {fps:g} fps for {args.seconds:g} s: {r['written']}/{r['frames']} written, "
                   f"dropped {r['dropped']}, failed {r['failed']}, max queue {r['max_queued']}/{r['queue_size']}, "
                   f"{r['ms_per_pair']:.2f} ms worker time per pair (2 JPEG+EXIF+write), pool busy "
-                  f"{100 * r['worker_busy']:.0f}% -> headroom x{headroom:.2f}; drain after feed "
+                  f"{100 * r['worker_busy']:.0f}%; drain after feed "
                   f"{r['drain_s'] * 1e3:.0f} ms; late ticks {r['late_ticks']}")
             ok &= r["dropped"] == 0 and r["failed"] == 0 and r["indexed"] == r["frames"]
+        for res, fps, n in (("VGA", 100.0, 400), ("HD", 30.0, 120)):
+            rate = max_throughput(res, n, tmp / f"max_{res}")
+            print(f"{res} unpaced: {rate:.0f} pairs/s sustained by the 2-thread pool = headroom x{rate / fps:.2f} over "
+                  f"the {fps:g} fps target")
         e = exif_cost()
         print(f"EXIF per image: write {e['write_ms']:.3f} ms + read {e['read_ms']:.3f} ms = {e['total_ms']:.3f} ms "
               f"(target <= 1 ms: ratio {e['total_ms'] / 1.0:.3f}, headroom x{1.0 / e['total_ms']:.1f})")
