@@ -133,3 +133,18 @@ def test_synthetic_v2_pings_with_gain_stream():
     decoded = [m.decode() for m in msgs]
     assert [d.ping_id for d in decoded] == list(range(5))
     assert all(d.has_gain and d.data_bits == 16 for d in decoded)
+
+
+def test_big_ping_header_alone_commits_nothing(three):
+    # a ping header claiming 60 MB, then silence: no buffer is committed before its structure arrives
+    hdr = b"SO" + struct.pack("<HHHHIH", 0, 0, 0x23, 2, 60_000_000, 0)
+    p = StreamParser()
+    tracemalloc.start()
+    p.feed(hdr)
+    p.feed(bytes(50))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 1_000_000 and p.pending_bytes == 66
+    # its "structure" is the start of a real ping, inconsistent with 60 MB: rejected, the pings behind survive
+    msgs = p.feed(three)
+    assert _ids(msgs) == [415323, 415324, 415325]

@@ -176,7 +176,8 @@ class StreamParser:
                 continue
             total = h.total_size
             if len(buf) < total:
-                if total >= LARGE_MESSAGE:
+                struct_seen = mid != MSG_SIMPLE_PING_RESULT or len(buf) >= (PING_V2_SIZE if ver == 2 else PING_V1_SIZE)
+                if total >= LARGE_MESSAGE and struct_seen:  # commit only after the ping structure checked out
                     self._msg = bytearray(total)
                     self._msg_view = memoryview(self._msg)
                     self._msg_view[:len(buf)] = buf

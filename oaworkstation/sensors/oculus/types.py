@@ -13,9 +13,11 @@ class ReceivedPing:
     """A decoded ping, the host receive time (monotonic + wall clock) and the message bytes verbatim.
 
     ``ping.ping_start_time`` is the sonar's own clock; ``stamp`` is the host's, which is
-    what sensors are synchronised by (they share no hardware clock).
+    what sensors are synchronised by (they share no hardware clock). ``raw`` is
+    bytes-like: large messages arrive as the bytearray they were assembled in
+    (``ping.image`` is a read-only view into it); ``bytes(raw)`` if you need bytes.
     """
 
     ping: SimplePing
     stamp: Stamp
-    raw: bytes
+    raw: bytes | bytearray
