@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from oaworkstation.recording.exif import build_metadata, encode_jpeg
+from oaworkstation.recording.exif import build_metadata
 from oaworkstation.recording.stereo_session import StereoSessionReader, StereoSessionWriter
 from oaworkstation.sensors.zed.camera import StereoCamera, open_camera
 from oaworkstation.sensors.zed.capture import CaptureThread

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from oaworkstation.recording.exif import DEFAULT_MAKE, DEFAULT_MODEL, build_metadata
-from oaworkstation.sensors.zed.types import (RESOLUTION_NAMES, CameraError, EndOfStream, StereoFrame,
+from oaworkstation.sensors.zed.types import (CameraError, EndOfStream, StereoFrame,
                                               resolution_fps, resolution_size)
 from oaworkstation.sim.clock import Stamp
 
