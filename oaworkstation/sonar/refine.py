@@ -159,3 +159,30 @@ def refine_echo(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m:
     sigma_r = max(0.25 * range_resolution_m, np.sqrt(var_r / n_eff) * range_resolution_m * (1 + 3 / snr))
     sigma_a = max(0.25 * beam_step, np.sqrt(var_c / n_eff) * beam_step * (1 + 3 / snr))
     return RefinedEcho(rng_out, az_out, float(sigma_r), float(sigma_a), peak, float(snr), row, col)
+
+
+def sonar_mark_from_fan_pixel(mapper, u: float, v: float, image: np.ndarray, *, target: int, frame: int,
+                              refine: bool = True, method: str = "centroid", window_m: float = 0.10,
+                              stamp_ns: int | None = None):
+    """A clicked sonar mark: fan pixel -> (range, azimuth) exactly through the fan mapping
+    (``sonar.fan.FanMapper``), then refined to the echo under it.
+
+    The mark keeps the click (fan pixel and its polar position) and the refined
+    position with its uncertainty; without an echo the refinement is left out.
+    """
+    from oaworkstation.vision.marks import Mark, MarksError
+
+    if not bool(mapper.contains(u, v)):
+        raise MarksError(f"fan pixel ({u:.1f}, {v:.1f}) lies outside the sonar fan")
+    rng, az = mapper.pixel_to_polar(u, v)
+    rng, az = float(rng), float(az)
+    refined = sigma = None
+    if refine:
+        try:
+            r = refine_echo(image, mapper.bearings_deg, mapper.range_resolution_m, rng, az, window_m=window_m,
+                            method=method)
+            refined, sigma = (r.range_m, r.azimuth_deg), (r.sigma_range_m, r.sigma_azimuth_deg)
+        except ValueError:
+            pass
+    return Mark(target=int(target), frame=int(frame), sensor="sonar", position=(rng, az), source="clicked",
+                refined=refined, sigma=sigma, fan_pixel=(float(u), float(v)), stamp_ns=stamp_ns)

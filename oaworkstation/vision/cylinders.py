@@ -329,3 +329,32 @@ def projected_disk_center(center_world: np.ndarray, normal_world: np.ndarray, ra
         return np.full(2, np.nan)
     (ex, ey), _, _ = cv2.fitEllipse(px.astype(np.float32))
     return np.array([ex, ey], dtype=float)
+
+
+def stereo_mark_refinement(image: np.ndarray, pixel: tuple[float, float], search_px: float = 40.0) -> Ellipse | None:
+    """Refine a click in one image to the centre of the cylinder top under it.
+
+    The tops found within ``search_px`` of the click are candidates (the one
+    containing the click, else the nearest); without one, a blob is traced
+    from the click itself.
+    """
+    import cv2
+
+    gray = _gray(image)
+    h, w = gray.shape
+    u, v = pixel
+    half = int(search_px * 2)
+    u0, v0 = max(int(u) - half, 0), max(int(v) - half, 0)
+    u1, v1 = min(int(u) + half + 1, w), min(int(v) + half + 1, h)
+    patch = gray[v0:v1, u0:u1]
+    cands = detect_cylinder_tops(patch, max_major_px=min(110.0, 2 * search_px)) if patch.size else []
+    best, best_d = None, np.inf
+    for e in cands:
+        c = (e.center[0] + u0, e.center[1] + v0)
+        d = np.hypot(c[0] - u, c[1] - v)
+        inside = d <= 0.5 * e.major_px
+        if (inside and d < best_d) or (best is None and d < search_px and d < best_d):
+            best, best_d = Ellipse(c, e.major_px, e.minor_px, e.angle_deg, e.contrast, e.fill, e.sigma_px), d
+    if best is not None:
+        return best
+    return refine_ellipse(cv2.GaussianBlur(gray, (0, 0), 0.5), (float(u), float(v)), search_px / 2)

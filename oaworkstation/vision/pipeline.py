@@ -539,3 +539,15 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
                      f"+- ({s[0]:.1f}, {s[1]:.1f}, {s[2]:.1f}) mm from {est.n_views} frames, rms {est.rms_px:.2f} px")
     return ObservationSet(rows, convention=convention, source=str(streams.root), frames=frames, sonar_views=views,
                           vertical_aperture_deg=streams.vertical_aperture_deg, notes=notes)
+
+
+def elevation_arc_pixels(range_m: float, azimuth_deg: float, sonar_to_camera: Transform, intrinsics, *,
+                         vertical_aperture_deg: float = 20.0, n: int = 41) -> np.ndarray:
+    """Pixel polyline (n, 2) in the left image of every point a sonar (range, azimuth) may be:
+    the elevation arc over the vertical aperture mapped into the camera. Points behind
+    the camera are NaN (the GUI breaks the line there)."""
+    from oaworkstation.geometry.camera import project
+    from oaworkstation.geometry.sonar import elevation_arc
+
+    arc_sonar = elevation_arc(range_m, np.radians(azimuth_deg), vertical_aperture_deg, n)
+    return project(sonar_to_camera.apply(arc_sonar), intrinsics)
