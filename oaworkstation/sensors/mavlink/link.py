@@ -158,8 +158,6 @@ class VehicleLink:
     def start(self) -> "VehicleLink":
         if self._thread is not None:
             return self
-        if self._record_path is not None:
-            self.start_recording(self._record_path)
         self._stop.clear()
         if self.is_replay:
             path = Path(self.connection)
@@ -186,6 +184,8 @@ class VehicleLink:
                 except OSError:
                     pass
             target = self._run_live
+        if self._record_path is not None:  # only once the connection is open: no empty tlog on failure
+            self.start_recording(self._record_path)
         self._thread = threading.Thread(target=target, name="vehicle-link", daemon=True)
         self._thread.start()
         return self
