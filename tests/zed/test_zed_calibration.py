@@ -96,6 +96,13 @@ def test_malformed_conf_names_the_missing_key(tmp_path, drop, message):
     assert str(path) in str(err.value) and message in str(err.value)
 
 
+def test_conf_saved_on_windows(tmp_path):
+    path = tmp_path / "SN12345.conf"
+    path.write_bytes(("\ufeff" + OLD_LAYOUT.replace("\n", "\r\n")).encode("utf-8"))
+    cal = load_calibration(path, "HD")
+    assert cal.left.fx == 700.1 and cal.translation_m[0] == pytest.approx(-0.1199)
+
+
 def test_conf_non_number_and_garbage(tmp_path):
     path = tmp_path / "SN2.conf"
     path.write_text(OLD_LAYOUT.replace("fx = 700.1", "fx = abc"))

@@ -262,6 +262,7 @@ def parse_factory_conf(text: str, source: str = "<conf>") -> dict[str, StereoCal
     import cv2
 
     parser = configparser.ConfigParser(strict=False, interpolation=None)  # keys are lower-cased
+    text = text.lstrip("\ufeff").replace("\r\n", "\n")  # files saved on Windows: BOM, CRLF
     try:
         parser.read_string(text, source=source)
     except configparser.Error as exc:
@@ -377,6 +378,7 @@ def load_calibration(path: str | Path, resolution: str | None = None) -> StereoC
         text = p.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise CalibrationError(f"{p}: cannot read: {exc}") from None
+    text = text.lstrip("\ufeff")
     stripped = text.lstrip()
     if p.suffix.lower() == ".json" or stripped.startswith("{"):
         try:
