@@ -33,11 +33,11 @@ How a ping is formed (all vectorised, no Python loop over pixels):
    incidence: nothing aliases in range whatever the elevation step.
 5. Cylinder tops: a strong scatterer distributed symmetrically over the top disk,
    integrated in closed form (see ``SonarRenderer._disk_echoes`` for why).
-6. Beams: the column image is multiplied by speckle (seeded, exponential, so
-   that after the beam pattern it is correlated over a resolution cell),
-   blurred along range by the pulse (Gaussian of FWHM = the datasheet range
-   resolution), summed across columns with the horizontal beam pattern (a
-   sparse matrix), plus additive noise power, then TVG (20 log r + 2 alpha r),
+6. Beams: the column image is blurred along range by the pulse (Gaussian of
+   FWHM = the datasheet range resolution) and summed across columns with the
+   horizontal beam pattern (a sparse matrix). With speckle on, that sum is
+   coherent over random-phase echoes (see ``_coherent_beams``, seeded). Then
+   additive noise power, then TVG (20 log r + 2 alpha r),
    the gain and a soft compression to [0, 1).
 """
 
@@ -198,7 +198,9 @@ class _FanGeometry:
     sin_delta: np.ndarray        # (n_elev,) sin / cos of the elevation rows
     cos_delta: np.ndarray
     ray_weight: np.ndarray       # (n_cols * n_elev,) B_v(delta) * dOmega
-    beam_matrix: sp.csr_matrix   # (n_beams, n_cols): horizontal two-way beam pattern
+    beam_matrix: sp.csr_matrix   # (n_beams, n_cols): horizontal two-way beam pattern (power)
+    beam_matrix_amp: sp.csr_matrix  # its entrywise square root: the coherent (amplitude) beamformer
+    amp_kernel_gain: float       # normalises the amplitude pulse kernel so its square sums to 1
     tvg: np.ndarray              # (n_ranges,) 20 log r + 2 alpha r, on power
     blur_sigma_bins: float
     absorption_np_per_m: float   # two-way power loss exponent: exp(-k r)
@@ -268,17 +270,29 @@ def _build_geometry(config: SonarRenderConfig) -> _FanGeometry:
     beam_matrix = sp.csr_matrix((vals.ravel().astype(np.float32), (rows, cols_c.ravel())),
                                 shape=(config.n_beams, n_cols))
     beam_matrix.eliminate_zeros()
+    beam_matrix_amp = beam_matrix.copy()
+    beam_matrix_amp.data = np.sqrt(beam_matrix_amp.data)
 
     r = (np.arange(n_ranges) + 0.5) * bin_m
     alpha_db = absorption_db_per_m(mode.frequency_hz)
     tvg = r * r * 10.0 ** (2.0 * alpha_db * r / 10.0)
     blur_sigma = (mode.range_resolution_m / bin_m) / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+    # the amplitude kernel is a unit-sum Gaussian of sigma sqrt(2) blur_sigma (gaussian_filter1d);
+    # its square must sum to 1 like the power kernel: scale by sqrt(1 / sum(k^2))
+    if blur_sigma > 0.05:
+        imp = np.zeros(64)
+        imp[32] = 1.0
+        k = ndi.gaussian_filter1d(imp, math.sqrt(2.0) * blur_sigma, mode="constant", truncate=3.0)
+        amp_gain = float(1.0 / math.sqrt(np.sum(k * k)))
+    else:
+        amp_gain = 1.0
 
     return _FanGeometry(
         n_ranges=n_ranges, bin_m=bin_m, bearings_deg=bearings, col_sin=col_sin, col_step=col_step,
         col_alpha=col_alpha, delta=delta, d_delta=d_delta, ray_col=ray_col, col_sa=np.sin(col_alpha),
         col_ca=np.cos(col_alpha), col_dalpha=d_alpha, sin_delta=np.sin(delta), cos_delta=np.cos(delta),
-        ray_weight=weight, beam_matrix=beam_matrix, tvg=tvg, blur_sigma_bins=blur_sigma,
+        ray_weight=weight, beam_matrix=beam_matrix, beam_matrix_amp=beam_matrix_amp, amp_kernel_gain=amp_gain,
+        tvg=tvg, blur_sigma_bins=blur_sigma,
         absorption_np_per_m=2.0 * alpha_db * math.log(10.0) / 10.0,
         beam_sin=beam_sin, beam_bw_sin=bw, beam_gain=beam_gain)
 
@@ -335,6 +349,7 @@ class SonarRenderer:
         # a bank of unit-mean exponential variates; each ping reads speckle and noise at
         # random offsets (drawing ~0.6 M fresh variates a ping would cost ~2 ms)
         self._bank = self._rng.standard_exponential(NOISE_BANK_SIZE, dtype=np.float32)
+        self._bank_normal = self._rng.standard_normal(NOISE_BANK_SIZE, dtype=np.float32)
         tex_rng = np.random.default_rng(np.random.SeedSequence([int(world.seed), 0x7E47]))
         self._plate_tex = _make_texture(tex_rng, (0.0, 0.0), world.plate_size_m, 0.005, PLATE_TEXTURE_SIGMA)
         self._floor_tex = _make_texture(tex_rng, world.tank_min_xy, world.tank_size_m[:2], 0.01,
@@ -345,13 +360,20 @@ class SonarRenderer:
         self._cyl_h = np.array([c.height_m for c in world.cylinders], dtype=float)
         self._geometry: dict[tuple, _FanGeometry] = {}
 
+    def _from_bank(self, bank: np.ndarray, shape: tuple[int, int], draw) -> np.ndarray:
+        n = shape[0] * shape[1]
+        if n > bank.size // 2:
+            return draw(shape, dtype=np.float32)
+        off = int(self._rng.integers(0, bank.size - n))
+        return bank[off:off + n].reshape(shape).copy()
+
     def _exponential(self, shape: tuple[int, int]) -> np.ndarray:
         """Unit-mean exponential variates of ``shape`` (a fresh copy, from the seeded bank)."""
-        n = shape[0] * shape[1]
-        if n > self._bank.size // 2:
-            return self._rng.standard_exponential(shape, dtype=np.float32)
-        off = int(self._rng.integers(0, self._bank.size - n))
-        return self._bank[off:off + n].reshape(shape).copy()
+        return self._from_bank(self._bank, shape, self._rng.standard_exponential)
+
+    def _normal(self, shape: tuple[int, int]) -> np.ndarray:
+        """Standard normal variates of ``shape`` (a fresh copy, from the seeded bank)."""
+        return self._from_bank(self._bank_normal, shape, self._rng.standard_normal)
 
     # geometry cache ---------------------------------------------------------------
     def geometry(self, config: SonarRenderConfig) -> _FanGeometry:
@@ -582,12 +604,12 @@ class SonarRenderer:
 
         column_power = self._accumulate(g, strips)  # (n_cols, n_ranges) float32
         if config.speckle:
-            column_power *= self._exponential(column_power.shape)
-        if g.blur_sigma_bins > 0.05:  # the pulse: range resolution of the datasheet (linear, so
-            # blurring the columns before the beam sum is the same as blurring the beams)
-            column_power = ndi.gaussian_filter1d(column_power, g.blur_sigma_bins, axis=1, mode="constant",
-                                                 truncate=3.0)
-        beams = np.asarray(g.beam_matrix @ column_power)  # (n_beams, n_ranges)
+            beams = self._coherent_beams(g, column_power)
+        else:  # the expected power: the pulse (range resolution of the datasheet) and the beam pattern
+            if g.blur_sigma_bins > 0.05:  # linear, so blurring the columns = blurring the beams
+                column_power = ndi.gaussian_filter1d(column_power, g.blur_sigma_bins, axis=1, mode="constant",
+                                                     truncate=3.0)
+            beams = np.asarray(g.beam_matrix @ column_power)  # (n_beams, n_ranges)
         beams += self._disk_echoes(g, config, world_to_sonar, origin)  # the pulse is in their variance
         if config.noise:
             noise = self._exponential(beams.shape)
@@ -600,6 +622,34 @@ class SonarRenderer:
         np.expm1(-beams, out=beams)
         np.negative(beams, out=beams)  # soft knee 1 - exp(-a): monotonic, so peaks stay where they are
         return SonarImage(np.ascontiguousarray(beams.T), g.bearings_deg.copy(), g.bin_m, config.mode)
+
+    def _coherent_beams(self, g: _FanGeometry, column_power: np.ndarray) -> np.ndarray:
+        """Speckle as the sonar makes it: a coherent sum of random-phase echoes.
+
+        Each (column, bin) cell returns a circular complex Gaussian echo whose mean
+        power is the cell's power; the pulse (amplitude kernel, the square root of the
+        power kernel) and the beamformer (amplitude pattern, the square root of the
+        two-way power pattern) sum them coherently, and the beam's power is |sum|^2.
+        So the speckle is fully developed (exponential power), correlated over
+        neighbouring beams as the beam overlap dictates and nearly white in range at
+        the datasheet resolution, as in the real Oculus capture; its mean is exactly
+        the speckle-free image.
+        """
+        amp = np.sqrt(column_power * np.float32(0.5))
+        parts = []
+        for _ in range(2):  # real and imaginary parts
+            f = self._normal(column_power.shape)
+            f *= amp
+            if g.blur_sigma_bins > 0.05:
+                f = ndi.gaussian_filter1d(f, math.sqrt(2.0) * g.blur_sigma_bins, axis=1, mode="constant",
+                                          truncate=3.0)
+                f *= np.float32(g.amp_kernel_gain)
+            parts.append(np.asarray(g.beam_matrix_amp @ f))
+        re, im = parts
+        re *= re
+        im *= im
+        re += im
+        return re
 
     def _disk_echoes(self, g: _FanGeometry, config: SonarRenderConfig, world_to_sonar: Transform,
                      origin: np.ndarray) -> np.ndarray:

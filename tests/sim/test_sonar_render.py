@@ -104,16 +104,21 @@ def test_echo_follows_a_moved_cylinder():
 
 
 # --- five distinct blobs at 2 m (paper Fig. 9) ----------------------------------------
-def count_blobs(scenario, sonar_to_world, image: SonarImage, threshold: float, smooth: float):
+def count_blobs(scenario, sonar_to_world, image: SonarImage, threshold: float, smooth: float, min_px: int = 0):
+    """Connected components above threshold (of at least min_px pixels) around the cluster."""
     img = ndi.gaussian_filter(image.intensity, smooth) if smooth else image.intensity
     rbin, beam, _ = truth_pixels(scenario, sonar_to_world, image)
     rb, bb = np.rint(rbin).astype(int), np.rint(beam).astype(int)
     # the box around the cluster (60 mm and ~4 degrees of margin), not the tank walls
     margin_r = int(0.06 / image.range_resolution_m)
     r0, r1, b0, b1 = rb.min() - margin_r, rb.max() + margin_r + 1, bb.min() - 16, bb.max() + 17
-    lab, n = ndi.label(img[r0:r1, b0:b1] > threshold)
+    lab, _ = ndi.label(img[r0:r1, b0:b1] > threshold)
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    big = sizes >= max(min_px, 1)
+    lab = np.where(big[lab], lab, 0)
     which = [int(lab[rb[i] - r0, bb[i] - b0]) for i in range(len(rb))]
-    return n, which
+    return int(big.sum()), which
 
 
 def test_five_cylinders_are_five_distinct_blobs_at_2m(scenario, station_times, renderer):
@@ -124,12 +129,14 @@ def test_five_cylinders_are_five_distinct_blobs_at_2m(scenario, station_times, r
         assert n == 5 and 0 not in which and len(set(which)) == 5, (t, n, which)
 
 
-def test_five_blobs_survive_speckle_and_noise(scenario, station_times):
-    renderer = SonarRenderer(scenario.world, seed=11)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_five_blobs_survive_speckle_and_noise(scenario, station_times, seed):
+    """The default (speckled, noisy) ping, lightly smoothed as a detector would: five blobs."""
+    renderer = SonarRenderer(scenario.world, seed=seed)
     cfg = SonarRenderConfig(range_m=2.0)
     for t in station_times:
         sonar_to_world = scenario.sonar_to_world(t)
-        n, which = count_blobs(scenario, sonar_to_world, renderer.render(sonar_to_world, cfg), 0.6, 2.0)
+        n, which = count_blobs(scenario, sonar_to_world, renderer.render(sonar_to_world, cfg), 0.6, 2.0, 20)
         assert n == 5 and 0 not in which and len(set(which)) == 5, (t, n, which)
 
 
@@ -324,3 +331,45 @@ def test_main_writes_a_png(tmp_path):
 
     assert main([str(tmp_path / "ping.png"), "--station", "2", "--mode", "HF", "--clean"]) == 0
     assert (tmp_path / "ping.png").stat().st_size > 1000
+
+
+def _local_speckle_stats(samples: np.ndarray) -> tuple[float, float, float]:
+    """(local contrast, lag-1 correlation along range, along beams) of an 8-bit patch."""
+    a = samples.astype(float)
+    x = a / np.maximum(ndi.uniform_filter(a, 15), 1.0) - 1.0
+    x = x[10:-10, 10:-10]
+    v = x.var()
+    return float(x.std()), float((x[1:] * x[:-1]).mean() / v), float((x[:, 1:] * x[:, :-1]).mean() / v)
+
+
+def test_speckle_looks_like_the_real_oculus_capture(shared_data, scenario, station_times):
+    """Fully developed speckle, nearly white in range, correlated over a beam width, as recorded.
+
+    The capture (../shared/data/oculus, a real high-frequency ping at 2 m, 256 beams,
+    8-bit) is decoded here from its documented layout: image of 703 x 256 at offset 2048.
+    """
+    raw = (shared_data / "oculus" / "one_ping_8bit.raw").read_bytes()
+    real = np.frombuffer(raw, np.uint8, count=703 * 256, offset=2048).reshape(703, 256)
+    real_cv, real_rc, real_bc = _local_speckle_stats(real[300:400, 40:216])  # the lit bottom band
+    image = SonarRenderer(scenario.world, seed=4).render(scenario.sonar_to_world(station_times[0]),
+                                                         SonarRenderConfig(mode=M750D_HF, n_beams=256))
+    lit = (image.ranges_m > 1.45) & (image.ranges_m < 1.85)
+    sim_cv, sim_rc, sim_bc = _local_speckle_stats(image.samples(8)[lit][:, np.abs(image.bearings_deg) < 20])
+    assert 0.6 * real_cv < sim_cv < 1.6 * real_cv, (sim_cv, real_cv)
+    assert sim_rc < 0.4 and real_rc < 0.4  # nearly white along range at the datasheet resolution
+    assert 0.4 < sim_bc < 0.9 and 0.4 < real_bc < 0.9  # beams overlap: neighbours correlate
+
+
+def test_coherent_speckle_keeps_the_mean_image():
+    """Averaged over pings, the speckled power equals the speckle-free power (no bias)."""
+    r = SonarRenderer(make_pool_world(0), seed=2)
+    g = r.geometry(SonarRenderConfig(n_ranges=700))
+    power = np.zeros((g.n_cols, g.n_ranges), np.float32)
+    power[:, 100:300] = 1.0
+    expected = np.asarray(g.beam_matrix @ ndi.gaussian_filter1d(power, g.blur_sigma_bins, axis=1,
+                                                                mode="constant", truncate=3.0))
+    mean = sum(r._coherent_beams(g, power) for _ in range(100)) / 100.0
+    band = expected > 0.5 * expected.max()
+    assert mean[band].sum() / expected[band].sum() == pytest.approx(1.0, abs=0.02)
+    single = r._coherent_beams(g, power)[band]
+    assert 0.8 < single.std() / single.mean() < 1.2  # one look: exponential power, contrast 1
