@@ -258,6 +258,14 @@ def atlas_of(bgr: np.ndarray) -> MipAtlas:
     return atlas
 
 
+def _row_band(mask: np.ndarray, full: bool) -> tuple[int, int]:
+    """Rows [r0, r1) holding every nonzero of a mask (so texture sampling skips empty rows)."""
+    if full:
+        return 0, mask.shape[0]
+    rows = np.flatnonzero(mask.any(axis=1))
+    return int(rows[0]), int(rows[-1]) + 1
+
+
 def _texel_matrix(px_per_m: tuple[float, float], origin_xy=(0.0, 0.0)) -> np.ndarray:
     """Plane metres (x, y, 1) -> level-0 texel coordinates (texel centres at integers)."""
     sx, sy = px_per_m
@@ -299,9 +307,10 @@ def _eye_cache(intr: CameraIntrinsics, vignetting: float) -> _EyeCache:
     corner2 = max(intr.cx, intr.width - intr.cx) ** 2 + max(intr.cy, intr.height - intr.cy) ** 2
     gain = 1.0 - vignetting * ((u * u + v * v) / np.float32(corner2)) ** 1.5
     vig = cv2.merge([np.clip(gain * 255.0 + 0.5, 0, 255).astype(np.uint8)] * 3)
-    k = _BG_STEP
-    bg = np.stack([xn[k // 2::k, k // 2::k], yn[k // 2::k, k // 2::k], np.ones_like(xn[k // 2::k, k // 2::k])],
-                  axis=-1).astype(np.float32)
+    small = (max(1, intr.width // _BG_STEP), max(1, intr.height // _BG_STEP))
+    bx = cv2.resize(xn, small, interpolation=cv2.INTER_AREA)
+    by = cv2.resize(yn, small, interpolation=cv2.INTER_AREA)
+    bg = np.stack([bx, by, np.ones_like(bx)], axis=-1).astype(np.float32)
     return _EyeCache(intr, pts, xn, yn, nrm, lod_base, dither, vig, bg)
 
 
@@ -339,8 +348,10 @@ class StereoRenderer:
         self._plate_atlas = atlas_of(self._plate.bgr)
         self._floor: PlanarTexture = floor_texture_for(world, FLOOR_PX_PER_M)
         self._k_plate = _texel_matrix((self._plate.px_per_m,) * 2)
-        self._k_floor = _texel_matrix((self._floor.px_per_m,) * 2, self._floor.origin_world_xy)
-        self._plate_to_floor = (self._k_floor @ np.linalg.inv(self._k_plate))[:2].astype(np.float32)
+        # the tank floor's extent in plate texel coordinates (both lie in the plane z = 0)
+        lo = self._k_plate @ np.array([*world.tank_min_xy, 1.0])
+        hi = self._k_plate @ np.array([*world.tank_max_xy, 1.0])
+        self._tank_in_plate_texels = (tuple(lo[:2]), tuple(hi[:2]))
         self._frame = 0
         self._build_luts()
         self._noise_bank: np.ndarray | None = None
@@ -436,20 +447,14 @@ class StereoRenderer:
         n_plate = cv2.countNonZero(on_plate)
         img = None
         if n_plate < n_px:
-            fl = self._floor
-            uv_floor = cv2.transform(uv_plate, self._plate_to_floor)
-            fh, fw = fl.bgr.shape[:2]
-            floor_ok = cv2.bitwise_and(cv2.inRange(uv_floor, (-0.5, -0.5), (fw - 0.5, fh - 0.5)), ahead)
-            n_floor = cv2.countNonZero(floor_ok)
-            if n_floor < n_px:
-                img, bg_depth = self._background(cache, camera_to_world, (w, h))
-                depth = cv2.copyTo(depth, floor_ok, bg_depth)
-            if n_floor > n_plate:
-                floor_img = cv2.remap(fl.bgr, uv_floor, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-                img = floor_img if img is None else cv2.copyTo(floor_img, floor_ok, img)
+            lo, hi = self._tank_in_plate_texels
+            floor_ok = cv2.bitwise_and(cv2.inRange(uv_plate, lo, hi), ahead)
+            # walls, surface and the smooth tank floor at low resolution; exact range on the floor
+            img, bg_depth = self._background(cache, camera_to_world, (w, h),
+                                             floor_ok if cv2.countNonZero(floor_ok) > n_plate else None)
+            depth = cv2.copyTo(depth, floor_ok, bg_depth)
         if n_plate:
-            rows = np.flatnonzero(cv2.reduce(on_plate, 1, cv2.REDUCE_MAX).ravel())
-            r0, r1 = int(rows[0]), int(rows[-1]) + 1
+            r0, r1 = _row_band(on_plate, n_plate == n_px)
             lod = self._plane_lod(cache, r0, r1, cv2.log(safe_wz), hp, abs(float(camera_to_world.translation[2])))
             plate_img = self._sample(self._plate_atlas, uv_plate[r0:r1], lod, cache.dither[r0:r1])
             if img is None and r0 == 0 and r1 == h:
@@ -471,38 +476,58 @@ class StereoRenderer:
             lit = cv2.add(lit, cv2.LUT(idx3, self._lut_b))
         return cv2.multiply(lit, cache.vignette, scale=1.0 / 255.0)
 
-    def _background(self, cache: _EyeCache, camera_to_world: Transform, size: tuple[int, int]):
-        """Tank walls and water surface, ray cast every _BG_STEP pixels and upsampled."""
+    def _background(self, cache: _EyeCache, camera_to_world: Transform, size: tuple[int, int],
+                    floor_mask: np.ndarray | None = None):
+        """Tank floor, walls and water surface, ray cast every _BG_STEP pixels and upsampled.
+
+        All three are smooth (the floor texture is pre-blurred), so a coarse grid
+        suffices; the plate, cylinders and boards are drawn over it at full resolution.
+        """
         world = self.world
         rays = cache.bg_pts @ camera_to_world.rotation.T.astype(np.float32)  # world directions (z_c = 1)
-        o = camera_to_world.translation
+        o = camera_to_world.translation.astype(np.float32)
         dx, dy, dz = rays[..., 0], rays[..., 1], rays[..., 2]
-        lo, hi = world.tank_min_xy, world.tank_max_xy
-        zs = world.water_surface_z_m
+        lo, hi = world.tank_min_xy.astype(np.float32), world.tank_max_xy.astype(np.float32)
+        zs = np.float32(world.water_surface_z_m)
         big = np.float32(1e9)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tx = np.where(dx > 0, (hi[0] - o[0]) / dx, np.where(dx < 0, (lo[0] - o[0]) / dx, big))
-            ty = np.where(dy > 0, (hi[1] - o[1]) / dy, np.where(dy < 0, (lo[1] - o[1]) / dy, big))
-            tz = np.where(dz > 0, (zs - o[2]) / dz, big)
-        tx, ty, tz = (np.where(t > 0, t, big) for t in (tx, ty, tz))
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            tx = np.where(dx > 0, hi[0] - o[0], lo[0] - o[0]) / dx
+            ty = np.where(dy > 0, hi[1] - o[1], lo[1] - o[1]) / dy
+            tz = np.where(dz > 0, zs - o[2], -o[2]) / dz  # surface or floor
+        tx, ty, tz = (np.where(np.isfinite(t) & (t > 0), t, big) for t in (tx, ty, tz))
         t_wall = np.minimum(tx, ty)
+        on_wall = t_wall < tz
         t = np.minimum(t_wall, tz)
         n_ray = np.sqrt(dx * dx + dy * dy + dz * dz)
-        zc = np.clip(o[2] + t * dz, 0.0, zs)
+        p = o + rays * t[..., None]
+        zc = np.clip(p[..., 2], 0.0, zs)
         # walls: the pale liner, lit from above (brighter towards the surface), darker at the foot
         k_down = np.asarray(self.water.downwelling_per_m, np.float32)
-        light = np.exp(-k_down * ((zs - zc)[..., None] * 0.6 - zs))  # relative to the bottom's light
-        wall = np.array([196.0, 192.0, 178.0], np.float32) * 0.78 * light
-        wall *= (1.0 - 0.3 * np.exp(-zc / 0.05))[..., None]
+        light = np.exp(-k_down * ((zs - zc)[..., None] * np.float32(0.6) - zs))  # relative to the bottom
+        col = np.float32(0.78) * light * np.array([196.0, 192.0, 178.0], np.float32)
+        col *= (1.0 - 0.3 * np.exp(-zc / np.float32(0.05)))[..., None]
         # surface from below: Snell's window bright, total internal reflection dimmer
-        inside = (dz / n_ray) > np.float32(np.cos(np.radians(48.6)))
-        surf = np.where(inside[..., None], np.array([255.0, 250.0, 225.0], np.float32),
-                        np.array([150.0, 140.0, 110.0], np.float32))
-        col = np.where(((tz <= t_wall) & (dz > 0))[..., None], surf, wall)
+        up = ~on_wall & (dz > 0)
+        if up.any():
+            inside = (dz / n_ray) > np.float32(np.cos(np.radians(48.6)))
+            surf = np.where(inside[..., None], np.array([255.0, 250.0, 225.0], np.float32),
+                            np.array([150.0, 140.0, 110.0], np.float32))
+            col = np.where(up[..., None], surf, col)
         small = np.clip(col, 0, 255).astype(np.uint8)
         img = cv2.resize(small, size, interpolation=cv2.INTER_LINEAR)
         dep = cv2.resize(np.minimum(t * n_ray, MAX_RANGE_M).astype(np.float32), size,
                          interpolation=cv2.INTER_LINEAR)
+        if floor_mask is not None:
+            # the floor as a separate layer, cut by the exact full-resolution mask (a crisp corner)
+            fl = self._floor
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                tf = np.where(dz < 0, -o[2] / dz, big)
+            pf = o[:2] + rays[..., :2] * np.minimum(tf, big)[..., None]
+            fuv = ((pf - np.asarray(fl.origin_world_xy, np.float32)) * np.float32(fl.px_per_m)
+                   - np.float32(0.5)).astype(np.float32)
+            np.clip(fuv, -4.0, max(fl.bgr.shape[:2]) + 4.0, out=fuv)
+            floor = cv2.remap(fl.bgr, fuv, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            cv2.copyTo(cv2.resize(floor, size, interpolation=cv2.INTER_LINEAR), floor_mask, img)
         return img, dep
 
     def _draw_cylinders(self, cache: _EyeCache, camera_to_world: Transform, img: np.ndarray,
@@ -616,8 +641,7 @@ class StereoRenderer:
         vis = cv2.bitwise_and(vis, cv2.compare(prange, depth, cv2.CMP_LT))
         if not cv2.countNonZero(vis):
             return
-        rows = np.flatnonzero(cv2.reduce(vis, 1, cv2.REDUCE_MAX).ravel())
-        r0, r1 = int(rows[0]), int(rows[-1]) + 1
+        r0, r1 = _row_band(vis, False)
         lod = self._plane_lod(cache, r0, r1, cv2.log(safe_wz), hp, abs(float(pr[:, 2] @ pt)))
         sampled = self._sample(atlas_of(plane.texture_bgr), uv[r0:r1], lod, cache.dither[r0:r1])
         normal_world_z = abs(float(plane.plane_to_world.rotation[2, 2]))
