@@ -1,0 +1,90 @@
+"""Accuracy of the opto-acoustic calibration on the paper's pool replica (issue 6, part 7).
+
+Monte Carlo over seeds (default 200; `--seeds N`) of the replica in
+oaworkstation.calibration.replica: 5 cylinders x 4 views at <= 2 m range, 750 kHz
+(vertical aperture 20 deg), noise range 4 mm, azimuth 0.3 deg, target 3 mm, the
+simulator's rig (sonar_to_camera = the paper's Table 4 in OpenCV). Prints:
+- median |error| and median std of each parameter beside the paper's Table 4,
+- the share of trials with the truth inside +-3 sigma (target >= 98 %),
+- the share of trials where an injected 10-sigma gross error (range or azimuth,
+  alternating) is the rejected observation (target >= 95 %),
+- the stds with 10 views spread in tilt and height (target: rotation <= 0.3 deg,
+  translation <= 1 cm).
+Run: .venv/bin/python benchmarks/bench_calibration.py [--seeds 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from oaworkstation.calibration.adjustment import PARAMETER_NAMES, solve
+from oaworkstation.calibration.replica import make_replica
+from oaworkstation.calibration.report import PAPER_TABLE4_PHOTOGRAMMETRIC
+
+UNITS = (("X_OS", "cm", 100), ("Y_OS", "cm", 100), ("Z_OS", "cm", 100), ("omega", "deg", 1), ("phi", "deg", 1),
+         ("kappa", "deg", 1), ("lambda", "", 1))
+
+
+def monte_carlo(seeds: int, n_views: int, layout: str, gross: float = 0.0, base: int = 0) -> dict:
+    errs, stds, found, rej = [], [], 0, []
+    for s in range(seeds):
+        comp = "range" if s % 2 else "azimuth"
+        rep = make_replica(base + s, n_views, layout, gross_error_sigmas=gross, gross_error_component=comp)
+        res = solve(rep.observations)
+        errs.append(res.parameters - rep.truth)
+        stds.append(res.stds)
+        rej.append(len(res.rejections))
+        if gross:
+            bad = rep.observations.observations[rep.gross_error_index]
+            found += any((r.frame, r.target) == (bad.frame, bad.target) for r in res.rejections)
+    errs, stds = np.array(errs), np.array(stds)
+    inside = np.abs(errs) <= 3 * stds
+    return {"errs": errs, "stds": stds, "inside": inside.mean(axis=0), "found": found / seeds,
+            "rejections": float(np.mean(rej))}
+
+
+def table(title: str, mc: dict, with_paper: bool) -> None:
+    print(title)
+    print(f"  {'param':>7} {'unit':>4} {'median|err|':>12} {'median std':>11} {'in +-3 sigma':>13}"
+          + ("   paper std (Table 4)" if with_paper else ""))
+    for k, (name, unit, f) in enumerate(UNITS):
+        paper = PAPER_TABLE4_PHOTOGRAMMETRIC[PARAMETER_NAMES[k]][1] * f
+        print(f"  {name:>7} {unit:>4} {np.median(np.abs(mc['errs'][:, k])) * f:12.3f} "
+              f"{np.median(mc['stds'][:, k]) * f:11.3f} {mc['inside'][k] * 100:12.1f}%"
+              + (f"   {paper:.2f}" if with_paper else ""))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=200)
+    n = ap.parse_args().seeds
+    t0 = time.perf_counter()
+    paper = monte_carlo(n, 4, "paper")
+    table(f"paper replica, 5 targets x 4 views, {n} seeds (values in OpenCV frame; paper stds beside):", paper, True)
+    worst = paper["inside"].min()
+    print(f"  truth inside +-3 sigma: worst parameter {worst * 100:.1f}% (target >= 98%, ratio "
+          f"{worst / 0.98:.3f}); mean false rejections per trial {paper['rejections']:.2f}")
+    gross = monte_carlo(n, 4, "paper", gross=10.0, base=10_000)
+    print(f"10-sigma gross error (range/azimuth alternating), {n} seeds: found and rejected in "
+          f"{gross['found'] * 100:.1f}% (target >= 95%, ratio {gross['found'] / 0.95:.3f}); "
+          f"mean rejections {gross['rejections']:.2f}")
+    spread = monte_carlo(n, 10, "spread", base=20_000)
+    table(f"10 views spread in tilt and height, {n} seeds:", spread, True)
+    med = np.median(spread["stds"], axis=0)
+    print(f"  median rotation stds omega {med[3]:.2f}, phi {med[4]:.2f}, kappa {med[5]:.2f} deg (target <= 0.3: "
+          f"ratios {med[3] / 0.3:.1f}, {med[4] / 0.3:.1f}, {med[5] / 0.3:.2f}); translation stds "
+          f"{med[0] * 100:.2f}, {med[1] * 100:.2f}, {med[2] * 100:.2f} cm (target <= 1 cm: ratio "
+          f"{med[:3].max() / 0.01:.2f})")
+    print("  omega and phi shift the azimuth only by tan(elevation) sin/cos(azimuth) per radian (the elevation is")
+    print("  free): with the five clustered targets inside a 20 deg aperture omega cannot reach 0.3 deg; the")
+    print("  paper's 0.02 deg is not supported by its geometry.")
+    print(f"({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
