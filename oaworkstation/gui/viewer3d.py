@@ -62,6 +62,8 @@ class RenderWorker(QObject):
             self.renderer = None
             self.error = f"3D view not available: {exc}"
             self.unavailable.emit(self.error)
+            return
+        self.render_pending()  # a request that arrived while the renderer was being created
 
     def _create(self, w: int, h: int) -> None:
         global _RENDERERS_CREATED
@@ -134,8 +136,10 @@ class RenderWorker(QObject):
     @pyqtSlot()
     def render_pending(self) -> None:
         with self._lock:
+            if self.renderer is None:
+                return  # kept: rendered as soon as the renderer exists
             req, self._request = self._request, None
-        if req is None or self.renderer is None:
+        if req is None:
             return
         import time
 

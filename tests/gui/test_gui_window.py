@@ -1,0 +1,167 @@
+"""Window-level behaviour without live devices: layout persistence, the 3D viewer's render
+thread, the calibration wizard on a simulated session, the `oaw` entry point's errors."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+from PyQt5.QtCore import QEvent, QPoint, QPointF, QSettings, Qt
+from PyQt5.QtGui import QMouseEvent
+from PyQt5.QtWidgets import QApplication
+
+
+def wait_until(qtbot, predicate, timeout_s: float, what: str) -> None:
+    try:
+        qtbot.waitUntil(predicate, timeout=int(timeout_s * 1000))
+    except AssertionError:
+        raise AssertionError(f"timed out after {timeout_s:.1f} s waiting for {what}") from None
+
+
+def _window(tmp_path, render3d=False):
+    from oaworkstation.gui.main_window import MainWindow
+    from oaworkstation.settings import Settings
+
+    settings = Settings.load(None, [f"recording.directory={tmp_path}/sessions"])
+    qs = QSettings(str(tmp_path / "layout.ini"), QSettings.IniFormat)
+    return MainWindow(settings, pool=None, devices={}, qsettings=qs, render3d=render3d)
+
+
+def test_layout_persists_between_runs(qtbot, tmp_path):
+    win = _window(tmp_path)
+    win.show()
+    win.resize(1500, 950)
+    win.docks["log"].hide()
+    win.docks["sonar"].setFloating(True)
+    qtbot.wait(50)
+    size = (win.width(), win.height())
+    win.close()
+    again = _window(tmp_path)
+    again.show()
+    qtbot.wait(50)
+    try:
+        assert not again.docks["log"].isVisible()
+        assert again.docks["sonar"].isFloating()
+        assert again.docks["params"].isVisible()
+        assert (again.width(), again.height()) == size
+    finally:
+        again.close()
+
+
+def test_parameter_table_without_devices_applies_local_settings(qtbot, tmp_path):
+    win = _window(tmp_path)
+    qtbot.addWidget(win)
+    t = win.param_table
+    assert t.edit("display.sonar_gain", "2.5")
+    t.send()
+    assert win.settings["display.sonar_gain"] == 2.5
+    assert win.params.rows["display.sonar_gain"].status == "confirmed"
+    assert not t.edit("display.sonar_colormap", "rainbowz")
+    assert "not one of" in t.message.text()
+    # a device setting with no device connected is stored for the next connection
+    assert t.edit("sonar.range_m", "4")
+    t.send()
+    assert win.settings["sonar.range_m"] == 4.0
+    win.shutdown()
+
+
+def test_3d_viewer_renders_in_its_thread_and_orbits(qtbot, tmp_path):
+    """One open3d renderer per process: this is the only test that creates one."""
+    from oaworkstation.sim.scenario import PoolScenario
+    from oaworkstation.gui.models import fan_footprint_sonar
+
+    win = _window(tmp_path, render3d=True)
+    qtbot.addWidget(win)
+    win.show()
+    sc = PoolScenario.from_preset("pool-calibration")
+    _, cyl = sc.world.cylinder_array()
+    win.scene.set_static(targets=cyl)
+    win.scene.set_pose(sc.camera_to_world(3.0).matrix, sc.sonar_to_world(3.0).apply(fan_footprint_sonar(2.0, 130)))
+    viewer = win.viewer
+    if viewer.worker is None:
+        pytest.fail(f"rendering unavailable: {viewer.message}")
+    wait_until(qtbot, lambda: viewer.image is not None or viewer.worker is None, 30.0, "a rendered image")
+    assert viewer.worker is not None, viewer.message
+    first = viewer._buf.copy()
+    assert first.std() > 1.0  # not a blank frame
+    assert threading.current_thread() is threading.main_thread()
+    shown = viewer._shown_id
+    # drag to orbit: a new frame is rendered on demand, and it differs
+    c = viewer.rect().center()
+    qtbot.mousePress(viewer, Qt.LeftButton, pos=c)
+    # QTest's mouseMove carries no pressed button: send the drag event itself
+    QApplication.sendEvent(viewer, QMouseEvent(QEvent.MouseMove, QPointF(c + QPoint(60, 10)), Qt.NoButton,
+                                               Qt.LeftButton, Qt.NoModifier))
+    qtbot.mouseRelease(viewer, Qt.LeftButton, pos=c + QPoint(60, 10))
+    wait_until(qtbot, lambda: viewer._shown_id > shown, 30.0, "the orbited frame")
+    assert np.abs(viewer._buf.astype(int) - first.astype(int)).mean() > 0.5
+    # nothing changed: no new render is requested
+    n = viewer._request_id
+    viewer.request_render()
+    assert viewer._request_id == n
+    hung = win.shutdown()
+    assert not hung
+    assert win.render_worker.renderer is None  # scene cleared and renderer released in its thread
+
+
+def test_wizard_solves_a_simulated_calibration_session(qtbot, tmp_path):
+    pytest.importorskip("oaworkstation.vision.pipeline", reason="vision.pipeline.build_observations not built yet")
+    from oaworkstation.cli import main
+
+    session = tmp_path / "calsession"
+    assert main(["simulate", str(session), "--duration", "30", "--stereo-rate", "2", "--sonar-rate", "3"]) == 0
+    win = _window(tmp_path)
+    qtbot.addWidget(win)
+    wiz = win.open_wizard(str(session))
+    assert wiz.session_root == str(session)
+    assert len(wiz.pairs) >= 3, wiz.station_info.text()
+    wiz.solve()
+    wait_until(qtbot, lambda: wiz.result is not None or "failed" in wiz.solve_status.text(), 90.0, "the solution")
+    assert wiz.result is not None, wiz.solve_status.text()
+    assert wiz.stack.currentIndex() == 4 and "sigma" in wiz.report_view.toPlainText().lower()
+    html = wiz.save_report("html", tmp_path / "r.html")
+    pdf = wiz.save_report("pdf", tmp_path / "r.pdf")
+    assert html.read_text().lstrip().lower().startswith("<!doctype html") and pdf.read_bytes()[:4] == b"%PDF"
+    assert win.stereo_pane.sonar_to_camera is not None  # elevation arcs now drawn
+    wiz.done(0)
+    win.shutdown()
+
+
+def test_wizard_reports_a_bad_session(qtbot, tmp_path):
+    win = _window(tmp_path)
+    qtbot.addWidget(win)
+    wiz = win.open_wizard()
+    assert not wiz.open_session(str(tmp_path / "nothing-here"))
+    assert "not a session" in wiz.session_label.text()
+    wiz.done(0)
+    win.shutdown()
+
+
+def test_oaw_bad_config_exits_2(tmp_path):
+    from oaworkstation.gui.app import run
+
+    args = argparse.Namespace(config=str(tmp_path / "missing.toml"), set=[], screenshot=None, quit_after=None)
+    assert run(args) == 2
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sonar]\nrange_m = 'far'\n")
+    args.config = str(bad)
+    assert run(args) == 2
+    args.config, args.set = None, ["sonar.range_m=-1"]
+    assert run(args) == 2
+
+
+def test_screenshot_is_written_atomically(qtbot, tmp_path):
+    from oaworkstation.gui.app import save_screenshot
+
+    win = _window(tmp_path)
+    qtbot.addWidget(win)
+    win.resize(800, 600)
+    win.show()
+    out = save_screenshot(win, tmp_path / "shots" / "w.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list((tmp_path / "shots").glob("*.part"))
+    win.shutdown()
