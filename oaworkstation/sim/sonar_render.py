@@ -29,7 +29,7 @@ How a ping is formed (all vectorised, no Python loop over pixels):
 4. Range bins. A ray stands for an elevation strip; its energy is spread
    uniformly over the strip's range extent ``|dr/d delta| * d delta`` (the local
    plane of the hit), accumulated exactly per bin with a second-difference
-   splat and two cumulative sums. So no bin is skipped however steep the
+   splat and a cumulative sum. So no bin is skipped however steep the
    incidence: nothing aliases in range whatever the elevation step.
 5. Cylinder tops: a strong scatterer distributed symmetrically over the top disk,
    integrated in closed form (see ``SonarRenderer._disk_echoes`` for why).
@@ -388,9 +388,10 @@ class SonarRenderer:
                absorb: float, keep: np.ndarray | None = None, occluders: tuple | None = None) -> _Hits:
         """First hit of rays (world frame) on the bottom and walls, or on ``occluders``.
 
-        ``derivs(index) -> (ddirs, adirs)``: the change of direction across the ray's
-        elevation and azimuth cell, for the rays ``index``; they give the strip's range
-        extent on the local plane of the hit. ``occluders``: per-ray cylinder hits (t, n.d, n.dd, n.da, top?) from
+        ``derivs(index, axis) -> (n.ddir, n.adir)``: the change of direction across the
+        ray's elevation and azimuth cell along the world axis ``axis`` (the normal of the
+        hit plane), for the rays ``index``; they give the strip's range extent on the
+        local plane of the hit. ``occluders``: per-ray cylinder hits (t, n.d, n.dd, n.da, top?) from
         ``_cylinder_hits``; a ray that meets a cylinder first returns nothing from the
         plate behind it (the shadow). Rays that escape (water surface), fall beyond
         ``max_range`` or are not in ``keep`` are dropped: the result is compacted and
@@ -421,14 +422,11 @@ class SonarRenderer:
         t = t[index]
         hit_floor = hit_floor[index]
         d = dirs[index]
-        dd, da = derivs(index)
         wall_x = (tx <= ty)[index]
         # n . d, n . dd, n . da for the hit surface's normal (z for the floor, x or y for a wall)
         axis = np.where(hit_floor, 2, np.where(wall_x, 0, 1))
-        rows = np.arange(index.size)
-        nd = d[rows, axis]
-        ndd = dd[rows, axis]
-        nda = da[rows, axis]
+        nd = d[np.arange(index.size), axis]
+        ndd, nda = derivs(index, axis)
         px = ox + t * d[:, 0]
         py = oy + t * d[:, 1]
         plate_w, plate_h = w.plate_size_m
@@ -572,10 +570,10 @@ class SonarRenderer:
         h_da = (g.col_ca[:, None] * x_s - g.col_sa[:, None] * y_s) * g.col_dalpha[:, None]
         dirs = (g.cos_delta[None, :, None] * h[:, None, :] + g.sin_delta[None, :, None] * z_s).reshape(-1, 3)
 
-        def coarse_derivs(index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        def coarse_derivs(index: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             c, e = np.divmod(index, g.n_elev)
-            dd = (g.cos_delta[e, None] * z_s - g.sin_delta[e, None] * h[c]) * g.d_delta
-            return dd, g.cos_delta[e, None] * h_da[c]
+            dd = (g.cos_delta[e] * z_s[axis] - g.sin_delta[e] * h[c, axis]) * g.d_delta
+            return dd, g.cos_delta[e] * h_da[c, axis]
 
         hits = self._trace(origin, dirs, coarse_derivs, g.ray_weight, max_range, g.absorption_np_per_m,
                            keep=~mask.reshape(-1))
@@ -598,8 +596,8 @@ class SonarRenderer:
             fw = vertical_pattern(delta, config.mode.vertical_aperture_deg) * cd * step * d_alpha
             candidates = np.repeat(windows.reshape(windows.shape[0], -1)[:, cells].T, k, axis=0)
             occ = self._cylinder_hits(origin, fd, fdd, fda, candidates)
-            fh = self._trace(origin, fd, lambda i: (fdd[i], fda[i]), fw, max_range, g.absorption_np_per_m,
-                             occluders=occ)
+            fh = self._trace(origin, fd, lambda i, ax: (fdd[i, ax], fda[i, ax]), fw, max_range,
+                             g.absorption_np_per_m, occluders=occ)
             strips.append((np.repeat(ci, k)[fh.index], fh.t, fh.extent, fh.energy))
 
         column_power = self._accumulate(g, strips)  # (n_cols, n_ranges) float32
@@ -727,7 +725,7 @@ class SonarRenderer:
         """Spread each strip's energy uniformly over [t - ext/2, t + ext/2] into range bins.
 
         Exact per-bin integrals via a second-difference splat (two ramps per strip)
-        followed by two cumulative sums along range. Returns (n_cols, n_ranges) float32.
+        followed by one cumulative sum along range. Returns (n_cols, n_ranges) float32.
         """
         n = g.n_ranges
         width = n + 3
@@ -749,11 +747,10 @@ class SonarRenderer:
         vf = dd * f
         d2 = np.bincount(np.concatenate([idx, idx + 1]), weights=np.concatenate([dd - vf, vf]),
                          minlength=g.n_cols * width).reshape(g.n_cols, width)
+        # the second cumulative sum would give the integral of the density at bin edges;
+        # bin energies are its first difference, which is the first cumulative sum itself
         np.cumsum(d2, axis=1, out=d2)
-        np.cumsum(d2, axis=1, out=d2)  # d2[:, k] = integral of the density up to bin edge k + 1
-        power = np.empty((g.n_cols, n), dtype=np.float32)
-        power[:, 0] = d2[:, 0]
-        np.subtract(d2[:, 1:n], d2[:, :n - 1], out=power[:, 1:])
+        power = d2[:, :n].astype(np.float32)
         np.maximum(power, 0.0, out=power)
         return power
 
