@@ -18,8 +18,8 @@ os.environ.pop('DISPLAY', None)
 import oaworkstation
 names = []
 for m in pkgutil.walk_packages(oaworkstation.__path__, 'oaworkstation.'):
-    if m.name.startswith('oaworkstation.gui'):
-        continue
+    if m.name.startswith('oaworkstation.gui') or m.name.endswith('__main__'):
+        continue  # __main__ runs the program (and the GUI) when imported
     importlib.import_module(m.name)
     names.append(m.name)
 import oaworkstation.settings
