@@ -79,7 +79,7 @@ def _settings(args: argparse.Namespace):
         raise UsageError(str(exc)) from None
 
 
-def _load_session(session: str):
+def _load_session(session: str, settings=None):
     """Steps 2-4 of issue 6 (pairs, marks, target 3D) live in oaworkstation.vision.pipeline."""
     from oaworkstation.calibration.observations import ObservationError, ObservationSet
     from oaworkstation.cli import UsageError
@@ -93,8 +93,16 @@ def _load_session(session: str):
         raise UsageError(f"--session needs oaworkstation.vision.pipeline.build_observations, which is not "
                          f"available in this installation ({exc}); export OBS.csv and run "
                          f"`oaw calibrate OBS.csv --out DIR` instead") from None
+    import inspect
+
+    kwargs = {}
+    if settings is not None:
+        accepted = inspect.signature(build_observations).parameters
+        wanted = {"tolerance_s": settings["calibration.sync_tolerance_s"],
+                  "stations_only": settings["calibration.stations_only"]}
+        kwargs = {k: v for k, v in wanted.items() if k in accepted}
     try:
-        obs = build_observations(root)
+        obs = build_observations(root, **kwargs)
     except (ObservationError, ValueError, FileNotFoundError, KeyError) as exc:
         raise UsageError(f"--session {session}: {exc}") from None
     if not isinstance(obs, ObservationSet):
@@ -178,7 +186,7 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(str(exc)) from None
         source = str(Path(args.obs).resolve())
     else:
-        obs = _load_session(args.session)
+        obs = _load_session(args.session, settings)
         if args.camera_frame:
             obs = obs.to_convention(args.camera_frame)
         source = str(Path(args.session).resolve())

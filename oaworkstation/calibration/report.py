@@ -163,7 +163,7 @@ def _draw_fan(ax, view: SonarView | None, obs_idx: list[int], result: Calibratio
         data = img[::step] if (n_r % step == 0) else img
         ax.pcolormesh(rr * np.sin(bb), rr * np.cos(bb), data, cmap="copper", shading="flat",
                       vmin=0, vmax=max(float(np.percentile(data, 99.5)), 1e-9), rasterized=True)
-        max_r = max(max_r, edges_r[-1])
+        max_r = edges_r[-1]
         half_ap = np.degrees(max(abs(b[0]), abs(b[-1])))
     else:
         half_ap = 65.0

@@ -1,0 +1,28 @@
+"""Issue 6 "Done when": `oaw simulate OUT --preset pool-calibration` then `oaw calibrate --session OUT --out R`
+gives estimates that contain the simulator's true sonar_to_camera within 3 sigma (@slow: minutes of rendering)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from oaworkstation.cli import main
+from oaworkstation.sim.rig import Rig
+
+
+@pytest.mark.slow
+def test_simulated_session_calibrates_within_three_sigma(tmp_path, monkeypatch):
+    monkeypatch.setenv("OAW_CALIB_DIR", str(tmp_path / "calib"))
+    session, out = tmp_path / "sess", tmp_path / "R"
+    assert main(["simulate", str(session), "--preset", "pool-calibration"]) == 0
+    assert main(["calibrate", "--session", str(session), "--out", str(out)]) == 0
+    js = json.loads((out / "calibration.json").read_text())
+    s2c = Rig().sonar_to_camera
+    truth = np.array([*s2c.translation, *s2c.opk(degrees=True), s2c.scale])
+    values = np.array([p["value"] for p in js["parameters"].values()])
+    stds = np.array([p["std"] for p in js["parameters"].values()])
+    assert np.all(np.abs(values - truth) <= 3 * stds), (values - truth) / stds
+    assert (out / "report.pdf").stat().st_size > 0 and "Sonar views" in (out / "report.html").read_text()
+    assert (tmp_path / "calib" / "opto_acoustic.json").exists()
