@@ -20,6 +20,7 @@ corner origin, plate top z = 0 (see sim/world.py).
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -36,7 +37,7 @@ from oaworkstation.sim.world import PoolWorld
 
 MAX_RANGE_M = 8.0  # range look-up tables span 0..MAX_RANGE_M (sqrt-spaced: finer close by)
 _ANISO = 0.35  # pyramid level = isotropic footprint + this x log2(1 / cos(incidence))
-_BG_STEP = 4  # walls/surface are ray cast every _BG_STEP pixels
+_BG_STEP = 8  # floor, walls and surface are ray cast every _BG_STEP pixels
 
 
 # ---------------------------------------------------------------------------------------------
@@ -134,6 +135,17 @@ class MotionBlur:
             rot = cv2.Rodrigues(w * tau)[0]
             out.append(Transform(camera_to_world.rotation @ rot, camera_to_world.translation + v * tau))
         return out
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _eye_pool() -> ThreadPoolExecutor:
+    """One shared worker thread for the second eye of every renderer."""
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="stereo-eye")
+    return _POOL
 
 
 def _interpolate_pose(a: Transform, b: Transform, s: float) -> Transform:
@@ -322,12 +334,13 @@ class StereoRenderer:
     in-water intrinsics ``rig.underwater_intrinsics(resolution)``. The noise of frame
     k is drawn from a generator seeded by (seed, k): two renderers with one seed
     produce identical sequences. ``trilinear=True`` blends pyramid levels exactly
-    (two texture fetches, slower) instead of the real-time stochastic level choice.
+    (two texture fetches, slower) instead of the real-time stochastic level choice;
+    ``threads=True`` renders the right eye on a worker thread.
     """
 
     def __init__(self, world: PoolWorld, rig: Rig, resolution: str = "VGA", *, seed: int = 0,
                  noise: bool = True, backscatter: bool = True, water: WaterModel | None = None,
-                 plate_px_per_m: float | None = None, trilinear: bool = False) -> None:
+                 plate_px_per_m: float | None = None, trilinear: bool = False, threads: bool = True) -> None:
         if resolution not in ZED_RESOLUTIONS:
             raise ValueError(f"unknown ZED2 resolution {resolution!r}; choose one of "
                              f"{', '.join(ZED_RESOLUTIONS)}")
@@ -338,6 +351,7 @@ class StereoRenderer:
         self.noise = bool(noise)
         self.backscatter = bool(backscatter)
         self.trilinear = bool(trilinear)
+        self.threads = bool(threads)
         self.water = water or WaterModel()
         self.left_intrinsics, self.right_intrinsics = rig.underwater_intrinsics(resolution)
         self.image_size = self.left_intrinsics.size
@@ -352,9 +366,16 @@ class StereoRenderer:
         lo = self._k_plate @ np.array([*world.tank_min_xy, 1.0])
         hi = self._k_plate @ np.array([*world.tank_max_xy, 1.0])
         self._tank_in_plate_texels = (tuple(lo[:2]), tuple(hi[:2]))
+        self._cyl_params = np.array([[*c.base_center_world, c.radius_m, c.height_m] for c in world.cylinders],
+                                    float).reshape(-1, 5)
+        self._cyl_corner_unit = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (0, 1)], float)
         self._frame = 0
         self._build_luts()
         self._noise_bank: np.ndarray | None = None
+        if self.noise:
+            n = self.image_size[0] * self.image_size[1] * 3
+            bank = np.random.default_rng([self.seed, 55511]).standard_normal(n + n // 2 + 1, dtype=np.float32)
+            self._noise_bank = np.clip(np.round(bank * 16.0), -127, 127).astype(np.int16)
 
     # -- water look-up tables ---------------------------------------------------------------
     def _build_luts(self) -> None:
@@ -391,23 +412,26 @@ class StereoRenderer:
             raise TypeError("motion must be None, a MotionBlur or a Transform (end pose)")
         frame = self._frame
         self._frame += 1
-        left_from_right = self.rig.right_from_left.inverse()
         poses = [camera_to_world] if motion is None else motion.poses(camera_to_world)
-        out = []
-        for eye in (0, 1):
-            if len(poses) == 1:
-                pose = poses[0] if eye == 0 else poses[0] @ left_from_right
-                img = self._render_eye(eye, pose, planes)
-            else:
-                acc = np.zeros(self.image_size[::-1] + (3,), np.float32)
-                for p in poses:
-                    pose = p if eye == 0 else p @ left_from_right
-                    acc += self._render_eye(eye, pose, planes)
-                img = np.clip(acc / len(poses) + 0.5, 0, 255).astype(np.uint8)
-            if self.noise:
-                img = self._add_noise(img, frame, eye)
-            out.append(img)
-        return out[0], out[1]
+        if self.threads:
+            # the right eye on a worker thread: numpy and OpenCV release the GIL
+            right_job = _eye_pool().submit(self._eye_image, 1, poses, planes, frame)
+            left = self._eye_image(0, poses, planes, frame)
+            return left, right_job.result()
+        return self._eye_image(0, poses, planes, frame), self._eye_image(1, poses, planes, frame)
+
+    def _eye_image(self, eye: int, poses: list[Transform], planes, frame: int) -> np.ndarray:
+        left_from_right = self.rig.right_from_left.inverse()
+        if len(poses) == 1:
+            img = self._render_eye(eye, poses[0] if eye == 0 else poses[0] @ left_from_right, planes)
+        else:
+            acc = np.zeros(self.image_size[::-1] + (3,), np.float32)
+            for p in poses:
+                acc += self._render_eye(eye, p if eye == 0 else p @ left_from_right, planes)
+            img = np.clip(acc / len(poses) + 0.5, 0, 255).astype(np.uint8)
+        if self.noise:
+            img = self._add_noise(img, frame, eye)
+        return img
 
     def project(self, points_world: np.ndarray, camera_to_world: Transform, eye: str = "left") -> np.ndarray:
         """Ground-truth pixels (N, 2) of world points in the left or right image."""
@@ -539,27 +563,26 @@ class StereoRenderer:
         rays each. Boxes are composited far to near so nearer cylinders cover farther ones.
         """
         h, w = cache.xn.shape
-        world_to_camera = camera_to_world.inverse()
         o = camera_to_world.translation
         rot = camera_to_world.rotation
-        order = sorted(self.world.cylinders, key=lambda c: -np.linalg.norm(c.top_center_world - o))
+        cyls = self._cyl_params  # (N, 5): base x, y, z, radius, height
+        order = np.argsort(-np.linalg.norm(cyls[:, :3] - o, axis=1), kind="stable")
+        # bounding-box corners of every cylinder, projected at once
+        corners = (cyls[:, None, :3] + self._cyl_corner_unit[None] * cyls[:, None, [3, 3, 4]]).reshape(-1, 3)
+        pc = (corners - o) @ rot  # world -> camera
+        ahead = (pc[:, 2] > 0.01).reshape(-1, 8)
+        px = project(np.where(pc[:, 2:3] > 0.01, pc, np.array([0.0, 0.0, 1.0])), cache.intr).reshape(-1, 8, 2)
         boxes = []
-        for cyl in order:
-            r, ht = cyl.radius_m, cyl.height_m
-            base = cyl.base_center_world
-            corners = np.array([[base[0] + sx * r, base[1] + sy * r, base[2] + sz * ht]
-                                for sx in (-1, 1) for sy in (-1, 1) for sz in (0, 1)])
-            pc = world_to_camera.apply(corners)
-            if np.all(pc[:, 2] <= 0.01):
+        for i in order:
+            if not ahead[i].any():
                 continue
-            if np.any(pc[:, 2] <= 0.01):
+            if not ahead[i].all():
                 c0, r0, c1, r1 = 0, 0, w, h
             else:
-                px = project(pc, cache.intr)
-                c0 = max(0, int(np.floor(px[:, 0].min())) - 2); c1 = min(w, int(np.ceil(px[:, 0].max())) + 3)
-                r0 = max(0, int(np.floor(px[:, 1].min())) - 2); r1 = min(h, int(np.ceil(px[:, 1].max())) + 3)
+                c0 = max(0, int(np.floor(px[i, :, 0].min())) - 2); c1 = min(w, int(np.ceil(px[i, :, 0].max())) + 3)
+                r0 = max(0, int(np.floor(px[i, :, 1].min())) - 2); r1 = min(h, int(np.ceil(px[i, :, 1].max())) + 3)
             if c1 - c0 >= 3 and r1 - r0 >= 3:
-                boxes.append((r0, r1, c0, c1, np.array([base[0], base[1], base[2], r, ht])))
+                boxes.append((r0, r1, c0, c1, cyls[i]))
         if not boxes:
             return
 
@@ -568,11 +591,12 @@ class StereoRenderer:
             return _cylinder_hit(o, d, prm[:, :3], prm[:, 3], prm[:, 4])
 
         # pass 1: pixel centres
-        xs = [cache.xn[r0:r1, c0:c1].astype(np.float64).ravel() for r0, r1, c0, c1, _ in boxes]
-        ys = [cache.yn[r0:r1, c0:c1].astype(np.float64).ravel() for r0, r1, c0, c1, _ in boxes]
-        prm = np.concatenate([np.repeat(b[4][None], x.size, axis=0) for b, x in zip(boxes, xs)])
+        xs = [cache.xn[r0:r1, c0:c1].ravel().astype(np.float64) for r0, r1, c0, c1, _ in boxes]
+        ys = [cache.yn[r0:r1, c0:c1].ravel().astype(np.float64) for r0, r1, c0, c1, _ in boxes]
+        prm = np.concatenate([np.broadcast_to(b[4], (x.size, 5)) for b, x in zip(boxes, xs)])
         hit, rng, colour = cast(np.concatenate(xs), np.concatenate(ys), prm)
-        # pass 2: four sub-pixel rays at outline pixels
+        # pass 2: four sub-pixel rays at outline pixels (the box-centre Jacobian of the
+        # normalised coordinates is exact enough over one pixel)
         sub = np.array([[-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]])
         kernel = np.ones((3, 3), np.uint8)
         per_box, ex, ey, ep = [], [], [], []
@@ -580,18 +604,17 @@ class StereoRenderer:
         for (r0, r1, c0, c1, p) in boxes:
             shape = (r1 - r0, c1 - c0)
             n = shape[0] * shape[1]
-            hb = hit[start:start + n].reshape(shape)
-            m8 = hb.view(np.uint8)
-            edge = (cv2.dilate(m8, kernel) != cv2.erode(m8, kernel))
-            rr, cc = np.nonzero(edge)
-            xn = cache.xn[r0:r1, c0:c1].astype(np.float64)
-            yn = cache.yn[r0:r1, c0:c1].astype(np.float64)
-            gxv, gxu = np.gradient(xn)
-            gyv, gyu = np.gradient(yn)
+            m8 = hit[start:start + n].reshape(shape).view(np.uint8)
+            rr, cc = np.nonzero(cv2.dilate(m8, kernel) != cv2.erode(m8, kernel))
+            rm, cm = (r0 + r1) // 2, (c0 + c1) // 2
+            jx = (float(cache.xn[rm, cm + 1] - cache.xn[rm, cm]), float(cache.xn[rm + 1, cm] - cache.xn[rm, cm]))
+            jy = (float(cache.yn[rm, cm + 1] - cache.yn[rm, cm]), float(cache.yn[rm + 1, cm] - cache.yn[rm, cm]))
+            bx = xs[len(per_box)].reshape(shape)[rr, cc]
+            by = ys[len(per_box)].reshape(shape)[rr, cc]
             for du, dv in sub:
-                ex.append(xn[rr, cc] + du * gxu[rr, cc] + dv * gxv[rr, cc])
-                ey.append(yn[rr, cc] + du * gyu[rr, cc] + dv * gyv[rr, cc])
-                ep.append(np.repeat(p[None], rr.size, axis=0))
+                ex.append(bx + (du * jx[0] + dv * jx[1]))
+                ey.append(by + (du * jy[0] + dv * jy[1]))
+            ep.append(np.broadcast_to(p, (4 * rr.size, 5)))
             per_box.append((start, n, shape, rr, cc))
             start += n
         if ex:
@@ -654,9 +677,6 @@ class StereoRenderer:
     def _add_noise(self, img: np.ndarray, frame: int, eye: int) -> np.ndarray:
         """Read + shot noise: unit Gaussian samples (a seeded bank, per-frame offset) x sigma(I)."""
         n = img.size
-        if self._noise_bank is None:
-            bank = np.random.default_rng([self.seed, 55511]).standard_normal(n + n // 2 + 1, dtype=np.float32)
-            self._noise_bank = np.clip(np.round(bank * 16.0), -127, 127).astype(np.int16)
         rng = np.random.default_rng([self.seed, int(frame), eye])
         off = int(rng.integers(0, n // 2))
         unit = self._noise_bank[off:off + n].reshape(img.shape)
