@@ -180,3 +180,14 @@ def test_speed_of_sound_change_takes_effect_later(scenario, tcp_port):
             assert time.monotonic() - t_change > 0.8
             cl.apply_settings(speed_of_sound=0.0, salinity_ppt=35.0)  # 0: the sonar computes it from salinity
             assert wait_for(lambda: got.pings[-1].ping.speed_of_sound_used > 1515.0, 10)
+
+
+def test_standby_setting_keeps_the_link_without_watchdog(tcp_port, three_raw):
+    with SimulatedSonar(port=tcp_port, status_port=0, replay=three_raw, dummy_interval_s=0.05) as srv:
+        with SonarClient("127.0.0.1", tcp_port, 0, {"ping_rate": "standby"}, ping_timeout_s=0.5) as cl:
+            time.sleep(1.5)
+            h = cl.health()
+            assert h["pings"] == 0 and h["dummy"] >= 5 and h["watchdog_reconnects"] == 0
+            cl.apply_settings(ping_rate="highest")
+            assert cl.wait_for_pings(3, 10)
+    assert srv.counters["connections"] == 1

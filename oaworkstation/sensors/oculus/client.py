@@ -323,6 +323,8 @@ class SonarClient(ImagingSonar):
                 continue
             stamp = Stamp(time.monotonic_ns(), time.time_ns())
             self._counters["bytes"] += n
+            if self._settings["ping_rate"] == "standby":
+                last_data = now  # in standby only dummies come: any data shows the link is alive
             before = (parser.stats.malformed, parser.stats.garbage_bytes, parser.stats.dummy,
                       parser.stats.unknown)
             msgs = parser.feed(view[:n])
