@@ -154,10 +154,13 @@ class Rejection:
     w_test: float
     residual: float  # of that component (m or deg)
     unit: str
+    w_tests: tuple[float, ...] = ()  # all five components (range, azimuth, x, y, z)
 
     def text(self) -> str:
+        all_w = ", ".join(f"{c} {w:+.2f}" for c, w in zip(COMPONENTS, self.w_tests))
         return (f"round {self.round}: rejected frame {self.frame}, target {self.target}: "
-                f"w-test {self.w_test:+.2f} on {self.component} (residual {self.residual:+.4g} {self.unit})")
+                f"w-test {self.w_test:+.2f} on {self.component} (residual {self.residual:+.4g} {self.unit})"
+                + (f"; all w: {all_w}" if all_w else ""))
 
 
 @dataclass
@@ -655,7 +658,8 @@ def solve(observations: ObservationSet, options: CalibrationOptions | None = Non
                 break
             res = [stats.v_r[worst], math.degrees(stats.v_a[worst]), *stats.v_xyz[worst]][comp]
             rejections.append(Rejection(round_no, o.frame, o.target, COMPONENTS[comp],
-                                        float(stats.w[worst, comp]), float(res), "deg" if comp == 1 else "m"))
+                                        float(stats.w[worst, comp]), float(res), "deg" if comp == 1 else "m",
+                                        tuple(float(x) for x in stats.w[worst])))
             rejected_w[row] = stats.w[worst].copy()
             keep = trial
             removed.append(worst)
@@ -817,11 +821,3 @@ def geometry_warnings(result: CalibrationResult, pb: _Problem | None = None) -> 
             out.append(f"rejected frame {o.frame}, target {o.target} would lie at elevation "
                        f"{o.elevation_deg:+.1f} deg, outside the +-{opt.vertical_aperture_deg / 2:g} deg aperture")
     return out
-
-
-def check_initial(values: Sequence[float]) -> np.ndarray:
-    """Validate a user start (7 reported values) for the CLI."""
-    try:
-        return CalibrationOptions(initial=list(values)).initial_vector()  # type: ignore[return-value]
-    except ValueError as exc:
-        raise ObservationError(str(exc)) from None

@@ -197,7 +197,9 @@ def run(args: argparse.Namespace) -> int:
             sigma_range_m=sig_r or settings["calibration.sigma_range_m"],
             sigma_azimuth_deg=sig_a or settings["calibration.sigma_azimuth_deg"],
             sigma_xyz_m=sig_x or settings["calibration.sigma_xyz_m"],
-            vertical_aperture_deg=aperture, fix_scale=fix_scale)
+            vertical_aperture_deg=aperture, fix_scale=fix_scale,
+            critical_w=settings["calibration.critical_w"],
+            bound_elevations=settings["calibration.bound_elevations"])
         result = solve(obs, options)
     except (ObservationError, ValueError) as exc:
         raise UsageError(str(exc)) from None

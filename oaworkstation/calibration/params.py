@@ -11,4 +11,6 @@ SECTION = declare("calibration", "Opto-acoustic calibration", [
     Param("camera_frame", str, "opencv", "camera frame convention", choices=("opencv", "photogrammetric")),
     Param("sync_tolerance_s", float, 0.050, "max sonar-stereo time difference of a pair", "s", 0.001, 1.0),
     Param("stations_only", bool, True, "use only pairs where the vehicle is still"),
+    Param("critical_w", float, 3.29, "w-test critical value (Baarda; 3.29 = alpha 0.001)", "", 1.0, 10.0),
+    Param("bound_elevations", bool, True, "hold the estimated elevations inside the vertical aperture"),
 ])
