@@ -52,10 +52,10 @@ class WaterModel:
     and V the vignetting. Red fades first; far things take the blue-green water colour.
     """
 
-    attenuation_per_m: tuple[float, float, float] = (0.16, 0.11, 0.55)
-    downwelling_per_m: tuple[float, float, float] = (0.10, 0.07, 0.38)
-    veil_bgr: tuple[float, float, float] = (152.0, 128.0, 52.0)
-    backscatter_per_m: tuple[float, float, float] = (0.30, 0.28, 0.30)
+    attenuation_per_m: tuple[float, float, float] = (0.14, 0.10, 0.60)
+    downwelling_per_m: tuple[float, float, float] = (0.10, 0.07, 0.45)
+    veil_bgr: tuple[float, float, float] = (158.0, 128.0, 50.0)
+    backscatter_per_m: tuple[float, float, float] = (0.40, 0.38, 0.40)
     exposure: float = 1.0
     vignetting: float = 0.30  # relative illumination loss at the image corners
     read_noise_dn: float = 1.6
