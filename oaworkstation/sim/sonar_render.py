@@ -39,6 +39,12 @@ How a ping is formed (all vectorised, no Python loop over pixels):
    coherent over random-phase echoes (see ``_coherent_beams``, seeded). Then
    additive noise power, then TVG (20 log r + 2 alpha r),
    the gain and a soft compression to [0, 1).
+
+Limits: no multipath, no water-surface echo, no sidelobes; a cylinder's top echo is
+not occluded by another cylinder standing in front of it.
+
+Eyeballing: ``python -m oaworkstation.sim.sonar_render OUT.png [--station N]
+[--mode HF] [--clean] [--fan]`` renders one ping of the pool-calibration preset.
 """
 
 from __future__ import annotations
@@ -76,6 +82,7 @@ ELEVATION_STEP_DEG = 0.3
 FINE_ELEVATION_FACTOR = 6
 COLUMNS_PER_BEAMWIDTH = 3
 NOISE_BANK_SIZE = 1 << 21
+GEOMETRY_CACHE_SIZE = 8
 DISK_TAPER_SIGMA = 0.4    # Gaussian taper of the top-disk scatterers, in radii
 
 
@@ -339,7 +346,10 @@ class SonarRenderer:
     """Renders Oculus M750d pings of a PoolWorld; speckle/noise seeded by ``seed``.
 
     Two renderers with the same world and seed produce the same sequence of images
-    for the same sequence of poses and configs (each ping draws fresh speckle).
+    for the same sequence of poses and configs (each ping draws fresh speckle); with
+    ``speckle=False, noise=False`` the image depends on the pose and config only.
+    Everything that depends only on the config is built once per config and kept
+    (a few configs at most). Not thread-safe: one renderer per thread.
     """
 
     def __init__(self, world: PoolWorld, seed: int = 0) -> None:
@@ -377,10 +387,14 @@ class SonarRenderer:
 
     # geometry cache ---------------------------------------------------------------
     def geometry(self, config: SonarRenderConfig) -> _FanGeometry:
+        """The config-only part of a ping (ray grid, beam pattern, TVG), built once per config."""
         key = (config.mode, config.range_m, config.n_beams, config.resolved_n_ranges)
-        g = self._geometry.get(key)
+        g = self._geometry.pop(key, None)
         if g is None:
-            g = self._geometry[key] = _build_geometry(config)
+            g = _build_geometry(config)
+            while len(self._geometry) >= GEOMETRY_CACHE_SIZE:  # e.g. a range slider: drop the oldest
+                self._geometry.pop(next(iter(self._geometry)))
+        self._geometry[key] = g  # most recently used last
         return g
 
     # ray tracing ------------------------------------------------------------------

@@ -373,3 +373,12 @@ def test_coherent_speckle_keeps_the_mean_image():
     assert mean[band].sum() / expected[band].sum() == pytest.approx(1.0, abs=0.02)
     single = r._coherent_beams(g, power)[band]
     assert 0.8 < single.std() / single.mean() < 1.2  # one look: exponential power, contrast 1
+
+
+def test_config_cache_is_reused_and_bounded(scenario):
+    r = SonarRenderer(scenario.world)
+    cfg = SonarRenderConfig(n_ranges=700)
+    assert r.geometry(cfg) is r.geometry(SonarRenderConfig(n_ranges=700, gain_percent=80.0, speckle=False))
+    for i in range(12):
+        r.geometry(SonarRenderConfig(range_m=1.0 + 0.1 * i))
+    assert len(r._geometry) <= 8
