@@ -127,5 +127,7 @@ def test_report_draws_sonar_views(tmp_path):
         views.append(SonarView(f, img, np.linspace(-65, 65, 256), 0.004, marks, title=f"ping of frame {f}"))
     html, pdf = write_report(res, tmp_path, sonar_views=views)
     text = html.read_text()
-    assert "ping of frame" not in text or True  # titles are drawn inside the images
     assert text.count("data:image/png;base64,") == 3 and pdf.stat().st_size > 10000
+    # summary + correlation + residuals + one page of four views + rejections/warnings/observations
+    data = pdf.read_bytes()
+    assert data.count(b"/Type /Page") - data.count(b"/Type /Pages") >= 5
