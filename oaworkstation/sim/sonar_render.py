@@ -37,7 +37,7 @@ How a ping is formed (all vectorised, no Python loop over pixels):
    FWHM = the datasheet range resolution) and summed across columns with the
    horizontal beam pattern (a sparse matrix). With speckle on, that sum is
    coherent over random-phase echoes (see ``_coherent_beams``, seeded). Then
-   additive noise power, then TVG (20 log r + 2 alpha r),
+   additive noise power, then TVG (20 log r + 2 alpha r, up to 5 m),
    the gain and a soft compression to [0, 1).
 
 Limits: no multipath, no water-surface echo, no sidelobes; a cylinder's top echo is
@@ -83,6 +83,7 @@ FINE_ELEVATION_FACTOR = 6
 COLUMNS_PER_BEAMWIDTH = 3
 NOISE_BANK_SIZE = 1 << 21
 GEOMETRY_CACHE_SIZE = 8
+TVG_MAX_RANGE_M = 5.0      # the TVG stops growing beyond this range
 DISK_TAPER_SIGMA = 0.4    # Gaussian taper of the top-disk scatterers, in radii
 
 
@@ -282,7 +283,9 @@ def _build_geometry(config: SonarRenderConfig) -> _FanGeometry:
 
     r = (np.arange(n_ranges) + 0.5) * bin_m
     alpha_db = absorption_db_per_m(mode.frequency_hz)
-    tvg = r * r * 10.0 ** (2.0 * alpha_db * r / 10.0)
+    # capped like a real receiver's TVG (else beyond the tank the noise would be amplified to white)
+    r_tvg = np.minimum(r, TVG_MAX_RANGE_M)
+    tvg = r_tvg * r_tvg * 10.0 ** (2.0 * alpha_db * r_tvg / 10.0)
     blur_sigma = (mode.range_resolution_m / bin_m) / (2.0 * math.sqrt(2.0 * math.log(2.0)))
     # the amplitude kernel is a unit-sum Gaussian of sigma sqrt(2) blur_sigma (gaussian_filter1d);
     # its square must sum to 1 like the power kernel: scale by sqrt(1 / sum(k^2))
