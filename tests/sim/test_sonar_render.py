@@ -382,3 +382,23 @@ def test_config_cache_is_reused_and_bounded(scenario):
     for i in range(12):
         r.geometry(SonarRenderConfig(range_m=1.0 + 0.1 * i))
     assert len(r._geometry) <= 8
+
+
+def test_echo_peaks_hold_for_perturbed_poses(scenario, station_times, renderer):
+    """Random poses around the stations (+-5 cm, +-3 deg): every seen echo stays on its truth."""
+    from oaworkstation.geometry.rotations import opk_to_matrix
+
+    rng = np.random.default_rng(7)
+    cfg = SonarRenderConfig(**CLEAN)
+    checked = 0
+    for t in rng.choice(station_times, 5):
+        base = scenario.sonar_to_world(float(t))
+        tilt = opk_to_matrix(*rng.uniform(-3.0, 3.0, 3), degrees=True)
+        sonar_to_world = Transform(base.rotation @ tilt, base.translation + rng.uniform(-0.05, 0.05, 3))
+        image = renderer.render(sonar_to_world, cfg)
+        rbin, beam, el = truth_pixels(scenario, sonar_to_world, image)
+        for i in np.flatnonzero((np.abs(np.degrees(el)) < 8.0) & (rbin < image.n_ranges - 15)):
+            (pr, pb), _ = blob_stats(image, rbin[i], beam[i])
+            assert abs(pr - rbin[i]) <= 1.0 and abs(pb - beam[i]) <= 1.0, (t, i, pr - rbin[i], pb - beam[i])
+            checked += 1
+    assert checked >= 15
