@@ -89,7 +89,7 @@ def _disk_kernel(radius_px: float, inner_px: float = 0.0) -> np.ndarray:
 
 
 def detect_cylinder_echoes(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: float, *,
-                           diameter_m: float = CYLINDER_DIAMETER_M, min_contrast: float = 3.5,
+                           diameter_m: float = CYLINDER_DIAMETER_M, min_contrast: float = 3.0,
                            max_candidates: int = 12, min_range_m: float = 0.2,
                            pixel_m: float | None = None) -> list[EchoCandidate]:
     """Cylinder-like echoes in one polar image, best first.

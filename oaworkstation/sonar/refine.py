@@ -104,8 +104,12 @@ def refine_echo(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m:
         if win.shape[0] < 3 or win.shape[1] < 3:
             raise ValueError("the mark is too close to the image edge to refine")
         smooth = ndi.uniform_filter(win, size=3, mode="nearest")
-        # background: the window's border ring (the echo sits in the middle)
-        border = np.concatenate([win[0], win[-1], win[1:-1, 0], win[1:-1, -1]])
+        # background: around the window, out to twice its size (the echo fills the window)
+        rs2, cs2 = _window(row, col, rng_now, b, range_resolution_m, img.shape, 2.0 * window_m)
+        outer = img[rs2, cs2].astype(np.float64)
+        inside = np.zeros(outer.shape, bool)
+        inside[rs.start - rs2.start:rs.stop - rs2.start, cs.start - cs2.start:cs.stop - cs2.start] = True
+        border = outer[~inside] if (~inside).any() else np.concatenate([win[0], win[-1]])
         bg = float(np.median(border))
         spread = float(1.4826 * np.median(np.abs(border - bg))) + 1e-6
         pk = np.unravel_index(int(np.argmax(smooth)), smooth.shape)

@@ -158,3 +158,51 @@ def test_cli_bad_input_exit_2_nothing_written(tmp_path, capsys):
     assert main(["stereo", "calibrate", "--board", "grid:3x3", "--square-size", "0.03", "--left", "x",
                  "--right", "y", "--out", str(out)]) == 2
     assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def rendered_board_views():
+    """A chessboard floating in the simulated pool, rendered with the true flat-port optics."""
+    from oaworkstation.geometry.transforms import Transform
+    from oaworkstation.sim.scenario import PoolScenario
+    from oaworkstation.sim.stereo_render import StereoRenderer, TexturedPlane
+
+    sc = PoolScenario.from_preset("pool-calibration", seed=0, duration_s=30)
+    renderer = StereoRenderer(sc.world, sc.rig, "VGA", seed=0)
+    sq_px, cols, rows, sq = 40, 10, 7, 0.04  # squares of the printed board
+    tex = np.full(((rows + 2) * sq_px, (cols + 2) * sq_px), 255, np.uint8)
+    for j in range(rows):
+        for i in range(cols):
+            if (i + j) % 2 == 0:
+                tex[(j + 1) * sq_px:(j + 2) * sq_px, (i + 1) * sq_px:(i + 2) * sq_px] = 0
+    size = ((cols + 2) * sq, (rows + 2) * sq)
+    camera_to_world = sc.camera_to_world(sc.trajectory.station_intervals()[0][1] + 0.5)
+    rng = np.random.default_rng(0)
+    lefts, rights = [], []
+    for _ in range(12):
+        rot = opk_to_matrix(*np.radians([rng.uniform(-35, 35), rng.uniform(-35, 35), rng.uniform(-20, 20)]))
+        centre = np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.08, 0.08), rng.uniform(0.55, 0.85)])
+        plane_to_camera = Transform(rot, centre - rot @ np.array([size[0] / 2, size[1] / 2, 0.0]))
+        plane = TexturedPlane(tex, size, camera_to_world @ plane_to_camera)
+        left, right = renderer.render(camera_to_world, extra_planes=[plane])
+        lefts.append(left)
+        rights.append(right)
+    return sc.rig, lefts, rights
+
+
+def test_rendered_flat_port_sequence_meets_the_acceptance(rendered_board_views):
+    """Issue 6 part 1: focal length within 0.5 % and baseline within 1 mm on simulated images."""
+    from oaworkstation.vision.stereo_calibration import detect_views
+
+    rig, lefts, rights = rendered_board_views
+    board = BoardSpec.parse("chessboard:9x6", 0.04)
+    views, skipped = detect_views(lefts, rights, board)
+    assert len(views) >= 10, skipped
+    fl, fr = rig.factory_intrinsics("VGA")
+    cal = calibrate_stereo(views, board, (672, 376),
+                           initial=StereoCalibrationResult(fl, fr, np.eye(3), np.array([-0.12, 0.0, 0.0])))
+    true_l, true_r = rig.underwater_intrinsics("VGA")
+    for est, true in ((cal.left, true_l), (cal.right, true_r)):
+        assert abs(est.fx / true.fx - 1) < 0.005 and abs(est.fy / true.fy - 1) < 0.005
+    assert abs(cal.baseline_m - np.linalg.norm(rig.stereo_translation_m)) < 0.001
+    assert cal.rms_stereo < 0.5 and all(f["rms_stereo"] < 1.0 for f in cal.per_frame)

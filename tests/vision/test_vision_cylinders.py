@@ -1,0 +1,76 @@
+"""Cylinder tops in rendered stereo images, stereo matching, click refinement, elevation arcs."""
+
+import numpy as np
+import pytest
+
+from oaworkstation.geometry.camera import project
+from oaworkstation.geometry.sonar import sonar_to_polar
+from oaworkstation.sensors.zed.calibration import calibration_from_rig
+from oaworkstation.sim.scenario import PoolScenario
+from oaworkstation.sim.stereo_render import StereoRenderer
+from oaworkstation.vision.cylinders import (detect_cylinder_tops, match_stereo, projected_disk_center,
+                                            stereo_mark_refinement)
+from oaworkstation.vision.pipeline import elevation_arc_pixels
+
+
+@pytest.fixture(scope="module")
+def frames():
+    sc = PoolScenario.from_preset("pool-calibration", seed=0, duration_s=60)
+    renderer = StereoRenderer(sc.world, sc.rig, "VGA", seed=0)
+    out = []
+    for _, a, b in sc.trajectory.station_intervals()[:4]:
+        c2w = sc.camera_to_world((a + b) / 2)
+        out.append((c2w, *renderer.render(c2w)))
+    return sc, out
+
+
+def test_tops_found_and_triangulated(frames):
+    sc, views = frames
+    cal = calibration_from_rig(sc.rig, "VGA")
+    left_intr = cal.left
+    _, tops = sc.world.cylinder_array()
+    errs, n_found = [], 0
+    for c2w, left, right in views:
+        truth = np.array([projected_disk_center(t, [0, 0, 1], 0.045, c2w.inverse(), left_intr) for t in tops])
+        found = detect_cylinder_tops(left)
+        for t in truth:
+            d = [np.hypot(*(np.array(e.center) - t)) for e in found]
+            if d and min(d) < 1.5:
+                n_found += 1
+                errs.append(min(d))
+        matched = match_stereo(found, detect_cylinder_tops(right), cal)
+        xyz_true = c2w.inverse().apply(tops)
+        good = [np.min(np.linalg.norm(xyz_true - m.xyz_camera, axis=1)) for m in matched]
+        assert sum(g < 0.02 for g in good) >= 4
+        assert all(abs(m.diameter_m - 0.09) < 0.03 for m in matched)
+    assert n_found >= 18  # of 20
+    assert np.median(errs) < 0.4
+
+
+def test_click_refines_to_the_top_centre(frames):
+    sc, views = frames
+    c2w, left, _ = views[1]
+    intr = sc.rig.underwater_intrinsics("VGA")[0]
+    _, tops = sc.world.cylinder_array()
+    for t in tops[:3]:
+        truth = projected_disk_center(t, [0, 0, 1], 0.045, c2w.inverse(), intr)
+        ell = stereo_mark_refinement(left, (truth[0] + 4.0, truth[1] - 2.0))
+        assert ell is not None and np.hypot(*(np.array(ell.center) - truth)) < 1.0
+
+
+def test_disk_centre_shift_and_elevation_arc(frames):
+    sc, views = frames
+    c2w, _, _ = views[0]
+    intr = sc.rig.underwater_intrinsics("VGA")[0]
+    top = sc.world.cylinder_array()[1][0]
+    ell_centre = projected_disk_center(top, [0, 0, 1], 0.045, c2w.inverse(), intr)
+    proj_centre = project(c2w.inverse().apply(top)[None], intr)[0]
+    shift = ell_centre - proj_centre
+    assert 0.01 < np.hypot(*shift) < 1.5 and shift[1] > 0  # towards the near side (down in the image)
+    # the elevation arc of the target's (range, azimuth) passes through its pixel
+    s2c = sc.rig.sonar_to_camera
+    p_sonar = s2c.inverse().apply(c2w.inverse().apply(top))
+    rng, az, el = sonar_to_polar(p_sonar)
+    arc = elevation_arc_pixels(float(rng), float(np.degrees(az)), s2c, intr, vertical_aperture_deg=20.0, n=401)
+    assert arc.shape == (401, 2)
+    assert np.nanmin(np.hypot(*(arc - proj_centre).T)) < 0.5
