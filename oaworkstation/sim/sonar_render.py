@@ -25,10 +25,12 @@ How a ping is formed (all vectorised, no Python loop over pixels):
    ``B dOmega sigma0 / (r^2 cos theta)``, times two-way absorption.
    ``sigma0 = mu * texture * cos^n(theta)`` (Lambert-like: n = 2 for the rough
    plate, 3 for the smoother tank floor, the plate brighter and its texture
-   stronger). The texture is seeded by the world's seed (it belongs to the pool).
-4. Range bins. A ray stands for an elevation strip; its energy is spread
-   uniformly over the strip's range extent ``|dr/d delta| * d delta`` (the local
-   plane of the hit), accumulated exactly per bin with a second-difference
+   stronger; the machined cylinder sides weak). The texture is seeded by the
+   world's seed (it belongs to the pool).
+4. Range bins. A ray stands for its (elevation x azimuth) cell; its energy is
+   spread uniformly over the cell's range extent, ``|dr/d delta| d delta`` and
+   ``|dr/d alpha| d alpha`` added in quadrature on the local plane of the hit
+   (the latter matters on the walls), accumulated exactly per bin with a second-difference
    splat and a cumulative sum. So no bin is skipped however steep the
    incidence: nothing aliases in range whatever the elevation step.
 5. Cylinder tops: a strong scatterer distributed symmetrically over the top disk,
