@@ -91,9 +91,12 @@ def test_garbage_and_reconnect_lose_nothing_and_recording_is_verbatim(tmp_path, 
             cl.add_ping_callback(got)
             assert cl.wait_for_pings(60, 30), cl.health()
             h = cl.health()
-    assert h["malformed"] + h["garbage_bytes"] > 0 and h["reconnects"] >= 2 and h["ping_gaps"] == 0
+    assert h["malformed"] + h["garbage_bytes"] > 0 and h["reconnects"] >= 2
     sent = {s.ping_id: s.crc32 for s in srv.sent}
     ids = [rp.ping.ping_id for rp in got.pings]
+    # the sonar keeps pinging while we reconnect: the only gaps are pings that went to nobody
+    never_sent = [i for i in range(ids[0], ids[-1]) if i not in sent]
+    assert h["ping_gaps"] == len(never_sent)
     assert ids == sorted(ids) and len(set(ids)) == len(ids)
     assert all(zlib.crc32(rp.raw) == sent[rp.ping.ping_id] for rp in got.pings)
     logged = list(read_pings(rec))
@@ -191,3 +194,19 @@ def test_standby_setting_keeps_the_link_without_watchdog(tcp_port, three_raw):
             cl.apply_settings(ping_rate="highest")
             assert cl.wait_for_pings(3, 10)
     assert srv.counters["connections"] == 1
+
+
+def test_two_clients_get_the_same_ping_stream(scenario, tcp_port):
+    a, b = Collector(), Collector()
+    with SimulatedSonar(scenario, port=tcp_port, status_port=0, rate_hz=20) as srv:
+        with SonarClient("127.0.0.1", tcp_port, 0, {"beams": 256}) as ca, \
+                SonarClient("127.0.0.1", tcp_port, 0, {"beams": 256}) as cb:
+            ca.add_ping_callback(a)
+            cb.add_ping_callback(b)
+            assert ca.wait_for_pings(8, 20) and cb.wait_for_pings(8, 20)
+    common = {rp.ping.ping_id: rp.raw for rp in a.pings}.keys() & {rp.ping.ping_id for rp in b.pings}
+    assert len(common) >= 5  # one rendering per ping, sent to both clients
+    raw_a = {rp.ping.ping_id: bytes(rp.raw) for rp in a.pings}
+    raw_b = {rp.ping.ping_id: bytes(rp.raw) for rp in b.pings}
+    assert all(raw_a[i] == raw_b[i] for i in common)
+    assert srv.counters["connections"] == 2

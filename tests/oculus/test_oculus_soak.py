@@ -46,7 +46,8 @@ def soak(n_pings: int, *, replay=None, scenario=None, rate_hz: float, udp_port: 
     assert all(by_id[i] == crc for i, crc in received), "a ping arrived corrupted"
     expected_drops = len(received) // 50
     assert h["reconnects"] >= expected_drops - 1 and srv.counters["drops"] >= expected_drops
-    assert h["ping_gaps"] == 0 and h["malformed"] == 0
+    never_sent = [i for i in range(received[0][0], received[-1][0]) if i not in by_id]
+    assert h["ping_gaps"] == len(never_sent) and h["malformed"] == 0  # gaps: pings made while disconnected
     assert max(fds[2:]) - min(fds[2:]) <= 2, f"open file descriptors grew: {fds}"
 
 

@@ -5,7 +5,10 @@ messages by UDP, accepts TCP connections, sends dummy messages until a fire
 message arrives, then streams SimplePingResult messages at the requested rate,
 rendered live from the simulated pool (``scenario.live_time()``, so it agrees
 with every other live twin) or replayed from a raw capture / .oculus log.
-Device quirks: a garbage pingRate echo, HF gain echo rescaled to 40-100 %,
+Like the device there is one ping stream: each ping is rendered once and sent to
+every connected client that has fired (it keeps pinging while a client reconnects,
+so a client sees ping-id gaps across reconnects, never within a connection unless
+it falls 8 pings behind). Device quirks: a garbage pingRate echo, HF gain echo rescaled to 40-100 %,
 speed-of-sound changes that take effect ~6 s later, dummies in standby.
 Fault knobs (:class:`Faults`, changeable while running) make robustness testable.
 """
@@ -54,6 +57,35 @@ class SentPing:
     crc32: int  # of the whole message, to check it arrived intact
 
 
+class _Conn:
+    """One client connection: its socket, its queue of pings to send and its counters."""
+
+    QUEUE = 8  # pings waiting for a slow (or stalled) client; older ones are dropped, never sent
+
+    def __init__(self, serial: int, sock: socket.socket):
+        self.serial = serial
+        self.sock = sock
+        self.closed = threading.Event()
+        self.fired = False
+        self.sent = 0
+        self.stalled = False
+        self._queue: deque[bytes] = deque(maxlen=self.QUEUE)
+        self._ready = threading.Condition()
+
+    def put(self, msg: bytes) -> None:
+        if self.stalled:
+            return  # a stalled device sends nothing; these pings are simply never sent
+        with self._ready:
+            self._queue.append(msg)
+            self._ready.notify()
+
+    def get(self, timeout: float) -> bytes | None:
+        with self._ready:
+            if not self._queue:
+                self._ready.wait(timeout)
+            return self._queue.popleft() if self._queue else None
+
+
 def _is_loopback(host: str) -> bool:
     return host in ("localhost", "") or host.startswith("127.")
 
@@ -91,7 +123,8 @@ class SimulatedSonar:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._conns: dict[int, socket.socket] = {}
+        self._conns: dict[int, _Conn] = {}
+        self._wake = threading.Event()
         self._listen: socket.socket | None = None
         self._status_sock: socket.socket | None = None
         self._fire: codec.FireMessage | None = None
@@ -129,6 +162,7 @@ class SimulatedSonar:
                 us.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
             self._status_sock = us
         self._spawn(self._accept_loop, "oculus-sim-accept")
+        self._spawn(self._pinger_loop, "oculus-sim-pinger")
         if self._status_sock is not None:
             self._spawn(self._status_loop, "oculus-sim-status")
         return self
@@ -138,8 +172,9 @@ class SimulatedSonar:
         with self._lock:
             conns = list(self._conns.values())
         for c in conns:
+            c.closed.set()
             try:
-                c.shutdown(socket.SHUT_RDWR)
+                c.sock.shutdown(socket.SHUT_RDWR)
             except OSError:
                 pass
         for t in self._threads:
@@ -256,24 +291,26 @@ class SimulatedSonar:
         assert self._listen is not None
         while not self._stop.is_set():
             try:
-                conn, addr = self._listen.accept()
+                sock, addr = self._listen.accept()
             except socket.timeout:
                 continue
             except OSError:
                 return
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sock.settimeout(0.2)
             with self._lock:
                 self.counters["connections"] += 1
-                serial = self.counters["connections"]
-                self._conns[serial] = conn
-            self._spawn(self._serve, f"oculus-sim-conn{serial}", conn, serial)
+                conn = _Conn(self.counters["connections"], sock)
+                self._conns[conn.serial] = conn
+            self._spawn(self._reader, f"oculus-sim-read{conn.serial}", conn)
+            self._spawn(self._sender, f"oculus-sim-send{conn.serial}", conn)
 
-    def _reader(self, conn: socket.socket, closed: threading.Event) -> None:
+    def _reader(self, conn: "_Conn") -> None:
         parser = StreamParser()
         try:
-            while not closed.is_set():
+            while not conn.closed.is_set():
                 try:
-                    data = conn.recv(65536)
+                    data = conn.sock.recv(65536)
                 except socket.timeout:
                     continue
                 if not data:
@@ -287,10 +324,12 @@ class SimulatedSonar:
                         log.warning("simulated sonar: bad fire message: %s", exc)
                         continue
                     self._on_fire(fire)
+                    conn.fired = True
+                    self._wake.set()
         except OSError:
             pass
         finally:
-            closed.set()
+            conn.closed.set()
 
     def _on_fire(self, fire: codec.FireMessage) -> None:
         req = requested(fire)
@@ -303,66 +342,88 @@ class SimulatedSonar:
             elif abs(req.speed_of_sound - self._sos_used) > 1e-9:
                 self._sos_pending = (req.speed_of_sound, time.monotonic() + self.sound_speed_delay_s)
 
-    def _serve(self, conn: socket.socket, serial: int) -> None:
-        closed = threading.Event()
-        conn.settimeout(0.2)
-        reader = threading.Thread(target=self._reader, args=(conn, closed), daemon=True,
-                                  name=f"oculus-sim-read{serial}")
-        reader.start()
-        sent_here = 0
+    def _pinger_loop(self) -> None:
+        """One ping stream, like the device: each ping is rendered once and queued to every fired client."""
         next_t = time.monotonic()
+        while not self._stop.is_set():
+            with self._lock:
+                fire = self._fire
+                targets = [c for c in self._conns.values() if c.fired and not c.closed.is_set()]
+            req = requested(fire) if fire is not None else None
+            rate = self.rate_hz if self.rate_hz else (req.ping_rate_hz if req else 0.0)
+            if req is None or rate <= 0 or not targets:
+                self._wake.wait(0.05)
+                self._wake.clear()
+                next_t = time.monotonic()
+                continue
+            now = time.monotonic()
+            if next_t > now and self._stop.wait(next_t - now):
+                break
+            next_t = max(next_t + 1.0 / rate, time.monotonic() - 1.0 / rate)
+            try:
+                msg = self._next_ping(req)
+            except Exception:  # a rendering failure must not kill the device
+                log.exception("simulated sonar: ping generation failed")
+                self._stop.wait(0.5)
+                continue
+            for c in targets:
+                c.put(msg)
+
+    def _sender(self, conn: "_Conn") -> None:
+        """Send one client its pings (with the fault knobs) or dummies while it has not fired."""
+        sock = conn.sock
         try:
-            while not self._stop.is_set() and not closed.is_set():
+            while not self._stop.is_set() and not conn.closed.is_set():
                 with self._lock:
                     fire = self._fire
-                req = requested(fire) if fire is not None else None
-                rate = self.rate_hz if self.rate_hz else (req.ping_rate_hz if req else 0.0)
-                if req is None or rate <= 0:
-                    conn.sendall(codec.Header(codec.MSG_DUMMY, 0, 0, self.device_id & 0xFFFF).encode())
-                    closed.wait(self.dummy_interval_s)
-                    next_t = time.monotonic()
+                standby = fire is None or not conn.fired or (not self.rate_hz and
+                                                             requested(fire).ping_rate_hz <= 0)
+                msg = conn.get(self.dummy_interval_s)
+                if msg is None:
+                    if standby:
+                        sock.sendall(codec.Header(codec.MSG_DUMMY, 0, 0, self.device_id & 0xFFFF).encode())
                     continue
-                now = time.monotonic()
-                if next_t > now:
-                    if closed.wait(next_t - now):
-                        break
-                next_t = max(next_t + 1.0 / rate, time.monotonic() - 1.0 / rate)
-                msg = self._next_ping(req)
                 f = self.faults
                 if f.latency_s > 0:
                     time.sleep(f.latency_s)
-                conn.settimeout(10.0)
-                conn.sendall(msg)
+                sock.settimeout(10.0)
+                sock.sendall(msg)
                 t_sent = time.monotonic_ns()
-                conn.settimeout(0.2)
-                self.sent.append(SentPing(_ping_id_of(msg), serial, t_sent, zlib.crc32(msg)))
-                self.counters["pings"] += 1
-                sent_here += 1
-                if f.garbage_every and sent_here % f.garbage_every == 0:
-                    conn.sendall(self._rng.integers(0, 256, size=int(self._rng.integers(1, 3000)),
+                sock.settimeout(0.2)
+                self.sent.append(SentPing(_ping_id_of(msg), conn.serial, t_sent, zlib.crc32(msg)))
+                with self._lock:
+                    self.counters["pings"] += 1
+                conn.sent += 1
+                if f.garbage_every and conn.sent % f.garbage_every == 0:
+                    sock.sendall(self._rng.integers(0, 256, size=int(self._rng.integers(1, 3000)),
                                                     dtype=np.uint8).tobytes())
                     self.counters["garbage"] += 1
-                if f.drop_every and sent_here % f.drop_every == 0:
+                if f.drop_every and conn.sent % f.drop_every == 0:
                     self.counters["drops"] += 1
                     break
-                if f.stall_every and f.stall_s > 0 and sent_here % f.stall_every == 0:
+                if f.stall_every and f.stall_s > 0 and conn.sent % f.stall_every == 0:
                     self.counters["stalls"] += 1
-                    if closed.wait(f.stall_s):
+                    conn.stalled = True
+                    if conn.closed.wait(f.stall_s):
                         break
-                    next_t = time.monotonic()
+                    conn.stalled = False
         except OSError as exc:
-            log.debug("simulated sonar: connection %d ended: %s", serial, exc)
+            log.debug("simulated sonar: connection %d ended: %s", conn.serial, exc)
         finally:
             try:
-                conn.shutdown(socket.SHUT_WR)  # FIN after the data already queued: nothing sent is lost
+                sock.shutdown(socket.SHUT_WR)  # FIN after the data already queued: nothing sent is lost
             except OSError:
                 pass
-            closed.wait(1.0)  # let the client see the end and close its side
-            closed.set()
-            reader.join(timeout=2.0)
-            conn.close()
+            conn.closed.wait(1.0)  # let the client see the end and close its side
+            conn.closed.set()
             with self._lock:
-                self._conns.pop(serial, None)
+                self._conns.pop(conn.serial, None)
+            # the reader leaves within its 0.2 s receive timeout; close once it has
+            deadline = time.monotonic() + 2.0
+            while any(t.name == f"oculus-sim-read{conn.serial}" and t.is_alive() for t in self._threads) \
+                    and time.monotonic() < deadline:
+                time.sleep(0.02)
+            sock.close()
 
     def info(self) -> dict:
         return {"host": self.host, "port": self.port, "status_port": self.status_port,
