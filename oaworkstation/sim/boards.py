@@ -20,7 +20,6 @@ from oaworkstation.geometry.rotations import rot_x, rot_y, rot_z
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.stereo_render import TexturedPlane
 
-_SUBSAMPLES = 8  # per axis, for the chessboard's exact anti-aliasing
 
 
 @dataclass(frozen=True)
@@ -60,14 +59,19 @@ class BoardTexture:
 
 def _axis_fractions(n_texels: int, px_per_m: float, margin_m: float, square_m: float,
                     n_squares: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per texel: fraction of its extent on even / odd squares of the board (0 in the margin)."""
-    sub = (np.arange(_SUBSAMPLES) + 0.5) / _SUBSAMPLES
-    pos = (np.arange(n_texels)[:, None] + sub[None, :]) / px_per_m - margin_m  # metres from board edge
-    k = np.floor(pos / square_m)
-    inside = (k >= 0) & (k < n_squares)
-    even = inside & (k % 2 == 0)
-    odd = inside & (k % 2 == 1)
-    return even.mean(axis=1), odd.mean(axis=1)
+    """Per texel: exact fraction of its extent on even / odd squares of the board (0 in the margin)."""
+    def even_measure(x: np.ndarray) -> np.ndarray:
+        # length of even-indexed squares within [0, x] along the board (x from the board's edge)
+        xc = np.clip(x, 0.0, n_squares * square_m)
+        k = np.minimum(np.floor(xc / square_m), n_squares)
+        rem = xc - k * square_m
+        return np.ceil(k / 2.0) * square_m + np.where(k % 2 == 0, rem, 0.0)
+
+    edges = np.arange(n_texels + 1) / px_per_m - margin_m
+    xc = np.clip(edges, 0.0, n_squares * square_m)
+    even = np.diff(even_measure(edges)) * px_per_m
+    inside = np.diff(xc) * px_per_m
+    return even, inside - even
 
 
 def chessboard_texture(inner_cols: int, inner_rows: int, square_m: float, px_per_m: float = 2000.0,
