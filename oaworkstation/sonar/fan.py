@@ -119,7 +119,15 @@ class FanMapper:
         map_x = np.where(inside, col, -10.0).astype(np.float32)
         map_y = np.where(inside, row, -10.0).astype(np.float32)
         self.mask = inside
-        self._map1, self._map2 = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
+        # remap only the fan's bounding box (a wide LF fan fills about half the rows of a square image)
+        rows = np.flatnonzero(inside.any(axis=1))
+        cols = np.flatnonzero(inside.any(axis=0))
+        if rows.size == 0:
+            rows = cols = np.array([0])
+        self.box = (int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1)  # v0, v1, u0, u1
+        r0, r1, c0, c1 = self.box
+        self._map1, self._map2 = cv2.convertMaps(np.ascontiguousarray(map_x[r0:r1, c0:c1]),
+                                                 np.ascontiguousarray(map_y[r0:r1, c0:c1]), cv2.CV_16SC2)
 
     # pixels <-> polar ------------------------------------------------------------
     def pixel_to_polar(self, u, v) -> tuple[np.ndarray, np.ndarray]:
@@ -158,7 +166,9 @@ class FanMapper:
         if vmax is None:
             vmax = float(np.iinfo(img.dtype).max) if np.issubdtype(img.dtype, np.integer) else 1.0
         scale = 255.0 * gain / max(float(vmax), 1e-12)
-        return cv2.convertScaleAbs(img.astype(np.float32, copy=False), alpha=scale)
+        if img.dtype not in (np.uint8, np.uint16, np.int16, np.float32):
+            img = img.astype(np.float32)  # uint32 / float64: OpenCV's convertScaleAbs needs a type it knows
+        return cv2.convertScaleAbs(img, alpha=scale)
 
     def remap(self, image: np.ndarray, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
         """The polar image (n_ranges, n_beams) in fan pixels (H, W), background outside the fan."""
@@ -168,16 +178,33 @@ class FanMapper:
                              f"({self.n_ranges}, {self.n_beams}); call set_geometry first")
         if img.dtype == np.uint32 or img.dtype == np.float64:
             img = img.astype(np.float32)
+        return self._paste(self._remap_box(img, interpolation))
+
+    def _remap_box(self, img: np.ndarray, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
         return cv2.remap(img, self._map1, self._map2, interpolation, borderMode=cv2.BORDER_CONSTANT,
                          borderValue=self.background)
+
+    def _paste(self, box_image: np.ndarray, fill=None) -> np.ndarray:
+        w, h = self.size
+        shape = (h, w) + box_image.shape[2:]
+        bg = self.background if fill is None else fill
+        out = np.zeros(shape, box_image.dtype) if np.all(np.asarray(bg) == 0) else np.full(shape, bg, box_image.dtype)
+        r0, r1, c0, c1 = self.box
+        out[r0:r1, c0:c1] = box_image
+        return out
 
     def render(self, image: np.ndarray, colormap_name: str | np.ndarray | None = "oculus", *,
                vmax: float | None = None, gain: float = 1.0) -> np.ndarray:
         """RGB uint8 (H, W, 3) fan image (colormap None: uint8 (H, W) gray)."""
-        fan = self.remap(self.to_uint8(image, vmax, gain))
+        img8 = self.to_uint8(image, vmax, gain)
+        if img8.shape[:2] != (self.n_ranges, self.n_beams):
+            raise ValueError(f"image shape {img8.shape[:2]} does not match the fan geometry "
+                             f"({self.n_ranges}, {self.n_beams}); call set_geometry first")
+        box = self._remap_box(img8)
         if colormap_name is None:
-            return fan
-        return apply_colormap(fan, colormap_name)
+            return self._paste(box)
+        lut = colormap(colormap_name) if isinstance(colormap_name, str) else np.asarray(colormap_name, np.uint8)
+        return self._paste(apply_colormap(box, lut), fill=lut[self.background])
 
     def render_ping(self, ping, colormap_name: str | None = "oculus", **kw) -> np.ndarray:
         """Render a SimplePing (or anything with image, bearings_deg, range_resolution_m), adopting its geometry."""
