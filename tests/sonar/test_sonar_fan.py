@@ -110,3 +110,14 @@ def test_colormaps():
     assert tuple(colormap("oculus")[0]) == (0, 0, 0)
     with pytest.raises(ValueError, match="unknown colour map"):
         colormap("nope")
+
+
+def test_background_and_vmax():
+    b = oculus_like_bearings(64, 130.0)
+    f = FanMapper(b, 50, 0.01, (120, 90), background=10)
+    img = np.full((50, 64), 1000, np.uint16)
+    gray = f.render(img, None, vmax=1000)
+    assert gray[0, 0] == 10 and gray[f.mask].min() == 255
+    rgb = f.render(img, "oculus", vmax=2000)
+    assert tuple(rgb[0, 0]) == tuple(colormap("oculus")[10])
+    assert np.all(rgb[f.mask] == colormap("oculus")[128])
