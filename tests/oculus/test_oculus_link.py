@@ -210,3 +210,21 @@ def test_two_clients_get_the_same_ping_stream(scenario, tcp_port):
     raw_b = {rp.ping.ping_id: bytes(rp.raw) for rp in b.pings}
     assert all(raw_a[i] == raw_b[i] for i in common)
     assert srv.counters["connections"] == 2
+
+
+def test_pings_iterator_and_status_callbacks(udp_port, three_raw):
+    statuses = []
+    with SimulatedSonar(port=0, status_port=udp_port, replay=three_raw, rate_hz=50, status_interval_s=0.1) as srv:
+        cl = SonarClient(None, srv.port, udp_port)
+        cl.add_status_callback(statuses.append)
+        with cl:
+            ids = []
+            for rp in cl.pings(timeout_s=10):
+                ids.append(rp.ping.ping_id)
+                if len(ids) == 5:
+                    break
+            assert ids == sorted(ids) and len(ids) == 5
+            cl.fire(gain_percent=20.0)
+            assert cl.current_settings()["gain_percent"] == 20.0
+    assert statuses and statuses[0].model == "M750d" and statuses[0].device_id == 7892
+    assert list(cl.pings(timeout_s=0.1)) == []  # stopped: the iterator simply ends

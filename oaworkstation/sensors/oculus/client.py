@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import abc
 import logging
+import queue
 import socket
 import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from oaworkstation.sensors.oculus import codec
 from oaworkstation.sensors.oculus.config import fire_from_settings, validate_settings
@@ -57,6 +58,39 @@ class ImagingSonar(abc.ABC):
     def remove_ping_callback(self, cb: PingCallback) -> None:
         with self._cb_lock:
             self._callbacks = [c for c in self._callbacks if c is not cb]
+
+    def fire(self, **settings: Any) -> dict[str, Any]:
+        """The same as :meth:`apply_settings` (the interface's name for sending a fire message)."""
+        return self.apply_settings(**settings)
+
+    def pings(self, timeout_s: float | None = None, max_queue: int = 64) -> Iterator[ReceivedPing]:
+        """Iterate over pings as they arrive (for scripts); ends after timeout_s without a ping.
+
+        A queue between the capture thread and the caller holds up to max_queue pings;
+        older ones are dropped when the caller is slower (the callbacks still get all).
+        """
+        q: "queue.Queue[ReceivedPing]" = queue.Queue(maxsize=max_queue)
+
+        def put(rp: ReceivedPing) -> None:
+            while True:
+                try:
+                    q.put_nowait(rp)
+                    return
+                except queue.Full:
+                    try:
+                        q.get_nowait()
+                    except queue.Empty:
+                        pass
+
+        self.add_ping_callback(put)
+        try:
+            while True:
+                try:
+                    yield q.get(timeout=timeout_s)
+                except queue.Empty:
+                    return
+        finally:
+            self.remove_ping_callback(put)
 
     def current_settings(self) -> dict[str, Any]:
         return dict(self._settings)
@@ -131,6 +165,7 @@ class SonarClient(ImagingSonar):
         self._last_ping_id: int | None = None
         self._last_ping_ns: int | None = None
         self._last_error = ""
+        self._status_callbacks: list[Callable[[SonarInfo], None]] = []
 
     # lifecycle ---------------------------------------------------------------
     def _do_start(self) -> None:
@@ -143,7 +178,7 @@ class SonarClient(ImagingSonar):
             self._own_writer = True
         if self.listen_status:
             try:
-                self._listener = StatusListener(self.status_port).start()
+                self._listener = StatusListener(self.status_port, self._on_status).start()
             except OSError as exc:
                 if self.host is None:
                     raise
@@ -214,6 +249,19 @@ class SonarClient(ImagingSonar):
                 return True
             time.sleep(0.01)
         return self._counters["pings"] >= n
+
+    def add_status_callback(self, cb: Callable[[SonarInfo], None]) -> None:
+        """cb(SonarInfo) for every status broadcast heard (temperatures, alarms, connected IP)."""
+        if not callable(cb):
+            raise TypeError("status callback must be callable")
+        self._status_callbacks.append(cb)
+
+    def _on_status(self, info: SonarInfo) -> None:
+        for cb in list(self._status_callbacks):
+            try:
+                cb(info)
+            except Exception:
+                log.exception("status callback failed")
 
     # fire ----------------------------------------------------------------------
     def _do_fire(self, fire: codec.FireMessage) -> None:
