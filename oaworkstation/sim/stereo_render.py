@@ -391,7 +391,7 @@ class StereoRenderer:
             b = np.zeros((256, 3))
         self._lut_b = np.clip(b + 0.5, 0, 255).astype(np.uint8).reshape(1, 256, 3)
         sig = np.sqrt(wm.read_noise_dn ** 2 + wm.shot_noise_dn2_per_dn * np.arange(256.0))
-        self._lut_sigma = np.clip(sig * 16.0 + 0.5, 0, 255).astype(np.uint8)  # x16 fixed point
+        self._lut_sigma = np.clip(sig * 16.0 + 0.5, 0, 255).astype(np.int16)  # x16 fixed point
 
     # -- public API ---------------------------------------------------------------------------
     def render(self, camera_to_world: Transform, extra_planes=(), motion=None) -> tuple[np.ndarray, np.ndarray]:
@@ -446,11 +446,19 @@ class StereoRenderer:
         return atlas.sample(uv, lod, None if self.trilinear else dither)
 
     def _plane_lod(self, cache: _EyeCache, r0: int, r1: int, log_wz: np.ndarray, hp: np.ndarray,
-                   plane_distance: float) -> np.ndarray:
-        """Pyramid level per pixel for rows r0:r1 (texel footprint from the homography)."""
+                   plane_distance: float, band_log: bool = False) -> np.ndarray:
+        """Pyramid level per pixel for rows r0:r1 (texel footprint from the homography).
+
+        The footprint area is |det hp| / wz**3 times the pixel's area in normalised
+        units; _ANISO x log2(1 / cos(incidence)) leans towards the major axis.
+        ``log_wz`` is the natural log of wz, for rows r0:r1 if ``band_log``.
+        """
         c1 = 0.5 * np.log2(abs(np.linalg.det(hp))) - _ANISO * np.log2(max(plane_distance, 1e-3))
-        k = -(1.5 + _ANISO) / np.log(2.0)  # log_wz is a natural log
-        return cv2.scaleAdd(log_wz[r0:r1], k, cache.lod_base[r0:r1]) + np.float32(c1)
+        k = -(1.5 + _ANISO) / np.log(2.0)
+        band = log_wz if band_log else log_wz[r0:r1]
+        lod = cv2.scaleAdd(band, k, cache.lod_base[r0:r1])
+        lod += np.float32(c1)
+        return lod
 
     def _render_eye(self, eye: int, camera_to_world: Transform, planes) -> np.ndarray:
         cache = self._eyes[eye]
@@ -479,7 +487,8 @@ class StereoRenderer:
             depth = cv2.copyTo(depth, floor_ok, bg_depth)
         if n_plate:
             r0, r1 = _row_band(on_plate, n_plate == n_px)
-            lod = self._plane_lod(cache, r0, r1, cv2.log(safe_wz), hp, abs(float(camera_to_world.translation[2])))
+            lod = self._plane_lod(cache, r0, r1, cv2.log(safe_wz[r0:r1]), hp,
+                                  abs(float(camera_to_world.translation[2])), band_log=True)
             plate_img = self._sample(self._plate_atlas, uv_plate[r0:r1], lod, cache.dither[r0:r1])
             if img is None and r0 == 0 and r1 == h:
                 img = plate_img
@@ -665,7 +674,8 @@ class StereoRenderer:
         if not cv2.countNonZero(vis):
             return
         r0, r1 = _row_band(vis, False)
-        lod = self._plane_lod(cache, r0, r1, cv2.log(safe_wz), hp, abs(float(pr[:, 2] @ pt)))
+        lod = self._plane_lod(cache, r0, r1, cv2.log(safe_wz[r0:r1]), hp, abs(float(pr[:, 2] @ pt)),
+                              band_log=True)
         sampled = self._sample(atlas_of(plane.texture_bgr), uv[r0:r1], lod, cache.dither[r0:r1])
         normal_world_z = abs(float(plane.plane_to_world.rotation[2, 2]))
         shade = 0.6 + 0.4 * normal_world_z  # lit from above by the downwelling light
@@ -680,7 +690,7 @@ class StereoRenderer:
         rng = np.random.default_rng([self.seed, int(frame), eye])
         off = int(rng.integers(0, n // 2))
         unit = self._noise_bank[off:off + n].reshape(img.shape)
-        sigma = cv2.LUT(img, self._lut_sigma).astype(np.int16)
+        sigma = cv2.LUT(img, self._lut_sigma)  # int16
         noise = cv2.multiply(unit, sigma, scale=1.0 / 256.0, dtype=cv2.CV_16S)
         return cv2.add(img, noise, dtype=cv2.CV_8U)
 
