@@ -8,7 +8,6 @@ import subprocess
 import sys
 import time
 
-
 from oaworkstation.sensors.oculus.log import read_pings
 
 KEYS = ["ping_id", "msg_version", "master_mode", "frequency_hz", "range_m", "gain_percent", "speed_of_sound_used",
