@@ -394,11 +394,14 @@ class StereoRenderer:
         self._lut_sigma = np.clip(sig * 16.0 + 0.5, 0, 255).astype(np.int16)  # x16 fixed point
 
     # -- public API ---------------------------------------------------------------------------
-    def render(self, camera_to_world: Transform, extra_planes=(), motion=None) -> tuple[np.ndarray, np.ndarray]:
+    def render(self, camera_to_world: Transform, extra_planes=(), motion=None, *,
+               frame_index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(left_bgr, right_bgr) uint8 (H, W, 3) for the left camera at ``camera_to_world``.
 
         ``extra_planes``: TexturedPlane objects (calibration boards). ``motion``: None,
         a MotionBlur, or a Transform (left camera pose at the end of the exposure).
+        ``frame_index`` picks the noise of frame k explicitly (default: the renderer's
+        own count of render calls), so parallel workers can reproduce one sequence.
         """
         if not isinstance(camera_to_world, Transform):
             camera_to_world = Transform.from_matrix(np.asarray(camera_to_world, dtype=float))
@@ -410,6 +413,10 @@ class StereoRenderer:
             motion = MotionBlur(end_camera_to_world=motion)
         if motion is not None and not isinstance(motion, MotionBlur):
             raise TypeError("motion must be None, a MotionBlur or a Transform (end pose)")
+        if frame_index is not None:
+            if isinstance(frame_index, bool) or int(frame_index) != frame_index or frame_index < 0:
+                raise ValueError(f"frame_index must be a non-negative integer, got {frame_index!r}")
+            self._frame = int(frame_index)
         frame = self._frame
         self._frame += 1
         poses = [camera_to_world] if motion is None else motion.poses(camera_to_world)

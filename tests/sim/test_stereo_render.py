@@ -186,6 +186,12 @@ def test_reproducible_with_a_seed(scenario):
     l2, _ = a.render(poses[0])
     d = l1.astype(float) - l2.astype(float)
     assert 1.0 < d.std() < 8.0 and abs(d.mean()) < 0.3
+    # an explicit frame index reproduces frame k whatever the call order
+    k = StereoRenderer(scenario.world, scenario.rig, "VGA", seed=5)
+    lk, _ = k.render(poses[0], frame_index=len(poses))
+    assert np.array_equal(lk, l1)
+    with pytest.raises(ValueError, match="frame_index"):
+        k.render(poses[0], frame_index=-1)
 
 
 def test_motion_blur_smears_along_the_motion(scenario, clean):
