@@ -21,11 +21,14 @@ from oaworkstation.gui.devices import CameraAdapter, SimulatedPool, SonarAdapter
 
 
 def build_devices(settings, *, free_ports: bool = False, sonar: bool = True, stereo: bool = True,
-                  vehicle: bool = True) -> tuple[SimulatedPool | None, dict]:
-    """The device factories for the workers (called in each worker's thread)."""
+                  vehicle: bool = True, processes: bool = True) -> tuple[SimulatedPool | None, dict]:
+    """The device factories for the workers (called in each worker's thread).
+
+    ``processes``: the simulated sonar runs as its own process, as the real one does.
+    """
     factories: dict = {}
     if settings["sim.enabled"]:
-        pool = SimulatedPool(settings, free_ports=free_ports)
+        pool = SimulatedPool(settings, free_ports=free_ports, processes=processes)
         if sonar:
             factories["sonar"] = pool.sonar_adapter
         if stereo:
@@ -112,6 +115,9 @@ def run(args: argparse.Namespace) -> int:
 
     from PyQt5.QtCore import QTimer
 
+    # Device and simulator threads share the interpreter lock with the UI thread: a short
+    # switch interval lets the UI thread in sooner (fewer event-loop stalls).
+    sys.setswitchinterval(0.001)
     app = _qt_app()
     apply_dark_palette(app)
     from oaworkstation.gui.main_window import MainWindow

@@ -348,7 +348,10 @@ class SimulatedPool:
 
     settings: Any
     free_ports: bool = False
+    processes: bool = False  # run the sonar twin as its own process (`oaw sonar serve --sim`)
     scenario: Any = None
+    sonar_process: Any = None
+    process_log: list = field(default_factory=list)
     sonar_server: Any = None
     vehicle_sim: Any = None
     sonar_endpoint: tuple[str, int, int] | None = None
@@ -357,18 +360,67 @@ class SimulatedPool:
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def make_scenario(self):
-        if self.scenario is None:
-            from oaworkstation.sim.scenario import PoolScenario
+        """The one shared scenario (the workers ask for it from their threads at once)."""
+        with self._lock:
+            if self.scenario is None:
+                from oaworkstation.sim.scenario import PoolScenario
 
-            s = self.settings
-            self.scenario = PoolScenario.from_preset(s["sim.preset"], seed=s["sim.seed"],
-                                                     duration_s=s["sim.duration_s"])
-        return self.scenario
+                s = self.settings
+                self.scenario = PoolScenario.from_preset(s["sim.preset"], seed=s["sim.seed"],
+                                                         duration_s=s["sim.duration_s"])
+            return self.scenario
+
+    def _sonar_subprocess(self, port: int, status_port: int) -> int:
+        """Start `oaw sonar serve --sim` and return its TCP port (read from its start-up line).
+
+        A separate process, like the real sonar: its rendering does not compete
+        with the UI thread for this process's interpreter lock.
+        """
+        import json
+        import subprocess
+        import sys
+
+        s = self.settings
+        cmd = [sys.executable, "-m", "oaworkstation", "sonar", "serve", "--sim", "--host", "127.0.0.1",
+               "--port", str(port), "--status-port", str(status_port), "--preset", s["sim.preset"],
+               "--seed", str(s["sim.seed"])]
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                text=True)
+        self.sonar_process = proc
+        end = time.monotonic() + 60.0
+        while time.monotonic() < end:
+            line = proc.stderr.readline()
+            if not line:
+                break
+            self.process_log.append(line.rstrip())
+            if line.startswith("{"):
+                try:
+                    info = json.loads(line).get("serving")
+                except ValueError:
+                    continue
+                if info:
+                    threading.Thread(target=self._drain, args=(proc,), name="sim-sonar-log", daemon=True).start()
+                    return int(info.get("port", port))
+        self.stop()
+        tail = " | ".join(self.process_log[-3:])
+        raise DeviceUnavailable(f"simulated sonar process did not start: {tail or 'no output'}")
+
+    def _drain(self, proc) -> None:
+        for line in proc.stderr:
+            self.process_log.append(line.rstrip())
+            del self.process_log[:-200]
 
     def start_sonar(self) -> tuple[str, int, int]:
-        SimulatedSonar = _import("oaworkstation.sensors.oculus.simserver", "SimulatedSonar", "simulated sonar")
+        from oaworkstation.sim.scenario import DEFAULT_DURATION_S
+
         port = 0 if self.free_ports else self.settings["sonar.port"]
         status_port = free_port(socket.SOCK_DGRAM) if self.free_ports else self.settings["sonar.status_port"]
+        same_clock = abs(self.settings["sim.duration_s"] - DEFAULT_DURATION_S[self.settings["sim.preset"]]) < 1e-9
+        if self.processes and same_clock:
+            real_port = self._sonar_subprocess(port, status_port)
+            self.sonar_endpoint = ("127.0.0.1", real_port, int(status_port))
+            return self.sonar_endpoint
+        SimulatedSonar = _import("oaworkstation.sensors.oculus.simserver", "SimulatedSonar", "simulated sonar")
         self.sonar_server = SimulatedSonar(scenario=self.make_scenario(), host="127.0.0.1", port=port,
                                            status_port=status_port)
         self.sonar_server.start()
@@ -385,6 +437,16 @@ class SimulatedPool:
         return self.vehicle_connection
 
     def stop(self) -> None:
+        proc, self.sonar_process = self.sonar_process, None
+        if proc is not None and proc.poll() is None:
+            proc.terminate()  # the server stops cleanly on SIGTERM
+            try:
+                proc.wait(5.0)
+            except Exception:
+                proc.kill()
+                proc.wait(5.0)
+        if proc is not None and proc.stderr is not None:
+            proc.stderr.close()
         for attr in ("sonar_server", "vehicle_sim"):
             dev = getattr(self, attr)
             if dev is not None:

@@ -234,6 +234,7 @@ class MainWindow(QMainWindow):
         max_fps = float(self.settings["display.max_fps"])
         if name == "sonar":
             w.sinks.append(self.recorder.sink_sonar)
+            w.prepare = self.sonar_pane.raster_for  # remap off the UI thread
             draw = self._draw_ping
         elif name == "stereo":
             w.sinks.append(self.recorder.sink_stereo)

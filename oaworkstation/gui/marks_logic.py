@@ -66,84 +66,6 @@ class LiveMarks(Observable):
 
 
 # ---------------------------------------------------------------------------
-# Sonar: snap a click to the echo
-# ---------------------------------------------------------------------------
-def _vision_function(name: str) -> Callable | None:
-    """A refinement function of oaworkstation.vision if that package provides it."""
-    for module in ("oaworkstation.vision.refine", "oaworkstation.vision.refinement"):
-        try:
-            mod = __import__(module, fromlist=[name])
-        except ImportError:
-            continue
-        fn = getattr(mod, name, None)
-        if callable(fn):
-            return fn
-    return None
-
-
-def snap_to_echo(image: np.ndarray, ranges_m: np.ndarray, bearings_deg: np.ndarray, range_m: float,
-                 azimuth_deg: float, search_range_m: float = 0.06, search_deg: float = 3.0
-                 ) -> tuple[float, float, float]:
-    """The intensity-weighted centroid of the strongest echo near a click.
-
-    Searches a (range, azimuth) window around the click for the brightest bin,
-    then takes the centroid of the bins above half that peak in a small
-    neighbourhood of it. Returns (range_m, azimuth_deg, peak intensity 0..1).
-    """
-    img = np.asarray(image, float)
-    if img.size == 0:
-        return range_m, azimuth_deg, 0.0
-    hi = float(np.iinfo(image.dtype).max) if np.issubdtype(image.dtype, np.integer) else max(float(img.max()), 1.0)
-    ranges_m = np.asarray(ranges_m, float)
-    bearings_deg = np.asarray(bearings_deg, float)
-    r_sel = np.nonzero(np.abs(ranges_m - range_m) <= search_range_m)[0]
-    b_sel = np.nonzero(np.abs(bearings_deg - azimuth_deg) <= search_deg)[0]
-    if len(r_sel) == 0 or len(b_sel) == 0:
-        return range_m, azimuth_deg, 0.0
-    win = img[r_sel[0]:r_sel[-1] + 1, b_sel[0]:b_sel[-1] + 1]
-    i, j = np.unravel_index(int(np.argmax(win)), win.shape)
-    pi, pj = r_sel[0] + i, b_sel[0] + j
-    peak = img[pi, pj]
-    if peak <= 0:
-        return range_m, azimuth_deg, 0.0
-    di, dj = 4, 6
-    i0, i1 = max(pi - di, 0), min(pi + di + 1, img.shape[0])
-    j0, j1 = max(pj - dj, 0), min(pj + dj + 1, img.shape[1])
-    patch = img[i0:i1, j0:j1]
-    w = np.where(patch >= 0.5 * peak, patch, 0.0)
-    rr = ranges_m[i0:i1][:, None]
-    bb = bearings_deg[j0:j1][None, :]
-    total = w.sum()
-    return float((w * rr).sum() / total), float((w * bb).sum() / total), float(peak / hi)
-
-
-def ping_axes(ping: Any) -> tuple[np.ndarray, np.ndarray]:
-    """(range bin centres m, bearings deg) of a SimplePing (internals bin convention)."""
-    ranges = getattr(ping, "ranges_m", None)
-    if ranges is None:
-        ranges = (np.arange(ping.image.shape[0]) + 0.5) * ping.range_resolution_m
-    return np.asarray(ranges, float), np.asarray(ping.bearings_deg, float)
-
-
-def refine_sonar_click(received: Any, range_m: float, azimuth_deg: float, target: int, frame: int,
-                       fan_pixel: tuple[float, float] | None = None) -> Mark:
-    """A sonar Mark at a click, its refined position snapped to the echo."""
-    ping = received.ping
-    ranges, bearings = ping_axes(ping)
-    fn = _vision_function("refine_sonar_mark")
-    score = None
-    if fn is not None:
-        refined = fn(ping.image, ranges, bearings, range_m, azimuth_deg)
-        r, a = float(refined[0]), float(refined[1])
-    else:
-        r, a, score = snap_to_echo(ping.image, ranges, bearings, range_m, azimuth_deg)
-    stamp = getattr(getattr(received, "stamp", None), "monotonic_ns", None)
-    return Mark(target=target, frame=max(int(frame), 0), sensor="sonar",
-                position=(max(range_m, 1e-3), azimuth_deg), refined=(r, a), fan_pixel=fan_pixel,
-                source="clicked", score=score, stamp_ns=stamp)
-
-
-# ---------------------------------------------------------------------------
 # Stereo: refine, match in the right image, triangulate
 # ---------------------------------------------------------------------------
 def _gray(img: np.ndarray) -> np.ndarray:
@@ -201,13 +123,19 @@ def match_right(left: np.ndarray, right: np.ndarray, left_px: tuple[float, float
     return (x_lo + x + half + dx, y0 + y + half + dy), float(score)
 
 
-def refine_image_click(image: np.ndarray, px: tuple[float, float], half: int = 10) -> tuple[float, float]:
-    """Sub-pixel refinement of an image click (vision's refiner when present, else corner-free centroid)."""
-    fn = _vision_function("refine_image_mark")
-    if fn is not None:
-        out = fn(image, px)
-        return float(out[0]), float(out[1])
-    return float(px[0]), float(px[1])
+def refine_image_click(image: np.ndarray, px: tuple[float, float], size_px: float = 40.0,
+                       max_shift_px: float = 25.0) -> tuple[tuple[float, float], float | None]:
+    """A click snapped to the centre of the cylinder top under it (vision.cylinders' sub-pixel
+    rim ellipse); the click itself when no top is there. Returns (pixel, major axis or None)."""
+    from oaworkstation.vision.cylinders import refine_ellipse
+
+    try:
+        ell = refine_ellipse(image, (float(px[0]), float(px[1])), size_px)
+    except (ValueError, np.linalg.LinAlgError):
+        ell = None
+    if ell is not None and math.hypot(ell.center[0] - px[0], ell.center[1] - px[1]) <= max_shift_px:
+        return (float(ell.center[0]), float(ell.center[1])), float(ell.major_px)
+    return (float(px[0]), float(px[1])), None
 
 
 def stereo_mark(frame: Any, left_px: tuple[float, float], calibration: Any, target: int
@@ -215,8 +143,10 @@ def stereo_mark(frame: Any, left_px: tuple[float, float], calibration: Any, targ
     """Left and right Marks of a click in the left image and the triangulated point (left camera, m)."""
     from oaworkstation.geometry.triangulation import triangulate_stereo
 
-    refined_left = refine_image_click(frame.left, left_px)
+    refined_left, size = refine_image_click(frame.left, left_px)
     right_px, score = match_right(frame.left, frame.right, refined_left, calibration)
+    if size is not None:  # the same top in the right image: refine its rim too
+        right_px, _ = refine_image_click(frame.right, right_px, size, max_shift_px=6.0)
     point = triangulate_stereo(np.array([refined_left]), np.array([right_px]), calibration.left,
                                calibration.right, calibration.rotation, calibration.translation_m)[0]
     stamp = getattr(getattr(frame, "stamp", None), "monotonic_ns", None)

@@ -588,28 +588,24 @@ def fan_footprint_sonar(range_m: float, aperture_deg: float, n: int = 24) -> np.
 # Colour maps with gain and contrast folded into one 256-entry table
 # ---------------------------------------------------------------------------
 def sonar_lut(colormap: str, gain: float = 1.0, contrast: float = 1.0) -> np.ndarray:
-    """A (256, 3) uint8 table: display value = cmap((gain * v) ** contrast), v in [0, 1].
+    """A (256, 3) uint8 RGB table: display value = cmap((gain * v) ** contrast), v in [0, 1].
 
     Gain and contrast fold into the table, so redrawing a ping costs one table
-    look-up per pixel whatever the settings.
+    look-up per pixel whatever the settings. Base tables: the sonar package's
+    colour maps (oaworkstation.sonar.colormaps), plus "copper".
     """
     v = np.linspace(0.0, 1.0, 256)
     v = np.clip(gain * v, 0.0, 1.0) ** contrast
-    if colormap == "gray":
-        rgb = np.stack([v, v, v], axis=1)
-    elif colormap == "copper":
+    if colormap == "copper":
         rgb = np.stack([np.clip(1.25 * v, 0, 1), 0.7812 * v, 0.4975 * v], axis=1)
-    elif colormap == "ocean":
-        rgb = np.stack([np.clip(3 * v - 2, 0, 1), np.abs((3 * v - 1) / 2), v], axis=1)
-    else:
-        import matplotlib
+        return np.clip(np.round(rgb * 255), 0, 255).astype(np.uint8)
+    from oaworkstation.sonar.colormaps import colormap as base_table
 
-        try:
-            cmap = matplotlib.colormaps[colormap]
-        except KeyError:
-            raise SettingsError(f"display.sonar_colormap: unknown colour map {colormap!r}") from None
-        rgb = cmap(v)[:, :3]
-    return np.clip(np.round(rgb * 255), 0, 255).astype(np.uint8)
+    try:
+        base = base_table(colormap)
+    except ValueError:
+        raise SettingsError(f"display.sonar_colormap: unknown colour map {colormap!r}") from None
+    return np.ascontiguousarray(base[np.round(v * 255).astype(int)])
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:

@@ -4,9 +4,10 @@ bearing lines, a cursor read-out and click-to-mark snapping to the refined echo.
 The fan is drawn in a pyqtgraph view whose coordinates are metres in the sonar
 frame's plane (x = rho sin(alpha) to the right, y = rho cos(alpha) forward), so
 the cursor read-out is exact: range = hypot(x, y), azimuth = atan2(x, y).
-The polar -> fan raster is one cv2.remap with cached fixed-point maps (the
-fan mapper of oaworkstation.sonar.fan when present) followed by a 256-entry
-colour table with gain and contrast folded in.
+The polar -> fan raster is oaworkstation.sonar.fan's FanMapper (one cv2.remap
+with cached fixed-point maps, done in the sonar's thread) and a 256-entry colour
+table with gain and contrast folded in; clicks are refined by oaworkstation.sonar.refine
+and candidates come from oaworkstation.sonar.detect.
 """
 
 from __future__ import annotations
@@ -21,63 +22,29 @@ from PyQt5.QtCore import QPointF, Qt, pyqtSignal
 from PyQt5.QtWidgets import (QComboBox, QDoubleSpinBox, QHBoxLayout, QLabel, QListWidget, QListWidgetItem,
                              QPushButton, QVBoxLayout, QWidget)
 
-from oaworkstation.gui.marks_logic import LiveMarks, refine_sonar_click
+from oaworkstation.gui.marks_logic import LiveMarks
 from oaworkstation.gui.models import RateMeter, sonar_lut, to_uint8
 
 
-class FanRaster:
-    """Polar sonar image (n_ranges, n_beams) -> Cartesian fan raster, exact geometry.
+def fan_view_rect(mapper: Any) -> tuple[float, float, float, float]:
+    """(x, y, w, h) in metres of a FanMapper image drawn flipped (row 0 at the bottom).
 
-    Pixel (col, row) of the raster covers x in [x0, x0 + w*px], y in [0, rmax];
-    bin i's centre is at (i + 0.5) * range_resolution (internals convention).
+    The mapper's pixel (u, v) centre is at x = (u - u0) s, y = (v0 - v) s metres
+    (s = metres per pixel), so the image's pixel edges sit half a pixel beyond.
     """
+    w, h = mapper.size
+    s = mapper.metres_per_px
+    return (-mapper.u0 - 0.5) * s, (mapper.v0 - h + 0.5) * s, w * s, h * s
 
-    def __init__(self, bearings_deg: np.ndarray, range_resolution_m: float, n_ranges: int,
-                 height_px: int = 600) -> None:
-        import cv2
 
-        self.bearings_deg = np.asarray(bearings_deg, float)
-        self.range_resolution_m = float(range_resolution_m)
-        self.n_ranges = int(n_ranges)
-        self.max_range_m = self.n_ranges * self.range_resolution_m
-        b = np.radians(self.bearings_deg)
-        half = float(max(abs(b[0]), abs(b[-1])))
-        self.x_half_m = self.max_range_m * math.sin(min(half, math.pi / 2)) if half < math.pi / 2 else self.max_range_m
-        self.height_px = int(height_px)
-        self.m_per_px = self.max_range_m / self.height_px
-        self.width_px = int(math.ceil(2 * self.x_half_m / self.m_per_px))
-        # pixel centres in metres; row 0 at y = 0 (pyqtgraph draws rows upwards with our rect)
-        xs = -self.x_half_m + (np.arange(self.width_px) + 0.5) * self.m_per_px
-        ys = (np.arange(self.height_px) + 0.5) * self.m_per_px
-        X, Y = np.meshgrid(xs, ys)
-        R = np.hypot(X, Y)
-        A = np.arctan2(X, Y)
-        range_idx = R / self.range_resolution_m - 0.5
-        beam_idx = np.interp(A, b, np.arange(len(b)), left=-10.0, right=-10.0)
-        outside = (range_idx < -0.5) | (range_idx > self.n_ranges - 0.5) | (beam_idx < -0.5)
-        range_idx[outside] = -10.0
-        beam_idx[outside] = -10.0
-        self.mask = ~outside
-        self.map1, self.map2 = cv2.convertMaps(beam_idx.astype(np.float32), range_idx.astype(np.float32),
-                                               cv2.CV_16SC2)
+def pixel_to_metres(mapper: Any, u, v) -> tuple[np.ndarray, np.ndarray]:
+    s = mapper.metres_per_px
+    return (np.asarray(u, float) - mapper.u0) * s, (mapper.v0 - np.asarray(v, float)) * s
 
-    def key(self) -> tuple:
-        return (self.bearings_deg.tobytes(), self.range_resolution_m, self.n_ranges, self.height_px)
 
-    @staticmethod
-    def key_for(bearings_deg: np.ndarray, range_resolution_m: float, n_ranges: int, height_px: int) -> tuple:
-        return (np.asarray(bearings_deg, float).tobytes(), float(range_resolution_m), int(n_ranges), int(height_px))
-
-    def raster(self, polar_u8: np.ndarray) -> np.ndarray:
-        import cv2
-
-        return cv2.remap(polar_u8, self.map1, self.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=0)
-
-    @property
-    def rect(self) -> tuple[float, float, float, float]:
-        """(x, y, w, h) of the raster in metres."""
-        return (-self.x_half_m, 0.0, self.width_px * self.m_per_px, self.height_px * self.m_per_px)
+def metres_to_pixel(mapper: Any, x, y) -> tuple[np.ndarray, np.ndarray]:
+    s = mapper.metres_per_px
+    return mapper.u0 + np.asarray(x, float) / s, mapper.v0 - np.asarray(y, float) / s
 
 
 def polar_of(x_m: float, y_m: float) -> tuple[float, float]:
@@ -94,7 +61,7 @@ class SonarPane(QWidget):
         super().__init__(parent)
         self.settings = settings
         self.marks = marks
-        self.raster: FanRaster | None = None
+        self.mapper = None  # sonar.fan.FanMapper of the ping on screen
         self.ping = None  # the ReceivedPing on screen
         self.ping_index = -1
         self.meter = RateMeter()
@@ -102,10 +69,16 @@ class SonarPane(QWidget):
         self.target_for_next_mark = 1
         self._lut_key: tuple | None = None
         self._rect_set = False
+        self._mapper_cache = None
+        self._mapper_key: tuple | None = None
+        self.raster_size = (900, 560)  # fan raster (width, height) px; the view scales it
+        self.detect_candidates = bool(settings["display.candidates"])
+        self.detect_interval_s = 1.0
+        self._last_detect = 0.0
 
         pg.setConfigOptions(imageAxisOrder="row-major", antialias=False)
         self.glw = pg.GraphicsLayoutWidget()
-        self.glw.setBackground((12, 14, 20))
+        self.glw.setBackground((0, 0, 0))
         self.view = self.glw.addViewBox(lockAspect=True, enableMenu=False)
         self.view.invertY(False)
         self.image = pg.ImageItem()
@@ -122,7 +95,9 @@ class SonarPane(QWidget):
         self.status_label.setWordWrap(True)
 
         self.cmap = QComboBox()
-        self.cmap.addItems(["gray", "copper", "viridis", "inferno", "jet", "ocean"])
+        from oaworkstation.settings.schema import lookup
+
+        self.cmap.addItems([str(c) for c in lookup("display.sonar_colormap").choices])
         self.cmap.setCurrentText(settings["display.sonar_colormap"])
         self.gain = QDoubleSpinBox(decimals=2, minimum=0.1, maximum=10.0, singleStep=0.1)
         self.gain.setValue(settings["display.sonar_gain"])
@@ -156,7 +131,6 @@ class SonarPane(QWidget):
         self.glw.scene().sigMouseMoved.connect(self._on_mouse_moved)
         self.glw.scene().sigMouseClicked.connect(self._on_mouse_clicked)
         self.marks.subscribe(self._on_marks_changed)
-        self._grid_key: tuple | None = None
 
     # settings ---------------------------------------------------------------
     def _display_setting(self, key: str, value: Any) -> None:
@@ -165,12 +139,13 @@ class SonarPane(QWidget):
         if self.ping is not None:
             self.show_ping(self.ping, self.ping_index)
 
-    def _lut(self) -> np.ndarray:
+    def _lut_rgb(self) -> np.ndarray:
+        """The colour table in cv2.applyColorMap's shape (256, 1, 3); channels stay RGB."""
         key = (self.settings["display.sonar_colormap"], self.settings["display.sonar_gain"],
                self.settings["display.sonar_contrast"])
         if key != self._lut_key:
             self._lut_key = key
-            self._lut_arr = sonar_lut(*key)
+            self._lut_arr = np.ascontiguousarray(sonar_lut(*key)[:, None, :])
         return self._lut_arr
 
     def set_unavailable(self, message: str) -> None:
@@ -178,61 +153,102 @@ class SonarPane(QWidget):
         self.status_label.setStyleSheet("color: #e0b050")
 
     # drawing ----------------------------------------------------------------
+    def raster_for(self, received: Any) -> tuple:
+        """Polar ping -> (ping, fan mapper, fan raster uint8 flipped for the view, candidates).
+
+        Thread-safe: the sonar worker calls it for each ping in the device thread
+        (cv2 releases the interpreter lock), so the UI thread only colours and
+        uploads the newest one. A new geometry gets a new mapper (the UI's one is
+        never changed under it); automatic candidates are detected about once a second.
+        """
+        from oaworkstation.sonar.fan import FanMapper
+
+        ping = received.ping
+        bearings = np.asarray(ping.bearings_deg, float)
+        key = (bearings.tobytes(), int(ping.image.shape[0]), float(ping.range_resolution_m), self.raster_size)
+        mapper = self._mapper_cache
+        if mapper is None or self._mapper_key != key:
+            mapper = FanMapper(bearings, ping.image.shape[0], ping.range_resolution_m, self.raster_size)
+            self._mapper_cache, self._mapper_key = mapper, key
+        fan = mapper.remap(FanMapper.to_uint8(np.ascontiguousarray(ping.image)))[::-1]
+        cands = None
+        now = time.monotonic()
+        if self.detect_candidates and now - self._last_detect >= self.detect_interval_s:
+            self._last_detect = now
+            cands = self._detect(ping, bearings)
+        return received, mapper, fan, cands
+
+    def _detect(self, ping: Any, bearings: np.ndarray) -> list | None:
+        try:
+            from oaworkstation.sonar.detect import detect_cylinder_echoes
+
+            return detect_cylinder_echoes(ping.image, bearings, ping.range_resolution_m, max_candidates=6)
+        except Exception:
+            return None
+
     def show_ping(self, received: Any, index: int = -1) -> None:
-        """Draw one ReceivedPing (live or replayed)."""
+        """Draw one ReceivedPing (live or replayed), or a prepared tuple from raster_for."""
+        if isinstance(received, tuple):
+            received, mapper, fan, cands = received
+        else:
+            received, mapper, fan, cands = self.raster_for(received)
+        import cv2
+
         ping = received.ping
         self.ping, self.ping_index = received, index
-        bearings = np.asarray(ping.bearings_deg, float)
-        height = int(np.clip(self.glw.height() or 600, 300, 900))
-        key = FanRaster.key_for(bearings, ping.range_resolution_m, ping.image.shape[0], height)
-        if self.raster is None or self.raster.key() != key:
-            self.raster = FanRaster(bearings, ping.range_resolution_m, ping.image.shape[0], height)
+        if mapper is not self.mapper:
+            self.mapper = mapper
             self._draw_grid()
             self._rect_set = False
-        fan = self.raster.raster(to_uint8(np.ascontiguousarray(ping.image)))
-        rgb = self._lut()[fan]
-        rgb[~self.raster.mask] = (12, 14, 20)
+        rgb = cv2.applyColorMap(np.ascontiguousarray(fan), self._lut_rgb())  # the table is RGB, so is the result
         self.image.setImage(rgb, autoLevels=False)
         if not self._rect_set:  # the rect needs the image's size: set it after the first image
-            x, y, w, h = self.raster.rect
-            self.image.setRect(pg.QtCore.QRectF(x, y, w, h))
+            self.image.setRect(pg.QtCore.QRectF(*fan_view_rect(mapper)))
             self._rect_set = True
+        if cands is not None:
+            self._set_candidates(cands, received, index)
         self.draws += 1
         self.meter.tick()
         self.status_label.setStyleSheet("")
         self.status_label.setText(f"ping {ping.ping_id}  range {ping.range_m:.2f} m  {ping.n_beams} beams x "
                                   f"{ping.n_ranges} ranges  {self.meter.rate():.1f} Hz")
 
+    def _set_candidates(self, cands: list, received: Any, index: int) -> None:
+        from oaworkstation.vision.marks import Mark
+
+        stamp = getattr(getattr(received, "stamp", None), "monotonic_ns", None)
+        marks = []
+        for i, c in enumerate(cands):
+            try:
+                marks.append(Mark(target=1000 + i, frame=max(index, 0), sensor="sonar",
+                                  position=(c.range_m, c.azimuth_deg), source="detected",
+                                  refined=(c.range_m, c.azimuth_deg),
+                                  sigma=(max(c.sigma_range_m, 1e-4), max(c.sigma_azimuth_deg, 1e-3)),
+                                  score=float(np.clip(c.score, 0, 1)), stamp_ns=stamp))
+            except Exception:
+                continue
+        self.marks.set_candidates("sonar", marks)
+
     def _draw_grid(self) -> None:
-        """Labelled range rings and bearing lines for the current fan geometry."""
-        r = self.raster
-        key = (r.max_range_m, tuple(r.bearings_deg[[0, -1]]))
-        if key == self._grid_key:
-            return
-        self._grid_key = key
+        """Labelled range rings and bearing lines of the fan mapper, in the view's metres."""
+        m = self.mapper
         for item in self.grid_items:
             self.view.removeItem(item)
         self.grid_items = []
         pen = pg.mkPen((200, 200, 200, 110), width=1)
-        a0, a1 = math.radians(r.bearings_deg[0]), math.radians(r.bearings_deg[-1])
-        step = nice_step(r.max_range_m / 5)
-        az = np.linspace(a0, a1, 90)
-        rng = step
-        while rng <= r.max_range_m * 1.0001:
-            ring = pg.PlotCurveItem(rng * np.sin(az), rng * np.cos(az), pen=pen)
-            label = pg.TextItem(f"{rng:g} m", color=(220, 220, 220), anchor=(0, 1))
-            label.setPos(rng * math.sin(a1), rng * math.cos(a1))
-            self.grid_items += [ring, label]
-            rng += step
-        for deg in bearing_ticks(r.bearings_deg[0], r.bearings_deg[-1]):
-            a = math.radians(deg)
-            line = pg.PlotCurveItem([0, r.max_range_m * math.sin(a)], [0, r.max_range_m * math.cos(a)], pen=pen)
-            label = pg.TextItem(f"{deg:+.0f}\N{DEGREE SIGN}", color=(220, 220, 220), anchor=(0.5, 0))
-            label.setPos(1.04 * r.max_range_m * math.sin(a), 1.04 * r.max_range_m * math.cos(a))
-            self.grid_items += [line, label]
+        lines = list(m.range_rings()) + list(m.bearing_lines(30.0 if m.azimuth_limits_deg[1] > 50 else 15.0))
+        for poly in lines:
+            x, y = pixel_to_metres(m, poly.points[:, 0], poly.points[:, 1])
+            self.grid_items.append(pg.PlotCurveItem(x, y, pen=pen))
+            lx, ly = pixel_to_metres(m, *poly.label_uv)
+            anchor = (0, 1) if poly.kind == "ring" else (0.5, 1.0)
+            label = pg.TextItem(poly.label, color=(225, 225, 225), anchor=anchor)
+            label.setPos(float(lx), float(ly))
+            self.grid_items.append(label)
         for item in self.grid_items:
             self.view.addItem(item)
-        self.view.setRange(xRange=(-r.x_half_m, r.x_half_m), yRange=(0, r.max_range_m * 1.08), padding=0.02)
+        x, y, w, h = fan_view_rect(m)
+        self.view.setRange(xRange=(x, x + w), yRange=(min(y, 0), y + h * 1.06), padding=0.02)
 
     # mouse ------------------------------------------------------------------
     def scene_to_fan(self, scene_pos: QPointF) -> tuple[float, float]:
@@ -245,8 +261,8 @@ class SonarPane(QWidget):
     def _on_mouse_moved(self, scene_pos: QPointF) -> None:
         x, y = self.scene_to_fan(scene_pos)
         rng, az = polar_of(x, y)
-        inside = self.raster is not None and rng <= self.raster.max_range_m and \
-            self.raster.bearings_deg[0] <= az <= self.raster.bearings_deg[-1]
+        m = self.mapper
+        inside = m is not None and bool(m.contains(*metres_to_pixel(m, x, y)))
         self.cursor_label.setText(f"range {rng:.3f} m   azimuth {az:+.2f}\N{DEGREE SIGN}" if inside
                                   else "outside the fan")
 
@@ -257,10 +273,25 @@ class SonarPane(QWidget):
         self.mark_at(x, y)
 
     def mark_at(self, x_m: float, y_m: float):
-        """Mark the echo nearest to a click at fan position (x, y) metres; returns the Mark."""
-        rng, az = polar_of(x_m, y_m)
-        mark = refine_sonar_click(self.ping, rng, az, self.marks.next_target("sonar"),
-                                  max(self.ping_index, 0), fan_pixel=(x_m, y_m))
+        """Mark the echo under a click at fan position (x, y) metres; returns the Mark (or None).
+
+        The click becomes (range, azimuth) exactly through the fan mapping and is
+        refined onto the echo (sonar.refine); a click off any echo keeps the
+        clicked position unrefined.
+        """
+        from oaworkstation.sonar.refine import sonar_mark_from_fan_pixel
+        from oaworkstation.vision.marks import MarksError
+
+        m = self.mapper
+        u, v = metres_to_pixel(m, x_m, y_m)
+        stamp = getattr(getattr(self.ping, "stamp", None), "monotonic_ns", None)
+        try:
+            mark = sonar_mark_from_fan_pixel(m, float(u), float(v), self.ping.ping.image,
+                                             target=self.marks.next_target("sonar"),
+                                             frame=max(self.ping_index, 0), stamp_ns=stamp)
+        except MarksError as exc:
+            self.status_label.setText(f"no mark: {exc}")
+            return None
         self.marks.add(mark)
         self.markAdded.emit(mark)
         return mark
@@ -286,21 +317,3 @@ class SonarPane(QWidget):
     def _confirm_candidate(self, item: QListWidgetItem | None) -> None:
         if item is not None:
             self.marks.confirm_candidate("sonar", int(item.data(Qt.UserRole)))
-
-
-def nice_step(x: float) -> float:
-    """1, 2 or 5 times a power of ten, >= x."""
-    if x <= 0:
-        return 1.0
-    e = 10 ** math.floor(math.log10(x))
-    for m in (1, 2, 5, 10):
-        if m * e >= x * 0.999:
-            return m * e
-    return 10 * e
-
-
-def bearing_ticks(a0_deg: float, a1_deg: float) -> list[float]:
-    span = a1_deg - a0_deg
-    step = 30 if span > 100 else (15 if span > 40 else 10)
-    first = math.ceil(a0_deg / step) * step
-    return [float(v) for v in np.arange(first, a1_deg + 1e-9, step)]

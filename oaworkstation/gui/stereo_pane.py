@@ -96,13 +96,15 @@ class StereoPane(QWidget):
             maps = self.calibration.rectification_maps()
             if tuple(maps.image_size) == (left.shape[1], left.shape[0]):
                 left, right = maps.rectify(left, right)
-        return left[..., ::-1], right[..., ::-1]  # BGR -> RGB views (pyqtgraph copies on upload)
+        import cv2
+
+        return cv2.cvtColor(left, cv2.COLOR_BGR2RGB), cv2.cvtColor(right, cv2.COLOR_BGR2RGB)
 
     def show_frame(self, frame: Any) -> None:
         self.frame = frame
         left, right = self._images(frame)
-        self.img_l.setImage(np.ascontiguousarray(left), autoLevels=False, levels=(0, 255))
-        self.img_r.setImage(np.ascontiguousarray(right), autoLevels=False, levels=(0, 255))
+        self.img_l.setImage(left, autoLevels=False, levels=(0, 255))
+        self.img_r.setImage(right, autoLevels=False, levels=(0, 255))
         size = left.shape[:2]
         if size != self._rect_size:
             self._rect_size = size

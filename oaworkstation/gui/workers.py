@@ -41,6 +41,7 @@ class DeviceWorker(QObject):
         self.latest = LatestSlot()
         self.meter = RateMeter()
         self.sinks: list[Callable[[Any], None]] = []  # every frame (recorder); called in the device thread
+        self.prepare: Callable[[Any], Any] | None = None  # display preparation, in the device thread
         self.health_interval_ms = health_interval_ms
         self.read_back_on_start = read_back_on_start
         self._timer: QTimer | None = None
@@ -54,6 +55,12 @@ class DeviceWorker(QObject):
                 sink(item)
             except Exception as exc:  # a sink failing must not kill the capture thread
                 self.logMessage.emit("ERROR", f"{self.name}: recorder sink failed: {exc}")
+        if self.prepare is not None:
+            try:
+                item = self.prepare(item)
+            except Exception as exc:
+                self.logMessage.emit("ERROR", f"{self.name}: display preparation failed: {exc}")
+                return
         if self.latest.put(item):
             self.frameReady.emit()
 
@@ -206,6 +213,8 @@ class FrameThrottle(QObject):
         self._timer.timeout.connect(self._fire)
         self.draws = 0
         self.meter = RateMeter()
+        self.draw_s_total = 0.0  # UI-thread time spent drawing (benchmark figure)
+        self.draw_s_max = 0.0
 
     @pyqtSlot()
     def wake(self) -> None:
@@ -224,4 +233,8 @@ class FrameThrottle(QObject):
         self._last = time.monotonic()
         self.draws += 1
         self.meter.tick(self._last)
+        t0 = time.perf_counter()
         self.draw(item)
+        dt = time.perf_counter() - t0
+        self.draw_s_total += dt
+        self.draw_s_max = max(self.draw_s_max, dt)

@@ -23,7 +23,8 @@ def _leftover_threads(before: set[int], timeout_s: float = 5.0) -> list[str]:
         # Python lists each QThread that ran Python code as a never-ending "Dummy-N": the
         # QThreads themselves are checked by WorkerHost.stop_all (it reports any that hung)
         extra = [t for t in threading.enumerate() if t.ident not in before and t.is_alive()
-                 and not isinstance(t, threading._DummyThread)]
+                 and not isinstance(t, threading._DummyThread)
+                 and not t.name.startswith("stereo-eye")]  # the stereo renderer's process-wide pool
         if not extra or time.monotonic() > end:
             return [t.name for t in extra]
         time.sleep(0.05)

@@ -147,7 +147,7 @@ def test_parameter_table_changes_the_sonar_range(live, qtbot):
     wait_until(qtbot, lambda: row.status in ("confirmed", "error"), 8.0, "the sonar's confirmation")
     assert row.status == "confirmed", row.message
     wait_until(qtbot, lambda: abs(live.sonar_pane.ping.ping.range_m - 3.0) < 0.05, 3.0, "pings at 3 m")
-    assert live.sonar_pane.raster.max_range_m == pytest.approx(3.0, abs=0.01)
+    assert live.sonar_pane.mapper.max_range_m == pytest.approx(3.0, abs=0.01)
     # a value out of range is refused in the table and never sent
     assert not table.edit("sonar.range_m", "1000")
     assert live.params.rows["sonar.range_m"].status == "error"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from oaworkstation.geometry.sonar import oculus_like_bearings, polar_to_sonar
-from oaworkstation.gui.marks_logic import LiveMarks, elevation_arc_pixels, snap_to_echo
+from oaworkstation.gui.marks_logic import LiveMarks, elevation_arc_pixels
 from oaworkstation.gui.models import (LatestSlot, OrbitCamera, ParameterModel, SceneModel, frustum_lines,
                                       sonar_lut, to_uint8)
 from oaworkstation.settings import Settings, SettingsError
@@ -96,40 +96,45 @@ def test_sonar_lut_gain_contrast_and_depths():
     assert lut.shape == (256, 3) and lut[0].tolist() == [0, 0, 0] and lut[255].tolist() == [255, 255, 255]
     assert sonar_lut("gray", 2.0, 1.0)[128, 0] == 255  # gain saturates
     assert sonar_lut("gray", 1.0, 2.0)[128, 0] < lut[128, 0]  # contrast (gamma) darkens mid-tones
-    assert sonar_lut("viridis").shape == (256, 3)
+    assert sonar_lut("viridis").shape == (256, 3) and sonar_lut("oculus").shape == (256, 3)
     with pytest.raises(SettingsError):
         sonar_lut("nope")
     assert to_uint8(np.array([[65535]], np.uint16))[0, 0] == 255
 
 
-def test_fan_raster_is_exact():
-    cv2 = pytest.importorskip("cv2")  # noqa: F841
-    from oaworkstation.gui.sonar_pane import FanRaster, polar_of
+def test_fan_view_coordinates_are_exact():
+    """The pane draws the FanMapper raster flipped in metres: pixel centres land on their polar position."""
+    from oaworkstation.gui.sonar_pane import fan_view_rect, metres_to_pixel, pixel_to_metres, polar_of
+    from oaworkstation.sonar.fan import FanMapper
 
     bearings = oculus_like_bearings(512, 130.0)
-    res, n = 0.004, 500
-    fr = FanRaster(bearings, res, n, height_px=800)
-    for i, j in [(100, 60), (420, 256), (300, 480)]:
-        img = np.zeros((n, 512), np.uint8)
-        img[i - 1:i + 2, j - 1:j + 2] = 255
-        out = fr.raster(img)
-        row, col = np.unravel_index(np.argmax(out), out.shape)
-        x = -fr.x_half_m + (col + 0.5) * fr.m_per_px
-        y = (row + 0.5) * fr.m_per_px
-        rng, az = polar_of(x, y)
-        assert rng == pytest.approx((i + 0.5) * res, abs=1.5 * fr.m_per_px)
-        assert az == pytest.approx(bearings[j], abs=math.degrees(1.5 * fr.m_per_px / rng) + 0.3)
+    m = FanMapper(bearings, 500, 0.004, (900, 560))
+    x0, y0, w, h = fan_view_rect(m)
+    s = m.metres_per_px
+    for rng, az in [(0.4, -50.0), (1.0, 0.0), (1.93, 33.3)]:
+        u, v = m.polar_to_pixel(rng, az)
+        x, y = pixel_to_metres(m, u, v)
+        assert polar_of(float(x), float(y)) == pytest.approx((rng, az), abs=1e-9)
+        assert np.allclose(metres_to_pixel(m, x, y), (u, v))
+        # the flipped raster's row k = mapper row h-1-k is drawn at y0 + (k + 0.5) s
+        k = m.size[1] - 1 - v
+        assert y0 + (k + 0.5) * s == pytest.approx(float(y), abs=1e-9)
+        assert x0 + (u + 0.5) * s == pytest.approx(float(x), abs=1e-9)
 
 
-def test_snap_to_echo_finds_the_centroid():
-    bearings = oculus_like_bearings(256, 130.0)
-    ranges = (np.arange(400) + 0.5) * 0.005
-    img = np.zeros((400, 256), np.uint8)
-    img[200:203, 120:123] = 200  # echo centred on bin 201, beam 121
-    r, a, peak = snap_to_echo(img, ranges, bearings, 1.0 - 0.03, bearings[121] + 1.5)
-    assert r == pytest.approx(ranges[201], abs=1e-6)
-    assert a == pytest.approx(bearings[121], abs=1e-3)  # asin-spaced beams: mean of 3 bearings
-    assert peak == pytest.approx(200 / 255)
+def test_fan_raster_shows_an_echo_at_its_range_and_azimuth():
+    from oaworkstation.gui.sonar_pane import pixel_to_metres, polar_of
+    from oaworkstation.sonar.fan import FanMapper
+
+    bearings = oculus_like_bearings(512, 130.0)
+    m = FanMapper(bearings, 500, 0.004, (900, 560))
+    img = np.zeros((500, 512), np.uint8)
+    img[299:302, 99:102] = 255  # echo at bin 300, beam 100
+    fan = m.remap(img)
+    v, u = np.unravel_index(np.argmax(fan), fan.shape)
+    rng, az = polar_of(*map(float, pixel_to_metres(m, u, v)))
+    assert rng == pytest.approx(300.5 * 0.004, abs=1.5 * m.metres_per_px)
+    assert az == pytest.approx(bearings[100], abs=math.degrees(1.5 * m.metres_per_px / rng) + 0.3)
 
 
 def test_elevation_arc_contains_the_true_point():

@@ -1,0 +1,170 @@
+"""Workstation benchmark: the whole application live on the simulated pool.
+
+Every simulated sensor runs (sonar 15 Hz over loopback TCP, stereo 15 fps at VGA,
+telemetry 10 Hz over loopback MAVLink) with the 3D viewer on, and we measure:
+- the worst UI event-loop stall (a 5 ms timer on the UI thread; stall = gap - 5 ms),
+  target <= 50 ms;
+- the sonar pane's update rate, target >= 15 Hz;
+- the process CPU (all threads, simulators included) over the run, target < 150 %
+  of one core on this 2-core machine.
+
+Usage: QT_QPA_PLATFORM=offscreen .venv/bin/python benchmarks/bench_gui.py [--seconds 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+
+
+def _proc_cpu(pid: int) -> float:
+    """utime + stime of one live process from /proc (seconds)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            out += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return out
+
+
+def thread_cpu(tid: int) -> float:
+    try:
+        fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds() -> float:
+    """CPU of this process and its live child processes (the simulated sonar server)."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    total = r.ru_utime + r.ru_stime
+    for child in _children(os.getpid()):
+        total += _proc_cpu(child)
+    return total
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="measured run after warm-up")
+    ap.add_argument("--warmup", type=float, default=6.0, help="start-up time not measured")
+    ap.add_argument("--no-3d", action="store_true", help="without the open3d viewer")
+    args = ap.parse_args(argv)
+
+    from PyQt5.QtCore import QElapsedTimer, QSettings, QTimer
+    from PyQt5.QtWidgets import QApplication
+
+    sys.setswitchinterval(0.001)  # as oaworkstation.gui.app.run does
+    app = QApplication.instance() or QApplication(sys.argv[:1])
+    from oaworkstation.gui.app import apply_dark_palette, build_devices
+    from oaworkstation.gui.main_window import MainWindow
+    from oaworkstation.settings import Settings
+
+    tmp = Path(tempfile.mkdtemp(prefix="oaw-bench-gui-"))
+    settings = Settings.load(None, [f"recording.directory={tmp}", "camera.fps=15", "camera.resolution=VGA",
+                                    "sonar.ping_rate=high", "vehicle.telemetry_rate_hz=10"])
+    apply_dark_palette(app)
+    pool, factories = build_devices(settings, free_ports=True)
+    win = MainWindow(settings, pool=pool, devices=factories,
+                     qsettings=QSettings(str(tmp / "layout.ini"), QSettings.IniFormat), render3d=not args.no_3d)
+    win.resize(1600, 1000)
+    win.show()
+
+    state = {"phase": "warmup", "worst_ms": 0.0, "gaps": [], "last": None}
+    clock = QElapsedTimer()
+    clock.start()
+    probe = QTimer()
+    probe.setInterval(5)
+
+    def tick() -> None:
+        now = clock.nsecsElapsed() * 1e-6
+        if state["last"] is not None and state["phase"] == "measure":
+            gap = now - state["last"] - 5.0
+            state["gaps"].append(gap)
+            state["worst_ms"] = max(state["worst_ms"], gap)
+        state["last"] = now
+
+    probe.timeout.connect(tick)
+    probe.start()
+    marks: dict = {}
+
+    import threading
+
+    ui_tid = threading.get_native_id()
+
+    def start_measure() -> None:
+        state["phase"] = "measure"
+        for t in win.throttles.values():
+            t.draw_s_total, t.draw_s_max = 0.0, 0.0
+        marks.update(t=time.monotonic(), cpu=cpu_seconds(), ui_cpu=thread_cpu(ui_tid), sonar=win.sonar_pane.draws,
+                     stereo=win.stereo_pane.draws, stereo_rx=win.workers["stereo"].latest.received,
+                     sonar_rx=win.workers["sonar"].latest.received,
+                     tele=win.workers["vehicle"].latest.received,
+                     renders=win.render_worker.frames if win.render_worker else 0)
+
+    def stop_measure() -> None:
+        state["phase"] = "done"
+        dt = time.monotonic() - marks["t"]
+        marks.update(dt=dt, cpu_pct=100.0 * (cpu_seconds() - marks["cpu"]) / dt,
+                     ui_pct=100.0 * (thread_cpu(ui_tid) - marks["ui_cpu"]) / dt,
+                     draws={n: (t.draw_s_total / max(t.draws, 1) * 1000, t.draw_s_max * 1000)
+                            for n, t in win.throttles.items()},
+                     sonar_hz=(win.sonar_pane.draws - marks["sonar"]) / dt,
+                     sonar_rx_hz=(win.workers["sonar"].latest.received - marks["sonar_rx"]) / dt,
+                     stereo_hz=(win.stereo_pane.draws - marks["stereo"]) / dt,
+                     stereo_rx_hz=(win.workers["stereo"].latest.received - marks["stereo_rx"]) / dt,
+                     tele_hz=(win.workers["vehicle"].latest.received - marks["tele"]) / dt,
+                     renders=(win.render_worker.frames if win.render_worker else 0) - marks["renders"])
+        win.close()
+        app.quit()
+
+    QTimer.singleShot(int(args.warmup * 1000), start_measure)
+    QTimer.singleShot(int((args.warmup + args.seconds) * 1000), stop_measure)
+    app.exec_()
+    win.shutdown()
+
+    import numpy as np
+
+    gaps = np.array(state["gaps"]) if state["gaps"] else np.zeros(1)
+    worst = state["worst_ms"]
+    print(f"bench_gui: {marks['dt']:.1f} s measured after {args.warmup:.0f} s warm-up, 2-core machine, "
+          f"3D viewer {'off' if args.no_3d else 'on'}")
+    print(f"  devices           : {', '.join(f'{n} {h.state}' for n, h in sorted(win.health.devices.items()))}")
+    print(f"  UI stall worst    : {worst:7.1f} ms   (target <= 50 ms, ratio {worst / 50.0:.2f}); "
+          f"p99 {np.percentile(gaps, 99):.1f} ms, median {np.median(gaps):.2f} ms")
+    print(f"  sonar pane        : {marks['sonar_hz']:7.1f} Hz   (target >= 15 Hz, ratio {marks['sonar_hz'] / 15:.2f}); "
+          f"pings received {marks['sonar_rx_hz']:.1f} Hz")
+    print(f"  stereo pane       : {marks['stereo_hz']:7.1f} Hz   (camera 15 fps, ratio {marks['stereo_hz'] / 15:.2f}); "
+          f"frames received {marks['stereo_rx_hz']:.1f} Hz")
+    print(f"  telemetry         : {marks['tele_hz']:7.1f} Hz   (sensor 10 Hz, ratio {marks['tele_hz'] / 10:.2f})")
+    print(f"  3D renders        : {marks['renders']} on demand ({marks['renders'] / marks['dt']:.2f} /s)")
+    print(f"  UI thread CPU     : {marks['ui_pct']:7.1f} %    (the event loop's own work)")
+    print("  UI draw time      : " + ", ".join(f"{n} mean {a:.1f} / max {b:.1f} ms"
+                                             for n, (a, b) in sorted(marks["draws"].items())))
+    la = os.getloadavg()
+    print(f"  machine load      : {la[0]:.1f} {la[1]:.1f} {la[2]:.1f} (1/5/15 min; > 2 means other work competes)")
+    print(f"  process CPU       : {marks['cpu_pct']:7.1f} %    (target < 150 %, ratio {marks['cpu_pct'] / 150:.2f}; "
+          f"simulators and the sonar server process included)")
+    ok = worst <= 50 and marks["sonar_hz"] >= 15 * 0.97 and marks["cpu_pct"] < 150
+    print(f"  verdict           : {'PASS' if ok else 'MISS'} (stall, sonar rate, CPU)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
