@@ -1,17 +1,27 @@
 """Stereo renderer of the simulated pool: ZED2 left/right images with the true in-water optics.
 
+Public API: ``StereoRenderer(world, rig, resolution, *, seed, noise, backscatter)``
+with ``.render(camera_to_world, extra_planes=(), motion=None) -> (left_bgr, right_bgr)``
+and ``.project(points_world, camera_to_world, eye)`` (ground-truth pixels);
+``TexturedPlane`` (calibration boards, see sim/boards.py), ``MotionBlur``,
+``WaterModel`` (the optical and sensor parameters).
+
 Why this design: the simulator must drive the live GUI in real time (a VGA pair in
 <= 20 ms on two cores), yet coded-target centroids must be exact to a fraction of a
 pixel. Everything in the scene except the cylinders is planar, so each plane is
 drawn as a homography from the cached undistorted pixel coordinates (the camera's
-OpenCV distortion is inverted once per resolution, sim/render_rays.py)
-to texel coordinates, sampled with cv2.remap from a Gaussian texture pyramid with
-per-pixel trilinear level blending (no aliasing far away, exact geometry close).
-The cylinders are intersected analytically (ray-cylinder, top disk) only in their
-projected bounding boxes, 2 x 2 supersampled. The walls and the water surface are
-smooth and far, so they are ray cast at a quarter resolution and upsampled. The
-water (attenuation per colour channel, backscatter veil), vignetting and noise are
-applied with look-up tables on quantised range.
+OpenCV distortion is inverted once per resolution, sim/render_rays.py) to texel
+coordinates, sampled with one cv2.remap from a Gaussian pyramid packed in an atlas.
+Each pixel's pyramid level follows its texel footprint (no aliasing far away, exact
+geometry close by); the level is chosen stochastically between the two nearest
+with a fixed dither (seamless, one texture fetch), or blended exactly with
+``trilinear=True``. The cylinders are intersected analytically (ray-cylinder side
+and top disk) only in their projected bounding boxes, with 2 x 2 supersampled
+outlines. The tank floor, walls and water surface are smooth, so they are ray cast
+on a coarse grid and upsampled (the floor cut by an exact full-resolution mask).
+The water (attenuation per colour channel, backscatter veil), vignetting and
+signal-dependent noise are applied with look-up tables on quantised range and
+intensity. The right eye renders on a worker thread.
 
 Frames: camera = OpenCV (x right, y down, z forward), left ZED2 camera; the right
 camera is at ``camera_to_world @ rig.right_from_left.inverse()``. World: plate
@@ -21,7 +31,7 @@ corner origin, plate top z = 0 (see sim/world.py).
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 
 import cv2
