@@ -387,7 +387,7 @@ def survey_targets(streams: SessionStreams, marks: MarkSet, *, default_sigma_px:
         pose = streams.poses.get(m.frame)
         if pose is None:
             continue
-        sig = max(m.sigma[0], 0.25) if m.sigma is not None else default_sigma_px
+        sig = max(m.sigma[0], default_sigma_px) if m.sigma is not None else default_sigma_px
         by_target.setdefault(m.target, []).append(TargetObservation(m.frame, m.sensor, m.best, pose, sig))
     out, notes = {}, []
     for tid, obs in sorted(by_target.items()):
@@ -448,15 +448,23 @@ def detect_session_marks(session_root: str | Path, *, tolerance_s: float = 0.050
 def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, stations_only: bool = True,
                        per_station: int = 1, convention: str = "opencv", detect: str = "auto",
                        save_marks: bool = True, prior_sonar_to_camera: Transform | None = None,
-                       stereo_calibration: str | Path | None = None, with_sonar_views: bool = True):
+                       stereo_calibration: str | Path | None = None, with_sonar_views: bool = True,
+                       xyz_sigma_floor_m: float = 0.001, sonar_sigmas: str = "defaults"):
     """The opto-acoustic observations of a session (rows of OBS.csv plus provenance).
 
     ``detect``: "auto" detects marks when the session has none (and saves them
     to marks.json when ``save_marks``), "always" re-detects, "never" needs marks.
+    Each row carries the survey's covariance of the target in that camera frame
+    plus ``xyz_sigma_floor_m`` squared per axis: what the random model of the
+    survey does not see (stereo calibration, detector bias, pose errors).
+    ``sonar_sigmas`` "marks" passes each sonar mark's own uncertainty as the
+    row's sigmas; "defaults" leaves them to the adjustment's a-priori settings.
     """
     from oaworkstation.calibration.observations import Observation, ObservationSet, SonarView
     from oaworkstation.vision.marks import MarksError
 
+    if sonar_sigmas not in ("defaults", "marks"):
+        raise ValueError(f"sonar_sigmas must be defaults or marks, got {sonar_sigmas!r}")
     if detect not in ("auto", "always", "never"):
         raise ValueError(f"detect must be auto, always or never, got {detect!r}")
     if convention not in ("opencv", "photogrammetric"):
@@ -510,10 +518,13 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
         if est is None or pose is None:
             continue
         xyz_c, cov_c = est.in_camera(pose)
-        xyz_c, cov_c = flip @ xyz_c, flip @ cov_c @ flip.T
+        xyz_c, cov_c = flip @ xyz_c, flip @ cov_c @ flip.T + np.eye(3) * xyz_sigma_floor_m ** 2
+        use_mark = sonar_sigmas == "marks" and m.sigma is not None
         rows.append(Observation(
             frame=pair.stereo_frame, target=m.target, range_m=float(m.range_m), azimuth_deg=float(m.azimuth_deg),
             xyz_m=(float(xyz_c[0]), float(xyz_c[1]), float(xyz_c[2])), cov_xyz_m2=cov_c,
+            sigma_range_m=float(m.sigma[0]) if use_mark else None,
+            sigma_azimuth_deg=float(m.sigma[1]) if use_mark else None,
             source=f"{marks_path.name} sonar mark (ping {m.frame}, target {m.target}, stereo frame "
                    f"{pair.stereo_frame})"))
         frames[pair.stereo_frame] = {"sonar_ping": pair.sonar_ping, "dt_s": pair.dt_s, "station": pair.station,

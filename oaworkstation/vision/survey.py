@@ -86,7 +86,8 @@ def _eye_pose(camera_to_world: Transform, eye: str, right_from_left: Transform) 
 def triangulate_target(target: int, observations: list[TargetObservation], left: CameraIntrinsics,
                        right: CameraIntrinsics, right_from_left: Transform, *,
                        radius_m: float = CYLINDER_DIAMETER_M / 2, normal_world=(0.0, 0.0, 1.0),
-                       model_disk: bool = True, reject_k: float = 3.5, max_iterations: int = 8) -> TargetEstimate:
+                       model_disk: bool = True, reject_k: float = 3.5, max_reject_fraction: float = 0.4,
+                       max_iterations: int = 8) -> TargetEstimate:
     """Least-squares world point of one target from all its image marks."""
     if len(observations) < 2:
         raise SurveyError(f"target {target}: {len(observations)} image mark(s); at least 2 are needed")
@@ -129,7 +130,7 @@ def triangulate_target(target: int, observations: list[TargetObservation], left:
     n_rej = 0
     jac = np.zeros((0, 3))
     res = np.zeros(0)
-    for outer in range(4):
+    for outer in range(len(observations)):
         idx = np.flatnonzero(active)
         if len({observations[i].frame for i in idx}) < 1 or len(idx) < 2:
             raise SurveyError(f"target {target}: too few consistent image marks")
@@ -155,11 +156,13 @@ def triangulate_target(target: int, observations: list[TargetObservation], left:
         per = np.hypot(res2[:, 0], res2[:, 1])
         dof = max(len(res) - 3, 1)
         s0 = float(np.sqrt(res @ res / dof))
+        # reject the worst view while it is far outside its a-priori sigma (not scaled by s0:
+        # a biased group of views must not inflate the threshold that would catch it)
         worst = int(np.argmax(per))
-        if per[worst] > reject_k * max(s0, 1.0) and len(idx) > 4:
-            bad = per > reject_k * max(s0, 1.0)
-            active[idx[bad]] = False
-            n_rej += int(bad.sum())
+        min_keep = max(2, int(np.ceil((1.0 - max_reject_fraction) * len(active))))
+        if per[worst] > reject_k and active.sum() - 1 >= min_keep:
+            active[idx[worst]] = False
+            n_rej += 1
             continue
         break
     idx = np.flatnonzero(active)
