@@ -553,8 +553,10 @@ class StereoRenderer:
         zc = np.clip(p[..., 2], 0.0, zs)
         # walls: the pale liner, lit from above (brighter towards the surface), darker at the foot
         k_down = np.asarray(self.water.downwelling_per_m, np.float32)
-        light = np.exp(-k_down * ((zs - zc)[..., None] * np.float32(0.6) - zs))  # relative to the bottom
-        col = np.float32(0.78) * light * np.array([196.0, 192.0, 178.0], np.float32)
+        # downwelling light falls on a vertical wall at about 0.6 of its level on the floor; it is
+        # exp(k zc) brighter at height zc than at the bottom (the LUTs apply the bottom's level)
+        light = np.float32(0.6) * np.exp(k_down * zc[..., None])
+        col = light * np.array([196.0, 192.0, 178.0], np.float32)
         col *= (1.0 - 0.3 * np.exp(-zc / np.float32(0.05)))[..., None]
         # surface from below: Snell's window bright, total internal reflection dimmer
         up = ~on_wall & (dz > 0)
