@@ -223,23 +223,34 @@ class MipAtlas:
     def n_levels(self) -> int:
         return len(self.scales)
 
-    @property
-    def _luts(self) -> tuple[np.ndarray, np.ndarray]:
-        """(scale, offset) look-up tables (1, 256, 2) float32 from a uint8 level (clamped to the top)."""
-        cached = self.__dict__.get("_lut_cache")
+    LEVEL_BIAS = 128  # index i of the biased tables means level clip(i - 128, 0, top)
+
+    def _tables(self, bias: int) -> tuple[np.ndarray, np.ndarray]:
+        """(scale, offset) look-up tables (1, 256, 2) float32 from a uint8 level index."""
+        key = f"_lut_cache_{bias}"
+        cached = self.__dict__.get(key)
         if cached is None:
-            lv = np.minimum(np.arange(256), self.n_levels - 1)
+            lv = np.clip(np.arange(256) - bias, 0, self.n_levels - 1)
             sc = np.repeat(self.scales[lv][:, None], 2, axis=1).reshape(1, 256, 2).astype(np.float32)
             off = self.offsets[lv].reshape(1, 256, 2).astype(np.float32)
             cached = (sc, off)
-            self.__dict__["_lut_cache"] = cached
+            self.__dict__[key] = cached
         return cached
 
-    def coords(self, uv: np.ndarray, level8: np.ndarray) -> np.ndarray:
-        """Atlas coordinates (H, W, 2) float32 of level-0 texel coordinates at uint8 levels."""
-        sc, off = self._luts
+    def coords(self, uv: np.ndarray, level8: np.ndarray, bias: int = 0) -> np.ndarray:
+        """Atlas coordinates (H, W, 2) float32 of level-0 texel coordinates at uint8 levels.
+
+        With ``bias`` the index is level + bias and indices below the bias clamp to level 0
+        (so a caller can fold the clamp of magnified pixels into the table).
+        """
+        sc, off = self._tables(bias)
         lv2 = cv2.merge([level8, level8])
         return cv2.add(cv2.multiply(uv, cv2.LUT(lv2, sc)), cv2.LUT(lv2, off))
+
+    def sample_level_index(self, uv: np.ndarray, index8: np.ndarray) -> np.ndarray:
+        """Sample with a per-pixel biased level index (level + LEVEL_BIAS, uint8)."""
+        return cv2.remap(self.image, self.coords(uv, index8, self.LEVEL_BIAS), None, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
 
     def sample(self, uv: np.ndarray, lod: np.ndarray, dither: np.ndarray | None) -> np.ndarray:
         """Sample at fractional pyramid level ``lod`` (float32, modified in place).
@@ -305,7 +316,7 @@ class _EyeCache:
     yn: np.ndarray
     nrm: np.ndarray  # |(xn, yn, 1)|: range along the ray = nrm * depth
     lod_base: np.ndarray  # 0.5 log2(pixel area in normalised units) + _ANISO log2(nrm)
-    dither: np.ndarray  # fixed uniform [0, 1) pattern for stochastic level selection
+    lod_base_dither: np.ndarray  # lod_base + a fixed uniform [0, 1) pattern (stochastic levels)
     vignette: np.ndarray  # (H, W, 3) uint8, 255 = no loss
     bg_pts: np.ndarray  # (h, w, 3) float32 normalised rays every _BG_STEP pixels
 
@@ -333,7 +344,7 @@ def _eye_cache(intr: CameraIntrinsics, vignetting: float) -> _EyeCache:
     bx = cv2.resize(xn, small, interpolation=cv2.INTER_AREA)
     by = cv2.resize(yn, small, interpolation=cv2.INTER_AREA)
     bg = np.stack([bx, by, np.ones_like(bx)], axis=-1).astype(np.float32)
-    return _EyeCache(intr, pts, xn, yn, nrm, lod_base, dither, vig, bg)
+    return _EyeCache(intr, pts, xn, yn, nrm, lod_base, lod_base + dither, vig, bg)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -459,23 +470,25 @@ class StereoRenderer:
         return project(pose.inverse().apply(np.asarray(points_world, float).reshape(-1, 3)), intr)
 
     # -- one eye ------------------------------------------------------------------------------
-    def _sample(self, atlas: MipAtlas, uv: np.ndarray, lod: np.ndarray, dither: np.ndarray) -> np.ndarray:
-        return atlas.sample(uv, lod, None if self.trilinear else dither)
+    def _sample_plane(self, atlas: MipAtlas, cache: _EyeCache, uv: np.ndarray, r0: int, r1: int,
+                      log_wz: np.ndarray, hp: np.ndarray, plane_distance: float) -> np.ndarray:
+        """Texture samples for rows r0:r1 at the pixels' pyramid levels.
 
-    def _plane_lod(self, cache: _EyeCache, r0: int, r1: int, log_wz: np.ndarray, hp: np.ndarray,
-                   plane_distance: float, band_log: bool = False) -> np.ndarray:
-        """Pyramid level per pixel for rows r0:r1 (texel footprint from the homography).
-
-        The footprint area is |det hp| / wz**3 times the pixel's area in normalised
-        units; _ANISO x log2(1 / cos(incidence)) leans towards the major axis.
-        ``log_wz`` is the natural log of wz, for rows r0:r1 if ``band_log``.
+        The level follows the texel footprint: its area is |det hp| / wz**3 times the
+        pixel's area in normalised units, and _ANISO x log2(1 / cos(incidence)) leans
+        towards the major axis. ``log_wz`` is the natural log of wz over rows r0:r1.
+        Real-time path: level = floor(lod + dither), computed as a biased uint8 index
+        in one pass (the clamp of magnified pixels to level 0 lives in the atlas tables).
         """
         c1 = 0.5 * np.log2(abs(np.linalg.det(hp))) - _ANISO * np.log2(max(plane_distance, 1e-3))
         k = -(1.5 + _ANISO) / np.log(2.0)
-        band = log_wz if band_log else log_wz[r0:r1]
-        lod = cv2.scaleAdd(band, k, cache.lod_base[r0:r1])
-        lod += np.float32(c1)
-        return lod
+        if self.trilinear:
+            lod = cv2.scaleAdd(log_wz, k, cache.lod_base[r0:r1])
+            lod += np.float32(c1)
+            return atlas.sample(uv, lod, None)
+        x = cv2.scaleAdd(log_wz, k, cache.lod_base_dither[r0:r1])
+        index8 = cv2.convertScaleAbs(x, alpha=1.0, beta=c1 + MipAtlas.LEVEL_BIAS - 0.5)  # floor + bias
+        return atlas.sample_level_index(uv, index8)
 
     def _render_eye(self, eye: int, camera_to_world: Transform, planes) -> np.ndarray:
         cache = self._eyes[eye]
@@ -504,9 +517,8 @@ class StereoRenderer:
             depth = cv2.copyTo(depth, floor_ok, bg_depth)
         if n_plate:
             r0, r1 = _row_band(on_plate, n_plate == n_px)
-            lod = self._plane_lod(cache, r0, r1, cv2.log(safe_wz[r0:r1]), hp,
-                                  abs(float(camera_to_world.translation[2])), band_log=True)
-            plate_img = self._sample(self._plate_atlas, uv_plate[r0:r1], lod, cache.dither[r0:r1])
+            plate_img = self._sample_plane(self._plate_atlas, cache, uv_plate[r0:r1], r0, r1,
+                                           cv2.log(safe_wz[r0:r1]), hp, abs(float(camera_to_world.translation[2])))
             if img is None and r0 == 0 and r1 == h:
                 img = plate_img
             else:
@@ -693,9 +705,8 @@ class StereoRenderer:
         if not cv2.countNonZero(vis):
             return
         r0, r1 = _row_band(vis, False)
-        lod = self._plane_lod(cache, r0, r1, cv2.log(safe_wz[r0:r1]), hp, abs(float(pr[:, 2] @ pt)),
-                              band_log=True)
-        sampled = self._sample(atlas_of(plane.texture_bgr), uv[r0:r1], lod, cache.dither[r0:r1])
+        sampled = self._sample_plane(atlas_of(plane.texture_bgr), cache, uv[r0:r1], r0, r1,
+                                     cv2.log(safe_wz[r0:r1]), hp, abs(float(pr[:, 2] @ pt)))
         normal_world_z = abs(float(plane.plane_to_world.rotation[2, 2]))
         shade = 0.6 + 0.4 * normal_world_z  # lit from above by the downwelling light
         sampled = cv2.convertScaleAbs(sampled, alpha=shade)
