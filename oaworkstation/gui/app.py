@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     from oaworkstation.gui.main_window import MainWindow
 
     pool, factories = build_devices(settings)
-    win = MainWindow(settings, pool=pool, devices=factories)
+    win = MainWindow(settings, pool=pool, devices=factories, render3d=settings["display.render_3d"])
     win.show()
     status = {"code": 0}
 

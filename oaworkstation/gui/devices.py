@@ -384,8 +384,11 @@ class SimulatedPool:
         cmd = [sys.executable, "-m", "oaworkstation", "sonar", "serve", "--sim", "--host", "127.0.0.1",
                "--port", str(port), "--status-port", str(status_port), "--preset", s["sim.preset"],
                "--seed", str(s["sim.seed"])]
+        import os
+
+        # the simulated hardware runs at a lower priority than the workstation it feeds
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                text=True)
+                                text=True, preexec_fn=lambda: os.nice(5))
         self.sonar_process = proc
         end = time.monotonic() + 60.0
         while time.monotonic() < end:

@@ -120,12 +120,15 @@ class MainWindow(QMainWindow):
         self.throttles: dict[str, FrameThrottle] = {}
         self.workers: dict[str, DeviceWorker] = {}
         self.playback: PlaybackWorker | None = None
+        self.candidate_worker = None
         self._timer = QTimer(self)
         self._timer.setInterval(500)
         self._timer.timeout.connect(self._slow_tick)
         self._timer.start()
         self._setup_scene()
         self._restore_layout()
+        if settings["display.opto_acoustic_calibration"]:
+            self.load_opto_acoustic(settings["display.opto_acoustic_calibration"])
         if self.render_worker is not None:
             self.host.add("render", self.render_worker)
         if start_devices:
@@ -239,6 +242,14 @@ class MainWindow(QMainWindow):
         elif name == "stereo":
             w.sinks.append(self.recorder.sink_stereo)
             draw = self._draw_frame
+            if self.settings["display.candidates"]:
+                from oaworkstation.gui.processing import CandidateWorker
+
+                self.candidate_worker = CandidateWorker()
+                self.candidate_worker.candidates.connect(self._stereo_candidates)
+                self.candidate_worker.logMessage.connect(self.log.log)
+                w.sinks.append(self.candidate_worker.sink)
+                self.host.add("candidates", self.candidate_worker)
         else:
             draw = self._draw_state
         t = FrameThrottle(w.latest, draw, max_fps, self)
@@ -266,6 +277,25 @@ class MainWindow(QMainWindow):
         if self.mode == "live":
             self.telemetry.update(state)
             self._first("vehicle")
+
+    def _stereo_candidates(self, found: list) -> None:
+        if self.mode != "live":
+            return
+        self.stereo_pane.candidate_points = {ml.key: xyz for ml, _, xyz in found}
+        self.marks.set_candidates("right", [mr for _, mr, _ in found])
+        self.marks.set_candidates("left", [ml for ml, _, _ in found])
+
+    def load_opto_acoustic(self, path: str) -> bool:
+        """Use a calibration.json: sonar marks then show as elevation arcs in the left image."""
+        from oaworkstation.gui.marks_logic import load_opto_acoustic_calibration
+
+        try:
+            sonar_to_camera = load_opto_acoustic_calibration(path)
+        except ValueError as exc:
+            self.log.error(str(exc))
+            return False
+        self._calibration_done(sonar_to_camera)
+        return True
 
     def _device_state(self, name: str, state: str, message: str) -> None:
         self.health.update(name, state=state, message=message)
@@ -308,6 +338,8 @@ class MainWindow(QMainWindow):
         if cal is not None:
             self.stereo_pane.set_calibration(cal)
             self.recorder.calibration = cal
+            if self.candidate_worker is not None:
+                self.candidate_worker.calibration = cal
 
     # parameters ----------------------------------------------------------------
     def _route_param(self, key: str, value: Any) -> bool:

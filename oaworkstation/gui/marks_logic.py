@@ -123,36 +123,42 @@ def match_right(left: np.ndarray, right: np.ndarray, left_px: tuple[float, float
     return (x_lo + x + half + dx, y0 + y + half + dy), float(score)
 
 
-def refine_image_click(image: np.ndarray, px: tuple[float, float], size_px: float = 40.0,
-                       max_shift_px: float = 25.0) -> tuple[tuple[float, float], float | None]:
-    """A click snapped to the centre of the cylinder top under it (vision.cylinders' sub-pixel
-    rim ellipse); the click itself when no top is there. Returns (pixel, major axis or None)."""
-    from oaworkstation.vision.cylinders import refine_ellipse
+def stereo_mark(frame: Any, left_px: tuple[float, float], calibration: Any, target: int,
+                snap_px: float = 20.0) -> tuple[Mark, Mark, np.ndarray, float]:
+    """Left and right Marks of a click in the left image and its 3D point (left camera, m).
 
-    try:
-        ell = refine_ellipse(image, (float(px[0]), float(px[1])), size_px)
-    except (ValueError, np.linalg.LinAlgError):
-        ell = None
-    if ell is not None and math.hypot(ell.center[0] - px[0], ell.center[1] - px[1]) <= max_shift_px:
-        return (float(ell.center[0]), float(ell.center[1])), float(ell.major_px)
-    return (float(px[0]), float(px[1])), None
-
-
-def stereo_mark(frame: Any, left_px: tuple[float, float], calibration: Any, target: int
-                ) -> tuple[Mark, Mark, np.ndarray, float]:
-    """Left and right Marks of a click in the left image and the triangulated point (left camera, m)."""
+    A click on a cylinder top snaps to it: the tops are found in both images and
+    matched (vision.cylinders: sub-pixel rim ellipses, epipolar and size checks,
+    triangulated with the disk-centre model), and the one under the click is taken.
+    Elsewhere the click is matched along the epipolar line by correlation and
+    triangulated as clicked. Returns (left, right, point, match score).
+    """
     from oaworkstation.geometry.triangulation import triangulate_stereo
 
-    refined_left, size = refine_image_click(frame.left, left_px)
-    right_px, score = match_right(frame.left, frame.right, refined_left, calibration)
-    if size is not None:  # the same top in the right image: refine its rim too
-        right_px, _ = refine_image_click(frame.right, right_px, size, max_shift_px=6.0)
-    point = triangulate_stereo(np.array([refined_left]), np.array([right_px]), calibration.left,
-                               calibration.right, calibration.rotation, calibration.translation_m)[0]
     stamp = getattr(getattr(frame, "stamp", None), "monotonic_ns", None)
     idx = max(int(getattr(frame, "index", 0)), 0)
-    ml = Mark(target=target, frame=idx, sensor="left", position=tuple(left_px), refined=refined_left,
-              source="clicked", stamp_ns=stamp)
+    try:
+        from oaworkstation.gui.processing import stereo_candidates
+
+        found = stereo_candidates(frame, calibration)
+    except Exception:
+        found = []
+    best = None
+    for ml, mr, xyz in found:
+        d = math.hypot(ml.position[0] - left_px[0], ml.position[1] - left_px[1])
+        if d <= snap_px and (best is None or d < best[0]):
+            best = (d, ml, mr, xyz)
+    if best is not None:
+        _, cl, cr, xyz = best
+        ml = Mark(target=target, frame=idx, sensor="left", position=tuple(left_px), refined=cl.position,
+                  source="clicked", stamp_ns=stamp)
+        mr = Mark(target=target, frame=idx, sensor="right", position=cr.position, refined=cr.position,
+                  source="clicked", score=cr.score, stamp_ns=stamp)
+        return ml, mr, np.asarray(xyz, float), 1.0
+    right_px, score = match_right(frame.left, frame.right, left_px, calibration)
+    point = triangulate_stereo(np.array([left_px]), np.array([right_px]), calibration.left,
+                               calibration.right, calibration.rotation, calibration.translation_m)[0]
+    ml = Mark(target=target, frame=idx, sensor="left", position=tuple(left_px), source="clicked", stamp_ns=stamp)
     mr = Mark(target=target, frame=idx, sensor="right", position=tuple(right_px), refined=right_px,
               source="clicked", score=score, stamp_ns=stamp)
     return ml, mr, point, score
@@ -174,3 +180,32 @@ def elevation_arc_pixels(range_m: float, azimuth_deg: float, sonar_to_camera: An
     if not front.any():
         return np.zeros((0, 2))
     return project(arc_camera[front], intrinsics)
+
+
+def load_opto_acoustic_calibration(path: str) -> Any:
+    """sonar_to_camera (OpenCV camera frame) from a calibration.json of `oaw calibrate`.
+
+    Raises ValueError naming the file and the missing or bad key.
+    """
+    import json
+    from pathlib import Path
+
+    from oaworkstation.geometry.rotations import OPENCV_FROM_PHOTOGRAMMETRIC, opk_to_matrix
+    from oaworkstation.geometry.transforms import Transform
+
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{p}: cannot read the opto-acoustic calibration: {exc}") from None
+    try:
+        par = {k: float(v["value"]) for k, v in data["parameters"].items()}
+        t = np.array([par["tx_m"], par["ty_m"], par["tz_m"]])
+        r = opk_to_matrix(par["omega_deg"], par["phi_deg"], par["kappa_deg"], degrees=True)
+        scale = par.get("scale", 1.0)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{p}: parameters: missing or bad value ({exc})") from None
+    if str(data.get("convention", "")).startswith("camera frame photogrammetric"):
+        d = OPENCV_FROM_PHOTOGRAMMETRIC
+        r, t = d @ r, d @ t
+    return Transform(r, t, scale)

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pyqtgraph as pg
 from PyQt5.QtCore import QPointF, Qt, pyqtSignal
-from PyQt5.QtWidgets import QCheckBox, QHBoxLayout, QLabel, QVBoxLayout, QWidget
+from PyQt5.QtWidgets import QCheckBox, QHBoxLayout, QLabel, QPushButton, QVBoxLayout, QWidget
 
 from oaworkstation.gui.marks_logic import LiveMarks, elevation_arc_pixels, stereo_mark
 from oaworkstation.gui.models import RateMeter
@@ -52,6 +52,9 @@ class StereoPane(QWidget):
         self.view_l.addItem(self.cands_l)
         self.arc_items: list[Any] = []
 
+        self.candidate_points: dict = {}  # candidate key -> 3D point (left camera)
+        self.confirm_button = QPushButton("Confirm candidates")
+        self.confirm_button.clicked.connect(self.confirm_candidates)
         self.rectified = QCheckBox("rectified")
         self.rectified.setChecked(bool(settings["display.rectified"]))
         self.rectified.toggled.connect(self._toggle_rectified)
@@ -61,6 +64,7 @@ class StereoPane(QWidget):
         bar = QHBoxLayout()
         bar.addWidget(self.rectified)
         bar.addWidget(self.readout, 1)
+        bar.addWidget(self.confirm_button)
         lay = QVBoxLayout(self)
         lay.setContentsMargins(2, 2, 2, 2)
         lay.addLayout(bar)
@@ -145,6 +149,25 @@ class StereoPane(QWidget):
                              f"(left camera)  match {score:.2f}")
         self.markAdded.emit(ml, point)
         return ml, point
+
+    def confirm_candidates(self) -> int:
+        """Accept every detected stereo candidate as a mark (with its triangulated point)."""
+        n = 0
+        rights = {m.target: m for m in self.marks.candidates("right")}
+        for ml in self.marks.candidates("left"):
+            target = self.marks.next_target("left")
+            from dataclasses import replace
+
+            point = self.candidate_points.get(ml.key)
+            mr = rights.get(ml.target)
+            if mr is not None:
+                self.marks.add(replace(mr, target=target, confirmed=True))
+            self.marks.add(replace(ml, target=target, confirmed=True), point_camera=point)
+            n += 1
+        self.marks.set_candidates("left", [])
+        self.marks.set_candidates("right", [])
+        self.readout.setText(f"{n} candidate(s) confirmed")
+        return n
 
     def _on_marks_changed(self, *_: Any) -> None:
         lm = [m.best for m in self.marks.marks("left")]

@@ -165,3 +165,34 @@ def test_screenshot_is_written_atomically(qtbot, tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list((tmp_path / "shots").glob("*.part"))
     win.shutdown()
+
+
+def test_opto_acoustic_calibration_draws_sonar_marks_as_elevation_arcs(qtbot, tmp_path):
+    import json
+
+    from oaworkstation.sensors.zed.calibration import calibration_from_rig
+    from oaworkstation.sim.rig import Rig
+    from oaworkstation.vision.marks import Mark
+
+    rig = Rig()
+    t = rig.sonar_to_camera
+    omega, phi, kappa = t.opk(degrees=True)
+    cal = {"parameters": {"tx_m": {"value": t.translation[0]}, "ty_m": {"value": t.translation[1]},
+                          "tz_m": {"value": t.translation[2]}, "omega_deg": {"value": omega},
+                          "phi_deg": {"value": phi}, "kappa_deg": {"value": kappa}, "scale": {"value": 1.0}},
+           "convention": "camera frame OpenCV (x right, y down, z forward), left ZED2 camera"}
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps(cal))
+    win = _window(tmp_path)
+    qtbot.addWidget(win)
+    win.stereo_pane.set_calibration(calibration_from_rig(rig, "VGA"))
+    assert win.load_opto_acoustic(str(path))
+    win.marks.add(Mark(target=1, frame=0, sensor="sonar", position=(1.5, 10.0)))
+    arcs = win.stereo_pane.arcs()
+    assert len(arcs) == 1 and len(win.stereo_pane.arc_items) == 1
+    assert np.all((arcs[0][:, 0] > -50) & (arcs[0][:, 0] < 720))  # the arc crosses the left image
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"parameters": {"tx_m": {}}}')
+    assert not win.load_opto_acoustic(str(bad))
+    assert "bad.json" in win.log.lines[-1][2]
+    win.shutdown()
