@@ -47,6 +47,7 @@ from oaworkstation.sim.world import PoolWorld
 
 MAX_RANGE_M = 8.0  # range look-up tables span 0..MAX_RANGE_M (sqrt-spaced: finer close by)
 _ANISO = 0.35  # pyramid level = isotropic footprint + this x log2(1 / cos(incidence))
+_LOD_BIAS = -0.5  # mip-mapping over-blurs (the pyramid's Gaussian is wider than a pixel): sharpen
 _BG_STEP = 8  # floor, walls and surface are ray cast every _BG_STEP pixels
 
 
@@ -480,7 +481,8 @@ class StereoRenderer:
         Real-time path: level = floor(lod + dither), computed as a biased uint8 index
         in one pass (the clamp of magnified pixels to level 0 lives in the atlas tables).
         """
-        c1 = 0.5 * np.log2(abs(np.linalg.det(hp))) - _ANISO * np.log2(max(plane_distance, 1e-3))
+        c1 = (0.5 * np.log2(abs(np.linalg.det(hp))) - _ANISO * np.log2(max(plane_distance, 1e-3))
+              + _LOD_BIAS)
         k = -(1.5 + _ANISO) / np.log(2.0)
         if self.trilinear:
             lod = cv2.scaleAdd(log_wz, k, cache.lod_base[r0:r1])

@@ -251,3 +251,22 @@ def test_every_zed_mode_renders(scenario):
         top = scenario.world.cylinders[0].top_center_world
         u, v = np.round(r.project(top, pose)[0]).astype(int)
         assert left[v, u].mean() > np.median(left)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["VGA", "HD"])
+def test_coded_target_centroids_at_every_station(mode):
+    """The long version of the centroid test: every station of two seeds, both eyes."""
+    for seed in (0, 1):
+        sc = PoolScenario.from_preset("pool-calibration", seed=seed)
+        r = StereoRenderer(sc.world, sc.rig, mode, noise=False, backscatter=False)
+        errors = []
+        for pose in _station_poses(sc, n=100):
+            left, right = r.render(pose)
+            for img, eye_pose, intr in ((left, pose, r.left_intrinsics),
+                                        (right, pose @ sc.rig.right_from_left.inverse(), r.right_intrinsics)):
+                idx, xyz, px = _clear_targets(sc, eye_pose, intr)
+                for k in idx:
+                    c = dot_centroid(img, xyz[k], eye_pose, intr)
+                    errors.append(np.linalg.norm(c - px[k]))
+        assert len(errors) > 100 and max(errors) < 0.5, (seed, max(errors))
