@@ -54,8 +54,9 @@ def dot_centroid(img: np.ndarray, world_xyz: np.ndarray, pose: Transform, intr) 
     return np.array([(wgt * xx).sum(), (wgt * yy).sum()]) / wgt.sum()
 
 
-def _clear_targets(scenario, pose, intr, max_range=1.1, margin=15):
+def _clear_targets(scenario, pose, intr, max_range=1.1, margin=None):
     """Targets close enough to measure, inside the image, away from the cylinders."""
+    margin = 15 * intr.width / 672 if margin is None else margin
     ids, xyz = scenario.world.coded_target_array()
     _, tops = scenario.world.cylinder_array()
     pc = pose.inverse().apply(xyz)
