@@ -30,6 +30,8 @@ corner origin, plate top z = 0 (see sim/world.py).
 
 from __future__ import annotations
 
+import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
@@ -148,15 +150,18 @@ class MotionBlur:
         return out
 
 
-_POOL: ThreadPoolExecutor | None = None
+_POOL: tuple[int, ThreadPoolExecutor] | None = None
+_POOL_LOCK = threading.Lock()
 
 
 def _eye_pool() -> ThreadPoolExecutor:
-    """One shared worker thread for the second eye of every renderer."""
+    """One shared worker thread for the second eye of every renderer (one per process:
+    a pool inherited through fork has no thread behind it and would never run a job)."""
     global _POOL
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="stereo-eye")
-    return _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL[0] != os.getpid():
+            _POOL = (os.getpid(), ThreadPoolExecutor(max_workers=1, thread_name_prefix="stereo-eye"))
+        return _POOL[1]
 
 
 def _interpolate_pose(a: Transform, b: Transform, s: float) -> Transform:

@@ -271,3 +271,16 @@ def test_coded_target_centroids_at_every_station(mode):
                     c = dot_centroid(img, xyz[k], eye_pose, intr)
                     errors.append(np.linalg.norm(c - px[k]))
         assert len(errors) > 100 and max(errors) < 0.5, (seed, max(errors))
+
+
+def test_renders_in_a_forked_child_after_the_parent_rendered(scenario):
+    """The right eye's worker thread does not survive fork; the child must make its own."""
+    import multiprocessing
+
+    r = StereoRenderer(scenario.world, scenario.rig, "VGA", seed=2, noise=False)
+    pose = _station_poses(scenario, 1)[0]
+    left, right = r.render(pose)
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(1) as pool:
+        l2, r2 = pool.apply_async(r.render, (pose,)).get(timeout=60)
+    assert np.array_equal(left, l2) and np.array_equal(right, r2)
