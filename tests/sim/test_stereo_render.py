@@ -75,6 +75,17 @@ def test_fast_pixel_grid_equals_geometry_image_rays(scenario):
     assert np.abs(yn - rays[..., 1] / rays[..., 2]).max() * intr.fy < 1e-6
 
 
+def test_fast_pixel_grid_without_distortion_and_for_tiny_images():
+    from oaworkstation.geometry.camera import CameraIntrinsics
+
+    for intr in (CameraIntrinsics(300.0, 310.0, 40.2, 30.7, 80, 60),
+                 CameraIntrinsics(50.0, 50.0, 10.0, 5.0, 24, 12, (0.1, 0.02, 0.001, -0.001, 0.0))):
+        rays = image_rays(intr)
+        xn, yn = undistorted_pixel_grid(intr)
+        assert np.abs(xn - rays[..., 0] / rays[..., 2]).max() * intr.fx < 1e-6
+        assert np.abs(yn - rays[..., 1] / rays[..., 2]).max() * intr.fy < 1e-6
+
+
 def test_coded_target_centroids_lie_on_their_projections(scenario, clean):
     errors, columns = [], []
     for pose in _station_poses(scenario):
