@@ -504,7 +504,12 @@ class StereoRenderer:
         world_to_camera = camera_to_world.inverse()
         wr, wt = world_to_camera.rotation, world_to_camera.translation
         # bottom plane z = 0: normalised (xn, yn, 1) -> (x, y, 1) / depth
-        ginv = np.linalg.inv(np.column_stack([wr[:, 0], wr[:, 1], wt]))
+        g = np.column_stack([wr[:, 0], wr[:, 1], wt])
+        if abs(np.linalg.det(g)) < 1e-12:
+            # the camera centre lies in the bottom plane: the plane is seen edge-on (invisible)
+            return self._finish_eye(cache, camera_to_world, world_to_camera, planes,
+                                    *self._background(cache, camera_to_world, (w, h)))
+        ginv = np.linalg.inv(g)
         wz = cv2.addWeighted(cache.xn, float(ginv[2, 0]), cache.yn, float(ginv[2, 1]), float(ginv[2, 2]))
         ahead = cv2.compare(wz, 1e-6, cv2.CMP_GT)
         safe_wz = cv2.max(wz, 1e-6)
@@ -534,6 +539,11 @@ class StereoRenderer:
                 cv2.copyTo(plate_img, on_plate[r0:r1], img[r0:r1])
         if img is None:  # nothing visible at all (cannot happen inside the closed tank)
             img = np.zeros((h, w, 3), np.uint8)
+        return self._finish_eye(cache, camera_to_world, world_to_camera, planes, img, depth)
+
+    def _finish_eye(self, cache: _EyeCache, camera_to_world: Transform, world_to_camera: Transform,
+                    planes, img: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Cylinders and boards over the bottom and background, then the water and vignetting."""
         if self.world.cylinders:
             self._draw_cylinders(cache, camera_to_world, img, depth)
         for plane in planes:

@@ -295,3 +295,17 @@ def test_renders_in_a_forked_child_after_the_parent_rendered(scenario):
     with ctx.Pool(1) as pool:
         l2, r2 = pool.apply_async(r.render, (pose,)).get(timeout=60)
     assert np.array_equal(left, l2) and np.array_equal(right, r2)
+
+
+def test_degenerate_poses_still_render(scenario, clean):
+    """Looking up at the surface, level with the bottom, from outside the tank: no crash."""
+    from oaworkstation.geometry.rotations import rot_x
+
+    poses = [Transform(np.eye(3), [1.1, 0.75, 0.5]),  # camera z = world z: looking up
+             Transform(rot_x(-np.pi / 2), [1.1, 0.75, 0.0]),  # centre in the bottom plane
+             Transform(np.diag([1.0, -1.0, -1.0]), [5.0, 5.0, 3.0])]
+    for pose in poses:
+        left, right = clean.render(pose)
+        assert left.shape == (376, 672, 3) and np.isfinite(left).all() and left.std() >= 0
+    up, _ = clean.render(poses[0])
+    assert up[..., 0].mean() > up[..., 2].mean()  # the lit surface through blue water
