@@ -69,16 +69,16 @@ def _ellipse_radius(theta: np.ndarray, major: float, minor: float, angle_deg: fl
 
 
 def refine_ellipse(image: np.ndarray, center: tuple[float, float], size_px: float,
-                   initial: tuple[float, float, float] | None = None, n_rays: int = 72) -> Ellipse | None:
+                   initial: tuple[float, float, float] | None = None, n_rays: int = 72,
+                   exclude_lower_deg: float = 0.0) -> Ellipse | None:
     """Sub-pixel ellipse of the bright blob around ``center`` (about ``size_px`` across).
 
     Edge points are, along ``n_rays`` rays from the centre (bilinear samples
     every 0.1 px), the steepest fall of grey level that crosses the level
     halfway between the blob's core and its surroundings, searched near the
-    rough ellipse (the rim is a sharp step; the plate's blotches are soft and
-    a bright neighbour touching the rim does not pull the edge). An ellipse is
-    fitted to them, rays whose edge disagrees (a bright neighbour touching the
-    rim) are dropped, and it is fitted again. ``initial`` = (major, minor,
+    rough ellipse (the rim is a sharp step; the plate's blotches are soft). The
+    ellipse is the largest consensus of the rim points (RANSAC), refitted to its
+    inliers: rays whose edge runs off into a bright neighbour are left out. ``initial`` = (major, minor,
     angle_deg) of a rough ellipse shapes the rays; None when there is no blob.
     """
     import cv2
@@ -128,26 +128,54 @@ def refine_ellipse(image: np.ndarray, center: tuple[float, float], size_px: floa
                 off = float(np.clip(0.5 * (a_ - c_) / den, -0.5, 0.5)) if den < 0 else 0.0
             edge_r[k] = t[i] + off * 0.1
             break
-    ok = np.isfinite(edge_r)
-    if ok.sum() < 0.6 * n_rays:
+    usable = np.isfinite(edge_r)
+    if exclude_lower_deg > 0:
+        # rays towards +v meet the cylinder's side wall below the top's rim: optional to leave out
+        usable &= ~(np.sin(theta) > np.cos(np.radians(exclude_lower_deg)))
+    if usable.sum() < 0.6 * n_rays:
         return None
+    all_pts = c + np.where(usable, edge_r, 0.0)[:, None] * dirs
+
+    def residuals(fit) -> np.ndarray:
+        ec_, major_, minor_, ang_ = fit
+        d_ = all_pts - ec_
+        th_ = np.arctan2(d_[:, 1], d_[:, 0])
+        r_ = np.hypot(d_[:, 0], d_[:, 1]) - _ellipse_radius(th_, major_, minor_, ang_)
+        return np.where(usable, r_, np.inf)
+
+    # RANSAC over the rim points: where the plate next to the top is as bright as the top, a
+    # run of rays finds the edge too far out; those rays must not bend the ellipse
+    idx_usable = np.flatnonzero(usable)
+    rng = np.random.default_rng(len(idx_usable))
+    tol = 0.5 + 0.02 * float(rad0.max())
+    best_fit, best_n, best_med = None, 0, np.inf
+    for _ in range(48):
+        sample = np.sort(rng.choice(idx_usable, size=6, replace=False))
+        if np.ptp(theta[sample]) < np.pi:  # spread around the rim, not on one side
+            continue
+        fit = _fit_ellipse_points(all_pts[sample])
+        if fit is None:
+            continue
+        r = np.abs(residuals(fit))
+        n_in = int((r < tol).sum())
+        med = float(np.median(r[r < tol])) if n_in else np.inf
+        if n_in > best_n or (n_in == best_n and med < best_med):
+            best_fit, best_n, best_med = fit, n_in, med
+    if best_fit is None or best_n < 0.5 * n_rays:
+        return None
+    ok = np.abs(residuals(best_fit)) < tol
     for _ in range(3):
-        epts = c + edge_r[ok, None] * dirs[ok]
-        fit = _fit_ellipse_points(epts)
+        fit = _fit_ellipse_points(all_pts[ok])
         if fit is None:
             return None
-        ec, major, minor, ang = fit
-        # radial residual of each edge point about the fitted ellipse (seen from its centre)
-        d = c + edge_r[:, None] * dirs - ec
-        th = np.arctan2(d[:, 1], d[:, 0])
-        resid = np.hypot(d[:, 0], d[:, 1]) - _ellipse_radius(th, major, minor, ang)
-        mad = float(np.median(np.abs(resid[ok]))) + 0.05
-        new_ok = np.isfinite(edge_r) & (np.abs(resid) < 3.5 * 1.4826 * mad)
+        resid = residuals(fit)
+        new_ok = np.abs(resid) < tol
         if new_ok.sum() < 0.5 * n_rays:
             return None
         if np.array_equal(new_ok, ok):
             break
         ok = new_ok
+    ec, major, minor, ang = fit
     if major < 2 or minor < 1:
         return None
     rms = float(np.sqrt(np.mean(resid[ok] ** 2)))
@@ -222,7 +250,7 @@ def detect_cylinder_tops(image: np.ndarray, *, min_major_px: float = 8.0, max_ma
         if _surround(g32, rough) < min_surround_ratio * core:
             continue
         ell = refine_ellipse(gray, (float(centre[0]), float(centre[1])), major, initial=(major, minor, ang))
-        if ell is None or ell.contrast < min_contrast or ell.fill < 0.7 or ell.axis_ratio < min_axis_ratio:
+        if ell is None or ell.contrast < min_contrast or ell.fill < 0.55 or ell.axis_ratio < min_axis_ratio:
             continue
         if abs(ell.major_px / major - 1) > 0.35:
             continue
