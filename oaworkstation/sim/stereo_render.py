@@ -324,6 +324,7 @@ class _EyeCache:
     lod_base: np.ndarray  # 0.5 log2(pixel area in normalised units) + _ANISO log2(nrm)
     lod_base_dither: np.ndarray  # lod_base + a fixed uniform [0, 1) pattern (stochastic levels)
     vignette: np.ndarray  # (H, W, 3) uint8, 255 = no loss
+    vignette_small: np.ndarray  # the same on the coarse grid (for the smooth water maps)
     bg_pts: np.ndarray  # (h, w, 3) float32 normalised rays every _BG_STEP pixels
 
 
@@ -350,7 +351,8 @@ def _eye_cache(intr: CameraIntrinsics, vignetting: float) -> _EyeCache:
     bx = cv2.resize(xn, small, interpolation=cv2.INTER_AREA)
     by = cv2.resize(yn, small, interpolation=cv2.INTER_AREA)
     bg = np.stack([bx, by, np.ones_like(bx)], axis=-1).astype(np.float32)
-    return _EyeCache(intr, pts, xn, yn, nrm, lod_base, lod_base + dither, vig, bg)
+    vig_small = cv2.resize(vig, small, interpolation=cv2.INTER_AREA)
+    return _EyeCache(intr, pts, xn, yn, nrm, lod_base, lod_base + dither, vig, vig_small, bg)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -546,14 +548,29 @@ class StereoRenderer:
         """Cylinders and boards over the bottom and background, then the water and vignetting."""
         if self.world.cylinders:
             self._draw_cylinders(cache, camera_to_world, img, depth)
+        boards_seen = False
         for plane in planes:
-            self._draw_plane(cache, world_to_camera, plane, img, depth)
+            boards_seen |= self._draw_plane(cache, world_to_camera, plane, img, depth)
         # water: direct transmission and veiling light by range, then vignetting
-        idx3 = cv2.merge([cv2.convertScaleAbs(depth, alpha=255.0 / MAX_RANGE_M)] * 3)
-        lit = cv2.multiply(img, cv2.LUT(idx3, self._lut_t), scale=1.0 / 255.0)
+        if boards_seen:
+            # range jumps at a board's edge: the exact per-pixel path
+            idx3 = cv2.merge([cv2.convertScaleAbs(depth, alpha=255.0 / MAX_RANGE_M)] * 3)
+            lit = cv2.multiply(img, cv2.LUT(idx3, self._lut_t), scale=1.0 / 255.0)
+            if self.backscatter:
+                lit = cv2.add(lit, cv2.LUT(idx3, self._lut_b))
+            return cv2.multiply(lit, cache.vignette, scale=1.0 / 255.0)
+        # otherwise range is smooth (a cylinder stands only 2 cm proud of the plate): the
+        # transmission x vignetting and veil x vignetting maps are made on the coarse grid
+        h, w = depth.shape
+        small = cache.vignette_small.shape[1::-1]
+        idx3 = cv2.merge([cv2.convertScaleAbs(cv2.resize(depth, small, interpolation=cv2.INTER_AREA),
+                                              alpha=255.0 / MAX_RANGE_M)] * 3)
+        gain = cv2.multiply(cv2.LUT(idx3, self._lut_t), cache.vignette_small, scale=1.0 / 255.0)
+        out = cv2.multiply(img, cv2.resize(gain, (w, h), interpolation=cv2.INTER_LINEAR), scale=1.0 / 255.0)
         if self.backscatter:
-            lit = cv2.add(lit, cv2.LUT(idx3, self._lut_b))
-        return cv2.multiply(lit, cache.vignette, scale=1.0 / 255.0)
+            veil = cv2.multiply(cv2.LUT(idx3, self._lut_b), cache.vignette_small, scale=1.0 / 255.0)
+            out = cv2.add(out, cv2.resize(veil, (w, h), interpolation=cv2.INTER_LINEAR))
+        return out
 
     def _background(self, cache: _EyeCache, camera_to_world: Transform, size: tuple[int, int],
                     floor_mask: np.ndarray | None = None):
@@ -702,13 +719,14 @@ class StereoRenderer:
             dreg[m] = (rg[m] * cov[m] + dreg[m] * (1 - cov[m])).astype(np.float32)
 
     def _draw_plane(self, cache: _EyeCache, world_to_camera: Transform, plane: TexturedPlane,
-                    img: np.ndarray, depth: np.ndarray) -> None:
+                    img: np.ndarray, depth: np.ndarray) -> bool:
+        """Draw a board where it is nearer than the scene; True if any of it is visible."""
         h, w = cache.xn.shape
         plane_to_camera = world_to_camera @ plane.plane_to_world
         pr, pt = plane_to_camera.rotation, plane_to_camera.translation
         g = np.column_stack([pr[:, 0], pr[:, 1], pt])
         if abs(np.linalg.det(g)) < 1e-12:
-            return  # seen exactly edge-on
+            return False  # seen exactly edge-on
         ginv = np.linalg.inv(g)
         hp = _texel_matrix(plane.px_per_m) @ ginv
         wz = cv2.addWeighted(cache.xn, float(ginv[2, 0]), cache.yn, float(ginv[2, 1]), float(ginv[2, 2]))
@@ -720,7 +738,7 @@ class StereoRenderer:
         vis = cv2.bitwise_and(vis, cv2.compare(wz, 1e-6, cv2.CMP_GT))
         vis = cv2.bitwise_and(vis, cv2.compare(prange, depth, cv2.CMP_LT))
         if not cv2.countNonZero(vis):
-            return
+            return False
         r0, r1 = _row_band(vis, False)
         sampled = self._sample_plane(atlas_of(plane.texture_bgr), cache, uv[r0:r1], r0, r1,
                                      cv2.log(safe_wz[r0:r1]), hp, abs(float(pr[:, 2] @ pt)))
@@ -729,6 +747,7 @@ class StereoRenderer:
         sampled = cv2.convertScaleAbs(sampled, alpha=shade)
         cv2.copyTo(sampled, vis[r0:r1], img[r0:r1])
         cv2.copyTo(prange[r0:r1], vis[r0:r1], depth[r0:r1])
+        return True
 
     # -- sensor noise ---------------------------------------------------------------------------
     def _add_noise(self, img: np.ndarray, frame: int, eye: int) -> np.ndarray:
