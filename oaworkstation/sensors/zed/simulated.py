@@ -32,11 +32,9 @@ def _make_renderer(scenario, resolution: str, seed: int, noise: bool = True):
 
 
 def _render(renderer, camera_to_world, frame: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    if frame is not None and hasattr(renderer, "_frame"):
-        # The renderer draws frame k's noise from (seed, k) with k its own render count; set k so a
-        # frame's pixels do not depend on which worker process rendered it.
-        renderer._frame = int(frame)
-    left, right = renderer.render(camera_to_world)
+    # frame k's noise comes from (seed, k), so a frame's pixels do not depend on which
+    # worker process rendered it
+    left, right = renderer.render(camera_to_world, frame_index=None if frame is None else int(frame))
     return np.ascontiguousarray(left, dtype=np.uint8), np.ascontiguousarray(right, dtype=np.uint8)
 
 
