@@ -47,7 +47,7 @@ from oaworkstation.sim.render_rays import undistorted_pixel_grid
 from oaworkstation.sim.rig import ZED_RESOLUTIONS, Rig
 from oaworkstation.sim.world import PoolWorld
 
-MAX_RANGE_M = 8.0  # range look-up tables span 0..MAX_RANGE_M (sqrt-spaced: finer close by)
+MAX_RANGE_M = 8.0  # range look-up tables span 0..MAX_RANGE_M in 256 steps (3.1 cm)
 _ANISO = 0.35  # pyramid level = isotropic footprint + this x log2(1 / cos(incidence))
 _LOD_BIAS = -0.5  # mip-mapping over-blurs (the pyramid's Gaussian is wider than a pixel): sharpen
 _BG_STEP = 8  # floor, walls and surface are ray cast every _BG_STEP pixels
@@ -69,7 +69,7 @@ class WaterModel:
     downwelling_per_m: tuple[float, float, float] = (0.10, 0.07, 0.45)
     veil_bgr: tuple[float, float, float] = (158.0, 128.0, 50.0)
     backscatter_per_m: tuple[float, float, float] = (0.40, 0.38, 0.40)
-    exposure: float = 1.0
+    exposure: float = 1.0  # scene gain; the transmission table saturates at 1
     vignetting: float = 0.30  # relative illumination loss at the image corners
     read_noise_dn: float = 1.6
     shot_noise_dn2_per_dn: float = 0.05  # variance added per DN of signal
@@ -137,7 +137,10 @@ class MotionBlur:
             raise ValueError(f"motion blur needs at least one sample, got {self.samples}")
         fr = (np.arange(n) + 0.5) / n
         if self.end_camera_to_world is not None:
-            return [_interpolate_pose(camera_to_world, self.end_camera_to_world, s) for s in fr]
+            end = self.end_camera_to_world
+            if not isinstance(end, Transform):
+                end = Transform.from_matrix(np.asarray(end, dtype=float))
+            return [_interpolate_pose(camera_to_world, end, s) for s in fr]
         if not self.exposure_s >= 0:
             raise ValueError(f"exposure_s must be >= 0, got {self.exposure_s}")
         v = np.asarray(self.linear_velocity_world, float)
