@@ -204,26 +204,28 @@ def detect_cylinder_tops(image: np.ndarray, *, min_major_px: float = 8.0, max_ma
     max_area = int(np.pi / 4 * max_major_px ** 2)
     min_area = max(12, int(np.pi / 4 * min_major_px ** 2 * min_axis_ratio))
     mser = cv2.MSER_create(5, min_area, max_area, 0.25, 0.2)
-    regions, _ = mser.detectRegions(gray)
+    regions, boxes = mser.detectRegions(gray)
     h, w = gray.shape
     g32 = gray.astype(np.float32)
+    if len(regions) == 0:
+        return []
+    # cheap tests on the bounding boxes first (thousands of regions per image)
+    boxes = np.asarray(boxes, dtype=np.int64).reshape(-1, 4)
+    sizes = np.fromiter((len(r) for r in regions), dtype=np.int64, count=len(regions))
+    ext = boxes[:, 2:].max(axis=1)
+    keep = ((sizes >= min_area) & (boxes[:, 0] > 1) & (boxes[:, 1] > 1) & (boxes[:, 0] + boxes[:, 2] < w - 2)
+            & (boxes[:, 1] + boxes[:, 3] < h - 2) & (ext <= max_major_px) & (ext >= 0.7 * min_major_px))
     scored = []
-    for reg in regions:
+    for k in np.flatnonzero(keep):
+        reg = regions[k]
         n = len(reg)
-        if n < min_area:
-            continue
-        xy = reg.astype(np.float64)
-        lo, hi = xy.min(axis=0), xy.max(axis=0)
-        if lo[0] <= 1 or lo[1] <= 1 or hi[0] >= w - 2 or hi[1] >= h - 2:
-            continue
-        ext = hi - lo + 1
-        if max(ext) > max_major_px or max(ext) < 0.7 * min_major_px:
-            continue
         vals = g32[reg[:, 1], reg[:, 0]]
         if float(vals.std()) > max_interior_std:  # the plate's bright blotches are textured
             continue
+        xy = reg.astype(np.float64)
         centre = xy.mean(axis=0)
-        cov = np.cov(xy.T) + np.eye(2) / 12.0
+        d = xy - centre
+        cov = (d.T @ d) / n + np.eye(2) / 12.0
         ev, evec = np.linalg.eigh(cov)
         major, minor = 4 * np.sqrt(ev[1]), 4 * np.sqrt(ev[0])
         if minor / major < min_axis_ratio or not (min_major_px <= major <= max_major_px):
@@ -236,10 +238,14 @@ def detect_cylinder_tops(image: np.ndarray, *, min_major_px: float = 8.0, max_ma
     # nested MSERs of one top: keep the largest (the whole face)
     scored.sort(key=lambda t: -t[0])
     kept: list[tuple] = []
+    kept_c = np.zeros((0, 2))
+    kept_r = np.zeros(0)
     for item in scored:
-        if any(np.hypot(*(item[1] - k[1])) < 0.4 * k[2] for k in kept):
+        if len(kept) and np.any(np.hypot(*(kept_c - item[1]).T) < kept_r):
             continue
         kept.append(item)
+        kept_c = np.vstack([kept_c, item[1]])
+        kept_r = np.append(kept_r, 0.4 * item[2])
     out: list[Ellipse] = []
     for _, centre, major, minor, ang in kept[:max_refine]:
         rough = Ellipse((float(centre[0]), float(centre[1])), float(major), float(minor), ang)
