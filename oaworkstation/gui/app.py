@@ -30,6 +30,8 @@ def build_devices(settings, *, free_ports: bool = False, sonar: bool = True, ste
     if settings["sim.enabled"]:
         pool = SimulatedPool(settings, free_ports=free_ports, processes=processes)
         if sonar:
+            pool.prestart()
+        if sonar:
             factories["sonar"] = pool.sonar_adapter
         if stereo:
             factories["stereo"] = pool.camera_adapter
@@ -94,6 +96,9 @@ def save_screenshot(widget, path: str | Path) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     """Start the GUI; returns the exit status."""
+    import time
+
+    started_at = time.monotonic()
     from oaworkstation.cli import UsageError
     from oaworkstation.settings import Settings, SettingsError
 
@@ -123,7 +128,8 @@ def run(args: argparse.Namespace) -> int:
     from oaworkstation.gui.main_window import MainWindow
 
     pool, factories = build_devices(settings)
-    win = MainWindow(settings, pool=pool, devices=factories, render3d=settings["display.render_3d"])
+    win = MainWindow(settings, pool=pool, devices=factories, render3d=settings["display.render_3d"],
+                     started_at=started_at)
     win.show()
     status = {"code": 0}
 

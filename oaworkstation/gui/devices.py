@@ -380,16 +380,11 @@ class SimulatedPool:
         import subprocess
         import sys
 
-        s = self.settings
-        cmd = [sys.executable, "-m", "oaworkstation", "sonar", "serve", "--sim", "--host", "127.0.0.1",
-               "--port", str(port), "--status-port", str(status_port), "--preset", s["sim.preset"],
-               "--seed", str(s["sim.seed"])]
-        import os
-
-        # the simulated hardware runs at a lower priority than the workstation it feeds
-        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                text=True, preexec_fn=lambda: os.nice(5))
-        self.sonar_process = proc
+        proc = self.sonar_process
+        if proc is None:
+            proc = subprocess.Popen(self._sonar_cmd(port, status_port), stdin=subprocess.DEVNULL,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            self.sonar_process = proc
         end = time.monotonic() + 60.0
         while time.monotonic() < end:
             line = proc.stderr.readline()
@@ -408,6 +403,31 @@ class SimulatedPool:
         tail = " | ".join(self.process_log[-3:])
         raise DeviceUnavailable(f"simulated sonar process did not start: {tail or 'no output'}")
 
+    def prestart(self) -> None:
+        """Launch the sonar process now (it takes seconds to start), before the window is built;
+        the sonar worker then only waits for it."""
+        if not self.processes or self.sonar_process is not None:
+            return
+        from oaworkstation.sim.scenario import DEFAULT_DURATION_S
+        import subprocess
+        import sys
+
+        s = self.settings
+        if abs(s["sim.duration_s"] - DEFAULT_DURATION_S[s["sim.preset"]]) > 1e-9:
+            return
+        self._prestart_ports = (0 if self.free_ports else s["sonar.port"],
+                                free_port(socket.SOCK_DGRAM) if self.free_ports else s["sonar.status_port"])
+        self.sonar_process = subprocess.Popen(self._sonar_cmd(*self._prestart_ports), stdin=subprocess.DEVNULL,
+                                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def _sonar_cmd(self, port: int, status_port: int) -> list[str]:
+        import sys
+
+        s = self.settings
+        return [sys.executable, "-m", "oaworkstation", "sonar", "serve", "--sim", "--host", "127.0.0.1",
+                "--port", str(port), "--status-port", str(status_port), "--preset", s["sim.preset"],
+                "--seed", str(s["sim.seed"])]
+
     def _drain(self, proc) -> None:
         for line in proc.stderr:
             self.process_log.append(line.rstrip())
@@ -416,8 +436,11 @@ class SimulatedPool:
     def start_sonar(self) -> tuple[str, int, int]:
         from oaworkstation.sim.scenario import DEFAULT_DURATION_S
 
-        port = 0 if self.free_ports else self.settings["sonar.port"]
-        status_port = free_port(socket.SOCK_DGRAM) if self.free_ports else self.settings["sonar.status_port"]
+        if self.sonar_process is not None and getattr(self, "_prestart_ports", None):
+            port, status_port = self._prestart_ports
+        else:
+            port = 0 if self.free_ports else self.settings["sonar.port"]
+            status_port = free_port(socket.SOCK_DGRAM) if self.free_ports else self.settings["sonar.status_port"]
         same_clock = abs(self.settings["sim.duration_s"] - DEFAULT_DURATION_S[self.settings["sim.preset"]]) < 1e-9
         if self.processes and same_clock:
             real_port = self._sonar_subprocess(port, status_port)

@@ -40,6 +40,11 @@ class LogPanel(QWidget):
         log.subscribe(self._append)
         health.subscribe(self._device)
 
+    def sizeHint(self):
+        from PyQt5.QtCore import QSize
+
+        return QSize(420, 300)
+
     def _append(self, item: tuple[float, str, str]) -> None:
         t, level, text = item
         stamp = time.strftime("%H:%M:%S", time.localtime(t))

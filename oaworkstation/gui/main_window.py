@@ -33,7 +33,7 @@ from oaworkstation.gui.stereo_pane import StereoPane
 from oaworkstation.gui.viewer3d import RenderWorker, Viewer3DWidget, pool_plate_outline
 from oaworkstation.gui.workers import DeviceWorker, FrameThrottle, WorkerHost
 
-LAYOUT_VERSION = 1
+LAYOUT_VERSION = 2  # bump when the dock set changes (old saved states are then ignored)
 DEVICE_OF_SECTION = {"sonar": "sonar", "camera": "stereo", "ardusub": "vehicle"}
 
 
@@ -51,7 +51,8 @@ class _Dispatch(QObject):
 
 class MainWindow(QMainWindow):
     def __init__(self, settings, *, pool: SimulatedPool | None = None, devices: dict | None = None,
-                 qsettings: QSettings | None = None, start_devices: bool = True, render3d: bool = True) -> None:
+                 qsettings: QSettings | None = None, start_devices: bool = True, render3d: bool = True,
+                 started_at: float | None = None) -> None:
         super().__init__()
         self.setWindowTitle("oaworkstation - opto-acoustic workstation")
         self.setObjectName("oaworkstation-main")
@@ -60,7 +61,7 @@ class MainWindow(QMainWindow):
         self.device_factories = devices or {}
         self.qsettings = qsettings or QSettings("oaworkstation", "workstation")
         self._closed = False
-        self.started_at = time.monotonic()
+        self.started_at = time.monotonic() if started_at is None else started_at  # for first-data times
         self.first_data: dict[str, float] = {}  # pane -> seconds after start of its first draw
         self.mode = "live"
 
@@ -97,19 +98,24 @@ class MainWindow(QMainWindow):
             self.viewer.renderRequested.connect(self.dispatch["render"].render)
 
         self.setDockNestingEnabled(True)
+        self.setCorner(Qt.BottomRightCorner, Qt.BottomDockWidgetArea)
         self.setCorner(Qt.TopLeftCorner, Qt.LeftDockWidgetArea)
         self.setCorner(Qt.BottomLeftCorner, Qt.LeftDockWidgetArea)
         self.docks: dict[str, QDockWidget] = {}
-        self._add_dock("stereo", "Stereo (left | right)", self.stereo_pane, Qt.TopDockWidgetArea)
-        self._add_dock("sonar", "Sonar fan", self.sonar_pane, Qt.TopDockWidgetArea)
+        # the stereo pair is the central pane (it takes the space the docks leave; a window of
+        # docks only lets Qt's layout drift on every re-layout); every other pane is a dock
+        self.setCentralWidget(self.stereo_pane)
+        self._add_dock("sonar", "Sonar fan", self.sonar_pane, Qt.RightDockWidgetArea)
         self._add_dock("viewer", "3D pose viewer", self.viewer, Qt.BottomDockWidgetArea)
         self._add_dock("hud", "Telemetry", self.hud, Qt.BottomDockWidgetArea)
         self._add_dock("params", "Parameters", self.param_table, Qt.LeftDockWidgetArea)
+
         self._add_dock("session", "Session and recording", self.session_bar, Qt.BottomDockWidgetArea)
         self._add_dock("log", "Log and device health", self.log_panel, Qt.BottomDockWidgetArea)
         self._default_layout()
         self._menus()
         self.status_label = QLabel("")
+        self.status_label.setMinimumWidth(520)
         self.statusBar().addPermanentWidget(self.status_label)
 
         # session bar wiring
@@ -152,17 +158,23 @@ class MainWindow(QMainWindow):
             dock.setFloating(False)
             dock.show()
         self.addDockWidget(Qt.LeftDockWidgetArea, d["params"])
-        self.addDockWidget(Qt.TopDockWidgetArea, d["stereo"])
-        self.splitDockWidget(d["stereo"], d["sonar"], Qt.Horizontal)
+        self.addDockWidget(Qt.RightDockWidgetArea, d["sonar"])
         self.addDockWidget(Qt.BottomDockWidgetArea, d["viewer"])
         self.splitDockWidget(d["viewer"], d["hud"], Qt.Horizontal)
         self.splitDockWidget(d["hud"], d["log"], Qt.Horizontal)
         self.addDockWidget(Qt.BottomDockWidgetArea, d["session"])
         self.splitDockWidget(d["viewer"], d["session"], Qt.Vertical)
-        self.resizeDocks([d["params"]], [330], Qt.Horizontal)
-        self.resizeDocks([d["stereo"], d["sonar"]], [900, 520], Qt.Horizontal)
-        self.resizeDocks([d["stereo"], d["viewer"], d["session"]], [430, 330, 70], Qt.Vertical)
-        self.resizeDocks([d["viewer"], d["hud"], d["log"]], [430, 430, 470], Qt.Horizontal)
+        self._default_sizes()
+        QTimer.singleShot(0, self._default_sizes)  # again once the window has its real size
+
+    def _default_sizes(self) -> None:
+        d = self.docks
+        w = max(self.width(), 1200)
+        self.resizeDocks([d["params"]], [int(w * 0.22)], Qt.Horizontal)
+        self.resizeDocks([d["sonar"]], [int(w * 0.36)], Qt.Horizontal)
+        self.resizeDocks([d["viewer"], d["session"]], [330, 70], Qt.Vertical)
+        self.resizeDocks([d["viewer"], d["hud"], d["log"]], [int(w * 0.25), int(w * 0.27), int(w * 0.26)],
+                         Qt.Horizontal)
 
     def _menus(self) -> None:
         m = self.menuBar().addMenu("&File")
@@ -191,6 +203,7 @@ class MainWindow(QMainWindow):
     def _restore_layout(self) -> None:
         if int(self.qsettings.value("layout_version", 0) or 0) != LAYOUT_VERSION:
             self.resize(1600, 1000)
+            QTimer.singleShot(0, self._default_sizes)
             return
         geom = self.qsettings.value("geometry")
         state = self.qsettings.value("state")

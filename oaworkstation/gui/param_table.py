@@ -12,7 +12,7 @@ from typing import Any, Callable
 
 from PyQt5.QtCore import Qt, pyqtSignal
 from PyQt5.QtGui import QBrush, QColor
-from PyQt5.QtWidgets import (QHBoxLayout, QLabel, QLineEdit, QPushButton, QTreeWidget, QTreeWidgetItem,
+from PyQt5.QtWidgets import (QHBoxLayout, QLabel, QLineEdit, QPushButton, QSizePolicy, QTreeWidget, QTreeWidgetItem,
                              QVBoxLayout, QWidget)
 
 from oaworkstation.gui.models import ParameterModel
@@ -25,7 +25,8 @@ STATUS_COLORS = {"error": QColor(230, 90, 70), "pending": QColor(230, 190, 70), 
 
 def _range_text(p) -> str:
     if p.choices:
-        return " | ".join(map(str, p.choices))
+        text = " | ".join(map(str, p.choices))
+        return text if len(text) <= 28 else text[:26] + " ..."
     if p.minimum is not None or p.maximum is not None:
         lo = "" if p.minimum is None else f"{p.minimum:g}"
         hi = "" if p.maximum is None else f"{p.maximum:g}"
@@ -57,7 +58,8 @@ class ParameterTable(QWidget):
         self.discard_button = QPushButton("Discard edits")
         self.discard_button.clicked.connect(self.model.discard)
         self.message = QLabel("")
-        self.message.setWordWrap(True)
+        self.message.setWordWrap(False)
+        self.message.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
         top = QHBoxLayout()
         top.addWidget(self.filter, 1)
         top.addWidget(self.discard_button)
@@ -70,6 +72,11 @@ class ParameterTable(QWidget):
         self._updating = False
         self.rebuild()
         model.subscribe(self._on_model)
+
+    def sizeHint(self):
+        from PyQt5.QtCore import QSize
+
+        return QSize(400, 700)  # the columns scroll; the dock need not fit them all
 
     def rebuild(self) -> None:
         self._updating = True
@@ -86,8 +93,9 @@ class ParameterTable(QWidget):
                 self.items[row.key] = item
                 self._fill(row.key)
             top.setExpanded(section in ("sonar", "camera", "display"))
-        for c in range(len(COLUMNS)):
+        for c in range(len(COLUMNS) - 1):
             self.tree.resizeColumnToContents(c)
+        self.tree.setColumnWidth(0, min(self.tree.columnWidth(0), 190))
         self._updating = False
 
     def _fill(self, key: str) -> None:

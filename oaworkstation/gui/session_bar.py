@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 from PyQt5.QtCore import Qt, pyqtSignal
-from PyQt5.QtWidgets import (QComboBox, QFileDialog, QHBoxLayout, QLabel, QPushButton, QSlider, QVBoxLayout,
+from PyQt5.QtWidgets import (QComboBox, QFileDialog, QHBoxLayout, QLabel, QPushButton, QSizePolicy, QSlider, QVBoxLayout,
                              QWidget)
 
 from oaworkstation.gui.models import RecordingModel, RecordingStatus
@@ -27,6 +27,7 @@ class SessionBar(QWidget):
         self.record_button.setCheckable(True)
         self.record_button.toggled.connect(self._record_toggled)
         self.status = QLabel("not recording")
+        self.status.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)  # per-second text: no re-layout
         self.disk = QLabel("")
         self.open_button = QPushButton("Open session...")
         self.open_button.clicked.connect(self._choose_session)

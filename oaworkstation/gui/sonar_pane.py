@@ -19,7 +19,7 @@ from typing import Any, Callable
 import numpy as np
 import pyqtgraph as pg
 from PyQt5.QtCore import QPointF, Qt, pyqtSignal
-from PyQt5.QtWidgets import (QComboBox, QDoubleSpinBox, QHBoxLayout, QLabel, QListWidget, QListWidgetItem,
+from PyQt5.QtWidgets import (QComboBox, QSizePolicy, QDoubleSpinBox, QHBoxLayout, QLabel, QListWidget, QListWidgetItem,
                              QPushButton, QVBoxLayout, QWidget)
 
 from oaworkstation.gui.marks_logic import LiveMarks
@@ -92,7 +92,9 @@ class SonarPane(QWidget):
         self.view.addItem(self.mark_scatter)
         self.cursor_label = QLabel("range -- m   azimuth -- deg")
         self.status_label = QLabel("sonar: waiting for pings")
-        self.status_label.setWordWrap(True)
+        self.status_label.setWordWrap(False)  # updated per frame: no re-layout (wrapping re-lays out the window)
+        for lab in (self.cursor_label, self.status_label):  # long read-outs must not widen the dock
+            lab.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
 
         self.cmap = QComboBox()
         from oaworkstation.settings.schema import lookup

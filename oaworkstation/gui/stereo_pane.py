@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pyqtgraph as pg
 from PyQt5.QtCore import QPointF, Qt, pyqtSignal
-from PyQt5.QtWidgets import QCheckBox, QHBoxLayout, QLabel, QPushButton, QVBoxLayout, QWidget
+from PyQt5.QtWidgets import QCheckBox, QHBoxLayout, QLabel, QPushButton, QSizePolicy, QVBoxLayout, QWidget
 
 from oaworkstation.gui.marks_logic import LiveMarks, elevation_arc_pixels, stereo_mark
 from oaworkstation.gui.models import RateMeter
@@ -60,7 +60,9 @@ class StereoPane(QWidget):
         self.rectified.toggled.connect(self._toggle_rectified)
         self.readout = QLabel("click the left image to mark a target")
         self.status_label = QLabel("stereo: waiting for frames")
-        self.status_label.setWordWrap(True)
+        self.status_label.setWordWrap(False)  # updated per frame: no re-layout (wrapping re-lays out the window)
+        for lab in (self.readout, self.status_label):  # long read-outs must not widen the dock
+            lab.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
         bar = QHBoxLayout()
         bar.addWidget(self.rectified)
         bar.addWidget(self.readout, 1)

@@ -43,11 +43,12 @@ def make_window(tmp_dir, *, render3d: bool = False, devices: tuple = ("sonar", "
     from oaworkstation.gui.app import build_devices
     from oaworkstation.gui.main_window import MainWindow
 
+    started_at = time.monotonic()
     settings = make_settings(tmp_dir, *settings_overrides)
     pool, factories = build_devices(settings, free_ports=True, sonar="sonar" in devices,
                                     stereo="stereo" in devices, vehicle="vehicle" in devices)
     qs = QSettings(str(tmp_dir / "layout.ini"), QSettings.IniFormat)
-    win = MainWindow(settings, pool=pool, devices=factories, qsettings=qs, render3d=render3d)
+    win = MainWindow(settings, pool=pool, devices=factories, qsettings=qs, render3d=render3d, started_at=started_at)
     win.resize(1400, 900)
     win.show()
     return win

@@ -146,8 +146,9 @@ def test_parameter_table_changes_the_sonar_range(live, qtbot):
     row = live.params.rows["sonar.range_m"]
     wait_until(qtbot, lambda: row.status in ("confirmed", "error"), 8.0, "the sonar's confirmation")
     assert row.status == "confirmed", row.message
-    wait_until(qtbot, lambda: abs(live.sonar_pane.ping.ping.range_m - 3.0) < 0.05, 3.0, "pings at 3 m")
-    assert live.sonar_pane.mapper.max_range_m == pytest.approx(3.0, abs=0.01)
+    # the fan on screen covers the new range (header and image of the pings received)
+    wait_until(qtbot, lambda: abs(live.sonar_pane.ping.ping.range_m - 3.0) < 0.05
+               and abs(live.sonar_pane.mapper.max_range_m - 3.0) < 0.01, 3.0, "pings at 3 m")
     # a value out of range is refused in the table and never sent
     assert not table.edit("sonar.range_m", "1000")
     assert live.params.rows["sonar.range_m"].status == "error"
@@ -175,7 +176,10 @@ def test_record_10_s_and_read_the_session_back(live, qtbot):
     assert set(s.sensors) == {"stereo", "sonar", "telemetry"}
     pings = list(s.sonar_pings())
     # the recorder gets every ping the client received while recording (the display only the latest)
-    assert received - 2 <= len(pings) <= received, (len(pings), received)
+    # every ping of the interval is in the log: the server numbers its pings, none is missing
+    ids = np.array([p.ping.ping_id for p in pings])
+    assert np.all(np.diff(ids) == 1), np.nonzero(np.diff(ids) != 1)
+    assert abs(len(pings) - received) <= 5, (len(pings), received)  # pings in flight at start/stop
     assert len(pings) > 10 * 3
     stereo = s.stereo()
     assert len(stereo) >= 20 and stereo.load(0).left.shape[:2] == (376, 672)

@@ -37,6 +37,7 @@ def test_layout_persists_between_runs(qtbot, tmp_path):
     win.resize(1500, 950)
     win.docks["log"].hide()
     win.docks["sonar"].setFloating(True)
+    assert "stereo" not in win.docks  # the stereo pair is the central pane
     qtbot.wait(50)
     size = (win.width(), win.height())
     win.close()
