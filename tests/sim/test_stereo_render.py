@@ -309,3 +309,24 @@ def test_degenerate_poses_still_render(scenario, clean):
         assert left.shape == (376, 672, 3) and np.isfinite(left).all() and left.std() >= 0
     up, _ = clean.render(poses[0])
     assert up[..., 0].mean() > up[..., 2].mean()  # the lit surface through blue water
+
+
+def test_plate_texture_supports_automatic_orientation(scenario):
+    """The random pattern gives many distinctive features that match left to right on the epipolar rows."""
+    rig = scenario.rig
+    r = StereoRenderer(scenario.world, rig, "VGA", seed=4)
+    kl, kr = r.left_intrinsics, r.right_intrinsics
+    r1, r2, p1, p2, *_ = cv2.stereoRectify(kl.matrix, kl.dist_coeffs, kr.matrix, kr.dist_coeffs, kl.size,
+                                           np.asarray(rig.stereo_rotation, float),
+                                           np.asarray(rig.stereo_translation_m, float).reshape(3, 1), alpha=0)
+    left, right = r.render(_station_poses(scenario, 1)[0])
+    sift = cv2.SIFT_create(3000)
+    ka, da = sift.detectAndCompute(cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), None)
+    kb, db = sift.detectAndCompute(cv2.cvtColor(right, cv2.COLOR_BGR2GRAY), None)
+    assert len(ka) > 1000 and len(kb) > 1000
+    pairs = [m for m, n in cv2.BFMatcher().knnMatch(da, db, k=2) if m.distance < 0.75 * n.distance]
+    pa = np.float32([ka[m.queryIdx].pt for m in pairs]).reshape(-1, 1, 2)
+    pb = np.float32([kb[m.trainIdx].pt for m in pairs]).reshape(-1, 1, 2)
+    ya = cv2.undistortPoints(pa, kl.matrix, kl.dist_coeffs, R=r1, P=p1)[:, 0, 1]
+    yb = cv2.undistortPoints(pb, kr.matrix, kr.dist_coeffs, R=r2, P=p2)[:, 0, 1]
+    assert np.count_nonzero(np.abs(ya - yb) < 1.0) > 300
