@@ -233,15 +233,17 @@ class CameraAdapter(DeviceAdapter):
             self.camera = None
 
     def health(self) -> dict:
-        out: dict = {}
-        if self.capture is not None:
-            for k in ("frames", "drops", "dropped", "errors", "rate_hz", "fps"):
-                v = getattr(self.capture, k, None)
-                if v is not None and not callable(v):
-                    out[k] = v
-            h = getattr(self.capture, "health", None)
-            if callable(h):
-                out.update(h())
+        """The capture thread's counters (frames, fps, errors) plus the camera's own drops."""
+        if self.capture is None:
+            return {}
+        out = dict(self.capture.counters())
+        try:
+            info = self.camera.info() if self.camera is not None else {}
+        except Exception:
+            info = {}
+        out["drops"] = int(info.get("dropped", 0) or 0) + int(info.get("missed_ticks", 0) or 0)
+        if out.get("last_error") and not out.get("running", True):
+            out["state"] = "error"
         return out
 
     def info(self) -> dict:

@@ -13,7 +13,7 @@ from PyQt5.QtWidgets import QWidget
 
 from oaworkstation.gui.models import HealthModel, TelemetryModel
 
-STATE_COLORS = {"live": QColor(80, 220, 120), "starting": QColor(230, 200, 80), "lost": QColor(240, 80, 60),
+STATE_COLORS = {"live": QColor(80, 220, 120), "starting": QColor(230, 200, 80), "waiting": QColor(230, 200, 80), "lost": QColor(240, 80, 60),
                 "error": QColor(240, 80, 60), "not available": QColor(150, 150, 150),
                 "stopped": QColor(150, 150, 150), "playback": QColor(120, 170, 255)}
 

@@ -311,7 +311,8 @@ class MainWindow(QMainWindow):
         return True
 
     def _device_state(self, name: str, state: str, message: str) -> None:
-        self.health.update(name, state=state, message=message)
+        # a started worker is "waiting" until its device's health says data flows
+        self.health.update(name, state="waiting" if state == "live" else state, message=message)
         if state in ("not available", "error"):
             pane = {"sonar": self.sonar_pane, "stereo": self.stereo_pane}.get(name)
             if pane is not None:
@@ -319,17 +320,30 @@ class MainWindow(QMainWindow):
         if state == "live" and name == "stereo":
             QTimer.singleShot(0, self._load_stereo_calibration)
 
+    LINK_STATES = {"connected": "live", "live": "live", "streaming": "live", "discovering": "waiting",
+                   "connecting": "waiting", "reconnecting": "waiting", "waiting": "waiting", "lost": "lost",
+                   "finished": "stopped", "stopped": "stopped"}
+
     def _device_health(self, name: str, h: dict) -> None:
-        rate = float(h.get("ping_rate_hz", h.get("fps", h.get("rate_hz", 0.0))) or 0.0)
-        frames = int(h.get("pings", h.get("frames", h.get("received", 0))) or 0)
+        rate = float(h.get("ping_rate_hz", h.get("fps", h.get("message_rate_hz", h.get("rate_hz", 0.0)))) or 0.0)
+        frames = int(h.get("pings", h.get("frames", h.get("states", h.get("received", 0)))) or 0)
         drops = int(h.get("drops", 0) or 0) + int(h.get("malformed", 0) or 0) + int(h.get("dropped", 0) or 0)
-        state = h.get("state")
         fields: dict[str, Any] = {"rate_hz": rate, "frames": frames, "drops": drops}
-        if isinstance(state, str) and state in ("lost", "connecting", "reconnecting"):
-            fields["state"] = "lost" if state == "lost" else "starting"
-            fields["message"] = state
-        elif isinstance(state, str) and state in ("live", "connected", "streaming"):
-            fields["state"] = "live"
+        current = self.health.devices.get(name)
+        if current is not None and current.state in ("error", "not available", "stopped"):
+            self.health.update(name, **fields)
+            return
+        link = h.get("state")
+        if isinstance(link, str):
+            fields["state"] = self.LINK_STATES.get(link, link)
+            if h.get("sonar_lost"):
+                fields["state"] = "lost"
+        else:  # the camera reports counters only: live while frames arrive
+            fields["state"] = "live" if rate > 0 or h.get("received", 0) else "waiting"
+        if fields["state"] != "live":
+            fields["message"] = str(h.get("last_error") or link or "waiting for data")
+        else:
+            fields["message"] = ""
         self.health.update(name, **fields)
 
     def _load_stereo_calibration(self) -> None:

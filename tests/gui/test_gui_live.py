@@ -42,6 +42,8 @@ def test_every_pane_receives_data_within_5_s(live, qtbot):
     wait_until(qtbot, lambda: len(live.first_data) == 3, 8.0, f"data in every pane (so far {live.first_data})")
     assert max(live.first_data.values()) <= 5.0, f"seconds from start to first data: {live.first_data}"
     assert live.sonar_pane.draws > 0 and live.stereo_pane.draws > 0 and live.telemetry.state
+    wait_until(qtbot, lambda: all(live.health.devices[n].state == "live" for n in ("sonar", "stereo", "vehicle")),
+               2.0, f"every link live ({live.health.devices})")
     for name in ("sonar", "stereo", "vehicle"):
         assert live.health.devices[name].state == "live", (name, live.health.devices[name])
     # the parameter table shows the values read back from the devices
@@ -209,3 +211,14 @@ def test_stereo_candidates_are_detected_and_confirmed(live, qtbot):
     assert len(confirmed) == n
     pts = [live.marks.points_camera[m.key] for m in confirmed]
     assert all(0.2 < p[2] < 4.0 for p in pts)
+
+
+def test_vehicle_parameters_read_back_and_set_over_mavlink(live, qtbot):
+    wait_until(qtbot, lambda: "ardusub.PILOT_THR_FILT" in live.params.rows, 15.0, "the vehicle's parameter list")
+    n = sum(1 for k in live.params.rows if k.startswith("ardusub."))
+    assert n > 800  # the simulated ArduSub's full parameter set, read with the MAVLink parameter protocol
+    assert live.param_table.edit("ardusub.PILOT_THR_FILT", "0.5")
+    live.param_table.send()
+    row = live.params.rows["ardusub.PILOT_THR_FILT"]
+    wait_until(qtbot, lambda: row.status in ("confirmed", "error"), 8.0, "the vehicle's PARAM_VALUE")
+    assert row.status == "confirmed" and row.device_value == pytest.approx(0.5), row.message

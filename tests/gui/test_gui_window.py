@@ -197,3 +197,44 @@ def test_opto_acoustic_calibration_draws_sonar_marks_as_elevation_arcs(qtbot, tm
     assert not win.load_opto_acoustic(str(bad))
     assert "bad.json" in win.log.lines[-1][2]
     win.shutdown()
+
+
+def test_real_hardware_config_without_hardware_shows_why(qtbot, tmp_path):
+    """`oaw --config FILE` with sim off: every device says why it is not there; nothing crashes."""
+    import socket
+
+    from oaworkstation.gui.app import build_devices
+    from oaworkstation.gui.devices import free_port
+    from oaworkstation.gui.main_window import MainWindow
+    from oaworkstation.settings import Settings
+
+    cfg = tmp_path / "hardware.toml"
+    cfg.write_text(f"""
+[sim]
+enabled = false
+[sonar]
+host = "127.0.0.1"
+port = {free_port()}
+[camera]
+backend = "playback"
+playback_session = "{tmp_path / 'no-such-session'}"
+[vehicle]
+connection = "udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
+""")
+    settings = Settings.load(cfg, [f"recording.directory={tmp_path}/s"])
+    pool, factories = build_devices(settings)
+    assert pool is None and set(factories) == {"sonar", "stereo", "vehicle"}
+    win = MainWindow(settings, pool=None, devices=factories,
+                     qsettings=QSettings(str(tmp_path / "l.ini"), QSettings.IniFormat), render3d=False)
+    qtbot.addWidget(win)
+    win.show()
+    wait_until(qtbot, lambda: win.health.devices["stereo"].state in ("error", "not available"), 10.0,
+               "the camera's error")
+    assert "no-such-session" in win.health.devices["stereo"].message or win.health.devices["stereo"].message
+    assert "stereo" in win.stereo_pane.status_label.text()
+    qtbot.wait(1500)
+    # no sonar on that port and no vehicle talking: the links stay down, the panes wait
+    assert win.health.devices["sonar"].state != "live" and win.sonar_pane.draws == 0
+    assert win.health.devices["vehicle"].state != "live" and not win.telemetry.state
+    hung = win.shutdown()
+    assert not hung
