@@ -2,7 +2,8 @@
 
 Public API: ``StereoRenderer(world, rig, resolution, *, seed, noise, backscatter)``
 with ``.render(camera_to_world, extra_planes=(), motion=None) -> (left_bgr, right_bgr)``
-and ``.project(points_world, camera_to_world, eye)`` (ground-truth pixels);
+and ``.project(points_world, camera_to_world, eye)`` (ground-truth pixels),
+``.visible(points_world, camera_to_world, eye)`` (pixels and not-occluded flags);
 ``TexturedPlane`` (calibration boards, see sim/boards.py), ``MotionBlur``,
 ``WaterModel`` (the optical and sensor parameters).
 
@@ -479,6 +480,29 @@ class StereoRenderer:
         pose = camera_to_world if eye == "left" else camera_to_world @ self.rig.right_from_left.inverse()
         intr = self.left_intrinsics if eye == "left" else self.right_intrinsics
         return project(pose.inverse().apply(np.asarray(points_world, float).reshape(-1, 3)), intr)
+
+    def visible(self, points_world: np.ndarray, camera_to_world: Transform, eye: str = "left",
+                margin_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth for detectors: (pixels (N, 2), visible (N,) bool).
+
+        A point is visible when it is in front of the camera, inside the image by
+        ``margin_px`` and not hidden by a cylinder (points on a cylinder's own surface
+        count as visible). Boards passed to render() are not considered.
+        """
+        pts = np.asarray(points_world, float).reshape(-1, 3)
+        px = self.project(pts, camera_to_world, eye)
+        pose = camera_to_world if eye == "left" else camera_to_world @ self.rig.right_from_left.inverse()
+        intr = self.left_intrinsics if eye == "left" else self.right_intrinsics
+        w, h = intr.size
+        ok = np.all(np.isfinite(px), axis=1)
+        ok &= (px[:, 0] >= margin_px - 0.5) & (px[:, 0] <= w - 0.5 - margin_px)
+        ok &= (px[:, 1] >= margin_px - 0.5) & (px[:, 1] <= h - 0.5 - margin_px)
+        o = pose.translation
+        d = pts - o
+        for c in self._cyl_params:
+            hit, rng, _ = _cylinder_hit(o, d, c[:3], c[3], c[4])
+            ok &= ~(hit & (rng < np.linalg.norm(d, axis=1) - 1e-6))
+        return px, ok
 
     # -- one eye ------------------------------------------------------------------------------
     def _sample_plane(self, atlas: MipAtlas, cache: _EyeCache, uv: np.ndarray, r0: int, r1: int,

@@ -330,3 +330,25 @@ def test_plate_texture_supports_automatic_orientation(scenario):
     ya = cv2.undistortPoints(pa, kl.matrix, kl.dist_coeffs, R=r1, P=p1)[:, 0, 1]
     yb = cv2.undistortPoints(pb, kr.matrix, kr.dist_coeffs, R=r2, P=p2)[:, 0, 1]
     assert np.count_nonzero(np.abs(ya - yb) < 1.0) > 300
+
+
+def test_visibility_ground_truth_knows_cylinder_occlusion(scenario, clean):
+    """A target right behind a cylinder, seen at a grazing angle, is hidden; the others are not."""
+    cyl = scenario.world.cylinders[0]
+    # camera 5 cm above the plate, 0.5 m in front of the cylinder, looking at it horizontally
+    from oaworkstation.geometry.rotations import rot_x
+
+    eye_pos = cyl.base_center_world + np.array([0.0, -0.5, 0.015])
+    pose = Transform(rot_x(-np.pi / 2), eye_pos)  # camera z = world +y
+    behind = cyl.base_center_world + np.array([0.0, 0.08, 0.0])
+    beside = cyl.base_center_world + np.array([0.15, 0.08, 0.0])
+    top = cyl.top_center_world + np.array([0.0, -0.045, 0.0])  # front rim of the top disk
+    px, vis = clean.visible(np.array([behind, beside, top]), pose)
+    assert vis.tolist() == [False, True, True]
+    # and the render agrees: the hidden point's pixel shows the cylinder's side, not the plate
+    left, _ = clean.render(pose)
+    bare = StereoRenderer(dataclasses.replace(scenario.world, cylinders=[]), scenario.rig, "VGA",
+                          noise=False, backscatter=False)
+    left0, _ = bare.render(pose)
+    u, v = np.round(px[0]).astype(int)
+    assert np.abs(left[v, u].astype(int) - left0[v, u].astype(int)).max() > 3
