@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--square-size", required=True, type=float, metavar="S", help="square side in metres")
     c.add_argument("--marker-size", type=float, default=None, metavar="M",
                    help="ChArUco marker side in metres (default 0.7 x square)")
-    c.add_argument("--dictionary", default=None, help="ChArUco ArUco dictionary (default DICT_4X4_250)")
+    c.add_argument("--dictionary", default=None, help="ChArUco ArUco dictionary (default DICT_5X5_100)")
     c.add_argument("--legacy-pattern", action="store_true", help="ChArUco board made before OpenCV 4.6")
     c.add_argument("--initial", type=Path, default=None, metavar="FILE",
                    help="starting values: the factory SN<serial>.conf or a calibration JSON")

@@ -25,7 +25,7 @@ import numpy as np
 from oaworkstation.geometry.camera import CameraIntrinsics
 
 BOARD_KINDS = ("chessboard", "charuco")
-DEFAULT_DICTIONARY = "DICT_4X4_250"
+DEFAULT_DICTIONARY = "DICT_5X5_100"  # the simulator's boards (sim/boards.py) use it too
 DEFAULT_MARKER_RATIO = 0.7  # ChArUco marker side / square side when not given
 
 
@@ -290,7 +290,7 @@ class StereoCalibrationResult:
                 "provenance": {"source": "oaw stereo calibrate", "medium": "water", "board": self.board,
                                "frames_used": len(self.frames_used)},
                 "baseline_m": self.baseline_m, "per_frame": self.per_frame, "frames_used": self.frames_used,
-                "frames_skipped": self.frames_skipped,
+                "frames_skipped": self.frames_skipped, "board": self.board,
                 "extrinsics_convention": "x_right = R x_left + T (OpenCV), metres"}
 
     def to_zed(self):

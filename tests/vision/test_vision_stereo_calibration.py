@@ -206,3 +206,38 @@ def test_rendered_flat_port_sequence_meets_the_acceptance(rendered_board_views):
         assert abs(est.fx / true.fx - 1) < 0.005 and abs(est.fy / true.fy - 1) < 0.005
     assert abs(cal.baseline_m - np.linalg.norm(rig.stereo_translation_m)) < 0.001
     assert cal.rms_stereo < 0.5 and all(f["rms_stereo"] < 1.0 for f in cal.per_frame)
+
+
+def test_charuco_cli_from_factory_conf_on_rendered_images(tmp_path):
+    """The ChArUco path (OpenCV 5 CharucoDetector), started from the factory SN.conf, through the CLI."""
+    from oaworkstation.sensors.zed.calibration import factory_calibrations_from_rig, write_factory_conf
+    from oaworkstation.sim.boards import charuco_texture, pose_in_front_of_camera
+    from oaworkstation.sim.scenario import PoolScenario
+    from oaworkstation.sim.stereo_render import StereoRenderer
+
+    sc = PoolScenario.from_preset("pool-calibration", seed=0, duration_s=30)
+    renderer = StereoRenderer(sc.world, sc.rig, "VGA", seed=1)
+    board = charuco_texture(8, 6, 0.04, 0.03, px_per_m=2000.0)
+    camera_to_world = sc.camera_to_world(sc.trajectory.station_intervals()[1][1] + 0.5)
+    rng = np.random.default_rng(4)
+    (tmp_path / "L").mkdir()
+    (tmp_path / "R").mkdir()
+    for k in range(12):
+        pose = pose_in_front_of_camera(camera_to_world, board, rng.uniform(0.5, 0.8), rng.uniform(-35, 35),
+                                       rng.uniform(-35, 35), rng.uniform(-20, 20),
+                                       (rng.uniform(-0.1, 0.1), rng.uniform(-0.06, 0.06)))
+        left, right = renderer.render(camera_to_world, extra_planes=[board.plane(pose)])
+        cv2.imwrite(str(tmp_path / "L" / f"{k:02d}.png"), left)
+        cv2.imwrite(str(tmp_path / "R" / f"{k:02d}.png"), right)
+    conf = tmp_path / f"SN{sc.rig.serial_number}.conf"
+    write_factory_conf(conf, factory_calibrations_from_rig(sc.rig))
+    out = tmp_path / "calib"
+    rc = main(["stereo", "calibrate", "--left", str(tmp_path / "L" / "*.png"), "--right",
+               str(tmp_path / "R" / "*.png"), "--board", "charuco:8x6", "--square-size", "0.04",
+               "--marker-size", "0.03", "--initial", str(conf), "--out", str(out)])
+    assert rc == 0
+    d = json.loads((out / "stereo_calibration.json").read_text())
+    true_l, true_r = sc.rig.underwater_intrinsics("VGA")
+    assert abs(d["left"]["fx"] / true_l.fx - 1) < 0.005 and abs(d["right"]["fy"] / true_r.fy - 1) < 0.005
+    assert abs(np.linalg.norm(d["translation_m"]) - 0.12) < 0.001
+    assert len(d["frames_used"]) >= 10 and d["board"]["kind"] == "charuco"
