@@ -65,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="measured run after warm-up")
     ap.add_argument("--warmup", type=float, default=6.0, help="start-up time not measured")
     ap.add_argument("--no-3d", action="store_true", help="without the open3d viewer")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra setting")
     args = ap.parse_args(argv)
 
     from PyQt5.QtCore import QElapsedTimer, QSettings, QTimer
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="oaw-bench-gui-"))
     settings = Settings.load(None, [f"recording.directory={tmp}", "camera.fps=15", "camera.resolution=VGA",
-                                    "sonar.ping_rate=high", "vehicle.telemetry_rate_hz=10"])
+                                    "sonar.ping_rate=high", "vehicle.telemetry_rate_hz=10", *args.set])
     apply_dark_palette(app)
     pool, factories = build_devices(settings, free_ports=True)
     win = MainWindow(settings, pool=pool, devices=factories,

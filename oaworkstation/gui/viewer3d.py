@@ -1,12 +1,13 @@
-"""3D pose viewer: open3d's OffscreenRenderer in a worker thread that owns it.
+"""3D pose viewer: open3d's OffscreenRenderer rendered off the UI thread, on demand.
 
-The renderer takes 100+ ms a frame on the CPU (Mesa llvmpipe), far too slow
-for the UI thread, so a ``RenderWorker`` in its own QThread creates, uses and
-tears down the renderer (clearing the scene first: destroying a renderer with
-geometry still in it aborts the process). The UI asks for a frame only when
-the scene or the view changed; requests arriving while a frame renders are
-coalesced into one. If open3d or its Vulkan driver is missing, the pane says
-so instead of crashing.
+The renderer takes 100+ ms a frame on the CPU (Mesa llvmpipe) and holds the
+interpreter lock meanwhile, so it runs in a process of its own
+(render3d_proc), driven by a ``RenderWorker`` in a QThread; images come back to
+the UI by signal. The UI asks for a frame only when the scene or the view
+changed; requests arriving while a frame renders are coalesced into one. The
+renderer process clears its scene before the renderer goes away (destroying it
+with geometry inside aborts). If open3d or its Vulkan driver is missing, the
+pane says so instead of crashing.
 """
 
 from __future__ import annotations
@@ -19,15 +20,15 @@ from PyQt5.QtCore import QObject, QPoint, QSize, Qt, pyqtSignal, pyqtSlot
 from PyQt5.QtGui import QImage, QPainter, QColor, QFont
 from PyQt5.QtWidgets import QWidget
 
-from oaworkstation.gui.models import OrbitCamera, SceneModel, frustum_lines
-
-
-_RENDERER_LOCK = threading.Lock()
-_RENDERERS_CREATED = 0  # open3d allows one OffscreenRenderer per process (a second one crashes)
+from oaworkstation.gui.models import OrbitCamera, SceneModel
 
 
 class RenderWorker(QObject):
-    """Owns the OffscreenRenderer; all rendering happens in this worker's thread."""
+    """Talks to the renderer process from its own QThread: the UI never waits for a frame.
+
+    The worker thread blocks only on the pipe (which releases the interpreter
+    lock); the open3d renderer itself runs in the process of render3d_proc.serve.
+    """
 
     imageReady = pyqtSignal(object, int)  # HxWx3 uint8 numpy image, request id
     unavailable = pyqtSignal(str)
@@ -36,11 +37,12 @@ class RenderWorker(QObject):
     def __init__(self, width: int = 640, height: int = 480) -> None:
         super().__init__()
         self.size = (width, height)
-        self.renderer = None
+        self.renderer = None  # truthy while the renderer process is up (tests check it is released)
         self.error = ""
         self._lock = threading.Lock()
         self._request: tuple | None = None
-        self._scene_version = -1
+        self._proc = None
+        self._conn = None
         self.frames = 0
         self.last_ms = 0.0
 
@@ -51,121 +53,77 @@ class RenderWorker(QObject):
 
     @pyqtSlot()
     def start(self) -> None:
-        try:
-            import open3d as o3d  # noqa: F401
-            from open3d.visualization import rendering
+        import subprocess
+        import sys
 
-            self._o3d = o3d
-            self._rendering = rendering
-            self._create(*self.size)
-        except Exception as exc:  # ImportError, "Failed to load vulkan library!", ...
-            self.renderer = None
+        from oaworkstation.gui.render3d_proc import PipeConnection
+
+        proc = None
+        try:
+            proc = subprocess.Popen(
+                [sys.executable, "-c", "from oaworkstation.gui.render3d_proc import main; main()",
+                 str(self.size[0]), str(self.size[1])],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+            conn = PipeConnection(proc.stdout, proc.stdin)
+            kind, msg = conn.recv()
+            if kind != "ready":
+                raise RuntimeError(msg)
+        except Exception as exc:
+            if isinstance(exc, EOFError) and proc is not None:
+                exc = RuntimeError(f"the renderer process exited (status {proc.wait(5)})")
             self.error = f"3D view not available: {exc}"
             self.unavailable.emit(self.error)
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
             return
-        self.render_pending()  # a request that arrived while the renderer was being created
-
-    def _create(self, w: int, h: int) -> None:
-        global _RENDERERS_CREATED
-        with _RENDERER_LOCK:
-            if _RENDERERS_CREATED:
-                raise RuntimeError("open3d supports one offscreen renderer per process and it is in use")
-            _RENDERERS_CREATED += 1
-        self.renderer = self._rendering.OffscreenRenderer(int(w), int(h))
-        self.renderer.scene.set_background([0.08, 0.10, 0.14, 1.0])
-        self.size = (w, h)
-        self._scene_version = -1
-
-    def _material(self, shader: str = "unlitLine", color=(1, 1, 1), width: float = 2.0, size: float = 4.0):
-        m = self._rendering.MaterialRecord()
-        m.shader = shader
-        m.base_color = [*color, 1.0]
-        m.line_width = width
-        m.point_size = size
-        return m
-
-    def _lineset(self, points: np.ndarray, lines: np.ndarray):
-        o3d = self._o3d
-        ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(np.asarray(points, float)),
-                                  o3d.utility.Vector2iVector(np.asarray(lines, np.int32)))
-        return ls
-
-    def _polyline(self, points: np.ndarray):
-        n = len(points)
-        return self._lineset(points, np.stack([np.arange(n - 1), np.arange(1, n)], axis=1))
-
-    def _build(self, snap: dict) -> None:
-        scene = self.renderer.scene
-        scene.clear_geometry()
-        o3d = self._o3d
-        if len(snap["plate"]) >= 2:
-            scene.add_geometry("plate", self._polyline(snap["plate"]), self._material(color=(0.6, 0.6, 0.6)))
-        # a 0.25 m grid on the plate plane helps to judge distances
-        if len(snap["plate"]) >= 2:
-            lo, hi = snap["plate"].min(axis=0), snap["plate"].max(axis=0)
-            pts, lines = [], []
-            for x in np.arange(lo[0], hi[0] + 1e-9, 0.25):
-                pts += [[x, lo[1], 0], [x, hi[1], 0]]
-                lines.append([len(pts) - 2, len(pts) - 1])
-            for y in np.arange(lo[1], hi[1] + 1e-9, 0.25):
-                pts += [[lo[0], y, 0], [hi[0], y, 0]]
-                lines.append([len(pts) - 2, len(pts) - 1])
-            scene.add_geometry("grid", self._lineset(np.array(pts), np.array(lines)),
-                               self._material(color=(0.25, 0.3, 0.35), width=1.0))
-        if len(snap["points"]):
-            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(snap["points"]))
-            if snap["point_colors"] is not None:
-                pc.colors = o3d.utility.Vector3dVector(np.asarray(snap["point_colors"], float))
-            scene.add_geometry("points", pc, self._material("defaultUnlit", (0.7, 0.8, 0.9), size=2.0))
-        if len(snap["targets"]):
-            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(snap["targets"]))
-            scene.add_geometry("targets", pc, self._material("defaultUnlit", (1.0, 0.55, 0.1), size=9.0))
-        if len(snap["trajectory"]) >= 2:
-            scene.add_geometry("trajectory", self._polyline(snap["trajectory"]),
-                               self._material(color=(0.2, 0.9, 0.4), width=2.0))
-        for i, pose in enumerate(snap["camera_poses"][-200:]):
-            pts, lines = frustum_lines(pose, 0.08)
-            scene.add_geometry(f"kf{i}", self._lineset(pts, lines), self._material(color=(0.5, 0.6, 1.0), width=1.0))
-        if snap["current_pose"] is not None:
-            pts, lines = frustum_lines(snap["current_pose"], 0.15)
-            scene.add_geometry("camera", self._lineset(pts, lines), self._material(color=(1.0, 1.0, 0.2), width=3.0))
-        if len(snap["fan_footprint"]) >= 2:
-            scene.add_geometry("fan", self._polyline(snap["fan_footprint"]),
-                               self._material(color=(0.2, 0.8, 1.0), width=2.0))
+        self._proc, self._conn, self.renderer = proc, conn, proc
+        self.render_pending()  # a request that arrived while the renderer was starting
 
     @pyqtSlot()
     def render_pending(self) -> None:
+        import time
+
         with self._lock:
-            if self.renderer is None:
-                return  # kept: rendered as soon as the renderer exists
+            if self._conn is None:
+                return  # kept: rendered as soon as the renderer is up
             req, self._request = self._request, None
         if req is None:
             return
-        import time
-
-        snap, cam, size, request_id = req
+        snap, cam, _size, request_id = req
         t0 = time.perf_counter()
         try:
-            # open3d cannot re-create an OffscreenRenderer in one process (the second one
-            # crashes): the image keeps its size and the widget scales it
-            if snap["version"] != self._scene_version:
-                self._build(snap)
-                self._scene_version = snap["version"]
-            self.renderer.setup_camera(float(cam["fov"]), np.asarray(cam["center"], np.float32),
-                                       np.asarray(cam["eye"], np.float32), np.asarray(cam["up"], np.float32))
-            img = np.asarray(self.renderer.render_to_image()).copy()
-        except Exception as exc:
-            self.logMessage.emit("ERROR", f"3D render failed: {exc}")
+            self._conn.send((snap, cam))
+            kind, payload = self._conn.recv()
+        except (EOFError, OSError, ValueError) as exc:
+            self.error = f"3D view not available: the renderer process ended ({exc})"
+            self.unavailable.emit(self.error)
+            self._conn = None
+            return
+        if kind != "image":
+            self.logMessage.emit("ERROR", f"3D render failed: {payload}")
             return
         self.last_ms = (time.perf_counter() - t0) * 1000
         self.frames += 1
-        self.imageReady.emit(img, request_id)
+        self.imageReady.emit(payload, request_id)
 
     @pyqtSlot()
     def stop(self) -> None:
-        if self.renderer is not None:
-            self.renderer.scene.clear_geometry()  # must precede the renderer's destruction
-            self.renderer = None
+        conn, proc = self._conn, self._proc
+        self._conn = self._proc = self.renderer = None
+        if conn is not None:
+            try:
+                conn.send(None)  # the process clears its scene, then exits
+            except OSError:
+                pass
+        if proc is not None:
+            try:
+                proc.wait(10)
+            except Exception:
+                proc.kill()
+                proc.wait(5)
+        if conn is not None:
+            conn.close()
 
 
 class Viewer3DWidget(QWidget):

@@ -1,0 +1,175 @@
+"""The open3d renderer process of the 3D pose viewer (Qt-free).
+
+open3d's ``render_to_image`` holds the Python interpreter lock for its whole
+100-150 ms on the CPU (measured: a thread rendering stalls every other thread of
+the process for ~90 ms), so a render thread alone would freeze the UI at every
+frame. The OffscreenRenderer therefore lives in its own process, which owns it
+for its lifetime: requests (scene snapshot + camera) come in over a pipe,
+images go back. On ``None`` it clears the scene (destroying a renderer with
+geometry still in it aborts) and exits.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+
+def frustum_lines(camera_to_world: np.ndarray, size_m: float = 0.12, aspect: float = 16 / 9,
+                  fov_deg: float = 90.0) -> tuple[np.ndarray, np.ndarray]:
+    """A camera frustum (OpenCV camera: z forward) as line-set points and index pairs, world frame."""
+    half_w = size_m * math.tan(math.radians(fov_deg) / 2)
+    half_h = half_w / aspect
+    corners_camera = np.array([[0, 0, 0], [-half_w, -half_h, size_m], [half_w, -half_h, size_m],
+                               [half_w, half_h, size_m], [-half_w, half_h, size_m]], float)
+    m = np.asarray(camera_to_world, float)
+    corners_world = corners_camera @ m[:3, :3].T + m[:3, 3]
+    lines = np.array([[0, 1], [0, 2], [0, 3], [0, 4], [1, 2], [2, 3], [3, 4], [4, 1]])
+    return corners_world, lines
+
+
+class SceneRenderer:
+    """Builds the viewer's scene from a snapshot and renders it (in whichever process owns it)."""
+
+    def __init__(self, width: int, height: int) -> None:
+        import open3d as o3d
+        from open3d.visualization import rendering
+
+        self.o3d, self.rendering = o3d, rendering
+        self.renderer = rendering.OffscreenRenderer(int(width), int(height))
+        self.renderer.scene.set_background([0.08, 0.10, 0.14, 1.0])
+        self.version = -1
+
+    def _material(self, shader: str = "unlitLine", color=(1, 1, 1), width: float = 2.0, size: float = 4.0):
+        m = self.rendering.MaterialRecord()
+        m.shader = shader
+        m.base_color = [*color, 1.0]
+        m.line_width = width
+        m.point_size = size
+        return m
+
+    def _lineset(self, points: np.ndarray, lines: np.ndarray):
+        o3d = self.o3d
+        return o3d.geometry.LineSet(o3d.utility.Vector3dVector(np.asarray(points, float)),
+                                    o3d.utility.Vector2iVector(np.asarray(lines, np.int32)))
+
+    def _polyline(self, points: np.ndarray):
+        n = len(points)
+        return self._lineset(points, np.stack([np.arange(n - 1), np.arange(1, n)], axis=1))
+
+    def build(self, snap: dict) -> None:
+        scene = self.renderer.scene
+        scene.clear_geometry()
+        o3d = self.o3d
+        plate = snap["plate"]
+        if len(plate) >= 2:
+            scene.add_geometry("plate", self._polyline(plate), self._material(color=(0.6, 0.6, 0.6)))
+            lo, hi = plate.min(axis=0), plate.max(axis=0)  # a 0.25 m grid helps to judge distances
+            pts, lines = [], []
+            for x in np.arange(lo[0], hi[0] + 1e-9, 0.25):
+                pts += [[x, lo[1], 0], [x, hi[1], 0]]
+                lines.append([len(pts) - 2, len(pts) - 1])
+            for y in np.arange(lo[1], hi[1] + 1e-9, 0.25):
+                pts += [[lo[0], y, 0], [hi[0], y, 0]]
+                lines.append([len(pts) - 2, len(pts) - 1])
+            scene.add_geometry("grid", self._lineset(np.array(pts), np.array(lines)),
+                               self._material(color=(0.25, 0.3, 0.35), width=1.0))
+        if len(snap["points"]):
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(snap["points"]))
+            if snap["point_colors"] is not None:
+                pc.colors = o3d.utility.Vector3dVector(np.asarray(snap["point_colors"], float))
+            scene.add_geometry("points", pc, self._material("defaultUnlit", (0.7, 0.8, 0.9), size=2.0))
+        if len(snap["targets"]):
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(snap["targets"]))
+            scene.add_geometry("targets", pc, self._material("defaultUnlit", (1.0, 0.55, 0.1), size=9.0))
+        if len(snap["trajectory"]) >= 2:
+            scene.add_geometry("trajectory", self._polyline(snap["trajectory"]),
+                               self._material(color=(0.2, 0.9, 0.4), width=2.0))
+        for i, pose in enumerate(snap["camera_poses"][-200:]):
+            pts, lines = frustum_lines(pose, 0.08)
+            scene.add_geometry(f"kf{i}", self._lineset(pts, lines), self._material(color=(0.5, 0.6, 1.0), width=1.0))
+        if snap["current_pose"] is not None:
+            pts, lines = frustum_lines(snap["current_pose"], 0.15)
+            scene.add_geometry("camera", self._lineset(pts, lines), self._material(color=(1.0, 1.0, 0.2), width=3.0))
+        if len(snap["fan_footprint"]) >= 2:
+            scene.add_geometry("fan", self._polyline(snap["fan_footprint"]),
+                               self._material(color=(0.2, 0.8, 1.0), width=2.0))
+
+    def render(self, snap: dict, cam: dict) -> np.ndarray:
+        if snap["version"] != self.version:
+            self.build(snap)
+            self.version = snap["version"]
+        self.renderer.setup_camera(float(cam["fov"]), np.asarray(cam["center"], np.float32),
+                                   np.asarray(cam["eye"], np.float32), np.asarray(cam["up"], np.float32))
+        return np.asarray(self.renderer.render_to_image()).copy()
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.scene.clear_geometry()  # must precede the renderer's destruction
+            self.renderer = None
+
+
+class PipeConnection:
+    """Pickled messages over a pair of binary file objects (the child's stdin/stdout)."""
+
+    def __init__(self, rfile: Any, wfile: Any) -> None:
+        self.rfile, self.wfile = rfile, wfile
+
+    def send(self, obj: Any) -> None:
+        import pickle
+
+        pickle.dump(obj, self.wfile, protocol=pickle.HIGHEST_PROTOCOL)
+        self.wfile.flush()
+
+    def recv(self) -> Any:
+        import pickle
+
+        return pickle.load(self.rfile)  # EOFError when the other side is gone
+
+    def close(self) -> None:
+        for f in (self.rfile, self.wfile):
+            try:
+                f.close()
+            except OSError:
+                pass
+
+
+def serve(conn: Any, width: int, height: int) -> None:
+    """("ready", None) or ("error", msg) first, then one ("image", array) per request; None ends."""
+    try:
+        r = SceneRenderer(width, height)
+    except Exception as exc:  # no open3d, "Failed to load vulkan library!", ...
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        conn.close()
+        return
+    conn.send(("ready", None))
+    try:
+        while True:
+            try:
+                msg = conn.recv()
+            except EOFError:
+                break
+            if msg is None:
+                break
+            snap, cam = msg
+            try:
+                conn.send(("image", r.render(snap, cam)))
+            except Exception as exc:
+                conn.send(("failed", f"{type(exc).__name__}: {exc}"))
+    finally:
+        r.close()
+        conn.close()
+
+
+def main() -> None:
+    """Child process entry (`python -c ...main()`): the protocol runs on the original stdout;
+    fd 1 is pointed at stderr so open3d's own prints cannot corrupt it."""
+    import os
+    import sys
+
+    width, height = (int(v) for v in sys.argv[1:3]) if len(sys.argv) >= 3 else (640, 480)
+    proto_out = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    serve(PipeConnection(sys.stdin.buffer, proto_out), width, height)
