@@ -27,8 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--left", required=True, metavar="GLOB", help="left images, e.g. 'cal/left/*.png'")
     c.add_argument("--right", required=True, metavar="GLOB", help="right images (paired in sorted order)")
     c.add_argument("--board", required=True, metavar="KIND:COLSxROWS",
-                   help="chessboard:COLSxROWS (inner corners) or charuco:COLSxROWS (squares)")
-    c.add_argument("--square-size", required=True, type=float, metavar="S", help="square side in metres")
+                   help="chessboard:COLSxROWS (inner corners), charuco:COLSxROWS (squares), or "
+                        "coded:PLATE (the coded-target plate; PLATE = world.json or CSV id,x_m,y_m[,z_m])")
+    c.add_argument("--square-size", type=float, metavar="S",
+                   help="square side in metres (chessboard and ChArUco)")
     c.add_argument("--marker-size", type=float, default=None, metavar="M",
                    help="ChArUco marker side in metres (default 0.7 x square)")
     c.add_argument("--dictionary", default=None, help="ChArUco ArUco dictionary (default DICT_5X5_100)")

@@ -24,7 +24,7 @@ import numpy as np
 
 from oaworkstation.geometry.camera import CameraIntrinsics
 
-BOARD_KINDS = ("chessboard", "charuco")
+BOARD_KINDS = ("chessboard", "charuco", "coded")
 DEFAULT_DICTIONARY = "DICT_5X5_100"  # the simulator's boards (sim/boards.py) use it too
 DEFAULT_MARKER_RATIO = 0.7  # ChArUco marker side / square side when not given
 
@@ -44,10 +44,15 @@ class BoardSpec:
     marker_size_m: float | None = None  # charuco only
     dictionary: str = DEFAULT_DICTIONARY  # charuco only
     legacy_pattern: bool = False
+    plate_points: tuple | None = None  # coded only: ((id, (x, y, z)), ...) of the plate's targets
 
     def __post_init__(self) -> None:
         if self.kind not in BOARD_KINDS:
             raise CalibrationInputError(f"board kind {self.kind!r} is not one of {', '.join(BOARD_KINDS)}")
+        if self.kind == "coded":
+            if not self.plate_points or len(self.plate_points) < 6:
+                raise CalibrationInputError("the coded-target plate needs the coordinates of at least 6 targets")
+            return
         low = 2 if self.kind == "chessboard" else 3
         if self.cols < low or self.rows < low:
             raise CalibrationInputError(f"a {self.kind} needs at least {low}x{low}, got {self.cols}x{self.rows}")
@@ -64,13 +69,29 @@ class BoardSpec:
                 raise CalibrationInputError(f"unknown ArUco dictionary {self.dictionary!r}")
 
     @classmethod
-    def parse(cls, text: str, square_size_m: float, marker_size_m: float | None = None,
+    def coded_plate(cls, path: str | Path) -> "BoardSpec":
+        """The coded-target plate from its target coordinates (world.json or CSV id,x_m,y_m[,z_m])."""
+        from oaworkstation.vision.coded_plate import read_plate
+
+        try:
+            pts = read_plate(path)
+        except ValueError as exc:
+            raise CalibrationInputError(str(exc)) from None
+        return cls("coded", 1, 1, 1.0, plate_points=tuple((int(k), tuple(map(float, v))) for k, v in sorted(pts.items())))
+
+    @classmethod
+    def parse(cls, text: str, square_size_m: float | None, marker_size_m: float | None = None,
               dictionary: str | None = None, legacy_pattern: bool = False) -> "BoardSpec":
-        """'chessboard:9x6' or 'charuco:8x6'."""
+        """'chessboard:9x6', 'charuco:8x6' or 'coded:PLATE' (PLATE: world.json or id,x_m,y_m CSV)."""
         kind, sep, dims = str(text).partition(":")
         kind = kind.strip().lower()
-        if not sep or kind not in BOARD_KINDS:
-            raise CalibrationInputError(f"--board {text!r}: expected chessboard:COLSxROWS or charuco:COLSxROWS")
+        if kind == "coded" and sep and dims:
+            return cls.coded_plate(dims)
+        if not sep or kind not in BOARD_KINDS or kind == "coded":
+            raise CalibrationInputError(f"--board {text!r}: expected chessboard:COLSxROWS, charuco:COLSxROWS "
+                                        f"or coded:PLATE_FILE")
+        if square_size_m is None:
+            raise CalibrationInputError(f"--board {text}: --square-size is needed")
         try:
             c, r = (int(v) for v in dims.lower().split("x"))
         except ValueError:
@@ -84,7 +105,14 @@ class BoardSpec:
         return (self.cols, self.rows) if self.kind == "chessboard" else (self.cols - 1, self.rows - 1)
 
     def object_points(self) -> np.ndarray:
-        """(N, 3) board-frame corner coordinates, id i at row i // cols, column i % cols."""
+        """(N, 3) board-frame corner coordinates, id i at row i // cols, column i % cols
+        (coded plate: row = target id, NaN where there is no target)."""
+        if self.kind == "coded":
+            n = max(k for k, _ in self.plate_points) + 1
+            out = np.full((n, 3), np.nan)
+            for k, p in self.plate_points:
+                out[k] = p
+            return out
         if self.kind == "charuco":
             return np.asarray(self.charuco_board().getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
         c, r = self.corner_grid
@@ -113,6 +141,9 @@ class BoardDetector:
 
         self.board = board
         self._charuco = None
+        self._plate = None
+        if board.kind == "coded":
+            self._plate = {k: np.asarray(p) for k, p in board.plate_points}
         if board.kind == "charuco":
             params = cv2.aruco.CharucoParameters()
             params.minMarkers = 2
@@ -122,6 +153,13 @@ class BoardDetector:
         import cv2
 
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        if self._plate is not None:
+            from oaworkstation.vision.coded_plate import detect_coded_targets
+
+            det = detect_coded_targets(gray, plate=self._plate)
+            if len(det) < 6:
+                return None
+            return np.array([d.id for d in det], dtype=int), np.array([d.center for d in det], dtype=np.float64)
         if self._charuco is not None:
             corners, ids, _, _ = self._charuco.detectBoard(gray)
             if ids is None or len(ids) < 6:
@@ -208,7 +246,7 @@ def _view_features(view: View, board_xy: np.ndarray, image_size: tuple[int, int]
     hmat, _ = cv2.findHomography(obj, view.left_px, 0)
     if hmat is None:
         return np.array([view.left_px[:, 0].mean() / w, view.left_px[:, 1].mean() / h, 0, 0, 0])
-    lo, hi = board_xy.min(axis=0), board_xy.max(axis=0)
+    lo, hi = np.nanmin(board_xy[view.ids], axis=0), np.nanmax(board_xy[view.ids], axis=0)
     quad = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]], dtype=np.float64)
     q = cv2.perspectiveTransform(quad.reshape(-1, 1, 2), hmat).reshape(4, 2)
     diag = np.hypot(w, h)
@@ -386,6 +424,7 @@ def calibrate_stereo(views: list[View], board: BoardSpec, image_size: tuple[int,
         rms_left=rms_l, rms_right=rms_r,
         rms_stereo=float(rms_s), per_frame=per_frame, frames_used=[v.name for v in chosen],
         frames_skipped=list(skipped) + dropped + [f"{n}: not needed (similar to a chosen view)" for n in unused],
-        board={"kind": board.kind, "cols": board.cols, "rows": board.rows, "square_size_m": board.square_size_m,
-               **({"marker_size_m": board.marker_size_m, "dictionary": board.dictionary}
-                  if board.kind == "charuco" else {})})
+        board=({"kind": "coded", "targets": len(board.plate_points)} if board.kind == "coded" else
+               {"kind": board.kind, "cols": board.cols, "rows": board.rows, "square_size_m": board.square_size_m,
+                **({"marker_size_m": board.marker_size_m, "dictionary": board.dictionary}
+                   if board.kind == "charuco" else {})}))

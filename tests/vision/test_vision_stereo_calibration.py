@@ -241,3 +241,54 @@ def test_charuco_cli_from_factory_conf_on_rendered_images(tmp_path):
     assert abs(d["left"]["fx"] / true_l.fx - 1) < 0.005 and abs(d["right"]["fy"] / true_r.fy - 1) < 0.005
     assert abs(np.linalg.norm(d["translation_m"]) - 0.12) < 0.001
     assert len(d["frames_used"]) >= 10 and d["board"]["kind"] == "charuco"
+
+
+def _look_at(eye, target, roll):
+    from oaworkstation.geometry.rotations import rot_z
+    from oaworkstation.geometry.transforms import Transform
+
+    z = target - eye
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x = x / np.linalg.norm(x)
+    return Transform(np.stack([x, np.cross(z, x), z], axis=1) @ rot_z(roll), eye)
+
+
+def test_coded_target_plate_calibration(tmp_path):
+    """The third calibration object: the pool plate's decoded coded targets (known coordinates)."""
+    from oaworkstation.sim.scenario import PoolScenario
+    from oaworkstation.sim.stereo_render import StereoRenderer
+    from oaworkstation.vision.coded_plate import detect_coded_targets, read_plate
+    from oaworkstation.vision.stereo_calibration import detect_views
+
+    sc = PoolScenario.from_preset("pool-calibration", seed=0, duration_s=30)
+    sc.write_ground_truth(tmp_path)
+    plate = read_plate(tmp_path / "ground_truth" / "world.json")
+    assert len(plate) == 360
+    renderer = StereoRenderer(sc.world, sc.rig, "VGA", seed=0)
+    rng = np.random.default_rng(0)
+    lefts, rights, poses = [], [], []
+    for _ in range(7):
+        target = np.array([rng.uniform(0.5, 1.7), rng.uniform(0.4, 1.1), 0.0])
+        az, tilt, dist = rng.uniform(-np.pi, np.pi), np.radians(rng.uniform(45, 80)), rng.uniform(0.45, 0.65)
+        eye = target + dist * np.array([np.cos(tilt) * np.cos(az), np.cos(tilt) * np.sin(az), np.sin(tilt)])
+        c2w = _look_at(eye, target, np.radians(rng.uniform(-20, 20)))
+        left, right = renderer.render(c2w)
+        lefts.append(left)
+        rights.append(right)
+        poses.append(c2w)
+    # decoded ids sit where the plate's targets project: no misread code gets through
+    det = detect_coded_targets(lefts[0], plate=plate)
+    truth = renderer.project(np.array([plate[d.id] for d in det]), poses[0], "left")
+    assert len(det) >= 10 and np.max(np.hypot(*(np.array([d.center for d in det]) - truth).T)) < 1.0
+    board = BoardSpec.parse(f"coded:{tmp_path / 'ground_truth' / 'world.json'}", None)
+    views, _ = detect_views(lefts, rights, board)
+    assert len(views) >= 6
+    fl, fr = sc.rig.factory_intrinsics("VGA")
+    cal = calibrate_stereo(views, board, (672, 376),
+                           initial=StereoCalibrationResult(fl, fr, np.eye(3), np.array([-0.12, 0.0, 0.0])))
+    true_l, true_r = sc.rig.underwater_intrinsics("VGA")
+    assert abs(cal.left.fx / true_l.fx - 1) < 0.005 and abs(cal.right.fx / true_r.fx - 1) < 0.005
+    assert abs(cal.baseline_m - 0.12) < 0.001 and cal.board["kind"] == "coded"
+    with pytest.raises(CalibrationInputError, match="cannot read"):
+        BoardSpec.parse(f"coded:{tmp_path / 'missing.json'}", None)
