@@ -392,3 +392,28 @@ def stereo_mark_refinement(image: np.ndarray, pixel: tuple[float, float], search
     if best is not None:
         return best
     return refine_ellipse(cv2.GaussianBlur(gray, (0, 0), 0.5), (float(u), float(v)), search_px / 2)
+
+
+def stereo_mark_pair(left_image: np.ndarray, right_image: np.ndarray, click_left: tuple[float, float], calibration,
+                     click_right: tuple[float, float] | None = None, *, diameter_m: float = CYLINDER_DIAMETER_M):
+    """A stereo mark from a click in the left image (and optionally the right one).
+
+    Both clicks are refined to the cylinder top's ellipse centre; without a right
+    click the top is looked for on the left one's epipolar line. Returns
+    (left Ellipse, right Ellipse, xyz in the left camera frame) or None.
+    """
+    from oaworkstation.geometry.triangulation import triangulate_stereo
+
+    left = stereo_mark_refinement(left_image, click_left)
+    if left is None:
+        return None
+    if click_right is not None:
+        right = stereo_mark_refinement(right_image, click_right)
+    else:
+        matches = match_stereo([left], detect_cylinder_tops(right_image), calibration, diameter_m=diameter_m)
+        right = matches[0].right if matches else None
+    if right is None:
+        return None
+    xyz = triangulate_stereo(np.array([left.center]), np.array([right.center]), calibration.left, calibration.right,
+                             calibration.rotation, calibration.translation_m)[0]
+    return left, right, xyz

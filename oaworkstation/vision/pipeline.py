@@ -474,8 +474,11 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
     marks_path = streams.session.marks_path
     try:
         marks = MarkSet.load_or_empty(marks_path) if detect != "always" else MarkSet()
+        if detect == "always" and marks_path.exists():
+            save_marks = False  # never replace an operator's file behind their back
     except MarksError as exc:
         raise PipelineError(str(exc)) from None
+    had_marks = len(marks) > 0
     if not marks.select(sensor="sonar"):
         if detect == "never":
             raise PipelineError(f"{marks_path}: the session has no sonar marks (mark the targets, or detect them)")
@@ -484,12 +487,14 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
                                      streams=streams, save=False)
         notes.append(f"marks detected automatically ({len(marks.select(sensor='sonar'))} sonar, "
                      f"{len(marks.select(sensor='left'))} left, {len(marks.select(sensor='right'))} right)")
-        if save_marks:
+        if save_marks and not had_marks:
             try:
                 marks.save(marks_path)
                 notes.append(f"marks saved to {marks_path} for confirmation")
             except OSError as exc:
                 notes.append(f"marks not saved ({marks_path}: {exc.strerror})")
+        elif had_marks:
+            notes.append(f"{marks_path} has marks but no sonar marks: used detected ones, the file is left as it was")
     else:
         notes.append(f"marks from {marks_path}")
         confirmed = marks.select(sensor="sonar", confirmed=True)

@@ -74,3 +74,19 @@ def test_disk_centre_shift_and_elevation_arc(frames):
     arc = elevation_arc_pixels(float(rng), float(np.degrees(az)), s2c, intr, vertical_aperture_deg=20.0, n=401)
     assert arc.shape == (401, 2)
     assert np.nanmin(np.hypot(*(arc - proj_centre).T)) < 0.5
+
+
+def test_stereo_mark_from_one_click(frames):
+    from oaworkstation.vision.cylinders import stereo_mark_pair
+
+    sc, views = frames
+    cal = calibration_from_rig(sc.rig, "VGA")
+    c2w, left, right = views[2]
+    top = sc.world.cylinder_array()[1][3]
+    truth = projected_disk_center(top, [0, 0, 1], 0.045, c2w.inverse(), cal.left)
+    got = stereo_mark_pair(left, right, (truth[0] - 3, truth[1] + 1), cal)
+    assert got is not None
+    ell_l, ell_r, xyz = got
+    assert np.hypot(*(np.array(ell_l.center) - truth)) < 1.0
+    assert np.linalg.norm(xyz - c2w.inverse().apply(top)) < 0.03  # one stereo view at ~1.3 m
+    assert stereo_mark_pair(left, right, (5.0, 5.0), cal) is None

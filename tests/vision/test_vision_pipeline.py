@@ -164,3 +164,16 @@ def test_echo_association_survives_offsets_and_clutter():
     det += [np.array([0.6, 1.0]), np.array([-0.7, 1.9])]  # clutter
     got = associate_echoes(layout, np.array(det))
     assert got == {3: 0, 1: 1, 5: 2, 4: 3}
+
+
+def test_operator_stereo_marks_are_never_overwritten(session_dir):
+    path = Session(session_dir).marks_path
+    marks = MarkSet.load(path)
+    stereo_only = MarkSet([m for m in marks if m.sensor != "sonar"], pairs=marks.pairs)
+    stereo_only.save(path)
+    before = path.read_bytes()
+    with pytest.raises(PipelineError, match="no sonar marks"):
+        build_observations(session_dir, detect="never")
+    obs = build_observations(session_dir, with_sonar_views=False)  # detects, uses, does not save
+    assert len(obs) >= 25 and path.read_bytes() == before
+    assert any("left as it was" in n for n in obs.notes)
