@@ -65,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="measured run after warm-up")
     ap.add_argument("--warmup", type=float, default=6.0, help="start-up time not measured")
     ap.add_argument("--no-3d", action="store_true", help="without the open3d viewer")
+    ap.add_argument("--without", action="append", default=[], choices=("sonar", "stereo", "vehicle"),
+                    help="leave a device out (to see what each costs)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra setting")
     args = ap.parse_args(argv)
 
@@ -81,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     settings = Settings.load(None, [f"recording.directory={tmp}", "camera.fps=15", "camera.resolution=VGA",
                                     "sonar.ping_rate=high", "vehicle.telemetry_rate_hz=10", *args.set])
     apply_dark_palette(app)
-    pool, factories = build_devices(settings, free_ports=True)
+    pool, factories = build_devices(settings, free_ports=True, sonar="sonar" not in args.without,
+                                    stereo="stereo" not in args.without, vehicle="vehicle" not in args.without)
     win = MainWindow(settings, pool=pool, devices=factories,
                      qsettings=QSettings(str(tmp / "layout.ini"), QSettings.IniFormat), render3d=not args.no_3d)
     win.resize(1600, 1000)
@@ -109,14 +112,16 @@ def main(argv: list[str] | None = None) -> int:
 
     ui_tid = threading.get_native_id()
 
+    def rx(name: str) -> int:
+        w = win.workers.get(name)
+        return w.latest.received if w is not None else 0
+
     def start_measure() -> None:
         state["phase"] = "measure"
         for t in win.throttles.values():
             t.draw_s_total, t.draw_s_max = 0.0, 0.0
         marks.update(t=time.monotonic(), cpu=cpu_seconds(), ui_cpu=thread_cpu(ui_tid), sonar=win.sonar_pane.draws,
-                     stereo=win.stereo_pane.draws, stereo_rx=win.workers["stereo"].latest.received,
-                     sonar_rx=win.workers["sonar"].latest.received,
-                     tele=win.workers["vehicle"].latest.received,
+                     stereo=win.stereo_pane.draws, stereo_rx=rx("stereo"), sonar_rx=rx("sonar"), tele=rx("vehicle"),
                      renders=win.render_worker.frames if win.render_worker else 0)
 
     def stop_measure() -> None:
@@ -127,10 +132,10 @@ def main(argv: list[str] | None = None) -> int:
                      draws={n: (t.draw_s_total / max(t.draws, 1) * 1000, t.draw_s_max * 1000)
                             for n, t in win.throttles.items()},
                      sonar_hz=(win.sonar_pane.draws - marks["sonar"]) / dt,
-                     sonar_rx_hz=(win.workers["sonar"].latest.received - marks["sonar_rx"]) / dt,
+                     sonar_rx_hz=(rx("sonar") - marks["sonar_rx"]) / dt,
                      stereo_hz=(win.stereo_pane.draws - marks["stereo"]) / dt,
-                     stereo_rx_hz=(win.workers["stereo"].latest.received - marks["stereo_rx"]) / dt,
-                     tele_hz=(win.workers["vehicle"].latest.received - marks["tele"]) / dt,
+                     stereo_rx_hz=(rx("stereo") - marks["stereo_rx"]) / dt,
+                     tele_hz=(rx("vehicle") - marks["tele"]) / dt,
                      renders=(win.render_worker.frames if win.render_worker else 0) - marks["renders"])
         win.close()
         app.quit()

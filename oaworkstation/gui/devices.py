@@ -276,6 +276,158 @@ class CameraAdapter(DeviceAdapter):
 
 
 # ---------------------------------------------------------------------------
+class ProcessCameraAdapter(DeviceAdapter):
+    """The simulated ZED2 running in its own process (gui/sim_camera_proc.py), frames over a pipe.
+
+    Same surface as CameraAdapter; the frames arrive in this adapter's reader
+    thread, as they would from a capture thread.
+    """
+
+    name = "stereo"
+    section = "camera"
+
+    def __init__(self, settings) -> None:
+        self.settings = settings
+        self.options = {"resolution": settings["camera.resolution"], "fps": settings["camera.fps"]}
+        self.proc = None
+        self.conn = None
+        self._reader: threading.Thread | None = None
+        self._on_data: Callable | None = None
+        self._info: dict = {}
+        self._reply = None
+        self._reply_ready = threading.Event()
+        self._lock = threading.Lock()
+        self.frames = 0
+        self.errors = 0
+        self.last_error: str | None = None
+        self._arrivals: list[float] = []
+
+    def start(self, on_data: Callable[[Any], None]) -> None:
+        import subprocess
+        import sys
+
+        from oaworkstation.gui.render3d_proc import PipeConnection
+
+        self._on_data = on_data
+        s = self.settings
+        cmd = [sys.executable, "-c", "from oaworkstation.gui.sim_camera_proc import main; main()",
+               s["sim.preset"], str(s["sim.seed"]), str(s["sim.duration_s"]), str(self.options["resolution"]),
+               str(self.options["fps"])]
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+        self.conn = PipeConnection(self.proc.stdout, self.proc.stdin)
+        try:
+            kind, payload = self.conn.recv()
+        except EOFError:
+            code = self.proc.wait(5)
+            self.stop()
+            raise DeviceUnavailable(f"simulated camera process exited (status {code})") from None
+        if kind != "ready":
+            self.stop()
+            raise DeviceUnavailable(f"simulated camera: {payload}")
+        self._info = dict(payload)
+        self._reader = threading.Thread(target=self._read, name="sim-camera-reader", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                kind, *rest = self.conn.recv()
+            except (EOFError, OSError, ValueError):
+                return
+            except Exception as exc:  # a cut message: the link is gone
+                self.last_error = str(exc)
+                return
+            if kind == "frame":
+                now = time.monotonic()
+                with self._lock:
+                    self.frames += 1
+                    self._arrivals.append(now)
+                    del self._arrivals[:-64]
+                if self._on_data is not None:
+                    self._on_data(rest[0])
+            elif kind == "grab_error":
+                self.errors += 1
+                self.last_error = rest[0]
+            else:  # a reply to set/info
+                self._reply = (kind, *rest)
+                self._reply_ready.set()
+
+    def _request(self, msg: tuple, timeout: float = 5.0) -> tuple:
+        self._reply_ready.clear()
+        self.conn.send(msg)
+        if not self._reply_ready.wait(timeout):
+            raise TimeoutError("the camera process did not answer")
+        return self._reply
+
+    def stop(self) -> None:
+        conn, proc, reader = self.conn, self.proc, self._reader
+        self.conn = self.proc = self._reader = None
+        if conn is not None:
+            try:
+                conn.send(None)
+            except (OSError, ValueError):
+                pass
+        if proc is not None:
+            try:
+                proc.wait(10)
+            except Exception:
+                proc.kill()
+                proc.wait(5)
+        if reader is not None:
+            reader.join(5)
+        if conn is not None:
+            conn.close()
+
+    def health(self) -> dict:
+        with self._lock:
+            arr = list(self._arrivals)
+        fps = (len(arr) - 1) / (arr[-1] - arr[0]) if len(arr) > 1 and arr[-1] > arr[0] else 0.0
+        if arr and time.monotonic() - arr[-1] > 2.0:
+            fps = 0.0
+        alive = self.proc is not None and self.proc.poll() is None
+        out = {"frames": self.frames, "fps": round(fps, 3), "errors": self.errors, "last_error": self.last_error,
+               "running": alive}
+        if not alive and self.proc is not None:
+            out["state"] = "lost"
+        return out
+
+    def info(self) -> dict:
+        if self.conn is None:
+            return dict(self._info)
+        try:
+            kind, payload = self._request(("info", None))
+            self._info = dict(payload)
+        except (TimeoutError, OSError, ValueError):
+            pass
+        return dict(self._info)
+
+    def read_back(self) -> dict[str, Any]:
+        info = self.info()
+        return {f"camera.{k}": info[k] for k in CAMERA_KEYS if k in info}
+
+    def apply(self, key: str, value: Any) -> ApplyResult:
+        section, _, name = key.partition(".")
+        if section != "camera" or name not in CAMERA_KEYS:
+            return False, f"{key}: not a live camera setting", None
+        if self.conn is None:
+            return False, f"{key}: the camera is not open", None
+        try:
+            if name == "resolution":  # a mode change restarts the camera
+                self.options[name] = value
+                on_data = self._on_data
+                self.stop()
+                self.start(on_data)
+            else:
+                _, ok, msg, applied = self._request(("set", {name: value}))
+                if not ok:
+                    return False, f"{key}: camera rejected {value!r}: {msg}", None
+        except Exception as exc:
+            return False, f"{key}: camera rejected {value!r}: {exc}", None
+        confirmed = self.info().get(name, value)
+        return True, f"camera confirmed {name} = {confirmed}", confirmed
+
+
+# ---------------------------------------------------------------------------
 class VehicleAdapter(DeviceAdapter):
     """The MAVLink vehicle link: telemetry states and the parameter protocol."""
 
@@ -488,7 +640,9 @@ class SimulatedPool:
         host, port, status_port = self.sonar_endpoint or self.start_sonar()
         return SonarAdapter(self.settings, host=host, port=port, status_port=status_port)
 
-    def camera_adapter(self) -> CameraAdapter:
+    def camera_adapter(self) -> DeviceAdapter:
+        if self.processes:
+            return ProcessCameraAdapter(self.settings)
         return CameraAdapter(self.settings, backend="sim", scenario=self.make_scenario())
 
     def vehicle_adapter(self) -> VehicleAdapter:
