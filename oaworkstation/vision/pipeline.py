@@ -36,7 +36,8 @@ from oaworkstation.geometry.transforms import Transform
 from oaworkstation.vision.marks import Mark, MarkSet, SyncPair
 from oaworkstation.vision.survey import SurveyError, TargetEstimate, TargetObservation, cluster_points, triangulate_target
 from oaworkstation.vision.sync import (StillnessThresholds, image_motion, pick_per_station, station_labels,
-                                       still_at, still_from_image_motion, still_from_telemetry, synchronise)
+                                       still_at, still_from_image_motion, still_from_imu, still_from_telemetry,
+                                       synchronise)
 
 log = logging.getLogger(__name__)
 
@@ -122,8 +123,8 @@ def _load_poses(session, stereo, frames: np.ndarray, times_s: np.ndarray,
 
 
 def _stillness(session, stereo, stereo_times_s: np.ndarray, thresholds: StillnessThresholds,
-               use_image_motion: bool = True) -> tuple[np.ndarray | None, str]:
-    """Per stereo frame: is the vehicle still? Telemetry AND image motion when both exist."""
+               use_image_motion: bool = True, metadata: list[dict] | None = None) -> tuple[np.ndarray | None, str]:
+    """Per stereo frame: is the vehicle still? Telemetry (else the camera's IMU) AND image motion."""
     sources, still = [], None
     if session.has("telemetry"):
         try:
@@ -138,6 +139,21 @@ def _stillness(session, stereo, stereo_times_s: np.ndarray, thresholds: Stillnes
                                       [s.yaw_deg for s in states], depth, thresholds)
             still = still_at(stereo_times_s, t, st)
             sources.append("telemetry (attitude and depth rates)")
+    if still is None and metadata is not None:
+        imu = [(md.get("imu") or {}) for md in metadata]
+        if imu and all("angular_velocity_radps" in m and "linear_acceleration_mps2" in m for m in imu):
+            gyro = np.array([m["angular_velocity_radps"] for m in imu], dtype=float)
+            acc = np.array([m["linear_acceleration_mps2"] for m in imu], dtype=float)
+            # one IMU sample per frame is noisy: judge on the median over a few frames
+            import scipy.ndimage as ndi
+
+            k = max(3, int(round(thresholds.window_s / max(np.median(np.diff(stereo_times_s)), 1e-3))) | 1)
+            gyro = ndi.median_filter(gyro, size=(k, 1), mode="nearest")
+            acc = ndi.median_filter(acc, size=(k, 1), mode="nearest")
+            imu_thr = StillnessThresholds(rate_deg_s=max(thresholds.rate_deg_s, 1.5), window_s=thresholds.window_s,
+                                          min_station_s=thresholds.min_station_s)
+            still = still_from_imu(stereo_times_s, gyro, acc, imu_thr, accel_tolerance_m_s2=0.15)
+            sources.append("camera IMU (angular rate, specific force)")
     if use_image_motion and len(stereo) > 2:
         import cv2
 
@@ -189,7 +205,7 @@ def read_streams(session_root: str | Path, *, stereo_calibration: str | Path | N
     if not sonar_times:
         raise PipelineError(f"{session.file('sonar', 'log')}: no sonar pings")
     poses, pose_source = _load_poses(session, stereo, frames, times, metadata)
-    still, still_source = _stillness(session, stereo, times, thresholds, use_image_motion)
+    still, still_source = _stillness(session, stereo, times, thresholds, use_image_motion, metadata)
     return SessionStreams(Path(session_root), session, stereo, frames, times, np.asarray(sonar_times),
                           len(sonar_times), cal, poses, pose_source, still, still_source, aperture)
 

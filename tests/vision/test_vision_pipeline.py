@@ -177,3 +177,16 @@ def test_operator_stereo_marks_are_never_overwritten(session_dir):
     obs = build_observations(session_dir, with_sonar_views=False)  # detects, uses, does not save
     assert len(obs) >= 25 and path.read_bytes() == before
     assert any("left as it was" in n for n in obs.notes)
+
+
+def test_stillness_from_the_camera_imu_without_telemetry(session_dir, tmp_path):
+    copy = tmp_path / "notel"
+    shutil.copytree(session_dir, copy)
+    manifest = json.loads((copy / "session.json").read_text())
+    del manifest["sensors"]["telemetry"]
+    (copy / "session.json").write_text(json.dumps(manifest))
+    streams = read_streams(copy, use_image_motion=False)
+    assert streams.still_source.startswith("camera IMU")
+    gt = np.array([streams.stereo.metadata(i)["sim"]["station"] for i in range(len(streams.stereo))])
+    assert not np.any(streams.still & (gt < 0)) and streams.still.sum() > 0.5 * (gt >= 0).sum()
+    assert {p.station for p in session_pairs(streams)} == set(range(6))
