@@ -209,3 +209,49 @@ def load_opto_acoustic_calibration(path: str) -> Any:
         d = OPENCV_FROM_PHOTOGRAMMETRIC
         r, t = d @ r, d @ t
     return Transform(r, t, scale)
+
+
+def stereo_candidates(frame: Any, calibration: Any) -> list[tuple[Mark, Mark, np.ndarray]]:
+    """(left Mark, right Mark, point in the left camera frame) of each matched cylinder top
+    (vision.cylinders: MSER tops with sub-pixel rims, matched on the epipolar line by size)."""
+    from oaworkstation.vision.cylinders import detect_cylinder_tops, match_stereo
+
+    left = detect_cylinder_tops(frame.left)
+    right = detect_cylinder_tops(frame.right)
+    out = []
+    stamp = getattr(getattr(frame, "stamp", None), "monotonic_ns", None)
+    idx = max(int(getattr(frame, "index", 0)), 0)
+    for i, c in enumerate(match_stereo(left, right, calibration)):
+        score = float(min(1.0, max(0.0, c.left.contrast / 100.0)))
+        ml = Mark(target=1000 + i, frame=idx, sensor="left", position=c.left.center, source="detected",
+                  refined=c.left.center, score=score, stamp_ns=stamp)
+        mr = Mark(target=1000 + i, frame=idx, sensor="right", position=c.right.center, source="detected",
+                  refined=c.right.center, score=score, stamp_ns=stamp)
+        out.append((ml, mr, np.asarray(c.xyz_camera, float)))
+    return out
+
+
+def detection_process_main() -> None:
+    """Child entry of the candidate detector: ("frame", frame, calibration) in, candidates out."""
+    import os
+    import sys
+
+    from oaworkstation.gui.render3d_proc import PipeConnection
+
+    out = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    conn = PipeConnection(sys.stdin.buffer, out)
+    conn.send(("ready", None))
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            break
+        if msg is None:
+            break
+        _, frame, calibration = msg
+        try:
+            conn.send(("candidates", stereo_candidates(frame, calibration)))
+        except Exception as exc:
+            conn.send(("failed", f"{type(exc).__name__}: {exc}"))
+    conn.close()

@@ -1,14 +1,15 @@
 """Processing worker: automatic stereo target candidates, off the UI and capture threads.
 
 Detecting cylinder tops in both images and matching them takes 150-300 ms on this
-CPU, too slow for every frame: the worker takes the newest frame at most every
-``interval_s`` (the capture thread only drops it into a LatestSlot) and hands the
-candidates to the UI by signal, for the operator to confirm.
+CPU, too slow for every frame, and much of it holds the interpreter lock: the
+detection runs in a child process (marks_logic.detection_process_main), and
+this QThread worker only ships it the newest frame at most every ``interval_s``
+(the capture thread drops frames into a LatestSlot) and hands the candidates
+to the UI by signal, for the operator to confirm.
 """
 
 from __future__ import annotations
 
-import traceback
 from typing import Any
 
 from PyQt5.QtCore import QObject, QTimer, pyqtSignal, pyqtSlot
@@ -17,23 +18,10 @@ from oaworkstation.gui.models import LatestSlot
 
 
 def stereo_candidates(frame: Any, calibration: Any) -> list[tuple[Any, Any, Any]]:
-    """(left Mark, right Mark, point in the left camera frame) of each matched cylinder top."""
-    from oaworkstation.vision.cylinders import detect_cylinder_tops, match_stereo
-    from oaworkstation.vision.marks import Mark
+    """In this process (the click path); see marks_logic.stereo_candidates."""
+    from oaworkstation.gui.marks_logic import stereo_candidates as detect
 
-    left = detect_cylinder_tops(frame.left)
-    right = detect_cylinder_tops(frame.right)
-    out = []
-    stamp = getattr(getattr(frame, "stamp", None), "monotonic_ns", None)
-    idx = max(int(getattr(frame, "index", 0)), 0)
-    for i, c in enumerate(match_stereo(left, right, calibration)):
-        score = float(min(1.0, max(0.0, c.left.contrast / 100.0)))
-        ml = Mark(target=1000 + i, frame=idx, sensor="left", position=c.left.center, source="detected",
-                  refined=c.left.center, score=score, stamp_ns=stamp)
-        mr = Mark(target=1000 + i, frame=idx, sensor="right", position=c.right.center, source="detected",
-                  refined=c.right.center, score=score, stamp_ns=stamp)
-        out.append((ml, mr, c.xyz_camera))
-    return out
+    return detect(frame, calibration)
 
 
 class CandidateWorker(QObject):
@@ -47,6 +35,8 @@ class CandidateWorker(QObject):
         self.interval_s = interval_s
         self.runs = 0
         self._timer: QTimer | None = None
+        self._proc = None
+        self._conn = None
 
     def sink(self, frame: Any) -> None:
         """Called for every frame in the capture thread: only keeps the newest."""
@@ -54,6 +44,21 @@ class CandidateWorker(QObject):
 
     @pyqtSlot()
     def start(self) -> None:
+        import subprocess
+        import sys
+
+        from oaworkstation.gui.render3d_proc import PipeConnection
+
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", "from oaworkstation.gui.marks_logic import detection_process_main as m; m()"],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+            self._conn = PipeConnection(self._proc.stdout, self._proc.stdin)
+            self._conn.recv()
+        except Exception as exc:
+            self.logMessage.emit("WARNING", f"stereo candidates not available: {exc}")
+            self._stop_process()
+            return
         self._timer = QTimer()
         self._timer.setInterval(int(self.interval_s * 1000))
         self._timer.timeout.connect(self.run_once)
@@ -65,15 +70,38 @@ class CandidateWorker(QObject):
         if frame is None or self.calibration is None:
             return
         try:
-            found = stereo_candidates(frame, self.calibration)
+            self._conn.send(("frame", frame, self.calibration))
+            kind, found = self._conn.recv()
         except Exception as exc:
-            self.logMessage.emit("WARNING", f"stereo candidates failed: {exc}\n{traceback.format_exc(limit=2)}")
+            self.logMessage.emit("WARNING", f"stereo candidates stopped: {exc}")
+            self.stop()
+            return
+        if kind != "candidates":
+            self.logMessage.emit("WARNING", f"stereo candidates failed: {found}")
             return
         self.runs += 1
         self.candidates.emit(found)
+
+    def _stop_process(self) -> None:
+        conn, proc = self._conn, self._proc
+        self._conn = self._proc = None
+        if conn is not None:
+            try:
+                conn.send(None)
+            except (OSError, ValueError):
+                pass
+        if proc is not None:
+            try:
+                proc.wait(10)
+            except Exception:
+                proc.kill()
+                proc.wait(5)
+        if conn is not None:
+            conn.close()
 
     @pyqtSlot()
     def stop(self) -> None:
         if self._timer is not None:
             self._timer.stop()
             self._timer = None
+        self._stop_process()
