@@ -46,6 +46,7 @@ class _Dispatch(QObject):
     playbackPlay = pyqtSignal(bool)
     playbackSpeed = pyqtSignal(float)
     playbackSeek = pyqtSignal(float)
+    playbackSeekFrame = pyqtSignal(int)
     render = pyqtSignal()
 
 
@@ -432,6 +433,7 @@ class MainWindow(QMainWindow):
             d.playbackPlay.connect(self.playback.set_playing)
             d.playbackSpeed.connect(self.playback.set_speed)
             d.playbackSeek.connect(self.playback.seek)
+            d.playbackSeekFrame.connect(self.playback.seek_frame)
             self.session_bar.playToggled.connect(d.playbackPlay)
             self.session_bar.speedChanged.connect(d.playbackSpeed)
             self.session_bar.seekRequested.connect(d.playbackSeek)
@@ -444,8 +446,15 @@ class MainWindow(QMainWindow):
             self.playback.vehicleState.connect(self._playback_state)
             self.host.add("playback", self.playback, start_slot="")
         self.mode = "playback"
+        self._playback_root = root
         self.log.info(f"playback of {root}")
         self.dispatch["playback"].playbackOpen.emit(root)
+
+    def show_session_frame(self, root: str, stereo_frame: int) -> None:
+        """Play back a session positioned at one stereo frame (and the ping and state of then)."""
+        if self.mode != "playback" or getattr(self, "_playback_root", None) != root:
+            self.open_playback(root)
+        self.dispatch["playback"].playbackSeekFrame.emit(int(stereo_frame))
 
     def _playback_frame(self, frame: Any) -> None:
         if self.mode == "playback":
@@ -463,6 +472,7 @@ class MainWindow(QMainWindow):
         if self.playback is not None:
             self.dispatch["playback"].playbackPlay.emit(False)
         self.mode = "live"
+        self._playback_root = None
         self.session_bar.playback_closed()
 
     # calibration wizard ----------------------------------------------------------

@@ -130,6 +130,19 @@ class PlaybackWorker(QObject):
         self._shown = {"stereo": -1, "sonar": -1, "state": -1}
         self._emit_at(self.t)
 
+    @pyqtSlot(int)
+    def seek_frame(self, stereo_frame: int) -> None:
+        """Show the moment of one recorded stereo frame (the wizard's station pairs)."""
+        tl = self.timeline
+        if tl is None or tl.stereo is None:
+            return
+        frames = tl.stereo.frame_indices
+        hits = np.nonzero(frames == int(stereo_frame))[0]
+        if len(hits) == 0:
+            self.failed.emit(f"stereo frame {stereo_frame} is not in the session")
+            return
+        self.seek(float(tl.stereo_t[hits[0]] - tl.start_s))
+
     def _tick(self) -> None:
         now = time.monotonic()
         self.t += (now - self._last_wall) * self.speed

@@ -269,7 +269,7 @@ class CalibrationWizard(QDialog):
         if win is None or not hasattr(win, "open_playback"):
             return
         stereo_frame, sonar_ping = item.data(Qt.UserRole)
-        win.open_playback(self.session_root)
+        win.show_session_frame(self.session_root, stereo_frame)
         self.log.info(f"wizard: showing stereo frame {stereo_frame}, ping {sonar_ping}")
 
     def _save_marks(self) -> None:

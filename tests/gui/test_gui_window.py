@@ -120,6 +120,12 @@ def test_wizard_solves_a_simulated_calibration_session(qtbot, tmp_path):
     wiz = win.open_wizard(str(session))
     assert wiz.session_root == str(session)
     assert len(wiz.pairs) >= 3, wiz.station_info.text()
+    # a suggested pair shows in the panes (playback positioned at that stereo frame)
+    wiz._show_pair(wiz.station_list.item(1))
+    want = wiz.pairs[1].stereo_frame
+    wait_until(qtbot, lambda: win.stereo_pane.frame is not None and win.stereo_pane.frame.index == want, 10.0,
+               "the station's stereo frame in the pane")
+    assert win.sonar_pane.ping is not None
     wiz.solve()
     wait_until(qtbot, lambda: wiz.result is not None or "failed" in wiz.solve_status.text(), 90.0, "the solution")
     assert wiz.result is not None, wiz.solve_status.text()
