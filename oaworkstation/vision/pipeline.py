@@ -520,8 +520,9 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
                 notes.append(f"{unconfirmed} unconfirmed sonar candidate(s) ignored")
             marks = MarkSet([m for m in marks if m.sensor != "sonar" or m.confirmed], pairs=marks.pairs,
                             meta=marks.meta)
-    pairs = marks.pairs or pick_per_station(session_pairs(streams, tolerance_s=tolerance_s,
-                                                          stations_only=stations_only), per_station)
+    # marks from the GUI may carry no pairs: every synchronised pair (not only one per
+    # station) can hold an operator's sonar mark
+    pairs = marks.pairs or session_pairs(streams, tolerance_s=tolerance_s, stations_only=stations_only)
     targets, survey_notes = survey_targets(streams, marks)
     notes += survey_notes
     if not targets:
@@ -536,7 +537,13 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
             continue
         est = targets.get(m.target)
         pose = streams.poses.get(pair.stereo_frame)
-        if est is None or pose is None:
+        if est is None:
+            notes.append(f"sonar mark of target {m.target} in ping {m.frame}: the target has no world position "
+                         f"(not marked in enough stereo frames); skipped")
+            continue
+        if pose is None:
+            notes.append(f"sonar mark of target {m.target} in ping {m.frame}: stereo frame {pair.stereo_frame} "
+                         f"has no camera pose; skipped")
             continue
         xyz_c, cov_c = est.in_camera(pose)
         xyz_c, cov_c = flip @ xyz_c, flip @ cov_c @ flip.T + np.eye(3) * xyz_sigma_floor_m ** 2

@@ -90,6 +90,19 @@ def test_marks_saved_reloaded_and_confirmed(session_dir, observations):
         assert np.allclose(o.xyz_m, np.array(a[key(o)]) * [1, -1, -1])
 
 
+def test_clicked_marks_without_pairs(session_dir):
+    """marks.json as the GUI writes it: clicked marks, no pairs; the pipeline pairs them itself."""
+    from dataclasses import replace
+
+    path = Session(session_dir).marks_path
+    auto = MarkSet.load(path)
+    clicked = MarkSet([replace(m, source="clicked", confirmed=True, score=None) for m in auto])
+    clicked.save(path)
+    obs = build_observations(session_dir, detect="never", with_sonar_views=False)
+    assert len(obs) == len(clicked.select(sensor="sonar")) >= 25
+    auto.save(path)
+
+
 def test_adjustment_of_the_automatic_observations_finds_the_true_sonar_to_camera(session_dir, observations):
     """The rows are good enough for the Helmert adjustment to land on the simulator's truth
     (the 3-sigma check of the full preset is tests/calibration's slow end-to-end test)."""
