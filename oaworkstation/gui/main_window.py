@@ -57,6 +57,9 @@ class MainWindow(QMainWindow):
         super().__init__()
         self.setWindowTitle("oaworkstation - opto-acoustic workstation")
         self.setObjectName("oaworkstation-main")
+        from oaworkstation.gui.resources import app_icon
+
+        self.setWindowIcon(app_icon())
         self.settings = settings
         self.pool = pool
         self.device_factories = devices or {}

@@ -6,10 +6,10 @@ from __future__ import annotations
 from typing import Any
 
 from PyQt5.QtCore import Qt, pyqtSignal
-from PyQt5.QtWidgets import (QComboBox, QFileDialog, QHBoxLayout, QLabel, QPushButton, QSizePolicy, QSlider, QVBoxLayout,
-                             QWidget)
+from PyQt5.QtWidgets import QFileDialog, QWidget
 
 from oaworkstation.gui.models import RecordingModel, RecordingStatus
+from oaworkstation.gui.resources import load_form
 
 
 class SessionBar(QWidget):
@@ -23,43 +23,14 @@ class SessionBar(QWidget):
     def __init__(self, recording: RecordingModel, parent: QWidget | None = None) -> None:
         super().__init__(parent)
         self.recording = recording
-        self.record_button = QPushButton("\u25cf Record")
-        self.record_button.setCheckable(True)
+        load_form(self, "session_bar.ui")  # record_button, status, disk, open/live/play, speed, slider, time_label
         self.record_button.toggled.connect(self._record_toggled)
-        self.status = QLabel("not recording")
-        self.status.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)  # per-second text: no re-layout
-        self.disk = QLabel("")
-        self.open_button = QPushButton("Open session...")
         self.open_button.clicked.connect(self._choose_session)
-        self.live_button = QPushButton("Live")
         self.live_button.clicked.connect(self.liveRequested.emit)
-        self.play_button = QPushButton("\u25b6 Play")
-        self.play_button.setCheckable(True)
-        self.play_button.setEnabled(False)
         self.play_button.toggled.connect(self._play_toggled)
-        self.speed = QComboBox()
-        self.speed.addItems(["0.25x", "0.5x", "1x", "2x", "4x", "8x"])
-        self.speed.setCurrentText("1x")
         self.speed.currentTextChanged.connect(lambda t: self.speedChanged.emit(float(t.rstrip("x"))))
-        self.slider = QSlider(Qt.Horizontal)
-        self.slider.setRange(0, 1000)
-        self.slider.setEnabled(False)
         self.slider.sliderMoved.connect(self._seek)
-        self.time_label = QLabel("live")
         self.duration_s = 0.0
-        row1 = QHBoxLayout()
-        row1.addWidget(self.record_button)
-        row1.addWidget(self.status, 1)
-        row1.addWidget(self.disk)
-        row2 = QHBoxLayout()
-        for w in (self.open_button, self.live_button, self.play_button, self.speed):
-            row2.addWidget(w)
-        row2.addWidget(self.slider, 1)
-        row2.addWidget(self.time_label)
-        lay = QVBoxLayout(self)
-        lay.setContentsMargins(4, 2, 4, 2)
-        lay.addLayout(row1)
-        lay.addLayout(row2)
         recording.subscribe(self.show_status)
 
     def _record_toggled(self, on: bool) -> None:
