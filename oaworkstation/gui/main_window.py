@@ -78,7 +78,7 @@ class MainWindow(QMainWindow):
         self.scene = SceneModel()
         self.recording = RecordingModel()
         self.recorder = Recorder(settings)
-        self._unsub_settings = settings.subscribe(self.params.settings_changed)
+        self._unsub_settings = settings.subscribe(self._setting_changed)
 
         # panes
         self.sonar_pane = SonarPane(settings, self.marks)
@@ -294,6 +294,14 @@ class MainWindow(QMainWindow):
         if self.mode == "live":
             self.telemetry.update(state)
             self._first("vehicle")
+
+    def _setting_changed(self, key: str, value: Any) -> None:
+        self.params.settings_changed(key, value)
+        if key == "display.max_fps":
+            for t in self.throttles.values():
+                t.max_fps = float(value)
+        elif key == "display.candidates":
+            self.sonar_pane.detect_candidates = bool(value)
 
     def _stereo_candidates(self, found: list) -> None:
         if self.mode != "live":

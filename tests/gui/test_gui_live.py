@@ -194,6 +194,18 @@ def test_record_10_s_and_read_the_session_back(live, qtbot):
     live.open_playback(str(root))
     wait_until(qtbot, lambda: live.session_bar.play_button.isEnabled(), 5.0, "playback opened")
     assert live.session_bar.duration_s == pytest.approx(10.0, abs=1.5)
+    bar = live.session_bar
+    bar.speed.setCurrentText("4x")
+    bar.play_button.setChecked(True)  # play at 4x: the timeline advances about 4 s per second
+    qtbot.wait(1000)
+    t_played = bar.slider.value() / 1000 * bar.duration_s
+    assert 1.5 < t_played < 8.0, t_played
+    bar.play_button.setChecked(False)  # pause: the position holds
+    qtbot.wait(300)
+    held = bar.slider.value()
+    qtbot.wait(500)
+    assert bar.slider.value() == held
+    assert live.stereo_pane.frame is not None and live.sonar_pane.ping is not None
     live.back_to_live()
 
 

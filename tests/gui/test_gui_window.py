@@ -244,3 +244,16 @@ connection = "udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
     assert win.health.devices["vehicle"].state != "live" and not win.telemetry.state
     hung = win.shutdown()
     assert not hung
+
+
+def test_low_disk_warning_and_display_rate(qtbot, tmp_path):
+    win = _window(tmp_path)
+    qtbot.addWidget(win)
+    win.settings.set("recording.low_disk_mb", 1e7)  # more than any disk here
+    win._slow_tick()
+    st = win.recording.status
+    assert st.low_disk and "LOW DISK" in win.session_bar.disk.text()
+    win.settings.set("recording.low_disk_mb", 0.0)
+    win._slow_tick()
+    assert not win.recording.status.low_disk and "LOW DISK" not in win.session_bar.disk.text()
+    win.shutdown()
