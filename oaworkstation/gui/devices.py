@@ -36,6 +36,18 @@ def _import(module: str, name: str, what: str) -> Any:
         raise DeviceUnavailable(f"{what}: {module}.{name} is not available") from None
 
 
+def _die_with_parent() -> None:
+    """preexec_fn of the simulator processes: SIGTERM when the workstation dies (Linux prctl),
+    so a killed workstation never leaves a simulated sonar holding its port."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except Exception:
+        pass
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
     """A currently free loopback port (for UDP twins that cannot bind port 0 themselves)."""
     with socket.socket(socket.AF_INET, kind) as s:
@@ -313,7 +325,8 @@ class ProcessCameraAdapter(DeviceAdapter):
         cmd = [sys.executable, "-c", "from oaworkstation.gui.sim_camera_proc import main; main()",
                s["sim.preset"], str(s["sim.seed"]), str(s["sim.duration_s"]), str(self.options["resolution"]),
                str(self.options["fps"])]
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                     preexec_fn=_die_with_parent)
         self.conn = PipeConnection(self.proc.stdout, self.proc.stdin)
         try:
             kind, payload = self.conn.recv()
@@ -537,7 +550,8 @@ class SimulatedPool:
         proc = self.sonar_process
         if proc is None:
             proc = subprocess.Popen(self._sonar_cmd(port, status_port), stdin=subprocess.DEVNULL,
-                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                    preexec_fn=_die_with_parent)
             self.sonar_process = proc
         end = time.monotonic() + 60.0
         while time.monotonic() < end:
@@ -572,7 +586,8 @@ class SimulatedPool:
         self._prestart_ports = (0 if self.free_ports else s["sonar.port"],
                                 free_port(socket.SOCK_DGRAM) if self.free_ports else s["sonar.status_port"])
         self.sonar_process = subprocess.Popen(self._sonar_cmd(*self._prestart_ports), stdin=subprocess.DEVNULL,
-                                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                              preexec_fn=_die_with_parent)
 
     def _sonar_cmd(self, port: int, status_port: int) -> list[str]:
         import sys
