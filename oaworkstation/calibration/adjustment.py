@@ -75,6 +75,10 @@ class CalibrationOptions:
     max_rejections: int | None = None  # None: up to 20 % of the observations
     batch_threshold: int = 1000  # above this many observations, one rejection per frame and round
     chi2_alpha: float = 0.05  # two-sided global test of the variance factor
+    # Covariance factor: "conservative" = max(s0^2, 1): a fit better than the a-priori sigmas promise
+    # does not shrink the stds (unmodelled systematic errors would look significant); "aposteriori"
+    # = s0^2 always (geometry.md's plain formula).
+    covariance_factor: str = "conservative"
     initial: Sequence[float] | dict | None = None  # 7 values in PARAMETER_NAMES order (degrees) or a dict
     multi_start: bool = True
     max_iterations: int = 200
@@ -85,6 +89,8 @@ class CalibrationOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if self.covariance_factor not in ("conservative", "aposteriori"):
+            raise ValueError(f"covariance_factor must be conservative or aposteriori, got {self.covariance_factor!r}")
         if not 0 < self.vertical_aperture_deg < 180:
             raise ValueError(f"vertical_aperture_deg must lie in (0, 180), got {self.vertical_aperture_deg}")
 
@@ -176,6 +182,7 @@ class CalibrationResult:
     chi2: float  # v^T P v with the a-priori sigmas
     chi2_bounds: tuple[float, float]
     chi2_test_passed: bool
+    covariance_factor: float  # what (J'PJ)^-1 was multiplied by: s0^2, or max(s0^2, 1)
     observations: list[ObservationResult]
     rejections: list[Rejection]
     warnings: list[str]
@@ -682,7 +689,8 @@ def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _
               keep: np.ndarray, fit: _Fit, st: _Stats, rejections: list[Rejection],
               rejected_w: dict[int, np.ndarray], warnings: list[str], iterations: int) -> CalibrationResult:
     s02 = st.cost / st.dof if st.dof > 0 else float("nan")
-    cov_int = s02 * st.q_gg
+    factor = max(s02, 1.0) if options.covariance_factor == "conservative" else s02
+    cov_int = factor * st.q_gg
     scale = np.outer(_TO_REPORTED, _TO_REPORTED)
     cov = cov_int * scale
     stds = np.sqrt(np.maximum(np.diag(cov), 0.0))
@@ -710,7 +718,7 @@ def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _
             el = math.degrees(fit.u[k, 2])
             results.append(ObservationResult(
                 o.frame, o.target, o.range_m, o.azimuth_deg, np.asarray(o.xyz_m, float), el,
-                math.degrees(st.el_std[k] * math.sqrt(max(s02, 0.0))), float(st.v_r[k]),
+                math.degrees(st.el_std[k] * math.sqrt(max(factor, 0.0))), float(st.v_r[k]),
                 math.degrees(st.v_a[k]), st.v_xyz[k].copy(), st.w[k].copy(), st.redundancy[k].copy(),
                 bool(abs(el) <= half_ap_deg + 1e-9), bool(fit.fixed_el[k])))
         else:
@@ -724,7 +732,8 @@ def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _
                    for j, name in enumerate(("omega", "phi", "kappa"))}
     result = CalibrationResult(
         parameters=params, stds=stds, covariance=cov, correlation=corr, variance_factor=s02, dof=st.dof,
-        chi2=st.cost, chi2_bounds=(lo, hi), chi2_test_passed=passed, observations=results,
+        chi2=st.cost, chi2_bounds=(lo, hi), chi2_test_passed=passed, covariance_factor=float(factor),
+        observations=results,
         rejections=rejections, warnings=[], convention=observations.convention, options=options,
         iterations=iterations, converged=fit.converged, elevation_correlation=el_corr_max,
         observation_set=observations, notes=list(observations.notes))

@@ -86,10 +86,10 @@ def station_poses(rng: np.random.Generator, n_views: int, layout: str, world: Po
             dist = rng.uniform(1.1, 1.5)
             yaw_off = rng.uniform(-10, 10)
         elif layout == "spread":
-            # pitch stratified over the views (tilt), height and distance free (height, range)
+            # pitch stratified over the views (tilt), distance free (range), the height chosen below
             frac = (k + rng.uniform()) / n_views if tries < 20000 else rng.uniform()
             pitch = -15.0 + 30.0 * frac
-            height = rng.uniform(0.35, 0.95)
+            height = 0.6
             dist = rng.uniform(0.5, 1.9)
             yaw_off = rng.choice([-1.0, 1.0]) * rng.uniform(0, 35)  # the cluster across the fan
         else:
@@ -107,6 +107,19 @@ def station_poses(rng: np.random.Generator, n_views: int, layout: str, world: Po
         pos = np.array([xy[0], xy[1], height]) - c2w.translation
         b2w = Transform(r, pos)
         c2w = b2w @ rig.camera_to_body
+        if layout == "spread":
+            # choose the height that puts the cluster high (even views) or low (odd views) in the
+            # beam: boresight depression (tilt - pitch) minus the cluster's depression = its elevation
+            s2w = c2w @ rig.sonar_to_camera
+            boresight = s2w.apply_vector(np.array([0.0, 1.0, 0.0]))
+            depression = math.degrees(math.asin(-boresight[2]))
+            target_el = (1.0 if k % 2 == 0 else -1.0) * rng.uniform(2.5, 5.5)
+            d_s = float(np.linalg.norm(centre - s2w.translation[:2]))
+            z_s = float(tops[:, 2].mean()) + d_s * math.tan(math.radians(depression - target_el))
+            b2w = Transform(r, pos + np.array([0.0, 0.0, z_s - s2w.translation[2]]))
+            c2w = b2w @ rig.camera_to_body
+            if c2w.translation[2] < 0.25:
+                continue
         if c2w.translation[2] > world.water_surface_z_m - 0.1:
             continue
         s2w = c2w @ rig.sonar_to_camera
@@ -114,6 +127,10 @@ def station_poses(rng: np.random.Generator, n_views: int, layout: str, world: Po
             continue
         if _visible(c2w.inverse(), s2w.inverse(), tops, rig, range_m, M750D_LF.horizontal_aperture_deg,
                     vertical_aperture_deg, 1.0):
+            if layout == "spread" and tries < 20000:
+                el = np.degrees(sonar_to_polar(s2w.inverse().apply(tops))[2]).mean()
+                if (el < 2.0) if k % 2 == 0 else (el > -2.0):
+                    continue
             poses.append(c2w)
             tries = 0
     return poses

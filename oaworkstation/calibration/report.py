@@ -234,6 +234,9 @@ def summary_lines(result: CalibrationResult) -> list[str]:
         f"[{lo:.2f}, {hi:.2f}]: {'passed' if result.chi2_test_passed else 'FAILED'}",
         "max |correlation| of a rotation angle with an elevation: "
         + ", ".join(f"{k} {v:.2f}" for k, v in result.elevation_correlation.items()),
+        f"covariance = {result.covariance_factor:.3f} (J'PJ)^-1: "
+        + ("max(s0^2, 1), a fit better than the a-priori sigmas does not shrink the stds"
+           if result.options.covariance_factor == "conservative" else "s0^2 (a posteriori)"),
         f"converged: {result.converged} ({result.iterations} iterations)",
     ]
 
@@ -278,7 +281,7 @@ th{{background:#eee}} tr.rej td{{color:#b00;background:#fee}} img{{max-width:100
 <table><tr><th>parameter</th><th>unit</th><th>value</th><th>std</th><th>paper value</th><th>paper std</th></tr>
 {rows}</table>
 <p><small>{e(paper_note)}. X_C = lambda R(omega, phi, kappa) P_S(rho, alpha, delta) + T,
-R = Rx(omega) Ry(phi) Rz(kappa); stds = sqrt(diag(s0^2 (J^T P J)^-1)). The aperture bound on the
+R = Rx(omega) Ry(phi) Rz(kappa); stds = sqrt(diag(f (J^T P J)^-1)), f as below. The aperture bound on the
 elevations is not used to shrink the stds.</small></p>
 <h2>Adjustment</h2><ul>{''.join(f'<li>{e(s)}</li>' for s in summary_lines(result))}</ul>
 <h2>Warnings</h2><ul class="warn">{warn}</ul>

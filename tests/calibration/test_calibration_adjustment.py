@@ -65,7 +65,7 @@ def test_noise_free_replica_recovers_the_truth_exactly():
 
 def test_optimum_and_statistics_match_a_dense_independent_computation():
     rep = make_replica(11, 4)
-    opt = CalibrationOptions(bound_elevations=False, reject_outliers=False)
+    opt = CalibrationOptions(bound_elevations=False, reject_outliers=False, covariance_factor="aposteriori")
     res = solve(rep.observations, opt)
     z, jac, l_obs, sig = _dense(res, rep.observations, opt)
     n = len(rep.observations)
@@ -221,3 +221,13 @@ def test_chi_square_test_detects_wrong_sigmas():
                                                        sigma_xyz_m=0.0008, reject_outliers=False))
     assert not tight.chi2_test_passed and tight.variance_factor > 3
     assert any("variance factor test failed" in w for w in tight.warnings)
+
+
+def test_conservative_covariance_factor():
+    rep = make_replica(12, 4, sigma_range_m=0.001, sigma_azimuth_deg=0.075, sigma_xyz_m=0.00075)
+    cons = solve(rep.observations)  # a-priori sigmas 4x too pessimistic: s0^2 ~ 1/16
+    post = solve(rep.observations, CalibrationOptions(covariance_factor="aposteriori"))
+    assert cons.variance_factor < 0.2 and cons.covariance_factor == 1.0
+    assert post.covariance_factor == pytest.approx(post.variance_factor)
+    assert np.allclose(post.stds, cons.stds * math.sqrt(post.variance_factor), rtol=1e-6)
+    assert np.allclose(post.parameters, cons.parameters)
