@@ -25,7 +25,9 @@ alternating elevations and similarity, from several elevation guesses; a
 user-supplied start (any rotation) is tried as well and the lowest cost wins.
 
 Statistics: s0^2 = v^T P v / r with its chi-square test, the covariance
-s0^2 (J^T P J)^-1 of the parameters (the 7 x 7 block of the full inverse),
+f (J^T P J)^-1 of the parameters (the 7 x 7 block of the full inverse; f = s0^2,
+or by default max(s0^2, 1) so that a fit better than the a-priori sigmas does not
+shrink the stds; the aperture bound is not used to shrink them either),
 standard deviations and the correlation matrix, residuals of every observed
 quantity, redundancy numbers (diag Q_vv P), Baarda's w-test with iterative
 rejection of the worst observation while it fails, the correlation of each
