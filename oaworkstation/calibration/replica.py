@@ -182,7 +182,7 @@ def make_replica(seed: int, n_views: int = 4, layout: str = "paper", *, sigma_ra
                    gross_error_component if gross_error_sigmas else None)
 
 
-def make_large_replica(seed: int, n_observations: int, n_stations: int = 100, *, sigma_range_m: float = 0.004,
+def make_large_replica(seed: int, n_observations: int, n_stations: int = 40, *, sigma_range_m: float = 0.004,
                        sigma_azimuth_deg: float = 0.3, sigma_xyz_m: float = 0.003) -> Replica:
     """Many observations cheaply: n_stations spread stations, each revisited with fresh noise.
 
