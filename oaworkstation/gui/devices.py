@@ -48,6 +48,15 @@ def _die_with_parent() -> None:
         pass
 
 
+def _udp_port(connection: str, default: int = 14550) -> int:
+    """The port of a pymavlink 'udpin:HOST:PORT' / 'udpout:HOST:PORT' string (the simulated
+    vehicle sends to where the ground station listens)."""
+    try:
+        return int(connection.rsplit(":", 1)[1])
+    except (IndexError, ValueError):
+        return default
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
     """A currently free loopback port (for UDP twins that cannot bind port 0 themselves)."""
     with socket.socket(socket.AF_INET, kind) as s:
@@ -625,7 +634,7 @@ class SimulatedPool:
     def start_vehicle(self) -> str:
         SimulatedArduSub = _import("oaworkstation.sensors.mavlink.sim_vehicle", "SimulatedArduSub",
                                    "simulated vehicle")
-        port = free_port(socket.SOCK_DGRAM) if self.free_ports else 14550
+        port = free_port(socket.SOCK_DGRAM) if self.free_ports else _udp_port(self.settings["vehicle.connection"])
         self.vehicle_sim = SimulatedArduSub(scenario=self.make_scenario(), out=f"udpout:127.0.0.1:{port}")
         self.vehicle_sim.start()
         self.vehicle_connection = f"udpin:127.0.0.1:{port}"

@@ -196,10 +196,12 @@ def test_record_10_s_and_read_the_session_back(live, qtbot):
     assert live.session_bar.duration_s == pytest.approx(10.0, abs=1.5)
     bar = live.session_bar
     bar.speed.setCurrentText("4x")
+    t0 = time.monotonic()
     bar.play_button.setChecked(True)  # play at 4x: the timeline advances about 4 s per second
     qtbot.wait(1000)
+    elapsed = time.monotonic() - t0
     t_played = bar.slider.value() / 1000 * bar.duration_s
-    assert 1.5 < t_played < 8.0, t_played
+    assert 0.5 * 4 * elapsed < t_played <= min(1.5 * 4 * elapsed + 0.5, bar.duration_s), (t_played, elapsed)
     bar.play_button.setChecked(False)  # pause: the position holds
     qtbot.wait(300)
     held = bar.slider.value()

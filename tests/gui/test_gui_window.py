@@ -257,3 +257,23 @@ def test_low_disk_warning_and_display_rate(qtbot, tmp_path):
     win._slow_tick()
     assert not win.recording.status.low_disk and "LOW DISK" not in win.session_bar.disk.text()
     win.shutdown()
+
+
+def test_oaw_screenshot_quit_after_exits_cleanly(tmp_path):
+    """`oaw --screenshot FILE --quit-after S` on the simulated pool: exit 0, a PNG, every thread
+    and child process stopped (no "QThread: Destroyed while thread is still running")."""
+    import os
+    import socket
+
+    from oaworkstation.gui.devices import free_port
+
+    shot = tmp_path / "shot.png"
+    env = dict(os.environ, QT_QPA_PLATFORM="offscreen", XDG_CONFIG_HOME=str(tmp_path / "cfg"))
+    cmd = [sys.executable, "-m", "oaworkstation", "--screenshot", str(shot), "--quit-after", "6",
+           "--set", f"sonar.port={free_port()}", "--set", f"sonar.status_port={free_port(socket.SOCK_DGRAM)}",
+           "--set", f"vehicle.connection=udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}",
+           "--set", f"recording.directory={tmp_path / 's'}"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert shot.read_bytes()[:4] == b"\x89PNG"
+    assert "Destroyed while thread" not in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]
