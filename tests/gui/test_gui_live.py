@@ -236,3 +236,27 @@ def test_vehicle_parameters_read_back_and_set_over_mavlink(live, qtbot):
     row = live.params.rows["ardusub.PILOT_THR_FILT"]
     wait_until(qtbot, lambda: row.status in ("confirmed", "error"), 8.0, "the vehicle's PARAM_VALUE")
     assert row.status == "confirmed" and row.device_value == pytest.approx(0.5), row.message
+
+
+def test_camera_setting_and_rectified_view(live, qtbot):
+    wait_until(qtbot, lambda: live.stereo_pane.frame is not None and live.stereo_pane.calibration is not None,
+               8.0, "stereo frames")
+    assert live.param_table.edit("camera.exposure_percent", "40")
+    live.param_table.send()
+    row = live.params.rows["camera.exposure_percent"]
+    wait_until(qtbot, lambda: row.status in ("confirmed", "error"), 8.0, "the camera's answer")
+    assert row.status == "confirmed" and row.device_value == 40, row.message
+    # frames taken after the change carry the new exposure in their metadata
+    wait_until(qtbot, lambda: (live.stereo_pane.frame.metadata.get("exposure") or {}).get("exposure_percent") == 40,
+               5.0, "a frame exposed with the new setting")
+    pane = live.stereo_pane
+    frame = pane.frame
+    pane.rectified.setChecked(True)
+    try:
+        left, right = pane._images(frame)
+        maps = pane.calibration.rectification_maps()
+        want_l, _ = maps.rectify(frame.left, frame.right)
+        assert np.array_equal(left, want_l[..., ::-1])  # what is shown is the rectified image (RGB)
+        assert not np.array_equal(left, frame.left[..., ::-1])
+    finally:
+        pane.rectified.setChecked(False)
