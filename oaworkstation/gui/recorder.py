@@ -2,7 +2,8 @@
 
 Sinks are called from the device threads: stereo frames go to the bounded
 JPEG+EXIF writer pool (which counts what it must drop), sonar messages are
-appended verbatim to the .oculus log, MAVLink packets to the tlog. ``stop``
+appended verbatim to the .oculus log; the vehicle link itself appends its raw
+MAVLink packets to the tlog writer (VehicleAdapter.set_tlog). ``stop``
 closes every writer, registers each sensor in the manifest, saves the marks
 and finishes the session, so a recording read back is a normal Session.
 """
@@ -145,19 +146,6 @@ class Recorder:
                 return
             self.counts["sonar"] += 1
             self._bytes += len(received.raw)
-
-    def sink_mavlink(self, raw: bytes, time_unix: float | None = None) -> None:
-        with self._lock:
-            if not self.active or self.tlog is None:
-                return
-            try:
-                self.tlog.write(raw, time_unix)
-            except Exception as exc:
-                self.drops["telemetry"] += 1
-                self.errors.append(f"telemetry: {exc}")
-                return
-            self.counts["telemetry"] += 1
-            self._bytes += len(raw) + 8
 
     # status -------------------------------------------------------------------
     def status(self) -> RecordingStatus:

@@ -11,23 +11,11 @@ geometry still in it aborts) and exits.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 
-
-def frustum_lines(camera_to_world: np.ndarray, size_m: float = 0.12, aspect: float = 16 / 9,
-                  fov_deg: float = 90.0) -> tuple[np.ndarray, np.ndarray]:
-    """A camera frustum (OpenCV camera: z forward) as line-set points and index pairs, world frame."""
-    half_w = size_m * math.tan(math.radians(fov_deg) / 2)
-    half_h = half_w / aspect
-    corners_camera = np.array([[0, 0, 0], [-half_w, -half_h, size_m], [half_w, -half_h, size_m],
-                               [half_w, half_h, size_m], [-half_w, half_h, size_m]], float)
-    m = np.asarray(camera_to_world, float)
-    corners_world = corners_camera @ m[:3, :3].T + m[:3, 3]
-    lines = np.array([[0, 1], [0, 2], [0, 3], [0, 4], [1, 2], [2, 3], [3, 4], [4, 1]])
-    return corners_world, lines
+from oaworkstation.gui.models import frustum_lines
 
 
 class SceneRenderer:
