@@ -34,9 +34,10 @@ class RenderWorker(QObject):
     unavailable = pyqtSignal(str)
     logMessage = pyqtSignal(str, str)
 
-    def __init__(self, width: int = 640, height: int = 480) -> None:
+    def __init__(self, width: int = 640, height: int = 480, python: str | None = None) -> None:
         super().__init__()
         self.size = (width, height)
+        self.python = python  # interpreter of the renderer process (default: this one)
         self.renderer = None  # truthy while the renderer process is up (tests check it is released)
         self.error = ""
         self._lock = threading.Lock()
@@ -61,7 +62,7 @@ class RenderWorker(QObject):
         proc = None
         try:
             proc = subprocess.Popen(
-                [sys.executable, "-c", "from oaworkstation.gui.render3d_proc import main; main()",
+                [self.python or sys.executable, "-c", "from oaworkstation.gui.render3d_proc import main; main()",
                  str(self.size[0]), str(self.size[1])],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
             conn = PipeConnection(proc.stdout, proc.stdin)

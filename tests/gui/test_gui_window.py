@@ -277,3 +277,25 @@ def test_oaw_screenshot_quit_after_exits_cleanly(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     assert shot.read_bytes()[:4] == b"\x89PNG"
     assert "Destroyed while thread" not in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]
+
+
+def test_3d_view_says_why_when_rendering_is_unavailable(qtbot, tmp_path):
+    from PyQt5.QtCore import QThread
+
+    from oaworkstation.gui.models import SceneModel
+    from oaworkstation.gui.viewer3d import RenderWorker, Viewer3DWidget
+
+    worker = RenderWorker(python=str(tmp_path / "no-python-here"))
+    view = Viewer3DWidget(SceneModel(), worker)
+    qtbot.addWidget(view)
+    thread = QThread()
+    worker.moveToThread(thread)
+    thread.started.connect(worker.start)
+    thread.start()
+    try:
+        wait_until(qtbot, lambda: view.worker is None, 10.0, "the unavailable message")
+        assert view.message.startswith("3D view not available:") and "no-python-here" in view.message
+        view.request_render()  # no crash, nothing to render with
+    finally:
+        thread.quit()
+        thread.wait(5000)
