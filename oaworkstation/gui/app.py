@@ -107,6 +107,10 @@ def run(args: argparse.Namespace) -> int:
     if config and not Path(config).is_file():
         print(f"oaw: error: --config {config}: no such file", file=sys.stderr)
         return 2
+    from oaworkstation.settings import default_settings_path
+
+    if not config and default_settings_path().is_file():
+        config = str(default_settings_path())  # what File > Save settings wrote last time
     try:
         settings = Settings.load(config, overrides)
     except SettingsError as exc:

@@ -78,6 +78,7 @@ class MainWindow(QMainWindow):
         self.scene = SceneModel()
         self.recording = RecordingModel()
         self.recorder = Recorder(settings)
+        self._restore_display_settings()
         self._unsub_settings = settings.subscribe(self._setting_changed)
 
         # panes
@@ -217,6 +218,21 @@ class MainWindow(QMainWindow):
             self.resize(1600, 1000)
         if state is not None:
             self.restoreState(state, LAYOUT_VERSION)
+
+    def _restore_display_settings(self) -> None:
+        """Display settings saved with the layout come back, unless the config or --set chose one."""
+        from oaworkstation.settings.schema import SettingsError, lookup
+
+        saved = self.qsettings.value("display")
+        if not isinstance(saved, dict):
+            return
+        for name, value in saved.items():
+            key = f"display.{name}"
+            try:
+                if self.settings[key] == lookup(key).default:
+                    self.settings.set(key, value, where="saved layout")
+            except SettingsError:
+                continue  # a setting of an older version: ignored
 
     def save_layout(self) -> None:
         self.qsettings.setValue("layout_version", LAYOUT_VERSION)

@@ -36,6 +36,7 @@ def test_layout_persists_between_runs(qtbot, tmp_path):
     win.show()
     win.resize(1500, 950)
     win.docks["log"].hide()
+    win.settings.set("display.sonar_colormap", "viridis")
     win.docks["sonar"].setFloating(True)
     assert "stereo" not in win.docks  # the stereo pair is the central pane
     qtbot.wait(50)
@@ -45,6 +46,7 @@ def test_layout_persists_between_runs(qtbot, tmp_path):
     again.show()
     qtbot.wait(50)
     try:
+        assert again.settings["display.sonar_colormap"] == "viridis"  # display settings persist too
         assert not again.docks["log"].isVisible()
         assert again.docks["sonar"].isFloating()
         assert again.docks["params"].isVisible()
