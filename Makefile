@@ -32,7 +32,7 @@ bench: install
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; QT_QPA_PLATFORM=offscreen $(PY) $$b || exit 1; done
 
 screenshot: install
-	xvfb-run -a -s "-screen 0 1600x1000x24" $(VENV)/bin/oaw --screenshot docs/screenshot.png --quit-after 8
+	xvfb-run -a -s "-screen 0 1600x1000x24" $(VENV)/bin/oaw --screenshot docs/images/workstation.png --quit-after 12
 
 clean:
 	rm -rf $(VENV) build *.egg-info
