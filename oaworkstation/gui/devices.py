@@ -476,21 +476,11 @@ class VehicleAdapter(DeviceAdapter):
         return dict(self.link.health()) if self.link is not None else {}
 
     def set_tlog(self, writer: Any) -> bool:
-        """Have the link append every raw packet it receives to ``writer`` (a TlogWriter), or stop.
-
-        Uses the link's public hook when it has one; otherwise its recorder slot
-        (the same writer the link uses for ``record=``).
-        """
+        """Have the link append every raw packet it receives to ``writer`` (a TlogWriter), or stop."""
         if self.link is None:
             return False
-        hook = getattr(self.link, "set_recorder", None)
-        if callable(hook):
-            hook(writer)
-            return True
-        if hasattr(self.link, "_recorder"):
-            self.link._recorder = writer
-            return True
-        return False
+        self.link.set_recorder(writer)
+        return True
 
     def read_back(self, timeout: float = 5.0) -> dict[str, Any]:
         if self.link is None:

@@ -219,3 +219,20 @@ def test_append_trims_a_cut_record(tmp_path):
     states = list(replay_states(reader))
     assert not reader.stats.truncated
     assert [s.time_boot_ms for s in states] == [0, 1, 2, 3, 4, 6]
+
+
+def test_set_recorder_appends_without_taking_ownership(tmp_path):
+    """The GUI's recorder hands the link a writer it owns: the link writes, never closes it."""
+    from oaworkstation.sensors.mavlink.link import VehicleLink
+    from oaworkstation.sensors.mavlink.tlog import TlogWriter
+
+    link = VehicleLink("udpin:127.0.0.1:0")
+    writer = TlogWriter(tmp_path / "t.tlog")
+    link.set_recorder(writer)
+    link._record(b"\xfd\x01", 1.5)
+    link.set_recorder(None)
+    link._record(b"\xfd\x02", 2.5)
+    writer.write(b"\xfd\x03", 3.5)  # still open: the link did not close it
+    writer.close()
+    data = (tmp_path / "t.tlog").read_bytes()
+    assert b"\xfd\x01" in data and b"\xfd\x02" not in data and b"\xfd\x03" in data

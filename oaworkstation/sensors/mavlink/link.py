@@ -103,6 +103,7 @@ class VehicleLink:
         self._decoder = StateDecoder(vehicle_system=vehicle_system)
         self._record_path = Path(record) if record is not None else None
         self._recorder: TlogWriter | None = None
+        self._owns_recorder = False  # True: opened by start_recording, so ours to close
         self._rec_lock = threading.Lock()
         self._conn: Any = None
         self._thread: threading.Thread | None = None
@@ -215,13 +216,27 @@ class VehicleLink:
         writer = TlogWriter(path, append=True)
         with self._rec_lock:
             old, self._recorder = self._recorder, writer
-        if old is not None:
+            owned, self._owns_recorder = self._owns_recorder, True
+        if old is not None and owned:
+            old.close()
+
+    def set_recorder(self, writer: TlogWriter | None) -> None:
+        """Append every packet to ``writer`` (owned and closed by the caller), or stop with None.
+
+        For a recorder that manages the session's files itself (the GUI's); a writer
+        started by :meth:`start_recording` is closed when replaced.
+        """
+        with self._rec_lock:
+            old, self._recorder = self._recorder, writer
+            owned, self._owns_recorder = self._owns_recorder, False
+        if old is not None and owned and old is not writer:
             old.close()
 
     def stop_recording(self) -> None:
         with self._rec_lock:
             old, self._recorder = self._recorder, None
-        if old is not None:
+            owned, self._owns_recorder = self._owns_recorder, False
+        if old is not None and owned:
             old.close()
 
     @property
