@@ -227,7 +227,12 @@ class SimulatedSonar:
             img = self._renderer.render(self.scenario.sonar_to_world(t), config)
         return img.samples(req.data_bits), np.asarray(img.bearings_deg), float(img.range_resolution_m)
 
-    def _next_ping(self, req: Requested) -> bytes:
+    def _next_ping(self) -> bytes:
+        """The next ping, rendered and echoed from one snapshot of the fire settings.
+
+        (Taking the settings once here, not when the pinger started waiting, keeps a
+        ping's header and image consistent across a settings change.)
+        """
         with self._lock:
             ping_id = self._ping_id
             self._ping_id += 1
@@ -238,6 +243,7 @@ class SimulatedSonar:
             sos_used = self._sos_used
             fire = self._fire
         uptime = now - self._t0
+        req = requested(fire) if fire is not None else None
         if self._replay_pings:
             src = self._replay_pings[self._replay_index % len(self._replay_pings)]
             self._replay_index += 1
@@ -361,7 +367,7 @@ class SimulatedSonar:
                 break
             next_t = max(next_t + 1.0 / rate, time.monotonic() - 1.0 / rate)
             try:
-                msg = self._next_ping(req)
+                msg = self._next_ping()
             except Exception:  # a rendering failure must not kill the device
                 log.exception("simulated sonar: ping generation failed")
                 self._stop.wait(0.5)
