@@ -19,6 +19,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from oaworkstation.gui.child_process import end_child_process
+
 
 class DeviceUnavailable(RuntimeError):
     """A device (or the package that drives it) is not available: the message says why."""
@@ -384,21 +386,7 @@ class ProcessCameraAdapter(DeviceAdapter):
     def stop(self) -> None:
         conn, proc, reader = self.conn, self.proc, self._reader
         self.conn = self.proc = self._reader = None
-        if conn is not None:
-            try:
-                conn.send(None)
-            except (OSError, ValueError):
-                pass
-        if proc is not None:
-            try:
-                proc.wait(10)
-            except Exception:
-                proc.kill()
-                proc.wait(5)
-        if reader is not None:
-            reader.join(5)
-        if conn is not None:
-            conn.close()
+        end_child_process(conn, proc, reader)
 
     def health(self) -> dict:
         with self._lock:

@@ -14,6 +14,7 @@ from typing import Any
 
 from PyQt5.QtCore import QObject, QTimer, pyqtSignal, pyqtSlot
 
+from oaworkstation.gui.child_process import end_child_process
 from oaworkstation.gui.models import LatestSlot
 
 
@@ -85,19 +86,7 @@ class CandidateWorker(QObject):
     def _stop_process(self) -> None:
         conn, proc = self._conn, self._proc
         self._conn = self._proc = None
-        if conn is not None:
-            try:
-                conn.send(None)
-            except (OSError, ValueError):
-                pass
-        if proc is not None:
-            try:
-                proc.wait(10)
-            except Exception:
-                proc.kill()
-                proc.wait(5)
-        if conn is not None:
-            conn.close()
+        end_child_process(conn, proc)
 
     @pyqtSlot()
     def stop(self) -> None:

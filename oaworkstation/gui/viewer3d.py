@@ -20,6 +20,7 @@ from PyQt5.QtCore import QObject, QPoint, QSize, Qt, pyqtSignal, pyqtSlot
 from PyQt5.QtGui import QImage, QPainter, QColor, QFont
 from PyQt5.QtWidgets import QWidget
 
+from oaworkstation.gui.child_process import end_child_process
 from oaworkstation.gui.models import OrbitCamera, SceneModel
 
 
@@ -112,19 +113,7 @@ class RenderWorker(QObject):
     def stop(self) -> None:
         conn, proc = self._conn, self._proc
         self._conn = self._proc = self.renderer = None
-        if conn is not None:
-            try:
-                conn.send(None)  # the process clears its scene, then exits
-            except OSError:
-                pass
-        if proc is not None:
-            try:
-                proc.wait(10)
-            except Exception:
-                proc.kill()
-                proc.wait(5)
-        if conn is not None:
-            conn.close()
+        end_child_process(conn, proc)  # the process clears its scene, then exits
 
 
 class Viewer3DWidget(QWidget):
