@@ -46,7 +46,7 @@ from scipy import stats as _stats
 from scipy.spatial.transform import Rotation
 
 from oaworkstation.calibration.observations import (
-    CONVENTION_TEXT, MIN_TARGETS, Id, ObservationError, ObservationSet,
+    CONVENTION_TEXT, MIN_TARGETS, Id, ObservationSet,
 )
 from oaworkstation.geometry.rotations import (
     OPENCV_FROM_PHOTOGRAMMETRIC, matrix_to_opk, opk_to_matrix, rot_x, rot_y, rot_z,

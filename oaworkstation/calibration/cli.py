@@ -23,6 +23,8 @@ import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 
+from oaworkstation.fileio import write_json_atomic
+
 CALIB_FILE = "opto_acoustic.json"
 
 
@@ -140,10 +142,7 @@ def write_calib_copy(result, source: str, directory: Path | None = None) -> Path
     data["source"] = source
     data["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
     path = directory / CALIB_FILE
-    part = path.with_name(path.name + ".part")
-    part.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-    os.replace(part, path)
-    return path
+    return write_json_atomic(path, data, indent=2, trailing_newline=True)
 
 
 def print_summary(result, out=None) -> None:

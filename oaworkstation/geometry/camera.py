@@ -6,7 +6,7 @@ integer coordinates (OpenCV's convention).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 

@@ -11,11 +11,9 @@ window after that time and exits 0.
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import sys
 from pathlib import Path
-from typing import Any
 
 from oaworkstation.gui.devices import CameraAdapter, SimulatedPool, SonarAdapter, VehicleAdapter
 
@@ -99,7 +97,6 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     started_at = time.monotonic()
-    from oaworkstation.cli import UsageError
     from oaworkstation.settings import Settings, SettingsError
 
     config = getattr(args, "config", None)

@@ -532,7 +532,6 @@ class SimulatedPool:
         """
         import json
         import subprocess
-        import sys
 
         proc = self.sonar_process
         if proc is None:
@@ -565,7 +564,6 @@ class SimulatedPool:
             return
         from oaworkstation.sim.scenario import DEFAULT_DURATION_S
         import subprocess
-        import sys
 
         s = self.settings
         if abs(s["sim.duration_s"] - DEFAULT_DURATION_S[s["sim.preset"]]) > 1e-9:

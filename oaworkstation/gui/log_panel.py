@@ -4,7 +4,6 @@ message) above the application log."""
 from __future__ import annotations
 
 import time
-from typing import Any
 
 from PyQt5.QtGui import QBrush, QColor
 from PyQt5.QtWidgets import QPlainTextEdit, QSplitter, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget

@@ -9,14 +9,12 @@ the threads and the simulated twins, then saves the layout.
 
 from __future__ import annotations
 
-import math
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PyQt5.QtCore import QObject, QSettings, QThread, QTimer, Qt, pyqtSignal
-from PyQt5.QtWidgets import QAction, QDockWidget, QLabel, QMainWindow, QMessageBox, QWidget
+from PyQt5.QtCore import QObject, QSettings, QTimer, Qt, pyqtSignal
+from PyQt5.QtWidgets import QAction, QDockWidget, QLabel, QMainWindow, QWidget
 
 from oaworkstation.gui.devices import SimulatedPool
 from oaworkstation.gui.hud import TelemetryHud

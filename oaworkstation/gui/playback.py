@@ -8,7 +8,6 @@ it passed (display is latest-frame anyway). Seeking jumps the clock.
 
 from __future__ import annotations
 
-import bisect
 import time
 from pathlib import Path
 from typing import Any

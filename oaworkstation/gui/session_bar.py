@@ -3,9 +3,8 @@ warning; playback of a recorded session with a timeline slider, play/pause, spee
 
 from __future__ import annotations
 
-from typing import Any
 
-from PyQt5.QtCore import Qt, pyqtSignal
+from PyQt5.QtCore import pyqtSignal
 from PyQt5.QtWidgets import QFileDialog, QWidget
 
 from oaworkstation.gui.models import RecordingModel, RecordingStatus

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pyqtgraph as pg
@@ -23,7 +23,7 @@ from PyQt5.QtWidgets import (QComboBox, QSizePolicy, QDoubleSpinBox, QHBoxLayout
                              QPushButton, QVBoxLayout, QWidget)
 
 from oaworkstation.gui.marks_logic import LiveMarks
-from oaworkstation.gui.models import RateMeter, sonar_lut, to_uint8
+from oaworkstation.gui.models import RateMeter, sonar_lut
 
 
 def fan_view_rect(mapper: Any) -> tuple[float, float, float, float]:

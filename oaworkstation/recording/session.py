@@ -16,13 +16,13 @@ pipelines: they read through :class:`Session`.
 from __future__ import annotations
 
 import json
-import os
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator
 
 from oaworkstation import __version__
+from oaworkstation.fileio import write_json_atomic
 from oaworkstation.sim.clock import SessionEpoch
 
 SESSION_SCHEMA_VERSION = 1
@@ -31,15 +31,6 @@ MANIFEST = "session.json"
 
 class SessionError(Exception):
     """A session folder that cannot be read or written; the message names the file."""
-
-
-def _atomic_write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".part")
-    with open(tmp, "w") as fh:
-        json.dump(data, fh, indent=1)
-        fh.flush()
-        os.fsync(fh.fileno())
-    tmp.replace(path)
 
 
 class SessionWriter:
@@ -80,7 +71,7 @@ class SessionWriter:
         self.save()
 
     def save(self) -> None:
-        _atomic_write_json(self.root / MANIFEST, self.manifest)
+        write_json_atomic(self.root / MANIFEST, self.manifest)
 
     def finish(self) -> None:
         self.manifest["finished"] = datetime.now(timezone.utc).isoformat()

@@ -31,8 +31,16 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from oaworkstation.recording.exif import (MetadataError, build_metadata, decode_jpeg, encode_jpeg,
-                                          parse_metadata, read_metadata, stamp_of)
+from oaworkstation.fileio import write_bytes_atomic, write_text_atomic
+from oaworkstation.recording.exif import (
+    MetadataError,
+    build_metadata,
+    decode_jpeg,
+    encode_jpeg,
+    parse_metadata,
+    read_metadata,
+    stamp_of,
+)
 from oaworkstation.recording.writer_pool import WriterPool
 from oaworkstation.sensors.zed.types import StereoFrame
 from oaworkstation.sim.clock import Stamp
@@ -49,13 +57,7 @@ def frame_file_name(frame_index: int) -> str:
 
 
 def _write_atomic(path: Path, data: bytes, fsync: bool) -> None:
-    tmp = path.with_name(path.name + ".part")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        if fsync:
-            fh.flush()
-            os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    write_bytes_atomic(path, data, fsync=fsync)
 
 
 def _index_line(frame_index: int, stamp: Stamp, left: str, right: str) -> str:
@@ -198,12 +200,7 @@ def write_index(path: Path, entries: list[StereoIndexEntry], stereo_dir: Path) -
     for e in sorted(entries, key=lambda e: e.frame_index):
         buf.write(_index_line(e.frame_index, e.stamp, e.left.relative_to(stereo_dir).as_posix(),
                               e.right.relative_to(stereo_dir).as_posix()))
-    tmp = path.with_name(path.name + ".part")
-    with open(tmp, "w") as fh:
-        fh.write(buf.getvalue())
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    write_text_atomic(path, buf.getvalue())
 
 
 def read_index(path: Path, stereo_dir: Path) -> tuple[list[StereoIndexEntry], list[str]]:
@@ -424,7 +421,10 @@ class StereoSessionReader:
     def calibration(self, resolution: str | None = None):
         """The session's StereoCalibration: stereo/calibration.json, else the factory
         SN<serial>.conf beside it (at the frames' resolution)."""
-        from oaworkstation.sensors.zed.calibration import CalibrationError, load_calibration
+        from oaworkstation.sensors.zed.calibration import (
+            CalibrationError,
+            load_calibration,
+        )
 
         if self.calibration_path.is_file():
             return load_calibration(self.calibration_path, resolution)
@@ -434,7 +434,10 @@ class StereoSessionReader:
         raise CalibrationError(f"{self.calibration_path}: missing, and no SN<serial>.conf in {self.dir}")
 
     def factory_calibration(self, resolution: str | None = None):
-        from oaworkstation.sensors.zed.calibration import CalibrationError, load_calibration
+        from oaworkstation.sensors.zed.calibration import (
+            CalibrationError,
+            load_calibration,
+        )
 
         confs = sorted(self.dir.glob("SN*.conf"))
         if not confs:

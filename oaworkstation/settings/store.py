@@ -12,6 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
+from oaworkstation.fileio import write_text_atomic
 from oaworkstation.settings.schema import SettingsError, lookup, schema
 
 
@@ -103,8 +104,4 @@ class Settings:
 
     def save(self, path: str | Path) -> None:
         """Write all values as JSON atomically (temp file, then rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".part")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True))
-        tmp.replace(path)
+        write_text_atomic(path, json.dumps(self.to_dict(), indent=2, sort_keys=True), make_parents=True)

@@ -8,13 +8,13 @@ is wall-clock time modulo the trajectory's duration.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from oaworkstation.fileio import write_json_atomic
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim import trajectory as traj
 from oaworkstation.sim.rig import Rig
@@ -106,7 +106,5 @@ class PoolScenario:
         """ground_truth/world.json and ground_truth/trajectory.csv (atomic writes)."""
         gt = Path(out_dir) / "ground_truth"
         gt.mkdir(parents=True, exist_ok=True)
-        tmp = gt / "world.json.part"
-        tmp.write_text(json.dumps(self.ground_truth_dict(resolution), indent=1))
-        tmp.replace(gt / "world.json")
+        write_json_atomic(gt / "world.json", self.ground_truth_dict(resolution))
         self.trajectory.write_camera_csv(gt / "trajectory.csv", self.rig.camera_to_body)

@@ -60,7 +60,14 @@ import numpy as np
 import scipy.ndimage as ndi
 import scipy.sparse as sp
 
-from oaworkstation.geometry.sonar import M750D_HF, M750D_LF, M750D_MODES, SonarMode, oculus_like_bearings
+from oaworkstation.fileio import write_bytes_atomic
+from oaworkstation.geometry.sonar import (
+    M750D_HF,
+    M750D_LF,
+    M750D_MODES,
+    SonarMode,
+    oculus_like_bearings,
+)
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.world import PoolWorld
 
@@ -808,10 +815,7 @@ def save_png(image: SonarImage, path: str | Path, fan: bool = False) -> Path:
     ok, buf = cv2.imencode(".png", pixels)
     if not ok:
         raise OSError(f"could not encode {path} as PNG")
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_bytes(buf.tobytes())
-    tmp.replace(path)
-    return path
+    return write_bytes_atomic(path, buf.tobytes())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 
 from oaworkstation.geometry.camera import project
-from oaworkstation.geometry.rotations import rot_x, rot_y, rot_z
 from oaworkstation.geometry.sonar import sonar_to_polar
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.rig import Rig

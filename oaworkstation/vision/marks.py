@@ -17,10 +17,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
+
+from oaworkstation.fileio import write_json_atomic
 
 MARKS_SCHEMA_VERSION = 1
 SENSORS = ("sonar", "left", "right")
@@ -315,13 +316,7 @@ class MarkSet:
 
     def save(self, path: str | Path) -> None:
         """Write atomically (.part then rename)."""
-        path = Path(path)
-        tmp = path.with_name(path.name + ".part")
-        with open(tmp, "w") as fh:
-            json.dump(self.to_dict(), fh, indent=1)
-            fh.flush()
-            os.fsync(fh.fileno())
-        tmp.replace(path)
+        write_json_atomic(path, self.to_dict())
 
     @classmethod
     def load(cls, path: str | Path) -> "MarkSet":

@@ -14,14 +14,13 @@ Stereo extrinsics follow OpenCV: x_right = R x_left + T.
 
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
+from oaworkstation.fileio import write_json_atomic
 from oaworkstation.geometry.camera import CameraIntrinsics
 
 BOARD_KINDS = ("chessboard", "charuco", "coded")
@@ -313,7 +312,10 @@ class StereoCalibrationResult:
 
     def to_dict(self) -> dict[str, Any]:
         """The format `oaw zed info` prints, plus the RMS figures, provenance and the frames."""
-        from oaworkstation.sensors.zed.calibration import CALIBRATION_FORMAT, CALIBRATION_SCHEMA_VERSION
+        from oaworkstation.sensors.zed.calibration import (
+            CALIBRATION_FORMAT,
+            CALIBRATION_SCHEMA_VERSION,
+        )
 
         w, h = self.image_size
 
@@ -343,13 +345,7 @@ class StereoCalibrationResult:
         return cls(cal.left, cal.right, np.asarray(cal.rotation, float), np.asarray(cal.translation_m, float))
 
     def save(self, path: str | Path) -> None:
-        path = Path(path)
-        tmp = path.with_name(path.name + ".part")
-        with open(tmp, "w") as fh:
-            json.dump(self.to_dict(), fh, indent=1)
-            fh.flush()
-            os.fsync(fh.fileno())
-        tmp.replace(path)
+        write_json_atomic(path, self.to_dict())
 
 
 def calibrate_stereo(views: list[View], board: BoardSpec, image_size: tuple[int, int], *,

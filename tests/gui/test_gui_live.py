@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from PyQt5.QtCore import QPoint, QPointF, Qt
+from PyQt5.QtCore import QPointF, Qt
 
 from oaworkstation.geometry.sonar import sonar_to_polar
 

@@ -1,8 +1,6 @@
 """Underwater stereo calibration: maths on projected corners, the CLI on warped board images."""
 
 import json
-import subprocess
-import sys
 
 import cv2
 import numpy as np

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import configparser
 import json
-import os
 import re
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
@@ -30,9 +29,14 @@ from typing import Any
 
 import numpy as np
 
+from oaworkstation.fileio import write_json_atomic, write_text_atomic
 from oaworkstation.geometry.camera import CameraIntrinsics
 from oaworkstation.geometry.rotations import is_rotation
-from oaworkstation.sensors.zed.types import RESOLUTION_NAMES, resolution_from_size, resolution_size
+from oaworkstation.sensors.zed.types import (
+    RESOLUTION_NAMES,
+    resolution_from_size,
+    resolution_size,
+)
 
 CALIBRATION_FORMAT = "oaworkstation.stereo_calibration"
 CALIBRATION_SCHEMA_VERSION = 1
@@ -171,15 +175,7 @@ class StereoCalibration:
     # files -----------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
         """Write our JSON calibration file atomically (.part then rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".part")
-        with open(tmp, "w") as fh:
-            json.dump(self.to_dict(), fh, indent=1)
-            fh.flush()
-            os.fsync(fh.fileno())
-        tmp.replace(path)
-        return path
+        return write_json_atomic(path, self.to_dict(), make_parents=True)
 
     @classmethod
     def from_dict(cls, data: Any, source: str = "<dict>") -> "StereoCalibration":
@@ -355,12 +351,7 @@ def format_factory_conf(calibrations: dict[str, StereoCalibration], *, single_t:
 
 
 def write_factory_conf(path: str | Path, calibrations: dict[str, StereoCalibration], **kwargs: Any) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(format_factory_conf(calibrations, **kwargs))
-    tmp.replace(path)
-    return path
+    return write_text_atomic(path, format_factory_conf(calibrations, **kwargs), make_parents=True)
 
 
 # --------------------------------------------------------------------------- loading any file
