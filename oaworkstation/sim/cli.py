@@ -79,6 +79,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"simulate: {name} at {settings[rate_key]:g} Hz ...", file=sys.stderr, flush=True)
         recorder.record_simulated(scenario, session, rate_hz=settings[rate_key], clock=clock,
                                   seed=args.seed, resolution=args.resolution)
+    stereo = session.manifest["sensors"].get("stereo")
+    if stereo and "calibration" in stereo.get("files", {}):
+        # the calibration used: the rig's true in-water stereo calibration (as if Dataset 1 had been run)
+        session.manifest["calibration"] = {"stereo": stereo["files"]["calibration"],
+                                           "source": "simulated ground truth", "opto_acoustic": None}
     session.finish()
     summary = {"session": str(out), "preset": args.preset, "seed": args.seed, "duration_s": scenario.duration,
                "sensors": sorted(session.manifest["sensors"])}

@@ -122,3 +122,12 @@ def test_console_script_help_and_version():
     out = subprocess.run([sys.executable, "-m", "oaworkstation", "simulate", "--help"], capture_output=True,
                          text=True)
     assert out.returncode == 0 and "--preset" in out.stdout
+
+
+def test_simulated_session_names_its_calibration(tmp_path, capsys):
+    out = tmp_path / "sim"
+    assert main(["simulate", str(out), "--duration", "2", "--sensors", "stereo", "--stereo-rate", "2"]) == 0
+    s = Session(out)
+    cal = s.manifest["calibration"]
+    assert cal["stereo"] == "stereo/calibration.json" and (out / cal["stereo"]).is_file()
+    assert len(s.stereo()) == 4
