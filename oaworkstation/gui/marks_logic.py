@@ -127,9 +127,10 @@ def stereo_mark(frame: Any, left_px: tuple[float, float], calibration: Any, targ
                 snap_px: float = 20.0) -> tuple[Mark, Mark, np.ndarray, float]:
     """Left and right Marks of a click in the left image and its 3D point (left camera, m).
 
-    A click on a cylinder top snaps to it: the tops are found in both images and
-    matched (vision.cylinders: sub-pixel rim ellipses, epipolar and size checks,
-    triangulated with the disk-centre model), and the one under the click is taken.
+    A click on a cylinder top snaps to it: the top under the click is refined to
+    its sub-pixel rim ellipse and found in the right image near its epipolar line
+    (vision.cylinders.stereo_mark_pair: a local search, ~25 ms at VGA, so the UI
+    thread does not stall as a whole-image detection would), then triangulated.
     Elsewhere the click is matched along the epipolar line by correlation and
     triangulated as clicked. Returns (left, right, point, match score).
     """
@@ -138,22 +139,17 @@ def stereo_mark(frame: Any, left_px: tuple[float, float], calibration: Any, targ
     stamp = getattr(getattr(frame, "stamp", None), "monotonic_ns", None)
     idx = max(int(getattr(frame, "index", 0)), 0)
     try:
-        from oaworkstation.gui.processing import stereo_candidates
+        from oaworkstation.vision.cylinders import stereo_mark_pair
 
-        found = stereo_candidates(frame, calibration)
+        pair = stereo_mark_pair(frame.left, frame.right, tuple(left_px), calibration)
     except Exception:
-        found = []
-    best = None
-    for ml, mr, xyz in found:
-        d = math.hypot(ml.position[0] - left_px[0], ml.position[1] - left_px[1])
-        if d <= snap_px and (best is None or d < best[0]):
-            best = (d, ml, mr, xyz)
-    if best is not None:
-        _, cl, cr, xyz = best
-        ml = Mark(target=target, frame=idx, sensor="left", position=tuple(left_px), refined=cl.position,
+        pair = None
+    if pair is not None and math.hypot(pair[0].center[0] - left_px[0], pair[0].center[1] - left_px[1]) <= snap_px:
+        cl, cr, xyz = pair
+        ml = Mark(target=target, frame=idx, sensor="left", position=tuple(left_px), refined=cl.center,
                   source="clicked", stamp_ns=stamp)
-        mr = Mark(target=target, frame=idx, sensor="right", position=cr.position, refined=cr.position,
-                  source="clicked", score=cr.score, stamp_ns=stamp)
+        mr = Mark(target=target, frame=idx, sensor="right", position=cr.center, refined=cr.center,
+                  source="clicked", score=1.0, stamp_ns=stamp)
         return ml, mr, np.asarray(xyz, float), 1.0
     right_px, score = match_right(frame.left, frame.right, left_px, calibration)
     point = triangulate_stereo(np.array([left_px]), np.array([right_px]), calibration.left,

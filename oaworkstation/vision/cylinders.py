@@ -394,6 +394,28 @@ def stereo_mark_refinement(image: np.ndarray, pixel: tuple[float, float], search
     return refine_ellipse(cv2.GaussianBlur(gray, (0, 0), 0.5), (float(u), float(v)), search_px / 2)
 
 
+def _tops_in_epipolar_band(right_image: np.ndarray, left: Ellipse, calibration, min_depth_m: float = 0.3,
+                           ) -> list[Ellipse]:
+    """Cylinder tops of the right image near the left top's epipolar line, in full-image pixels.
+
+    The search window spans the rows the top can occupy (the ZED2 rows agree to a
+    few pixels before rectification) and the disparities of depths beyond
+    ``min_depth_m``: a click then costs a small patch, not a whole-image search
+    (~100 ms at VGA), which would stall the UI thread.
+    """
+    h, w = right_image.shape[:2]
+    u, v = left.center
+    half_rows = max(40.0, 1.2 * left.major_px)
+    max_disparity = calibration.left.fx * float(np.linalg.norm(calibration.translation_m)) / min_depth_m
+    u0, u1 = int(max(u - max_disparity - left.major_px, 0)), int(min(u + 2 * left.major_px + 10, w))
+    v0, v1 = int(max(v - half_rows, 0)), int(min(v + half_rows + 1, h))
+    if u1 - u0 < 8 or v1 - v0 < 8:
+        return []
+    found = detect_cylinder_tops(right_image[v0:v1, u0:u1])
+    return [Ellipse((e.center[0] + u0, e.center[1] + v0), e.major_px, e.minor_px, e.angle_deg, e.contrast, e.fill,
+                    e.sigma_px) for e in found]
+
+
 def stereo_mark_pair(left_image: np.ndarray, right_image: np.ndarray, click_left: tuple[float, float], calibration,
                      click_right: tuple[float, float] | None = None, *, diameter_m: float = CYLINDER_DIAMETER_M):
     """A stereo mark from a click in the left image (and optionally the right one).
@@ -410,7 +432,8 @@ def stereo_mark_pair(left_image: np.ndarray, right_image: np.ndarray, click_left
     if click_right is not None:
         right = stereo_mark_refinement(right_image, click_right)
     else:
-        matches = match_stereo([left], detect_cylinder_tops(right_image), calibration, diameter_m=diameter_m)
+        matches = match_stereo([left], _tops_in_epipolar_band(right_image, left, calibration), calibration,
+                               diameter_m=diameter_m)
         right = matches[0].right if matches else None
     if right is None:
         return None
