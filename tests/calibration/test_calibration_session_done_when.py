@@ -1,18 +1,18 @@
 """Issue 6 "Done when": `oaw simulate OUT --preset pool-calibration` then `oaw calibrate --session OUT --out R`
-gives estimates that contain the simulator's true sonar_to_camera within 3 sigma (@slow: minutes of rendering)."""
+gives estimates that contain the simulator's true sonar_to_camera within 3 sigma.
+
+In the default suite: it is the issue's acceptance line and takes about 30 s on two cores."""
 
 from __future__ import annotations
 
 import json
 
 import numpy as np
-import pytest
 
 from oaworkstation.cli import main
 from oaworkstation.sim.rig import Rig
 
 
-@pytest.mark.slow
 def test_simulated_session_calibrates_within_three_sigma(tmp_path, monkeypatch):
     monkeypatch.setenv("OAW_CALIB_DIR", str(tmp_path / "calib"))
     session, out = tmp_path / "sess", tmp_path / "R"
