@@ -208,7 +208,44 @@ class SonarAdapter(DeviceAdapter):
 CAMERA_KEYS = ("resolution", "fps", "exposure_percent", "gain_percent")
 
 
-class CameraAdapter(DeviceAdapter):
+class _CameraSettings(DeviceAdapter):
+    """Read-back and apply of the live camera settings, shared by both camera adapters."""
+
+    reopen_keys: tuple[str, ...] = ("resolution",)
+
+    def _is_open(self) -> bool:
+        raise NotImplementedError
+
+    def _reopen(self) -> None:
+        raise NotImplementedError
+
+    def _set(self, name: str, value: Any) -> None:
+        """Apply one setting; raise with the device's reason when it refuses."""
+        raise NotImplementedError
+
+    def read_back(self) -> dict[str, Any]:
+        info = self.info()
+        return {f"camera.{k}": info[k] for k in CAMERA_KEYS if k in info}
+
+    def apply(self, key: str, value: Any) -> ApplyResult:
+        section, _, name = key.partition(".")
+        if section != "camera" or name not in CAMERA_KEYS:
+            return False, f"{key}: not a live camera setting", None
+        if not self._is_open():
+            return False, f"{key}: the camera is not open", None
+        try:
+            if name in self.reopen_keys:
+                self.options[name] = value
+                self._reopen()
+            else:
+                self._set(name, value)
+        except Exception as exc:
+            return False, f"{key}: camera rejected {value!r}: {exc}", None
+        confirmed = self.info().get(name, value)
+        return True, f"camera confirmed {name} = {confirmed}", confirmed
+
+
+class CameraAdapter(_CameraSettings):
     """The ZED2 (or simulated / playback) camera with its capture thread."""
 
     name = "stereo"
@@ -272,34 +309,23 @@ class CameraAdapter(DeviceAdapter):
     def info(self) -> dict:
         return dict(self.camera.info()) if self.camera is not None else {}
 
-    def read_back(self) -> dict[str, Any]:
-        info = self.info()
-        return {f"camera.{k}": info[k] for k in CAMERA_KEYS if k in info}
+    reopen_keys = ("resolution", "fps")  # a mode change reopens the camera (the capture thread owns it)
 
-    def apply(self, key: str, value: Any) -> ApplyResult:
-        section, _, name = key.partition(".")
-        if section != "camera" or name not in CAMERA_KEYS:
-            return False, f"{key}: not a live camera setting", None
-        if self.camera is None:
-            return False, f"{key}: the camera is not open", None
-        try:
-            if name in ("resolution", "fps"):
-                # A mode change reopens the camera (the capture thread owns it).
-                self.options[name] = value
-                on_data = self._on_data
-                self.stop()
-                self._on_data = on_data
-                self._open()
-            else:
-                self.camera.set(**{name: value})
-        except Exception as exc:
-            return False, f"{key}: camera rejected {value!r}: {exc}", None
-        confirmed = self.info().get(name, value)
-        return True, f"camera confirmed {name} = {confirmed}", confirmed
+    def _is_open(self) -> bool:
+        return self.camera is not None
+
+    def _reopen(self) -> None:
+        on_data = self._on_data
+        self.stop()
+        self._on_data = on_data
+        self._open()
+
+    def _set(self, name: str, value: Any) -> None:
+        self.camera.set(**{name: value})
 
 
 # ---------------------------------------------------------------------------
-class ProcessCameraAdapter(DeviceAdapter):
+class ProcessCameraAdapter(_CameraSettings):
     """The simulated ZED2 running in its own process (gui/sim_camera_proc.py), frames over a pipe.
 
     Same surface as CameraAdapter; the frames arrive in this adapter's reader
@@ -411,30 +437,20 @@ class ProcessCameraAdapter(DeviceAdapter):
             pass
         return dict(self._info)
 
-    def read_back(self) -> dict[str, Any]:
-        info = self.info()
-        return {f"camera.{k}": info[k] for k in CAMERA_KEYS if k in info}
+    reopen_keys = ("resolution",)  # a mode change restarts the camera process
 
-    def apply(self, key: str, value: Any) -> ApplyResult:
-        section, _, name = key.partition(".")
-        if section != "camera" or name not in CAMERA_KEYS:
-            return False, f"{key}: not a live camera setting", None
-        if self.conn is None:
-            return False, f"{key}: the camera is not open", None
-        try:
-            if name == "resolution":  # a mode change restarts the camera
-                self.options[name] = value
-                on_data = self._on_data
-                self.stop()
-                self.start(on_data)
-            else:
-                _, ok, msg, applied = self._request(("set", {name: value}))
-                if not ok:
-                    return False, f"{key}: camera rejected {value!r}: {msg}", None
-        except Exception as exc:
-            return False, f"{key}: camera rejected {value!r}: {exc}", None
-        confirmed = self.info().get(name, value)
-        return True, f"camera confirmed {name} = {confirmed}", confirmed
+    def _is_open(self) -> bool:
+        return self.conn is not None
+
+    def _reopen(self) -> None:
+        on_data = self._on_data
+        self.stop()
+        self.start(on_data)
+
+    def _set(self, name: str, value: Any) -> None:
+        _, ok, msg, _applied = self._request(("set", {name: value}))
+        if not ok:
+            raise ValueError(msg)
 
 
 # ---------------------------------------------------------------------------
