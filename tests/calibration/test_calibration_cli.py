@@ -102,16 +102,13 @@ def test_usage_errors_exit_2(tmp_path, calib, capsys):
     assert not (tmp_path / "x").exists()
 
 
-def test_session_without_the_pipeline_is_a_clear_error(tmp_path, calib, capsys):
-    try:
-        import oaworkstation.vision.pipeline  # noqa: F401
-    except ImportError:
-        (tmp_path / "sess").mkdir()
-        assert main(["calibrate", "--session", str(tmp_path / "sess"), "--out", str(tmp_path / "o")]) == 2
-        assert "oaworkstation.vision.pipeline" in capsys.readouterr().err
-        assert not (tmp_path / "o").exists()
-    else:
-        pytest.skip("the vision pipeline exists; covered by its own session test")
+def test_session_that_is_not_a_session_is_a_clear_error(tmp_path, calib, capsys):
+    """--session on a folder without session.json: exit 2, the file named, nothing written."""
+    (tmp_path / "sess").mkdir()
+    assert main(["calibrate", "--session", str(tmp_path / "sess"), "--out", str(tmp_path / "o")]) == 2
+    assert "session.json" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+    assert not calib.exists() or not any(calib.iterdir())  # no calib/opto_acoustic.json either
 
 
 def test_report_draws_sonar_views(tmp_path):
