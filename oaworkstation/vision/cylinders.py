@@ -23,6 +23,7 @@ import numpy as np
 from oaworkstation.geometry.camera import CameraIntrinsics
 
 CYLINDER_DIAMETER_M = 0.090
+MATCH_MASK_SCALE = 1.25  # the correlation window of a top: its ellipse grown to take the rim in
 
 
 @dataclass(frozen=True)
@@ -437,6 +438,71 @@ def stereo_mark_pair(left_image: np.ndarray, right_image: np.ndarray, click_left
         right = matches[0].right if matches else None
     if right is None:
         return None
+    matched = correlate_in_right(left_image, right_image, left, right.center, right)
+    if matched is not None:
+        right = Ellipse(matched, right.major_px, right.minor_px, right.angle_deg, right.contrast, right.fill,
+                        right.sigma_px)
     xyz = triangulate_stereo(np.array([left.center]), np.array([right.center]), calibration.left, calibration.right,
                              calibration.rotation, calibration.translation_m)[0]
     return left, right, xyz
+
+
+def correlate_in_right(left_image: np.ndarray, right_image: np.ndarray, left: Ellipse,
+                       right_guess: tuple[float, float], right: Ellipse | None = None,
+                       search_px: int = 4) -> tuple[float, float] | None:
+    """Where the left top's centre lies in the right image, by correlating the whole top.
+
+    Two independent ellipse fits each carry their own error (a far, oblique top is
+    ~25 x 8 px, and one pixel of disparity is ~5 cm of depth at 1.4 m); the patch
+    of the top and its rim, matched against the right image near the right fit,
+    measures the disparity of the left centre itself, to about a tenth of a pixel.
+    The window is the left ellipse with the larger axes of the two fits (a fit
+    whose low-contrast end was cut short would leave that end out of the match),
+    unless the right fit is far larger (it took in a neighbour).
+    Returns None when the patch leaves either image or the peak is weak.
+    """
+    import cv2
+
+    gl = _gray(left_image).astype(np.float32)
+    gr = _gray(right_image).astype(np.float32)
+    h, w = gl.shape
+    major, minor = left.major_px, left.minor_px
+    if right is not None:
+        # a right fit much larger than the left one took in a neighbour: its centre is
+        # uncertain by about half the excess, so search that much wider instead
+        search_px += int(np.ceil(0.5 * abs(right.major_px - left.major_px)))
+        if right.major_px <= 1.3 * left.major_px:
+            major, minor = max(major, right.major_px), max(minor, right.minor_px)
+    hx = int(np.clip(np.ceil(0.5 * MATCH_MASK_SCALE * major) + 3, 6, 60))
+    hy = int(np.clip(np.ceil(0.5 * MATCH_MASK_SCALE * max(minor, major * abs(np.sin(np.radians(left.angle_deg)))))
+                     + 3, 6, 60))
+    ul, vl = left.center
+    ui, vi = int(round(ul)), int(round(vl))
+    ur, vr = int(round(right_guess[0])), int(round(right_guess[1]))
+    if not (hx <= ui < w - hx and hy <= vi < h - hy):
+        return None
+    x0, x1 = ur - hx - search_px, ur + hx + search_px + 1
+    y0, y1 = vr - hy - search_px, vr + hy + search_px + 1
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        return None
+    templ = gl[vi - hy:vi + hy + 1, ui - hx:ui + hx + 1]
+    # only the top and its rim: the plate around it lies at other depths (farther above an
+    # oblique top, nearer below), and its different disparity would bias the match
+    mask = np.zeros_like(templ)
+    box = ((hx + ul - ui, hy + vl - vi),
+           (max(major * MATCH_MASK_SCALE, 4.0), max(minor * MATCH_MASK_SCALE, 4.0)), left.angle_deg)
+    cv2.ellipse(mask, box, 1.0, -1)
+    res = cv2.matchTemplate(gr[y0:y1, x0:x1], templ, cv2.TM_CCOEFF_NORMED, mask=mask)
+    res = np.nan_to_num(res, nan=-1.0, posinf=-1.0, neginf=-1.0)
+    _, score, _, (x, y) = cv2.minMaxLoc(res)
+    if score < 0.6 or not (0 < x < res.shape[1] - 1 and 0 < y < res.shape[0] - 1):
+        return None
+
+    def peak(a: float, b: float, c: float) -> float:
+        den = a - 2 * b + c
+        return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < 0 else 0.0
+
+    dx = peak(res[y, x - 1], res[y, x], res[y, x + 1])
+    dy = peak(res[y - 1, x], res[y, x], res[y + 1, x])
+    # template origin (x0 + x, y0 + y) holds the left pixel (ui - hx, vi - hy)
+    return (x0 + x + dx + hx + (ul - ui), y0 + y + dy + hy + (vl - vi))

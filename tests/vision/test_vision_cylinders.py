@@ -90,3 +90,27 @@ def test_stereo_mark_from_one_click(frames):
     assert np.hypot(*(np.array(ell_l.center) - truth)) < 1.0
     assert np.linalg.norm(xyz - c2w.inverse().apply(top)) < 0.03  # one stereo view at ~1.3 m
     assert stereo_mark_pair(left, right, (5.0, 5.0), cal) is None
+
+
+def test_stereo_mark_depth_at_the_far_oblique_station():
+    """Station 5 sees the tops at 1.15-1.42 m and ~25 x 8 px: one pixel of disparity is ~5 cm
+    of depth there. Two independent ellipse fits gave up to 10 cm; the disparity of the whole
+    top by masked correlation must keep every click within 3 cm over several noisy frames."""
+    from oaworkstation.vision.cylinders import stereo_mark_pair
+
+    sc = PoolScenario.from_preset("pool-calibration", seed=0, duration_s=60)
+    cal = calibration_from_rig(sc.rig, "VGA")
+    renderer = StereoRenderer(sc.world, sc.rig, "VGA", seed=0)
+    _, a, b = sc.trajectory.station_intervals()[5]
+    _, tops = sc.world.cylinder_array()
+    errs = []
+    for k, t in enumerate(np.linspace(a + 1.0, b - 0.5, 4)):
+        c2w = sc.camera_to_world(t)
+        left, right = renderer.render(c2w, frame_index=k)
+        for top in tops:
+            click = projected_disk_center(top, [0, 0, 1], 0.045, c2w.inverse(), cal.left)
+            got = stereo_mark_pair(left, right, tuple(click), cal)
+            if got is not None and np.hypot(*(np.array(got[0].center) - click)) < 20:
+                errs.append(np.linalg.norm(got[2] - c2w.inverse().apply(top)))
+    assert len(errs) >= 12, errs
+    assert max(errs) < 0.03, np.round(errs, 3)
