@@ -149,6 +149,25 @@ def test_listen_and_params_processes_with_sim_process(sim_process):
     assert len(params) == 887 and params["PILOT_SPEED_UP"] == 75
 
 
+def test_listen_joining_a_running_vehicle_starts_at_its_heartbeat(sim_process):
+    """The usual dive set-up: the vehicle already streams to udpin:14550-style port when
+    `listen` starts; ATTITUDEs before the vehicle's first HEARTBEAT are not printed (they
+    would carry null mode/armed/type and cannot be told from another system's)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    sim_process(f"udpout:127.0.0.1:{port}")
+    time.sleep(1.3)  # join mid-stream, between two of the vehicle's 1 Hz heartbeats
+    r = _run(["vehicle", "listen", "--connect", f"udpin:127.0.0.1:{port}", "--count", "12", "--timeout", "15"])
+    assert r.returncode == 0, r.stderr
+    lines = [json.loads(x) for x in r.stdout.splitlines()]
+    assert len(lines) == 12
+    assert all(d["mode"] == "MANUAL" and d["vehicle_type"] == "submarine" and d["armed"] is not None
+               for d in lines), lines[0]
+
+
 def test_record_simulated_session(tmp_path):
     scenario = PoolScenario.from_preset("pool-calibration", duration_s=8.0)
     epoch = SessionEpoch(monotonic_ns=1_000_000_000, wall_ns=1_800_000_000_000_000_000)

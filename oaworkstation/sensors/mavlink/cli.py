@@ -37,7 +37,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     li = vsub.add_parser("listen", help="print the vehicle state as JSON lines, one per ATTITUDE",
                          description="Print one JSON line per vehicle ATTITUDE with time_unix, mode, armed, "
                                      "vehicle_type, roll_deg, pitch_deg, yaw_deg, heading_deg, depth_m, "
-                                     "battery_v. Exits after --count lines or at the end of a .tlog.")
+                                     "battery_v. Exits after --count lines or at the end of a .tlog. "
+                                     "On a live link the lines start at the vehicle's first HEARTBEAT.")
     li.add_argument("--connect", default=DEFAULT_CONNECTION, metavar="CONNECTION",
                     help=f"pymavlink connection string or a .tlog file (default {DEFAULT_CONNECTION})")
     li.add_argument("--count", type=int, default=None, metavar="N", help="exit 0 after N lines")
@@ -155,6 +156,10 @@ def run_listen(args: argparse.Namespace) -> int:
                     print(f"vehicle listen: no vehicle ATTITUDE on {args.connect} for {args.timeout:g} s "
                           f"(link {link.health()['state']})", file=sys.stderr)
                     return 1
+                continue
+            if state.vehicle_type is None:
+                # joined mid-stream: until the vehicle's own HEARTBEAT the ATTITUDE cannot be told
+                # from another system's, and mode/armed/type would print as null
                 continue
             _print_state(state)
             n += 1
