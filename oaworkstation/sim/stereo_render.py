@@ -13,16 +13,23 @@ pixel. Everything in the scene except the cylinders is planar, so each plane is
 drawn as a homography from the cached undistorted pixel coordinates (the camera's
 OpenCV distortion is inverted once per resolution, sim/render_rays.py) to texel
 coordinates, sampled with one cv2.remap from a Gaussian pyramid packed in an atlas.
-Each pixel's pyramid level follows its texel footprint (no aliasing far away, exact
-geometry close by); the level is chosen stochastically between the two nearest
-with a fixed dither (seamless, one texture fetch), or blended exactly with
-``trilinear=True``. The cylinders are intersected analytically (ray-cylinder side
-and top disk) only in their projected bounding boxes, with 2 x 2 supersampled
-outlines. The tank floor, walls and water surface are smooth, so they are ray cast
-on a coarse grid and upsampled (the floor cut by an exact full-resolution mask).
+The plate's texel map is computed on a half-resolution grid and upsampled (it is
+smooth: the interpolation error stays below 0.02 px); boards use the full grid.
+Rendering is memory-bound, so full-resolution passes are kept few: the atlas is
+BGRA (remap's fast path) and stacked so that any level's coordinates are one
+per-pixel scale of the texel coordinates. Each pixel's pyramid level follows its
+texel footprint (no aliasing far away, exact geometry close by); the level is
+chosen stochastically between the two nearest with a fixed dither (seamless, one
+texture fetch), or blended exactly with ``trilinear=True``. The cylinders are
+intersected analytically (ray-cylinder side and top disk) only in their projected
+bounding boxes, with 2 x 2 supersampled outlines. The tank floor, walls and water
+surface are smooth, so they are ray cast on a coarse grid and upsampled (the floor
+cut by an exact full-resolution mask).
 The water (attenuation per colour channel, backscatter veil), vignetting and
 signal-dependent noise are applied with look-up tables on quantised range and
-intensity. The right eye renders on a worker thread.
+intensity; without boards the range comes from the coarse ray cast (a
+full-resolution range image exists only for boards' occlusion tests). The right
+eye renders on a worker thread.
 
 Frames: camera = OpenCV (x right, y down, z forward), left ZED2 camera; the right
 camera is at ``camera_to_world @ rig.right_from_left.inverse()``. World: plate
@@ -31,6 +38,7 @@ corner origin, plate top z = 0 (see sim/world.py).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -52,6 +60,7 @@ MAX_RANGE_M = 8.0  # range look-up tables span 0..MAX_RANGE_M in 256 steps (3.1 
 _ANISO = 0.35  # pyramid level = isotropic footprint + this x log2(1 / cos(incidence))
 _LOD_BIAS = -0.5  # mip-mapping over-blurs (the pyramid's Gaussian is wider than a pixel): sharpen
 _BG_STEP = 8  # floor, walls and surface are ray cast every _BG_STEP pixels
+_KERNEL3 = np.ones((3, 3), np.uint8)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -191,79 +200,92 @@ def build_pyramid(bgr: np.ndarray, min_size: int = 8, max_levels: int = 12) -> l
 class MipAtlas:
     """All pyramid levels of a texture packed in one image, so one cv2.remap samples any level.
 
-    Level l's texel (0, 0) sits at atlas pixel ``offsets[l]``; a level-0 texel
-    coordinate u maps to ``u * 2**-l + offsets[l]`` (cv2.pyrDown centres level-l texel
-    i on level-0 texel i * 2**l). Each level has a replicated border of ``PAD`` texels
-    so bilinear samples never bleed between levels.
+    The levels are stacked so that level l's texel (0, 0) sits at atlas pixel
+    ``2**-l * origin``: a level-0 texel coordinate u maps to ``2**-l * (u + origin)``
+    (cv2.pyrDown centres level-l texel i on level-0 texel i * 2**l). Callers work in
+    *shifted* texel coordinates u + origin (folded into their homography for free), so
+    the atlas coordinate of any level is a single per-pixel scale, with no per-level
+    offset to look up and add. Each level has a replicated border of ``PAD`` texels so
+    bilinear samples never bleed between levels. The price is unused space: about 2.3x
+    the level-0 texels of address space (35 MB for the VGA plate, whose pages np.zeros
+    commits only where levels are written).
     """
 
-    image: np.ndarray
-    offsets: np.ndarray  # (L, 2) float32 atlas position of each level's texel (0, 0)
+    image: np.ndarray  # (H, W, 4) uint8 BGRA (alpha unused)
+    origin: np.ndarray  # (2,) float32: level l's texel (0, 0) is at 2**-l * origin
     scales: np.ndarray  # (L,) float32 2**-l
 
     PAD = 2
+    MAX_LEVELS = 8  # level 7 (1/128 resolution) is coarser than any footprint in a pool
 
     @classmethod
     def build(cls, bgr: np.ndarray) -> "MipAtlas":
-        levels = build_pyramid(bgr)
-        pad = cls.PAD
+        # stored as BGRA: cv2.remap has a vectorised 4-channel path that samples faster than
+        # 3 channels, and this fetch dominates a plane's cost
+        levels = [cv2.cvtColor(lv, cv2.COLOR_BGR2BGRA if lv.ndim == 3 else cv2.COLOR_GRAY2BGRA)
+                  for lv in build_pyramid(bgr, max_levels=cls.MAX_LEVELS)]
+        pad, top = cls.PAD, len(levels) - 1
         h0, w0 = levels[0].shape[:2]
-        col_w = max(lv.shape[1] for lv in levels[1:]) + 2 * pad
-        col_h = sum(lv.shape[0] + 2 * pad for lv in levels[1:])
-        height = max(h0 + 2 * pad, col_h)
-        atlas = np.zeros((height, w0 + 2 * pad + col_w) + levels[0].shape[2:], np.uint8)
-        offsets = []
-        y = 0
+        # level l occupies rows [2**-l by - pad, 2**-l by + h_l + pad): level l + 1 ends above level
+        # l when by / 2**(l + 1) >= h_(l+1) + 2 pad; by and bx are multiples of 2**top so every
+        # level starts on a whole pixel
+        by = max([2 ** (i + 1) * (levels[i + 1].shape[0] + 2 * pad) for i in range(top)] + [h0 + 2 * pad])
+        by = -(-by // 2 ** top) * 2 ** top
+        bx = pad * 2 ** top
+        atlas = np.zeros((by + h0 + pad, bx + w0 + pad, 4), np.uint8)
         for i, lv in enumerate(levels):
+            x0, y0 = (bx >> i) - pad, (by >> i) - pad
             padded = cv2.copyMakeBorder(lv, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
-            if i == 0:
-                x0, y0 = 0, 0
-            else:
-                x0, y0 = w0 + 2 * pad, y
-                y += padded.shape[0]
             atlas[y0:y0 + padded.shape[0], x0:x0 + padded.shape[1]] = padded
-            offsets.append((x0 + pad, y0 + pad))
         if atlas.shape[1] >= 32767 or atlas.shape[0] >= 32767:
             raise ValueError(f"texture {bgr.shape[1]} x {bgr.shape[0]} is too large for cv2.remap")
-        n = len(levels)
-        return cls(np.ascontiguousarray(atlas), np.asarray(offsets, np.float32),
-                   (0.5 ** np.arange(n)).astype(np.float32))
+        return cls(atlas, np.array([bx, by], np.float32), (0.5 ** np.arange(len(levels))).astype(np.float32))
 
     @property
     def n_levels(self) -> int:
         return len(self.scales)
 
+    def shift(self) -> np.ndarray:
+        """3 x 3 matrix taking level-0 texel coordinates to the shifted ones callers pass in."""
+        return np.array([[1.0, 0.0, self.origin[0]], [0.0, 1.0, self.origin[1]], [0.0, 0.0, 1.0]])
+
     LEVEL_BIAS = 128  # index i of the biased tables means level clip(i - 128, 0, top)
 
-    def _tables(self, bias: int) -> tuple[np.ndarray, np.ndarray]:
-        """(scale, offset) look-up tables (1, 256, 2) float32 from a uint8 level index."""
+    def _scale_table(self, bias: int) -> np.ndarray:
+        """Look-up table (1, 256) float32: uint8 level index -> 2**-level."""
         key = f"_lut_cache_{bias}"
         cached = self.__dict__.get(key)
         if cached is None:
             lv = np.clip(np.arange(256) - bias, 0, self.n_levels - 1)
-            sc = np.repeat(self.scales[lv][:, None], 2, axis=1).reshape(1, 256, 2).astype(np.float32)
-            off = self.offsets[lv].reshape(1, 256, 2).astype(np.float32)
-            cached = (sc, off)
+            cached = self.scales[lv].reshape(1, 256).astype(np.float32)
             self.__dict__[key] = cached
         return cached
 
-    def coords(self, uv: np.ndarray, level8: np.ndarray, bias: int = 0) -> np.ndarray:
-        """Atlas coordinates (H, W, 2) float32 of level-0 texel coordinates at uint8 levels.
+    def coords(self, uvs: np.ndarray, level8: np.ndarray, bias: int = 0) -> np.ndarray:
+        """Atlas coordinates (H, W, 2) float32 of shifted texel coordinates at uint8 levels.
 
         With ``bias`` the index is level + bias and indices below the bias clamp to level 0
         (so a caller can fold the clamp of magnified pixels into the table).
         """
-        sc, off = self._tables(bias)
-        lv2 = cv2.merge([level8, level8])
-        return cv2.add(cv2.multiply(uv, cv2.LUT(lv2, sc)), cv2.LUT(lv2, off))
+        s = cv2.LUT(level8, self._scale_table(bias))
+        return cv2.multiply(uvs, cv2.merge([s, s]))
 
-    def sample_level_index(self, uv: np.ndarray, index8: np.ndarray) -> np.ndarray:
-        """Sample with a per-pixel biased level index (level + LEVEL_BIAS, uint8)."""
-        return cv2.remap(self.image, self.coords(uv, index8, self.LEVEL_BIAS), None, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE)
+    def _fetch(self, coords: np.ndarray) -> np.ndarray:
+        """Bilinear samples (H, W, 3) BGR at atlas coordinates.
 
-    def sample(self, uv: np.ndarray, lod: np.ndarray, dither: np.ndarray | None) -> np.ndarray:
-        """Sample at fractional pyramid level ``lod`` (float32, modified in place).
+        The float map is first turned into OpenCV's fixed-point form (1/32 texel, as remap
+        uses internally anyway): the fetch from a large, cache-cold atlas is then ~30 % faster.
+        """
+        m1, m2 = cv2.convertMaps(coords, None, cv2.CV_16SC2)
+        return cv2.cvtColor(cv2.remap(self.image, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE),
+                            cv2.COLOR_BGRA2BGR)
+
+    def sample_level_index(self, uvs: np.ndarray, index8: np.ndarray) -> np.ndarray:
+        """Sample shifted coordinates with a per-pixel biased level index (level + LEVEL_BIAS, uint8)."""
+        return self._fetch(self.coords(uvs, index8, self.LEVEL_BIAS))
+
+    def sample(self, uvs: np.ndarray, lod: np.ndarray, dither: np.ndarray | None) -> np.ndarray:
+        """Sample shifted coordinates at fractional pyramid level ``lod`` (float32, modified in place).
 
         With ``dither`` (a fixed uniform [0, 1) pattern) each pixel takes level
         floor(lod + dither): stochastic trilinear filtering with one remap and no seams
@@ -274,14 +296,12 @@ class MipAtlas:
         if dither is not None:
             lod += dither
             level8 = cv2.convertScaleAbs(lod, alpha=1.0, beta=-0.5)  # floor (lod >= 0)
-            return cv2.remap(self.image, self.coords(uv, level8), None, cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_REPLICATE)
+            return self._fetch(self.coords(uvs, level8))
         np.minimum(lod, self.n_levels - 1 - 1e-3, out=lod)
         lo = cv2.convertScaleAbs(lod, alpha=1.0, beta=-0.5)
         frac = lod - lo
-        a = cv2.remap(self.image, self.coords(uv, lo), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        b = cv2.remap(self.image, self.coords(uv, lo + 1), None, cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_REPLICATE)
+        a = self._fetch(self.coords(uvs, lo))
+        b = self._fetch(self.coords(uvs, lo + 1))
         return cv2.blendLinear(a, b, 1.0 - frac, frac)
 
 
@@ -330,6 +350,20 @@ class _EyeCache:
     vignette: np.ndarray  # (H, W, 3) uint8, 255 = no loss
     vignette_small: np.ndarray  # the same on the coarse grid (for the smooth water maps)
     bg_pts: np.ndarray  # (h, w, 3) float32 normalised rays every _BG_STEP pixels
+    half_pts: np.ndarray  # (H/2 + 2, W/2 + 2, 2) float32 normalised coordinates of the half grid
+    half_xn: np.ndarray
+    half_yn: np.ndarray
+
+    def upsample_half(self, a: np.ndarray) -> np.ndarray:
+        """A half-grid map bilinearly resampled at every pixel (a cropped view, (H, W, ...)).
+
+        Half-grid sample k sits at full-resolution coordinate 2 (k - 1) + 0.5, so a x2
+        cv2.resize puts full-resolution pixel x at output x + 2; the one-sample apron keeps
+        the borders interpolated rather than clamped (no half-pixel shift at the edges).
+        """
+        hh, hw = a.shape[:2]
+        h, w = self.xn.shape
+        return cv2.resize(a, (2 * hw, 2 * hh), interpolation=cv2.INTER_LINEAR)[2:2 + h, 2:2 + w]
 
 
 @lru_cache(maxsize=8)
@@ -356,7 +390,37 @@ def _eye_cache(intr: CameraIntrinsics, vignetting: float) -> _EyeCache:
     by = cv2.resize(yn, small, interpolation=cv2.INTER_AREA)
     bg = np.stack([bx, by, np.ones_like(bx)], axis=-1).astype(np.float32)
     vig_small = cv2.resize(vig, small, interpolation=cv2.INTER_AREA)
-    return _EyeCache(intr, pts, xn, yn, nrm, lod_base, lod_base + dither, vig, vig_small, bg)
+    # the half grid: plane texel maps are smooth (projective, times the gentle lens distortion),
+    # so they are computed at a quarter of the pixels and upsampled with < 0.02 px error
+    half = dataclasses.replace(intr, fx=intr.fx / 2, fy=intr.fy / 2, cx=(intr.cx - 0.5) / 2 + 1,
+                               cy=(intr.cy - 0.5) / 2 + 1, width=intr.width // 2 + 2,
+                               height=intr.height // 2 + 2)
+    hx64, hy64 = undistorted_pixel_grid(half)
+    hx, hy = hx64.astype(np.float32), hy64.astype(np.float32)
+    hpts = np.ascontiguousarray(np.stack([hx, hy], axis=-1))
+    return _EyeCache(intr, pts, xn, yn, nrm, lod_base, lod_base + dither, vig, vig_small, bg, hpts, hx, hy)
+
+
+@dataclass
+class _CoarseCast:
+    """One eye's rays every _BG_STEP pixels hit against the tank (world frame, float32)."""
+
+    rays: np.ndarray  # (h, w, 3) world directions with z_camera = 1
+    origin: np.ndarray  # (3,) camera centre
+    t: np.ndarray  # (h, w) ray parameter of the first hit (floor, wall or surface)
+    n_ray: np.ndarray  # (h, w) |ray|
+    on_wall: np.ndarray  # (h, w) bool
+    range_m: np.ndarray  # (h, w) range of the hit, clipped to MAX_RANGE_M
+
+
+def _plane_texels(pts: np.ndarray, hp: np.ndarray, inv_w: np.ndarray) -> np.ndarray:
+    """Texel coordinates (H, W, 2) float32 of normalised points through a plane homography.
+
+    ``inv_w`` is 1 / (third row of hp . (x, y, 1)), which the caller has anyway, so an affine
+    cv2.transform and one multiply do the work of cv2.perspectiveTransform, for less.
+    """
+    num = cv2.transform(pts, hp[:2])
+    return cv2.multiply(num, cv2.merge([inv_w, inv_w]))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -394,8 +458,12 @@ class StereoRenderer:
         self._plate: PlanarTexture = plate_texture_for(world, ppm)
         self._plate_atlas = atlas_of(self._plate.bgr)
         self._floor: PlanarTexture = floor_texture_for(world, FLOOR_PX_PER_M)
-        self._k_plate = _texel_matrix((self._plate.px_per_m,) * 2)
-        # the tank floor's extent in plate texel coordinates (both lie in the plane z = 0)
+        # plate metres -> the plate atlas's shifted texel coordinates (see MipAtlas)
+        self._k_plate = self._plate_atlas.shift() @ _texel_matrix((self._plate.px_per_m,) * 2)
+        ph, pw = self._plate.bgr.shape[:2]
+        ox, oy = (float(v) for v in self._plate_atlas.origin)
+        self._plate_in_texels = ((ox - 0.5, oy - 0.5), (ox + pw - 0.5, oy + ph - 0.5))
+        # the tank floor's extent in the same coordinates (both lie in the plane z = 0)
         lo = self._k_plate @ np.array([*world.tank_min_xy, 1.0])
         hi = self._k_plate @ np.array([*world.tank_max_xy, 1.0])
         self._tank_in_plate_texels = (tuple(lo[:2]), tuple(hi[:2]))
@@ -404,11 +472,15 @@ class StereoRenderer:
         self._cyl_corner_unit = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (0, 1)], float)
         self._frame = 0
         self._build_luts()
-        self._noise_bank: np.ndarray | None = None
+        self._noise_bank: tuple[np.ndarray, np.ndarray] | None = None
         if self.noise:
             n = self.image_size[0] * self.image_size[1] * 3
             bank = np.random.default_rng([self.seed, 55511]).standard_normal(n + n // 2 + 1, dtype=np.float32)
-            self._noise_bank = np.clip(np.round(bank * 16.0), -127, 127).astype(np.int16)
+            q = np.clip(np.round(bank * 16.0), -127, 127).astype(np.int16)
+            # the positive and negative halves as uint8 (one of them is 0 at each sample): the
+            # noise is then added and subtracted with saturating uint8 arithmetic, which OpenCV
+            # vectorises, instead of int16 products and a mixed-type add
+            self._noise_bank = (np.maximum(q, 0).astype(np.uint8), np.maximum(-q, 0).astype(np.uint8))
 
     # -- water look-up tables ---------------------------------------------------------------
     def _build_luts(self) -> None:
@@ -424,7 +496,7 @@ class StereoRenderer:
             b = np.zeros((256, 3))
         self._lut_b = np.clip(b + 0.5, 0, 255).astype(np.uint8).reshape(1, 256, 3)
         sig = np.sqrt(wm.read_noise_dn ** 2 + wm.shot_noise_dn2_per_dn * np.arange(256.0))
-        self._lut_sigma = np.clip(sig * 16.0 + 0.5, 0, 255).astype(np.int16)  # x16 fixed point
+        self._lut_sigma = np.clip(sig * 16.0 + 0.5, 0, 255).astype(np.uint8)  # x16 fixed point
 
     # -- public API ---------------------------------------------------------------------------
     def render(self, camera_to_world: Transform, extra_planes=(), motion=None, *,
@@ -509,11 +581,13 @@ class StereoRenderer:
                       log_wz: np.ndarray, hp: np.ndarray, plane_distance: float) -> np.ndarray:
         """Texture samples for rows r0:r1 at the pixels' pyramid levels.
 
-        The level follows the texel footprint: its area is |det hp| / wz**3 times the
-        pixel's area in normalised units, and _ANISO x log2(1 / cos(incidence)) leans
-        towards the major axis. ``log_wz`` is the natural log of wz over rows r0:r1.
-        Real-time path: level = floor(lod + dither), computed as a biased uint8 index
-        in one pass (the clamp of magnified pixels to level 0 lives in the atlas tables).
+        ``uv`` are the atlas's shifted texel coordinates and ``hp`` the homography giving
+        them (the shift does not change its determinant). The level follows the texel
+        footprint: its area is |det hp| / wz**3 times the pixel's area in normalised
+        units, and _ANISO x log2(1 / cos(incidence)) leans towards the major axis.
+        ``log_wz`` is the natural log of wz over rows r0:r1. Real-time path: level =
+        floor(lod + dither), computed as a biased uint8 index in one pass (the clamp of
+        magnified pixels to level 0 lives in the atlas tables).
         """
         c1 = (0.5 * np.log2(abs(np.linalg.det(hp))) - _ANISO * np.log2(max(plane_distance, 1e-3))
               + _LOD_BIAS)
@@ -531,35 +605,52 @@ class StereoRenderer:
         h, w = cache.xn.shape
         n_px = h * w
         world_to_camera = camera_to_world.inverse()
+        # a full-resolution range image is needed only for boards (occlusion tests and the exact
+        # water path at their edges); otherwise the water uses the coarse ray cast's range
+        exact = bool(planes)
+        coarse = self._coarse_cast(cache, camera_to_world)
         wr, wt = world_to_camera.rotation, world_to_camera.translation
         # bottom plane z = 0: normalised (xn, yn, 1) -> (x, y, 1) / depth
         g = np.column_stack([wr[:, 0], wr[:, 1], wt])
         if abs(np.linalg.det(g)) < 1e-12:
             # the camera centre lies in the bottom plane: the plane is seen edge-on (invisible)
-            return self._finish_eye(cache, camera_to_world, world_to_camera, planes,
-                                    *self._background(cache, camera_to_world, (w, h)))
+            img = self._background(cache, coarse, (w, h))
+            depth = cv2.resize(coarse.range_m, (w, h), interpolation=cv2.INTER_LINEAR) if exact else None
+            return self._finish_eye(cache, camera_to_world, world_to_camera, planes, img, depth, coarse)
         ginv = np.linalg.inv(g)
-        wz = cv2.addWeighted(cache.xn, float(ginv[2, 0]), cache.yn, float(ginv[2, 1]), float(ginv[2, 2]))
-        ahead = cv2.compare(wz, 1e-6, cv2.CMP_GT)
-        safe_wz = cv2.max(wz, 1e-6)
-        depth = cv2.divide(cache.nrm, safe_wz)
         hp = self._k_plate @ ginv
-        uv_plate = cv2.perspectiveTransform(cache.pts.reshape(-1, 1, 2), hp).reshape(h, w, 2)
-        ph, pw = self._plate.bgr.shape[:2]
-        on_plate = cv2.bitwise_and(cv2.inRange(uv_plate, (-0.5, -0.5), (pw - 0.5, ph - 0.5)), ahead)
+        # texel coordinates and the log of the camera depth on the half grid, upsampled
+        g0, g1, g2 = float(ginv[2, 0]), float(ginv[2, 1]), float(ginv[2, 2])
+        wz_half = cv2.addWeighted(cache.half_xn, g0, cache.half_yn, g1, g2)
+        safe_half = cv2.max(wz_half, 1e-6)
+        uv_half = _plane_texels(cache.half_pts, hp, cv2.divide(1.0, safe_half))
+        # samples behind the camera get texel coordinates far outside every rectangle: any pixel
+        # interpolating one (weight >= 1/16) falls outside too, so the masks below need no
+        # separate 'ahead' test and no pixel mixes both sides of the horizon
+        uv_half[wz_half <= 1e-6] = -1e7
+        uv_plate = cache.upsample_half(uv_half)
+        if exact:
+            inv_wz = cv2.divide(1.0, cv2.max(cv2.addWeighted(cache.xn, g0, cache.yn, g1, g2), 1e-6))
+        on_plate = cv2.inRange(uv_plate, *self._plate_in_texels)
         n_plate = cv2.countNonZero(on_plate)
-        img = None
+        img = depth = None
         if n_plate < n_px:
             lo, hi = self._tank_in_plate_texels
-            floor_ok = cv2.bitwise_and(cv2.inRange(uv_plate, lo, hi), ahead)
+            floor_ok = cv2.inRange(uv_plate, lo, hi)
             # walls, surface and the smooth tank floor at low resolution; exact range on the floor
-            img, bg_depth = self._background(cache, camera_to_world, (w, h),
-                                             floor_ok if cv2.countNonZero(floor_ok) > n_plate else None)
-            depth = cv2.copyTo(depth, floor_ok, bg_depth)
+            n_floor = cv2.countNonZero(floor_ok)  # the plate lies on the tank floor: n_floor >= n_plate
+            img = self._background(cache, coarse, (w, h), floor_ok if n_floor > n_plate else None,
+                                   walls=n_floor < n_px)
+            if exact:
+                depth = cv2.copyTo(cv2.multiply(cache.nrm, inv_wz), floor_ok,
+                                   cv2.resize(coarse.range_m, (w, h), interpolation=cv2.INTER_LINEAR))
+        elif exact:
+            depth = cv2.multiply(cache.nrm, inv_wz)
         if n_plate:
             r0, r1 = _row_band(on_plate, n_plate == n_px)
+            log_wz = cache.upsample_half(cv2.log(safe_half))
             plate_img = self._sample_plane(self._plate_atlas, cache, uv_plate[r0:r1], r0, r1,
-                                           cv2.log(safe_wz[r0:r1]), hp, abs(float(camera_to_world.translation[2])))
+                                           log_wz[r0:r1], hp, abs(float(camera_to_world.translation[2])))
             if img is None and r0 == 0 and r1 == h:
                 img = plate_img
             else:
@@ -568,13 +659,16 @@ class StereoRenderer:
                 cv2.copyTo(plate_img, on_plate[r0:r1], img[r0:r1])
         if img is None:  # nothing visible at all (cannot happen inside the closed tank)
             img = np.zeros((h, w, 3), np.uint8)
-        return self._finish_eye(cache, camera_to_world, world_to_camera, planes, img, depth)
+        return self._finish_eye(cache, camera_to_world, world_to_camera, planes, img, depth, coarse)
 
     def _finish_eye(self, cache: _EyeCache, camera_to_world: Transform, world_to_camera: Transform,
-                    planes, img: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """Cylinders and boards over the bottom and background, then the water and vignetting."""
+                    planes, img: np.ndarray, depth: np.ndarray | None, coarse: "_CoarseCast") -> np.ndarray:
+        """Cylinders and boards over the bottom and background, then the water and vignetting.
+
+        ``depth`` (full-resolution range) is given only when there are boards to draw.
+        """
         if self.world.cylinders:
-            self._draw_cylinders(cache, camera_to_world, img, depth)
+            self._draw_cylinders(cache, camera_to_world, img, depth, coarse.range_m)
         boards_seen = False
         for plane in planes:
             boards_seen |= self._draw_plane(cache, world_to_camera, plane, img, depth)
@@ -587,11 +681,10 @@ class StereoRenderer:
                 lit = cv2.add(lit, cv2.LUT(idx3, self._lut_b))
             return cv2.multiply(lit, cache.vignette, scale=1.0 / 255.0)
         # otherwise range is smooth (a cylinder stands only 2 cm proud of the plate): the
-        # transmission x vignetting and veil x vignetting maps are made on the coarse grid
-        h, w = depth.shape
-        small = cache.vignette_small.shape[1::-1]
-        idx3 = cv2.merge([cv2.convertScaleAbs(cv2.resize(depth, small, interpolation=cv2.INTER_AREA),
-                                              alpha=255.0 / MAX_RANGE_M)] * 3)
+        # transmission x vignetting and veil x vignetting maps are made on the coarse grid, from
+        # the coarse ray cast's range (cylinders folded into its block means) and upsampled
+        h, w = img.shape[:2]
+        idx3 = cv2.merge([cv2.convertScaleAbs(coarse.range_m, alpha=255.0 / MAX_RANGE_M)] * 3)
         gain = cv2.multiply(cv2.LUT(idx3, self._lut_t), cache.vignette_small, scale=1.0 / 255.0)
         out = cv2.multiply(img, cv2.resize(gain, (w, h), interpolation=cv2.INTER_LINEAR), scale=1.0 / 255.0)
         if self.backscatter:
@@ -599,12 +692,12 @@ class StereoRenderer:
             out = cv2.add(out, cv2.resize(veil, (w, h), interpolation=cv2.INTER_LINEAR))
         return out
 
-    def _background(self, cache: _EyeCache, camera_to_world: Transform, size: tuple[int, int],
-                    floor_mask: np.ndarray | None = None):
-        """Tank floor, walls and water surface, ray cast every _BG_STEP pixels and upsampled.
+    def _coarse_cast(self, cache: _EyeCache, camera_to_world: Transform) -> "_CoarseCast":
+        """Rays every _BG_STEP pixels against the tank floor, walls and water surface.
 
-        All three are smooth (the floor texture is pre-blurred), so a coarse grid
-        suffices; the plate, cylinders and boards are drawn over it at full resolution.
+        Their range also serves the smooth water model: the plate top and the tank floor
+        are both z = 0, so it is exact there (the cylinders add their own, see
+        _draw_cylinders).
         """
         world = self.world
         rays = cache.bg_pts @ camera_to_world.rotation.T.astype(np.float32)  # world directions (z_c = 1)
@@ -622,8 +715,46 @@ class StereoRenderer:
         on_wall = t_wall < tz
         t = np.minimum(t_wall, tz)
         n_ray = np.sqrt(dx * dx + dy * dy + dz * dz)
-        p = o + rays * t[..., None]
-        zc = np.clip(p[..., 2], 0.0, zs)
+        range_m = np.minimum(t * n_ray, np.float32(MAX_RANGE_M)).astype(np.float32)
+        return _CoarseCast(rays, o, t, n_ray, on_wall, range_m)
+
+    def _background(self, cache: _EyeCache, coarse: "_CoarseCast", size: tuple[int, int],
+                    floor_mask: np.ndarray | None = None, walls: bool = True) -> np.ndarray:
+        """Tank floor, walls and water surface from the coarse ray cast, upsampled.
+
+        All three are smooth (the floor texture is pre-blurred), so a coarse grid
+        suffices; the plate, cylinders and boards are drawn over it at full resolution.
+        ``walls=False`` (every pixel sees the floor or the plate) skips the walls and surface.
+        """
+        if not walls and floor_mask is not None:
+            return self._floor_layer(coarse, size)
+        img = self._walls_layer(coarse, size)
+        if floor_mask is not None:
+            # the floor as a separate layer, cut by the exact full-resolution mask (a crisp corner)
+            cv2.copyTo(self._floor_layer(coarse, size), floor_mask, img)
+        return img
+
+    def _floor_layer(self, coarse: "_CoarseCast", size: tuple[int, int]) -> np.ndarray:
+        """The tank floor texture seen along the coarse rays (beyond its edges: clamped), upsampled."""
+        rays, o = coarse.rays, coarse.origin
+        dz = rays[..., 2]
+        big = np.float32(1e9)
+        fl = self._floor
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            tf = np.where(dz < 0, -o[2] / dz, big)
+        pf = o[:2] + rays[..., :2] * np.minimum(tf, big)[..., None]
+        fuv = ((pf - np.asarray(fl.origin_world_xy, np.float32)) * np.float32(fl.px_per_m)
+               - np.float32(0.5)).astype(np.float32)
+        np.clip(fuv, -4.0, max(fl.bgr.shape[:2]) + 4.0, out=fuv)
+        floor = cv2.remap(fl.bgr, fuv, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return cv2.resize(floor, size, interpolation=cv2.INTER_LINEAR)
+
+    def _walls_layer(self, coarse: "_CoarseCast", size: tuple[int, int]) -> np.ndarray:
+        """Walls and the water surface along the coarse rays (the floor as plain liner), upsampled."""
+        rays, o, t, n_ray, on_wall = coarse.rays, coarse.origin, coarse.t, coarse.n_ray, coarse.on_wall
+        dz = rays[..., 2]
+        zs = np.float32(self.world.water_surface_z_m)
+        zc = np.clip(o[2] + rays[..., 2] * t, 0.0, zs)
         # walls: the pale liner, lit from above (brighter towards the surface), darker at the foot
         k_down = np.asarray(self.water.downwelling_per_m, np.float32)
         # downwelling light falls on a vertical wall at about 0.6 of its level on the floor; it is
@@ -639,29 +770,19 @@ class StereoRenderer:
                             np.array([150.0, 140.0, 110.0], np.float32))
             col = np.where(up[..., None], surf, col)
         small = np.clip(col, 0, 255).astype(np.uint8)
-        img = cv2.resize(small, size, interpolation=cv2.INTER_LINEAR)
-        dep = cv2.resize(np.minimum(t * n_ray, MAX_RANGE_M).astype(np.float32), size,
-                         interpolation=cv2.INTER_LINEAR)
-        if floor_mask is not None:
-            # the floor as a separate layer, cut by the exact full-resolution mask (a crisp corner)
-            fl = self._floor
-            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                tf = np.where(dz < 0, -o[2] / dz, big)
-            pf = o[:2] + rays[..., :2] * np.minimum(tf, big)[..., None]
-            fuv = ((pf - np.asarray(fl.origin_world_xy, np.float32)) * np.float32(fl.px_per_m)
-                   - np.float32(0.5)).astype(np.float32)
-            np.clip(fuv, -4.0, max(fl.bgr.shape[:2]) + 4.0, out=fuv)
-            floor = cv2.remap(fl.bgr, fuv, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            cv2.copyTo(cv2.resize(floor, size, interpolation=cv2.INTER_LINEAR), floor_mask, img)
-        return img, dep
+        return cv2.resize(small, size, interpolation=cv2.INTER_LINEAR)
 
     def _draw_cylinders(self, cache: _EyeCache, camera_to_world: Transform, img: np.ndarray,
-                        depth: np.ndarray) -> None:
+                        depth: np.ndarray | None, coarse_range: np.ndarray | None = None) -> None:
         """Analytic ray-cylinder intersection in each projected box, edges 2 x 2 supersampled.
 
         Pixel-centre rays of all boxes are intersected in one vectorised call; pixels
         at an outline (hit differs within 3 x 3) are then resampled with four sub-pixel
         rays each. Boxes are composited far to near so nearer cylinders cover farther ones.
+        The boxes are small (a few thousand pixels), so the cost is the number of numpy
+        calls rather than arithmetic: rays are float32 and each step is batched over boxes.
+        The cylinders' range goes into ``depth`` (full resolution, when given) and into the
+        block means of ``coarse_range`` (the _BG_STEP grid the smooth water model reads).
         """
         h, w = cache.xn.shape
         o = camera_to_world.translation
@@ -673,77 +794,96 @@ class StereoRenderer:
         pc = (corners - o) @ rot  # world -> camera
         ahead = (pc[:, 2] > 0.01).reshape(-1, 8)
         px = project(np.where(pc[:, 2:3] > 0.01, pc, np.array([0.0, 0.0, 1.0])), cache.intr).reshape(-1, 8, 2)
+        lo = np.floor(px.min(axis=1)).astype(int) - 2  # (N, 2) column, row
+        hi = np.ceil(px.max(axis=1)).astype(int) + 3
+        any_ahead, all_ahead = ahead.any(axis=1), ahead.all(axis=1)
         boxes = []
         for i in order:
-            if not ahead[i].any():
+            if not any_ahead[i]:
                 continue
-            if not ahead[i].all():
+            if not all_ahead[i]:
                 c0, r0, c1, r1 = 0, 0, w, h
             else:
-                c0 = max(0, int(np.floor(px[i, :, 0].min())) - 2); c1 = min(w, int(np.ceil(px[i, :, 0].max())) + 3)
-                r0 = max(0, int(np.floor(px[i, :, 1].min())) - 2); r1 = min(h, int(np.ceil(px[i, :, 1].max())) + 3)
+                c0, r0 = max(0, int(lo[i, 0])), max(0, int(lo[i, 1]))
+                c1, r1 = min(w, int(hi[i, 0])), min(h, int(hi[i, 1]))
             if c1 - c0 >= 3 and r1 - r0 >= 3:
-                boxes.append((r0, r1, c0, c1, cyls[i]))
+                boxes.append((r0, r1, c0, c1, i))
         if not boxes:
             return
+        rot_t = rot.T.astype(np.float32)
+        o32 = o.astype(np.float32)
+        cyl32 = cyls.astype(np.float32)
 
-        def cast(xs, ys, prm):
-            d = np.stack([rot[i, 0] * xs + rot[i, 1] * ys + rot[i, 2] for i in range(3)], axis=-1)
-            return _cylinder_hit(o, d, prm[:, :3], prm[:, 3], prm[:, 4])
+        def cast(xs: np.ndarray, ys: np.ndarray, which: np.ndarray):
+            d = np.stack([xs, ys, np.ones_like(xs)], axis=-1) @ rot_t  # world directions
+            prm = cyl32[which]
+            return _cylinder_hit(o32, d, prm[:, :3], prm[:, 3], prm[:, 4])
 
         # pass 1: pixel centres
-        xs = [cache.xn[r0:r1, c0:c1].ravel().astype(np.float64) for r0, r1, c0, c1, _ in boxes]
-        ys = [cache.yn[r0:r1, c0:c1].ravel().astype(np.float64) for r0, r1, c0, c1, _ in boxes]
-        prm = np.concatenate([np.broadcast_to(b[4], (x.size, 5)) for b, x in zip(boxes, xs)])
-        hit, rng, colour = cast(np.concatenate(xs), np.concatenate(ys), prm)
+        xs = [cache.xn[r0:r1, c0:c1].ravel() for r0, r1, c0, c1, _ in boxes]
+        ys = [cache.yn[r0:r1, c0:c1].ravel() for r0, r1, c0, c1, _ in boxes]
+        sizes = [x.size for x in xs]
+        hit, rng, colour = cast(np.concatenate(xs), np.concatenate(ys),
+                                np.repeat([b[4] for b in boxes], sizes))
         # pass 2: four sub-pixel rays at outline pixels (the box-centre Jacobian of the
         # normalised coordinates is exact enough over one pixel)
-        sub = np.array([[-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]])
-        kernel = np.ones((3, 3), np.uint8)
-        per_box, ex, ey, ep = [], [], [], []
+        sub = np.array([[-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]], np.float32)
+        kernel = _KERNEL3
+        per_box, ex, ey, ei = [], [], [], []
         start = 0
-        for (r0, r1, c0, c1, p) in boxes:
+        for (r0, r1, c0, c1, i), bxs, bys, n in zip(boxes, xs, ys, sizes):
             shape = (r1 - r0, c1 - c0)
-            n = shape[0] * shape[1]
             m8 = hit[start:start + n].reshape(shape).view(np.uint8)
             rr, cc = np.nonzero(cv2.dilate(m8, kernel) != cv2.erode(m8, kernel))
-            rm, cm = (r0 + r1) // 2, (c0 + c1) // 2
-            jx = (float(cache.xn[rm, cm + 1] - cache.xn[rm, cm]), float(cache.xn[rm + 1, cm] - cache.xn[rm, cm]))
-            jy = (float(cache.yn[rm, cm + 1] - cache.yn[rm, cm]), float(cache.yn[rm + 1, cm] - cache.yn[rm, cm]))
-            bx = xs[len(per_box)].reshape(shape)[rr, cc]
-            by = ys[len(per_box)].reshape(shape)[rr, cc]
-            for du, dv in sub:
-                ex.append(bx + (du * jx[0] + dv * jx[1]))
-                ey.append(by + (du * jy[0] + dv * jy[1]))
-            ep.append(np.broadcast_to(p, (4 * rr.size, 5)))
+            if rr.size:
+                rm, cm = (r0 + r1) // 2, (c0 + c1) // 2
+                xc, yc = cache.xn, cache.yn
+                jx = np.array([xc[rm, cm + 1] - xc[rm, cm], xc[rm + 1, cm] - xc[rm, cm]])
+                jy = np.array([yc[rm, cm + 1] - yc[rm, cm], yc[rm + 1, cm] - yc[rm, cm]])
+                flat = rr * shape[1] + cc
+                ex.append((bxs[flat][None, :] + (sub @ jx)[:, None]).ravel())  # (4, k): sub-ray major
+                ey.append((bys[flat][None, :] + (sub @ jy)[:, None]).ravel())
+                ei.append(np.full(4 * rr.size, i))
             per_box.append((start, n, shape, rr, cc))
             start += n
         if ex:
-            shit, srng, scol = cast(np.concatenate(ex), np.concatenate(ey), np.concatenate(ep))
+            shit, srng, scol = cast(np.concatenate(ex), np.concatenate(ey), np.concatenate(ei))
         s0 = 0
         for (r0, r1, c0, c1, _), (start, n, shape, rr, cc) in zip(boxes, per_box):
-            cov = hit[start:start + n].reshape(shape).astype(np.float64)
+            box_hit = hit[start:start + n].reshape(shape)
+            k = rr.size
+            if not k and not box_hit.any():
+                continue
+            cov = box_hit.astype(np.float32)
             col = colour[start:start + n].reshape(shape + (3,))
             rg = rng[start:start + n].reshape(shape)
-            k = rr.size
             if k:
-                sh = np.stack([shit[s0 + j * k:s0 + (j + 1) * k] for j in range(4)])
-                sc = np.stack([scol[s0 + j * k:s0 + (j + 1) * k] for j in range(4)])
-                sr = np.stack([srng[s0 + j * k:s0 + (j + 1) * k] for j in range(4)])
+                sh = shit[s0:s0 + 4 * k].reshape(4, k)
+                sc = scol[s0:s0 + 4 * k].reshape(4, k, 3)
+                sr = srng[s0:s0 + 4 * k].reshape(4, k)
                 s0 += 4 * k
                 nh = sh.sum(axis=0)
-                safe = np.maximum(nh, 1)
-                cov[rr, cc] = nh / 4.0
+                safe = np.maximum(nh, 1).astype(np.float32)
+                cov[rr, cc] = nh * np.float32(0.25)
                 col[rr, cc] = np.where(sh[..., None], sc, 0.0).sum(axis=0) / safe[:, None]
                 rg[rr, cc] = np.where(sh, sr, 0.0).sum(axis=0) / safe
             if not cov.any():
                 continue
-            region = img[r0:r1, c0:c1].astype(np.float64)
-            img[r0:r1, c0:c1] = np.clip(region * (1 - cov[..., None]) + col * cov[..., None] + 0.5,
-                                        0, 255).astype(np.uint8)
-            dreg = depth[r0:r1, c0:c1]
+            # coverage-weighted blend over the scene (uint8 colours, float weights)
+            img[r0:r1, c0:c1] = cv2.blendLinear(cv2.convertScaleAbs(col), img[r0:r1, c0:c1], cov, 1.0 - cov)
             m = cov > 0
-            dreg[m] = (rg[m] * cov[m] + dreg[m] * (1 - cov[m])).astype(np.float32)
+            if depth is not None:
+                dreg = depth[r0:r1, c0:c1]
+                dreg[m] = rg[m] * cov[m] + dreg[m] * (1 - cov[m])
+            if coarse_range is not None:
+                # each covered pixel moves its block's mean range by cov (range - block range) / step**2
+                ch, cw = coarse_range.shape
+                rr_m, cc_m = np.nonzero(m)
+                rb = np.minimum((rr_m + r0) // _BG_STEP, ch - 1)
+                cb = np.minimum((cc_m + c0) // _BG_STEP, cw - 1)
+                delta = cov[rr_m, cc_m] * (rg[rr_m, cc_m] - coarse_range[rb, cb])
+                sums = np.bincount(rb * cw + cb, weights=delta, minlength=ch * cw).reshape(ch, cw)
+                coarse_range += (sums * (1.0 / _BG_STEP ** 2)).astype(np.float32)
 
     def _draw_plane(self, cache: _EyeCache, world_to_camera: Transform, plane: TexturedPlane,
                     img: np.ndarray, depth: np.ndarray) -> bool:
@@ -755,19 +895,22 @@ class StereoRenderer:
         if abs(np.linalg.det(g)) < 1e-12:
             return False  # seen exactly edge-on
         ginv = np.linalg.inv(g)
-        hp = _texel_matrix(plane.px_per_m) @ ginv
+        atlas = atlas_of(plane.texture_bgr)
+        hp = atlas.shift() @ _texel_matrix(plane.px_per_m) @ ginv
         wz = cv2.addWeighted(cache.xn, float(ginv[2, 0]), cache.yn, float(ginv[2, 1]), float(ginv[2, 2]))
         th, tw = plane.texture_bgr.shape[:2]
-        uv = cv2.perspectiveTransform(cache.pts.reshape(-1, 1, 2), hp).reshape(h, w, 2)
         safe_wz = cv2.max(wz, 1e-6)
-        prange = cv2.divide(cache.nrm, safe_wz)
-        vis = cv2.inRange(uv, (-0.5, -0.5), (tw - 0.5, th - 0.5))
+        inv_wz = cv2.divide(1.0, safe_wz)
+        uv = _plane_texels(cache.pts, hp, inv_wz)  # shifted texel coordinates
+        prange = cv2.multiply(cache.nrm, inv_wz)
+        ox, oy = (float(v) for v in atlas.origin)
+        vis = cv2.inRange(uv, (ox - 0.5, oy - 0.5), (ox + tw - 0.5, oy + th - 0.5))
         vis = cv2.bitwise_and(vis, cv2.compare(wz, 1e-6, cv2.CMP_GT))
         vis = cv2.bitwise_and(vis, cv2.compare(prange, depth, cv2.CMP_LT))
         if not cv2.countNonZero(vis):
             return False
         r0, r1 = _row_band(vis, False)
-        sampled = self._sample_plane(atlas_of(plane.texture_bgr), cache, uv[r0:r1], r0, r1,
+        sampled = self._sample_plane(atlas, cache, uv[r0:r1], r0, r1,
                                      cv2.log(safe_wz[r0:r1]), hp, abs(float(pr[:, 2] @ pt)))
         normal_world_z = abs(float(plane.plane_to_world.rotation[2, 2]))
         shade = 0.6 + 0.4 * normal_world_z  # lit from above by the downwelling light
@@ -782,48 +925,53 @@ class StereoRenderer:
         n = img.size
         rng = np.random.default_rng([self.seed, int(frame), eye])
         off = int(rng.integers(0, n // 2))
-        unit = self._noise_bank[off:off + n].reshape(img.shape)
-        sigma = cv2.LUT(img, self._lut_sigma)  # int16
-        noise = cv2.multiply(unit, sigma, scale=1.0 / 256.0, dtype=cv2.CV_16S)
-        return cv2.add(img, noise, dtype=cv2.CV_8U)
+        pos, neg = (b[off:off + n].reshape(img.shape) for b in self._noise_bank)
+        sigma = cv2.LUT(img, self._lut_sigma)  # 16 x sigma(I), uint8
+        # round(unit x 16 sigma / 256) with the sign split: equal to the signed product
+        return cv2.subtract(cv2.add(img, cv2.multiply(pos, sigma, scale=1.0 / 256.0)),
+                            cv2.multiply(neg, sigma, scale=1.0 / 256.0))
 
 
 def _cylinder_hit(o: np.ndarray, d: np.ndarray, base: np.ndarray, radius, height):
     """First hit of rays o + t d (d: (N, 3)) with vertical cylinders (side + top disk).
 
     ``base`` (N, 3) or (3,), ``radius`` and ``height`` scalars or (N,): one cylinder per ray.
-    Returns (hit bool, range along the ray in metres, colour BGR before the water).
+    Returns (hit bool, range along the ray in metres, colour BGR before the water). The
+    arithmetic follows the dtype of ``d`` (the renderer passes float32: half the memory
+    traffic, and ample for millimetre hits a metre away).
     """
-    base = np.asarray(base, float)
-    ox, oy, oz = o[0] - base[..., 0], o[1] - base[..., 1], o[2] - base[..., 2]
+    ft = np.float32 if np.asarray(d).dtype == np.float32 else np.float64
+    d = np.asarray(d, ft)
+    base = np.asarray(base, ft)
+    radius, height = np.asarray(radius, ft), np.asarray(height, ft)
+    ox, oy, oz = ft(o[0]) - base[..., 0], ft(o[1]) - base[..., 1], ft(o[2]) - base[..., 2]
     dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
-    big = np.inf
+    r2 = radius * radius
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        t_top = np.where(dz < 0, (height - oz) / dz, big)
+        t_top = (height - oz) / dz
         xt, yt = ox + t_top * dx, oy + t_top * dy
-        top_ok = (t_top > 0) & (xt * xt + yt * yt <= radius * radius)
+        rt2 = xt * xt + yt * yt
+        top_ok = (dz < 0) & (t_top > 0) & (rt2 <= r2)
         a = dx * dx + dy * dy
         b = ox * dx + oy * dy
-        c = ox * ox + oy * oy - radius * radius
-        disc = b * b - a * c
+        disc = b * b - a * (ox * ox + oy * oy - r2)
         t_side = (-b - np.sqrt(np.maximum(disc, 0))) / a
         zs = oz + t_side * dz
         side_ok = (disc >= 0) & (a > 0) & (t_side > 0) & (zs >= 0) & (zs <= height)
-    t_top = np.where(top_ok, t_top, big)
-    t_side = np.where(side_ok, t_side, 0.0)
-    is_top = top_ok & ~(side_ok & (t_side < t_top))
-    hit = top_ok | side_ok
-    t = np.where(is_top, t_top, t_side)
-    dn = np.sqrt(dx * dx + dy * dy + dz * dz)
-    # top: aluminium lit from above, a bright bevel at the rim
-    rt = np.sqrt(np.where(top_ok, xt * xt + yt * yt, 0.0)) / radius
-    top_col = np.where((rt > 0.93)[..., None], np.array([245.0, 245.0, 242.0]), np.array([222.0, 221.0, 214.0]))
-    # side: diffuse downwelling light plus the mirrored plate below (a horizontal normal keeps
-    # the view ray's downward component, so the side reflects the bright bottom)
-    nx, ny = (ox + t_side * dx) / radius, (oy + t_side * dy) / radius
-    down = np.clip(-dz / dn, 0.0, 1.0)
-    rim = np.clip(1.0 + (dx * nx + dy * ny) / dn, 0.0, 1.0)  # grazing parts reflect more
-    side_level = 75.0 + 70.0 * down + 45.0 * rim + 18.0 * np.clip(nx * 0.6 + ny * 0.8, 0, 1)
-    side_col = side_level[..., None] * np.array([1.0, 1.0, 0.97])
-    colour = np.where(is_top[..., None], top_col, side_col)
-    return hit, np.where(hit, t * dn, 0.0), colour
+        is_top = top_ok & ~(side_ok & (t_side < t_top))
+        hit = top_ok | side_ok
+        dn = np.sqrt(a + dz * dz)
+        rng = np.where(hit, np.where(is_top, t_top, t_side) * dn, 0.0).astype(ft)
+        # side: diffuse downwelling light plus the mirrored plate below (a horizontal normal keeps
+        # the view ray's downward component, so the side reflects the bright bottom)
+        nx, ny = (ox + t_side * dx) / radius, (oy + t_side * dy) / radius
+        down = np.clip(-dz / dn, 0.0, 1.0)
+        rim = np.clip(1.0 + (dx * nx + dy * ny) / dn, 0.0, 1.0)  # grazing parts reflect more
+        side = 75.0 + 70.0 * down + 45.0 * rim + 18.0 * np.clip(nx * 0.6 + ny * 0.8, 0, 1)
+    # top: aluminium lit from above, a bright bevel at the rim (r > 0.93 radius)
+    bevel = rt2 > ft(0.93 ** 2) * r2
+    colour = np.empty(d.shape, ft)
+    channels = ((222.0, 245.0, 1.0), (221.0, 245.0, 1.0), (214.0, 242.0, 0.97))  # (flat, bevel, side) B, G, R
+    for ch, (flat, edge, side_gain) in enumerate(channels):
+        colour[..., ch] = np.where(is_top, np.where(bevel, ft(edge), ft(flat)), side * ft(side_gain))
+    return hit, rng, colour
