@@ -578,12 +578,9 @@ class SimulatedPool:
         the sonar worker then only waits for it."""
         if not self.processes or self.sonar_process is not None:
             return
-        from oaworkstation.sim.scenario import DEFAULT_DURATION_S
         import subprocess
 
         s = self.settings
-        if abs(s["sim.duration_s"] - DEFAULT_DURATION_S[s["sim.preset"]]) > 1e-9:
-            return
         self._prestart_ports = (0 if self.free_ports else s["sonar.port"],
                                 free_port(socket.SOCK_DGRAM) if self.free_ports else s["sonar.status_port"])
         self.sonar_process = subprocess.Popen(self._sonar_cmd(*self._prestart_ports), stdin=subprocess.DEVNULL,
@@ -596,7 +593,7 @@ class SimulatedPool:
         s = self.settings
         return [sys.executable, "-m", "oaworkstation", "sonar", "serve", "--sim", "--host", "127.0.0.1",
                 "--port", str(port), "--status-port", str(status_port), "--preset", s["sim.preset"],
-                "--seed", str(s["sim.seed"])]
+                "--seed", str(s["sim.seed"]), "--duration", repr(float(s["sim.duration_s"]))]
 
     def _drain(self, proc) -> None:
         for line in proc.stderr:
@@ -604,15 +601,13 @@ class SimulatedPool:
             del self.process_log[:-200]
 
     def start_sonar(self) -> tuple[str, int, int]:
-        from oaworkstation.sim.scenario import DEFAULT_DURATION_S
 
         if self.sonar_process is not None and getattr(self, "_prestart_ports", None):
             port, status_port = self._prestart_ports
         else:
             port = 0 if self.free_ports else self.settings["sonar.port"]
             status_port = free_port(socket.SOCK_DGRAM) if self.free_ports else self.settings["sonar.status_port"]
-        same_clock = abs(self.settings["sim.duration_s"] - DEFAULT_DURATION_S[self.settings["sim.preset"]]) < 1e-9
-        if self.processes and same_clock:
+        if self.processes:
             real_port = self._sonar_subprocess(port, status_port)
             self.sonar_endpoint = ("127.0.0.1", real_port, int(status_port))
             return self.sonar_endpoint

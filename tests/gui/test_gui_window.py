@@ -301,3 +301,24 @@ def test_3d_view_says_why_when_rendering_is_unavailable(qtbot, tmp_path):
     finally:
         thread.quit()
         thread.wait(5000)
+
+
+def test_simulated_sonar_process_follows_a_custom_trajectory_length(tmp_path):
+    """A non-default sim.duration_s used to fall back to an in-process sonar server (its numpy
+    rendering then competes with the UI thread for the interpreter lock); the sonar process now
+    gets the same looped trajectory as the camera and the vehicle."""
+    import json
+
+    from oaworkstation.gui.devices import SimulatedPool
+    from oaworkstation.settings import Settings
+
+    settings = Settings.load(None, [f"recording.directory={tmp_path}/sessions", "sim.duration_s=42.0"])
+    pool = SimulatedPool(settings, free_ports=True, processes=True)
+    try:
+        pool.prestart()
+        host, port, _status = pool.start_sonar()
+        assert pool.sonar_process is not None and pool.sonar_server is None and port > 0
+        serving = [json.loads(x)["serving"] for x in pool.process_log if x.startswith('{"serving"')]
+        assert serving and serving[0]["duration_s"] == 42.0, pool.process_log
+    finally:
+        pool.stop()

@@ -41,6 +41,22 @@ def test_user_errors_exit_2(tmp_path):
     assert oaw("sonar", "listen", "--host", "127.0.0.1", "--count", "0").returncode == 2
     assert oaw("sonar", "serve", "--replay", str(tmp_path / "nope.raw")).returncode == 2
     assert oaw("sonar", "listen", "--host", "127.0.0.1", "--port", "70000").returncode == 2
+    r = oaw("sonar", "serve", "--sim", "--duration", "0")
+    assert r.returncode == 2 and "--duration" in r.stderr
+    raw = tmp_path / "x.raw"
+    raw.write_bytes(b"")
+    r = oaw("sonar", "serve", "--replay", str(raw), "--duration", "30")
+    assert r.returncode == 2 and "--duration" in r.stderr
+
+
+def test_serve_sim_with_a_trajectory_length(tcp_port, udp_port):
+    """`--duration` sets the looped trajectory's length, as `oaw vehicle sim --duration` does:
+    the workstation passes its sim.duration_s so that every simulated sensor shares one clock."""
+    server = _serve(["--sim", "--port", str(tcp_port), "--status-port", str(udp_port), "--duration", "37.5"])
+    server.terminate()
+    assert server.wait(timeout=30) == 0
+    stopped = json.loads(server.stderr.read().strip().splitlines()[-1])["stopped"]
+    assert stopped["duration_s"] == 37.5 and stopped["preset"] == "pool-calibration"
 
 
 def _serve(args, env=None):

@@ -46,6 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--replay", type=Path, default=None, metavar="FILE", help="replay a raw capture or .oculus log")
     se.add_argument("--preset", default="pool-calibration", choices=("pool-calibration", "pool-survey", "approach"))
     se.add_argument("--seed", type=int, default=0)
+    se.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+                    help="with --sim: trajectory length (looped), as `oaw vehicle sim --duration`")
     se.add_argument("--drop-every", type=int, default=0, metavar="N", help="fault: drop the link every N pings")
     se.add_argument("--garbage-every", type=int, default=0, metavar="N", help="fault: send garbage every N pings")
     se.add_argument("--stall-every", type=int, default=0, metavar="N", help="fault: stall after every N pings")
@@ -197,14 +199,18 @@ def _serve(args: argparse.Namespace) -> int:
             raise UsageError(f"--{name.replace('_', '-')} must not be negative")
     if args.stall_s < 0 or args.latency < 0:
         raise UsageError("--stall-s and --latency must not be negative")
+    if args.duration is not None and not args.duration > 0:
+        raise UsageError("--duration must be positive")
     scenario = None
     if args.replay is not None:
         if not args.replay.is_file():
             raise UsageError(f"--replay {args.replay}: no such file")
+        if args.duration is not None:
+            raise UsageError("--duration applies to --sim only (a replay runs at the recording's pace)")
     else:
         from oaworkstation.sim.scenario import PoolScenario
 
-        scenario = PoolScenario.from_preset(args.preset, seed=args.seed)
+        scenario = PoolScenario.from_preset(args.preset, seed=args.seed, duration_s=args.duration)
     faults = Faults(args.drop_every, args.stall_every, args.stall_s, args.garbage_every, args.latency)
     sonar = SimulatedSonar(scenario, args.host, args.port, args.status_port, args.replay, faults=faults,
                            seed=args.seed)

@@ -434,6 +434,8 @@ class SimulatedSonar:
     def info(self) -> dict:
         return {"host": self.host, "port": self.port, "status_port": self.status_port,
                 "source": str(self.replay) if self.replay else "simulated pool",
+                **({} if self.replay or self.scenario is None else
+                   {"preset": self.scenario.preset, "duration_s": float(self.scenario.duration)}),
                 "device_id": self.device_id, "pid": os.getpid(), **self.counters}
 
 
