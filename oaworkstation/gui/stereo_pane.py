@@ -13,7 +13,7 @@ import pyqtgraph as pg
 from PyQt5.QtCore import Qt, pyqtSignal
 from PyQt5.QtWidgets import QCheckBox, QHBoxLayout, QLabel, QPushButton, QSizePolicy, QVBoxLayout, QWidget
 
-from oaworkstation.gui.marks_logic import LiveMarks, elevation_arc_pixels, stereo_mark
+from oaworkstation.gui.marks_logic import LiveMarks, elevation_arc_pixels, stereo_depth_sigma_m, stereo_mark
 from oaworkstation.gui.models import RateMeter
 
 
@@ -146,8 +146,9 @@ class StereoPane(QWidget):
             return None
         self.marks.add(mr)
         self.marks.add(ml, point_camera=point)
-        self.readout.setText(f"target {ml.target}: X {point[0]:+.3f}  Y {point[1]:+.3f}  Z {point[2]:+.3f} m "
-                             f"(left camera)  match {score:.2f}")
+        sigma_z = stereo_depth_sigma_m(point[2], self.calibration)
+        self.readout.setText(f"target {ml.target}: X {point[0]:+.3f}  Y {point[1]:+.3f}  Z {point[2]:+.3f} "
+                             f"\u00b1{sigma_z:.3f} m (left camera)  match {score:.2f}")
         self.markAdded.emit(ml, point)
         return ml, point
 

@@ -135,7 +135,7 @@ def test_click_a_cylinder_in_the_left_image(live, qtbot):
     ml = live.marks.marks("left")[-1]
     point = live.marks.points_camera[ml.key]
     assert np.linalg.norm(point - found["pc"]) < 0.03, (point, found["pc"])  # snapped onto the top (typ. < 1.2 cm)
-    assert "X" in pane.readout.text() and "left camera" in pane.readout.text()
+    assert "X" in pane.readout.text() and "left camera" in pane.readout.text() and "\u00b1" in pane.readout.text()
     mr = live.marks.marks("right")[-1]
     assert mr.target == ml.target and mr.position[0] < ml.position[0]  # positive disparity
 

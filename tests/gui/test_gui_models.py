@@ -162,3 +162,21 @@ def test_live_marks_candidates_confirm():
     m = marks.confirm_candidate("sonar", 0)
     assert m.confirmed and marks.marks("sonar")[0].target == 3 and not marks.candidates("sonar")
     assert marks.next_target("sonar") == 4 and "sonar" in seen
+
+
+def test_stereo_depth_sigma_matches_the_triangulation():
+    """The read-out's depth uncertainty is what half a pixel of disparity does to the triangulated depth."""
+    from oaworkstation.geometry.camera import project
+    from oaworkstation.geometry.triangulation import triangulate_stereo
+    from oaworkstation.gui.marks_logic import stereo_depth_sigma_m
+    from oaworkstation.sensors.zed.calibration import calibration_from_rig
+    from oaworkstation.sim.scenario import PoolScenario
+
+    cal = calibration_from_rig(PoolScenario.from_preset("pool-calibration").rig, "VGA")
+    rot, t = np.asarray(cal.rotation), np.asarray(cal.translation_m)
+    for z in (0.7, 1.4, 2.5):
+        p = np.array([[0.05, -0.1, z]])
+        pl, pr = project(p, cal.left), project(p @ rot.T + t, cal.right)
+        z_shifted = triangulate_stereo(pl, pr + [0.5, 0.0], cal.left, cal.right, rot, t)[0, 2]
+        assert stereo_depth_sigma_m(z, cal) == pytest.approx(abs(z_shifted - z), rel=0.1), z
+    assert 0.015 < stereo_depth_sigma_m(1.4, cal) < 0.03  # ~2 cm at the far station (VGA, 12 cm baseline)
