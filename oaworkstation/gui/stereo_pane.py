@@ -13,7 +13,8 @@ import pyqtgraph as pg
 from PyQt5.QtCore import Qt, pyqtSignal
 from PyQt5.QtWidgets import QCheckBox, QHBoxLayout, QLabel, QPushButton, QSizePolicy, QVBoxLayout, QWidget
 
-from oaworkstation.gui.marks_logic import LiveMarks, elevation_arc_pixels, stereo_depth_sigma_m, stereo_mark
+from oaworkstation.gui.marks_logic import (LiveMarks, elevation_arc_pixels, stereo_depth_sigma_m,
+                                          stereo_mark)
 from oaworkstation.gui.models import RateMeter
 
 
