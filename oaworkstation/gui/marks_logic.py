@@ -86,6 +86,7 @@ def match_right(left: np.ndarray, right: np.ndarray, left_px: tuple[float, float
     import cv2
 
     from oaworkstation.geometry.camera import pixel_rays, project
+    from oaworkstation.vision.subpixel import peak_offset_2d
 
     gl, gr = _gray(left), _gray(right)
     h, w = gl.shape
@@ -109,17 +110,8 @@ def match_right(left: np.ndarray, right: np.ndarray, left_px: tuple[float, float
     if strip.shape[0] < templ.shape[0] or strip.shape[1] < templ.shape[1]:
         raise ValueError("the epipolar line of the mark leaves the right image")
     res = cv2.matchTemplate(strip, templ, cv2.TM_CCOEFF_NORMED)
-    _, score, _, loc = cv2.minMaxLoc(res)
-    x, y = loc
-    dx = dy = 0.0
-    if 0 < x < res.shape[1] - 1:
-        a, b, c = res[y, x - 1], res[y, x], res[y, x + 1]
-        den = a - 2 * b + c
-        dx = 0.5 * (a - c) / den if den != 0 else 0.0
-    if 0 < y < res.shape[0] - 1:
-        a, b, c = res[y - 1, x], res[y, x], res[y + 1, x]
-        den = a - 2 * b + c
-        dy = 0.5 * (a - c) / den if den != 0 else 0.0
+    _, score, _, (x, y) = cv2.minMaxLoc(res)
+    dx, dy = peak_offset_2d(res, x, y)
     return (x_lo + x + half + dx, y0 + y + half + dy), float(score)
 
 
@@ -169,8 +161,7 @@ def stereo_depth_sigma_m(depth_m: float, calibration: Any, disparity_sigma_px: f
     Shown beside the 3D read-out so the operator sees that depth, not the lateral
     position, is what a single stereo view knows least (~2 cm at 1.4 m at VGA).
     """
-    baseline_m = float(np.linalg.norm(np.asarray(calibration.translation_m, dtype=float)))
-    return float(depth_m) ** 2 / (float(calibration.left.fx) * baseline_m) * float(disparity_sigma_px)
+    return float(depth_m) ** 2 / (float(calibration.left.fx) * calibration.baseline_m) * float(disparity_sigma_px)
 
 
 def elevation_arc_pixels(range_m: float, azimuth_deg: float, sonar_to_camera: Any, intrinsics: Any,

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oaworkstation.vision.subpixel import peak_offset_2d
+
 
 @dataclass(frozen=True)
 class RefinedEcho:
@@ -117,22 +119,8 @@ def refine_echo(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m:
         if peak - bg <= 3.0 * spread:
             raise ValueError(f"no echo above the background near {range_m:.3f} m, {azimuth_deg:.2f} deg")
         if method == "peak":
-            pr, pc = float(pk[0]), float(pk[1])
-            for axis in (0, 1):
-                i = pk[axis]
-                if 0 < i < smooth.shape[axis] - 1:
-                    idx = [pk[0], pk[1]]
-                    idx[axis] = i - 1
-                    a = smooth[tuple(idx)]
-                    idx[axis] = i + 1
-                    c = smooth[tuple(idx)]
-                    den = a - 2 * peak + c
-                    off = 0.5 * (a - c) / den if den < 0 else 0.0
-                    if axis == 0:
-                        pr += float(np.clip(off, -0.5, 0.5))
-                    else:
-                        pc += float(np.clip(off, -0.5, 0.5))
-            new_row, new_col = rs.start + pr, cs.start + pc
+            dcol, drow = peak_offset_2d(smooth, int(pk[1]), int(pk[0]))
+            new_row, new_col = rs.start + float(pk[0]) + drow, cs.start + float(pk[1]) + dcol
             w_sum, var_r, var_c = 1.0, 0.25, 0.25
         else:
             level = bg + 0.5 * (peak - bg)

@@ -16,11 +16,12 @@ by the target's physical size after triangulation.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from oaworkstation.geometry.camera import CameraIntrinsics
+from oaworkstation.vision.subpixel import parabola_peak_offset, peak_offset_2d
 
 CYLINDER_DIAMETER_M = 0.090
 MATCH_MASK_SCALE = 1.25  # the correlation window of a top: its ellipse grown to take the rim in
@@ -122,11 +123,7 @@ def refine_ellipse(image: np.ndarray, center: tuple[float, float], size_px: floa
             i = int(band[j])
             if g[j] <= 0 or not (prof[k, max(i - 8, 0)] > level > prof[k, min(i + 8, n_t - 1)]):
                 continue
-            off = 0.0
-            if 0 < i < n_t - 1:
-                a_, b_, c_ = grad[k, i - 1], grad[k, i], grad[k, i + 1]
-                den = a_ - 2 * b_ + c_
-                off = float(np.clip(0.5 * (a_ - c_) / den, -0.5, 0.5)) if den < 0 else 0.0
+            off = parabola_peak_offset(grad[k, i - 1], grad[k, i], grad[k, i + 1]) if 0 < i < n_t - 1 else 0.0
             edge_r[k] = t[i] + off * 0.1
             break
     usable = np.isfinite(edge_r)
@@ -407,7 +404,7 @@ def _tops_in_epipolar_band(right_image: np.ndarray, left: Ellipse, calibration, 
     h, w = right_image.shape[:2]
     u, v = left.center
     half_rows = max(40.0, 1.2 * left.major_px)
-    max_disparity = calibration.left.fx * float(np.linalg.norm(calibration.translation_m)) / min_depth_m
+    max_disparity = calibration.left.fx * calibration.baseline_m / min_depth_m
     u0, u1 = int(max(u - max_disparity - left.major_px, 0)), int(min(u + 2 * left.major_px + 10, w))
     v0, v1 = int(max(v - half_rows, 0)), int(min(v + half_rows + 1, h))
     if u1 - u0 < 8 or v1 - v0 < 8:
@@ -440,8 +437,7 @@ def stereo_mark_pair(left_image: np.ndarray, right_image: np.ndarray, click_left
         return None
     matched = correlate_in_right(left_image, right_image, left, right.center, right)
     if matched is not None:
-        right = Ellipse(matched, right.major_px, right.minor_px, right.angle_deg, right.contrast, right.fill,
-                        right.sigma_px)
+        right = replace(right, center=matched)
     xyz = triangulate_stereo(np.array([left.center]), np.array([right.center]), calibration.left, calibration.right,
                              calibration.rotation, calibration.translation_m)[0]
     return left, right, xyz
@@ -463,8 +459,7 @@ def correlate_in_right(left_image: np.ndarray, right_image: np.ndarray, left: El
     """
     import cv2
 
-    gl = _gray(left_image).astype(np.float32)
-    gr = _gray(right_image).astype(np.float32)
+    gl, gr = _gray(left_image), _gray(right_image)
     h, w = gl.shape
     major, minor = left.major_px, left.minor_px
     if right is not None:
@@ -485,24 +480,18 @@ def correlate_in_right(left_image: np.ndarray, right_image: np.ndarray, left: El
     y0, y1 = vr - hy - search_px, vr + hy + search_px + 1
     if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
         return None
-    templ = gl[vi - hy:vi + hy + 1, ui - hx:ui + hx + 1]
+    templ = gl[vi - hy:vi + hy + 1, ui - hx:ui + hx + 1].astype(np.float32)
     # only the top and its rim: the plate around it lies at other depths (farther above an
     # oblique top, nearer below), and its different disparity would bias the match
     mask = np.zeros_like(templ)
     box = ((hx + ul - ui, hy + vl - vi),
            (max(major * MATCH_MASK_SCALE, 4.0), max(minor * MATCH_MASK_SCALE, 4.0)), left.angle_deg)
     cv2.ellipse(mask, box, 1.0, -1)
-    res = cv2.matchTemplate(gr[y0:y1, x0:x1], templ, cv2.TM_CCOEFF_NORMED, mask=mask)
+    res = cv2.matchTemplate(gr[y0:y1, x0:x1].astype(np.float32), templ, cv2.TM_CCOEFF_NORMED, mask=mask)
     res = np.nan_to_num(res, nan=-1.0, posinf=-1.0, neginf=-1.0)
     _, score, _, (x, y) = cv2.minMaxLoc(res)
     if score < 0.6 or not (0 < x < res.shape[1] - 1 and 0 < y < res.shape[0] - 1):
         return None
-
-    def peak(a: float, b: float, c: float) -> float:
-        den = a - 2 * b + c
-        return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < 0 else 0.0
-
-    dx = peak(res[y, x - 1], res[y, x], res[y, x + 1])
-    dy = peak(res[y - 1, x], res[y, x], res[y + 1, x])
+    dx, dy = peak_offset_2d(res, x, y)
     # template origin (x0 + x, y0 + y) holds the left pixel (ui - hx, vi - hy)
     return (x0 + x + dx + hx + (ul - ui), y0 + y + dy + hy + (vl - vi))
