@@ -22,7 +22,7 @@ import numpy as np
 from oaworkstation.recording.exif import build_metadata, encode_jpeg, exif_bytes, insert_exif, parse_metadata
 from oaworkstation.recording.stereo_session import StereoSessionReader, StereoSessionWriter
 from oaworkstation.sensors.zed.types import StereoFrame, resolution_size
-from oaworkstation.sim.clock import Stamp
+from oaworkstation.timebase import Stamp
 
 
 def pool_like_images(w: int, h: int, n: int = 4, seed: int = 0) -> list[np.ndarray]:

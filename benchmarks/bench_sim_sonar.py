@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from oaworkstation.geometry.sonar import M750D_HF, M750D_LF
+from oaworkstation.specs import M750D_HF, M750D_LF
 from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.sim.sonar_render import SonarRenderConfig, SonarRenderer
 

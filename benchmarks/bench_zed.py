@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from oaworkstation.sensors.zed.calibration import calibration_from_rig
-from oaworkstation.sim.rig import ZED_RESOLUTIONS, Rig
+from oaworkstation.specs import ZED_RESOLUTIONS
+from oaworkstation.sim.rig import Rig
 
 
 def bench_rectification() -> None:
@@ -67,7 +68,8 @@ def bench_session(tmp: Path) -> bool:
     from oaworkstation.recording.session import SessionWriter
     from oaworkstation.recording.stereo_session import StereoSessionReader
     from oaworkstation.sensors.zed.simulated import record_simulated
-    from oaworkstation.sim.clock import SensorClock, SessionEpoch
+    from oaworkstation.sim.clock import SensorClock
+    from oaworkstation.timebase import SessionEpoch
     from oaworkstation.sim.scenario import PoolScenario
 
     scenario = PoolScenario.from_preset("pool-calibration", seed=0, duration_s=60)

@@ -12,6 +12,8 @@ import argparse
 import importlib
 import sys
 
+from oaworkstation.errors import UsageError
+
 # (sub-command, module exposing register(subparsers))
 SUBCOMMANDS: list[tuple[str, str]] = [
     ("simulate", "oaworkstation.sim.cli"),
@@ -21,10 +23,6 @@ SUBCOMMANDS: list[tuple[str, str]] = [
     ("stereo", "oaworkstation.vision.cli"),
     ("calibrate", "oaworkstation.calibration.cli"),
 ]
-
-
-class UsageError(Exception):
-    """A user mistake on the command line or in an input file: exit status 2."""
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:

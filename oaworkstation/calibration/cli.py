@@ -61,7 +61,7 @@ def calib_dir() -> Path:
 
 
 def _positive(value: float | None, flag: str, upper: float | None = None) -> float | None:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
 
     if value is None:
         return None
@@ -71,7 +71,7 @@ def _positive(value: float | None, flag: str, upper: float | None = None) -> flo
 
 
 def _settings(args: argparse.Namespace):
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
     from oaworkstation.settings import Settings
     from oaworkstation.settings.schema import SettingsError
 
@@ -84,7 +84,7 @@ def _settings(args: argparse.Namespace):
 def _load_session(session: str, settings=None):
     """Steps 2-4 of issue 6 (pairs, marks, target 3D) live in oaworkstation.vision.pipeline."""
     from oaworkstation.calibration.observations import ObservationError, ObservationSet
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
 
     root = Path(session)
     if not root.is_dir():
@@ -163,7 +163,7 @@ def print_summary(result, out=None) -> None:
 def run(args: argparse.Namespace) -> int:
     from oaworkstation.calibration.adjustment import CalibrationOptions, solve
     from oaworkstation.calibration.observations import ObservationError, ObservationSet
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
 
     if (args.obs is None) == (args.session is None):
         raise UsageError("give either OBS.csv or --session DIR (exactly one)")

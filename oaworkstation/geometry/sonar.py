@@ -8,30 +8,7 @@ range rho, azimuth alpha (positive towards +X, from +Y) and elevation delta
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
-
-
-@dataclass(frozen=True)
-class SonarMode:
-    """Datasheet figures of one Oculus M750d operating mode (seed Table 2)."""
-
-    name: str
-    master_mode: int  # Oculus masterMode: 1 low frequency, 2 high frequency
-    frequency_hz: float
-    horizontal_aperture_deg: float
-    vertical_aperture_deg: float
-    max_range_m: float
-    min_range_m: float
-    range_resolution_m: float
-    angular_resolution_deg: float
-    beam_separation_deg: float
-
-
-M750D_LF = SonarMode("LF", 1, 750e3, 130.0, 20.0, 120.0, 0.1, 0.004, 1.0, 0.25)
-M750D_HF = SonarMode("HF", 2, 1.2e6, 70.0, 12.0, 40.0, 0.1, 0.0025, 0.6, 0.16)
-M750D_MODES = {1: M750D_LF, 2: M750D_HF}
 
 
 def polar_to_sonar(range_m, azimuth_rad, elevation_rad) -> np.ndarray:

@@ -536,7 +536,7 @@ class MainWindow(QMainWindow):
             return
         sc = self.pool.scenario
         t = sc.live_time()
-        from oaworkstation.geometry.sonar import M750D_MODES
+        from oaworkstation.specs import M750D_MODES
 
         mode = M750D_MODES[1 if self.settings["sonar.mode"] == "LF" else 2]
         footprint_sonar = fan_footprint_sonar(self.settings["sonar.range_m"], mode.horizontal_aperture_deg)

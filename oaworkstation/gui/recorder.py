@@ -78,7 +78,7 @@ class Recorder:
                                                   camera=self.camera_info)
             if sonar:
                 from oaworkstation.sensors.oculus.log import OculusLogWriter
-                from oaworkstation.sim.clock import Stamp
+                from oaworkstation.timebase import Stamp
 
                 start = Stamp(session.epoch.monotonic_ns, session.epoch.wall_ns)
                 self.sonar_log = OculusLogWriter(session.path("sonar", "sonar.oculus"), start=start)

@@ -31,7 +31,7 @@ import numpy as np
 import piexif
 import piexif.helper
 
-from oaworkstation.sim.clock import Stamp
+from oaworkstation.timebase import Stamp
 
 METADATA_SCHEMA_VERSION = 1
 DEFAULT_MAKE = "Stereolabs"

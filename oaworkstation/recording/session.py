@@ -23,7 +23,7 @@ from typing import Any, Iterator
 
 from oaworkstation import __version__
 from oaworkstation.fileio import write_json_atomic
-from oaworkstation.sim.clock import SessionEpoch
+from oaworkstation.timebase import SessionEpoch
 
 SESSION_SCHEMA_VERSION = 1
 MANIFEST = "session.json"

@@ -43,7 +43,7 @@ from oaworkstation.recording.exif import (
 )
 from oaworkstation.recording.writer_pool import WriterPool
 from oaworkstation.sensors.zed.types import StereoFrame
-from oaworkstation.sim.clock import Stamp
+from oaworkstation.timebase import Stamp
 
 log = logging.getLogger(__name__)
 

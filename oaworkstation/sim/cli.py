@@ -38,10 +38,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
     from oaworkstation.recording.session import SessionError, SessionWriter
     from oaworkstation.settings import Settings
-    from oaworkstation.sim.clock import SensorClock, SessionEpoch
+    from oaworkstation.sim.clock import SensorClock
+    from oaworkstation.timebase import SessionEpoch
     from oaworkstation.sim.scenario import PoolScenario
 
     sensors = [] if args.sensors.strip() == "none" else [s.strip() for s in args.sensors.split(",") if s.strip()]

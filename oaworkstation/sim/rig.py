@@ -16,14 +16,7 @@ import numpy as np
 from oaworkstation.geometry.camera import CameraIntrinsics
 from oaworkstation.geometry.rotations import OPENCV_FROM_PHOTOGRAMMETRIC, opk_to_matrix, rot_y
 from oaworkstation.geometry.transforms import Transform
-
-# ZED2 modes (seed Table 1): name -> (width, height, frame rates)
-ZED_RESOLUTIONS: dict[str, tuple[int, int, tuple[int, ...]]] = {
-    "2K": (2208, 1242, (15,)),
-    "FHD": (1920, 1080, (15, 30)),
-    "HD": (1280, 720, (15, 30, 60)),
-    "VGA": (672, 376, (15, 30, 60, 100)),
-}
+from oaworkstation.specs import ZED_RESOLUTIONS
 
 # Typical in-air ZED2 factory intrinsics per mode (left, right): fx, fy, cx, cy, k1, k2, p1, p2, k3.
 # 2K and FHD are crops of the same pixel pitch; HD and VGA are 2x2 and 4x4 binned.

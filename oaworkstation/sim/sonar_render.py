@@ -61,13 +61,8 @@ import scipy.ndimage as ndi
 import scipy.sparse as sp
 
 from oaworkstation.fileio import write_bytes_atomic
-from oaworkstation.geometry.sonar import (
-    M750D_HF,
-    M750D_LF,
-    M750D_MODES,
-    SonarMode,
-    oculus_like_bearings,
-)
+from oaworkstation.specs import M750D_HF, M750D_LF, M750D_MODES, SonarMode
+from oaworkstation.geometry.sonar import oculus_like_bearings
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.world import PoolWorld
 

@@ -53,7 +53,8 @@ from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.plate_texture import (FLOOR_PX_PER_M, PLATE_PX_PER_M, PlanarTexture,
                                              floor_texture_for, plate_texture_for)
 from oaworkstation.sim.render_rays import undistorted_pixel_grid
-from oaworkstation.sim.rig import ZED_RESOLUTIONS, Rig
+from oaworkstation.specs import ZED_RESOLUTIONS
+from oaworkstation.sim.rig import Rig
 from oaworkstation.sim.world import PoolWorld
 
 MAX_RANGE_M = 8.0  # range look-up tables span 0..MAX_RANGE_M in 256 steps (3.1 cm)

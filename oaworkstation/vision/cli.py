@@ -55,13 +55,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _no_command(parser: argparse.ArgumentParser) -> int:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
 
     raise UsageError("a sub-command is needed: calibrate or marks (see oaw stereo --help)")
 
 
 def _images(pattern: str, which: str) -> list[str]:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
 
     files = sorted(glob.glob(pattern))
     files = [f for f in files if Path(f).is_file()]
@@ -73,7 +73,7 @@ def _images(pattern: str, which: str) -> list[str]:
 def run_calibrate(args: argparse.Namespace) -> int:
     import cv2
 
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
     from oaworkstation.sensors.zed.calibration import CalibrationError, load_calibration
     from oaworkstation.vision.stereo_calibration import (BoardSpec, CalibrationInputError, StereoCalibrationResult,
                                                          calibrate_stereo, detect_views)
@@ -123,7 +123,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
 
 def run_marks(args: argparse.Namespace) -> int:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
     from oaworkstation.vision.pipeline import PipelineError, detect_session_marks
 
     if (args.session / "marks.json").exists() and not args.force:

@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 from oaworkstation.geometry.rotations import OPENCV_FROM_PHOTOGRAMMETRIC, rot_x
-from oaworkstation.geometry.sonar import M750D_MODES, sonar_to_polar
+from oaworkstation.specs import M750D_MODES
+from oaworkstation.geometry.sonar import sonar_to_polar
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.vision.marks import Mark, MarkSet, SyncPair
 from oaworkstation.vision.survey import SurveyError, TargetEstimate, TargetObservation, cluster_points, triangulate_target

@@ -305,7 +305,7 @@ class StereoCalibrationResult:
 
     @property
     def resolution(self) -> str | None:
-        from oaworkstation.sim.rig import ZED_RESOLUTIONS
+        from oaworkstation.specs import ZED_RESOLUTIONS
 
         w, h = self.image_size
         return next((k for k, (rw, rh, _) in ZED_RESOLUTIONS.items() if (rw, rh) == (w, h)), None)

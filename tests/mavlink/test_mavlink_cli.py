@@ -18,7 +18,8 @@ from oaworkstation.sensors.mavlink.link import VehicleLink
 from oaworkstation.sensors.mavlink.simulated import record_simulated
 from oaworkstation.sensors.mavlink.state import LISTEN_KEYS
 from oaworkstation.sensors.mavlink.tlog import TlogReader
-from oaworkstation.sim.clock import SensorClock, SessionEpoch
+from oaworkstation.sim.clock import SensorClock
+from oaworkstation.timebase import SessionEpoch
 from oaworkstation.sim.scenario import PoolScenario
 
 OAW = [sys.executable, "-m", "oaworkstation"]

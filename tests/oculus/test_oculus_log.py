@@ -11,7 +11,7 @@ import pytest
 
 from oaworkstation.sensors.oculus import log as olog
 from oaworkstation.sensors.oculus.codec import FireMessage, SimplePing, StatusMessage
-from oaworkstation.sim.clock import Stamp
+from oaworkstation.timebase import Stamp
 
 
 def _ping(k: int) -> bytes:

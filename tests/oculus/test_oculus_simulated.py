@@ -7,7 +7,8 @@ import pytest
 
 from oaworkstation.recording.session import Session, SessionWriter
 from oaworkstation.sensors.oculus.simulated import record_simulated
-from oaworkstation.sim.clock import SensorClock, SessionEpoch
+from oaworkstation.sim.clock import SensorClock
+from oaworkstation.timebase import SessionEpoch
 from oaworkstation.sim.scenario import PoolScenario
 
 

@@ -16,7 +16,7 @@ from oaworkstation.recording.exif import MetadataError, build_metadata, encode_j
 from oaworkstation.recording.stereo_session import (StereoSessionReader, StereoSessionWriter, read_index,
                                                     rebuild_index)
 from oaworkstation.sensors.zed.types import StereoFrame
-from oaworkstation.sim.clock import SessionEpoch
+from oaworkstation.timebase import SessionEpoch
 
 EPOCH = SessionEpoch(5_000_000_000, 1_765_600_000_000_000_000)
 

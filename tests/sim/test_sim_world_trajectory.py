@@ -8,7 +8,8 @@ import pytest
 from oaworkstation.geometry.camera import project
 from oaworkstation.geometry.rotations import matrix_to_opk
 from oaworkstation.geometry.sonar import sonar_to_polar
-from oaworkstation.sim.clock import SensorClock, SessionEpoch
+from oaworkstation.sim.clock import SensorClock
+from oaworkstation.timebase import SessionEpoch
 from oaworkstation.sim.imu import ImuModel
 from oaworkstation.sim.rig import Rig, paper_sonar_to_camera_opencv
 from oaworkstation.sim.scenario import PoolScenario

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 
-from oaworkstation.geometry.sonar import M750D_HF, M750D_LF, oculus_like_bearings, sonar_to_polar
+from oaworkstation.specs import M750D_HF, M750D_LF
+from oaworkstation.geometry.sonar import oculus_like_bearings, sonar_to_polar
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.sim.sonar_render import (SonarImage, SonarRenderConfig, SonarRenderer, polar_to_fan_image,

@@ -133,7 +133,7 @@ def test_session_without_poses_stops_with_a_clear_message(session_dir, tmp_path)
     from oaworkstation.recording.session import SessionWriter
     from oaworkstation.recording.stereo_session import StereoSessionWriter
     from oaworkstation.sensors.zed.types import StereoFrame
-    from oaworkstation.sim.clock import SessionEpoch
+    from oaworkstation.timebase import SessionEpoch
 
     root = tmp_path / "noposes"
     epoch = SessionEpoch(0, 1_700_000_000_000_000_000)

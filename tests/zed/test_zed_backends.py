@@ -15,7 +15,7 @@ from oaworkstation.sensors.zed.capture import CaptureThread
 from oaworkstation.sensors.zed.sdk import sdk_available
 from oaworkstation.sensors.zed.types import CameraError, EndOfStream, StereoFrame
 from oaworkstation.sensors.zed.uvc import split_side_by_side
-from oaworkstation.sim.clock import Stamp
+from oaworkstation.timebase import Stamp
 
 
 def _side_by_side_video(path: Path, n: int = 12, w: int = 672, h: int = 376, fps: float = 30) -> list[np.ndarray]:

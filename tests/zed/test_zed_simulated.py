@@ -13,7 +13,8 @@ from oaworkstation.recording.stereo_session import StereoSessionReader
 from oaworkstation.sensors.zed.calibration import load_calibration
 from oaworkstation.sensors.zed.camera import open_camera
 from oaworkstation.sensors.zed.simulated import SimulatedStereoCamera, record_simulated
-from oaworkstation.sim.clock import SensorClock, SessionEpoch
+from oaworkstation.sim.clock import SensorClock
+from oaworkstation.timebase import SessionEpoch
 from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.sim.trajectory import GRAVITY_WORLD
 

@@ -57,7 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _check_connection(conn: str) -> None:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
     from oaworkstation.sensors.mavlink.link import is_tlog_connection
 
     if is_tlog_connection(conn):
@@ -70,7 +70,7 @@ def _check_connection(conn: str) -> None:
 
 
 def run_sim(args: argparse.Namespace) -> int:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
     from oaworkstation.sensors.mavlink.sim_vehicle import SimulatedArduSub
     from oaworkstation.sim.scenario import PoolScenario
 
@@ -112,7 +112,7 @@ def _print_state(state) -> None:
 
 
 def run_listen(args: argparse.Namespace) -> int:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
     from oaworkstation.sensors.mavlink.link import LinkError, VehicleLink, is_tlog_connection
     from oaworkstation.sensors.mavlink.tlog import TlogError, TlogReader, TlogTruncatedWarning, replay_states
 
@@ -169,7 +169,7 @@ def run_listen(args: argparse.Namespace) -> int:
 
 
 def run_params(args: argparse.Namespace) -> int:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
     from oaworkstation.sensors.mavlink.link import LinkError, ParamError, VehicleLink
 
     _check_connection(args.connect)

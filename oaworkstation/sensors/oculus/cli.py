@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _discover(args: argparse.Namespace) -> int:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
     from oaworkstation.sensors.oculus.discovery import discover
 
     _check_port("--status-port", args.status_port)
@@ -89,7 +89,7 @@ def _print(obj: dict) -> None:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
     from oaworkstation.sensors.oculus.codec import ping_summary
     from oaworkstation.sensors.oculus.log import LogError, read_pings
 
@@ -109,7 +109,7 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _check_port(name: str, value: int, allow_zero: bool = False) -> None:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
 
     if not ((allow_zero and value == 0) or 1 <= value <= 65535):
         raise UsageError(f"{name}: {value} is not a port number (1-65535)")
@@ -117,7 +117,7 @@ def _check_port(name: str, value: int, allow_zero: bool = False) -> None:
 
 def _sonar_settings(args: argparse.Namespace) -> dict:
     """The [sonar] section from --config / --set of the top-level command."""
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
     from oaworkstation.settings import Settings, SettingsError
 
     try:
@@ -128,7 +128,7 @@ def _sonar_settings(args: argparse.Namespace) -> dict:
 
 
 def _listen(args: argparse.Namespace) -> int:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
     from oaworkstation.sensors.oculus.client import SonarClient
     from oaworkstation.sensors.oculus.codec import ping_summary
     from oaworkstation.sensors.oculus.log import LogError
@@ -189,7 +189,7 @@ def _listen(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
     from oaworkstation.sensors.oculus.simserver import Faults, SimulatedSonar
 
     _check_port("--port", args.port, allow_zero=True)

@@ -32,7 +32,7 @@ from oaworkstation.sensors.oculus.discovery import SonarInfo, StatusListener
 from oaworkstation.sensors.oculus.log import OculusLogWriter
 from oaworkstation.sensors.oculus.stream import StreamParser
 from oaworkstation.sensors.oculus.types import ReceivedPing
-from oaworkstation.sim.clock import Stamp
+from oaworkstation.timebase import Stamp
 
 log = logging.getLogger(__name__)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from oaworkstation.geometry.sonar import M750D_MODES, SonarMode
+from oaworkstation.specs import M750D_MODES, SonarMode
 from oaworkstation.sensors.oculus import codec
 from oaworkstation.sensors.oculus.params import SECTION
 from oaworkstation.settings.schema import SettingsError

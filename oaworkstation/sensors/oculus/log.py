@@ -32,7 +32,7 @@ from typing import BinaryIO, Iterator
 from oaworkstation.sensors.oculus import codec
 from oaworkstation.sensors.oculus.stream import StreamParser
 from oaworkstation.sensors.oculus.types import ReceivedPing
-from oaworkstation.sim.clock import Stamp
+from oaworkstation.timebase import Stamp
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ import sys
 import time
 from dataclasses import replace
 
-from oaworkstation.geometry.sonar import M750D_LF
+from oaworkstation.specs import M750D_LF
 from oaworkstation.sensors.oculus import codec
 from oaworkstation.sensors.oculus.config import speed_of_sound_from_salinity
 from oaworkstation.sensors.oculus.log import OculusLogWriter

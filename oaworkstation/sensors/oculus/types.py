@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from oaworkstation.sensors.oculus.codec import SimplePing
-from oaworkstation.sim.clock import Stamp
+from oaworkstation.timebase import Stamp
 
 
 @dataclass(frozen=True)

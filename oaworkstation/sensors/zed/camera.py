@@ -21,7 +21,7 @@ import numpy as np
 from oaworkstation.recording.exif import DEFAULT_MAKE, DEFAULT_MODEL, build_metadata
 from oaworkstation.sensors.zed.types import (CameraError, EndOfStream, StereoFrame,
                                               resolution_fps, resolution_size)
-from oaworkstation.sim.clock import Stamp
+from oaworkstation.timebase import Stamp
 
 __all__ = ["BACKENDS", "CameraError", "EndOfStream", "StereoCamera", "open_camera", "SimulatedStereoCamera"]
 

@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from oaworkstation.cli import UsageError
+    from oaworkstation.errors import UsageError
 
     cmd = getattr(args, "zed_command", None)
     if cmd == "info":

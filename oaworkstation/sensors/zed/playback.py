@@ -16,7 +16,7 @@ from oaworkstation.recording.exif import MetadataError
 from oaworkstation.recording.stereo_session import SkippedFrame, StereoSessionReader
 from oaworkstation.sensors.zed.camera import StereoCamera
 from oaworkstation.sensors.zed.types import CameraError, EndOfStream, StereoFrame, resolution_from_size
-from oaworkstation.sim.clock import Stamp
+from oaworkstation.timebase import Stamp
 
 
 class PlaybackStereoCamera(StereoCamera):

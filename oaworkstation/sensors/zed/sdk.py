@@ -16,7 +16,7 @@ import numpy as np
 
 from oaworkstation.sensors.zed.camera import StereoCamera
 from oaworkstation.sensors.zed.types import CameraError, StereoFrame
-from oaworkstation.sim.clock import Stamp
+from oaworkstation.timebase import Stamp
 
 
 def sdk_available() -> bool:

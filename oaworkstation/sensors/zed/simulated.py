@@ -20,7 +20,7 @@ import numpy as np
 
 from oaworkstation.sensors.zed.camera import StereoCamera
 from oaworkstation.sensors.zed.types import StereoFrame, resolution_size
-from oaworkstation.sim.clock import Stamp
+from oaworkstation.timebase import Stamp
 
 TEMPERATURE_OFFSETS_C = {"left": 3.1, "right": 3.4}  # onboard sensors run warmer than the IMU
 

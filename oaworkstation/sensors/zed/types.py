@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from oaworkstation.sim.clock import Stamp
-from oaworkstation.sim.rig import ZED_RESOLUTIONS
+from oaworkstation.timebase import Stamp
+from oaworkstation.specs import ZED_RESOLUTIONS
 
 RESOLUTION_NAMES: tuple[str, ...] = tuple(ZED_RESOLUTIONS)
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from oaworkstation.sensors.zed.camera import StereoCamera
 from oaworkstation.sensors.zed.types import CameraError, EndOfStream, StereoFrame, resolution_from_size
-from oaworkstation.sim.clock import Stamp
+from oaworkstation.timebase import Stamp
 
 
 def split_side_by_side(frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

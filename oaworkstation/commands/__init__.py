@@ -1,0 +1,1 @@
+"""The `oaw` sub-commands: one module each, thin over the workflows."""

@@ -1,0 +1,1 @@
+"""Session pipelines: simulate, record, calibrate, SLAM, track and model a session."""
