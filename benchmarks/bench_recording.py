@@ -19,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from oaworkstation.recording.exif import build_metadata, encode_jpeg, exif_bytes, insert_exif, parse_metadata
+from oaworkstation.sensors.zed.exif import (build_metadata, encode_jpeg, exif_bytes, insert_exif, parse_metadata)
 from oaworkstation.recording.stereo_session import StereoSessionReader, StereoSessionWriter
-from oaworkstation.sensors.zed.types import StereoFrame, resolution_size
+from oaworkstation.sensors.zed.types import StereoFrame
+from oaworkstation.specs import resolution_size
 from oaworkstation.timebase import Stamp
 
 

@@ -67,7 +67,7 @@ def bench_live_twin(n: int = 20) -> None:
 def bench_session(tmp: Path) -> bool:
     from oaworkstation.recording.session import SessionWriter
     from oaworkstation.recording.stereo_session import StereoSessionReader
-    from oaworkstation.sensors.zed.simulated import record_simulated
+    from oaworkstation.workflows.simulate_stereo import record_simulated
     from oaworkstation.sim.clock import SensorClock
     from oaworkstation.timebase import SessionEpoch
     from oaworkstation.sim.scenario import PoolScenario

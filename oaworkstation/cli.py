@@ -16,12 +16,12 @@ from oaworkstation.errors import UsageError
 
 # (sub-command, module exposing register(subparsers))
 SUBCOMMANDS: list[tuple[str, str]] = [
-    ("simulate", "oaworkstation.sim.cli"),
-    ("sonar", "oaworkstation.sensors.oculus.cli"),
-    ("zed", "oaworkstation.sensors.zed.cli"),
-    ("vehicle", "oaworkstation.sensors.mavlink.cli"),
-    ("stereo", "oaworkstation.vision.cli"),
-    ("calibrate", "oaworkstation.calibration.cli"),
+    ("simulate", "oaworkstation.commands.simulate"),
+    ("sonar", "oaworkstation.commands.sonar"),
+    ("zed", "oaworkstation.commands.zed"),
+    ("vehicle", "oaworkstation.commands.vehicle"),
+    ("stereo", "oaworkstation.commands.stereo"),
+    ("calibrate", "oaworkstation.commands.calibrate"),
 ]
 
 

@@ -15,6 +15,29 @@ ZED_RESOLUTIONS: dict[str, tuple[int, int, tuple[int, ...]]] = {
     "HD": (1280, 720, (15, 30, 60)),
     "VGA": (672, 376, (15, 30, 60, 100)),
 }
+RESOLUTION_NAMES: tuple[str, ...] = tuple(ZED_RESOLUTIONS)
+
+
+def resolution_size(resolution: str) -> tuple[int, int]:
+    """(width, height) of one eye in a ZED2 mode; a clear error for unknown names."""
+    try:
+        w, h, _ = ZED_RESOLUTIONS[resolution]
+    except KeyError:
+        raise ValueError(f"unknown ZED2 resolution {resolution!r}; choose one of {', '.join(RESOLUTION_NAMES)}") from None
+    return w, h
+
+
+def resolution_fps(resolution: str) -> tuple[int, ...]:
+    resolution_size(resolution)
+    return ZED_RESOLUTIONS[resolution][2]
+
+
+def resolution_from_size(width: int, height: int) -> str | None:
+    """The ZED2 mode whose single-eye size is (width, height), or None."""
+    for name, (w, h, _) in ZED_RESOLUTIONS.items():
+        if (w, h) == (int(width), int(height)):
+            return name
+    return None
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,8 @@
 """Qt-free click-to-mark logic: snap clicks to echoes, match and triangulate image marks,
 draw sonar marks as elevation arcs in the left image.
 
-Marks are ``oaworkstation.vision.marks.Mark`` records held in a
-``vision.marks.MarkSet`` (the same model the calibration pipeline reads as
+Marks are ``oaworkstation.measures.marks.Mark`` records held in a
+``measures.marks.MarkSet`` (the same model the calibration pipeline reads as
 marks.json), plus the automatic candidates waiting for confirmation and the
 3D read-out of each stereo mark.
 """
@@ -17,7 +17,7 @@ import numpy as np
 
 from oaworkstation.geometry.sonar import elevation_arc
 from oaworkstation.gui.models import Observable
-from oaworkstation.vision.marks import Mark, MarkSet
+from oaworkstation.measures.marks import Mark, MarkSet
 
 
 class LiveMarks(Observable):
@@ -86,7 +86,7 @@ def match_right(left: np.ndarray, right: np.ndarray, left_px: tuple[float, float
     import cv2
 
     from oaworkstation.geometry.camera import pixel_rays, project
-    from oaworkstation.vision.subpixel import peak_offset_2d
+    from oaworkstation.measures.subpixel import peak_offset_2d
 
     gl, gr = _gray(left), _gray(right)
     h, w = gl.shape

@@ -55,7 +55,7 @@ def polar_of(x_m: float, y_m: float) -> tuple[float, float]:
 class SonarPane(QWidget):
     """The live (or replayed) sonar fan."""
 
-    markAdded = pyqtSignal(object)  # a vision.marks.Mark
+    markAdded = pyqtSignal(object)  # a measures.marks.Mark
 
     def __init__(self, settings, marks: LiveMarks, parent: QWidget | None = None) -> None:
         super().__init__(parent)
@@ -216,7 +216,7 @@ class SonarPane(QWidget):
                                   f"{ping.n_ranges} ranges  {self.meter.rate():.1f} Hz")
 
     def _set_candidates(self, cands: list, received: Any, index: int) -> None:
-        from oaworkstation.vision.marks import Mark
+        from oaworkstation.measures.marks import Mark
 
         stamp = getattr(getattr(received, "stamp", None), "monotonic_ns", None)
         marks = []
@@ -282,7 +282,7 @@ class SonarPane(QWidget):
         clicked position unrefined.
         """
         from oaworkstation.sonar.refine import sonar_mark_from_fan_pixel
-        from oaworkstation.vision.marks import MarksError
+        from oaworkstation.measures.marks import MarksError
 
         m = self.mapper
         u, v = metres_to_pixel(m, x_m, y_m)

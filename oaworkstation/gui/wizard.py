@@ -3,7 +3,7 @@ from telemetry stillness), confirm or mark the targets, solve the Helmert adjust
 in a worker thread, show the report and save it as HTML and PDF.
 
 The steps call the Qt-free pipeline: ``vision.sync`` for the station pairs,
-``vision.marks`` for marks.json, ``vision.pipeline.build_observations`` for the
+``measures.marks`` for marks.json, ``vision.pipeline.build_observations`` for the
 observation set, ``calibration.adjustment.solve`` and ``calibration.report.write_report``.
 """
 
@@ -252,7 +252,7 @@ class CalibrationWizard(QDialog):
         return True
 
     def _update_marks_info(self) -> None:
-        from oaworkstation.vision.marks import MarkSet
+        from oaworkstation.measures.marks import MarkSet
 
         if self.session_root is None:
             return

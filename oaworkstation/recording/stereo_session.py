@@ -2,7 +2,7 @@
 
 Layout (relative to the session root)::
 
-    stereo/left/NNNNNN.jpg     left eye, JPEG + EXIF (recording/exif.py)
+    stereo/left/NNNNNN.jpg     left eye, JPEG + EXIF (sensors/zed/exif.py)
     stereo/right/NNNNNN.jpg    right eye, same metadata
     stereo/index.csv           frame_index,monotonic_ns,wall_ns,left,right
     stereo/calibration.json    our calibration file (sensors/zed/calibration.py)
@@ -32,15 +32,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from oaworkstation.fileio import write_bytes_atomic, write_text_atomic
-from oaworkstation.recording.exif import (
-    MetadataError,
-    build_metadata,
-    decode_jpeg,
-    encode_jpeg,
-    parse_metadata,
-    read_metadata,
-    stamp_of,
-)
+from oaworkstation.sensors.zed.exif import (MetadataError, build_metadata, decode_jpeg, encode_jpeg, parse_metadata, read_metadata, stamp_of)
 from oaworkstation.recording.writer_pool import WriterPool
 from oaworkstation.sensors.zed.types import StereoFrame
 from oaworkstation.timebase import Stamp
@@ -421,10 +413,8 @@ class StereoSessionReader:
     def calibration(self, resolution: str | None = None):
         """The session's StereoCalibration: stereo/calibration.json, else the factory
         SN<serial>.conf beside it (at the frames' resolution)."""
-        from oaworkstation.sensors.zed.calibration import (
-            CalibrationError,
-            load_calibration,
-        )
+        from oaworkstation.geometry.stereo import CalibrationError
+        from oaworkstation.sensors.zed.calibration import load_calibration
 
         if self.calibration_path.is_file():
             return load_calibration(self.calibration_path, resolution)
@@ -434,10 +424,8 @@ class StereoSessionReader:
         raise CalibrationError(f"{self.calibration_path}: missing, and no SN<serial>.conf in {self.dir}")
 
     def factory_calibration(self, resolution: str | None = None):
-        from oaworkstation.sensors.zed.calibration import (
-            CalibrationError,
-            load_calibration,
-        )
+        from oaworkstation.geometry.stereo import CalibrationError
+        from oaworkstation.sensors.zed.calibration import load_calibration
 
         confs = sorted(self.dir.glob("SN*.conf"))
         if not confs:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oaworkstation.vision.subpixel import peak_offset_2d
+from oaworkstation.measures.subpixel import peak_offset_2d
 
 
 @dataclass(frozen=True)
@@ -162,7 +162,7 @@ def sonar_mark_from_fan_pixel(mapper, u: float, v: float, image: np.ndarray, *, 
     The mark keeps the click (fan pixel and its polar position) and the refined
     position with its uncertainty; without an echo the refinement is left out.
     """
-    from oaworkstation.vision.marks import Mark, MarksError
+    from oaworkstation.measures.marks import Mark, MarksError
 
     if not bool(mapper.contains(u, v)):
         raise MarksError(f"fan pixel ({u:.1f}, {v:.1f}) lies outside the sonar fan")

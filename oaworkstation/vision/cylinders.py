@@ -21,7 +21,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from oaworkstation.geometry.camera import CameraIntrinsics
-from oaworkstation.vision.subpixel import parabola_peak_offset, peak_offset_2d
+from oaworkstation.measures.subpixel import parabola_peak_offset, peak_offset_2d
 
 CYLINDER_DIAMETER_M = 0.090
 MATCH_MASK_SCALE = 1.25  # the correlation window of a top: its ellipse grown to take the rim in

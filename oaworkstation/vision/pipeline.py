@@ -34,7 +34,7 @@ from oaworkstation.geometry.rotations import OPENCV_FROM_PHOTOGRAMMETRIC, rot_x
 from oaworkstation.specs import M750D_MODES
 from oaworkstation.geometry.sonar import sonar_to_polar
 from oaworkstation.geometry.transforms import Transform
-from oaworkstation.vision.marks import Mark, MarkSet, SyncPair
+from oaworkstation.measures.marks import Mark, MarkSet, SyncPair
 from oaworkstation.vision.survey import SurveyError, TargetEstimate, TargetObservation, cluster_points, triangulate_target
 from oaworkstation.vision.sync import (StillnessThresholds, image_motion, pick_per_station, station_labels,
                                        still_at, still_from_image_motion, still_from_imu, still_from_telemetry,
@@ -85,7 +85,7 @@ def _open(session_root: str | Path):
 
 
 def _frame_metadata(stereo, position: int) -> dict:
-    from oaworkstation.recording.exif import MetadataError
+    from oaworkstation.sensors.zed.exif import MetadataError
 
     try:
         return stereo.metadata(position)
@@ -174,8 +174,9 @@ def read_streams(session_root: str | Path, *, stereo_calibration: str | Path | N
                  thresholds: StillnessThresholds = StillnessThresholds(),
                  use_image_motion: bool = True) -> SessionStreams:
     """Open a session and read the listings, poses and stillness the pipeline needs."""
-    from oaworkstation.recording.exif import MetadataError
-    from oaworkstation.sensors.zed.calibration import CalibrationError, load_calibration
+    from oaworkstation.sensors.zed.exif import MetadataError
+    from oaworkstation.geometry.stereo import CalibrationError
+    from oaworkstation.sensors.zed.calibration import load_calibration
 
     session = _open(session_root)
     try:
@@ -478,7 +479,7 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
     row's sigmas; "defaults" leaves them to the adjustment's a-priori settings.
     """
     from oaworkstation.calibration.observations import Observation, ObservationSet, SonarView
-    from oaworkstation.vision.marks import MarksError
+    from oaworkstation.measures.marks import MarksError
 
     if sonar_sigmas not in ("defaults", "marks"):
         raise ValueError(f"sonar_sigmas must be defaults or marks, got {sonar_sigmas!r}")

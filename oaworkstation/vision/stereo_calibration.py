@@ -312,10 +312,7 @@ class StereoCalibrationResult:
 
     def to_dict(self) -> dict[str, Any]:
         """The format `oaw zed info` prints, plus the RMS figures, provenance and the frames."""
-        from oaworkstation.sensors.zed.calibration import (
-            CALIBRATION_FORMAT,
-            CALIBRATION_SCHEMA_VERSION,
-        )
+        from oaworkstation.geometry.stereo import CALIBRATION_FORMAT, CALIBRATION_SCHEMA_VERSION
 
         w, h = self.image_size
 
@@ -335,7 +332,7 @@ class StereoCalibrationResult:
 
     def to_zed(self):
         """As a sensors.zed.calibration.StereoCalibration (rectification, triangulation)."""
-        from oaworkstation.sensors.zed.calibration import StereoCalibration
+        from oaworkstation.geometry.stereo import StereoCalibration
 
         return StereoCalibration.from_dict(self.to_dict(), source="oaw stereo calibrate")
 

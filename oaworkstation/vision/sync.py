@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oaworkstation.vision.marks import SyncPair
+from oaworkstation.measures.marks import SyncPair
 
 DEFAULT_TOLERANCE_S = 0.050
 

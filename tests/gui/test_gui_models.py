@@ -152,7 +152,7 @@ def test_elevation_arc_contains_the_true_point():
 
 
 def test_live_marks_candidates_confirm():
-    from oaworkstation.vision.marks import Mark
+    from oaworkstation.measures.marks import Mark
 
     marks = LiveMarks()
     seen = []

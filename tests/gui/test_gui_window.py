@@ -181,7 +181,7 @@ def test_opto_acoustic_calibration_draws_sonar_marks_as_elevation_arcs(qtbot, tm
 
     from oaworkstation.sensors.zed.calibration import calibration_from_rig
     from oaworkstation.sim.rig import Rig
-    from oaworkstation.vision.marks import Mark
+    from oaworkstation.measures.marks import Mark
 
     rig = Rig()
     t = rig.sonar_to_camera

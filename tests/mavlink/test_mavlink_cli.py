@@ -15,7 +15,7 @@ import pytest
 from oaworkstation.cli import main as oaw_main
 from oaworkstation.recording.session import Session, SessionWriter
 from oaworkstation.sensors.mavlink.link import VehicleLink
-from oaworkstation.sensors.mavlink.simulated import record_simulated
+from oaworkstation.workflows.simulate_telemetry import record_simulated
 from oaworkstation.sensors.mavlink.state import LISTEN_KEYS
 from oaworkstation.sensors.mavlink.tlog import TlogReader
 from oaworkstation.sim.clock import SensorClock

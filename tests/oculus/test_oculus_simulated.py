@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from oaworkstation.recording.session import Session, SessionWriter
-from oaworkstation.sensors.oculus.simulated import record_simulated
+from oaworkstation.workflows.simulate_sonar import record_simulated
 from oaworkstation.sim.clock import SensorClock
 from oaworkstation.timebase import SessionEpoch
 from oaworkstation.sim.scenario import PoolScenario

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from oaworkstation.recording.exif import MetadataError, build_metadata, encode_jpeg
+from oaworkstation.sensors.zed.exif import MetadataError, build_metadata, encode_jpeg
 from oaworkstation.recording.stereo_session import (StereoSessionReader, StereoSessionWriter, read_index,
                                                     rebuild_index)
 from oaworkstation.sensors.zed.types import StereoFrame
@@ -179,7 +179,7 @@ def test_kill_9_during_recording_leaves_finished_frames_readable(tmp_path):
     stereo = root / "stereo"
     left = sorted(stereo.glob("left/*.jpg"))
     assert len(left) >= 40
-    from oaworkstation.recording.exif import read_jpeg
+    from oaworkstation.sensors.zed.exif import read_jpeg
 
     pairs = [p for p in left if (stereo / "right" / p.name).is_file()]
     assert len(pairs) >= len(left) - 1  # the right eye is written first: at most one unpaired

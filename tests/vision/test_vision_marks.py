@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from oaworkstation.vision.marks import Mark, MarkSet, MarksError, SyncPair
+from oaworkstation.measures.marks import Mark, MarkSet, MarksError, SyncPair
 
 
 def _marks():

@@ -10,7 +10,7 @@ from oaworkstation.cli import main
 from oaworkstation.geometry.sonar import sonar_to_polar
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.recording.session import Session
-from oaworkstation.vision.marks import MarkSet
+from oaworkstation.measures.marks import MarkSet
 from oaworkstation.vision.pipeline import (PipelineError, associate_echoes, build_observations, read_streams,
                                            session_pairs)
 
@@ -129,7 +129,7 @@ def test_sdk_pose_without_ground_truth(session_dir, tmp_path):
 
 
 def test_session_without_poses_stops_with_a_clear_message(session_dir, tmp_path):
-    from oaworkstation.recording.exif import build_metadata
+    from oaworkstation.sensors.zed.exif import build_metadata
     from oaworkstation.recording.session import SessionWriter
     from oaworkstation.recording.stereo_session import StereoSessionWriter
     from oaworkstation.sensors.zed.types import StereoFrame

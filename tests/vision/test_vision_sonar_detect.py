@@ -59,7 +59,7 @@ def test_refinement_moves_a_rough_click_onto_the_echo(pings):
 
 def test_fan_pixel_click_becomes_a_refined_sonar_mark(pings):
     from oaworkstation.sonar.fan import FanMapper
-    from oaworkstation.vision.marks import MarksError
+    from oaworkstation.measures.marks import MarksError
 
     img, rng, az = pings[1]
     mapper = FanMapper(img.bearings_deg, img.n_ranges, img.range_resolution_m, size=(800, 500))

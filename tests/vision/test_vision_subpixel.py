@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from oaworkstation.vision.subpixel import parabola_peak_offset, peak_offset_2d
+from oaworkstation.measures.subpixel import parabola_peak_offset, peak_offset_2d
 
 
 @pytest.mark.parametrize("vertex", [-0.45, -0.2, 0.0, 0.13, 0.4])

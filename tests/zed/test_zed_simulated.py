@@ -11,8 +11,9 @@ import pytest
 from oaworkstation.recording.session import Session, SessionWriter
 from oaworkstation.recording.stereo_session import StereoSessionReader
 from oaworkstation.sensors.zed.calibration import load_calibration
-from oaworkstation.sensors.zed.camera import open_camera
-from oaworkstation.sensors.zed.simulated import SimulatedStereoCamera, record_simulated
+from oaworkstation.live.cameras import open_camera
+from oaworkstation.sensors.zed.simulated import SimulatedStereoCamera
+from oaworkstation.workflows.simulate_stereo import record_simulated
 from oaworkstation.sim.clock import SensorClock
 from oaworkstation.timebase import SessionEpoch
 from oaworkstation.sim.scenario import PoolScenario

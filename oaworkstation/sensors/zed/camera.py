@@ -3,11 +3,10 @@
 Backends (``open_camera(backend, **options)``):
   ``zed``      ZED SDK through pyzed (sensors/zed/sdk.py; only when pyzed is installed)
   ``uvc``      OpenCV VideoCapture of the side-by-side UVC frame (sensors/zed/uvc.py)
-  ``playback`` a recorded session, at real speed or as fast as possible (playback.py)
   ``sim``      the simulated pool (simulated.py: SimulatedStereoCamera)
 
 Every backend hands back :class:`StereoFrame` with the metadata schema of
-recording/exif.py, so the recorder, the GUI and the pipelines treat them alike.
+sensors/zed/exif.py, so the recorder, the GUI and the pipelines treat them alike.
 """
 
 from __future__ import annotations
@@ -18,14 +17,14 @@ from typing import Any
 
 import numpy as np
 
-from oaworkstation.recording.exif import DEFAULT_MAKE, DEFAULT_MODEL, build_metadata
-from oaworkstation.sensors.zed.types import (CameraError, EndOfStream, StereoFrame,
-                                              resolution_fps, resolution_size)
+from oaworkstation.sensors.zed.exif import DEFAULT_MAKE, DEFAULT_MODEL, build_metadata
+from oaworkstation.sensors.zed.types import CameraError, EndOfStream, StereoFrame
+from oaworkstation.specs import resolution_fps, resolution_size
 from oaworkstation.timebase import Stamp
 
 __all__ = ["BACKENDS", "CameraError", "EndOfStream", "StereoCamera", "open_camera", "SimulatedStereoCamera"]
 
-BACKENDS = ("sim", "uvc", "zed", "playback")
+BACKENDS = ("sim", "uvc", "zed")  # a recorded session as a camera: recording/playback_camera.py
 SETTABLE = ("exposure_percent", "gain_percent", "fps")
 
 
@@ -40,7 +39,8 @@ class StereoCamera(ABC):
                  calibration_file: str | None = None):
         resolution_size(resolution)
         if calibration is None and calibration_file:
-            from oaworkstation.sensors.zed.calibration import CalibrationError, load_calibration
+            from oaworkstation.geometry.stereo import CalibrationError
+            from oaworkstation.sensors.zed.calibration import load_calibration
 
             try:
                 calibration = load_calibration(calibration_file, resolution)
@@ -171,7 +171,7 @@ class StereoCamera(ABC):
         return pct / 100.0 / self.fps
 
     def _make_frame(self, left: np.ndarray, right: np.ndarray, stamp: Stamp, **fields: Any) -> StereoFrame:
-        """Number a new frame and build its metadata (schema of recording/exif.py)."""
+        """Number a new frame and build its metadata (schema of sensors/zed/exif.py)."""
         with self._lock:
             index = self._next_index
             self._next_index += 1
@@ -204,35 +204,12 @@ def open_camera(backend: str, **options: Any) -> StereoCamera:
         from oaworkstation.sensors.zed.uvc import UvcStereoCamera as cls
     elif backend == "zed":
         from oaworkstation.sensors.zed.sdk import ZedSdkCamera as cls
-    elif backend == "playback":
-        from oaworkstation.sensors.zed.playback import PlaybackStereoCamera as cls
     else:
         raise CameraError(f"unknown camera backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     try:
         return cls(**options)
     except TypeError as exc:
         raise CameraError(f"{backend} camera: {exc}") from None
-
-
-def open_camera_from_settings(settings, scenario=None) -> StereoCamera:
-    """The camera the settings describe (``camera.*`` keys of sensors/zed/params.py)."""
-    from oaworkstation.sensors.zed.calibration import load_calibration
-
-    backend = settings["camera.backend"]
-    common = {"resolution": settings["camera.resolution"], "fps": settings["camera.fps"]}
-    cal_file = settings["camera.calibration_file"]
-    if backend == "playback":
-        speed = settings["camera.playback_speed"]
-        return open_camera("playback", session=settings["camera.playback_session"], speed=speed or None,
-                           loop=settings["camera.playback_loop"])
-    if backend == "sim":
-        return open_camera("sim", scenario=scenario, **common)
-    cal = load_calibration(cal_file, common["resolution"]) if cal_file else None
-    opts = dict(common, exposure_percent=settings["camera.exposure_percent"],
-                gain_percent=settings["camera.gain_percent"], calibration=cal)
-    if backend == "uvc":
-        opts["source"] = settings["camera.device_index"]
-    return open_camera(backend, **opts)
 
 
 def __getattr__(name: str):  # SimulatedStereoCamera lives in simulated.py (imports the renderer lazily)

@@ -1,4 +1,4 @@
-"""Records that cross package lines: one stereo frame, the ZED2 modes.
+"""Records that cross package lines: one stereo frame and the camera errors.
 
 A :class:`StereoFrame` is what every camera backend returns and what the
 session reader gives back: both eyes as BGR uint8, the host receive stamp and
@@ -12,10 +12,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from oaworkstation.timebase import Stamp
-from oaworkstation.specs import ZED_RESOLUTIONS
-
-RESOLUTION_NAMES: tuple[str, ...] = tuple(ZED_RESOLUTIONS)
-
 
 class CameraError(RuntimeError):
     """A camera that cannot be opened, configured or read; the message says which and why."""
@@ -23,28 +19,6 @@ class CameraError(RuntimeError):
 
 class EndOfStream(CameraError):
     """A finite source (video file, recorded session) has no more frames."""
-
-
-def resolution_size(resolution: str) -> tuple[int, int]:
-    """(width, height) of one eye in a ZED2 mode; a clear error for unknown names."""
-    try:
-        w, h, _ = ZED_RESOLUTIONS[resolution]
-    except KeyError:
-        raise ValueError(f"unknown ZED2 resolution {resolution!r}; choose one of {', '.join(RESOLUTION_NAMES)}") from None
-    return w, h
-
-
-def resolution_fps(resolution: str) -> tuple[int, ...]:
-    resolution_size(resolution)
-    return ZED_RESOLUTIONS[resolution][2]
-
-
-def resolution_from_size(width: int, height: int) -> str | None:
-    """The ZED2 mode whose single-eye size is (width, height), or None."""
-    for name, (w, h, _) in ZED_RESOLUTIONS.items():
-        if (w, h) == (int(width), int(height)):
-            return name
-    return None
 
 
 @dataclass

@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 
 from oaworkstation.sensors.zed.camera import StereoCamera
-from oaworkstation.sensors.zed.types import CameraError, EndOfStream, StereoFrame, resolution_from_size
+from oaworkstation.sensors.zed.types import CameraError, EndOfStream, StereoFrame
+from oaworkstation.specs import resolution_from_size
 from oaworkstation.timebase import Stamp
 
 

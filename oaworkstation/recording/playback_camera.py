@@ -12,10 +12,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from oaworkstation.recording.exif import MetadataError
+from oaworkstation.sensors.zed.exif import MetadataError
 from oaworkstation.recording.stereo_session import SkippedFrame, StereoSessionReader
 from oaworkstation.sensors.zed.camera import StereoCamera
-from oaworkstation.sensors.zed.types import CameraError, EndOfStream, StereoFrame, resolution_from_size
+from oaworkstation.sensors.zed.types import CameraError, EndOfStream, StereoFrame
+from oaworkstation.specs import resolution_from_size
 from oaworkstation.timebase import Stamp
 
 

@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from oaworkstation.sensors.zed.types import RESOLUTION_NAMES
+from oaworkstation.specs import RESOLUTION_NAMES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -51,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _info(args, UsageError) -> int:
-    from oaworkstation.sensors.zed.calibration import CalibrationError, load_calibration
+    from oaworkstation.geometry.stereo import CalibrationError
+    from oaworkstation.sensors.zed.calibration import load_calibration
 
     try:
         cal = load_calibration(args.file, args.resolution)
@@ -62,7 +63,7 @@ def _info(args, UsageError) -> int:
 
 
 def _frames(args, UsageError) -> int:
-    from oaworkstation.recording.exif import MetadataError
+    from oaworkstation.sensors.zed.exif import MetadataError
     from oaworkstation.recording.stereo_session import StereoSessionReader
 
     try:
@@ -88,7 +89,7 @@ def _frames(args, UsageError) -> int:
 
 
 def _rebuild(args, UsageError) -> int:
-    from oaworkstation.recording.exif import MetadataError
+    from oaworkstation.sensors.zed.exif import MetadataError
     from oaworkstation.recording.stereo_session import rebuild_index
 
     try:

@@ -74,7 +74,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     import cv2
 
     from oaworkstation.errors import UsageError
-    from oaworkstation.sensors.zed.calibration import CalibrationError, load_calibration
+    from oaworkstation.geometry.stereo import CalibrationError
+    from oaworkstation.sensors.zed.calibration import load_calibration
     from oaworkstation.vision.stereo_calibration import (BoardSpec, CalibrationInputError, StereoCalibrationResult,
                                                          calibrate_stereo, detect_views)
 

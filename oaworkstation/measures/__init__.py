@@ -1,0 +1,1 @@
+"""The small vocabulary the processing packages share: marks and sub-pixel peaks."""
