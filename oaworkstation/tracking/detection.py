@@ -1,0 +1,313 @@
+"""Echo detection on every sonar ping: background normalisation, 2-D CFAR, blobs.
+
+Works on the polar image of any imaging sonar: rows are range bins (bin i's
+centre at (i + 0.5) * range_resolution_m), columns are beams looking along
+``bearings_deg`` (the sonar's own, possibly non-uniform, table).
+
+Steps, all vectorised (no Python loop over pixels):
+
+1. Range pooling: long pings (more than ``max_rows`` bins) are averaged down in
+   range by an integer factor, so the cost and the CFAR window's metric size
+   stay bounded whatever the range setting.
+2. Range-dependent background: the median of each row over the beams,
+   smoothed along range. Dividing by it removes the receiver's TVG curve and
+   the seabed's range dependence; what is left is unit-mean clutter plus echoes.
+3. 2-D cell-averaging CFAR: each cell is compared with the mean of a training
+   ring around it (guard cells excluded), built from two box filters. The
+   threshold factor for the configured per-cell false-alarm probability is not
+   taken from a textbook clutter model: real speckle is correlated across beams
+   and heavier-tailed than Rayleigh (the real Oculus captures: p99.9/mean ~5 in
+   the water column, where Rayleigh gives ~3). Instead the ping's own
+   distribution of the CFAR ratio is measured at its 99th and 99.9th
+   percentiles and the tail is extrapolated (exponential in the ratio) to the
+   wanted probability. Targets occupy far less than 0.1 % of the cells' ratio
+   tail, so they barely move it.
+4. Blobs: threshold crossings are grouped by a small dilation (an echo broken
+   by speckle is one blob) and connected components; per blob the
+   intensity-weighted centroid gives range and bearing (fractional beam ->
+   bearing by interpolating the real table), plus extent, peak, SNR and an
+   acoustic-shadow score (how dark the same beams are just behind the echo,
+   relative to the beams beside them).
+
+Amplitude convention: image values are treated as amplitudes, so SNR in dB is
+20 log10 of an amplitude ratio.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+SHADOW_EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Detection parameters (defaults in oaworkstation/tracking/params.py)."""
+
+    pfa: float = 1e-5                 # per-cell false-alarm probability of the CFAR test
+    guard_bins: int = 3               # guard half-width along range (pooled bins)
+    guard_beams: int = 3              # guard half-width across beams
+    train_bins: int = 10              # training ring thickness along range (pooled bins)
+    train_beams: int = 8              # training ring thickness across beams
+    min_range_m: float = 0.5          # ignore the near-field ringing nearer than this
+    min_snr_db: float = 8.0           # a blob's peak must stand this far above its training mean
+    min_cells: int = 2                # threshold crossings a blob needs (pooled cells)
+    max_rows: int = 520               # pool longer pings down in range to about this many rows
+    background_window_m: float = 0.0  # range smoothing of the row background (0: 2 x the CFAR window)
+    shadow_length_m: float = 0.0      # how far behind an echo the shadow is looked for (0: 3 x its depth)
+    max_detections: int = 100         # strongest blobs kept per ping
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.pfa < 0.01:
+            raise ValueError(f"pfa must be in (0, 0.01), got {self.pfa!r}")
+        for name in ("guard_bins", "guard_beams", "train_bins", "train_beams", "min_cells", "max_rows",
+                     "max_detections"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < (0 if name.startswith("guard") else 1):
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if not self.min_range_m >= 0.0:
+            raise ValueError(f"min_range_m must be >= 0, got {self.min_range_m!r}")
+
+
+@dataclass
+class PingDetections:
+    """The detections of one ping as parallel arrays (one entry per blob)."""
+
+    range_m: np.ndarray
+    bearing_deg: np.ndarray
+    extent_m: np.ndarray          # the larger of the blob's depth and its cross-range width
+    range_extent_m: np.ndarray
+    width_m: np.ndarray
+    peak: np.ndarray              # peak sample value, image units
+    snr_db: np.ndarray            # peak over its CFAR training mean, 20 log10
+    shadow: np.ndarray            # 0 (no shadow) .. 1 (black behind the echo)
+    n_cells: np.ndarray
+    threshold_factor: float       # the CFAR ratio threshold used on this ping
+    mask: np.ndarray = field(repr=False)    # (n_rows_pooled, n_beams) bool: cells of kept blobs
+    pool: int = 1                 # range pooling factor used
+    normalised: np.ndarray | None = field(default=None, repr=False)  # pooled image / row background
+    background: np.ndarray | None = field(default=None, repr=False)  # (n_rows_pooled,) row background
+
+    def __len__(self) -> int:
+        return int(self.range_m.size)
+
+    def records(self) -> list[dict]:
+        """Plain dicts (JSON-ready), strongest first."""
+        return [{"range_m": round(float(r), 4), "bearing_deg": round(float(b), 3), "peak": float(p),
+                 "snr_db": round(float(s), 2), "extent_m": round(float(e), 4), "shadow": round(float(h), 3)}
+                for r, b, p, s, e, h in zip(self.range_m, self.bearing_deg, self.peak, self.snr_db,
+                                            self.extent_m, self.shadow)]
+
+
+def validate_polar(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: float) -> None:
+    """Raise ValueError with a precise message when the polar image and its axes disagree."""
+    if image.ndim != 2 or image.shape[0] < 2 or image.shape[1] < 2:
+        raise ValueError(f"sonar image must be 2-D (range bins x beams), got shape {image.shape}")
+    if bearings_deg.shape != (image.shape[1],):
+        raise ValueError(f"bearing table has {bearings_deg.size} entries for {image.shape[1]} beams")
+    if not np.all(np.diff(bearings_deg) > 0):
+        raise ValueError("bearing table must increase strictly from the first beam to the last")
+    if not (math.isfinite(range_resolution_m) and range_resolution_m > 0):
+        raise ValueError(f"range resolution must be positive, got {range_resolution_m!r}")
+
+
+def to_float(image: np.ndarray) -> np.ndarray:
+    """Samples as float32; integer images scaled by their type's full scale (so 8 and 16 bit agree)."""
+    a = np.asarray(image)
+    if np.issubdtype(a.dtype, np.integer):
+        return a.astype(np.float32) * np.float32(1.0 / float(np.iinfo(a.dtype).max))
+    return np.asarray(a, dtype=np.float32)
+
+
+def pool_rows(x: np.ndarray, factor: int) -> np.ndarray:
+    """Average ``factor`` consecutive range bins (the tail that does not fill a group is dropped)."""
+    if factor <= 1:
+        return x
+    n = (x.shape[0] // factor) * factor
+    out = x[0:n:factor].copy()
+    for k in range(1, factor):
+        out += x[k:n:factor]
+    out *= np.float32(1.0 / factor)
+    return out
+
+
+def row_background(x: np.ndarray, first_row: int, window_rows: int) -> np.ndarray:
+    """Range-dependent background: per-row median over beams, smoothed along range.
+
+    The median (taken on every 4th beam when there are many: a quarter of the
+    cost, nearly the same value on beam-correlated speckle) ignores the few
+    beams a target occupies.
+    """
+    n = x.shape[0]
+    step = max(1, x.shape[1] // 96)
+    sub = x[:, ::step]
+    med = np.median(sub, axis=1).astype(np.float32)
+    if first_row > 0:
+        med[:first_row] = med[min(first_row, n - 1)]
+    k = max(3, int(window_rows) | 1)
+    med = cv2.blur(med.reshape(-1, 1), (1, k), borderType=cv2.BORDER_REPLICATE).ravel()
+    floor = max(float(np.max(med)) * 1e-3, 1e-6)
+    return np.maximum(med, floor)
+
+
+def cfar_training_mean(z: np.ndarray, guard: tuple[int, int], train: tuple[int, int]) -> np.ndarray:
+    """Mean of the training ring around every cell: (outer box sum - guard box sum) / count."""
+    g_r, g_b = guard
+    o_r, o_b = g_r + train[0], g_b + train[1]
+    outer = cv2.boxFilter(z, -1, (2 * o_b + 1, 2 * o_r + 1), normalize=False, borderType=cv2.BORDER_REFLECT)
+    inner = cv2.boxFilter(z, -1, (2 * g_b + 1, 2 * g_r + 1), normalize=False, borderType=cv2.BORDER_REFLECT)
+    n_train = (2 * o_b + 1) * (2 * o_r + 1) - (2 * g_b + 1) * (2 * g_r + 1)
+    outer -= inner
+    outer *= np.float32(1.0 / n_train)
+    return outer
+
+
+def tail_threshold(ratio: np.ndarray, valid_from_row: int, pfa: float, rng_step: int = 3) -> float:
+    """The CFAR ratio exceeded with probability ``pfa``, extrapolated from the ping's own tail.
+
+    With p99 and p99.9 the ratio's 99th and 99.9th percentiles, an exponential
+    tail gives t(P) = p99 + (p99.9 - p99) * log10(0.01 / P). For Rayleigh
+    amplitudes or exponential powers this is exact; for heavier tails it is the
+    tail's own local slope, measured on this ping.
+    """
+    sample = ratio[valid_from_row::rng_step, ::rng_step].ravel()
+    if sample.size < 2000:
+        sample = ratio[valid_from_row:].ravel()
+    if sample.size < 100:
+        return float("inf")
+    k99 = int(0.99 * (sample.size - 1))
+    k999 = int(0.999 * (sample.size - 1))
+    part = np.partition(sample, (k99, k999))
+    p99, p999 = float(part[k99]), float(part[k999])
+    slope = max(p999 - p99, 0.05 * max(p99, 1e-3))
+    t = p999 + slope * math.log10(0.001 / pfa) if pfa < 0.001 else p99 + slope * math.log10(0.01 / pfa)
+    return max(t, 1.5)
+
+
+def bearing_of_column(col: np.ndarray, bearings_deg: np.ndarray) -> np.ndarray:
+    """Fractional beam index -> bearing (degrees), on the sonar's own table."""
+    return np.interp(col, np.arange(bearings_deg.size, dtype=float), bearings_deg)
+
+
+def detect(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: float,
+           config: DetectorConfig | None = None, keep_normalised: bool = False) -> PingDetections:
+    """Detect the echoes of one ping (see the module docstring for the method)."""
+    cfg = config or DetectorConfig()
+    image = np.asarray(image)
+    bearings_deg = np.asarray(bearings_deg, dtype=float)
+    validate_polar(image, bearings_deg, float(range_resolution_m))
+    raw = to_float(image)
+    pool = max(1, int(math.ceil(raw.shape[0] / cfg.max_rows)))
+    x = pool_rows(raw, pool)
+    res = range_resolution_m * pool
+    n_rows, n_beams = x.shape
+    first = min(int(math.ceil(cfg.min_range_m / res)), n_rows)
+    win_rows = (int(round(cfg.background_window_m / res)) if cfg.background_window_m > 0
+                else 2 * (cfg.guard_bins + cfg.train_bins) + 1)
+    bg = row_background(x, first, win_rows)
+    z = x / bg[:, None]
+    train = cfar_training_mean(z, (cfg.guard_bins, cfg.guard_beams), (cfg.train_bins, cfg.train_beams))
+    np.maximum(train, np.float32(1e-3), out=train)
+    ratio = z / train
+    t = tail_threshold(ratio, first, cfg.pfa)
+    snr_min = 10.0 ** (cfg.min_snr_db / 20.0)
+    mask = ratio > np.float32(max(t, snr_min))
+    mask[:first] = False
+    empty = np.zeros(0)
+    if not mask.any():
+        return PingDetections(empty, empty, empty, empty, empty, empty, empty, empty, empty.astype(int), t, mask,
+                              pool, z if keep_normalised else None, bg)
+    # group crossings of one echo: dilate across beams and range, then label the dilated mask
+    grown = cv2.dilate(mask.view(np.uint8), np.ones((3, 3), np.uint8))
+    n_lab, labels = cv2.connectedComponents(grown, connectivity=8)
+    rows, cols = np.nonzero(mask)
+    lab = labels[rows, cols]
+    w = z[rows, cols].astype(np.float64)
+    count = np.bincount(lab, minlength=n_lab)
+    keep = count >= cfg.min_cells
+    keep[0] = False
+    sel = keep[lab]
+    rows, cols, lab, w = rows[sel], cols[sel], lab[sel], w[sel]
+    if rows.size == 0:
+        mask[:] = False
+        return PingDetections(empty, empty, empty, empty, empty, empty, empty, empty, empty.astype(int), t, mask,
+                              pool, z if keep_normalised else None, bg)
+    uniq, lab_c = np.unique(lab, return_inverse=True)
+    nb = uniq.size
+    wsum = np.bincount(lab_c, weights=w, minlength=nb)
+    row_c = np.bincount(lab_c, weights=w * rows, minlength=nb) / wsum
+    col_c = np.bincount(lab_c, weights=w * cols, minlength=nb) / wsum
+    r_min = np.full(nb, n_rows, dtype=np.int64)
+    r_max = np.zeros(nb, dtype=np.int64)
+    c_min = np.full(nb, n_beams, dtype=np.int64)
+    c_max = np.zeros(nb, dtype=np.int64)
+    np.minimum.at(r_min, lab_c, rows)
+    np.maximum.at(r_max, lab_c, rows)
+    np.minimum.at(c_min, lab_c, cols)
+    np.maximum.at(c_max, lab_c, cols)
+    # peak: the strongest cell per blob (sort by blob then value; take each blob's last)
+    order = np.lexsort((w, lab_c))
+    last = np.r_[np.flatnonzero(np.diff(lab_c[order])), order.size - 1]
+    peak_idx = order[last]
+    pr, pc = rows[peak_idx], cols[peak_idx]
+    peak = x[pr, pc] * _full_scale(image.dtype)
+    snr_db = 20.0 * np.log10(np.maximum(ratio[pr, pc], 1e-6))
+    ncell = np.bincount(lab_c, minlength=nb)
+    range_m = (row_c + 0.5) * res
+    bearing = bearing_of_column(col_c, bearings_deg)
+    depth = (r_max - r_min + 1) * res
+    b_lo = bearing_of_column(c_min - 0.5, bearings_deg)
+    b_hi = bearing_of_column(c_max + 0.5, bearings_deg)
+    width = range_m * np.radians(np.maximum(b_hi - b_lo, 0.0))
+    extent = np.maximum(depth, width)
+    shadow = _shadow_scores(z, r_max, c_min, c_max, depth, res, cfg)
+    # strongest first, capped
+    strongest = np.argsort(-snr_db, kind="stable")[:cfg.max_detections]
+    kept_labels = uniq[strongest]
+    lab_keep = np.zeros(n_lab, dtype=bool)
+    lab_keep[kept_labels] = True
+    mask[:] = False
+    m = lab_keep[lab]
+    mask[rows[m], cols[m]] = True
+    s = strongest
+    return PingDetections(range_m[s], bearing[s], extent[s], depth[s], width[s], peak[s], snr_db[s], shadow[s],
+                          ncell[s], t, mask, pool, z if keep_normalised else None, bg)
+
+
+def _full_scale(dtype: np.dtype) -> float:
+    return float(np.iinfo(dtype).max) if np.issubdtype(dtype, np.integer) else 1.0
+
+
+def _shadow_scores(z: np.ndarray, r_max: np.ndarray, c_min: np.ndarray, c_max: np.ndarray, depth_m: np.ndarray,
+                   res: float, cfg: DetectorConfig) -> np.ndarray:
+    """1 - (mean behind the echo) / (mean at the same ranges in the beams beside it), clipped to [0, 1].
+
+    Uses one cumulative-sum table so that each blob costs four look-ups per box.
+    """
+    n_rows, n_beams = z.shape
+    ii = cv2.integral(z.astype(np.float64, copy=False))  # (n_rows + 1, n_beams + 1)
+
+    def box(r0, r1, c0, c1):  # sums of z[r0:r1, c0:c1] (vectorised; empty boxes -> 0)
+        r0, r1 = np.clip(r0, 0, n_rows), np.clip(r1, 0, n_rows)
+        c0, c1 = np.clip(c0, 0, n_beams), np.clip(c1, 0, n_beams)
+        s = ii[r1, c1] - ii[r0, c1] - ii[r1, c0] + ii[r0, c0]
+        return s, np.maximum(r1 - r0, 0) * np.maximum(c1 - c0, 0)
+
+    length = (np.full(r_max.shape, cfg.shadow_length_m / res) if cfg.shadow_length_m > 0
+              else np.maximum(3.0 * depth_m / res, 4.0))
+    gap = 2
+    r0 = r_max + 1 + gap
+    r1 = r0 + np.ceil(length).astype(np.int64)
+    width = c_max - c_min + 1
+    s_in, n_in = box(r0, r1, c_min, c_max + 1)
+    s_l, n_l = box(r0, r1, c_min - width - 2, c_min - 2)
+    s_r, n_r = box(r0, r1, c_max + 3, c_max + 3 + width)
+    behind = s_in / np.maximum(n_in, 1)
+    beside = (s_l + s_r) / np.maximum(n_l + n_r, 1)
+    score = 1.0 - behind / np.maximum(beside, SHADOW_EPS)
+    score[(n_in == 0) | (n_l + n_r == 0)] = 0.0
+    return np.clip(score, 0.0, 1.0)

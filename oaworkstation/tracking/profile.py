@@ -1,0 +1,150 @@
+"""Obstacle profile (nearest return per beam) and the collision warning.
+
+Per beam, the profile is the nearest range beyond the minimum range where
+either a detected blob starts or a *leading edge* rises: the mean of the
+``edge_window`` bins ahead of a cell exceeds the mean of the bins before it
+by ``edge_ratio_db`` and stands ``edge_level_db`` above the quietest water
+seen nearer on the ping. The leading-edge test is the classic bottom/wall
+detector: walls, hulls and the seabed are extended returns that a
+cell-averaging CFAR cannot see inside (they fill their own training ring),
+but their near edge is a step. The far-range noise that the receiver's TVG
+amplifies grows slowly and never makes a step.
+
+The warning fires when an obstacle inside the heading sector (default +-15
+deg) is nearer than a distance (default 1 m) or its time to contact at the
+closing speed is under a limit (default 5 s). The closing speed is the
+vehicle's velocity along the obstacle's bearing, but only while the sector's
+nearest range is measured to be shrinking at that speed (at least half of
+it): the seabed seen ahead stays at the same slant range while the vehicle
+flies level over it and must not raise a warning, a wall does not.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from oaworkstation.tracking.detection import PingDetections
+
+
+@dataclass(frozen=True)
+class ProfileConfig:
+    edge_window_m: float = 0.0     # bins ahead/behind for the edge test (0: ~1 % of the range, >= 4 bins)
+    edge_ratio_db: float = 6.0     # ahead / behind (amplitude, 20 log10)
+    edge_level_db: float = 9.0     # ahead / quietest nearer water
+    beams_smooth: int = 3          # beams averaged for the edge test (speckle)
+
+
+def obstacle_profile(det: PingDetections, range_resolution_m: float, min_range_m: float,
+                     config: ProfileConfig | None = None) -> np.ndarray:
+    """(n_beams,) nearest obstacle range per beam in metres, NaN where the beam is clear.
+
+    Needs the detections made with ``keep_normalised=True`` (their pooled,
+    background-normalised image is reused; nothing is recomputed).
+    """
+    cfg = config or ProfileConfig()
+    if det.normalised is None or det.background is None:
+        raise ValueError("obstacle_profile needs detect(..., keep_normalised=True)")
+    x = det.normalised * det.background[:, None]  # the pooled image, background put back
+    n_rows, n_beams = x.shape
+    res = range_resolution_m * det.pool
+    first = min(int(math.ceil(min_range_m / res)), n_rows)
+    win = (int(round(cfg.edge_window_m / res)) if cfg.edge_window_m > 0
+           else int(np.clip(round(0.01 * n_rows), 4, 32)))
+    if cfg.beams_smooth > 1:
+        x = cv2.blur(x, (cfg.beams_smooth, 1), borderType=cv2.BORDER_REPLICATE)
+    # ahead[i] = mean x[i : i + win] (a box anchored at its first row); behind[i] = ahead[i - win - 1]
+    ahead = cv2.blur(x, (1, win), anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+    behind = np.empty_like(ahead)
+    behind[win + 1:] = ahead[:n_rows - win - 1]
+    behind[:win + 1] = ahead[:1]
+    # quietest nearer water: cumulative minimum of the row background from the minimum range on
+    quiet = np.minimum.accumulate(det.background[first:]) if first < n_rows else det.background[-1:]
+    quiet = np.r_[np.full(first, quiet[0] if quiet.size else 1.0), quiet][:n_rows].astype(np.float32)
+    edge = ((ahead > behind * np.float32(10 ** (cfg.edge_ratio_db / 20.0)))
+            & (ahead > quiet[:, None] * np.float32(10 ** (cfg.edge_level_db / 20.0))))
+    edge[:first + win + 1] = False
+    hit = edge | det.mask
+    hit[:first] = False
+    any_hit = hit.any(axis=0)
+    row = np.argmax(hit, axis=0)
+    out = (row + 0.5) * res
+    out[~any_hit] = np.nan
+    return out
+
+
+@dataclass(frozen=True)
+class WarningConfig:
+    sector_deg: float = 15.0        # half-width of the heading sector
+    distance_m: float = 1.0         # warn nearer than this
+    time_to_contact_s: float = 5.0  # warn when contact is sooner than this
+    min_beams: int = 3              # beams that must agree (one speckle beam does not warn)
+    history_s: float = 1.5          # how far back the sector's range rate is measured
+
+
+@dataclass(frozen=True)
+class CollisionStatus:
+    warning: bool
+    reason: str                     # "", "distance" or "time to contact"
+    nearest_m: float                # sector's nearest obstacle (NaN: clear)
+    bearing_deg: float
+    closing_m_s: float              # the closing speed used (NaN when not approaching)
+    time_to_contact_s: float        # NaN when not approaching
+
+
+class CollisionMonitor:
+    """Keeps the sector's recent nearest ranges, so the closing speed can be confirmed."""
+
+    def __init__(self, config: WarningConfig | None = None):
+        self.config = config or WarningConfig()
+        self._history: deque[tuple[float, float]] = deque()
+
+    def update(self, time_s: float, profile_m: np.ndarray, bearings_deg: np.ndarray,
+               velocity_sonar_xy: tuple[float, float] | None = None) -> CollisionStatus:
+        """One ping's profile -> status. ``velocity_sonar_xy``: the vehicle's (right, forward) m/s in S."""
+        cfg = self.config
+        b = np.asarray(bearings_deg, dtype=float)
+        p = np.asarray(profile_m, dtype=float)
+        in_sector = (np.abs(b) <= cfg.sector_deg) & np.isfinite(p)
+        nearest, bearing = math.nan, math.nan
+        if np.count_nonzero(in_sector) >= cfg.min_beams:
+            idx = np.flatnonzero(in_sector)
+            order = idx[np.argsort(p[idx], kind="stable")]
+            k = order[cfg.min_beams - 1]  # the min_beams-th nearest: a lone bright beam is not a wall
+            nearest, bearing = float(p[k]), float(b[k])
+        hist = self._history
+        hist.append((float(time_s), nearest))
+        while hist and hist[0][0] < time_s - cfg.history_s:
+            hist.popleft()
+        measured = self._measured_closing()
+        closing = math.nan
+        if math.isfinite(nearest):
+            if velocity_sonar_xy is not None:
+                vx, vy = velocity_sonar_xy
+                a = math.radians(bearing)
+                along = vx * math.sin(a) + vy * math.cos(a)
+                if along > 0 and math.isfinite(measured) and measured >= 0.5 * along:
+                    closing = along
+            elif math.isfinite(measured) and measured > 0.05:
+                closing = measured
+        ttc = nearest / closing if math.isfinite(closing) and closing > 0 else math.nan
+        reason = ""
+        if math.isfinite(nearest) and nearest < cfg.distance_m:
+            reason = "distance"
+        elif math.isfinite(ttc) and ttc < cfg.time_to_contact_s:
+            reason = "time to contact"
+        return CollisionStatus(bool(reason), reason, nearest, bearing, closing, ttc)
+
+    def _measured_closing(self) -> float:
+        """-(d range / dt) of the sector's nearest range over the history (least squares)."""
+        pts = [(t, r) for t, r in self._history if math.isfinite(r)]
+        if len(pts) < 4 or pts[-1][0] - pts[0][0] < 0.5 * self.config.history_s:
+            return math.nan
+        t = np.array([q[0] for q in pts])
+        r = np.array([q[1] for q in pts])
+        t = t - t.mean()
+        return float(-np.dot(t, r - r.mean()) / max(np.dot(t, t), 1e-9))
