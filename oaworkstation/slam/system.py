@@ -1,0 +1,390 @@
+"""Stereo visual odometry with a keyframe map and a sliding-window bundle adjustment.
+
+Per frame: KLT tracks from the previous left image, PnP RANSAC of the tracked map
+points (metric: the points come from the calibrated baseline), LOST below a minimum of
+inliers. Per keyframe (tracked ratio fallen, parallax, or a gap in frames): stereo
+matches along rows for the tracked points and new corners, new map points from their
+disparity, then a bundle adjustment of the last N keyframes with the keyframes just
+older than the window held fixed (the gauge). Each frame's pose is stored relative to
+its keyframe, so the trajectory follows the keyframes when the adjustment moves them.
+
+Poses are ``camera_to_world`` 4x4 of the left rectified camera; the world is the first
+keyframe's camera frame unless a datum is set (see :meth:`StereoSLAM.set_datum`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from oaworkstation.slam.features import FeatureParams, detect_corners, match_stereo, to_gray, track_klt
+from oaworkstation.slam.window_ba import BAObservations, StereoIntrinsics, adjust_stereo_keyframes
+
+TRACKING = "TRACKING"
+LOST = "LOST"
+RELOCALISED = "RELOCALISED"
+
+
+@dataclass
+class SlamParams:
+    window_keyframes: int = 10
+    fixed_keyframes: int = 3  # older keyframes held as the gauge of the window
+    min_inliers: int = 25  # fewer -> LOST
+    keyframe_tracked_ratio: float = 0.7  # new keyframe when tracks fall below this share of the last one's
+    keyframe_max_gap: int = 8  # frames
+    keyframe_translation_frac: float = 0.08  # of the median scene depth
+    keyframe_rotation_deg: float = 8.0
+    max_depth_baselines: float = 120.0  # farther points are too uncertain to map
+    pnp_reprojection_px: float = 2.0
+    ba_loss: str = "HUBER"
+    ba_loss_px: float = 1.5
+    ba_iterations: int = 8
+    features: FeatureParams = field(default_factory=FeatureParams)
+
+
+@dataclass
+class Keyframe:
+    id: int
+    frame_index: int
+    time_s: float
+    world_to_camera: np.ndarray  # 4x4
+    point_ids: np.ndarray  # (n,)
+    left_px: np.ndarray  # (n, 2)
+    right_x: np.ndarray  # (n,) NaN if unmatched
+
+
+@dataclass
+class FrameResult:
+    index: int
+    time_s: float
+    state: str
+    camera_to_world: np.ndarray | None
+    tracked: int
+    inliers: int
+    is_keyframe: bool
+    ms: float
+
+
+def _invert(t: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    r = t[:3, :3]
+    out[:3, :3] = r.T
+    out[:3, 3] = -r.T @ t[:3, 3]
+    return out
+
+
+def _pose_from_rt(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3))[0]
+    t[:3, 3] = np.asarray(tvec, np.float64).reshape(3)
+    return t
+
+
+class StereoSLAM:
+    """Feed rectified stereo pairs in time order with :meth:`process`."""
+
+    def __init__(self, intrinsics: StereoIntrinsics, params: SlamParams | None = None) -> None:
+        self.intr = intrinsics
+        self.p = params or SlamParams()
+        self.K = intrinsics.matrix
+        self.points: dict[int, np.ndarray] = {}  # map point id -> world xyz
+        self.point_colour: dict[int, np.ndarray] = {}
+        self.keyframes: list[Keyframe] = []
+        self._next_point = 0
+        # per-frame record: (index, time, keyframe id, keyframe_to_camera 4x4 or None, state)
+        self.frames: list[tuple[int, float, int, np.ndarray | None, str]] = []
+        self.state = LOST
+        self.lost_events = 0
+        self.relocalisations = 0
+        self.loop_closures = 0
+        self.ba_ms: list[float] = []
+        self.frame_ms: list[float] = []
+        self._prev_gray: np.ndarray | None = None
+        self._px = np.empty((0, 2), np.float32)
+        self._ids = np.empty(0, np.int64)
+        self._world_to_camera: np.ndarray | None = None
+        self._velocity = np.eye(4)  # camera(k) from camera(k-1)
+        self._kf_tracked = 0
+        self._initialised = False
+
+    # ---------------------------------------------------------------- helpers
+    def _new_point_ids(self, n: int) -> np.ndarray:
+        ids = np.arange(self._next_point, self._next_point + n, dtype=np.int64)
+        self._next_point += n
+        return ids
+
+    def _triangulate(self, left_px: np.ndarray, right_x: np.ndarray, camera_to_world: np.ndarray) -> np.ndarray:
+        disparity = left_px[:, 0] - right_x
+        z = self.intr.fx * self.intr.baseline_m / disparity
+        x = (left_px[:, 0] - self.intr.cx) * z / self.intr.fx
+        y = (left_px[:, 1] - self.intr.cy) * z / self.intr.fy
+        cam = np.column_stack([x, y, z])
+        return cam @ camera_to_world[:3, :3].T + camera_to_world[:3, 3]
+
+    def _project(self, world: np.ndarray, world_to_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cam = world @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
+        z = cam[:, 2]
+        px = np.column_stack([self.intr.fx * cam[:, 0] / z + self.intr.cx, self.intr.fy * cam[:, 1] / z + self.intr.cy])
+        return px, z
+
+    def _median_depth(self, world_to_camera: np.ndarray, ids: np.ndarray) -> float:
+        if ids.size == 0:
+            return 1.0
+        world = np.array([self.points[i] for i in ids])
+        _, z = self._project(world, world_to_camera)
+        z = z[z > 0]
+        return float(np.median(z)) if z.size else 1.0
+
+    # ---------------------------------------------------------------- the frame
+    def process(self, left: np.ndarray, right: np.ndarray, time_s: float, index: int | None = None) -> FrameResult:
+        t0 = time.perf_counter()
+        index = len(self.frames) if index is None else index
+        gray_l, gray_r = to_gray(left), to_gray(right)
+        if not self._initialised:
+            result = self._initialise(gray_l, gray_r, time_s, index, left)
+        else:
+            result = self._track(gray_l, gray_r, time_s, index, left)
+        ms = (time.perf_counter() - t0) * 1000.0
+        result.ms = ms
+        self.frame_ms.append(ms)
+        self._prev_gray = gray_l
+        return result
+
+    def _initialise(self, gray_l, gray_r, time_s, index, colour) -> FrameResult:
+        world_to_camera = np.eye(4) if self._world_to_camera is None else self._world_to_camera
+        px = detect_corners(gray_l, np.empty((0, 2)), self.p.features)
+        right_x, ok = match_stereo(gray_l, gray_r, px, self.p.features, disparity_guess=0.0)
+        ok &= self._depth_ok(px, right_x)
+        if np.count_nonzero(ok) < self.p.min_inliers:
+            self.frames.append((index, time_s, -1, None, LOST))
+            self.state = LOST
+            return FrameResult(index, time_s, LOST, None, int(np.count_nonzero(ok)), 0, False, 0.0)
+        px, right_x = px[ok], right_x[ok]
+        ids = self._new_point_ids(len(px))
+        world = self._triangulate(px, right_x, _invert(world_to_camera))
+        for i, X, c in zip(ids, world, self._colours(colour, px)):
+            self.points[int(i)] = X
+            self.point_colour[int(i)] = c
+        kf = Keyframe(len(self.keyframes), index, time_s, world_to_camera.copy(), ids, px.astype(np.float64), right_x)
+        self.keyframes.append(kf)
+        self._px, self._ids = px, ids
+        self._world_to_camera = world_to_camera
+        self._kf_tracked = len(ids)
+        self._initialised = True
+        self.state = TRACKING
+        self.frames.append((index, time_s, kf.id, np.eye(4), TRACKING))
+        return FrameResult(index, time_s, TRACKING, _invert(world_to_camera), len(ids), len(ids), True, 0.0)
+
+    def _depth_ok(self, px: np.ndarray, right_x: np.ndarray) -> np.ndarray:
+        disparity = px[:, 0] - right_x
+        return disparity * self.p.max_depth_baselines > self.intr.fx
+
+    @staticmethod
+    def _colours(image: np.ndarray, px: np.ndarray) -> np.ndarray:
+        h, w = image.shape[:2]
+        xi = np.clip(np.round(px[:, 0]).astype(int), 0, w - 1)
+        yi = np.clip(np.round(px[:, 1]).astype(int), 0, h - 1)
+        values = image[yi, xi]
+        if values.ndim == 1:
+            values = np.repeat(values[:, None], 3, axis=1)
+        return values[:, ::-1].astype(np.uint8) if image.ndim == 3 else values.astype(np.uint8)  # BGR -> RGB
+
+    def _track(self, gray_l, gray_r, time_s, index, colour) -> FrameResult:
+        predicted = self._velocity @ self._world_to_camera
+        pred_px = None
+        if self._ids.size:
+            world = np.array([self.points[i] for i in self._ids])
+            pred_px, z = self._project(world, predicted)
+            pred_px = np.where((z > 0)[:, None], pred_px, self._px).astype(np.float32)
+        px, ok = track_klt(self._prev_gray, gray_l, self._px, self.p.features, pred_px)
+        if pred_px is not None and np.count_nonzero(ok) < self.p.min_inliers:
+            px2, ok2 = track_klt(self._prev_gray, gray_l, self._px, self.p.features, None)
+            if np.count_nonzero(ok2) > np.count_nonzero(ok):
+                px, ok = px2, ok2
+        px, ids = px[ok], self._ids[ok]
+        tracked = len(ids)
+        pose, inliers = self._solve_pnp(px, ids, predicted)
+        if pose is None:
+            return self._lost(index, time_s, tracked, gray_l)
+        px, ids = px[inliers], ids[inliers]
+        self._velocity = pose @ _invert(self._world_to_camera)
+        self._world_to_camera = pose
+        self._px, self._ids = px, ids
+        was_lost = self.state == LOST
+        state = RELOCALISED if was_lost else TRACKING
+        is_kf = self._need_keyframe(pose, len(ids)) or was_lost
+        if is_kf:
+            self._add_keyframe(gray_l, gray_r, time_s, index, colour)
+        kf = self.keyframes[-1]
+        self.frames.append((index, time_s, kf.id, self._world_to_camera @ _invert(kf.world_to_camera), state))
+        self.state = TRACKING
+        return FrameResult(index, time_s, state, _invert(self._world_to_camera), tracked, len(ids), is_kf, 0.0)
+
+    def _solve_pnp(self, px: np.ndarray, ids: np.ndarray, predicted: np.ndarray):
+        if len(ids) < self.p.min_inliers:
+            return None, None
+        world = np.array([self.points[i] for i in ids], np.float64)
+        rvec0 = cv2.Rodrigues(predicted[:3, :3])[0]
+        tvec0 = predicted[:3, 3].reshape(3, 1).copy()
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            world, px.astype(np.float64), self.K, None, rvec0.copy(), tvec0.copy(), useExtrinsicGuess=True,
+            iterationsCount=100, reprojectionError=self.p.pnp_reprojection_px, confidence=0.999,
+            flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok or inl is None or len(inl) < self.p.min_inliers:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(
+                world, px.astype(np.float64), self.K, None, iterationsCount=200,
+                reprojectionError=self.p.pnp_reprojection_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+            if not ok or inl is None or len(inl) < self.p.min_inliers:
+                return None, None
+        inl = inl.reshape(-1)
+        rvec, tvec = cv2.solvePnPRefineLM(world[inl], px[inl].astype(np.float64), self.K, None, rvec, tvec)
+        pose = _pose_from_rt(rvec, tvec)
+        proj, z = self._project(world, pose)
+        err = np.linalg.norm(proj - px, axis=1)
+        inliers = (err < self.p.pnp_reprojection_px) & (z > 0)
+        if np.count_nonzero(inliers) < self.p.min_inliers:
+            return None, None
+        return pose, inliers
+
+    def _lost(self, index, time_s, tracked, gray_l) -> FrameResult:
+        if self.state != LOST:
+            self.lost_events += 1
+        self.state = LOST
+        self.frames.append((index, time_s, -1, None, LOST))
+        relocalised = self._relocalise(gray_l)
+        if not relocalised:
+            self._velocity = np.eye(4)
+        return FrameResult(index, time_s, LOST, None, tracked, 0, False, 0.0)
+
+    def _relocalise(self, gray_l) -> bool:
+        """Hook for relocalisation against the keyframe map; the base tracker keeps the last tracks."""
+        return False
+
+    def _need_keyframe(self, pose: np.ndarray, n_tracked: int) -> bool:
+        kf = self.keyframes[-1]
+        if n_tracked < self.p.keyframe_tracked_ratio * self._kf_tracked:
+            return True
+        if len(self.frames) - self._frame_position(kf.frame_index) >= self.p.keyframe_max_gap:
+            return True
+        relative = pose @ _invert(kf.world_to_camera)
+        angle = np.degrees(np.arccos(np.clip((np.trace(relative[:3, :3]) - 1) / 2, -1, 1)))
+        if angle > self.p.keyframe_rotation_deg:
+            return True
+        depth = self._median_depth(pose, self._ids)
+        return float(np.linalg.norm(relative[:3, 3])) > self.p.keyframe_translation_frac * depth
+
+    def _frame_position(self, frame_index: int) -> int:
+        for k in range(len(self.frames) - 1, -1, -1):
+            if self.frames[k][0] == frame_index:
+                return k
+        return 0
+
+    def _add_keyframe(self, gray_l, gray_r, time_s, index, colour) -> None:
+        pose = self._world_to_camera
+        camera_to_world = _invert(pose)
+        # stereo matches for the tracked map points: guess from their predicted depth
+        world = np.array([self.points[i] for i in self._ids]) if self._ids.size else np.empty((0, 3))
+        if len(world):
+            _, z = self._project(world, pose)
+            guess = self.intr.fx * self.intr.baseline_m / np.maximum(z, 1e-3)
+        else:
+            guess = np.empty(0)
+        right_old, ok_old = match_stereo(gray_l, gray_r, self._px, self.p.features, guess)
+        right_old = np.where(ok_old, right_old, np.nan)
+        new_px = detect_corners(gray_l, self._px, self.p.features)
+        median_disp = float(np.median(guess)) if guess.size else 0.0
+        right_new, ok_new = match_stereo(gray_l, gray_r, new_px, self.p.features, median_disp)
+        ok_new &= self._depth_ok(new_px, right_new)
+        new_px, right_new = new_px[ok_new], right_new[ok_new]
+        new_ids = self._new_point_ids(len(new_px))
+        for i, X, c in zip(new_ids, self._triangulate(new_px, right_new, camera_to_world),
+                           self._colours(colour, new_px)):
+            self.points[int(i)] = X
+            self.point_colour[int(i)] = c
+        ids = np.concatenate([self._ids, new_ids])
+        px = np.vstack([self._px, new_px]).astype(np.float32)
+        right = np.concatenate([right_old, right_new])
+        kf = Keyframe(len(self.keyframes), index, time_s, pose.copy(), ids, px.astype(np.float64), right)
+        self.keyframes.append(kf)
+        self._px, self._ids = px, ids
+        self._kf_tracked = len(ids)
+        self._window_adjust()
+        self._world_to_camera = self.keyframes[-1].world_to_camera.copy()
+
+    def _window_adjust(self) -> None:
+        n = self.p.window_keyframes
+        window = self.keyframes[-n:]
+        if len(window) < 2:
+            return
+        window_ids = {kf.id for kf in window}
+        pts = np.unique(np.concatenate([kf.point_ids for kf in window]))
+        fixed: set[int] = set()
+        older = [kf for kf in self.keyframes[:-n]][-self.p.fixed_keyframes:] if len(self.keyframes) > n else []
+        use = list(window)
+        for kf in reversed(older):
+            if np.intersect1d(kf.point_ids, pts, assume_unique=False).size:
+                use.append(kf)
+                fixed.add(kf.id)
+        if not fixed:
+            fixed.add(window[0].id)
+        kf_col, pt_col, left_col, right_col = [], [], [], []
+        for kf in use:
+            sel = np.isin(kf.point_ids, pts)
+            kf_col.append(np.full(np.count_nonzero(sel), kf.id))
+            pt_col.append(kf.point_ids[sel])
+            left_col.append(kf.left_px[sel])
+            right_col.append(kf.right_x[sel])
+        obs = BAObservations(np.concatenate(kf_col), np.concatenate(pt_col), np.vstack(left_col),
+                             np.concatenate(right_col))
+        poses = {kf.id: kf.world_to_camera for kf in use}
+        result = adjust_stereo_keyframes(self.intr, poses, {int(i): self.points[int(i)] for i in pts}, obs, fixed,
+                                         robust_loss=self.p.ba_loss, loss_scale_px=self.p.ba_loss_px,
+                                         max_iterations=self.p.ba_iterations)
+        self.ba_ms.append(result.seconds * 1000.0)
+        for kf in use:
+            if kf.id in window_ids and kf.id not in fixed:
+                kf.world_to_camera = result.world_to_camera[kf.id]
+        for pid, X in result.points_world.items():
+            self.points[pid] = X
+        self._drop_outlier_observations(window)
+
+    def _drop_outlier_observations(self, window: list[Keyframe], max_px: float = 4.0) -> None:
+        """Forget sightings the adjustment could not explain, so they stop pulling on later windows."""
+        last = window[-1]
+        for kf in window:
+            if kf.point_ids.size == 0:
+                continue
+            world = np.array([self.points[i] for i in kf.point_ids])
+            px, z = self._project(world, kf.world_to_camera)
+            bad = (np.linalg.norm(px - kf.left_px, axis=1) > max_px) | (z <= 0)
+            if kf is last:
+                keep_track = ~bad
+                self._px, self._ids = self._px[keep_track], self._ids[keep_track]
+            if np.any(bad):
+                kf.point_ids, kf.left_px, kf.right_x = kf.point_ids[~bad], kf.left_px[~bad], kf.right_x[~bad]
+
+    # ---------------------------------------------------------------- outputs
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """(times (n,), camera_to_world (n, 4, 4), states) of every frame with a pose (LOST frames left out)."""
+        kf_by_id = {kf.id: kf for kf in self.keyframes}
+        times, poses, states = [], [], []
+        for index, t, kf_id, kf_to_cam, state in self.frames:
+            if kf_to_cam is None:
+                continue
+            world_to_camera = kf_to_cam @ kf_by_id[kf_id].world_to_camera
+            times.append(t)
+            poses.append(_invert(world_to_camera))
+            states.append(state)
+        return np.array(times), np.array(poses).reshape(-1, 4, 4), states
+
+    def map_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ids, xyz, rgb) of the map points seen by at least one keyframe."""
+        seen = np.unique(np.concatenate([kf.point_ids for kf in self.keyframes])) if self.keyframes else np.empty(0, int)
+        seen = np.array([i for i in seen if int(i) in self.points], dtype=np.int64)
+        xyz = np.array([self.points[int(i)] for i in seen]).reshape(-1, 3)
+        rgb = np.array([self.point_colour.get(int(i), np.array([200, 200, 200], np.uint8)) for i in seen],
+                       dtype=np.uint8).reshape(-1, 3)
+        return seen, xyz, rgb
