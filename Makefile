@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: run test test-slow bench install sysdeps screenshot clean
+.PHONY: run test lint test-slow bench install sysdeps screenshot clean
 
 install: $(STAMP)
 
@@ -21,9 +21,15 @@ run: install
 	@bash scripts/sysdeps.sh
 	$(VENV)/bin/oaw
 
-test: install
+test: install lint
 	@bash scripts/sysdeps.sh
 	QT_QPA_PLATFORM=offscreen $(PY) -m pytest -q -p no:cacheprovider
+
+# The layering contract (import-linter), style and imports (ruff), types of the Qt-free packages (mypy).
+lint: install
+	$(VENV)/bin/lint-imports
+	$(VENV)/bin/ruff check oaworkstation tests benchmarks scripts
+	$(VENV)/bin/mypy
 
 test-slow: install
 	QT_QPA_PLATFORM=offscreen OAW_SLOW=1 $(PY) -m pytest -q -p no:cacheprovider -m slow

@@ -32,7 +32,8 @@ def main(argv: list[str]) -> int:
     from oaworkstation.sim.stereo_render import StereoRenderer
     from oaworkstation.sonar.detect import detect_cylinder_echoes
     from oaworkstation.vision.cylinders import detect_cylinder_tops, projected_disk_center
-    from oaworkstation.vision.stereo_calibration import BoardSpec, StereoCalibrationResult, View, calibrate_stereo
+    from oaworkstation.geometry.stereo import StereoCalibration
+from oaworkstation.vision.stereo_calibration import BoardSpec, View, calibrate_stereo
     from oaworkstation.vision.survey import TargetObservation, triangulate_target
 
     sc = PoolScenario.from_preset("pool-calibration", seed=0, duration_s=60)
@@ -66,7 +67,7 @@ def main(argv: list[str]) -> int:
             views.append(View(str(len(views)), np.arange(len(obj)), pl + rng.normal(0, 0.1, pl.shape),
                               pr + rng.normal(0, 0.1, pr.shape)))
     fl, fr = rig.factory_intrinsics("VGA")
-    init = StereoCalibrationResult(fl, fr, np.eye(3), np.array([-0.12, 0, 0]))
+    init = StereoCalibration(fl, fr, np.eye(3), np.array([-0.12, 0, 0]))
     t0 = time.perf_counter()
     cal = calibrate_stereo(views, board, (672, 376), initial=init, max_views=40)
     cal_s = time.perf_counter() - t0
@@ -85,7 +86,7 @@ def main(argv: list[str]) -> int:
     survey_s = _best(lambda: triangulate_target(1, obs, true_l, true_r, rig.right_from_left), 3)
     print(f"target survey, {len(obs)} image marks: {survey_s * 1e3:.1f} ms per target")
 
-    from oaworkstation.vision.pipeline import build_observations
+    from oaworkstation.workflows.calibrate_session import build_observations
 
     if len(argv) > 1:
         root = Path(argv[1])

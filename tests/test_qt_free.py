@@ -1,5 +1,6 @@
 """Everything outside oaworkstation/gui imports with PyQt5 and pyqtgraph unimportable."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -25,12 +26,33 @@ for m in pkgutil.walk_packages(oaworkstation.__path__, 'oaworkstation.'):
 import oaworkstation.settings
 oaworkstation.settings.schema()
 assert not any(k.split('.')[0] in ('PyQt5', 'pyqtgraph') for k in sys.modules)
-print(len(names))
+import json
+print(json.dumps(names))
 """
+
+
+def _modules_outside_gui() -> set[str]:
+    """Every module file of the package outside gui/ (what the check must have imported)."""
+    root = Path(oaworkstation.__file__).parent
+    names = set()
+    for path in root.rglob("*.py"):
+        rel = path.relative_to(root.parent).with_suffix("")
+        parts = list(rel.parts)
+        if parts[1:2] == ["gui"] or parts[-1] == "__main__":
+            continue
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        if len(parts) > 1:
+            names.add(".".join(parts))
+    return names
 
 
 def test_core_imports_without_qt():
     out = subprocess.run([sys.executable, "-c", CHECK], capture_output=True, text=True, timeout=300,
                          cwd=Path(oaworkstation.__file__).parents[1])
     assert out.returncode == 0, out.stderr
-    assert int(out.stdout.strip().splitlines()[-1]) >= 20
+    imported = set(json.loads(out.stdout.strip().splitlines()[-1]))
+    missing = _modules_outside_gui() - imported
+    assert not missing, f"modules outside gui/ not covered: {sorted(missing)}"
+    assert {"oaworkstation.live.devices", "oaworkstation.live.recorder", "oaworkstation.live.models",
+            "oaworkstation.live.marks", "oaworkstation.workflows.calibrate_session"} <= imported

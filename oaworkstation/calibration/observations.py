@@ -7,7 +7,7 @@ elevation is unknown; the adjustment estimates it.
 
 :class:`ObservationSet` is what ``oaw calibrate`` solves: the rows, the camera
 frame convention of ``xyz_m``, and provenance (the frames a session knows, the
-sonar views to draw in the report). ``oaworkstation.vision.pipeline.build_observations``
+sonar views to draw in the report). ``oaworkstation.workflows.calibrate_session.build_observations``
 returns one of these; :meth:`ObservationSet.read_csv` reads one from OBS.csv.
 
 Every error raised here is a :class:`ObservationError` naming the file and row,

@@ -39,8 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="starting values: the factory SN<serial>.conf or a calibration JSON")
     c.add_argument("--max-frames", type=int, default=40, metavar="N", help="well-spread views to use (default 40)")
     c.add_argument("--fix-k3", action="store_true", help="keep the k3 distortion term at its start value")
-    c.add_argument("--out", type=Path, default=Path("calib"), metavar="DIR",
-                   help="output folder (default calib/)")
+    c.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="output folder for stereo_calibration.json")
     c.set_defaults(func=run_calibrate)
     m = ssub.add_parser("marks", help="detect the opto-acoustic targets of a session automatically",
                         description="Synchronise sonar and stereo at still stations, detect the cylinders in "
@@ -76,8 +76,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     from oaworkstation.errors import UsageError
     from oaworkstation.geometry.stereo import CalibrationError
     from oaworkstation.sensors.zed.calibration import load_calibration
-    from oaworkstation.vision.stereo_calibration import (BoardSpec, CalibrationInputError, StereoCalibrationResult,
-                                                         calibrate_stereo, detect_views)
+    from oaworkstation.geometry.stereo import StereoCalibration
+    from oaworkstation.vision.stereo_calibration import BoardSpec, CalibrationInputError, calibrate_stereo, detect_views
 
     try:
         board = BoardSpec.parse(args.board, args.square_size, args.marker_size, args.dictionary,
@@ -100,10 +100,10 @@ def run_calibrate(args: argparse.Namespace) -> int:
             zed = load_calibration(args.initial)
         except CalibrationError as exc:
             raise UsageError(f"--initial: {exc}") from None
-        initial = StereoCalibrationResult.from_zed(zed)
+        initial = zed
         if initial.image_size != image_size:
-            initial = StereoCalibrationResult(initial.left.scaled(*image_size), initial.right.scaled(*image_size),
-                                              initial.rotation, initial.translation_m)
+            initial = StereoCalibration(initial.left.scaled(*image_size), initial.right.scaled(*image_size),
+                                        initial.rotation, initial.translation_m)
     try:
         views, skipped = detect_views(left, right, board, names=[Path(f).name for f in left])
         print(f"stereo calibrate: board found in {len(views)} of {len(left)} stereo pairs", file=sys.stderr)
@@ -125,7 +125,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
 def run_marks(args: argparse.Namespace) -> int:
     from oaworkstation.errors import UsageError
-    from oaworkstation.vision.pipeline import PipelineError, detect_session_marks
+    from oaworkstation.workflows.calibrate_session import PipelineError, detect_session_marks
 
     if (args.session / "marks.json").exists() and not args.force:
         raise UsageError(f"{args.session / 'marks.json'} exists (use --force to replace it)")

@@ -105,7 +105,7 @@ def _rebuild(args, UsageError) -> int:
 def _record(args, UsageError) -> int:
     from oaworkstation.recording.session import SessionError, SessionWriter
     from oaworkstation.recording.stereo_session import StereoSessionWriter
-    from oaworkstation.sensors.zed.camera import open_camera
+    from oaworkstation.live.cameras import open_camera
     from oaworkstation.sensors.zed.capture import CaptureThread
     from oaworkstation.sensors.zed.types import CameraError
 

@@ -24,6 +24,7 @@ from oaworkstation.specs import RESOLUTION_NAMES, resolution_from_size, resoluti
 
 CALIBRATION_FORMAT = "oaworkstation.stereo_calibration"
 CALIBRATION_SCHEMA_VERSION = 1
+FIT_KEYS = ("per_frame", "frames_used", "frames_skipped", "board")
 
 
 class CalibrationError(ValueError):
@@ -64,9 +65,10 @@ class StereoCalibration:
     right: CameraIntrinsics
     rotation: np.ndarray  # R, right-from-left
     translation_m: np.ndarray  # T, right-from-left, metres
-    resolution: str = "VGA"
+    resolution: str | None = None  # the ZED2 mode of the image size; None for another camera
     provenance: dict = field(default_factory=dict)
-    rms: dict = field(default_factory=dict)  # e.g. {"rms_reprojection_px": 0.31}
+    rms: dict = field(default_factory=dict)  # e.g. {"rms_left": 0.14, "rms_right": 0.15, "rms_stereo": 0.16}
+    fit: dict = field(default_factory=dict)  # a board calibration's diagnostics (per_frame, frames_used, ...)
     variants: dict = field(default_factory=dict, repr=False)  # other modes of a factory file
     _maps: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -80,6 +82,8 @@ class StereoCalibration:
         if self.left.size != self.right.size:
             raise CalibrationError(f"left {self.left.size} and right {self.right.size} image sizes differ")
         self.rotation, self.translation_m = r, t
+        if self.resolution is None:
+            self.resolution = resolution_from_size(*self.left.size)
 
     # views --------------------------------------------------------------
     @property
@@ -89,6 +93,37 @@ class StereoCalibration:
     @property
     def baseline_m(self) -> float:
         return float(np.linalg.norm(self.translation_m))
+
+    def _rms(self, key: str) -> float:
+        return float(self.rms.get(key, float("nan")))
+
+    @property
+    def rms_left(self) -> float:
+        return self._rms("rms_left")
+
+    @property
+    def rms_right(self) -> float:
+        return self._rms("rms_right")
+
+    @property
+    def rms_stereo(self) -> float:
+        return self._rms("rms_stereo")
+
+    @property
+    def per_frame(self) -> list[dict]:
+        return list(self.fit.get("per_frame", []))
+
+    @property
+    def frames_used(self) -> list[str]:
+        return list(self.fit.get("frames_used", []))
+
+    @property
+    def frames_skipped(self) -> list[str]:
+        return list(self.fit.get("frames_skipped", []))
+
+    @property
+    def board(self) -> dict | None:
+        return self.fit.get("board")
 
     def info_dict(self) -> dict:
         """The JSON `oaw zed info` prints (also the core of our calibration file)."""
@@ -105,13 +140,16 @@ class StereoCalibration:
         d.update(self.info_dict())
         d["provenance"] = dict(self.provenance)
         d.update({k: float(v) for k, v in self.rms.items()})
+        if self.fit:
+            d.update({"baseline_m": self.baseline_m, **{k: self.fit[k] for k in FIT_KEYS if k in self.fit},
+                      "extrinsics_convention": "x_right = R x_left + T (OpenCV), metres"})
         return d
 
     # other resolutions -------------------------------------------------------
-    def for_resolution(self, resolution: str) -> "StereoCalibration":
+    def for_resolution(self, resolution: str | None) -> "StereoCalibration":
         """This calibration at another ZED2 mode: the factory file's own entry when it has
         one, otherwise the intrinsics scaled with the image (HD and VGA are binned FHD)."""
-        if resolution == self.resolution:
+        if resolution is None or resolution == self.resolution:
             return self
         if resolution in self.variants:
             return self.variants[resolution]
@@ -175,9 +213,9 @@ class StereoCalibration:
         except (TypeError, ValueError):
             raise CalibrationError(f"{source}: image_size must be [width, height], got {data['image_size']!r}") from None
         res = data.get("resolution") or resolution_from_size(w, h)
-        if res not in RESOLUTION_NAMES:
+        if res is not None and res not in RESOLUTION_NAMES:
             raise CalibrationError(f"{source}: resolution {res!r} is not a ZED2 mode ({', '.join(RESOLUTION_NAMES)})")
-        if resolution_size(res) != (w, h):
+        if res is not None and resolution_size(res) != (w, h):
             raise CalibrationError(f"{source}: image_size {[w, h]} does not match resolution {res} "
                                    f"{list(resolution_size(res))}")
         eyes = []
@@ -205,6 +243,7 @@ class StereoCalibration:
             raise CalibrationError(f"{source}: rotation/translation_m must be numbers") from None
         rms = {k: float(v) for k, v in data.items() if k.startswith("rms_") and isinstance(v, (int, float))}
         try:
-            return cls(eyes[0], eyes[1], rot, trans, res, dict(data.get("provenance") or {}), rms)
+            fit = {k: data[k] for k in FIT_KEYS if k in data}
+            return cls(eyes[0], eyes[1], rot, trans, res, dict(data.get("provenance") or {}), rms, fit=fit)
         except CalibrationError as exc:
             raise CalibrationError(f"{source}: {exc}") from None

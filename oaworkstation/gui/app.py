@@ -15,7 +15,7 @@ import signal
 import sys
 from pathlib import Path
 
-from oaworkstation.gui.devices import CameraAdapter, SimulatedPool, SonarAdapter, VehicleAdapter
+from oaworkstation.live.devices import CameraAdapter, SimulatedPool, SonarAdapter, VehicleAdapter
 
 
 def build_devices(settings, *, free_ports: bool = False, sonar: bool = True, stereo: bool = True,

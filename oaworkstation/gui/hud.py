@@ -11,7 +11,7 @@ from PyQt5.QtCore import QPointF, QRectF, QSize, Qt
 from PyQt5.QtGui import QColor, QFont, QPainter, QPainterPath, QPen
 from PyQt5.QtWidgets import QWidget
 
-from oaworkstation.gui.models import HealthModel, TelemetryModel
+from oaworkstation.live.models import HealthModel, TelemetryModel
 
 STATE_COLORS = {"live": QColor(80, 220, 120), "starting": QColor(230, 200, 80), "waiting": QColor(230, 200, 80), "lost": QColor(240, 80, 60),
                 "error": QColor(240, 80, 60), "not available": QColor(150, 150, 150),

@@ -9,7 +9,7 @@ from PyQt5.QtGui import QBrush, QColor
 from PyQt5.QtWidgets import QPlainTextEdit, QSplitter, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget
 from PyQt5.QtCore import Qt
 
-from oaworkstation.gui.models import DeviceHealth, HealthModel, LogModel
+from oaworkstation.live.models import DeviceHealth, HealthModel, LogModel
 
 LEVEL_COLORS = {"ERROR": "#ff6a5a", "WARNING": "#e8c060", "INFO": "#c8c8c8"}
 HEADERS = ("device", "state", "rate Hz", "frames", "drops", "message")

@@ -16,15 +16,15 @@ import numpy as np
 from PyQt5.QtCore import QObject, QSettings, QTimer, Qt, pyqtSignal
 from PyQt5.QtWidgets import QAction, QDockWidget, QLabel, QMainWindow, QWidget
 
-from oaworkstation.gui.devices import SimulatedPool
+from oaworkstation.live.devices import SimulatedPool
 from oaworkstation.gui.hud import TelemetryHud
 from oaworkstation.gui.log_panel import LogPanel
-from oaworkstation.gui.marks_logic import LiveMarks
-from oaworkstation.gui.models import (HealthModel, LogModel, ParameterModel, RecordingModel, SceneModel,
-                                      TelemetryModel, fan_footprint_sonar)
+from oaworkstation.live.marks import LiveMarks
+from oaworkstation.live.models import (HealthModel, LogModel, ParameterModel, RecordingModel, SceneModel, TelemetryModel)
+from oaworkstation.geometry.outlines import fan_footprint_sonar
 from oaworkstation.gui.param_table import ParameterTable
 from oaworkstation.gui.playback import PlaybackWorker
-from oaworkstation.gui.recorder import Recorder
+from oaworkstation.live.recorder import Recorder
 from oaworkstation.gui.session_bar import SessionBar
 from oaworkstation.gui.sonar_pane import SonarPane
 from oaworkstation.gui.stereo_pane import StereoPane
@@ -136,8 +136,7 @@ class MainWindow(QMainWindow):
         self._timer.start()
         self._setup_scene()
         self._restore_layout()
-        if settings["display.opto_acoustic_calibration"]:
-            self.load_opto_acoustic(settings["display.opto_acoustic_calibration"])
+        self._load_active_calibration()
         if self.render_worker is not None:
             self.host.add("render", self.render_worker)
         if start_devices:
@@ -268,7 +267,7 @@ class MainWindow(QMainWindow):
         max_fps = float(self.settings["display.max_fps"])
         if name == "sonar":
             w.sinks.append(self.recorder.sink_sonar)
-            w.prepare = self.sonar_pane.raster_for  # remap off the UI thread
+            w.prepare = self.sonar_pane.preparer.prepare  # remap off the UI thread
             draw = self._draw_ping
         elif name == "stereo":
             w.sinks.append(self.recorder.sink_stereo)
@@ -315,7 +314,7 @@ class MainWindow(QMainWindow):
             for t in self.throttles.values():
                 t.max_fps = float(value)
         elif key == "display.candidates":
-            self.sonar_pane.detect_candidates = bool(value)
+            self.sonar_pane.preparer.detect = bool(value)
 
     def _stereo_candidates(self, found: list) -> None:
         if self.mode != "live":
@@ -324,12 +323,22 @@ class MainWindow(QMainWindow):
         self.marks.set_candidates("right", [mr for _, mr, _ in found])
         self.marks.set_candidates("left", [ml for ml, _, _ in found])
 
+    def _load_active_calibration(self) -> None:
+        """The display setting's calibration, else the one installed by `oaw calibrate --install`."""
+        from oaworkstation.calibration.calibration_file import active_calibration_path
+
+        path = self.settings["display.opto_acoustic_calibration"]
+        if path:
+            self.load_opto_acoustic(path)
+        elif active_calibration_path().is_file():
+            self.load_opto_acoustic(str(active_calibration_path()))
+
     def load_opto_acoustic(self, path: str) -> bool:
         """Use a calibration.json: sonar marks then show as elevation arcs in the left image."""
-        from oaworkstation.gui.marks_logic import load_opto_acoustic_calibration
+        from oaworkstation.calibration.calibration_file import read_sonar_to_camera
 
         try:
-            sonar_to_camera = load_opto_acoustic_calibration(path)
+            sonar_to_camera = read_sonar_to_camera(path)
         except ValueError as exc:
             self.log.error(str(exc))
             return False

@@ -15,7 +15,7 @@ from PyQt5.QtGui import QBrush, QColor
 from PyQt5.QtWidgets import (QHBoxLayout, QLabel, QLineEdit, QPushButton, QSizePolicy, QTreeWidget, QTreeWidgetItem,
                              QVBoxLayout, QWidget)
 
-from oaworkstation.gui.models import ParameterModel
+from oaworkstation.live.models import ParameterModel
 from oaworkstation.settings.schema import SettingsError
 
 COLUMNS = ("Parameter", "Value", "Device", "Unit", "Range", "Status")

@@ -14,13 +14,13 @@ from typing import Any
 
 from PyQt5.QtCore import QObject, QTimer, pyqtSignal, pyqtSlot
 
-from oaworkstation.gui.child_process import end_child_process
-from oaworkstation.gui.models import LatestSlot
+from oaworkstation.live.child_process import end_child_process
+from oaworkstation.live.models import LatestSlot
 
 
 def stereo_candidates(frame: Any, calibration: Any) -> list[tuple[Any, Any, Any]]:
     """In this process (the click path); see marks_logic.stereo_candidates."""
-    from oaworkstation.gui.marks_logic import stereo_candidates as detect
+    from oaworkstation.live.marks import stereo_candidates as detect
 
     return detect(frame, calibration)
 
@@ -48,11 +48,11 @@ class CandidateWorker(QObject):
         import subprocess
         import sys
 
-        from oaworkstation.gui.render3d_proc import PipeConnection
+        from oaworkstation.live.child_process import PipeConnection
 
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-c", "from oaworkstation.gui.marks_logic import detection_process_main as m; m()"],
+                [sys.executable, "-c", "from oaworkstation.live.marks import detection_process_main as m; m()"],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
             self._conn = PipeConnection(self._proc.stdout, self._proc.stdin)
             self._conn.recv()

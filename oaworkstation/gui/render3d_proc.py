@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from oaworkstation.gui.models import frustum_lines
+from oaworkstation.geometry.outlines import frustum_lines
+from oaworkstation.live.child_process import PipeConnection
 
 
 class SceneRenderer:
@@ -97,31 +98,6 @@ class SceneRenderer:
         if self.renderer is not None:
             self.renderer.scene.clear_geometry()  # must precede the renderer's destruction
             self.renderer = None
-
-
-class PipeConnection:
-    """Pickled messages over a pair of binary file objects (the child's stdin/stdout)."""
-
-    def __init__(self, rfile: Any, wfile: Any) -> None:
-        self.rfile, self.wfile = rfile, wfile
-
-    def send(self, obj: Any) -> None:
-        import pickle
-
-        pickle.dump(obj, self.wfile, protocol=pickle.HIGHEST_PROTOCOL)
-        self.wfile.flush()
-
-    def recv(self) -> Any:
-        import pickle
-
-        return pickle.load(self.rfile)  # EOFError when the other side is gone
-
-    def close(self) -> None:
-        for f in (self.rfile, self.wfile):
-            try:
-                f.close()
-            except OSError:
-                pass
 
 
 def serve(conn: Any, width: int, height: int) -> None:

@@ -1,23 +1,24 @@
-"""Where the GUI finds its Designer forms (ui/) and icons (resources/), and loading them.
+"""Where the GUI finds its Designer forms and icons, and loading them.
 
-Both folders sit at the repository root (next to the package, for the editable
-install) and are looked up relative to this file; a missing form is a clear
-error naming the path.
+Both ship inside the package (oaworkstation/resources/ui and .../icons, package
+data), so an installed copy finds them wherever it runs; a missing form is a
+clear error naming the path.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-UI_DIR = REPO_ROOT / "ui"
-RESOURCES_DIR = REPO_ROOT / "resources"
+from oaworkstation.settings.paths import shipped_dir
+
+RESOURCES_DIR = shipped_dir()
+UI_DIR = RESOURCES_DIR / "ui"
 
 
 def ui_path(name: str) -> Path:
     p = UI_DIR / name
     if not p.is_file():
-        raise FileNotFoundError(f"{p}: Qt Designer form missing (the ui/ folder ships with oaworkstation)")
+        raise FileNotFoundError(f"{p}: Qt Designer form missing (the forms ship with oaworkstation as package data)")
     return p
 
 
@@ -29,7 +30,7 @@ def load_form(widget, name: str):
 
 
 def app_icon():
-    """The application icon, or an empty QIcon when resources/ is not there."""
+    """The application icon, or an empty QIcon when it is missing."""
     from PyQt5.QtGui import QIcon
 
     p = RESOURCES_DIR / "icons" / "oaworkstation.svg"

@@ -7,7 +7,7 @@ from __future__ import annotations
 from PyQt5.QtCore import pyqtSignal
 from PyQt5.QtWidgets import QFileDialog, QWidget
 
-from oaworkstation.gui.models import RecordingModel, RecordingStatus
+from oaworkstation.live.models import RecordingModel, RecordingStatus
 from oaworkstation.gui.resources import load_form
 
 

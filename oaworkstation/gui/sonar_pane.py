@@ -13,7 +13,6 @@ and candidates come from oaworkstation.sonar.detect.
 from __future__ import annotations
 
 import math
-import time
 from typing import Any
 
 import numpy as np
@@ -22,8 +21,10 @@ from PyQt5.QtCore import QPointF, Qt, pyqtSignal
 from PyQt5.QtWidgets import (QComboBox, QSizePolicy, QDoubleSpinBox, QHBoxLayout, QLabel, QListWidget, QListWidgetItem,
                              QPushButton, QVBoxLayout, QWidget)
 
-from oaworkstation.gui.marks_logic import LiveMarks
-from oaworkstation.gui.models import RateMeter, sonar_lut
+from oaworkstation.live.marks import LiveMarks
+from oaworkstation.live.models import RateMeter
+from oaworkstation.live.sonar_frames import PreparedPing, SonarFramePreparer
+from oaworkstation.sonar.colormaps import sonar_lut
 
 
 def fan_view_rect(mapper: Any) -> tuple[float, float, float, float]:
@@ -69,12 +70,8 @@ class SonarPane(QWidget):
         self.target_for_next_mark = 1
         self._lut_key: tuple | None = None
         self._rect_set = False
-        self._mapper_cache = None
-        self._mapper_key: tuple | None = None
-        self.raster_size = (900, 560)  # fan raster (width, height) px; the view scales it
-        self.detect_candidates = bool(settings["display.candidates"])
-        self.detect_interval_s = 1.0
-        self._last_detect = 0.0
+        # fan raster (width, height) px, the view scales it; remap and candidates in the device thread
+        self.preparer = SonarFramePreparer((900, 560), detect=bool(settings["display.candidates"]))
 
         pg.setConfigOptions(imageAxisOrder="row-major", antialias=False)
         self.glw = pg.GraphicsLayoutWidget()
@@ -155,45 +152,10 @@ class SonarPane(QWidget):
         self.status_label.setStyleSheet("color: #e0b050")
 
     # drawing ----------------------------------------------------------------
-    def raster_for(self, received: Any) -> tuple:
-        """Polar ping -> (ping, fan mapper, fan raster uint8 flipped for the view, candidates).
-
-        Thread-safe: the sonar worker calls it for each ping in the device thread
-        (cv2 releases the interpreter lock), so the UI thread only colours and
-        uploads the newest one. A new geometry gets a new mapper (the UI's one is
-        never changed under it); automatic candidates are detected about once a second.
-        """
-        from oaworkstation.sonar.fan import FanMapper
-
-        ping = received.ping
-        bearings = np.asarray(ping.bearings_deg, float)
-        key = (bearings.tobytes(), int(ping.image.shape[0]), float(ping.range_resolution_m), self.raster_size)
-        mapper = self._mapper_cache
-        if mapper is None or self._mapper_key != key:
-            mapper = FanMapper(bearings, ping.image.shape[0], ping.range_resolution_m, self.raster_size)
-            self._mapper_cache, self._mapper_key = mapper, key
-        fan = mapper.remap(FanMapper.to_uint8(np.ascontiguousarray(ping.image)))[::-1]
-        cands = None
-        now = time.monotonic()
-        if self.detect_candidates and now - self._last_detect >= self.detect_interval_s:
-            self._last_detect = now
-            cands = self._detect(ping, bearings)
-        return received, mapper, fan, cands
-
-    def _detect(self, ping: Any, bearings: np.ndarray) -> list | None:
-        try:
-            from oaworkstation.sonar.detect import detect_cylinder_echoes
-
-            return detect_cylinder_echoes(ping.image, bearings, ping.range_resolution_m, max_candidates=6)
-        except Exception:
-            return None
-
     def show_ping(self, received: Any, index: int = -1) -> None:
         """Draw one ReceivedPing (live or replayed), or a prepared tuple from raster_for."""
-        if isinstance(received, tuple):
-            received, mapper, fan, cands = received
-        else:
-            received, mapper, fan, cands = self.raster_for(received)
+        prepared = received if isinstance(received, PreparedPing) else self.preparer.prepare(received, max(index, 0))
+        received, mapper, fan, cands = prepared.received, prepared.mapper, prepared.fan, prepared.candidates
         import cv2
 
         ping = received.ping
@@ -216,20 +178,9 @@ class SonarPane(QWidget):
                                   f"{ping.n_ranges} ranges  {self.meter.rate():.1f} Hz")
 
     def _set_candidates(self, cands: list, received: Any, index: int) -> None:
-        from oaworkstation.measures.marks import Mark
+        from dataclasses import replace
 
-        stamp = getattr(getattr(received, "stamp", None), "monotonic_ns", None)
-        marks = []
-        for i, c in enumerate(cands):
-            try:
-                marks.append(Mark(target=1000 + i, frame=max(index, 0), sensor="sonar",
-                                  position=(c.range_m, c.azimuth_deg), source="detected",
-                                  refined=(c.range_m, c.azimuth_deg),
-                                  sigma=(max(c.sigma_range_m, 1e-4), max(c.sigma_azimuth_deg, 1e-3)),
-                                  score=float(np.clip(c.score, 0, 1)), stamp_ns=stamp))
-            except Exception:
-                continue
-        self.marks.set_candidates("sonar", marks)
+        self.marks.set_candidates("sonar", [replace(m, frame=max(index, 0)) for m in cands])
 
     def _draw_grid(self) -> None:
         """Labelled range rings and bearing lines of the fan mapper, in the view's metres."""

@@ -13,9 +13,9 @@ import pyqtgraph as pg
 from PyQt5.QtCore import Qt, pyqtSignal
 from PyQt5.QtWidgets import QCheckBox, QHBoxLayout, QLabel, QPushButton, QSizePolicy, QVBoxLayout, QWidget
 
-from oaworkstation.gui.marks_logic import (LiveMarks, elevation_arc_pixels, stereo_depth_sigma_m,
-                                          stereo_mark)
-from oaworkstation.gui.models import RateMeter
+from oaworkstation.live.marks import LiveMarks, stereo_depth_sigma_m, stereo_mark
+from oaworkstation.geometry.sonar_in_camera import elevation_arc_pixels
+from oaworkstation.live.models import RateMeter
 
 
 class StereoPane(QWidget):
@@ -189,7 +189,7 @@ class StereoPane(QWidget):
         for m in self.marks.marks("sonar") + self.marks.candidates("sonar"):
             px = elevation_arc_pixels(m.best[0], m.best[1], self.sonar_to_camera, self.calibration.left,
                                       self.vertical_aperture_deg)
-            if len(px) >= 2:
+            if np.isfinite(px).all(axis=1).sum() >= 2:
                 out.append(px)
         return out
 
@@ -198,6 +198,6 @@ class StereoPane(QWidget):
             self.view_l.removeItem(item)
         self.arc_items = []
         for px in self.arcs():
-            item = pg.PlotCurveItem(px[:, 0], px[:, 1], pen=pg.mkPen((255, 210, 40), width=2))
+            item = pg.PlotCurveItem(px[:, 0], px[:, 1], connect="finite", pen=pg.mkPen((255, 210, 40), width=2))
             self.view_l.addItem(item)
             self.arc_items.append(item)

@@ -20,8 +20,8 @@ from PyQt5.QtCore import QObject, QPoint, QSize, Qt, pyqtSignal, pyqtSlot
 from PyQt5.QtGui import QImage, QPainter, QColor, QFont
 from PyQt5.QtWidgets import QWidget
 
-from oaworkstation.gui.child_process import end_child_process
-from oaworkstation.gui.models import OrbitCamera, SceneModel
+from oaworkstation.live.child_process import end_child_process
+from oaworkstation.live.models import OrbitCamera, SceneModel
 
 
 class RenderWorker(QObject):
@@ -58,7 +58,7 @@ class RenderWorker(QObject):
         import subprocess
         import sys
 
-        from oaworkstation.gui.render3d_proc import PipeConnection
+        from oaworkstation.live.child_process import PipeConnection
 
         proc = None
         try:

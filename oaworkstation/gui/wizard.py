@@ -2,9 +2,10 @@
 from telemetry stillness), confirm or mark the targets, solve the Helmert adjustment
 in a worker thread, show the report and save it as HTML and PDF.
 
-The steps call the Qt-free pipeline: ``vision.sync`` for the station pairs,
-``measures.marks`` for marks.json, ``vision.pipeline.build_observations`` for the
-observation set, ``calibration.adjustment.solve`` and ``calibration.report.write_report``.
+Every step is the Qt-free session workflow (workflows/calibrate_session.py), the
+one `oaw calibrate --session` runs, with the options read from the same settings:
+``suggest_station_pairs`` for the stations, ``measures.marks`` for marks.json and
+``calibrate_session`` for the solve, calibration.json and the report.
 """
 
 from __future__ import annotations
@@ -15,77 +16,18 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from PyQt5.QtCore import QObject, QThread, Qt, pyqtSignal, pyqtSlot
 from PyQt5.QtWidgets import (QDialog, QFileDialog, QHBoxLayout, QLabel, QListWidget, QListWidgetItem,
                              QPushButton, QStackedWidget, QTextBrowser, QVBoxLayout, QWidget)
 
 
-# ---------------------------------------------------------------------------
-# Qt-free steps
-# ---------------------------------------------------------------------------
-def suggest_station_pairs(session_root: str | Path, settings) -> tuple[list, str]:
-    """Synchronised (stereo, sonar) pairs, one per station; and where stillness came from.
-
-    The calibration pipeline's own pairing when it is installed (so the wizard
-    suggests exactly the frames the solve will use), else telemetry stillness.
-    """
-    from oaworkstation.recording.session import Session
-    from oaworkstation.vision import sync
-
-    try:
-        from oaworkstation.vision.pipeline import read_streams, session_pairs
-    except ImportError:
-        read_streams = None
-    if read_streams is not None:
-        streams = read_streams(session_root)
-        pairs = session_pairs(streams, tolerance_s=settings["calibration.sync_tolerance_s"],
-                              stations_only=settings["calibration.stations_only"] and streams.still is not None)
-        return sync.pick_per_station(pairs, 1), streams.still_source
-
-    s = Session(session_root)
-    stereo = s.stereo()
-    stereo_t = stereo.times_s(s.epoch.monotonic_ns)
-    sonar_t = np.array([s.time_s(p.stamp.monotonic_ns) for p in s.sonar_pings()])
-    tol = settings["calibration.sync_tolerance_s"]
-    still = None
-    source = "none"
-    if s.has("telemetry"):
-        states = list(s.telemetry())
-        if len(states) > 5:
-            wall0 = s.epoch.wall_ns * 1e-9
-            t = np.array([st.time_unix - wall0 for st in states])
-            arr = {k: np.array([float(getattr(st, k) or 0.0) for st in states])
-                   for k in ("roll_deg", "pitch_deg", "yaw_deg", "depth_m")}
-            st_still = sync.still_from_telemetry(t, arr["roll_deg"], arr["pitch_deg"], arr["yaw_deg"],
-                                                 arr["depth_m"])
-            still = sync.still_at(stereo_t, t, st_still)
-            source = "telemetry"
-    pairs = sync.synchronise(stereo_t, sonar_t, tolerance_s=tol, still=still,
-                             stations_only=still is not None and settings["calibration.stations_only"])
-    return sync.pick_per_station(pairs, 1) if still is not None else pairs, source
-
-
 def run_calibration(session_root: str | Path, settings, out_dir: str | Path) -> tuple[Any, Path, Path]:
-    """build_observations -> solve -> write_report (atomically into out_dir)."""
-    from oaworkstation.calibration.adjustment import CalibrationOptions, solve
-    from oaworkstation.calibration.report import write_report
-    from oaworkstation.gui.devices import DeviceUnavailable
+    """The same calibrate_session as `oaw calibrate --session`, with the same settings."""
+    from oaworkstation.workflows.calibrate_session import SessionCalibrationOptions, calibrate_session
 
-    try:
-        from oaworkstation.vision.pipeline import build_observations
-    except ImportError as exc:
-        raise DeviceUnavailable(f"calibration pipeline not available: oaworkstation.vision.pipeline "
-                                f"({exc})") from None
-    obs = build_observations(session_root)
-    aperture = getattr(obs, "vertical_aperture_deg", None) or settings["calibration.vertical_aperture_deg"]
-    options = CalibrationOptions(sigma_range_m=settings["calibration.sigma_range_m"],
-                                 sigma_azimuth_deg=settings["calibration.sigma_azimuth_deg"],
-                                 sigma_xyz_m=settings["calibration.sigma_xyz_m"],
-                                 vertical_aperture_deg=aperture, fix_scale=settings["calibration.fix_scale"])
-    result = solve(obs, options)
-    html, pdf = write_report(result, out_dir)
-    return result, Path(html), Path(pdf)
+    out = Path(out_dir)
+    result = calibrate_session(session_root, SessionCalibrationOptions.from_settings(settings), out)
+    return result, out / "report.html", out / "report.pdf"
 
 
 class SolveWorker(QObject):
@@ -181,9 +123,14 @@ class CalibrationWizard(QDialog):
         save_html.clicked.connect(lambda: self._save_as("html"))
         save_pdf = QPushButton("Save PDF...")
         save_pdf.clicked.connect(lambda: self._save_as("pdf"))
+        self.install_button = QPushButton("Make it the active calibration")
+        self.install_button.setToolTip("copy calibration.json into the user's configuration folder; the "
+                                       "workstation applies it at every start")
+        self.install_button.clicked.connect(self.install)
         l5 = QVBoxLayout(p5)
         l5.addWidget(self.report_view, 1)
         row = QHBoxLayout()
+        row.addWidget(self.install_button)
         row.addStretch(1)
         row.addWidget(save_html)
         row.addWidget(save_pdf)
@@ -236,7 +183,10 @@ class CalibrationWizard(QDialog):
         sensors = ", ".join(sorted(s.sensors)) or "none"
         self.session_label.setText(f"{root}<br>sensors: {sensors}<br>source: {s.manifest.get('source')}")
         try:
-            self.pairs, source = suggest_station_pairs(root, self.settings)
+            from oaworkstation.workflows.calibrate_session import (SessionCalibrationOptions, suggest_station_pairs)
+
+            options = SessionCalibrationOptions.from_settings(self.settings)
+            self.pairs, source = suggest_station_pairs(root, options)
             self.station_info.setText(f"{len(self.pairs)} pairs (stillness from {source})")
         except Exception as exc:
             self.pairs = []
@@ -325,6 +275,21 @@ class CalibrationWizard(QDialog):
             self.calibrated.emit(result.sonar_to_camera_opencv())
         except Exception as exc:
             self.log.warning(f"calibration result not applied to the panes: {exc}")
+
+    @property
+    def calibration_path(self) -> Path:
+        """The solved calibration.json (the same file `oaw calibrate --session` writes)."""
+        return Path(self._tmp) / "calibration.json"
+
+    def install(self) -> Path | None:
+        """Make the solved calibration the workstation's active one (`oaw calibrate --install`)."""
+        from oaworkstation.calibration.calibration_file import install_calibration
+
+        if self.result is None:
+            return None
+        path = install_calibration(self.calibration_path)
+        self.log.info(f"calibration installed as the active one: {path}")
+        return path
 
     def save_report(self, kind: str, path: str | Path) -> Path:
         """Copy the report (html or pdf) to path atomically."""

@@ -18,8 +18,8 @@ from typing import Any, Callable
 
 from PyQt5.QtCore import QObject, QThread, QTimer, Qt, QMetaObject, pyqtSignal, pyqtSlot
 
-from oaworkstation.gui.devices import DeviceAdapter, DeviceUnavailable
-from oaworkstation.gui.models import LatestSlot, RateMeter
+from oaworkstation.live.devices import DeviceAdapter, DeviceUnavailable
+from oaworkstation.live.models import LatestSlot, RateMeter
 
 
 class DeviceWorker(QObject):

@@ -10,9 +10,9 @@ from __future__ import annotations
 from typing import Any
 
 from oaworkstation.recording.playback_camera import PlaybackStereoCamera
-from oaworkstation.sensors.zed.camera import BACKENDS as DEVICE_BACKENDS
+from oaworkstation.sensors.zed.backends import BACKENDS as DEVICE_BACKENDS
 from oaworkstation.sensors.zed.camera import StereoCamera
-from oaworkstation.sensors.zed.camera import open_camera as open_device_camera
+from oaworkstation.sensors.zed.backends import open_camera as open_device_camera
 from oaworkstation.sensors.zed.types import CameraError
 
 BACKENDS: tuple[str, ...] = (*DEVICE_BACKENDS, "playback")

@@ -1,4 +1,4 @@
-"""Ending the workstation's helper processes (simulated camera, 3D renderer, candidate finder)."""
+"""The workstation's helper processes (simulated camera, 3D renderer, candidate finder): their pipe, their end."""
 
 from __future__ import annotations
 
@@ -28,3 +28,28 @@ def end_child_process(conn: Any, proc: Any, reader: Any = None, timeout_s: float
         reader.join(5)
     if conn is not None:
         conn.close()
+
+
+class PipeConnection:
+    """Pickled messages over a pair of binary file objects (the child's stdin/stdout)."""
+
+    def __init__(self, rfile: Any, wfile: Any) -> None:
+        self.rfile, self.wfile = rfile, wfile
+
+    def send(self, obj: Any) -> None:
+        import pickle
+
+        pickle.dump(obj, self.wfile, protocol=pickle.HIGHEST_PROTOCOL)
+        self.wfile.flush()
+
+    def recv(self) -> Any:
+        import pickle
+
+        return pickle.load(self.rfile)  # EOFError when the other side is gone
+
+    def close(self) -> None:
+        for f in (self.rfile, self.wfile):
+            try:
+                f.close()
+            except OSError:
+                pass

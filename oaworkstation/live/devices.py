@@ -12,30 +12,23 @@ ArduSub over loopback UDP) for the default start-up and the tests.
 
 from __future__ import annotations
 
-import importlib
 import socket
 import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from oaworkstation.gui.child_process import end_child_process
+from oaworkstation.live.cameras import open_camera
+from oaworkstation.live.child_process import end_child_process
+from oaworkstation.sensors.mavlink.link import VehicleLink
+from oaworkstation.sensors.mavlink.sim_vehicle import SimulatedArduSub
+from oaworkstation.sensors.oculus.client import SonarClient
+from oaworkstation.sensors.oculus.simserver import SimulatedSonar
+from oaworkstation.sensors.zed.capture import CaptureThread
 
 
 class DeviceUnavailable(RuntimeError):
     """A device (or the package that drives it) is not available: the message says why."""
-
-
-def _import(module: str, name: str, what: str) -> Any:
-    """Import ``module.name`` or raise DeviceUnavailable naming what is missing."""
-    try:
-        mod = importlib.import_module(module)
-    except ImportError as exc:
-        raise DeviceUnavailable(f"{what}: {module} is not available ({exc})") from None
-    try:
-        return getattr(mod, name)
-    except AttributeError:
-        raise DeviceUnavailable(f"{what}: {module}.{name} is not available") from None
 
 
 def _die_with_parent() -> None:
@@ -136,7 +129,6 @@ class SonarAdapter(DeviceAdapter):
             self._cond.notify_all()
 
     def start(self, on_data: Callable[[Any], None]) -> None:
-        SonarClient = _import("oaworkstation.sensors.oculus.client", "SonarClient", "sonar")
         self.client = SonarClient(host=self.host, port=self.port, status_port=self.status_port,
                                   settings=self.fire_settings())
         self.client.add_ping_callback(self._on_ping)
@@ -260,8 +252,6 @@ class CameraAdapter(_CameraSettings):
         self._on_data: Callable | None = None
 
     def _open(self) -> None:
-        open_camera = _import("oaworkstation.sensors.zed.camera", "open_camera", "camera")
-        CaptureThread = _import("oaworkstation.sensors.zed.capture", "CaptureThread", "camera")
         opts = dict(self.options)
         opts.setdefault("resolution", self.settings["camera.resolution"])
         opts.setdefault("fps", self.settings["camera.fps"])
@@ -326,7 +316,7 @@ class CameraAdapter(_CameraSettings):
 
 # ---------------------------------------------------------------------------
 class ProcessCameraAdapter(_CameraSettings):
-    """The simulated ZED2 running in its own process (gui/sim_camera_proc.py), frames over a pipe.
+    """The simulated ZED2 running in its own process (live/sim_camera_proc.py), frames over a pipe.
 
     Same surface as CameraAdapter; the frames arrive in this adapter's reader
     thread, as they would from a capture thread.
@@ -355,11 +345,11 @@ class ProcessCameraAdapter(_CameraSettings):
         import subprocess
         import sys
 
-        from oaworkstation.gui.render3d_proc import PipeConnection
+        from oaworkstation.live.child_process import PipeConnection
 
         self._on_data = on_data
         s = self.settings
-        cmd = [sys.executable, "-c", "from oaworkstation.gui.sim_camera_proc import main; main()",
+        cmd = [sys.executable, "-c", "from oaworkstation.live.sim_camera_proc import main; main()",
                s["sim.preset"], str(s["sim.seed"]), str(s["sim.duration_s"]), str(self.options["resolution"]),
                str(self.options["fps"])]
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
@@ -466,7 +456,6 @@ class VehicleAdapter(DeviceAdapter):
         self.link = None
 
     def start(self, on_data: Callable[[Any], None]) -> None:
-        VehicleLink = _import("oaworkstation.sensors.mavlink.link", "VehicleLink", "vehicle")
         self.link = VehicleLink(self.connection)
         self.link.add_state_callback(on_data)
         self.link.start()
@@ -611,7 +600,6 @@ class SimulatedPool:
             real_port = self._sonar_subprocess(port, status_port)
             self.sonar_endpoint = ("127.0.0.1", real_port, int(status_port))
             return self.sonar_endpoint
-        SimulatedSonar = _import("oaworkstation.sensors.oculus.simserver", "SimulatedSonar", "simulated sonar")
         self.sonar_server = SimulatedSonar(scenario=self.make_scenario(), host="127.0.0.1", port=port,
                                            status_port=status_port)
         self.sonar_server.start()
@@ -619,8 +607,6 @@ class SimulatedPool:
         return self.sonar_endpoint
 
     def start_vehicle(self) -> str:
-        SimulatedArduSub = _import("oaworkstation.sensors.mavlink.sim_vehicle", "SimulatedArduSub",
-                                   "simulated vehicle")
         port = free_port(socket.SOCK_DGRAM) if self.free_ports else _udp_port(self.settings["vehicle.connection"])
         self.vehicle_sim = SimulatedArduSub(scenario=self.make_scenario(), out=f"udpout:127.0.0.1:{port}")
         self.vehicle_sim.start()

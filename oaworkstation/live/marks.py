@@ -15,9 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from oaworkstation.geometry.sonar import elevation_arc
-from oaworkstation.gui.models import Observable
-from oaworkstation.measures.marks import Mark, MarkSet
+from oaworkstation.live.models import Observable
+from oaworkstation.measures.marks import CANDIDATE_TARGET_BASE, Mark, MarkSet
 
 
 class LiveMarks(Observable):
@@ -164,53 +163,6 @@ def stereo_depth_sigma_m(depth_m: float, calibration: Any, disparity_sigma_px: f
     return float(depth_m) ** 2 / (float(calibration.left.fx) * calibration.baseline_m) * float(disparity_sigma_px)
 
 
-def elevation_arc_pixels(range_m: float, azimuth_deg: float, sonar_to_camera: Any, intrinsics: Any,
-                         vertical_aperture_deg: float, n: int = 31) -> np.ndarray:
-    """The left-image polyline (n, 2) of every point a sonar (range, azimuth) may be.
-
-    The opto-acoustic fusion of the paper: the sonar loses the elevation, so a
-    mark is an arc in 3D; with the calibrated sonar_to_camera it projects to a
-    curve in the left image. Points behind the camera are dropped.
-    """
-    from oaworkstation.geometry.camera import project
-
-    arc_sonar = elevation_arc(range_m, math.radians(azimuth_deg), vertical_aperture_deg, n)
-    arc_camera = sonar_to_camera.apply(arc_sonar)
-    front = arc_camera[:, 2] > 1e-3
-    if not front.any():
-        return np.zeros((0, 2))
-    return project(arc_camera[front], intrinsics)
-
-
-def load_opto_acoustic_calibration(path: str) -> Any:
-    """sonar_to_camera (OpenCV camera frame) from a calibration.json of `oaw calibrate`.
-
-    Raises ValueError naming the file and the missing or bad key.
-    """
-    import json
-    from pathlib import Path
-
-    from oaworkstation.geometry.rotations import OPENCV_FROM_PHOTOGRAMMETRIC, opk_to_matrix
-    from oaworkstation.geometry.transforms import Transform
-
-    p = Path(path)
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{p}: cannot read the opto-acoustic calibration: {exc}") from None
-    try:
-        par = {k: float(v["value"]) for k, v in data["parameters"].items()}
-        t = np.array([par["tx_m"], par["ty_m"], par["tz_m"]])
-        r = opk_to_matrix(par["omega_deg"], par["phi_deg"], par["kappa_deg"], degrees=True)
-        scale = par.get("scale", 1.0)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"{p}: parameters: missing or bad value ({exc})") from None
-    if str(data.get("convention", "")).startswith("camera frame photogrammetric"):
-        d = OPENCV_FROM_PHOTOGRAMMETRIC
-        r, t = d @ r, d @ t
-    return Transform(r, t, scale)
-
-
 def stereo_candidates(frame: Any, calibration: Any) -> list[tuple[Mark, Mark, np.ndarray]]:
     """(left Mark, right Mark, point in the left camera frame) of each matched cylinder top
     (vision.cylinders: MSER tops with sub-pixel rims, matched on the epipolar line by size)."""
@@ -223,9 +175,9 @@ def stereo_candidates(frame: Any, calibration: Any) -> list[tuple[Mark, Mark, np
     idx = max(int(getattr(frame, "index", 0)), 0)
     for i, c in enumerate(match_stereo(left, right, calibration)):
         score = float(min(1.0, max(0.0, c.left.contrast / 100.0)))
-        ml = Mark(target=1000 + i, frame=idx, sensor="left", position=c.left.center, source="detected",
+        ml = Mark(target=CANDIDATE_TARGET_BASE + i, frame=idx, sensor="left", position=c.left.center, source="detected",
                   refined=c.left.center, score=score, stamp_ns=stamp)
-        mr = Mark(target=1000 + i, frame=idx, sensor="right", position=c.right.center, source="detected",
+        mr = Mark(target=CANDIDATE_TARGET_BASE + i, frame=idx, sensor="right", position=c.right.center, source="detected",
                   refined=c.right.center, score=score, stamp_ns=stamp)
         out.append((ml, mr, np.asarray(c.xyz_camera, float)))
     return out
@@ -236,7 +188,7 @@ def detection_process_main() -> None:
     import os
     import sys
 
-    from oaworkstation.gui.render3d_proc import PipeConnection
+    from oaworkstation.live.child_process import PipeConnection
 
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)

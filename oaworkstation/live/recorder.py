@@ -17,7 +17,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from oaworkstation.gui.models import RecordingStatus
+from oaworkstation.live.models import RecordingStatus
 
 
 def new_session_dir(base: str | Path) -> Path:

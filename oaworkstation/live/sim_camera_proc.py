@@ -20,7 +20,7 @@ from typing import Any
 
 def main() -> None:
     """Child entry: argv = preset seed duration_s resolution fps. Protocol on the original stdout."""
-    from oaworkstation.gui.render3d_proc import PipeConnection
+    from oaworkstation.live.child_process import PipeConnection
 
     preset, seed, duration, resolution, fps = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), sys.argv[4], \
         float(sys.argv[5])
@@ -34,7 +34,7 @@ def main() -> None:
             conn.send(obj)
 
     try:
-        from oaworkstation.sensors.zed.camera import open_camera
+        from oaworkstation.sensors.zed.backends import open_camera
         from oaworkstation.sim.scenario import PoolScenario
 
         scenario = PoolScenario.from_preset(preset, seed=seed, duration_s=duration)

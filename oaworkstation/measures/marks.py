@@ -28,6 +28,10 @@ SENSORS = ("sonar", "left", "right")
 SOURCES = ("clicked", "detected")
 
 
+# Automatic candidates not yet matched to a surveyed target get ids from here up, so they
+# never collide with the operator's targets (numbered from 1).
+CANDIDATE_TARGET_BASE = 1000
+
 class MarksError(ValueError):
     """A marks file or mark that cannot be used; the message names the file and the mark."""
 

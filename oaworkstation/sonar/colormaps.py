@@ -11,6 +11,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from oaworkstation.settings.schema import SettingsError
+
 _CV_MAPS = {
     "viridis": cv2.COLORMAP_VIRIDIS,
     "inferno": cv2.COLORMAP_INFERNO,
@@ -62,3 +64,22 @@ def apply_colormap(gray: np.ndarray, name_or_lut: str | np.ndarray = "oculus") -
 
 def _channel(lut: np.ndarray, c: int) -> np.ndarray:
     return np.ascontiguousarray(lut[:, c])
+
+
+def sonar_lut(name: str, gain: float = 1.0, contrast: float = 1.0) -> np.ndarray:
+    """A (256, 3) uint8 RGB table: display value = cmap((gain * v) ** contrast), v in [0, 1].
+
+    Gain and contrast fold into the table, so redrawing a ping costs one table
+    look-up per pixel whatever the settings. Base tables: the sonar package's
+    colour maps (oaworkstation.sonar.colormaps), plus "copper".
+    """
+    v = np.linspace(0.0, 1.0, 256)
+    v = np.clip(gain * v, 0.0, 1.0) ** contrast
+    if name == "copper":
+        rgb = np.stack([np.clip(1.25 * v, 0, 1), 0.7812 * v, 0.4975 * v], axis=1)
+        return np.clip(np.round(rgb * 255), 0, 255).astype(np.uint8)
+    try:
+        base = colormap(name)
+    except ValueError:
+        raise SettingsError(f"display.sonar_colormap: unknown colour map {name!r}") from None
+    return np.ascontiguousarray(base[np.round(v * 255).astype(int)])

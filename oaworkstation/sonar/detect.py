@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oaworkstation.measures.marks import CANDIDATE_TARGET_BASE, Mark
 from oaworkstation.sonar.refine import as_float_image, refine_echo
 
 CYLINDER_DIAMETER_M = 0.090
@@ -174,3 +175,16 @@ def detect_cylinder_echoes(image: np.ndarray, bearings_deg: np.ndarray, range_re
 def _fan(range_m: float, azimuth_deg: float) -> tuple[float, float]:
     a = np.radians(azimuth_deg)
     return (range_m * np.sin(a), range_m * np.cos(a))
+
+
+def echo_marks(echoes: list[EchoCandidate], *, frame: int, stamp_ns: int | None = None,
+               targets: list[int] | None = None) -> list[Mark]:
+    """Detected echoes as sonar marks: with the given target ids, else numbered as candidates."""
+    marks = []
+    for i, c in enumerate(echoes):
+        target = targets[i] if targets is not None else CANDIDATE_TARGET_BASE + i
+        marks.append(Mark(target=int(target), frame=max(int(frame), 0), sensor="sonar",
+                          position=(c.range_m, c.azimuth_deg), source="detected", refined=(c.range_m, c.azimuth_deg),
+                          sigma=(max(c.sigma_range_m, 1e-4), max(c.sigma_azimuth_deg, 1e-3)),
+                          score=float(np.clip(c.score, 0.0, 1.0)), stamp_ns=stamp_ns))
+    return marks

@@ -22,6 +22,7 @@ import numpy as np
 
 from oaworkstation.fileio import write_json_atomic
 from oaworkstation.geometry.camera import CameraIntrinsics
+from oaworkstation.geometry.stereo import StereoCalibration
 
 BOARD_KINDS = ("chessboard", "charuco", "coded")
 DEFAULT_DICTIONARY = "DICT_5X5_100"  # the simulator's boards (sim/boards.py) use it too
@@ -275,80 +276,10 @@ def select_views(views: list[View], board: BoardSpec, image_size: tuple[int, int
     return [views[k] for k in sorted(chosen)]
 
 
-@dataclass
-class StereoCalibrationResult:
-    """Intrinsics of both cameras and x_right = R x_left + T, with the fit's RMS errors (px).
-
-    The file it writes is the sensors/zed calibration format (what `oaw zed info`
-    prints, plus provenance and rms_*), so every loader of the workstation reads it.
-    """
-
-    left: CameraIntrinsics
-    right: CameraIntrinsics
-    rotation: np.ndarray
-    translation_m: np.ndarray
-    rms_left: float = float("nan")
-    rms_right: float = float("nan")
-    rms_stereo: float = float("nan")
-    per_frame: list[dict] = field(default_factory=list)
-    frames_used: list[str] = field(default_factory=list)
-    frames_skipped: list[str] = field(default_factory=list)
-    board: dict | None = None
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        return self.left.size
-
-    @property
-    def baseline_m(self) -> float:
-        return float(np.linalg.norm(self.translation_m))
-
-    @property
-    def resolution(self) -> str | None:
-        from oaworkstation.specs import ZED_RESOLUTIONS
-
-        w, h = self.image_size
-        return next((k for k, (rw, rh, _) in ZED_RESOLUTIONS.items() if (rw, rh) == (w, h)), None)
-
-    def to_dict(self) -> dict[str, Any]:
-        """The format `oaw zed info` prints, plus the RMS figures, provenance and the frames."""
-        from oaworkstation.geometry.stereo import CALIBRATION_FORMAT, CALIBRATION_SCHEMA_VERSION
-
-        w, h = self.image_size
-
-        def cam(c: CameraIntrinsics) -> dict:
-            return {"fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy, "distortion": list(c.distortion)}
-
-        return {"format": CALIBRATION_FORMAT, "schema_version": CALIBRATION_SCHEMA_VERSION,
-                "resolution": self.resolution, "image_size": [w, h], "left": cam(self.left),
-                "right": cam(self.right), "rotation": np.asarray(self.rotation).tolist(),
-                "translation_m": [float(v) for v in self.translation_m],
-                "rms_left": self.rms_left, "rms_right": self.rms_right, "rms_stereo": self.rms_stereo,
-                "provenance": {"source": "oaw stereo calibrate", "medium": "water", "board": self.board,
-                               "frames_used": len(self.frames_used)},
-                "baseline_m": self.baseline_m, "per_frame": self.per_frame, "frames_used": self.frames_used,
-                "frames_skipped": self.frames_skipped, "board": self.board,
-                "extrinsics_convention": "x_right = R x_left + T (OpenCV), metres"}
-
-    def to_zed(self):
-        """As a sensors.zed.calibration.StereoCalibration (rectification, triangulation)."""
-        from oaworkstation.geometry.stereo import StereoCalibration
-
-        return StereoCalibration.from_dict(self.to_dict(), source="oaw stereo calibrate")
-
-    @classmethod
-    def from_zed(cls, cal) -> "StereoCalibrationResult":
-        """Starting values from any calibration the workstation reads (factory SN.conf, JSON)."""
-        return cls(cal.left, cal.right, np.asarray(cal.rotation, float), np.asarray(cal.translation_m, float))
-
-    def save(self, path: str | Path) -> None:
-        write_json_atomic(path, self.to_dict())
-
-
 def calibrate_stereo(views: list[View], board: BoardSpec, image_size: tuple[int, int], *,
-                     initial: StereoCalibrationResult | None = None, max_views: int = 40,
+                     initial: StereoCalibration | None = None, max_views: int = 40,
                      fix_k3: bool = False, reject_factor: float = 3.0,
-                     skipped: Sequence[str] = ()) -> StereoCalibrationResult:
+                     skipped: Sequence[str] = ()) -> StereoCalibration:
     """Calibrate both cameras then the pair (all refined jointly) from detected views.
 
     Views whose stereo RMS exceeds ``reject_factor`` x the median are dropped and
@@ -412,12 +343,16 @@ def calibrate_stereo(views: list[View], board: BoardSpec, image_size: tuple[int,
                           "rms_right": float(e[1]), "rms_stereo": float(np.sqrt((e[0] ** 2 + e[1] ** 2) / 2)),
                           "distance_m": float(np.linalg.norm(np.asarray(tv).reshape(3)))})
     unused = [v.name for v in views if v not in chosen and not any(d.startswith(v.name + ":") for d in dropped)]
-    return StereoCalibrationResult(
+    board_info = ({"kind": "coded", "targets": len(board.plate_points)} if board.kind == "coded" else
+                  {"kind": board.kind, "cols": board.cols, "rows": board.rows, "square_size_m": board.square_size_m,
+                   **({"marker_size_m": board.marker_size_m, "dictionary": board.dictionary}
+                      if board.kind == "charuco" else {})})
+    return StereoCalibration(
         left, right, np.asarray(rot, float), np.asarray(t, float).reshape(3),
-        rms_left=rms_l, rms_right=rms_r,
-        rms_stereo=float(rms_s), per_frame=per_frame, frames_used=[v.name for v in chosen],
-        frames_skipped=list(skipped) + dropped + [f"{n}: not needed (similar to a chosen view)" for n in unused],
-        board=({"kind": "coded", "targets": len(board.plate_points)} if board.kind == "coded" else
-               {"kind": board.kind, "cols": board.cols, "rows": board.rows, "square_size_m": board.square_size_m,
-                **({"marker_size_m": board.marker_size_m, "dictionary": board.dictionary}
-                   if board.kind == "charuco" else {})}))
+        provenance={"source": "oaw stereo calibrate", "medium": "water", "board": board_info,
+                    "frames_used": len(chosen)},
+        rms={"rms_left": rms_l, "rms_right": rms_r, "rms_stereo": float(rms_s)},
+        fit={"per_frame": per_frame, "frames_used": [v.name for v in chosen],
+             "frames_skipped": list(skipped) + dropped + [f"{n}: not needed (similar to a chosen view)"
+                                                          for n in unused],
+             "board": board_info})

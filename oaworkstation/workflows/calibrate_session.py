@@ -1,6 +1,9 @@
-"""The calibration session pipeline: session -> pairs -> marks -> target 3D -> observations.
+"""Calibrate a session: session -> pairs -> marks -> target 3D -> observations -> Helmert -> report.
 
-Steps (architecture.md, "Data flow (calibration)"; issue parts 2 to 4):
+`oaw calibrate --session` and the GUI wizard both call :func:`calibrate_session`,
+with the options read from the settings in one place (:meth:`SessionCalibrationOptions.from_settings`).
+
+Steps (architecture.md, "Data flow (calibration)"):
 1. Synchronised pairs: each stereo frame with the nearest sonar ping by host
    stamp (tolerance 50 ms), by default only where the vehicle is still (from
    telemetry and image motion), one or a few pairs per station.
@@ -363,7 +366,7 @@ def detect_sonar_marks(streams: SessionStreams, pairs: list[SyncPair], targets: 
                        prior_sonar_to_camera: Transform = DEFAULT_PRIOR_SONAR_TO_CAMERA,
                        gate_m: float = 0.06) -> tuple[list[Mark], dict[int, Any]]:
     """Cylinder echoes in the paired pings, with the surveyed targets' ids."""
-    from oaworkstation.sonar.detect import detect_cylinder_echoes
+    from oaworkstation.sonar.detect import detect_cylinder_echoes, echo_marks
 
     pings = _ping_images(streams, {p.sonar_ping for p in pairs})
     camera_to_sonar = prior_sonar_to_camera.inverse()
@@ -383,12 +386,9 @@ def detect_sonar_marks(streams: SessionStreams, pairs: list[SyncPair], targets: 
             rng, az, _ = sonar_to_polar(camera_to_sonar.apply(xyz_c))
             pred[tid] = np.array([rng * np.sin(az), rng * np.cos(az)])
         det = np.array([c.fan_xy for c in cands])
-        for tid, j in associate_echoes(pred, det, gate_m).items():
-            c = cands[j]
-            marks.append(Mark(target=tid, frame=pair.sonar_ping, sensor="sonar",
-                              position=(c.range_m, c.azimuth_deg), source="detected",
-                              refined=(c.range_m, c.azimuth_deg), sigma=(c.sigma_range_m, c.sigma_azimuth_deg),
-                              score=c.score, stamp_ns=int(rp.stamp.monotonic_ns)))
+        matched = associate_echoes(pred, det, gate_m)
+        marks.extend(echo_marks([cands[j] for j in matched.values()], frame=pair.sonar_ping,
+                                stamp_ns=int(rp.stamp.monotonic_ns), targets=list(matched)))
     return marks, pings
 
 
@@ -455,7 +455,7 @@ def detect_session_marks(session_root: str | Path, *, tolerance_s: float = 0.050
     ms = MarkSet([replace(m, target=renumber[m.target]) for m in stereo_marks + sonar_marks if m.target in renumber],
                  pairs=pairs)
     targets = {renumber[k]: replace(v, target=renumber[k]) for k, v in targets.items() if k in renumber}
-    ms.meta = {"detector": "oaworkstation.vision.pipeline.detect_session_marks", "pose_source": streams.pose_source,
+    ms.meta = {"detector": "oaworkstation.workflows.calibrate_session.detect_session_marks", "pose_source": streams.pose_source,
                "stillness": streams.still_source, "tolerance_s": tolerance_s, "stations_only": stations_only,
                "targets": {str(k): v.to_dict() for k, v in targets.items()}, "notes": notes}
     if save:
@@ -582,13 +582,95 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
                           vertical_aperture_deg=streams.vertical_aperture_deg, notes=notes)
 
 
-def elevation_arc_pixels(range_m: float, azimuth_deg: float, sonar_to_camera: Transform, intrinsics, *,
-                         vertical_aperture_deg: float = 20.0, n: int = 41) -> np.ndarray:
-    """Pixel polyline (n, 2) in the left image of every point a sonar (range, azimuth) may be:
-    the elevation arc over the vertical aperture mapped into the camera. Points behind
-    the camera are NaN (the GUI breaks the line there)."""
-    from oaworkstation.geometry.camera import project
-    from oaworkstation.geometry.sonar import elevation_arc
+# --------------------------------------------------------------------------- the whole session calibration
+@dataclass(frozen=True)
+class SessionCalibrationOptions:
+    """Everything that decides a session's calibration; read from the settings by from_settings."""
 
-    arc_sonar = elevation_arc(range_m, np.radians(azimuth_deg), vertical_aperture_deg, n)
-    return project(sonar_to_camera.apply(arc_sonar), intrinsics)
+    tolerance_s: float = 0.050
+    stations_only: bool = True
+    per_station: int = 1
+    detect: str = "auto"
+    convention: str = "opencv"
+    default_vertical_aperture_deg: float = 20.0  # when the session does not say (its sonar mode does)
+    vertical_aperture_deg: float | None = None  # an explicit value overrides the session's
+    adjustment: dict = field(default_factory=dict)  # CalibrationOptions fields, aperture excepted
+
+    @classmethod
+    def from_settings(cls, settings: Any, **overrides: Any) -> "SessionCalibrationOptions":
+        """The options the calibration.* settings describe; overrides (None values ignored) win."""
+        adjustment = {"sigma_range_m": settings["calibration.sigma_range_m"],
+                      "sigma_azimuth_deg": settings["calibration.sigma_azimuth_deg"],
+                      "sigma_xyz_m": settings["calibration.sigma_xyz_m"],
+                      "fix_scale": bool(settings["calibration.fix_scale"]),
+                      "critical_w": settings["calibration.critical_w"],
+                      "bound_elevations": settings["calibration.bound_elevations"]}
+        adjustment.update({k: v for k, v in overrides.pop("adjustment", {}).items() if v is not None})
+        fields_ = {"tolerance_s": settings["calibration.sync_tolerance_s"],
+                   "stations_only": bool(settings["calibration.stations_only"]),
+                   "convention": settings["calibration.camera_frame"],
+                   "default_vertical_aperture_deg": settings["calibration.vertical_aperture_deg"]}
+        fields_.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(adjustment=adjustment, **fields_)
+
+    def calibration_options(self, observations: Any) -> Any:
+        from oaworkstation.calibration.adjustment import CalibrationOptions
+
+        aperture = (self.vertical_aperture_deg or getattr(observations, "vertical_aperture_deg", None)
+                    or self.default_vertical_aperture_deg)
+        return CalibrationOptions(vertical_aperture_deg=aperture, **self.adjustment)
+
+
+def session_observations(session_root: str | Path, options: SessionCalibrationOptions) -> Any:
+    """The observation set of a session under these options (the opencv convention, then converted)."""
+    obs = build_observations(session_root, tolerance_s=options.tolerance_s, stations_only=options.stations_only,
+                             per_station=options.per_station, detect=options.detect)
+    return obs.to_convention(options.convention) if options.convention != "opencv" else obs
+
+
+def write_calibration_outputs(result: Any, out: str | Path, *, source: str | None = None) -> dict[str, Path]:
+    """calibration.json, report.html and report.pdf, made in a staging folder beside out and moved in
+    only when all three exist: an interrupted or failed run leaves out as it was."""
+    import os
+    import shutil
+    import tempfile
+
+    from oaworkstation.calibration.calibration_file import write_calibration_json
+    from oaworkstation.calibration.report import write_report
+
+    out = Path(out)
+    anchor = out
+    while not anchor.exists():
+        anchor = anchor.parent
+    if not anchor.is_dir():
+        raise NotADirectoryError(f"{anchor}: not a folder")
+    stage = Path(tempfile.mkdtemp(prefix=".oaw-calibrate-", dir=anchor))
+    names = ("calibration.json", "report.html", "report.pdf")
+    try:
+        write_calibration_json(result, stage / "calibration.json", source=source)
+        write_report(result, stage)
+        out.mkdir(parents=True, exist_ok=True)
+        for name in names:
+            os.replace(stage / name, out / name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return {name: out / name for name in names}
+
+
+def calibrate_session(session_root: str | Path, options: SessionCalibrationOptions, out: str | Path) -> Any:
+    """Observations -> Helmert adjustment -> calibration.json + report in out; returns the result."""
+    from oaworkstation.calibration.adjustment import solve
+
+    obs = session_observations(session_root, options)
+    result = solve(obs, options.calibration_options(obs))
+    write_calibration_outputs(result, out, source=str(Path(session_root).resolve()))
+    return result
+
+
+def suggest_station_pairs(session_root: str | Path, options: SessionCalibrationOptions) -> tuple[list, str]:
+    """The synchronised (stereo, sonar) pairs the solve will use, one per station, and where the
+    stillness came from (telemetry, IMU or image motion)."""
+    streams = read_streams(session_root)
+    pairs = session_pairs(streams, tolerance_s=options.tolerance_s,
+                          stations_only=options.stations_only and streams.still is not None)
+    return pick_per_station(pairs, options.per_station), streams.still_source

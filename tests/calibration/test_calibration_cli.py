@@ -1,4 +1,4 @@
-"""`oaw calibrate`: outputs with the issue's keys, the report, the calib/ copy, and bad input (exit 2, nothing written)."""
+"""`oaw calibrate`: outputs with their keys, the report, --install, and bad input (exit 2, nothing written)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ from oaworkstation.calibration.observations import SonarView
 from oaworkstation.calibration.replica import make_replica
 from oaworkstation.cli import main
 
-KEYS = {"parameters", "sigma0", "dof", "chi2_test_passed", "correlation", "observations", "warnings", "convention"}
+KEYS = {"parameters", "sigma0", "dof", "chi2_test_passed", "correlation", "observations", "warnings", "convention",
+        "sonar_to_camera_opencv", "source"}
 
 
 @pytest.fixture
@@ -32,7 +33,7 @@ def _csv(tmp_path: Path, seed=2, convention="opencv", gross=0.0) -> Path:
 def test_calibrate_csv_writes_everything(tmp_path, calib, capsys):
     obs = _csv(tmp_path, gross=10.0)
     out = tmp_path / "res" / "nested"
-    assert main(["calibrate", str(obs), "--out", str(out)]) == 0
+    assert main(["calibrate", str(obs), "--out", str(out), "--install"]) == 0
     js = json.loads((out / "calibration.json").read_text())
     assert set(js) == KEYS
     assert list(js["parameters"]) == ["tx_m", "ty_m", "tz_m", "omega_deg", "phi_deg", "kappa_deg", "scale"]
@@ -58,7 +59,7 @@ def test_calibrate_photogrammetric_and_options(tmp_path, calib):
     out = tmp_path / "ph"
     args = ["calibrate", str(obs), "--out", str(out), "--camera-frame", "photogrammetric", "--sigma-range", "0.005",
             "--sigma-azimuth-deg", "0.4", "--sigma-xyz", "0.004", "--vertical-aperture-deg", "20", "--fix-scale"]
-    assert main(args) == 0
+    assert main(args + ["--install"]) == 0
     js = json.loads((out / "calibration.json").read_text())
     assert js["parameters"]["omega_deg"]["value"] < -70
     assert js["parameters"]["scale"] == {"value": 1.0, "std": 0.0}
@@ -108,7 +109,16 @@ def test_session_that_is_not_a_session_is_a_clear_error(tmp_path, calib, capsys)
     assert main(["calibrate", "--session", str(tmp_path / "sess"), "--out", str(tmp_path / "o")]) == 2
     assert "session.json" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
-    assert not calib.exists() or not any(calib.iterdir())  # no calib/opto_acoustic.json either
+    assert not calib.exists() or not any(calib.iterdir())  # nothing installed either
+
+
+def test_without_install_nothing_is_written_outside_out(tmp_path, calib, monkeypatch):
+    """Outputs go where the user says: no --install, no file in the user's calibration folder."""
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "config"))
+    obs = _csv(tmp_path, seed=4)
+    assert main(["calibrate", str(obs), "--out", str(tmp_path / "o")]) == 0
+    assert (tmp_path / "o" / "calibration.json").is_file()
+    assert not calib.exists() and not (tmp_path / "config").exists()
 
 
 def test_report_draws_sonar_views(tmp_path):

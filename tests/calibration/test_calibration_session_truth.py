@@ -1,7 +1,7 @@
-"""Issue 6 "Done when": `oaw simulate OUT --preset pool-calibration` then `oaw calibrate --session OUT --out R`
-gives estimates that contain the simulator's true sonar_to_camera within 3 sigma.
+"""`oaw simulate OUT --preset pool-calibration` then `oaw calibrate --session OUT --out R --install`
+gives estimates that contain the simulator's true sonar_to_camera within 3 sigma, and installs them.
 
-In the default suite: it is the issue's acceptance line and takes about 30 s on two cores."""
+In the default suite: the calibration's end-to-end acceptance run, about 30 s on two cores."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ def test_simulated_session_calibrates_within_three_sigma(tmp_path, monkeypatch):
     monkeypatch.setenv("OAW_CALIB_DIR", str(tmp_path / "calib"))
     session, out = tmp_path / "sess", tmp_path / "R"
     assert main(["simulate", str(session), "--preset", "pool-calibration"]) == 0
-    assert main(["calibrate", "--session", str(session), "--out", str(out)]) == 0
+    assert main(["calibrate", "--session", str(session), "--out", str(out), "--install"]) == 0
     js = json.loads((out / "calibration.json").read_text())
     s2c = Rig().sonar_to_camera
     truth = np.array([*s2c.translation, *s2c.opk(degrees=True), s2c.scale])
@@ -25,4 +25,5 @@ def test_simulated_session_calibrates_within_three_sigma(tmp_path, monkeypatch):
     stds = np.array([p["std"] for p in js["parameters"].values()])
     assert np.all(np.abs(values - truth) <= 3 * stds), (values - truth) / stds
     assert (out / "report.pdf").stat().st_size > 0 and "Sonar views" in (out / "report.html").read_text()
-    assert (tmp_path / "calib" / "opto_acoustic.json").exists()
+    installed = json.loads((tmp_path / "calib" / "opto_acoustic.json").read_text())
+    assert installed["parameters"] == js["parameters"] and "installed_utc" in installed

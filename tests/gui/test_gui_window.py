@@ -3,6 +3,8 @@ thread, the calibration wizard on a simulated session, the `oaw` entry point's e
 
 from __future__ import annotations
 
+import json
+
 import argparse
 import subprocess
 import sys
@@ -75,7 +77,7 @@ def test_parameter_table_without_devices_applies_local_settings(qtbot, tmp_path)
 def test_3d_viewer_renders_in_its_thread_and_orbits(qtbot, tmp_path):
     """One open3d renderer per process: this is the only test that creates one."""
     from oaworkstation.sim.scenario import PoolScenario
-    from oaworkstation.gui.models import fan_footprint_sonar
+    from oaworkstation.geometry.outlines import fan_footprint_sonar
 
     win = _window(tmp_path, render3d=True)
     qtbot.addWidget(win)
@@ -112,13 +114,15 @@ def test_3d_viewer_renders_in_its_thread_and_orbits(qtbot, tmp_path):
 
 
 def test_wizard_solves_a_simulated_calibration_session(qtbot, tmp_path):
-    pytest.importorskip("oaworkstation.vision.pipeline", reason="vision.pipeline.build_observations not built yet")
     from oaworkstation.cli import main
 
     session = tmp_path / "calsession"
     assert main(["simulate", str(session), "--duration", "30", "--stereo-rate", "2", "--sonar-rate", "3"]) == 0
     win = _window(tmp_path)
     qtbot.addWidget(win)
+    # non-default calibration settings: the wizard and `oaw calibrate --session` must both honour them
+    win.settings.set("calibration.sync_tolerance_s", 0.03)
+    win.settings.set("calibration.stations_only", False)
     wiz = win.open_wizard(str(session))
     assert wiz.session_root == str(session)
     assert len(wiz.pairs) >= 3, wiz.station_info.text()
@@ -136,6 +140,15 @@ def test_wizard_solves_a_simulated_calibration_session(qtbot, tmp_path):
     pdf = wiz.save_report("pdf", tmp_path / "r.pdf")
     assert html.read_text().lstrip().lower().startswith("<!doctype html") and pdf.read_bytes()[:4] == b"%PDF"
     assert win.stereo_pane.sonar_to_camera is not None  # elevation arcs now drawn
+    wizard_json = json.loads(wiz.calibration_path.read_text())
+    cli_out = tmp_path / "cli"
+    assert main(["--set", "calibration.sync_tolerance_s=0.03", "--set", "calibration.stations_only=false",
+                 "calibrate", "--session", str(session), "--out", str(cli_out)]) == 0
+    cli_json = json.loads((cli_out / "calibration.json").read_text())
+    assert cli_json == wizard_json  # the same calibration.json (it carries no time stamps)
+    default_out = tmp_path / "default"
+    assert main(["calibrate", "--session", str(session), "--out", str(default_out)]) == 0
+    assert json.loads((default_out / "calibration.json").read_text())["dof"] != wizard_json["dof"]  # settings matter
     wiz.done(0)
     win.shutdown()
 
@@ -212,7 +225,7 @@ def test_real_hardware_config_without_hardware_shows_why(qtbot, tmp_path):
     import socket
 
     from oaworkstation.gui.app import build_devices
-    from oaworkstation.gui.devices import free_port
+    from oaworkstation.live.devices import free_port
     from oaworkstation.gui.main_window import MainWindow
     from oaworkstation.settings import Settings
 
@@ -267,7 +280,7 @@ def test_oaw_screenshot_quit_after_exits_cleanly(tmp_path):
     import os
     import socket
 
-    from oaworkstation.gui.devices import free_port
+    from oaworkstation.live.devices import free_port
 
     shot = tmp_path / "shot.png"
     env = dict(os.environ, QT_QPA_PLATFORM="offscreen", XDG_CONFIG_HOME=str(tmp_path / "cfg"))
@@ -284,7 +297,7 @@ def test_oaw_screenshot_quit_after_exits_cleanly(tmp_path):
 def test_3d_view_says_why_when_rendering_is_unavailable(qtbot, tmp_path):
     from PyQt5.QtCore import QThread
 
-    from oaworkstation.gui.models import SceneModel
+    from oaworkstation.live.models import SceneModel
     from oaworkstation.gui.viewer3d import RenderWorker, Viewer3DWidget
 
     worker = RenderWorker(python=str(tmp_path / "no-python-here"))
@@ -309,7 +322,7 @@ def test_simulated_sonar_process_follows_a_custom_trajectory_length(tmp_path):
     gets the same looped trajectory as the camera and the vehicle."""
     import json
 
-    from oaworkstation.gui.devices import SimulatedPool
+    from oaworkstation.live.devices import SimulatedPool
     from oaworkstation.settings import Settings
 
     settings = Settings.load(None, [f"recording.directory={tmp_path}/sessions", "sim.duration_s=42.0"])

@@ -9,9 +9,12 @@ import numpy as np
 import pytest
 
 from oaworkstation.geometry.sonar import oculus_like_bearings, polar_to_sonar
-from oaworkstation.gui.marks_logic import LiveMarks, elevation_arc_pixels
-from oaworkstation.gui.models import (LatestSlot, OrbitCamera, ParameterModel, SceneModel, frustum_lines,
-                                      sonar_lut, to_uint8)
+from oaworkstation.live.marks import LiveMarks
+from oaworkstation.geometry.sonar_in_camera import elevation_arc_pixels
+from oaworkstation.live.models import LatestSlot, OrbitCamera, ParameterModel, SceneModel
+from oaworkstation.geometry.outlines import frustum_lines
+from oaworkstation.sonar.colormaps import sonar_lut
+from oaworkstation.sonar.fan import FanMapper
 from oaworkstation.settings import Settings, SettingsError
 
 
@@ -99,7 +102,7 @@ def test_sonar_lut_gain_contrast_and_depths():
     assert sonar_lut("viridis").shape == (256, 3) and sonar_lut("oculus").shape == (256, 3)
     with pytest.raises(SettingsError):
         sonar_lut("nope")
-    assert to_uint8(np.array([[65535]], np.uint16))[0, 0] == 255
+    assert FanMapper.to_uint8(np.array([[65535]], np.uint16))[0, 0] == 255
 
 
 def test_fan_view_coordinates_are_exact():
@@ -147,8 +150,8 @@ def test_elevation_arc_contains_the_true_point():
     p_sonar = polar_to_sonar(1.5, math.radians(10), math.radians(4))
     px_true = project(sonar_to_camera.apply(p_sonar[None]), left)[0]
     arc = elevation_arc_pixels(1.5, 10.0, sonar_to_camera, left, 20.0, n=201)
-    assert len(arc) > 10
-    assert np.min(np.linalg.norm(arc - px_true, axis=1)) < 1.0
+    assert np.isfinite(arc).all(axis=1).sum() > 10
+    assert np.nanmin(np.linalg.norm(arc - px_true, axis=1)) < 1.0
 
 
 def test_live_marks_candidates_confirm():
@@ -168,7 +171,7 @@ def test_stereo_depth_sigma_matches_the_triangulation():
     """The read-out's depth uncertainty is what half a pixel of disparity does to the triangulated depth."""
     from oaworkstation.geometry.camera import project
     from oaworkstation.geometry.triangulation import triangulate_stereo
-    from oaworkstation.gui.marks_logic import stereo_depth_sigma_m
+    from oaworkstation.live.marks import stereo_depth_sigma_m
     from oaworkstation.sensors.zed.calibration import calibration_from_rig
     from oaworkstation.sim.scenario import PoolScenario
 

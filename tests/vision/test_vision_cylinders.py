@@ -10,7 +10,7 @@ from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.sim.stereo_render import StereoRenderer
 from oaworkstation.vision.cylinders import (detect_cylinder_tops, match_stereo, projected_disk_center,
                                             stereo_mark_refinement)
-from oaworkstation.vision.pipeline import elevation_arc_pixels
+from oaworkstation.geometry.sonar_in_camera import elevation_arc_pixels
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,7 @@ from oaworkstation.geometry.sonar import sonar_to_polar
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.recording.session import Session
 from oaworkstation.measures.marks import MarkSet
-from oaworkstation.vision.pipeline import (PipelineError, associate_echoes, build_observations, read_streams,
-                                           session_pairs)
+from oaworkstation.workflows.calibrate_session import (PipelineError, associate_echoes, build_observations, read_streams, session_pairs)
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,9 @@ import pytest
 from oaworkstation.cli import main
 from oaworkstation.geometry.camera import CameraIntrinsics, project
 from oaworkstation.geometry.rotations import opk_to_matrix
+from oaworkstation.geometry.stereo import StereoCalibration
 from oaworkstation.sim.rig import Rig
-from oaworkstation.vision.stereo_calibration import (BoardSpec, CalibrationInputError, StereoCalibrationResult, View,
+from oaworkstation.vision.stereo_calibration import (BoardSpec, CalibrationInputError, View,
                                                      calibrate_stereo, select_views)
 
 
@@ -52,7 +53,7 @@ def test_recovers_flat_port_model_from_factory_start():
     true_l, true_r = rig.underwater_intrinsics("VGA")
     fl, fr = rig.factory_intrinsics("VGA")
     board, views = _synthetic_views(rig)
-    init = StereoCalibrationResult(fl, fr, np.eye(3), np.array([-0.12, 0.0, 0.0]))
+    init = StereoCalibration(fl, fr, np.eye(3), np.array([-0.12, 0.0, 0.0]))
     cal = calibrate_stereo(views, board, (672, 376), initial=init, max_views=25)
     assert len(cal.frames_used) == 25 and len(cal.per_frame) == 25
     for est, true in ((cal.left, true_l), (cal.right, true_r)):
@@ -198,7 +199,7 @@ def test_rendered_flat_port_sequence_meets_the_acceptance(rendered_board_views):
     assert len(views) >= 10, skipped
     fl, fr = rig.factory_intrinsics("VGA")
     cal = calibrate_stereo(views, board, (672, 376),
-                           initial=StereoCalibrationResult(fl, fr, np.eye(3), np.array([-0.12, 0.0, 0.0])))
+                           initial=StereoCalibration(fl, fr, np.eye(3), np.array([-0.12, 0.0, 0.0])))
     true_l, true_r = rig.underwater_intrinsics("VGA")
     for est, true in ((cal.left, true_l), (cal.right, true_r)):
         assert abs(est.fx / true.fx - 1) < 0.005 and abs(est.fy / true.fy - 1) < 0.005
@@ -284,7 +285,7 @@ def test_coded_target_plate_calibration(tmp_path):
     assert len(views) >= 6
     fl, fr = sc.rig.factory_intrinsics("VGA")
     cal = calibrate_stereo(views, board, (672, 376),
-                           initial=StereoCalibrationResult(fl, fr, np.eye(3), np.array([-0.12, 0.0, 0.0])))
+                           initial=StereoCalibration(fl, fr, np.eye(3), np.array([-0.12, 0.0, 0.0])))
     true_l, true_r = sc.rig.underwater_intrinsics("VGA")
     assert abs(cal.left.fx / true_l.fx - 1) < 0.005 and abs(cal.right.fx / true_r.fx - 1) < 0.005
     assert abs(cal.baseline_m - 0.12) < 0.001 and cal.board["kind"] == "coded"

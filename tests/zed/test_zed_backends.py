@@ -276,7 +276,7 @@ def test_oaw_zed_cli_record_frames_rebuild(tmp_path):
 
 def test_calibration_file_option_and_device_index_alias(tmp_path, repo_root):
     cam = open_camera("uvc", device_index=3, resolution="VGA", fps=30,
-                      calibration_file=str(repo_root / "calib" / "SN28145137.conf"))
+                      calibration_file=str(repo_root / "oaworkstation" / "resources" / "calib" / "SN28145137.conf"))
     assert cam.source == 3 and cam.calibration().image_size == (672, 376)
     with pytest.raises(CameraError, match="camera calibration: .*no such|camera calibration: .*cannot read"):
         open_camera("uvc", device_index=0, calibration_file=str(tmp_path / "missing.json"))

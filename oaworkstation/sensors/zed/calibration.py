@@ -13,7 +13,7 @@ R = Rodrigues((RX, CV, RZ)) and T = (-Baseline, TY, TZ) / 1000; the
 rectification test (tests/zed) checks that this puts matching points of the
 simulated rig on the same row.
 
-Our own file (JSON, kept in calib/) has exactly the keys ``oaw zed info`` prints
+Our own file (JSON; the shipped ones are in oaworkstation/resources/calib) has exactly the keys ``oaw zed info`` prints
 plus ``provenance`` and optional ``rms_*`` figures.
 """
 
@@ -22,20 +22,20 @@ from __future__ import annotations
 import configparser
 import json
 import re
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from oaworkstation.fileio import write_json_atomic, write_text_atomic
+from oaworkstation.fileio import write_text_atomic
 from oaworkstation.geometry.camera import CameraIntrinsics
-from oaworkstation.geometry.rotations import is_rotation
 from oaworkstation.geometry.stereo import CalibrationError, StereoCalibration
-from oaworkstation.specs import RESOLUTION_NAMES, resolution_from_size, resolution_size
+from oaworkstation.settings.paths import shipped_calib_dir
+from oaworkstation.specs import RESOLUTION_NAMES, resolution_size
 
-DEFAULT_CALIB_DIR = Path(__file__).resolve().parents[3] / "calib"
+DEFAULT_CALIB_DIR = shipped_calib_dir()  # the calibrations that ship with the workstation
 _CONF_INTRINSIC_KEYS = ("fx", "fy", "cx", "cy", "k1", "k2")
 _CONF_OPTIONAL_KEYS = ("p1", "p2", "k3")
 
@@ -169,7 +169,7 @@ def write_factory_conf(path: str | Path, calibrations: dict[str, StereoCalibrati
 def load_calibration(path: str | Path, resolution: str | None = None) -> StereoCalibration:
     """Read a factory SN<serial>.conf or our JSON; ``resolution`` picks (or scales to) a mode.
 
-    A bare file name that does not exist is looked up in calib/.
+    A bare file name that does not exist is looked up among the shipped calibrations.
     """
     p = Path(path)
     if not p.exists() and not p.is_absolute() and (DEFAULT_CALIB_DIR / p).exists():

@@ -22,9 +22,8 @@ from oaworkstation.sensors.zed.types import CameraError, EndOfStream, StereoFram
 from oaworkstation.specs import resolution_fps, resolution_size
 from oaworkstation.timebase import Stamp
 
-__all__ = ["BACKENDS", "CameraError", "EndOfStream", "StereoCamera", "open_camera", "SimulatedStereoCamera"]
+__all__ = ["CameraError", "EndOfStream", "StereoCamera"]
 
-BACKENDS = ("sim", "uvc", "zed")  # a recorded session as a camera: recording/playback_camera.py
 SETTABLE = ("exposure_percent", "gain_percent", "fps")
 
 
@@ -194,27 +193,3 @@ class StereoCamera(ABC):
 
     def _do_info(self) -> dict:
         return {}
-
-
-def open_camera(backend: str, **options: Any) -> StereoCamera:
-    """Create (not yet opened) a camera of one backend; options go to its constructor."""
-    if backend in ("sim", "simulated"):
-        from oaworkstation.sensors.zed.simulated import SimulatedStereoCamera as cls
-    elif backend == "uvc":
-        from oaworkstation.sensors.zed.uvc import UvcStereoCamera as cls
-    elif backend == "zed":
-        from oaworkstation.sensors.zed.sdk import ZedSdkCamera as cls
-    else:
-        raise CameraError(f"unknown camera backend {backend!r}; choose one of {', '.join(BACKENDS)}")
-    try:
-        return cls(**options)
-    except TypeError as exc:
-        raise CameraError(f"{backend} camera: {exc}") from None
-
-
-def __getattr__(name: str):  # SimulatedStereoCamera lives in simulated.py (imports the renderer lazily)
-    if name == "SimulatedStereoCamera":
-        from oaworkstation.sensors.zed.simulated import SimulatedStereoCamera
-
-        return SimulatedStereoCamera
-    raise AttributeError(name)

@@ -9,18 +9,14 @@ tracking would give) so the calibration pipeline can use it like the real one.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-import multiprocessing
 import os
 import time
-from collections import deque
 from typing import Any
 
 import numpy as np
 
 from oaworkstation.sensors.zed.camera import StereoCamera
 from oaworkstation.sensors.zed.types import StereoFrame
-from oaworkstation.specs import resolution_size
 from oaworkstation.timebase import Stamp
 
 TEMPERATURE_OFFSETS_C = {"left": 3.1, "right": 3.4}  # onboard sensors run warmer than the IMU
