@@ -4,40 +4,71 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
+import sys
 
-from oaworkstation.sim.scenario import PRESETS
+from oaworkstation.commands.arguments import SEED, add_command, number_in, output_folder, seed_int
+from oaworkstation.sim.params import SECTION as SIM_SETTINGS
+from oaworkstation.sim.scenario import DEFAULT_DURATION_S, PRESETS
 
 SENSORS = ("stereo", "sonar", "telemetry")
 
 
+def _rate_type(key: str):
+    """--X-rate: the range of the sim.X_rate_hz setting, checked at parse time."""
+    p = SIM_SETTINGS.param(key)
+    return number_in(p.minimum, p.maximum, unit=p.unit), p
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("simulate", help="write a simulated pool session with ground truth",
-                       description="Simulate the paper's pool (section 6) and write a session: ground truth, "
-                                   "stereo JPEG+EXIF, sonar log and telemetry tlog, all from one trajectory.")
-    p.add_argument("out_dir", type=Path, metavar="OUT_DIR")
-    p.add_argument("--preset", choices=PRESETS, default="pool-calibration")
-    p.add_argument("--duration", type=float, default=None, metavar="SECONDS")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--stereo-rate", type=float, default=None, metavar="HZ", help="default 5")
-    p.add_argument("--sonar-rate", type=float, default=None, metavar="HZ", help="default 15")
-    p.add_argument("--telemetry-rate", type=float, default=None, metavar="HZ", help="default 10")
-    p.add_argument("--resolution", default="VGA", choices=("2K", "FHD", "HD", "VGA"))
+    from oaworkstation.workflows.simulate_session import MAX_DURATION_S
+
+    p = add_command(sub, "simulate", help="write a simulated pool session with ground truth",
+                    description="Simulate the paper's pool (section 6) and write a session: ground truth, "
+                                "stereo JPEG+EXIF, sonar log and telemetry tlog, all from one trajectory. "
+                                "The session is written beside OUT_DIR and moved in only when complete: "
+                                "an error or an interrupt (Ctrl-C, SIGTERM) leaves nothing behind.")
+    p.add_argument("out_dir", type=output_folder, metavar="OUT_DIR",
+                   help="session folder to create (must be absent or empty unless --force)")
+    p.add_argument("--preset", choices=PRESETS, default="pool-calibration",
+                   help="trajectory: still stations for the calibration, a lawnmower survey, or an approach "
+                        "(default pool-calibration)")
+    limits = ", ".join(f"{k} {DEFAULT_DURATION_S[k]:g} s, at most {MAX_DURATION_S[k]:g} s" for k in PRESETS)
+    p.add_argument("--duration", type=number_in(0.0, low_open=True, unit="s"), default=None, metavar="SECONDS",
+                   help=f"trajectory length, > 0 (defaults and limits: {limits})")
+    p.add_argument("--seed", type=seed_int, default=0,
+                   help=f"random seed of the world, trajectory and sensor noise ({SEED}; default 0)")
+    for sensor in SENSORS:
+        kind, par = _rate_type(f"{sensor}_rate_hz")
+        p.add_argument(f"--{sensor}-rate", type=kind, default=None, metavar="HZ",
+                       help=f"{par.description} ({kind.describe}; default {par.default:g})")
+    p.add_argument("--resolution", default="VGA", choices=("2K", "FHD", "HD", "VGA"),
+                   help="stereo image size (default VGA)")
     p.add_argument("--sensors", default="stereo,sonar,telemetry",
                    help="comma-separated subset of stereo,sonar,telemetry, or 'none' (ground truth only)")
-    p.add_argument("--force", action="store_true", help="replace an existing session in OUT_DIR")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing session in OUT_DIR (the old one is removed only when the new "
+                        "one is complete)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from oaworkstation.errors import UsageError
     from oaworkstation.workflows.simulate_session import simulate_session
+    from oaworkstation.workflows.staging import Interrupted
 
-    sensors = [] if args.sensors.strip() == "none" else [s.strip() for s in args.sensors.split(",") if s.strip()]
-    if args.duration is not None and not args.duration > 0:
-        raise UsageError("--duration must be positive")
+    text = args.sensors.strip()
+    sensors = [] if text == "none" else [s.strip() for s in text.split(",") if s.strip()]
+    if not sensors and text != "none":
+        raise UsageError("--sensors: give a comma-separated subset of stereo,sonar,telemetry, or 'none'")
+    if len(set(sensors)) != len(sensors):
+        raise UsageError(f"--sensors {args.sensors}: a sensor is named twice")
     rates = {"stereo": args.stereo_rate, "sonar": args.sonar_rate, "telemetry": args.telemetry_rate}
-    summary = simulate_session(args.out_dir, preset=args.preset, seed=args.seed, duration_s=args.duration,
-                               rates=rates, resolution=args.resolution, sensors=sensors, force=args.force)
+    try:
+        summary = simulate_session(args.out_dir, preset=args.preset, seed=args.seed, duration_s=args.duration,
+                                   rates=rates, resolution=args.resolution, sensors=sensors, force=args.force)
+    except Interrupted as exc:
+        print(f"oaw simulate: interrupted ({exc}): {args.out_dir} left as it was, nothing written",
+              file=sys.stderr, flush=True)
+        return 128 + exc.signum
     print(json.dumps(summary))
     return 0

@@ -7,18 +7,18 @@ a simulated session has exactly the layout and timing quirks of a recorded one.
 
 from __future__ import annotations
 
-import shutil
 import sys
 from pathlib import Path
 from typing import Any, Callable
 
 from oaworkstation.errors import UsageError
 from oaworkstation.recording.session import SessionError, SessionWriter
-from oaworkstation.settings import Settings
+from oaworkstation.settings import Settings, SettingsError
 from oaworkstation.sim.clock import SensorClock
 from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.timebase import SessionEpoch
 from oaworkstation.workflows import simulate_sonar, simulate_stereo, simulate_telemetry
+from oaworkstation.workflows.staging import interrupts_raise, staged_output
 
 # sensor -> (writer of its stream, settings key of its rate, settings key of its latency)
 SIM_RECORDERS: dict[str, tuple[Callable[..., Any], str, str]] = {
@@ -26,6 +26,12 @@ SIM_RECORDERS: dict[str, tuple[Callable[..., Any], str, str]] = {
     "sonar": (simulate_sonar.record_simulated, "sim.sonar_rate_hz", "sim.sonar_latency_s"),
     "telemetry": (simulate_telemetry.record_simulated, "sim.telemetry_rate_hz", "sim.telemetry_latency_s"),
 }
+
+# Longest trajectory each preset supports. pool-calibration places max(6, duration / 10)
+# distinct stations that see all five cylinders: 20 fit for every seed tried (0-7),
+# 30 fail for most seeds (a 20000-try search, ~25 s, then "could not find N stations").
+# The others are bounded by the sim.duration_s setting's one hour.
+MAX_DURATION_S: dict[str, float] = {"pool-calibration": 200.0, "pool-survey": 3600.0, "approach": 3600.0}
 
 
 def simulate_session(out: Path, *, preset: str, seed: int = 0, duration_s: float | None = None,
@@ -40,21 +46,36 @@ def simulate_session(out: Path, *, preset: str, seed: int = 0, duration_s: float
     settings = settings or Settings()
     for name, rate in (rates or {}).items():
         if rate is not None:
-            settings.set(SIM_RECORDERS[name][1], rate, where=f"--{name}-rate")
+            try:
+                settings.set(SIM_RECORDERS[name][1], rate, where=f"--{name}-rate")
+            except SettingsError as exc:
+                raise UsageError(str(exc)) from None
+    limit = MAX_DURATION_S.get(preset)
+    if duration_s is not None and limit is not None and not 0 < duration_s <= limit:
+        raise UsageError(f"--duration {duration_s:g}: the {preset} preset supports durations up to {limit:g} s")
+    try:
+        scenario = PoolScenario.from_preset(preset, seed=seed, duration_s=duration_s)
+    except (ValueError, RuntimeError) as exc:  # RuntimeError: no trajectory fits (too many stations)
+        raise UsageError(f"--preset {preset} --seed {seed}: {exc}") from None
     out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        if not force:
-            raise UsageError(f"{out}: not empty (use --force to replace it)")
-        shutil.rmtree(out)
-    scenario = PoolScenario.from_preset(preset, seed=seed, duration_s=duration_s)
+    # written in a staging folder beside out and moved in when complete: an error, Ctrl-C or
+    # SIGTERM leaves out as it was (no half session that a rerun would refuse as "not empty")
+    with interrupts_raise(), staged_output(out, replace=force) as stage:
+        summary = _write_session(stage, scenario, preset=preset, seed=seed, resolution=resolution,
+                                 sensors=sensors, settings=settings)
+    return {"session": str(out), **summary}
+
+
+def _write_session(root: Path, scenario: PoolScenario, *, preset: str, seed: int, resolution: str,
+                   sensors: list[str], settings: Settings) -> dict:
     epoch = SessionEpoch.now()
     try:
-        session = SessionWriter(out, source="simulated", epoch=epoch, extra={
+        session = SessionWriter(root, source="simulated", epoch=epoch, extra={
             "simulation": {"preset": preset, "seed": seed, "duration_s": scenario.duration,
                            "resolution": resolution}})
     except SessionError as exc:
         raise UsageError(str(exc)) from None
-    scenario.write_ground_truth(out, resolution)
+    scenario.write_ground_truth(root, resolution)
     session.add_sensor("ground_truth", "ground_truth",
                        {"world": "ground_truth/world.json", "trajectory": "ground_truth/trajectory.csv"})
     jitter = settings["sim.jitter_s"]
@@ -69,5 +90,5 @@ def simulate_session(out: Path, *, preset: str, seed: int = 0, duration_s: float
         session.manifest["calibration"] = {"stereo": stereo["files"]["calibration"],
                                            "source": "simulated ground truth", "opto_acoustic": None}
     session.finish()
-    return {"session": str(out), "preset": preset, "seed": seed, "duration_s": scenario.duration,
+    return {"preset": preset, "seed": seed, "duration_s": scenario.duration,
             "sensors": sorted(session.manifest["sensors"])}
