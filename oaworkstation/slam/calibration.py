@@ -56,10 +56,13 @@ class StereoRectifier:
             return left, right
         return (cv2.remap(left, *self.left_map, cv2.INTER_LINEAR), cv2.remap(right, *self.right_map, cv2.INTER_LINEAR))
 
-    def left_camera_from_rectified(self) -> np.ndarray:
-        """4x4 rectified-left -> left camera (a pure rotation): apply to poses to report the left camera."""
+    def left_to_rectified(self) -> np.ndarray:
+        """4x4 left camera -> rectified left (R1, a pure rotation).
+
+        rect_to_world @ left_to_rectified() is the left camera's camera_to_world.
+        """
         t = np.eye(4)
-        t[:3, :3] = self.rectified_from_left.T
+        t[:3, :3] = self.rectified_from_left
         return t
 
 

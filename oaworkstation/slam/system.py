@@ -42,6 +42,8 @@ class SlamParams:
     ba_loss: str = "HUBER"
     ba_loss_px: float = 1.5
     ba_iterations: int = 8
+    global_adjustment: bool = False  # finish() adjusts all keyframes at once (the offline pass)
+    global_iterations: int = 30
     features: FeatureParams = field(default_factory=FeatureParams)
 
 
@@ -109,6 +111,12 @@ class StereoSLAM:
         self._velocity = np.eye(4)  # camera(k) from camera(k-1)
         self._kf_tracked = 0
         self._initialised = False
+
+    def set_initial_world_to_camera(self, world_to_camera: np.ndarray) -> None:
+        """The first keyframe's pose (e.g. R1 so that the world is the left camera, not the rectified one)."""
+        if self._initialised:
+            raise RuntimeError("the map is already initialised")
+        self._world_to_camera = np.asarray(world_to_camera, float).copy()
 
     # ---------------------------------------------------------------- helpers
     def _new_point_ids(self, n: int) -> np.ndarray:
@@ -365,6 +373,35 @@ class StereoSLAM:
                 self._px, self._ids = self._px[keep_track], self._ids[keep_track]
             if np.any(bad):
                 kf.point_ids, kf.left_px, kf.right_x = kf.point_ids[~bad], kf.left_px[~bad], kf.right_x[~bad]
+
+    def finish(self) -> None:
+        """End of the sequence: with ``global_adjustment``, one bundle adjustment over every keyframe.
+
+        Seeded by the live solution; the first keyframe holds the gauge (its pose is the datum).
+        """
+        if not self.p.global_adjustment or len(self.keyframes) < 3:
+            return
+        self._adjust(self.keyframes, {self.keyframes[0].id}, self.p.global_iterations)
+
+    def _adjust(self, use: list[Keyframe], fixed: set[int], iterations: int) -> None:
+        pts = np.unique(np.concatenate([kf.point_ids for kf in use]))
+        kf_col, pt_col, left_col, right_col = [], [], [], []
+        for kf in use:
+            kf_col.append(np.full(kf.point_ids.size, kf.id))
+            pt_col.append(kf.point_ids)
+            left_col.append(kf.left_px)
+            right_col.append(kf.right_x)
+        obs = BAObservations(np.concatenate(kf_col), np.concatenate(pt_col), np.vstack(left_col),
+                             np.concatenate(right_col))
+        result = adjust_stereo_keyframes(self.intr, {kf.id: kf.world_to_camera for kf in use},
+                                         {int(i): self.points[int(i)] for i in pts}, obs, fixed,
+                                         robust_loss=self.p.ba_loss, loss_scale_px=self.p.ba_loss_px,
+                                         max_iterations=iterations)
+        for kf in use:
+            if kf.id not in fixed:
+                kf.world_to_camera = result.world_to_camera[kf.id]
+        for pid, X in result.points_world.items():
+            self.points[pid] = X
 
     # ---------------------------------------------------------------- outputs
     def trajectory(self) -> tuple[np.ndarray, np.ndarray, list[str]]:

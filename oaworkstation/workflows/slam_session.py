@@ -1,0 +1,326 @@
+"""Run SLAM on a recorded / simulated session or on plain image folders, and write its outputs.
+
+Outputs (issue: open visual SLAM, part 6), written into a temporary folder beside
+``out`` and renamed onto it at the end, so a failure leaves nothing half-written:
+trajectory.tum (camera_to_world of the left camera), keyframes.csv, sparse.ply,
+colmap/ (cameras.txt, images.txt, points3D.txt), slam.json.
+
+The calibration (issue part 8) calls :func:`slam_camera_poses` for camera_to_world per
+stereo frame.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import cv2
+import numpy as np
+
+from oaworkstation.errors import UsageError
+from oaworkstation.fileio import write_json_atomic
+from oaworkstation.slam.calibration import CalibrationInputError, StereoRectifier, load_stereo_calibration
+from oaworkstation.slam.metrics import trajectory_errors
+from oaworkstation.slam.system import LOST, SlamParams, StereoSLAM
+from oaworkstation.slam.trajectory_io import (TrajectoryFormatError, read_ground_truth, write_colmap_text,
+                                              write_keyframes_csv, write_ply, write_tum)
+
+OUTPUT_FILES = ("trajectory.tum", "keyframes.csv", "sparse.ply", "colmap", "slam.json")
+
+
+@dataclass
+class StereoInput:
+    """One rectifiable stereo pair with its time (seconds) and a name for messages."""
+
+    index: int
+    time_s: float
+    left: np.ndarray
+    right: np.ndarray
+    name: str
+    metadata: dict = field(default_factory=dict)
+
+
+@dataclass
+class SlamRun:
+    slam: StereoSLAM
+    rectifier: StereoRectifier
+    frame_names: dict[int, str]
+    frame_times: np.ndarray  # every input frame's time
+    frame_indices: np.ndarray
+    datum: str = "first keyframe's left camera"
+
+    def camera_to_world(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """(times, left-camera camera_to_world (n, 4, 4), states): rectified poses turned back to the left camera."""
+        times, rect_to_world, states = self.slam.trajectory()
+        left_to_rect = self.rectifier.left_to_rectified()
+        return times, rect_to_world @ left_to_rect, states
+
+
+# ------------------------------------------------------------------------- running
+def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: SlamParams | None = None,
+             progress: Callable[[int], None] | None = None) -> SlamRun:
+    """Rectify and feed every pair; the world is the first keyframe's left camera frame."""
+    slam = StereoSLAM(rectifier.intrinsics, params)
+    slam.set_initial_world_to_camera(rectifier.left_to_rectified())
+    names, times, indices = {}, [], []
+    checked = False
+    for frame in frames:
+        if frame.left.shape[:2] != frame.right.shape[:2]:
+            raise UsageError(f"{frame.name}: left image {frame.left.shape[1]} x {frame.left.shape[0]} and right "
+                             f"{frame.right.shape[1]} x {frame.right.shape[0]} differ in size")
+        if not checked:
+            h, w = frame.left.shape[:2]
+            try:
+                rectifier.check_size(w, h, frame.name)
+            except CalibrationInputError as exc:
+                raise UsageError(str(exc)) from None
+            if rectifier.intrinsics.width == 0:
+                rectifier.intrinsics.width, rectifier.intrinsics.height = w, h
+            checked = True
+        left, right = rectifier.rectify(frame.left, frame.right)
+        slam.process(left, right, frame.time_s, frame.index)
+        names[frame.index] = frame.name
+        times.append(frame.time_s)
+        indices.append(frame.index)
+        if progress is not None:
+            progress(len(times))
+    if not times:
+        raise UsageError("no stereo frames to run on")
+    slam.finish()
+    return SlamRun(slam, rectifier, names, np.array(times), np.array(indices))
+
+
+def _read_image(path: str) -> np.ndarray:
+    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise UsageError(f"{path}: cannot read as an image")
+    if image.dtype == np.uint16:
+        image = (image >> 8).astype(np.uint8)
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    return image
+
+
+def folder_frames(left_glob: str, right_glob: str, times: np.ndarray | None = None,
+                  fps: float | None = None) -> tuple[list[str], list[str], np.ndarray]:
+    """Sorted file lists of both eyes and the frame times; any mismatch is a UsageError."""
+    lefts, rights = sorted(glob.glob(left_glob)), sorted(glob.glob(right_glob))
+    if not lefts:
+        raise UsageError(f"--left {left_glob}: matches no file")
+    if not rights:
+        raise UsageError(f"--right {right_glob}: matches no file")
+    if len(lefts) != len(rights):
+        raise UsageError(f"--left {left_glob} matches {len(lefts)} files but --right {right_glob} matches "
+                         f"{len(rights)}: the counts must agree")
+    if times is not None:
+        if len(times) != len(lefts):
+            raise UsageError(f"--times: {len(times)} times for {len(lefts)} image pairs")
+    else:
+        times = np.arange(len(lefts)) / float(fps or 10.0)
+    return lefts, rights, np.asarray(times, float)
+
+
+def read_times(path: str | Path) -> np.ndarray:
+    """A times file: one number per line (seconds), the first column of a line if there are more."""
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{path}: cannot read ({exc})") from None
+    out = []
+    for n, line in enumerate(lines, 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        try:
+            out.append(float(s.replace(",", " ").split()[0]))
+        except ValueError:
+            raise UsageError(f"{path}: line {n}: {s[:30]!r} is not a time in seconds") from None
+    if len(out) > 1 and np.any(np.diff(out) <= 0):
+        raise UsageError(f"{path}: times must increase")
+    return np.array(out)
+
+
+def iter_folder(lefts: list[str], rights: list[str], times: np.ndarray) -> Iterator[StereoInput]:
+    for k, (lp, rp, t) in enumerate(zip(lefts, rights, times)):
+        yield StereoInput(k, float(t), _read_image(lp), _read_image(rp), lp)
+
+
+def iter_session(session_root: str | Path) -> tuple[Iterator[StereoInput], Path, np.ndarray]:
+    """Frames of a session (simulated frames carry their true capture time), its calibration file, times."""
+    from oaworkstation.recording.session import Session, SessionError
+    from oaworkstation.sensors.zed.exif import MetadataError
+
+    try:
+        session = Session(session_root)
+        reader = session.stereo()
+    except (SessionError, MetadataError, OSError, ValueError) as exc:
+        raise UsageError(f"{session_root}: not a session with a stereo stream ({exc})") from None
+    if len(reader) == 0:
+        raise UsageError(f"{session_root}: the session has no stereo frames")
+    stamps = reader.times_s()
+
+    def frames() -> Iterator[StereoInput]:
+        for pos in range(len(reader)):
+            try:
+                frame = reader.load(pos)
+            except MetadataError as exc:
+                raise UsageError(str(exc)) from None
+            t = float((frame.metadata.get("sim") or {}).get("t_s", stamps[pos]))
+            yield StereoInput(int(frame.index), t, frame.left, frame.right, str(reader.entry(pos).left),
+                              frame.metadata)
+    return frames(), reader.calibration_path, stamps
+
+
+# ------------------------------------------------------------------------- outputs
+def slam_summary(run: SlamRun, truth: tuple[np.ndarray, np.ndarray] | None) -> dict:
+    slam = run.slam
+    n = len(run.frame_times)
+    lost_frames = sum(1 for f in slam.frames if f[4] == LOST)
+    ms = np.array(slam.frame_ms) if slam.frame_ms else np.zeros(1)
+    summary = {
+        "frames": n,
+        "keyframes": len(slam.keyframes),
+        "tracked_fraction": (n - lost_frames) / n if n else 0.0,
+        "lost_events": slam.lost_events,
+        "relocalisations": slam.relocalisations,
+        "loop_closures": slam.loop_closures,
+        "ms_per_frame_median": float(np.median(ms)),
+        "ms_per_frame_p95": float(np.percentile(ms, 95)),
+        "window_ba_ms_median": float(np.median(slam.ba_ms)) if slam.ba_ms else 0.0,
+        "map_points": len(slam.points),
+        "datum": run.datum,
+        "baseline_m": run.rectifier.intrinsics.baseline_m,
+        "calibration": run.rectifier.source,
+    }
+    if truth is not None:
+        times, poses, _ = run.camera_to_world()
+        errors = trajectory_errors(truth[0], truth[1], times, poses)
+        summary.update(errors.as_dict())
+    return summary
+
+
+def write_outputs(run: SlamRun, out: str | Path, truth: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """Every output into a temporary folder beside ``out``, then one rename onto it."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    summary = slam_summary(run, truth)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".part", dir=out.parent))
+    os.chmod(tmp, 0o755)  # mkdtemp makes it private; the output is an ordinary folder
+    try:
+        slam = run.slam
+        times, poses, _ = run.camera_to_world()
+        write_tum(tmp / "trajectory.tum", times, poses)
+        left_to_rect = run.rectifier.left_to_rectified()
+        rows = []
+        for kf in slam.keyframes:
+            rows.append({"keyframe": kf.id, "frame": kf.frame_index, "time_s": kf.time_s,
+                         "camera_to_world": np.linalg.inv(kf.world_to_camera) @ left_to_rect,
+                         "points": int(kf.point_ids.size)})
+        write_keyframes_csv(tmp / "keyframes.csv", rows)
+        ids, xyz, rgb = slam.map_points()
+        write_ply(tmp / "sparse.ply", xyz, rgb)
+        _write_colmap(run, tmp / "colmap", ids, xyz, rgb)
+        write_json_atomic(tmp / "slam.json", summary, trailing_newline=True)
+        if out.exists():
+            old = out.with_name(f".{out.name}.old")
+            if old.exists():
+                shutil.rmtree(old)
+            os.replace(out, old)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return summary
+
+
+def _write_colmap(run: SlamRun, folder: Path, ids: np.ndarray, xyz: np.ndarray, rgb: np.ndarray) -> None:
+    """Keyframes' left (rectified) images with their 2D-3D sightings, COLMAP's 1-based point ids."""
+    slam = run.slam
+    colmap_id = {int(pid): k + 1 for k, pid in enumerate(ids)}
+    tracks: dict[int, list] = {k + 1: [] for k in range(len(ids))}
+    keyframes = []
+    for kf in slam.keyframes:
+        image_id = kf.id + 1
+        observations = []
+        for (x, y), pid in zip(kf.left_px, kf.point_ids):
+            cid = colmap_id.get(int(pid))
+            if cid is None:
+                continue
+            tracks[cid].append((image_id, len(observations)))
+            observations.append((float(x), float(y), cid))
+        keyframes.append({"image_id": image_id, "name": Path(run.frame_names.get(kf.frame_index, f"{kf.frame_index}")).name,
+                          "world_to_camera": kf.world_to_camera, "observations": observations})
+    points = {k + 1: (xyz[k], rgb[k], tracks[k + 1]) for k in range(len(ids))}
+    write_colmap_text(folder, slam.intr, keyframes, points)
+
+
+# ------------------------------------------------------------------------- entry points
+def _ground_truth(path: str | Path | None, frame_times: np.ndarray):
+    if path is None:
+        return None
+    try:
+        return read_ground_truth(path, frame_times)
+    except TrajectoryFormatError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def slam_on_folders(left_glob: str, right_glob: str, calibration: str | Path, out: str | Path, *,
+                    fps: float | None = None, times_file: str | Path | None = None,
+                    ground_truth: str | Path | None = None, params: SlamParams | None = None) -> dict:
+    times = read_times(times_file) if times_file is not None else None
+    lefts, rights, times = folder_frames(left_glob, right_glob, times, fps)
+    first = _read_image(lefts[0])
+    try:
+        rectifier = load_stereo_calibration(calibration, (first.shape[1], first.shape[0]))
+    except CalibrationInputError as exc:
+        raise UsageError(str(exc)) from None
+    truth = _ground_truth(ground_truth, times)  # read before the run: a bad file fails fast
+    run = run_slam(iter_folder(lefts, rights, times), rectifier, params)
+    return write_outputs(run, out, truth)
+
+
+def slam_on_session(session_root: str | Path, out: str | Path, *, ground_truth: str | Path | None = None,
+                    params: SlamParams | None = None) -> dict:
+    from oaworkstation.recording.session import Session
+
+    frames, calibration_path, stamps = iter_session(session_root)
+    try:
+        rectifier = load_stereo_calibration(calibration_path)
+    except CalibrationInputError as exc:
+        raise UsageError(str(exc)) from None
+    truth = None
+    if ground_truth is not None:
+        truth = _ground_truth(ground_truth, stamps)
+    else:
+        gt = Session(session_root).ground_truth_trajectory()
+        if gt is not None:
+            truth = (np.asarray(gt[0], float), np.asarray(gt[1], float))
+    run = run_slam(frames, rectifier, params)
+    return write_outputs(run, out, truth)
+
+
+def slam_camera_poses(session_root: str | Path, params: SlamParams | None = None) -> dict[int, np.ndarray]:
+    """camera_to_world (4x4, left camera) per stereo frame index: what the calibration needs on SLAM poses.
+
+    Frames SLAM could not place (LOST) are absent. The world is the plate's where a datum
+    was set, otherwise the first keyframe's left camera.
+    """
+    frames, calibration_path, _ = iter_session(session_root)
+    try:
+        rectifier = load_stereo_calibration(calibration_path)
+    except CalibrationInputError as exc:
+        raise UsageError(str(exc)) from None
+    run = run_slam(frames, rectifier, params)
+    times, poses, _ = run.camera_to_world()
+    by_time = {round(float(t), 9): p for t, p in zip(times, poses)}
+    return {int(i): by_time[round(float(t), 9)] for i, t in zip(run.frame_indices, run.frame_times)
+            if round(float(t), 9) in by_time}
