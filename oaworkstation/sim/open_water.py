@@ -64,6 +64,7 @@ ROCK_TS_DB = (-40.0, -32.0)   # uniform range of the rocks' TS
 FISH_TS_DB = -45.0            # one ~20 cm fish (the school's echo is many of them)
 WALL_MU_DB = -15.0            # concrete / steel wall, Lambert
 NOISE_DB = -118.0             # receiver noise power in the same units as sigma / r^4
+ADC_NOISE_LEVEL = 0.03        # amplitude of the noise added after the TVG
 CLUTTER_LEVEL = 0.25          # image amplitude of the clutter's 90th percentile (the gain setting)
 SHADOW_FACTOR = 0.04          # what is left of the seabed inside a shadow
 SPECKLE_BEAM_SIGMA = 1.7      # Gaussian correlation of the complex field, beams
@@ -513,7 +514,10 @@ class OpenWaterSonarRenderer:
         # the gain: the clutter's 90th percentile (seabed and noise, after TVG) at CLUTTER_LEVEL of full
         # scale, as an operator sets it (a strong target saturates, the seabed does not)
         ref = float(np.percentile((clutter * tvg[:, None])[::4, ::8], 90)) / CLUTTER_LEVEL ** 2
-        amp = np.sqrt(total * (tvg / ref)[:, None])
+        power_img = total * (tvg / ref)[:, None]
+        # the receiver's own noise after the TVG (the real captures' near range sits at ~3 % of full scale)
+        floor = ADC_NOISE_LEVEL ** 2 * (sp if speckle else 1.0)
+        amp = np.sqrt(power_img + floor)
         img = (1.0 - np.exp(-amp)).astype(np.float32)
         return SonarImage(img, bearings, res, mode)
 

@@ -22,6 +22,10 @@ Steps, all vectorised (no Python loop over pixels):
    percentiles and the tail is extrapolated (exponential in the ratio) to the
    wanted probability. Targets occupy far less than 0.1 % of the cells' ratio
    tail, so they barely move it.
+   Echoes too large for these guard cells (a reflector a couple of metres away)
+   are caught by the same CFAR on the image pooled 4x and 16x in range and
+   beams; an echo larger than the coarsest guard (a wall, the seabed) is not a
+   point target: the obstacle profile reports it.
 4. Blobs: threshold crossings are grouped by a small dilation (an echo broken
    by speckle is one blob) and connected components; per blob the
    intensity-weighted centroid gives range and bearing (fractional beam ->
@@ -42,6 +46,9 @@ import cv2
 import numpy as np
 
 SHADOW_EPS = 1e-6
+COARSE_GUARD = 2          # guard and training half-widths of the pooled scales (cells)
+COARSE_TRAIN = 4
+QUANTISATION_FLOOR = 3.0  # training means are held above this many quantisation steps
 
 
 @dataclass(frozen=True)
@@ -54,12 +61,13 @@ class DetectorConfig:
     train_bins: int = 10              # training ring thickness along range (pooled bins)
     train_beams: int = 8              # training ring thickness across beams
     min_range_m: float = 0.5          # ignore the near-field ringing nearer than this
-    min_snr_db: float = 8.0           # a blob's peak must stand this far above its training mean
+    min_snr_db: float = 8.0           # a crossing must also stand this far above the range background
     min_cells: int = 2                # threshold crossings a blob needs (pooled cells)
     max_rows: int = 520               # pool longer pings down in range to about this many rows
     background_window_m: float = 0.0  # range smoothing of the row background (0: 2 x the CFAR window)
     shadow_length_m: float = 0.0      # how far behind an echo the shadow is looked for (0: 3 x its depth)
     max_detections: int = 100         # strongest blobs kept per ping
+    scales: int = 3                   # CFAR at full resolution and pooled 4x, 16x (large echoes)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.pfa < 0.01:
@@ -83,12 +91,13 @@ class PingDetections:
     range_extent_m: np.ndarray
     width_m: np.ndarray
     peak: np.ndarray              # peak sample value, image units
-    snr_db: np.ndarray            # peak over its CFAR training mean, 20 log10
+    snr_db: np.ndarray            # peak over the range-dependent background, 20 log10
     shadow: np.ndarray            # 0 (no shadow) .. 1 (black behind the echo)
     n_cells: np.ndarray
     threshold_factor: float       # the CFAR ratio threshold used on this ping
     mask: np.ndarray = field(repr=False)    # (n_rows_pooled, n_beams) bool: cells of kept blobs
     pool: int = 1                 # range pooling factor used
+    first_range_m: float = 0.0    # range of pooled row 0's centre
     normalised: np.ndarray | None = field(default=None, repr=False)  # pooled image / row background
     background: np.ndarray | None = field(default=None, repr=False)  # (n_rows_pooled,) row background
 
@@ -151,7 +160,7 @@ def row_background(x: np.ndarray, first_row: int, window_rows: int) -> np.ndarra
     k = max(3, int(window_rows) | 1)
     med = cv2.blur(med.reshape(-1, 1), (1, k), borderType=cv2.BORDER_REPLICATE).ravel()
     floor = max(float(np.max(med)) * 1e-3, 1e-6)
-    return np.maximum(med, floor)
+    return np.maximum(med, np.float32(floor))
 
 
 def cfar_training_mean(z: np.ndarray, guard: tuple[int, int], train: tuple[int, int]) -> np.ndarray:
@@ -166,6 +175,17 @@ def cfar_training_mean(z: np.ndarray, guard: tuple[int, int], train: tuple[int, 
     return outer
 
 
+def _cfar_ratio(z: np.ndarray, floor_z: np.ndarray, guard: tuple[int, int], train: tuple[int, int]) -> np.ndarray:
+    """Cell / training-ring mean; the mean is held above a few quantisation steps (``floor_z`` per row).
+
+    A training mean below that is not a measured background: a ping whose near range is
+    all zeros must not turn one-count samples into detections.
+    """
+    mean = cfar_training_mean(z, guard, train)
+    np.maximum(mean, floor_z[:, None], out=mean)
+    return z / mean
+
+
 def tail_threshold(ratio: np.ndarray, valid_from_row: int, pfa: float, rng_step: int = 3) -> float:
     """The CFAR ratio exceeded with probability ``pfa``, extrapolated from the ping's own tail.
 
@@ -175,16 +195,19 @@ def tail_threshold(ratio: np.ndarray, valid_from_row: int, pfa: float, rng_step:
     tail's own local slope, measured on this ping.
     """
     sample = ratio[valid_from_row::rng_step, ::rng_step].ravel()
-    if sample.size < 2000:
+    if sample.size < 20000:
         sample = ratio[valid_from_row:].ravel()
-    if sample.size < 100:
+    if sample.size < 200:
         return float("inf")
-    k99 = int(0.99 * (sample.size - 1))
-    k999 = int(0.999 * (sample.size - 1))
-    part = np.partition(sample, (k99, k999))
-    p99, p999 = float(part[k99]), float(part[k999])
-    slope = max(p999 - p99, 0.05 * max(p99, 1e-3))
-    t = p999 + slope * math.log10(0.001 / pfa) if pfa < 0.001 else p99 + slope * math.log10(0.01 / pfa)
+    if sample.size >= 5000:  # enough cells for the 99.9th percentile
+        lo, hi, p_hi = 0.99, 0.999, 0.001
+    else:                    # a small (coarse-scale) image: the 90th and 99th
+        lo, hi, p_hi = 0.90, 0.99, 0.01
+    k_lo, k_hi = int(lo * (sample.size - 1)), int(hi * (sample.size - 1))
+    part = np.partition(sample, (k_lo, k_hi))
+    q_lo, q_hi = float(part[k_lo]), float(part[k_hi])
+    slope = max(q_hi - q_lo, 0.05 * max(q_lo, 1e-3))
+    t = q_hi + slope * math.log10(p_hi / pfa) if pfa < p_hi else q_lo + slope * math.log10(10 * p_hi / pfa)
     return max(t, 1.5)
 
 
@@ -194,8 +217,13 @@ def bearing_of_column(col: np.ndarray, bearings_deg: np.ndarray) -> np.ndarray:
 
 
 def detect(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: float,
-           config: DetectorConfig | None = None, keep_normalised: bool = False) -> PingDetections:
-    """Detect the echoes of one ping (see the module docstring for the method)."""
+           config: DetectorConfig | None = None, keep_normalised: bool = False,
+           first_range_m: float | None = None) -> PingDetections:
+    """Detect the echoes of one ping (see the module docstring for the method).
+
+    ``first_range_m``: the range of row 0's centre; default half a bin (the Oculus
+    convention, bin i centred at (i + 0.5) * range_resolution_m).
+    """
     cfg = config or DetectorConfig()
     image = np.asarray(image)
     bearings_deg = np.asarray(bearings_deg, dtype=float)
@@ -205,22 +233,41 @@ def detect(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: floa
     x = pool_rows(raw, pool)
     res = range_resolution_m * pool
     n_rows, n_beams = x.shape
-    first = min(int(math.ceil(cfg.min_range_m / res)), n_rows)
+    r0 = 0.5 * range_resolution_m if first_range_m is None else float(first_range_m)
+    r0_pooled = r0 + 0.5 * (pool - 1) * range_resolution_m  # centre of pooled row 0
+    first = min(max(int(math.ceil((cfg.min_range_m - r0_pooled) / res)), 0), n_rows)
     win_rows = (int(round(cfg.background_window_m / res)) if cfg.background_window_m > 0
                 else 2 * (cfg.guard_bins + cfg.train_bins) + 1)
     bg = row_background(x, first, win_rows)
     z = x / bg[:, None]
-    train = cfar_training_mean(z, (cfg.guard_bins, cfg.guard_beams), (cfg.train_bins, cfg.train_beams))
-    np.maximum(train, np.float32(1e-3), out=train)
-    ratio = z / train
+    lsb = 1.0 / _full_scale(image.dtype) if np.issubdtype(image.dtype, np.integer) else 1e-4
+    floor_z = (np.float32(QUANTISATION_FLOOR * lsb) / bg).astype(np.float32)
+    ratio = _cfar_ratio(z, floor_z, (cfg.guard_bins, cfg.guard_beams), (cfg.train_bins, cfg.train_beams))
     t = tail_threshold(ratio, first, cfg.pfa)
-    snr_min = 10.0 ** (cfg.min_snr_db / 20.0)
-    mask = ratio > np.float32(max(t, snr_min))
+    snr_min = np.float32(10.0 ** (cfg.min_snr_db / 20.0))
+    mask = (ratio > np.float32(t)) & (z > snr_min)
+    # coarser scales: echoes larger than the guard cells (near targets, long hulls) fill their own
+    # training ring at full resolution; pooled 4x and 16x in range and beams they fit again
+    for level in range(1, cfg.scales):
+        f = 4 ** level
+        if n_rows // f < 2 * (COARSE_GUARD + COARSE_TRAIN) + 1 or n_beams // f < 2 * (COARSE_GUARD + COARSE_TRAIN) + 1:
+            break
+        nr_c, nb_c = n_rows // f, n_beams // f
+        zc = cv2.resize(z[:nr_c * f, :nb_c * f], (nb_c, nr_c), interpolation=cv2.INTER_AREA)
+        fc = floor_z[:nr_c * f:f] / np.float32(math.sqrt(f * f))
+        rc = _cfar_ratio(zc, fc, (COARSE_GUARD, COARSE_GUARD), (COARSE_TRAIN, COARSE_TRAIN))
+        first_c = int(math.ceil(first / f))
+        tc = tail_threshold(rc, first_c, cfg.pfa, rng_step=1)
+        mc = ((rc > np.float32(tc)) & (zc > snr_min)).view(np.uint8)
+        mc[:first_c] = 0
+        if mc.any():
+            up = cv2.resize(mc, (nb_c * f, nr_c * f), interpolation=cv2.INTER_NEAREST).view(bool)
+            mask[:nr_c * f, :nb_c * f] |= up
     mask[:first] = False
     empty = np.zeros(0)
     if not mask.any():
         return PingDetections(empty, empty, empty, empty, empty, empty, empty, empty, empty.astype(int), t, mask,
-                              pool, z if keep_normalised else None, bg)
+                              pool, r0_pooled, z if keep_normalised else None, bg)
     # group crossings of one echo: dilate across beams and range, then label the dilated mask
     grown = cv2.dilate(mask.view(np.uint8), np.ones((3, 3), np.uint8))
     n_lab, labels = cv2.connectedComponents(grown, connectivity=8)
@@ -235,7 +282,7 @@ def detect(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: floa
     if rows.size == 0:
         mask[:] = False
         return PingDetections(empty, empty, empty, empty, empty, empty, empty, empty, empty.astype(int), t, mask,
-                              pool, z if keep_normalised else None, bg)
+                              pool, r0_pooled, z if keep_normalised else None, bg)
     uniq, lab_c = np.unique(lab, return_inverse=True)
     nb = uniq.size
     wsum = np.bincount(lab_c, weights=w, minlength=nb)
@@ -255,9 +302,9 @@ def detect(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: floa
     peak_idx = order[last]
     pr, pc = rows[peak_idx], cols[peak_idx]
     peak = x[pr, pc] * _full_scale(image.dtype)
-    snr_db = 20.0 * np.log10(np.maximum(ratio[pr, pc], 1e-6))
+    snr_db = 20.0 * np.log10(np.maximum(z[pr, pc], 1e-6))  # peak over the range-dependent background
     ncell = np.bincount(lab_c, minlength=nb)
-    range_m = (row_c + 0.5) * res
+    range_m = r0_pooled + row_c * res
     bearing = bearing_of_column(col_c, bearings_deg)
     depth = (r_max - r_min + 1) * res
     b_lo = bearing_of_column(c_min - 0.5, bearings_deg)
@@ -275,7 +322,7 @@ def detect(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: floa
     mask[rows[m], cols[m]] = True
     s = strongest
     return PingDetections(range_m[s], bearing[s], extent[s], depth[s], width[s], peak[s], snr_db[s], shadow[s],
-                          ncell[s], t, mask, pool, z if keep_normalised else None, bg)
+                          ncell[s], t, mask, pool, r0_pooled, z if keep_normalised else None, bg)
 
 
 def _full_scale(dtype: np.dtype) -> float:

@@ -52,7 +52,7 @@ def obstacle_profile(det: PingDetections, range_resolution_m: float, min_range_m
     x = det.normalised * det.background[:, None]  # the pooled image, background put back
     n_rows, n_beams = x.shape
     res = range_resolution_m * det.pool
-    first = min(int(math.ceil(min_range_m / res)), n_rows)
+    first = min(max(int(math.ceil((min_range_m - det.first_range_m) / res)), 0), n_rows)
     win = (int(round(cfg.edge_window_m / res)) if cfg.edge_window_m > 0
            else int(np.clip(round(0.01 * n_rows), 4, 32)))
     if cfg.beams_smooth > 1:
@@ -72,7 +72,7 @@ def obstacle_profile(det: PingDetections, range_resolution_m: float, min_range_m
     hit[:first] = False
     any_hit = hit.any(axis=0)
     row = np.argmax(hit, axis=0)
-    out = (row + 0.5) * res
+    out = det.first_range_m + row * res
     out[~any_hit] = np.nan
     return out
 
@@ -102,6 +102,10 @@ class CollisionMonitor:
     def __init__(self, config: WarningConfig | None = None):
         self.config = config or WarningConfig()
         self._history: deque[tuple[float, float]] = deque()
+
+    def reset(self) -> None:
+        """Forget the range history (the sonar's range or mode changed: old and new profiles differ)."""
+        self._history.clear()
 
     def update(self, time_s: float, profile_m: np.ndarray, bearings_deg: np.ndarray,
                velocity_sonar_xy: tuple[float, float] | None = None) -> CollisionStatus:
