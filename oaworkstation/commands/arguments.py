@@ -184,10 +184,11 @@ def output_file(text: str) -> Path:
     return path
 
 
-def require_empty_folder(path: Path, flag: str, *, force: bool = False) -> None:
+def require_empty_folder(path: Path, flag: str, *, force: bool = False, force_flag: str | None = None) -> None:
     """Refuse a non-empty output folder unless ``force`` (the caller then replaces it)."""
     if path.is_dir() and any(path.iterdir()) and not force:
-        raise UsageError(f"{flag} {path}: not empty (use --force to replace it)")
+        hint = f"use {force_flag} to replace it" if force_flag else "choose a new or empty folder"
+        raise UsageError(f"{flag} {path}: not empty ({hint})")
 
 
 def say(command: str, message: str) -> None:

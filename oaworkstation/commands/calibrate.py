@@ -15,45 +15,48 @@ of them exist. The session pipeline itself is workflows/calibrate_session.py.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
+from oaworkstation.commands.arguments import (
+    POSITIVE,
+    add_command,
+    existing_file,
+    existing_folder,
+    number_in,
+    output_folder,
+    positive_float,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "calibrate", help="opto-acoustic calibration (sonar to camera) with its report",
+    p = add_command(
+        sub, "calibrate", help="opto-acoustic calibration (sonar to camera) with its report",
         description="Estimate the sonar-to-camera transformation (7 parameters, one unknown elevation per "
                     "observation) from OBS.csv (columns frame,target,range_m,azimuth_deg,x_m,y_m,z_m; optional "
                     "sigma_range_m,sigma_azimuth_deg,sigma_xyz_m) or from a session with marks, and write "
                     "DIR/calibration.json, DIR/report.html and DIR/report.pdf.")
-    p.add_argument("obs", nargs="?", metavar="OBS.csv", help="observations (x, y, z: the target in the camera "
+    p.add_argument("obs", nargs="?", type=existing_file, metavar="OBS.csv", help="observations (x, y, z: the target in the camera "
                                                              "frame at that frame, in the --camera-frame convention)")
-    p.add_argument("--session", metavar="DIR", help="a recorded session with marks (instead of OBS.csv)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--session", type=existing_folder, metavar="DIR", help="a recorded session with marks (instead of OBS.csv)")
+    p.add_argument("--out", required=True, type=output_folder, metavar="DIR",
+                   help="output folder for calibration.json and the reports (created if needed)")
     p.add_argument("--camera-frame", choices=("opencv", "photogrammetric"), default=None,
                    help="camera frame convention of x, y, z and of the result (default opencv)")
-    p.add_argument("--sigma-range", type=float, default=None, metavar="M", help="a-priori range sigma (m)")
-    p.add_argument("--sigma-azimuth-deg", type=float, default=None, metavar="D", help="a-priori azimuth sigma (deg)")
-    p.add_argument("--sigma-xyz", type=float, default=None, metavar="M", help="a-priori target coordinate sigma (m)")
-    p.add_argument("--vertical-aperture-deg", type=float, default=None, metavar="DEG",
-                   help="sonar vertical aperture (default 20, the M750d at 750 kHz)")
+    p.add_argument("--sigma-range", type=positive_float, default=None, metavar="M",
+                   help=f"a-priori range sigma in metres ({POSITIVE})")
+    p.add_argument("--sigma-azimuth-deg", type=positive_float, default=None, metavar="D",
+                   help=f"a-priori azimuth sigma in degrees ({POSITIVE})")
+    p.add_argument("--sigma-xyz", type=positive_float, default=None, metavar="M",
+                   help=f"a-priori target coordinate sigma in metres ({POSITIVE})")
+    p.add_argument("--vertical-aperture-deg", type=number_in(0.0, 180.0, low_open=True, high_open=True, unit="deg"),
+                   default=None, metavar="DEG",
+                   help="sonar vertical aperture (a finite number in (0, 180) deg; default 20, the M750d at 750 kHz)")
     p.add_argument("--fix-scale", action="store_true", help="fix the scale lambda to 1")
     p.add_argument("--install", action="store_true",
                    help="also make the result the workstation's active calibration (in the user's configuration "
                         "folder, $XDG_CONFIG_HOME/oaworkstation/calib; OAW_CALIB_DIR overrides)")
     p.set_defaults(func=run)
-
-
-def _positive(value: float | None, flag: str, upper: float | None = None) -> float | None:
-    from oaworkstation.errors import UsageError
-
-    if value is None:
-        return None
-    if not (math.isfinite(value) and value > 0) or (upper is not None and value >= upper):
-        raise UsageError(f"{flag} must be a positive number{f' below {upper:g}' if upper else ''}, got {value:g}")
-    return value
 
 
 def _settings(args: argparse.Namespace):
@@ -87,7 +90,12 @@ def run(args: argparse.Namespace) -> int:
     from oaworkstation.calibration.calibration_file import CalibrationFileError, install_calibration
     from oaworkstation.calibration.observations import ObservationError, ObservationSet
     from oaworkstation.errors import UsageError
-    from oaworkstation.workflows.calibrate_session import (PipelineError, SessionCalibrationOptions, session_observations, write_calibration_outputs)
+    from oaworkstation.workflows.calibrate_session import (
+        PipelineError,
+        SessionCalibrationOptions,
+        session_observations,
+        write_calibration_outputs,
+    )
 
     if (args.obs is None) == (args.session is None):
         raise UsageError("give either OBS.csv or --session DIR (exactly one)")
@@ -97,10 +105,10 @@ def run(args: argparse.Namespace) -> int:
     settings = _settings(args)
     options = SessionCalibrationOptions.from_settings(
         settings, convention=args.camera_frame,
-        vertical_aperture_deg=_positive(args.vertical_aperture_deg, "--vertical-aperture-deg", 180.0),
-        adjustment={"sigma_range_m": _positive(args.sigma_range, "--sigma-range"),
-                    "sigma_azimuth_deg": _positive(args.sigma_azimuth_deg, "--sigma-azimuth-deg"),
-                    "sigma_xyz_m": _positive(args.sigma_xyz, "--sigma-xyz"),
+        vertical_aperture_deg=args.vertical_aperture_deg,
+        adjustment={"sigma_range_m": args.sigma_range,
+                    "sigma_azimuth_deg": args.sigma_azimuth_deg,
+                    "sigma_xyz_m": args.sigma_xyz,
                     "fix_scale": True if args.fix_scale else None})
     n_par = 6 if options.adjustment["fix_scale"] else 7
     if args.obs is not None:
@@ -111,8 +119,6 @@ def run(args: argparse.Namespace) -> int:
         source = str(Path(args.obs).resolve())
     else:
         root = Path(args.session)
-        if not root.is_dir():
-            raise UsageError(f"--session {args.session}: no such folder")
         try:
             obs = session_observations(root, options)
         except (ObservationError, PipelineError, ValueError, FileNotFoundError, KeyError) as exc:

@@ -8,51 +8,86 @@ import signal
 import sys
 import threading
 import time
-from pathlib import Path
+
+from oaworkstation.commands.arguments import (
+    NON_NEGATIVE,
+    NON_NEGATIVE_INT,
+    PORT,
+    PORT_OR_ZERO,
+    POSITIVE,
+    POSITIVE_INT,
+    SEED,
+    add_command,
+    existing_file,
+    non_negative_float,
+    non_negative_int,
+    output_file,
+    port,
+    port_or_zero,
+    positive_float,
+    positive_int,
+    seed_int,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("sonar", help="Oculus sonar: inspect logs, listen to a sonar, run the simulated sonar",
-                       description="Oculus M750d over its native network protocol.")
-    ss = p.add_subparsers(dest="sonar_command", required=True)
+    p = add_command(sub, "sonar", help="Oculus sonar: inspect logs, listen to a sonar, run the simulated sonar",
+                    description="Oculus M750d over its native network protocol.")
+    ss = p.add_subparsers(dest="sonar_command", required=True, metavar="COMMAND")
 
-    i = ss.add_parser("info", help="one JSON line per ping of a raw stream or .oculus log")
-    i.add_argument("file", type=Path, metavar="FILE")
+    i = ss.add_parser("info", help="one JSON line per ping of a raw stream or .oculus log",
+                      description="Print one JSON line per ping. A file cut short or damaged is read as far as "
+                                  "it goes and said so on stderr; a file with no ping at all is an error (exit 2).")
+    i.add_argument("file", type=existing_file, metavar="FILE", help="raw TCP capture or .oculus log")
     i.set_defaults(func=run)
 
     di = ss.add_parser("discover", help="list the sonars broadcasting status (one JSON line each)")
-    di.add_argument("--status-port", type=int, default=52102)
-    di.add_argument("--timeout", type=float, default=3.0, metavar="SECONDS", help="how long to listen")
+    di.add_argument("--status-port", type=port, default=52102, help=f"UDP status port ({PORT}; default 52102)")
+    di.add_argument("--timeout", type=positive_float, default=3.0, metavar="SECONDS",
+                    help=f"how long to listen ({POSITIVE}; default 3)")
     di.set_defaults(func=run)
 
     li = ss.add_parser("listen", help="connect (discover when no --host), fire, print one JSON line per ping")
     li.add_argument("--host", default=None, help="sonar IP; default: the first sonar heard on --status-port")
-    li.add_argument("--port", type=int, default=52100)
-    li.add_argument("--status-port", type=int, default=52102)
-    li.add_argument("--count", type=int, default=None, metavar="N", help="exit 0 after N pings")
-    li.add_argument("--record", type=Path, default=None, metavar="FILE", help="record every message to an .oculus log (appends when FILE exists)")
-    li.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
-                    help="give up (exit 1) when the pings have not arrived by then (default: wait forever)")
+    li.add_argument("--port", type=port, default=52100, help=f"sonar TCP data port ({PORT}; default 52100)")
+    li.add_argument("--status-port", type=port_or_zero, default=52102,
+                    help=f"UDP status port for discovery ({PORT}; default 52102; 0 = none, with --host)")
+    li.add_argument("--count", type=positive_int, default=None, metavar="N",
+                    help=f"exit 0 after N pings ({POSITIVE_INT})")
+    li.add_argument("--record", type=output_file, default=None, metavar="FILE",
+                    help="record every message to an .oculus log (appends when FILE exists)")
+    li.add_argument("--timeout", type=positive_float, default=None, metavar="SECONDS",
+                    help=f"give up (exit 1) when the pings have not arrived by then ({POSITIVE}; "
+                         f"default: wait forever)")
     li.add_argument("--times", action="store_true",
                     help="add host_monotonic_ns, host_wall_ns (receive time) and ping_start_time (sonar clock)")
     li.set_defaults(func=run)
 
     se = ss.add_parser("serve", help="run the simulated sonar until interrupted")
-    se.add_argument("--host", default="127.0.0.1")
-    se.add_argument("--port", type=int, default=52100)
-    se.add_argument("--status-port", type=int, default=52102)
+    se.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
+    se.add_argument("--port", type=port_or_zero, default=52100, help=f"TCP data port ({PORT_OR_ZERO}; default 52100)")
+    se.add_argument("--status-port", type=port_or_zero, default=52102,
+                    help=f"UDP status broadcast port ({PORT_OR_ZERO}; default 52102)")
     src = se.add_mutually_exclusive_group(required=True)
     src.add_argument("--sim", action="store_true", help="render pings live from the simulated pool")
-    src.add_argument("--replay", type=Path, default=None, metavar="FILE", help="replay a raw capture or .oculus log")
-    se.add_argument("--preset", default="pool-calibration", choices=("pool-calibration", "pool-survey", "approach"))
-    se.add_argument("--seed", type=int, default=0)
-    se.add_argument("--duration", type=float, default=None, metavar="SECONDS",
-                    help="with --sim: trajectory length (looped), as `oaw vehicle sim --duration`")
-    se.add_argument("--drop-every", type=int, default=0, metavar="N", help="fault: drop the link every N pings")
-    se.add_argument("--garbage-every", type=int, default=0, metavar="N", help="fault: send garbage every N pings")
-    se.add_argument("--stall-every", type=int, default=0, metavar="N", help="fault: stall after every N pings")
-    se.add_argument("--stall-s", type=float, default=0.0, metavar="SECONDS")
-    se.add_argument("--latency", type=float, default=0.0, metavar="SECONDS", help="fault: delay before each ping")
+    src.add_argument("--replay", type=existing_file, default=None, metavar="FILE",
+                     help="replay a raw capture or .oculus log")
+    se.add_argument("--preset", default="pool-calibration", choices=("pool-calibration", "pool-survey", "approach"),
+                    help="with --sim: trajectory preset (default pool-calibration)")
+    se.add_argument("--seed", type=seed_int, default=0, help=f"with --sim: random seed ({SEED}; default 0)")
+    se.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
+                    help="with --sim: trajectory length (looped), as `oaw vehicle sim --duration` "
+                         "(limits as `oaw simulate --duration`)")
+    se.add_argument("--drop-every", type=non_negative_int, default=0, metavar="N",
+                    help=f"fault: drop the link every N pings ({NON_NEGATIVE_INT}; 0 = never)")
+    se.add_argument("--garbage-every", type=non_negative_int, default=0, metavar="N",
+                    help=f"fault: send garbage every N pings ({NON_NEGATIVE_INT}; 0 = never)")
+    se.add_argument("--stall-every", type=non_negative_int, default=0, metavar="N",
+                    help=f"fault: stall after every N pings ({NON_NEGATIVE_INT}; 0 = never)")
+    se.add_argument("--stall-s", type=non_negative_float, default=0.0, metavar="SECONDS",
+                    help=f"fault: length of each stall ({NON_NEGATIVE}; default 0)")
+    se.add_argument("--latency", type=non_negative_float, default=0.0, metavar="SECONDS",
+                    help=f"fault: delay before each ping ({NON_NEGATIVE}; default 0)")
     se.set_defaults(func=run)
 
 
@@ -64,9 +99,6 @@ def _discover(args: argparse.Namespace) -> int:
     from oaworkstation.errors import UsageError
     from oaworkstation.sensors.oculus.discovery import discover
 
-    _check_port("--status-port", args.status_port)
-    if not args.timeout > 0:
-        raise UsageError("--timeout must be positive")
     try:
         infos = discover(args.status_port, args.timeout)
     except OSError as exc:
@@ -89,30 +121,33 @@ def _print(obj: dict) -> None:
 
 
 def _info(args: argparse.Namespace) -> int:
+    import logging
+
     from oaworkstation.errors import UsageError
     from oaworkstation.sensors.oculus.codec import ping_summary
-    from oaworkstation.sensors.oculus.log import LogError, read_pings
+    from oaworkstation.sensors.oculus.log import LogError, ReadReport, read_pings
 
-    if not args.file.is_file():
-        raise UsageError(f"{args.file}: no such file")
-    n = 0
+    report = ReadReport(str(args.file))
+    reader_log = logging.getLogger("oaworkstation.sensors.oculus.log")
+    level = reader_log.level
+    reader_log.setLevel(logging.ERROR)  # its warnings are summed up below in one line
     try:
-        for rp in read_pings(args.file):
+        for rp in read_pings(args.file, report):
             _print(ping_summary(rp.ping))
-            n += 1
     except LogError as exc:
         raise UsageError(str(exc)) from None
-    if n == 0:
-        print(f"oaw sonar info: {args.file}: no pings found", file=sys.stderr)
-        return 1
+    except OSError as exc:
+        raise UsageError(f"{args.file}: cannot read ({exc.strerror or exc})") from None
+    finally:
+        reader_log.setLevel(level)
+    damage = report.damage()
+    if report.pings == 0:
+        why = damage or (f"{args.file}: empty file" if report.size == 0 else
+                         f"{args.file}: {report.messages} messages in {report.size} bytes, none a sonar ping")
+        raise UsageError(f"no sonar ping found: {why}")
+    if damage:
+        print(f"oaw sonar info: warning: {damage}", file=sys.stderr)
     return 0
-
-
-def _check_port(name: str, value: int, allow_zero: bool = False) -> None:
-    from oaworkstation.errors import UsageError
-
-    if not ((allow_zero and value == 0) or 1 <= value <= 65535):
-        raise UsageError(f"{name}: {value} is not a port number (1-65535)")
 
 
 def _sonar_settings(args: argparse.Namespace) -> dict:
@@ -134,10 +169,8 @@ def _listen(args: argparse.Namespace) -> int:
     from oaworkstation.sensors.oculus.log import LogError
     from oaworkstation.settings import SettingsError
 
-    _check_port("--port", args.port)
-    _check_port("--status-port", args.status_port, allow_zero=args.host is not None)
-    if args.count is not None and args.count < 1:
-        raise UsageError("--count must be at least 1")
+    if args.host is None and args.status_port == 0:
+        raise UsageError("--status-port 0 needs --host (without --host the sonar is found by listening on it)")
     settings = _sonar_settings(args)
     done = threading.Event()
     lock = threading.Lock()
@@ -167,7 +200,8 @@ def _listen(args: argparse.Namespace) -> int:
     except LogError as exc:
         raise UsageError(f"--record: {exc}") from None
     except OSError as exc:
-        raise UsageError(f"{exc} (give --host to skip discovery)") from None
+        hint = " (give --host to skip discovery)" if args.host is None else ""
+        raise UsageError(f"{exc}{hint}") from None
     print(f"oaw sonar listen: {'discovering on UDP ' + str(args.status_port) if args.host is None else args.host}"
           f", TCP port {args.port}", file=sys.stderr, flush=True)
     t0 = time.monotonic()
@@ -192,25 +226,21 @@ def _serve(args: argparse.Namespace) -> int:
     from oaworkstation.errors import UsageError
     from oaworkstation.sensors.oculus.simserver import Faults, SimulatedSonar
 
-    _check_port("--port", args.port, allow_zero=True)
-    _check_port("--status-port", args.status_port, allow_zero=True)
-    for name in ("drop_every", "garbage_every", "stall_every"):
-        if getattr(args, name) < 0:
-            raise UsageError(f"--{name.replace('_', '-')} must not be negative")
-    if args.stall_s < 0 or args.latency < 0:
-        raise UsageError("--stall-s and --latency must not be negative")
-    if args.duration is not None and not args.duration > 0:
-        raise UsageError("--duration must be positive")
     scenario = None
     if args.replay is not None:
-        if not args.replay.is_file():
-            raise UsageError(f"--replay {args.replay}: no such file")
         if args.duration is not None:
             raise UsageError("--duration applies to --sim only (a replay runs at the recording's pace)")
     else:
         from oaworkstation.sim.scenario import PoolScenario
+        from oaworkstation.workflows.simulate_session import MAX_DURATION_S
 
-        scenario = PoolScenario.from_preset(args.preset, seed=args.seed, duration_s=args.duration)
+        limit = MAX_DURATION_S[args.preset]
+        if args.duration is not None and args.duration > limit:
+            raise UsageError(f"--duration {args.duration:g}: the {args.preset} preset supports up to {limit:g} s")
+        try:
+            scenario = PoolScenario.from_preset(args.preset, seed=args.seed, duration_s=args.duration)
+        except (ValueError, RuntimeError) as exc:
+            raise UsageError(f"--preset {args.preset} --seed {args.seed}: {exc}") from None
     faults = Faults(args.drop_every, args.stall_every, args.stall_s, args.garbage_every, args.latency)
     sonar = SimulatedSonar(scenario, args.host, args.port, args.status_port, args.replay, faults=faults,
                            seed=args.seed)

@@ -15,12 +15,26 @@ import json
 import sys
 from pathlib import Path
 
+from oaworkstation.commands.arguments import (
+    POSITIVE,
+    add_command,
+    existing_file,
+    existing_folder,
+    number_in,
+    output_folder,
+    positive_float,
+)
+
+# A sonar-stereo pair further apart than this is not a pair: at the simulated 5 Hz stereo and
+# 15 Hz sonar the nearest ping is always within 34 ms, and the vehicle moves centimetres a second.
+MAX_TOLERANCE_S = 1.0
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("stereo", help="underwater stereo calibration and target marks",
-                       description="Stereo camera tools: calibrate in water from board images; "
-                                   "detect the opto-acoustic targets of a calibration session.")
-    ssub = p.add_subparsers(dest="stereo_command")
+    p = add_command(sub, "stereo", help="underwater stereo calibration and target marks",
+                    description="Stereo camera tools: calibrate in water from board images; "
+                                "detect the opto-acoustic targets of a calibration session.")
+    ssub = p.add_subparsers(dest="stereo_command", metavar="COMMAND")
     c = ssub.add_parser("calibrate", help="calibrate both cameras and the pair from board images",
                         description="Calibrate the ZED2 in water (paper 5.2) from left/right images of a "
                                     "chessboard or ChArUco board; writes DIR/stereo_calibration.json.")
@@ -29,25 +43,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--board", required=True, metavar="KIND:COLSxROWS",
                    help="chessboard:COLSxROWS (inner corners), charuco:COLSxROWS (squares), or "
                         "coded:PLATE (the coded-target plate; PLATE = world.json or CSV id,x_m,y_m[,z_m])")
-    c.add_argument("--square-size", type=float, metavar="S",
-                   help="square side in metres (chessboard and ChArUco)")
-    c.add_argument("--marker-size", type=float, default=None, metavar="M",
-                   help="ChArUco marker side in metres (default 0.7 x square)")
+    c.add_argument("--square-size", type=positive_float, metavar="S",
+                   help=f"square side in metres, chessboard and ChArUco ({POSITIVE})")
+    c.add_argument("--marker-size", type=positive_float, default=None, metavar="M",
+                   help=f"ChArUco marker side in metres ({POSITIVE}, smaller than the square; default 0.7 x square)")
     c.add_argument("--dictionary", default=None, help="ChArUco ArUco dictionary (default DICT_5X5_100)")
     c.add_argument("--legacy-pattern", action="store_true", help="ChArUco board made before OpenCV 4.6")
-    c.add_argument("--initial", type=Path, default=None, metavar="FILE",
+    c.add_argument("--initial", type=existing_file, default=None, metavar="FILE",
                    help="starting values: the factory SN<serial>.conf or a calibration JSON")
-    c.add_argument("--max-frames", type=int, default=40, metavar="N", help="well-spread views to use (default 40)")
+    c.add_argument("--max-frames", type=number_in(3, kind=int), default=40, metavar="N",
+                   help="well-spread views to use (an integer >= 3; default 40)")
     c.add_argument("--fix-k3", action="store_true", help="keep the k3 distortion term at its start value")
-    c.add_argument("--out", type=Path, required=True, metavar="DIR",
+    c.add_argument("--out", type=output_folder, required=True, metavar="DIR",
                    help="output folder for stereo_calibration.json")
     c.set_defaults(func=run_calibrate)
     m = ssub.add_parser("marks", help="detect the opto-acoustic targets of a session automatically",
                         description="Synchronise sonar and stereo at still stations, detect the cylinders in "
                                     "both sensors with proposed ids, and write SESSION/marks.json.")
-    m.add_argument("session", type=Path, metavar="SESSION")
-    m.add_argument("--tolerance", type=float, default=0.050, metavar="SECONDS",
-                   help="max sonar-stereo stamp difference of a pair (default 0.05)")
+    m.add_argument("session", type=existing_folder, metavar="SESSION",
+                   help="a recorded or simulated session (sonar and stereo)")
+    m.add_argument("--tolerance", type=number_in(0.0, MAX_TOLERANCE_S, low_open=True, unit="s"), default=0.050,
+                   metavar="SECONDS", help=f"max sonar-stereo stamp difference of a pair (a finite number in "
+                                           f"(0, {MAX_TOLERANCE_S:g}] s; default 0.05)")
     m.add_argument("--all-frames", action="store_true", help="also use pairs where the vehicle moves")
     m.add_argument("--force", action="store_true", help="replace an existing marks.json")
     m.set_defaults(func=run_marks)
@@ -71,28 +88,30 @@ def _images(pattern: str, which: str) -> list[str]:
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
-    import cv2
-
     from oaworkstation.errors import UsageError
-    from oaworkstation.geometry.stereo import CalibrationError
+    from oaworkstation.geometry.stereo import CalibrationError, StereoCalibration
     from oaworkstation.sensors.zed.calibration import load_calibration
-    from oaworkstation.geometry.stereo import StereoCalibration
-    from oaworkstation.vision.stereo_calibration import BoardSpec, CalibrationInputError, calibrate_stereo, detect_views
+    from oaworkstation.vision.stereo_calibration import (
+        BoardSpec,
+        CalibrationInputError,
+        calibrate_stereo,
+        detect_views,
+        read_gray_image,
+    )
 
     try:
         board = BoardSpec.parse(args.board, args.square_size, args.marker_size, args.dictionary,
                                 args.legacy_pattern)
     except CalibrationInputError as exc:
         raise UsageError(str(exc)) from None
-    if args.max_frames < 3:
-        raise UsageError("--max-frames must be at least 3")
     left, right = _images(args.left, "left"), _images(args.right, "right")
     if len(left) != len(right):
         raise UsageError(f"--left matches {len(left)} images but --right matches {len(right)}; "
                          f"they are paired in sorted order and must match one to one")
-    first = cv2.imread(left[0], cv2.IMREAD_GRAYSCALE)
-    if first is None:
-        raise UsageError(f"{left[0]}: cannot be read as an image")
+    try:
+        first = read_gray_image(left[0])
+    except CalibrationInputError as exc:
+        raise UsageError(str(exc)) from None
     image_size = (first.shape[1], first.shape[0])
     initial = None
     if args.initial is not None:

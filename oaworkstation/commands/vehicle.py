@@ -11,27 +11,48 @@ import time
 import warnings
 from pathlib import Path
 
+from oaworkstation.commands.arguments import (
+    NON_NEGATIVE,
+    POSITIVE,
+    POSITIVE_INT,
+    SEED,
+    add_command,
+    non_negative_float,
+    number_in,
+    positive_float,
+    positive_int,
+    probability,
+    seed_int,
+)
+
 DEFAULT_CONNECTION = "udpin:0.0.0.0:14550"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("vehicle", help="BlueROV2/ArduSub over MAVLink: simulated vehicle, telemetry, parameters",
-                       description="Talk MAVLink to a BlueROV2 (ArduSub) or run its simulated twin.")
-    vsub = p.add_subparsers(dest="vehicle_command", required=True)
+    p = add_command(sub, "vehicle", help="BlueROV2/ArduSub over MAVLink: simulated vehicle, telemetry, parameters",
+                    description="Talk MAVLink to a BlueROV2 (ArduSub) or run its simulated twin.")
+    vsub = p.add_subparsers(dest="vehicle_command", required=True, metavar="COMMAND")
 
     s = vsub.add_parser("sim", help="run the simulated ArduSub (real MAVLink over UDP)",
                         description="Stream a simulated ArduSub's MAVLink, following the simulated pool "
                                     "trajectory, and answer parameter and message-rate requests.")
     s.add_argument("--out", default="udpout:127.0.0.1:14550",
                    help="udpout:HOST:PORT (send to a ground station, default) or udpin:HOST:PORT (listen)")
-    s.add_argument("--preset", default="pool-calibration", choices=("pool-calibration", "pool-survey", "approach"))
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--duration", type=float, default=None, metavar="SECONDS", help="trajectory length (looped)")
-    s.add_argument("--run-for", type=float, default=None, metavar="SECONDS", help="stop after SECONDS")
-    s.add_argument("--loss", type=float, default=0.0, help="fault knob: probability a packet is not sent")
-    s.add_argument("--corrupt", type=float, default=0.0, help="fault knob: probability a packet is corrupted")
-    s.add_argument("--latency", type=float, default=0.0, metavar="SECONDS", help="fault knob: packet delay")
-    s.add_argument("--system-id", type=int, default=1)
+    s.add_argument("--preset", default="pool-calibration", choices=("pool-calibration", "pool-survey", "approach"),
+                   help="trajectory preset (default pool-calibration)")
+    s.add_argument("--seed", type=seed_int, default=0, help=f"random seed ({SEED}; default 0)")
+    s.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
+                   help=f"trajectory length, looped ({POSITIVE}; limits as `oaw simulate --duration`)")
+    s.add_argument("--run-for", type=positive_float, default=None, metavar="SECONDS",
+                   help=f"stop after SECONDS ({POSITIVE}; default: until interrupted)")
+    s.add_argument("--loss", type=probability, default=0.0, metavar="P",
+                   help="fault knob: probability a packet is not sent (0-1; default 0)")
+    s.add_argument("--corrupt", type=probability, default=0.0, metavar="P",
+                   help="fault knob: probability a packet is corrupted (0-1; default 0)")
+    s.add_argument("--latency", type=non_negative_float, default=0.0, metavar="SECONDS",
+                   help=f"fault knob: packet delay ({NON_NEGATIVE}; default 0)")
+    s.add_argument("--system-id", type=number_in(1, 254, kind=int), default=1,
+                   help="MAVLink system id of the vehicle (1-254; default 1)")
     s.set_defaults(func=run_sim)
 
     li = vsub.add_parser("listen", help="print the vehicle state as JSON lines, one per ATTITUDE",
@@ -41,18 +62,24 @@ def register(sub: argparse._SubParsersAction) -> None:
                                      "On a live link the lines start at the vehicle's first HEARTBEAT.")
     li.add_argument("--connect", default=DEFAULT_CONNECTION, metavar="CONNECTION",
                     help=f"pymavlink connection string or a .tlog file (default {DEFAULT_CONNECTION})")
-    li.add_argument("--count", type=int, default=None, metavar="N", help="exit 0 after N lines")
-    li.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
-                    help="live links: exit 1 if no line came for SECONDS")
+    li.add_argument("--count", type=positive_int, default=None, metavar="N",
+                    help=f"exit 0 after N lines ({POSITIVE_INT})")
+    li.add_argument("--timeout", type=positive_float, default=None, metavar="SECONDS",
+                    help=f"live links: exit 1 if no line came for SECONDS ({POSITIVE}; default: wait forever)")
     li.set_defaults(func=run_listen)
 
     pa = vsub.add_parser("params", help="read all parameters, or get/set some, as JSON",
                          description="Without --get/--set: download every parameter and print them as one "
                                      "JSON object. --set NAME=VALUE writes (with confirmation).")
-    pa.add_argument("--connect", default=DEFAULT_CONNECTION, metavar="CONNECTION")
-    pa.add_argument("--get", action="append", default=[], metavar="NAME")
-    pa.add_argument("--set", dest="set_", action="append", default=[], metavar="NAME=VALUE")
-    pa.add_argument("--timeout", type=float, default=30.0, metavar="SECONDS")
+    pa.add_argument("--connect", default=DEFAULT_CONNECTION, metavar="CONNECTION",
+                    help=f"pymavlink connection string or a .tlog file (its recorded parameters; "
+                         f"default {DEFAULT_CONNECTION})")
+    pa.add_argument("--get", action="append", default=[], metavar="NAME",
+                    help="read one parameter (repeat for several)")
+    pa.add_argument("--set", dest="set_", action="append", default=[], metavar="NAME=VALUE",
+                    help="write one parameter and wait for the vehicle's confirmation (repeat for several)")
+    pa.add_argument("--timeout", type=positive_float, default=30.0, metavar="SECONDS",
+                    help=f"give up after SECONDS ({POSITIVE}; default 30; at most 5 per --get/--set)")
     pa.set_defaults(func=run_params)
 
 
@@ -61,6 +88,8 @@ def _check_connection(conn: str) -> None:
     from oaworkstation.sensors.mavlink.link import is_tlog_connection
 
     if is_tlog_connection(conn):
+        if Path(conn).is_dir():
+            raise UsageError(f"--connect {conn}: is a folder, not a tlog file")
         if not Path(conn).is_file():
             raise UsageError(f"--connect {conn}: no such tlog file")
         return
@@ -73,18 +102,15 @@ def run_sim(args: argparse.Namespace) -> int:
     from oaworkstation.errors import UsageError
     from oaworkstation.sensors.mavlink.sim_vehicle import SimulatedArduSub
     from oaworkstation.sim.scenario import PoolScenario
+    from oaworkstation.workflows.simulate_session import MAX_DURATION_S
 
-    for name in ("loss", "corrupt"):
-        v = getattr(args, name)
-        if not 0.0 <= v <= 1.0:
-            raise UsageError(f"--{name} must be between 0 and 1, got {v}")
-    if args.latency < 0:
-        raise UsageError("--latency must not be negative")
-    if args.duration is not None and not args.duration > 0:
-        raise UsageError("--duration must be positive")
-    if not 1 <= args.system_id <= 254:
-        raise UsageError("--system-id must be 1..254")
-    scenario = PoolScenario.from_preset(args.preset, seed=args.seed, duration_s=args.duration)
+    limit = MAX_DURATION_S[args.preset]
+    if args.duration is not None and args.duration > limit:
+        raise UsageError(f"--duration {args.duration:g}: the {args.preset} preset supports up to {limit:g} s")
+    try:
+        scenario = PoolScenario.from_preset(args.preset, seed=args.seed, duration_s=args.duration)
+    except (ValueError, RuntimeError) as exc:
+        raise UsageError(f"--preset {args.preset} --seed {args.seed}: {exc}") from None
     try:
         sim = SimulatedArduSub(scenario, out=args.out, system_id=args.system_id, loss=args.loss,
                                corrupt=args.corrupt, latency_s=args.latency, seed=args.seed)
@@ -116,8 +142,6 @@ def run_listen(args: argparse.Namespace) -> int:
     from oaworkstation.sensors.mavlink.link import LinkError, VehicleLink, is_tlog_connection
     from oaworkstation.sensors.mavlink.tlog import TlogError, TlogReader, TlogTruncatedWarning, replay_states
 
-    if args.count is not None and args.count < 1:
-        raise UsageError("--count must be at least 1")
     _check_connection(args.connect)
     if is_tlog_connection(args.connect):
         reader = TlogReader(args.connect)
@@ -133,6 +157,10 @@ def run_listen(args: argparse.Namespace) -> int:
         except TlogError as exc:
             raise UsageError(str(exc)) from None
         st = reader.stats
+        if n == 0:
+            cut = f"; {reader.truncation_message()}" if st.truncated else ""
+            raise UsageError(f"--connect {args.connect}: no vehicle ATTITUDE in {st.records} records "
+                             f"({st.messages} messages, {st.bad_packets} bad packets, {st.size} bytes){cut}")
         if st.truncated:
             print(f"vehicle listen: {reader.truncation_message()}", file=sys.stderr)
         if st.bad_packets or st.skipped_bytes:

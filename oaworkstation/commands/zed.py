@@ -6,32 +6,52 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
+from oaworkstation.commands.arguments import (
+    add_command,
+    existing_file,
+    existing_folder,
+    interrupts_raise,
+    number_in,
+    output_folder,
+    require_empty_folder,
+    staged_output,
+)
 from oaworkstation.specs import RESOLUTION_NAMES
+
+MAX_RECORD_SECONDS = 86400.0  # one recording of at most a day: longer asks are typos (ms for s)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("zed", help="ZED2 stereo camera: calibration files, stereo sessions, capture",
-                       description="ZED2 stereo camera tools.")
+    p = add_command(sub, "zed", help="ZED2 stereo camera: calibration files, stereo sessions, capture",
+                    description="ZED2 stereo camera tools.")
     zsub = p.add_subparsers(dest="zed_command", metavar="COMMAND")
     info = zsub.add_parser("info", help="print a calibration file (SN<serial>.conf or our JSON) as JSON")
-    info.add_argument("file", type=Path, metavar="FILE")
+    info.add_argument("file", type=existing_file, metavar="FILE",
+                      help="the ZED factory SN<serial>.conf or a calibration JSON")
     info.add_argument("--resolution", choices=RESOLUTION_NAMES, default=None,
                       help="mode to print (default: the JSON file's own; VGA for a .conf)")
     frames = zsub.add_parser("frames", help="list the stereo frames of a session (JSON lines)")
-    frames.add_argument("session", type=Path, metavar="SESSION")
+    frames.add_argument("session", type=existing_folder, metavar="SESSION", help="a recorded or simulated session")
     frames.add_argument("--check", action="store_true", help="decode every frame; report unusable ones")
     rebuild = zsub.add_parser("rebuild-index", help="recreate stereo/index.csv from the image files")
-    rebuild.add_argument("session", type=Path, metavar="SESSION")
-    rec = zsub.add_parser("record", help="record a camera into a session folder for a while")
-    rec.add_argument("out_dir", type=Path, metavar="OUT_DIR")
-    rec.add_argument("--backend", default="sim", choices=("sim", "uvc", "zed", "playback"))
+    rebuild.add_argument("session", type=existing_folder, metavar="SESSION",
+                         help="session whose stereo/left and stereo/right images are indexed anew")
+    rec = zsub.add_parser("record", help="record a camera into a session folder for a while",
+                          description="Record a camera into a new session. The session is written beside "
+                                      "OUT_DIR and moved in when the recording ends; Ctrl-C or SIGTERM ends "
+                                      "it early, and the shortened session is marked so (interrupted: true).")
+    rec.add_argument("out_dir", type=output_folder, metavar="OUT_DIR", help="session folder to create (absent or empty)")
+    rec.add_argument("--backend", default="sim", choices=("sim", "uvc", "zed", "playback"),
+                     help="camera: the simulated ZED2, a UVC webcam, the ZED SDK, or a recorded session")
     rec.add_argument("--source", default="0", help="uvc: device index or video file; playback: session")
-    rec.add_argument("--resolution", choices=RESOLUTION_NAMES, default="VGA")
-    rec.add_argument("--fps", type=float, default=15)
-    rec.add_argument("--seconds", type=float, default=5.0)
-    rec.add_argument("--quality", type=int, default=90)
+    rec.add_argument("--resolution", choices=RESOLUTION_NAMES, default="VGA", help="ZED2 mode (default VGA)")
+    rec.add_argument("--fps", type=number_in(0.0, 100.0, low_open=True, unit="Hz"), default=15.0, metavar="HZ",
+                     help="frame rate asked of the camera (a finite number in (0, 100] Hz; default 15)")
+    rec.add_argument("--seconds", type=number_in(0.0, MAX_RECORD_SECONDS, low_open=True, unit="s"), default=5.0,
+                     help=f"recording length (a finite number in (0, {MAX_RECORD_SECONDS:g}] s; default 5)")
+    rec.add_argument("--quality", type=number_in(1, 100, kind=int), default=90,
+                     help="JPEG quality (an integer in [1, 100]; default 90)")
     p.set_defaults(func=run)
 
 
@@ -63,8 +83,8 @@ def _info(args, UsageError) -> int:
 
 
 def _frames(args, UsageError) -> int:
-    from oaworkstation.sensors.zed.exif import MetadataError
     from oaworkstation.recording.stereo_session import StereoSessionReader
+    from oaworkstation.sensors.zed.exif import MetadataError
 
     try:
         reader = StereoSessionReader(args.session)
@@ -89,8 +109,8 @@ def _frames(args, UsageError) -> int:
 
 
 def _rebuild(args, UsageError) -> int:
-    from oaworkstation.sensors.zed.exif import MetadataError
     from oaworkstation.recording.stereo_session import rebuild_index
+    from oaworkstation.sensors.zed.exif import MetadataError
 
     try:
         n, problems = rebuild_index(args.session)
@@ -103,14 +123,13 @@ def _rebuild(args, UsageError) -> int:
 
 
 def _record(args, UsageError) -> int:
+    from oaworkstation.live.cameras import open_camera
     from oaworkstation.recording.session import SessionError, SessionWriter
     from oaworkstation.recording.stereo_session import StereoSessionWriter
-    from oaworkstation.live.cameras import open_camera
     from oaworkstation.sensors.zed.capture import CaptureThread
     from oaworkstation.sensors.zed.types import CameraError
 
-    if not args.seconds > 0:
-        raise UsageError("--seconds must be positive")
+    require_empty_folder(args.out_dir, "OUT_DIR")
     opts: dict = {}
     if args.backend == "playback":
         opts = {"session": args.source}
@@ -120,26 +139,39 @@ def _record(args, UsageError) -> int:
             opts["source"] = int(args.source) if args.source.isdigit() else args.source
     try:
         camera = open_camera(args.backend, **opts)
-        session = SessionWriter(args.out_dir, source=f"zed-{args.backend}")
-    except (CameraError, SessionError, ValueError) as exc:
-        raise UsageError(str(exc)) from None
-    writer = StereoSessionWriter(args.out_dir, jpeg_quality=args.quality, camera=camera.camera_metadata())
-    cal = camera.calibration()
-    if cal is not None:
-        cal.save(writer.dir / "calibration.json")
-    capture = CaptureThread(camera, writer.write)
-    try:
-        capture.start()
-    except CameraError as exc:
-        raise UsageError(str(exc)) from None
-    end = time.monotonic() + args.seconds
-    while time.monotonic() < end and capture.running:
-        time.sleep(0.05)
-    capture.stop()
-    stats = writer.close()
-    session.add_sensor("stereo", "stereo", writer.files(), rate_hz=camera.fps, resolution=camera.resolution,
-                       frames=stats["written"], dropped=stats["dropped"])
-    session.finish()
-    print(json.dumps({"session": str(args.out_dir), "capture": capture.counters(),
+    except (CameraError, ValueError, OSError) as exc:
+        raise UsageError(f"--backend {args.backend}: {exc}") from None
+    interrupted = None
+    with interrupts_raise(), staged_output(args.out_dir, flag="OUT_DIR", force_flag=None) as stage:
+        try:
+            session = SessionWriter(stage, source=f"zed-{args.backend}")
+        except SessionError as exc:
+            raise UsageError(str(exc)) from None
+        writer = StereoSessionWriter(stage, jpeg_quality=args.quality, camera=camera.camera_metadata())
+        cal = camera.calibration()
+        if cal is not None:
+            cal.save(writer.dir / "calibration.json")
+        capture = CaptureThread(camera, writer.write)
+        try:
+            capture.start()
+        except CameraError as exc:
+            writer.close()
+            raise UsageError(str(exc)) from None
+        end = time.monotonic() + args.seconds
+        try:
+            while time.monotonic() < end and capture.running:
+                time.sleep(0.05)
+        except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: keep what was recorded, say it is short
+            interrupted = getattr(exc, "signum", None) or 2
+        finally:
+            capture.stop()
+            stats = writer.close()
+        # a second interrupt from here on leaves nothing (staged_output removes the stage)
+        session.add_sensor("stereo", "stereo", writer.files(), rate_hz=camera.fps, resolution=camera.resolution,
+                           frames=stats["written"], dropped=stats["dropped"])
+        if interrupted:
+            session.update(interrupted=True, requested_seconds=args.seconds)
+        session.finish()
+    print(json.dumps({"session": str(args.out_dir), "capture": capture.counters(), "interrupted": bool(interrupted),
                       "written": stats["written"], "dropped": stats["dropped"], "max_queued": stats["max_queued"]}))
     return 0

@@ -31,6 +31,13 @@ class CalibrationError(ValueError):
     """A calibration file that cannot be used; the message names the file and the key."""
 
 
+# A stereo pair's baseline is physically between a few millimetres and a couple of metres
+# (ZED2 120 mm, ZED Mini 63 mm, KITTI's rig 0.54 m); outside that a file is damaged or in
+# the wrong unit (metres given as millimetres), and depth from it would be nonsense.
+MIN_BASELINE_M = 0.005
+MAX_BASELINE_M = 2.0
+
+
 @dataclass(frozen=True)
 class RectificationMaps:
     """Everything ``cv2.stereoRectify`` + ``initUndistortRectifyMap`` give for one image size."""
@@ -81,6 +88,10 @@ class StereoCalibration:
             raise CalibrationError(f"translation_m must be 3 finite numbers, got {t.tolist()}")
         if self.left.size != self.right.size:
             raise CalibrationError(f"left {self.left.size} and right {self.right.size} image sizes differ")
+        baseline = float(np.linalg.norm(t))
+        if not MIN_BASELINE_M <= baseline <= MAX_BASELINE_M:
+            raise CalibrationError(f"translation_m {t.tolist()}: baseline {baseline:g} m is not a stereo baseline "
+                                   f"({MIN_BASELINE_M:g}-{MAX_BASELINE_M:g} m)")
         self.rotation, self.translation_m = r, t
         if self.resolution is None:
             self.resolution = resolution_from_size(*self.left.size)
@@ -227,6 +238,14 @@ class StereoCalibration:
                 if key not in d:
                     raise CalibrationError(f"{source}: missing key {eye}.{key}")
             dist = d.get("distortion", [0.0] * 5)
+            for key in ("fx", "fy"):
+                try:
+                    focal = float(d[key])
+                except (TypeError, ValueError):
+                    continue  # reported below with the other fields
+                if not focal > 0:
+                    raise CalibrationError(f"{source}: {eye}.{key} = {focal:g}: a focal length must be positive "
+                                           f"(pixels)")
             try:
                 vals = [float(d[k]) for k in ("fx", "fy", "cx", "cy")]
                 dist = [float(v) for v in dist]

@@ -109,20 +109,23 @@ def still_from_imu(times_s: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s2: np.n
     return still
 
 
-def image_motion(frames_gray: list[np.ndarray], size: tuple[int, int] = (84, 47)) -> np.ndarray:
+def image_motion(frames_gray: list[np.ndarray | None], size: tuple[int, int] = (84, 47)) -> np.ndarray:
     """Mean absolute change between consecutive frames after blurring and downscaling.
 
     Downscaling by area averages out sensor noise, so a still vehicle gives ~0
     and a moving one gives several grey levels. Element k compares frame k with
-    frame k-1 (element 0 repeats element 1).
+    frame k-1 (element 0 repeats element 1). A frame that could not be decoded
+    (None, e.g. a truncated JPEG) gives +inf for both comparisons it is in: its
+    motion is unknown, so it is never taken as still.
     """
     import cv2
 
-    small = [cv2.resize(f if f.ndim == 2 else cv2.cvtColor(f, cv2.COLOR_BGR2GRAY), size,
-                        interpolation=cv2.INTER_AREA).astype(np.float32) for f in frames_gray]
+    small = [None if f is None else cv2.resize(f if f.ndim == 2 else cv2.cvtColor(f, cv2.COLOR_BGR2GRAY), size,
+                                               interpolation=cv2.INTER_AREA).astype(np.float32)
+             for f in frames_gray]
     if len(small) < 2:
         return np.zeros(len(small))
-    d = np.array([np.mean(np.abs(b - a)) for a, b in zip(small[:-1], small[1:])])
+    d = np.array([np.inf if a is None or b is None else np.mean(np.abs(b - a)) for a, b in zip(small[:-1], small[1:])])
     return np.r_[d[:1], d]
 
 

@@ -163,8 +163,11 @@ def _stillness(session, stereo, stereo_times_s: np.ndarray, thresholds: Stillnes
 
         frames = []
         for i in range(len(stereo)):
-            data = stereo.entries[i].left.read_bytes()
-            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_4)
+            path = stereo.entries[i].left
+            data = path.read_bytes()
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_4) if data else None
+            if img is None:  # image_motion counts an undecodable frame as moving: never a station
+                log.warning("%s: cannot be decoded (%d bytes); counted as a moving frame", path, len(data))
             frames.append(img)
         motion = image_motion(frames)
         st_img = still_from_image_motion(stereo_times_s, motion, thresholds)

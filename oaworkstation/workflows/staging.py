@@ -72,7 +72,8 @@ def interrupts_raise() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def staged_output(out: str | Path, *, replace: bool = False, flag: str = "OUT_DIR") -> Iterator[Path]:
+def staged_output(out: str | Path, *, replace: bool = False, flag: str = "OUT_DIR",
+                  force_flag: str | None = "--force") -> Iterator[Path]:
     """Yield a hidden staging folder beside ``out``; on success it becomes ``out``.
 
     On any exception (UsageError, an interrupt, a bug) the staging folder is
@@ -84,7 +85,8 @@ def staged_output(out: str | Path, *, replace: bool = False, flag: str = "OUT_DI
     if out.exists() and not out.is_dir():
         raise UsageError(f"{flag} {out}: exists and is a file, not a folder")
     if out.is_dir() and any(out.iterdir()) and not replace:
-        raise UsageError(f"{flag} {out}: not empty (use --force to replace it)")
+        hint = f"use {force_flag} to replace it" if force_flag else "choose a new or empty folder"
+        raise UsageError(f"{flag} {out}: not empty ({hint})")
     try:
         writable_anchor(out.parent)
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -71,6 +71,23 @@ def _param_name(param_id: Any) -> str:
     return str(param_id).rstrip("\x00")
 
 
+def _quiet_pymavlink(mavutil: Any) -> None:
+    """Send pymavlink's print() calls ("Connection refused sleeping", reconnect notes) to logging.
+
+    mavutil prints from its connection and receive code straight to stdout, where
+    `oaw vehicle listen` writes its JSON lines. Shadowing the module's ``print``
+    builtin is thread-safe (unlike swapping sys.stdout) and reaches every call site.
+    """
+    if getattr(mavutil, "print", None) is not _pymavlink_print:
+        mavutil.print = _pymavlink_print
+
+
+def _pymavlink_print(*values: Any, **_kwargs: Any) -> None:
+    import logging
+
+    logging.getLogger("pymavlink").info(" ".join(str(v) for v in values))
+
+
 def is_tlog_connection(connection: str | os.PathLike) -> bool:
     """A recorded .tlog file (replayed) rather than a live connection string."""
     return str(connection).lower().endswith(".tlog")
@@ -169,6 +186,7 @@ class VehicleLink:
         else:
             from pymavlink import mavutil
 
+            _quiet_pymavlink(mavutil)
             try:
                 self._conn = mavutil.mavlink_connection(
                     self.connection, source_system=GCS_SYSTEM_ID, source_component=GCS_COMPONENT_ID,

@@ -112,6 +112,8 @@ class TlogReader:
         data = self._read()
         st = self.stats
         n = st.size = len(data)
+        if n == 0:
+            raise TlogError(f"{self.path}: empty file (0 bytes), no tlog record in it")
         pos = 0
         last_us: int | None = None
         while pos < n:

@@ -48,12 +48,51 @@ RT_OCULUS_SONAR = 10
 RT_VIEW_INFO = 500
 MAX_RECORD = codec.MAX_PAYLOAD + 1024
 
-__all__ = ["LogError", "LogHeader", "LogRecord", "OculusLogWriter", "ReceivedPing", "is_oculus_log",
+__all__ = ["LogError", "LogHeader", "LogRecord", "OculusLogWriter", "ReadReport", "ReceivedPing", "is_oculus_log",
            "read_log_header", "iter_records", "read_messages", "read_pings"]
 
 
 class LogError(ValueError):
     """A sonar log that cannot be read; the message names the file and the byte offset."""
+
+
+@dataclass
+class ReadReport:
+    """What one read of a log or raw stream found, so a command can say it (counts and offsets).
+
+    Filled in as the reader goes; complete once the iterator is exhausted.
+    """
+
+    path: str
+    size: int = 0
+    messages: int = 0          # whole network messages read
+    pings: int = 0             # valid SimplePingResults among them
+    skipped: int = 0           # damaged records or messages skipped
+    garbage_bytes: int = 0     # bytes that were not part of any message or record
+    first_damage_at: int | None = None  # byte offset of the first damage
+    stopped_at: int | None = None       # byte offset where a torn tail begins (file cut short)
+    torn_bytes: int = 0                 # bytes of that unfinished record or message
+
+    def _damage(self, offset: int | None) -> None:
+        if offset is not None and self.first_damage_at is None:
+            self.first_damage_at = offset
+
+    def damage(self) -> str | None:
+        """One sentence on truncation and damage, or None when the file was whole."""
+        parts = []
+        if self.stopped_at is not None:
+            parts.append(f"cut short: the last {self.torn_bytes} bytes (from byte {self.stopped_at}) are an "
+                         f"unfinished message")
+        if self.skipped:
+            parts.append(f"{self.skipped} damaged records skipped")
+        if self.garbage_bytes:
+            parts.append(f"{self.garbage_bytes} bytes that are no message skipped")
+        if not parts:
+            return None
+        where = f" (first damage at byte {self.first_damage_at})" if self.first_damage_at is not None and (
+            self.skipped or self.garbage_bytes) else ""
+        return (f"{self.path}: {'; '.join(parts)}{where}; read {self.messages} messages, {self.pings} pings "
+                f"of {self.size} bytes")
 
 
 @dataclass(frozen=True)
@@ -102,10 +141,12 @@ def read_log_header(path: str | Path) -> LogHeader:
         return _read_header(fh, path)
 
 
-def iter_records(path: str | Path) -> Iterator[LogRecord]:
+def iter_records(path: str | Path, report: ReadReport | None = None) -> Iterator[LogRecord]:
     """Every whole record of an .oculus log, in file order (payloads decompressed)."""
     path = Path(path)
+    report = report if report is not None else ReadReport(str(path))
     with open(path, "rb") as fh:
+        report.size = os.fstat(fh.fileno()).st_size
         _read_header(fh, path)
         while True:
             pos = fh.tell()
@@ -114,14 +155,20 @@ def iter_records(path: str | Path) -> Iterator[LogRecord]:
                 return
             if len(item) < LOG_ITEM.size:
                 log.warning("%s: torn LogItem at byte %d (recording interrupted); stopping there", path, pos)
+                report.stopped_at, report.torn_bytes = pos, len(item)
                 return
             magic, size_header, rtype, version, t, compression, orig, psize = LOG_ITEM.unpack(item)
             if magic != ITEM_MAGIC or not LOG_ITEM.size <= size_header <= 4096 or psize > MAX_RECORD:
                 nxt = _resync(fh, pos + 1)
+                report._damage(pos)
                 if nxt is None:
                     log.warning("%s: corrupt LogItem at byte %d and no later record; stopping", path, pos)
+                    report.skipped += 1
+                    report.garbage_bytes += report.size - pos
                     return
                 log.warning("%s: corrupt LogItem at byte %d; resynchronised at byte %d", path, pos, nxt)
+                report.skipped += 1
+                report.garbage_bytes += nxt - pos
                 fh.seek(nxt)
                 continue
             if size_header > LOG_ITEM.size:
@@ -129,15 +176,20 @@ def iter_records(path: str | Path) -> Iterator[LogRecord]:
             payload = fh.read(psize)
             if len(payload) < psize:
                 log.warning("%s: torn record at byte %d (recording interrupted); stopping there", path, pos)
+                report.stopped_at, report.torn_bytes = pos, report.size - pos
                 return
             if compression == 1:
                 try:
                     payload = zlib.decompress(payload[4:])  # qCompress: u32 big-endian size + zlib
                 except zlib.error as exc:
                     log.warning("%s: record at byte %d: bad qCompress payload (%s); skipped", path, pos, exc)
+                    report.skipped += 1
+                    report._damage(pos)
                     continue
             elif compression != 0:
                 log.warning("%s: record at byte %d: unknown compression %d; skipped", path, pos, compression)
+                report.skipped += 1
+                report._damage(pos)
                 continue
             yield LogRecord(rtype, version, t, payload, pos)
 
@@ -175,19 +227,26 @@ def _whole_records_end(path: Path, size_header: int) -> int:
             fh.seek(end)
 
 
-def read_messages(path: str | Path) -> Iterator[tuple[bytes, Stamp]]:
-    """(message bytes, receive stamp) for every network message in a log or raw stream."""
+def read_messages(path: str | Path, report: ReadReport | None = None) -> Iterator[tuple[bytes, Stamp]]:
+    """(message bytes, receive stamp) for every network message in a log or raw stream.
+
+    ``report`` (optional) is filled with the counts and where a damaged or cut file stopped.
+    """
     path = Path(path)
+    report = report if report is not None else ReadReport(str(path))
+    if path.is_dir():
+        raise LogError(f"{path}: is a folder, not a sonar log")
     if not path.is_file():
         raise LogError(f"{path}: no such sonar log")
     if is_oculus_log(path):
         hdr = read_log_header(path)
         wall0_ns = int(round(hdr.wall_time_s * 1e9))
-        for rec in iter_records(path):
+        for rec in iter_records(path, report):
             if rec.type != RT_OCULUS_SONAR:
                 continue
             wall_ns = int(round(rec.wall_time_s * 1e9))
             mono_ns = hdr.monotonic_ns + (wall_ns - wall0_ns) if hdr.monotonic_ns else 0
+            report.messages += 1
             yield rec.payload, Stamp(mono_ns, wall_ns)
     else:
         parser = StreamParser()
@@ -197,19 +256,32 @@ def read_messages(path: str | Path) -> Iterator[tuple[bytes, Stamp]]:
                 chunk = fh.read(1 << 20)
                 if not chunk:
                     break
+                report.size += len(chunk)
                 for m in parser.feed(chunk):
+                    report.messages += 1
                     yield m.data, zero
+        report.skipped += parser.stats.malformed
+        report.garbage_bytes += parser.stats.garbage_bytes
         if parser.stats.malformed or parser.stats.garbage_bytes:
             log.warning("%s: %d malformed headers, %d garbage bytes skipped", path, parser.stats.malformed,
                         parser.stats.garbage_bytes)
+        if parser.pending_bytes:
+            report.stopped_at, report.torn_bytes = report.size - parser.pending_bytes, parser.pending_bytes
+            log.warning("%s: cut short: the last %d bytes (from byte %d) are an unfinished message", path,
+                        report.torn_bytes, report.stopped_at)
 
 
-def read_pings(path: str | Path) -> Iterator[ReceivedPing]:
-    """Every valid SimplePingResult of an .oculus log or a raw stream, in order, with its stamp."""
+def read_pings(path: str | Path, report: ReadReport | None = None) -> Iterator[ReceivedPing]:
+    """Every valid SimplePingResult of an .oculus log or a raw stream, in order, with its stamp.
+
+    ``report`` (optional) is filled with the counts and where a damaged or cut file stopped.
+    """
     path = Path(path)
-    for data, stamp in read_messages(path):
+    report = report if report is not None else ReadReport(str(path))
+    for data, stamp in read_messages(path, report):
         if len(data) < codec.HEADER_SIZE or data[:2] != codec.MAGIC:
             log.warning("%s: a record that is not an Oculus message; skipped", path)
+            report.skipped += 1
             continue
         try:
             h = codec.Header.decode(data)
@@ -218,7 +290,9 @@ def read_pings(path: str | Path) -> Iterator[ReceivedPing]:
             ping = codec.SimplePing.decode(data, h)
         except codec.ProtocolError as exc:
             log.warning("%s: malformed ping skipped: %s", path, exc)
+            report.skipped += 1
             continue
+        report.pings += 1
         yield ReceivedPing(ping, stamp, data)
 
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from oaworkstation.fileio import write_text_atomic
 from oaworkstation.geometry.camera import CameraIntrinsics
-from oaworkstation.geometry.stereo import CalibrationError, StereoCalibration
+from oaworkstation.geometry.stereo import MAX_BASELINE_M, MIN_BASELINE_M, CalibrationError, StereoCalibration
 from oaworkstation.settings.paths import shipped_calib_dir
 from oaworkstation.specs import RESOLUTION_NAMES, resolution_size
 
@@ -83,6 +83,9 @@ def parse_factory_conf(text: str, source: str = "<conf>") -> dict[str, StereoCal
     if not present:
         raise CalibrationError(f"{source}: no [LEFT_CAM_<res>] section (res in {', '.join(RESOLUTION_NAMES)})")
     baseline_mm = _conf_float(parser, stereo, "baseline", source)
+    if not MIN_BASELINE_M * 1000.0 <= abs(baseline_mm) <= MAX_BASELINE_M * 1000.0:
+        raise CalibrationError(f"{source}: [STEREO] Baseline = {baseline_mm:g} mm is not a stereo baseline "
+                               f"({MIN_BASELINE_M * 1000:g}-{MAX_BASELINE_M * 1000:g} mm; the ZED2's is 120)")
     single_ty = parser.has_option(stereo, "ty")
     single_tz = parser.has_option(stereo, "tz")
     serial = None
@@ -106,6 +109,10 @@ def parse_factory_conf(text: str, source: str = "<conf>") -> dict[str, StereoCal
             opt = [_conf_float(parser, sec, k, source, default=0.0) for k in _CONF_OPTIONAL_KEYS]
             fx, fy, cx, cy, k1, k2 = v
             p1, p2, k3 = opt
+            for key, value in (("fx", fx), ("fy", fy)):
+                if not value > 0:
+                    raise CalibrationError(f"{source}: [{sec_name}] {key} = {value:g}: a focal length must be "
+                                           f"positive (pixels)")
             try:
                 eyes.append(CameraIntrinsics(fx, fy, cx, cy, w, h, (k1, k2, p1, p2, k3)))
             except ValueError as exc:
