@@ -260,7 +260,8 @@ def test_oaw_zed_info_conf_and_json(tmp_path):
 
 
 def test_example_files_in_calib_load(repo_root):
-    files = sorted((repo_root / "calib").glob("SN*.conf")) + sorted((repo_root / "calib").glob("zed2_*.json"))
+    calib = repo_root / "oaworkstation" / "resources" / "calib"
+    files = sorted(calib.glob("SN*.conf")) + sorted(calib.glob("zed2_*.json"))
     assert len(files) >= 2
     for f in files:
         cal = load_calibration(f)
