@@ -55,7 +55,7 @@ QUANTISATION_FLOOR = 3.0  # training means are held above this many quantisation
 class DetectorConfig:
     """Detection parameters (defaults in oaworkstation/tracking/params.py)."""
 
-    pfa: float = 1e-5                 # per-cell false-alarm probability of the CFAR test
+    pfa: float = 1e-4                 # per-cell false-alarm probability of the CFAR test
     guard_bins: int = 3               # guard half-width along range (pooled bins)
     guard_beams: int = 3              # guard half-width across beams
     train_bins: int = 10              # training ring thickness along range (pooled bins)
@@ -190,7 +190,8 @@ def tail_threshold(ratio: np.ndarray, valid_from_row: int, pfa: float, rng_step:
     """The CFAR ratio exceeded with probability ``pfa``, extrapolated from the ping's own tail.
 
     With p99 and p99.9 the ratio's 99th and 99.9th percentiles, an exponential
-    tail gives t(P) = p99 + (p99.9 - p99) * log10(0.01 / P). For Rayleigh
+    tail gives t(P) = p99.9 + (p99.9 - p99) * log10(0.001 / P) (small images: the
+    median and the 90th percentile instead, so that one large echo does not lift it). For Rayleigh
     amplitudes or exponential powers this is exact; for heavier tails it is the
     tail's own local slope, measured on this ping.
     """
@@ -201,13 +202,14 @@ def tail_threshold(ratio: np.ndarray, valid_from_row: int, pfa: float, rng_step:
         return float("inf")
     if sample.size >= 5000:  # enough cells for the 99.9th percentile
         lo, hi, p_hi = 0.99, 0.999, 0.001
-    else:                    # a small (coarse-scale) image: the 90th and 99th
-        lo, hi, p_hi = 0.90, 0.99, 0.01
+    else:                    # a small (coarse-scale) image, where one large echo can fill a few % of
+        lo, hi, p_hi = 0.50, 0.90, 0.1   # the cells: the median and the 90th percentile
     k_lo, k_hi = int(lo * (sample.size - 1)), int(hi * (sample.size - 1))
     part = np.partition(sample, (k_lo, k_hi))
     q_lo, q_hi = float(part[k_lo]), float(part[k_hi])
-    slope = max(q_hi - q_lo, 0.05 * max(q_lo, 1e-3))
-    t = q_hi + slope * math.log10(p_hi / pfa) if pfa < p_hi else q_lo + slope * math.log10(10 * p_hi / pfa)
+    decades = math.log10((1.0 - lo) / (1.0 - hi))
+    slope = max(q_hi - q_lo, 0.05 * max(q_lo, 1e-3)) / decades  # ratio per decade of survival
+    t = q_hi + slope * math.log10(p_hi / pfa)
     return max(t, 1.5)
 
 

@@ -1,7 +1,8 @@
 """Obstacle profile (nearest return per beam) and the collision warning.
 
 Per beam, the profile is the nearest range beyond the minimum range where
-either a detected blob starts or a *leading edge* rises: the mean of the
+either a strong detected echo starts (``blob_snr_db`` above the range
+background) or a *leading edge* rises: the mean of the
 ``edge_window`` bins ahead of a cell exceeds the mean of the bins before it
 by ``edge_ratio_db`` and stands ``edge_level_db`` above the quietest water
 seen nearer on the ping. The leading-edge test is the classic bottom/wall
@@ -37,6 +38,7 @@ class ProfileConfig:
     edge_ratio_db: float = 6.0     # ahead / behind (amplitude, 20 log10)
     edge_level_db: float = 9.0     # ahead / quietest nearer water
     beams_smooth: int = 3          # beams averaged for the edge test (speckle)
+    blob_snr_db: float | None = 20.0  # detected cells this far above the range background also count
 
 
 def obstacle_profile(det: PingDetections, range_resolution_m: float, min_range_m: float,
@@ -68,7 +70,12 @@ def obstacle_profile(det: PingDetections, range_resolution_m: float, min_range_m
     edge = ((ahead > behind * np.float32(10 ** (cfg.edge_ratio_db / 20.0)))
             & (ahead > quiet[:, None] * np.float32(10 ** (cfg.edge_level_db / 20.0))))
     edge[:first + win + 1] = False
-    hit = edge | det.mask
+    hit = edge
+    if det.mask.any() and cfg.blob_snr_db is not None and len(det):
+        # strong compact echoes (a hull's highlight, a reflector) count too; weak CFAR blobs
+        # (speckle, fish) do not make an obstacle
+        strong = det.normalised > np.float32(10.0 ** (cfg.blob_snr_db / 20.0))
+        hit = edge | (det.mask & strong)
     hit[:first] = False
     any_hit = hit.any(axis=0)
     row = np.argmax(hit, axis=0)

@@ -64,7 +64,8 @@ class TrackerConfig:
     initial_speed_sigma: float = 0.5   # m/s, velocity prior of a new track
     max_sigma_xy_m: float = 10.0       # a track vaguer than this is deleted
     view_margin_deg: float = 2.0       # a track this close to the fan's edge is out of view
-    merge_sigma: float = 2.0           # two tracks closer than this many sigmas are one
+    merge_sigma: float = 2.0           # two tracks closer than this many sigmas are one ...
+    merge_distance_m: float = 0.5      # ... or closer than this (one object's echo split in two blobs)
 
     @property
     def gate(self) -> float:
@@ -237,8 +238,12 @@ class MultiTargetTracker:
         # births: strong detections no track gated
         used = np.zeros(n_d, dtype=bool)
         used[assigned_t[assigned_t >= 0]] = True
+        taken = np.stack([t.x[:2] for t in self.tracks]) if self.tracks else np.zeros((0, 2))
         for j in np.flatnonzero(~used & ~gated_any & (meas.snr_db >= cfg.init_snr_db)):
+            if taken.size and np.min(np.hypot(*(taken - meas.xy[j]).T)) < cfg.merge_distance_m:
+                continue  # a second blob of an object already tracked
             self._birth(time_s, meas.xy[j], meas.cov[j], meas.z[j], int(meas.index[j]))
+            taken = np.vstack([taken, meas.xy[j][None]])
         self._manage(time_s)
         return list(self.tracks)
 
@@ -302,7 +307,7 @@ class MultiTargetTracker:
                     continue
                 d = xy[i] - xy[j]
                 s = pc[i] + pc[j]
-                if d @ np.linalg.solve(s, d) < lim:
+                if d @ d < self.config.merge_distance_m ** 2 or d @ np.linalg.solve(s, d) < lim:
                     a, b = tracks[i], tracks[j]
                     older_first = (a.confirmed, -a.id) >= (b.confirmed, -b.id)
                     drop.add(j if older_first else i)

@@ -128,11 +128,16 @@ class ApproachResult:
 def run_simulated_approach(seed: int = 0, wall: bool = False, n_targets: int | None = None,
                            duration_s: float | None = None, fish: bool = True, assist: PilotAssist | None = None,
                            pose_noise_m: float = 0.02, pose_noise_deg: float = 0.2,
-                           ping_rate_hz: float | None = None) -> ApproachResult:
-    """Render and process the `open-water-approach` scenario ping by ping (no files); score it."""
+                           ping_rate_hz: float | None = None, start_distance_m: float = 30.0) -> ApproachResult:
+    """Render and process the `open-water-approach` scenario ping by ping (no files); score it.
+
+    The pose given to the tracker is the true sonar pose with white noise of
+    ``pose_noise_m`` / ``pose_noise_deg`` (what a tracking SLAM would give).
+    """
     from oaworkstation.sim.open_water import OpenWaterScenario, OpenWaterSonarRenderer
 
-    sc = OpenWaterScenario.from_preset(seed=seed, wall=wall, n_targets=n_targets, fish=fish, duration_s=duration_s)
+    sc = OpenWaterScenario.from_preset(seed=seed, wall=wall, n_targets=n_targets, fish=fish, duration_s=duration_s,
+                                       start_distance_m=start_distance_m)
     if ping_rate_hz:
         sc.ping_rate_hz = float(ping_rate_hz)
     renderer = OpenWaterSonarRenderer(sc.world, seed=seed)

@@ -118,7 +118,9 @@ def test_real_oculus_pings_go_through_detection_and_profile(shared_data):
         prof = obstacle_profile(det, p.range_resolution_m, 0.5)
         assert prof.shape == (p.n_beams,)
         # real speckle on a bright seabed: the CFAR stays quiet (a handful of blobs at most)
-        assert len(det) <= 5, det.records()
+        assert len(det) <= 8, det.records()
+        valid = (p.n_ranges - int(0.5 / p.range_resolution_m)) * p.n_beams
+        assert det.mask.sum() <= 3 * DetectorConfig().pfa * valid  # the measured cell false-alarm rate
         # the seabed's leading edge (~0.5-0.8 m in these captures) is found in most beams
         assert np.mean(np.isfinite(prof)) > 0.5
         assert 0.45 < float(np.nanmedian(prof)) < 0.85
