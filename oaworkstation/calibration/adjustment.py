@@ -519,6 +519,7 @@ def _fit(pb: _Problem, options: CalibrationOptions, warm: _Fit | None = None) ->
         # closed-form starts; more elevation guesses only when the fit is poor (a wrong basin)
         run(_closed_form_start(pb, 0.0, half_ap, options.fix_scale), None)
         dof = max(2 * pb.n - options.n_parameters, 1)
+        assert best is not None  # the run() just above kept its fit
         # a wrong basin misfits by centimetres (s0 >> 1); one gross error alone does not trigger this
         if options.multi_start and best.cost > 25.0 * dof:
             h = half_ap if half_ap is not None else math.radians(10.0)

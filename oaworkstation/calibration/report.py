@@ -259,7 +259,7 @@ def _html(result: CalibrationResult, images: dict[str, str], view_images: list[s
             f"<td>{'yes' if o.inside_aperture else 'NO'}{' (edge)' if o.at_bound else ''}</td>"
             f"<td>{o.residual_range_m * 1000:+.1f}</td><td>{o.residual_azimuth_deg:+.3f}</td><td>{rx}</td>"
             f"<td>{red}</td><td>{o.w_test:+.2f} ({o.w_component})</td>"
-            f"<td>{'round %d' % o.rejection_round if o.rejected else ''}</td></tr>")
+            f"<td>{'round %d' % o.rejection_round if o.rejected and o.rejection_round is not None else ''}</td></tr>")
     warn = "".join(f"<li>{e(w)}</li>" for w in result.warnings) or "<li>none</li>"
     rej = "".join(f"<li>{e(r.text())}</li>" for r in result.rejections) or "<li>none</li>"
     notes = "".join(f"<li>{e(n)}</li>" for n in result.notes)
@@ -318,7 +318,7 @@ def _pdf(result: CalibrationResult, path: Path, figures: list) -> None:
     with PdfPages(path) as pdf:
         fig = Figure(figsize=(8.27, 11.69))
         fig.text(0.06, 0.96, "Opto-acoustic calibration: sonar to camera", fontsize=14, weight="bold", va="top")
-        ax = fig.add_axes([0.06, 0.62, 0.88, 0.3])
+        ax = fig.add_axes((0.06, 0.62, 0.88, 0.3))
         ax.axis("off")
         tab = ax.table(cellText=[list(r) for r in table4_rows(result)],
                        colLabels=["parameter", "unit", "value", "std", "paper value", "paper std"], loc="upper center")

@@ -48,6 +48,8 @@ class BoardTexture:
         """The OpenCV board object matching this texture (for cv2.aruco.CharucoDetector)."""
         if self.kind != "charuco":
             raise ValueError("only ChArUco boards have an OpenCV CharucoBoard")
+        if self.dictionary_id is None or self.marker_m is None:
+            raise ValueError("a ChArUco board texture needs its marker size and dictionary id")
         d = cv2.aruco.getPredefinedDictionary(self.dictionary_id)
         return cv2.aruco.CharucoBoard(self.pattern_size, self.square_m, self.marker_m, d)
 

@@ -10,6 +10,7 @@ turns omega -89.70 deg into +90.30 deg, and T_cv = (4.3, -16.4, -30.7) cm.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TypedDict
 
 import numpy as np
 
@@ -37,8 +38,18 @@ UNDERWATER_DISTORTION = ((0.105, 0.030, 0.0003, -0.0002, 0.0), (0.098, 0.034, 0.
 
 ZED2_BASELINE_M = 0.120
 
+class OpkPose(TypedDict):
+    """A similarity transform as the paper tabulates it: omega, phi, kappa (degrees), translation, scale."""
+
+    omega_deg: float
+    phi_deg: float
+    kappa_deg: float
+    translation_m: tuple[float, float, float]
+    scale: float
+
+
 # Paper Table 4, photogrammetric camera frame.
-PAPER_SONAR_TO_CAMERA_PHOTOGRAMMETRIC = {
+PAPER_SONAR_TO_CAMERA_PHOTOGRAMMETRIC: OpkPose = {
     "omega_deg": -89.70, "phi_deg": 0.01, "kappa_deg": -0.02,
     "translation_m": (0.043, 0.164, 0.307), "scale": 1.0,
 }

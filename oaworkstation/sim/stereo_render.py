@@ -277,7 +277,8 @@ class MipAtlas:
         The float map is first turned into OpenCV's fixed-point form (1/32 texel, as remap
         uses internally anyway): the fetch from a large, cache-cold atlas is then ~30 % faster.
         """
-        m1, m2 = cv2.convertMaps(coords, None, cv2.CV_16SC2)
+        # cv2's stubs omit that map2 may be None (one 2-channel float map in, as OpenCV documents)
+        m1, m2 = cv2.convertMaps(coords, None, cv2.CV_16SC2)  # type: ignore[call-overload]
         return cv2.cvtColor(cv2.remap(self.image, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE),
                             cv2.COLOR_BGRA2BGR)
 
@@ -594,7 +595,7 @@ class StereoRenderer:
               + _LOD_BIAS)
         k = -(1.5 + _ANISO) / np.log(2.0)
         if self.trilinear:
-            lod = cv2.scaleAdd(log_wz, k, cache.lod_base[r0:r1])
+            lod: np.ndarray = cv2.scaleAdd(log_wz, k, cache.lod_base[r0:r1])  # float32, as lod_base
             lod += np.float32(c1)
             return atlas.sample(uv, lod, None)
         x = cv2.scaleAdd(log_wz, k, cache.lod_base_dither[r0:r1])
@@ -609,6 +610,8 @@ class StereoRenderer:
         # a full-resolution range image is needed only for boards (occlusion tests and the exact
         # water path at their edges); otherwise the water uses the coarse ray cast's range
         exact = bool(planes)
+        img: np.ndarray | None  # the eye's colour image, once something has been drawn
+        depth: np.ndarray | None  # full-resolution range, only when exact
         coarse = self._coarse_cast(cache, camera_to_world)
         wr, wt = world_to_camera.rotation, world_to_camera.translation
         # bottom plane z = 0: normalised (xn, yn, 1) -> (x, y, 1) / depth
@@ -672,9 +675,11 @@ class StereoRenderer:
             self._draw_cylinders(cache, camera_to_world, img, depth, coarse.range_m)
         boards_seen = False
         for plane in planes:
+            assert depth is not None  # _render_eye computes the exact range whenever there are boards
             boards_seen |= self._draw_plane(cache, world_to_camera, plane, img, depth)
         # water: direct transmission and veiling light by range, then vignetting
         if boards_seen:
+            assert depth is not None  # (as above: boards were drawn)
             # range jumps at a board's edge: the exact per-pixel path
             idx3 = cv2.merge([cv2.convertScaleAbs(depth, alpha=255.0 / MAX_RANGE_M)] * 3)
             lit = cv2.multiply(img, cv2.LUT(idx3, self._lut_t), scale=1.0 / 255.0)
@@ -906,7 +911,8 @@ class StereoRenderer:
         prange = cv2.multiply(cache.nrm, inv_wz)
         ox, oy = (float(v) for v in atlas.origin)
         vis = cv2.inRange(uv, (ox - 0.5, oy - 0.5), (ox + tw - 0.5, oy + th - 0.5))
-        vis = cv2.bitwise_and(vis, cv2.compare(wz, 1e-6, cv2.CMP_GT))
+        # cv2's stubs omit the scalar second operand that OpenCV's compare accepts
+        vis = cv2.bitwise_and(vis, cv2.compare(wz, 1e-6, cv2.CMP_GT))  # type: ignore[call-overload]
         vis = cv2.bitwise_and(vis, cv2.compare(prange, depth, cv2.CMP_LT))
         if not cv2.countNonZero(vis):
             return False
@@ -926,6 +932,7 @@ class StereoRenderer:
         n = img.size
         rng = np.random.default_rng([self.seed, int(frame), eye])
         off = int(rng.integers(0, n // 2))
+        assert self._noise_bank is not None  # built in __init__ when noise is on, the only caller's case
         pos, neg = (b[off:off + n].reshape(img.shape) for b in self._noise_bank)
         sigma = cv2.LUT(img, self._lut_sigma)  # 16 x sigma(I), uint8
         # round(unit x 16 sigma / 256) with the sign split: equal to the signed product

@@ -14,13 +14,12 @@ Stereo extrinsics follow OpenCV: x_right = R x_left + T.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
-from oaworkstation.fileio import write_json_atomic
 from oaworkstation.geometry.camera import CameraIntrinsics
 from oaworkstation.geometry.stereo import StereoCalibration
 
@@ -108,6 +107,7 @@ class BoardSpec:
         """(N, 3) board-frame corner coordinates, id i at row i // cols, column i % cols
         (coded plate: row = target id, NaN where there is no target)."""
         if self.kind == "coded":
+            assert self.plate_points is not None  # __post_init__ requires them for a coded plate
             n = max(k for k, _ in self.plate_points) + 1
             out = np.full((n, 3), np.nan)
             for k, p in self.plate_points:
@@ -143,6 +143,7 @@ class BoardDetector:
         self._charuco = None
         self._plate = None
         if board.kind == "coded":
+            assert board.plate_points is not None  # BoardSpec requires them for a coded plate
             self._plate = {k: np.asarray(p) for k, p in board.plate_points}
         if board.kind == "charuco":
             params = cv2.aruco.CharucoParameters()
@@ -166,9 +167,11 @@ class BoardDetector:
                 return None
             return ids.reshape(-1).astype(int), corners.reshape(-1, 2).astype(np.float64)
         grid = self.board.corner_grid
-        ok, corners = cv2.findChessboardCornersSB(gray, grid, cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY)
+        # flags by keyword: the third positional argument of both is the output array ``corners``
+        ok, corners = cv2.findChessboardCornersSB(gray, grid, flags=cv2.CALIB_CB_NORMALIZE_IMAGE
+                                                  | cv2.CALIB_CB_ACCURACY)
         if not ok:
-            ok, corners = cv2.findChessboardCorners(gray, grid, cv2.CALIB_CB_ADAPTIVE_THRESH
+            ok, corners = cv2.findChessboardCorners(gray, grid, flags=cv2.CALIB_CB_ADAPTIVE_THRESH
                                                     | cv2.CALIB_CB_NORMALIZE_IMAGE)
             if not ok:
                 return None
@@ -201,13 +204,33 @@ class View:
     right_px: np.ndarray
 
 
+def read_gray_image(path: str | Path) -> np.ndarray:
+    """Decode an image file to grayscale, refusing a damaged or cut JPEG with the file named.
+
+    OpenCV decodes a JPEG cut short into a picture whose missing rows are grey,
+    with only an unattributed libjpeg warning; a calibration would then fit the
+    board to what is left. A JPEG must end with its EOI marker (FF D9).
+    """
+    import cv2
+
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise CalibrationInputError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    if data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-64:]:
+        raise CalibrationInputError(f"{path}: truncated JPEG ({len(data)} bytes, no end-of-image marker)")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE) if data else None
+    if image is None:
+        raise CalibrationInputError(f"{path}: cannot be read as an image ({len(data)} bytes)")
+    return image
+
+
 def detect_views(left_images: Sequence, right_images: Sequence, board: BoardSpec,
                  names: Sequence[str] | None = None, min_corners: int = 8) -> tuple[list[View], list[str]]:
     """Detect the board in every stereo pair; images are arrays or paths.
 
     Returns (views, skipped) where skipped lists 'name: reason' for pairs not used.
     """
-    import cv2
 
     if len(left_images) != len(right_images):
         raise CalibrationInputError(f"{len(left_images)} left images but {len(right_images)} right images")
@@ -218,10 +241,7 @@ def detect_views(left_images: Sequence, right_images: Sequence, board: BoardSpec
         imgs = []
         for im in (li, ri):
             if isinstance(im, (str, Path)):
-                arr = cv2.imread(str(im), cv2.IMREAD_GRAYSCALE)
-                if arr is None:
-                    raise CalibrationInputError(f"{im}: cannot be read as an image")
-                im = arr
+                im = read_gray_image(im)
             imgs.append(im)
         if imgs[0].shape[:2] != imgs[1].shape[:2]:
             raise CalibrationInputError(f"{name}: left and right images differ in size")
@@ -332,8 +352,9 @@ def calibrate_stereo(views: list[View], board: BoardSpec, image_size: tuple[int,
 
     def intr(k: np.ndarray, d: np.ndarray) -> CameraIntrinsics:
         d = np.asarray(d, dtype=float).reshape(-1)[:5]
+        k1, k2, p1, p2, k3 = np.pad(d, (0, 5 - len(d))).tolist()  # OpenCV's (k1, k2, p1, p2, k3), zero-padded
         return CameraIntrinsics(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), w, h,
-                                tuple(float(v) for v in d))
+                                (k1, k2, p1, p2, k3))
 
     left, right = intr(kl2, dl2), intr(kr2, dr2)
     tvecs = out[10]
@@ -343,7 +364,7 @@ def calibrate_stereo(views: list[View], board: BoardSpec, image_size: tuple[int,
                           "rms_right": float(e[1]), "rms_stereo": float(np.sqrt((e[0] ** 2 + e[1] ** 2) / 2)),
                           "distance_m": float(np.linalg.norm(np.asarray(tv).reshape(3)))})
     unused = [v.name for v in views if v not in chosen and not any(d.startswith(v.name + ":") for d in dropped)]
-    board_info = ({"kind": "coded", "targets": len(board.plate_points)} if board.kind == "coded" else
+    board_info = ({"kind": "coded", "targets": len(board.plate_points or ())} if board.kind == "coded" else
                   {"kind": board.kind, "cols": board.cols, "rows": board.rows, "square_size_m": board.square_size_m,
                    **({"marker_size_m": board.marker_size_m, "dictionary": board.dictionary}
                       if board.kind == "charuco" else {})})

@@ -234,7 +234,7 @@ class SonarClient(ImagingSonar):
         status_age = None
         if self._listener is not None and self._listener.last_status is not None:
             status_age = time.monotonic() - self._listener.last_status
-        h = dict(self._counters)
+        h: dict[str, Any] = dict(self._counters)
         h.update({"ping_rate_hz": rate, "state": self._state,
                   "sonar_lost": status_age is not None and status_age > self.status_timeout_s,
                   "status_age_s": status_age,
@@ -405,7 +405,7 @@ class SonarClient(ImagingSonar):
         elif self._state == "lost":
             self._state = "connected"
 
-    def _on_ping(self, ping: codec.SimplePing, stamp: Stamp, raw: bytes) -> None:
+    def _on_ping(self, ping: codec.SimplePing, stamp: Stamp, raw: bytes | bytearray) -> None:
         c = self._counters
         if self._last_ping_id is not None and ping.ping_id > self._last_ping_id + 1:
             c["ping_gaps"] += ping.ping_id - self._last_ping_id - 1

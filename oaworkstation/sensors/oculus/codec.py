@@ -77,7 +77,7 @@ class Header:
     oculus_id: int = OCULUS_ID
 
     @classmethod
-    def decode(cls, data: bytes | memoryview, offset: int = 0) -> "Header":
+    def decode(cls, data: bytes | bytearray | memoryview, offset: int = 0) -> "Header":
         if len(data) - offset < HEADER_SIZE:
             raise ProtocolError(f"header: {len(data) - offset} bytes, need {HEADER_SIZE}")
         oid, src, dst, mid, ver, size, spare = HEADER.unpack_from(data, offset)
@@ -138,7 +138,7 @@ class FireMessage:
         return 16 if self.flags & FLAG_16BIT else 8
 
     @classmethod
-    def decode_body(cls, data: bytes | memoryview, version: int, offset: int = HEADER_SIZE,
+    def decode_body(cls, data: bytes | bytearray | memoryview, version: int, offset: int = HEADER_SIZE,
                     header: Header | None = None) -> "FireMessage":
         need = offset + (FIRE_V2_SIZE if version == 2 else FIRE_V1_SIZE) - HEADER_SIZE
         if len(data) < need:
@@ -151,7 +151,7 @@ class FireMessage:
         return cls(mm, rate, net, gamma, flags, rng, gain, sos, sal, ext, reserved, version, header)
 
     @classmethod
-    def decode(cls, data: bytes | memoryview) -> "FireMessage":
+    def decode(cls, data: bytes | bytearray | memoryview) -> "FireMessage":
         h = Header.decode(data)
         if h.msg_id != MSG_SIMPLE_FIRE:
             raise ProtocolError(f"fire: msgId 0x{h.msg_id:02X} is not SimpleFire (0x15)")
@@ -214,7 +214,7 @@ class StatusMessage:
                 "transmit_error": bool(s & (1 << 16))}
 
     @classmethod
-    def decode(cls, data: bytes | memoryview) -> "StatusMessage":
+    def decode(cls, data: bytes | bytearray | memoryview) -> "StatusMessage":
         h = Header.decode(data)
         if len(data) < STATUS_SIZE:
             raise ProtocolError(f"status: {len(data)} bytes, need {STATUS_SIZE}")
@@ -248,7 +248,7 @@ def _ip_to_wire(ip: str) -> int:
     return struct.unpack("<I", bytes(parts))[0]
 
 
-_DTYPES = {1: np.dtype("<u1"), 2: np.dtype("<u2"), 4: np.dtype("<u4")}
+_DTYPES: dict[int, np.dtype[np.unsignedinteger]] = {1: np.dtype("<u1"), 2: np.dtype("<u2"), 4: np.dtype("<u4")}
 
 
 @dataclass
@@ -349,7 +349,7 @@ class SimplePing:
 
     # decode -------------------------------------------------------------------
     @classmethod
-    def decode(cls, data: bytes | memoryview, header: Header | None = None) -> "SimplePing":
+    def decode(cls, data: bytes | bytearray | memoryview, header: Header | None = None) -> "SimplePing":
         data = memoryview(data).cast("B") if not isinstance(data, (bytes, bytearray)) else data
         h = header or Header.decode(data)
         if h.msg_id != MSG_SIMPLE_PING_RESULT:
@@ -504,7 +504,7 @@ class SimplePing:
 Message = Union[FireMessage, SimplePing, StatusMessage, Header]
 
 
-def decode_message(data: bytes | memoryview) -> Message:
+def decode_message(data: bytes | bytearray | memoryview) -> Message:
     """Decode one whole message; unknown or undocumented messages come back as their Header."""
     h = Header.decode(data)
     if h.msg_id == MSG_SIMPLE_PING_RESULT:

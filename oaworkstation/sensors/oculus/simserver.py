@@ -24,12 +24,16 @@ import zlib
 from collections import deque
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from oaworkstation.sensors.oculus import codec
 from oaworkstation.sensors.oculus.config import Requested, requested
 from oaworkstation.sensors.oculus.stream import StreamParser
+
+if TYPE_CHECKING:
+    from oaworkstation.sim.sonar_render import SonarRenderer
 
 log = logging.getLogger(__name__)
 
@@ -135,7 +139,7 @@ class SimulatedSonar:
         self._rng = np.random.default_rng(seed)
         self._replay_pings: list[codec.SimplePing] = []
         self._replay_index = 0
-        self._renderer = None
+        self._renderer: SonarRenderer | None = None  # built by start() unless replaying
         self._render_lock = threading.Lock()
         self.port = self._requested_port
 
@@ -201,6 +205,7 @@ class SimulatedSonar:
     def _load_replay(self) -> None:
         from oaworkstation.sensors.oculus.log import read_pings
 
+        assert self.replay is not None  # start() replays only when a replay file was given
         self._replay_pings = [r.ping for r in read_pings(self.replay)]
         if not self._replay_pings:
             raise ValueError(f"{self.replay}: no pings to replay")
@@ -222,6 +227,7 @@ class SimulatedSonar:
         config = SonarRenderConfig(mode=req.mode, range_m=req.range_m, n_beams=req.n_beams,
                                    n_ranges=min(n_ranges, 2000) if n_ranges > 2000 else None,
                                    gain_percent=req.gain_percent)
+        assert self._renderer is not None  # start() prepared it (no replay file)
         t = self.scenario.live_time()
         with self._render_lock:
             img = self._renderer.render(self.scenario.sonar_to_world(t), config)
@@ -251,7 +257,7 @@ class SimulatedSonar:
             ping = replace(src, ping_id=ping_id, header=head,
                            ping_start_time=uptime if src.version == 2 else int(uptime * 1000) & 0xFFFFFFFF)
             return ping.encode()
-        assert fire is not None
+        assert fire is not None and req is not None
         samples, bearings, res = self._render(req)
         gains = None
         if req.gain_rows:

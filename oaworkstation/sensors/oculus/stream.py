@@ -89,6 +89,7 @@ class StreamParser:
             if self._fill < len(self._msg):
                 return out
             data, h = self._msg, self._msg_header
+            assert h is not None  # set together with self._msg when the large message began
             self._msg = None
             self._msg_view.release()
             out.extend(self._finish(h, data))
