@@ -91,12 +91,17 @@ class Recorder:
             self.active = True
         return root
 
-    def stop(self, marks: Any = None) -> Path | None:
-        """Close every writer and finish the manifest; returns the session folder."""
+    def stop(self, marks: Any = None, **manifest_fields: Any) -> Path | None:
+        """Close every writer and finish the manifest; returns the session folder.
+
+        The manifest gets ``duration_s`` (seconds from start to stop, as recorded) and any
+        ``manifest_fields`` (e.g. `oaw record`'s ``recording`` block: what ended it).
+        """
         with self._lock:
             if not self.active:
                 return None
             self.active = False
+            duration_s = time.monotonic() - self.t0
             stereo, sonar_log, tlog, session = self.stereo, self.sonar_log, self.tlog, self.session
             self.stereo = self.sonar_log = self.tlog = None
         if stereo is not None:
@@ -120,6 +125,7 @@ class Recorder:
             marks.save(session.root / "marks.json")
         if self.errors:
             session.update(recording_errors=self.errors[-50:])
+        session.update(duration_s=round(duration_s, 3), **manifest_fields)
         session.finish()
         return session.root
 
