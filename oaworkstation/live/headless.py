@@ -485,7 +485,10 @@ class SignalStop:
         if len(self.received) == 1:
             self.recording.request_stop(name)
         else:
-            self.recording._say(f"{name}: already finishing the session")
+            try:
+                self.recording._say(f"{name}: already finishing the session")
+            except RuntimeError:  # the main thread was printing: a reentrant write is refused
+                pass
 
     def __enter__(self) -> "SignalStop":
         if threading.current_thread() is threading.main_thread():
