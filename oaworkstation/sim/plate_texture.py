@@ -97,7 +97,7 @@ def make_floor_texture(world: PoolWorld, px_per_m: float = FLOOR_PX_PER_M) -> Pl
     field = _multiscale_noise(rng, (h, w), px_per_m, (0.06, 0.25, 0.8), (0.3, 0.5, 0.6))
     field /= float(field.std()) + 1e-6
     base = np.array([190.0, 186.0, 172.0], np.float32)  # pale blue-grey PVC liner (BGR)
-    tex = base * (1.0 + 0.07 * field[..., None])
+    tex: np.ndarray = base * (1.0 + 0.07 * field[..., None])  # float, then the uint8 texture
     tex = cv2.GaussianBlur(np.clip(tex, 0, 255).astype(np.uint8), (0, 0), 1.2)
     mx, my = world.tank_min_xy
     return PlanarTexture(tex, float(px_per_m), (float(mx), float(my)))

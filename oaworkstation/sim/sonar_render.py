@@ -229,7 +229,7 @@ class _FanGeometry:
         return int(self.delta.size)
 
 
-def vertical_pattern(delta_rad: np.ndarray, vertical_aperture_deg: float) -> np.ndarray:
+def vertical_pattern(delta_rad: np.ndarray | float, vertical_aperture_deg: float) -> np.ndarray:
     """Two-way vertical beam pattern: flat-topped (super-Gaussian), -3 dB at +-aperture/2."""
     half = math.radians(vertical_aperture_deg) / 2.0
     x2 = (np.asarray(delta_rad) / half) ** 2

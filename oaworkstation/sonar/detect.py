@@ -70,7 +70,7 @@ def _grid(n_ranges: int, bearings_deg: np.ndarray, range_resolution_m: float, pi
     ys = (np.arange(ny) + 0.5) * pixel_m
     xg, yg = np.meshgrid(xs, ys)
     r = np.hypot(xg, yg)
-    az = np.degrees(np.arctan2(xg, yg))
+    az: np.ndarray = np.degrees(np.arctan2(xg, yg))
     col = np.interp(az, bearings_deg, np.arange(len(bearings_deg)), left=-1, right=-1)
     row = r / range_resolution_m - 0.5
     inside = (col >= 0) & (row >= 0) & (row <= n_ranges - 1)
@@ -125,7 +125,7 @@ def detect_cylinder_echoes(image: np.ndarray, bearings_deg: np.ndarray, range_re
     order = np.argsort(-response[ys, xs])
     area_px = np.pi * rad * rad
     half = int(np.ceil(2.5 * rad))
-    found = []
+    found: list[tuple[float, float, float, float, float]] = []  # (response, range, azimuth, size, elongation)
     for y, x in zip(ys[order], xs[order]):
         if len(found) >= 3 * max_candidates:
             break

@@ -43,13 +43,13 @@ def as_float_image(image: np.ndarray) -> np.ndarray:
     return a.astype(np.float32, copy=False)
 
 
-def beam_to_azimuth_deg(col: np.ndarray | float, bearings_deg: np.ndarray) -> np.ndarray:
-    """Fractional beam index -> azimuth (degrees) on the sonar's own bearing table."""
+def beam_to_azimuth_deg(col: np.ndarray | float, bearings_deg: np.ndarray) -> np.ndarray | float:
+    """Fractional beam index -> azimuth (degrees) on the sonar's own bearing table (a scalar for a scalar)."""
     b = np.asarray(bearings_deg, dtype=float)
     return np.interp(col, np.arange(len(b)), b)
 
 
-def azimuth_to_beam(azimuth_deg: np.ndarray | float, bearings_deg: np.ndarray) -> np.ndarray:
+def azimuth_to_beam(azimuth_deg: np.ndarray | float, bearings_deg: np.ndarray) -> np.ndarray | float:
     b = np.asarray(bearings_deg, dtype=float)
     return np.interp(azimuth_deg, b, np.arange(len(b)))
 

@@ -126,18 +126,18 @@ def detect_coded_targets(image: np.ndarray, *, min_dot_px: float = 7.0, max_dot_
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     g32 = gray.astype(np.float32)
     h, w = gray.shape
-    mser = cv2.MSER_create(5, max(4, int(np.pi / 4 * min_dot_px ** 2 * 0.3)), int(np.pi / 4 * max_dot_px ** 2), 0.3, 0.2)
-    regions, boxes = mser.detectRegions(gray)
+    mser = cv2.MSER.create(5, max(4, int(np.pi / 4 * min_dot_px ** 2 * 0.3)), int(np.pi / 4 * max_dot_px ** 2), 0.3, 0.2)
+    regions, rects = mser.detectRegions(gray)  # regions: (n, 2) int32 arrays of (x, y) at run time
     found: dict[int, list[CodedTargetDetection]] = {}
     seen: list[tuple[float, float, float]] = []
     k_ring = RING_MID_RADIUS_M / DOT_RADIUS_M
     if len(regions) == 0:
         return []
-    boxes = np.asarray(boxes, dtype=np.int64).reshape(-1, 4)
+    boxes = np.asarray(rects, dtype=np.int64).reshape(-1, 4)
     ext = boxes[:, 2:].max(axis=1)
     cand = np.flatnonzero((ext >= min_dot_px) & (ext <= max_dot_px))
     for k in cand:
-        reg = regions[k]
+        reg = np.asarray(regions[int(k)])
         xy = reg.astype(np.float64)
         c = xy.mean(axis=0)
         if any(np.hypot(c[0] - sx, c[1] - sy) < sr for sx, sy, sr in seen):

@@ -173,6 +173,7 @@ def refine_ellipse(image: np.ndarray, center: tuple[float, float], size_px: floa
         if np.array_equal(new_ok, ok):
             break
         ok = new_ok
+    assert fit is not None  # the refinement loop ran and returned on a failed fit
     ec, major, minor, ang = fit
     if major < 2 or minor < 1:
         return None
@@ -201,21 +202,21 @@ def detect_cylinder_tops(image: np.ndarray, *, min_major_px: float = 8.0, max_ma
     gray = _gray(image)
     max_area = int(np.pi / 4 * max_major_px ** 2)
     min_area = max(12, int(np.pi / 4 * min_major_px ** 2 * min_axis_ratio))
-    mser = cv2.MSER_create(5, min_area, max_area, 0.25, 0.2)
-    regions, boxes = mser.detectRegions(gray)
+    mser = cv2.MSER.create(5, min_area, max_area, 0.25, 0.2)
+    regions, rects = mser.detectRegions(gray)  # regions: (n, 2) int32 arrays of (x, y) at run time
     h, w = gray.shape
     g32 = gray.astype(np.float32)
     if len(regions) == 0:
         return []
     # cheap tests on the bounding boxes first (thousands of regions per image)
-    boxes = np.asarray(boxes, dtype=np.int64).reshape(-1, 4)
+    boxes = np.asarray(rects, dtype=np.int64).reshape(-1, 4)
     sizes = np.fromiter((len(r) for r in regions), dtype=np.int64, count=len(regions))
     ext = boxes[:, 2:].max(axis=1)
     keep = ((sizes >= min_area) & (boxes[:, 0] > 1) & (boxes[:, 1] > 1) & (boxes[:, 0] + boxes[:, 2] < w - 2)
             & (boxes[:, 1] + boxes[:, 3] < h - 2) & (ext <= max_major_px) & (ext >= 0.7 * min_major_px))
     scored = []
     for k in np.flatnonzero(keep):
-        reg = regions[k]
+        reg = np.asarray(regions[int(k)])
         n = len(reg)
         vals = g32[reg[:, 1], reg[:, 0]]
         if float(vals.std()) > max_interior_std:  # the plate's bright blotches are textured

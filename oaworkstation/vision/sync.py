@@ -222,7 +222,7 @@ def pick_per_station(pairs: list[SyncPair], per_station: int = 1) -> list[SyncPa
     for p in pairs:
         if p.station >= 0:
             by_station.setdefault(p.station, []).append(p)
-    out = []
+    out: list[SyncPair] = []
     for st in sorted(by_station):
         group = sorted(by_station[st], key=lambda q: q.stereo_frame)
         n = min(per_station, len(group))
