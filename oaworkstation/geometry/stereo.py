@@ -38,6 +38,12 @@ MIN_BASELINE_M = 0.005
 MAX_BASELINE_M = 2.0
 
 
+def _rect(roi) -> tuple[int, int, int, int]:
+    """OpenCV's valid-pixel rectangle (x, y, width, height) as a fixed-size tuple."""
+    x, y, w, h = roi
+    return (x, y, w, h)
+
+
 @dataclass(frozen=True)
 class RectificationMaps:
     """Everything ``cv2.stereoRectify`` + ``initUndistortRectifyMap`` give for one image size."""
@@ -185,7 +191,7 @@ class StereoCalibration:
             cal.rotation, cal.translation_m.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha)
         lm = cv2.initUndistortRectifyMap(cal.left.matrix, cal.left.dist_coeffs, r1, p1, size, cv2.CV_16SC2)
         rm = cv2.initUndistortRectifyMap(cal.right.matrix, cal.right.dist_coeffs, r2, p2, size, cv2.CV_16SC2)
-        maps = RectificationMaps(size, lm, rm, r1, r2, p1, p2, q, tuple(roi1), tuple(roi2))
+        maps = RectificationMaps(size, lm, rm, r1, r2, p1, p2, q, _rect(roi1), _rect(roi2))
         self._maps[key] = maps
         return maps
 
@@ -251,7 +257,9 @@ class StereoCalibration:
                 dist = [float(v) for v in dist]
                 if len(dist) != 5 or not np.all(np.isfinite(vals + dist)):
                     raise ValueError
-                eyes.append(CameraIntrinsics(*vals, w, h, tuple(dist)))
+                fx, fy, cx, cy = vals
+                k1, k2, t1, t2, k3 = dist  # OpenCV's (k1, k2, p1, p2, k3)
+                eyes.append(CameraIntrinsics(fx, fy, cx, cy, w, h, (k1, k2, t1, t2, k3)))
             except (TypeError, ValueError):
                 raise CalibrationError(f"{source}: {eye} needs finite fx, fy, cx, cy > 0 and 5 distortion "
                                        f"coefficients [k1, k2, p1, p2, k3]") from None

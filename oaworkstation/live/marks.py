@@ -129,15 +129,16 @@ def stereo_mark(frame: Any, left_px: tuple[float, float], calibration: Any, targ
 
     stamp = getattr(getattr(frame, "stamp", None), "monotonic_ns", None)
     idx = max(int(getattr(frame, "index", 0)), 0)
+    click = (left_px[0], left_px[1])  # a tuple even when the caller passes a list
     try:
         from oaworkstation.vision.cylinders import stereo_mark_pair
 
-        pair = stereo_mark_pair(frame.left, frame.right, tuple(left_px), calibration)
+        pair = stereo_mark_pair(frame.left, frame.right, click, calibration)
     except Exception:
         pair = None
     if pair is not None and math.hypot(pair[0].center[0] - left_px[0], pair[0].center[1] - left_px[1]) <= snap_px:
         cl, cr, xyz = pair
-        ml = Mark(target=target, frame=idx, sensor="left", position=tuple(left_px), refined=cl.center,
+        ml = Mark(target=target, frame=idx, sensor="left", position=click, refined=cl.center,
                   source="clicked", stamp_ns=stamp)
         mr = Mark(target=target, frame=idx, sensor="right", position=cr.center, refined=cr.center,
                   source="clicked", score=1.0, stamp_ns=stamp)
@@ -145,8 +146,8 @@ def stereo_mark(frame: Any, left_px: tuple[float, float], calibration: Any, targ
     right_px, score = match_right(frame.left, frame.right, left_px, calibration)
     point = triangulate_stereo(np.array([left_px]), np.array([right_px]), calibration.left,
                                calibration.right, calibration.rotation, calibration.translation_m)[0]
-    ml = Mark(target=target, frame=idx, sensor="left", position=tuple(left_px), source="clicked", stamp_ns=stamp)
-    mr = Mark(target=target, frame=idx, sensor="right", position=tuple(right_px), refined=right_px,
+    ml = Mark(target=target, frame=idx, sensor="left", position=click, source="clicked", stamp_ns=stamp)
+    mr = Mark(target=target, frame=idx, sensor="right", position=right_px, refined=right_px,
               source="clicked", score=score, stamp_ns=stamp)
     return ml, mr, point, score
 

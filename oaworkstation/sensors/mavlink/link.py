@@ -425,7 +425,7 @@ class VehicleLink:
         bad = M.MAVLink_bad_data
 
         def parse(data: bytes) -> list:
-            out = []
+            out: list = []  # pymavlink messages (its classes are untyped)
             n = len(data)
             pos = 0
             while pos < n:
@@ -602,7 +602,7 @@ class VehicleLink:
                 count = self._param_count
                 have = len(self._param_indices)
                 quiet = time.monotonic() - max(self._last_param_time, last_request)
-                missing = [] if count is None else [i for i in range(count) if i not in self._param_indices]
+                missing: list[int] = [] if count is None else [i for i in range(count) if i not in self._param_indices]
             if count is not None and not missing:
                 self.last_param_rerequests = rerequests
                 return self.params

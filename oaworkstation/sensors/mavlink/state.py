@@ -55,7 +55,10 @@ def mode_name(autopilot: int, mav_type: int, base_mode: int, custom_mode: int) -
     from pymavlink import mavutil
 
     class _Hb:  # mode_string_v10 reads these attributes only
-        pass
+        autopilot: int
+        type: int
+        base_mode: int
+        custom_mode: int
 
     hb = _Hb()
     hb.autopilot, hb.type, hb.base_mode, hb.custom_mode = autopilot, mav_type, base_mode, custom_mode

@@ -17,6 +17,7 @@ BACKENDS = ("sim", "uvc", "zed")
 
 def open_camera(backend: str, **options: Any) -> StereoCamera:
     """Create (not yet opened) a camera of one backend; options go to its constructor."""
+    cls: type[StereoCamera]
     if backend in ("sim", "simulated"):
         from oaworkstation.sensors.zed.simulated import SimulatedStereoCamera as cls
     elif backend == "uvc":

@@ -90,7 +90,8 @@ def parse_factory_conf(text: str, source: str = "<conf>") -> dict[str, StereoCal
     single_tz = parser.has_option(stereo, "tz")
     serial = None
     misc = parser_sections.get("MISC")
-    provenance = {"source": "ZED factory calibration (in air)", "file": Path(source).name, "medium": "air"}
+    provenance: dict[str, str | int] = {"source": "ZED factory calibration (in air)", "file": Path(source).name,
+                                        "medium": "air"}
     if misc and parser.has_option(misc, "sensor_id"):
         provenance["sensor_id"] = parser.get(misc, "sensor_id")
     serial = _serial_from_name(Path(source))

@@ -10,13 +10,16 @@ without pyzed, constructing the camera raises CameraError saying so.
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from oaworkstation.sensors.zed.camera import StereoCamera
 from oaworkstation.sensors.zed.types import CameraError, StereoFrame
 from oaworkstation.timebase import Stamp
+
+if TYPE_CHECKING:
+    import pyzed.sl
 
 
 def sdk_available() -> bool:
@@ -39,7 +42,7 @@ class ZedSdkCamera(StereoCamera):
         self._sl = sl
         super().__init__(resolution, fps, serial_number=serial_number, **kwargs)
         self.tracking = tracking
-        self._zed = None
+        self._zed: pyzed.sl.Camera | None = None  # opened by _do_open
 
     def _do_open(self) -> None:
         sl = self._sl
@@ -89,6 +92,7 @@ class ZedSdkCamera(StereoCamera):
 
     def _do_grab(self, timeout: float) -> StereoFrame | None:
         sl = self._sl
+        assert self._zed is not None  # grab() runs only while open
         err = self._zed.grab(self._runtime)  # blocks for at most one frame period
         stamp = Stamp(time.monotonic_ns(), time.time_ns())
         if err != sl.ERROR_CODE.SUCCESS:

@@ -11,13 +11,16 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from oaworkstation.sensors.zed.camera import StereoCamera
 from oaworkstation.sensors.zed.types import StereoFrame
 from oaworkstation.timebase import Stamp
+
+if TYPE_CHECKING:
+    from oaworkstation.sim.imu import ImuModel
 
 TEMPERATURE_OFFSETS_C = {"left": 3.1, "right": 3.4}  # onboard sensors run warmer than the IMU
 
@@ -80,7 +83,7 @@ class SimulatedStereoCamera(StereoCamera):
         self.latency_s, self.jitter_s, self.drop_rate, self.realtime = latency_s, jitter_s, drop_rate, realtime
         self._renderer = renderer
         self._rng = np.random.default_rng(seed + 7)
-        self._imu = None
+        self._imu: ImuModel | None = None  # made by _do_open
         self._next_tick = 0.0
         self._sim_t = 0.0
         self.missed_ticks = self.dropped = 0
@@ -131,6 +134,7 @@ class SimulatedStereoCamera(StereoCamera):
             return None
         camera_to_world = self.scenario.camera_to_world(t)
         left, right = render_pair(self._renderer, camera_to_world)
+        assert self._imu is not None  # grab() runs only while open
         sample = self._imu.sample([t], self.scenario.rig.camera_to_body)
         jitter = abs(self._rng.normal(0.0, self.jitter_s)) if self.jitter_s > 0 else 0.0
         receive_wall = (tick + self.latency_s + jitter) if self.realtime else time.time()

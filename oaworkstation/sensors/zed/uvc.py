@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -18,6 +18,9 @@ from oaworkstation.sensors.zed.camera import StereoCamera
 from oaworkstation.sensors.zed.types import CameraError, EndOfStream, StereoFrame
 from oaworkstation.specs import resolution_from_size
 from oaworkstation.timebase import Stamp
+
+if TYPE_CHECKING:
+    import cv2
 
 
 def split_side_by_side(frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -36,9 +39,9 @@ class UvcStereoCamera(StereoCamera):
                  device_index: int | None = None, **kwargs: Any):
         if device_index is not None:  # the settings' name for a /dev/videoN source
             source = int(device_index)
-        self.source = source if isinstance(source, int) else str(source)
+        self.source: int | str = source if isinstance(source, int) else str(source)
         self._is_file = not isinstance(source, int)
-        if self._is_file and not Path(self.source).exists() and "://" not in self.source:
+        if isinstance(self.source, str) and not Path(self.source).exists() and "://" not in self.source:
             raise CameraError(f"{self.source}: no such video file")
         self._auto_resolution = resolution is None
         self.strict_modes = not self._is_file  # a file may have been recorded at any rate
@@ -46,7 +49,7 @@ class UvcStereoCamera(StereoCamera):
         self.realtime = (not self._is_file) if realtime is None else realtime
         self.loop = loop
         self.api_preference = api_preference
-        self._cap = None
+        self._cap: cv2.VideoCapture | None = None  # opened by _do_open
         self._next_t = 0.0
         self.read_failures = 0
 
@@ -116,6 +119,7 @@ class UvcStereoCamera(StereoCamera):
             if wait > 0:
                 time.sleep(wait)
             self._next_t = max(self._next_t + 1.0 / self.fps, time.monotonic() - 1.0 / self.fps)
+        assert self._cap is not None  # grab() runs only while open
         ok, frame = self._cap.read()
         if not ok and self._is_file and self.loop:
             self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
