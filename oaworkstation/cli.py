@@ -22,6 +22,10 @@ SUBCOMMANDS: list[tuple[str, str]] = [
     ("vehicle", "oaworkstation.commands.vehicle"),
     ("stereo", "oaworkstation.commands.stereo"),
     ("calibrate", "oaworkstation.commands.calibrate"),
+    ("record", "oaworkstation.commands.record"),
+    ("slam", "oaworkstation.commands.slam"),
+    ("ba", "oaworkstation.commands.ba"),
+    ("track", "oaworkstation.commands.track"),
 ]
 
 
@@ -60,7 +64,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(only=only) if only else build_parser(only="__none__")
     if not only and any(a in ("-h", "--help") for a in argv):
         parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse's own exit (--help: 0, a bad argument: 2): a status, not an exception
+        return int(exc.code or 0) if not isinstance(exc.code, str) else 2
     if args.version:
         from oaworkstation import __version__
 

@@ -34,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(sub, "sonar", help="Oculus sonar: inspect logs, listen to a sonar, run the simulated sonar",
                     description="Oculus M750d over its native network protocol.")
     ss = p.add_subparsers(dest="sonar_command", required=True, metavar="COMMAND")
+    from oaworkstation.commands.sonar_detect import register_detect
+
+    register_detect(ss)  # `oaw sonar detect`: pilot-assist detection, owned by commands/sonar_detect.py
 
     i = ss.add_parser("info", help="one JSON line per ping of a raw stream or .oculus log",
                       description="Print one JSON line per ping. A file cut short or damaged is read as far as "

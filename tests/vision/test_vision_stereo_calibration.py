@@ -65,7 +65,6 @@ def test_recovers_flat_port_model_from_factory_start():
     d = cal.to_dict()
     assert d["resolution"] == "VGA" and d["image_size"] == [672, 376]
     assert set(d["left"]) == {"fx", "fy", "cx", "cy", "distortion"}
-    from oaworkstation.geometry.stereo import StereoCalibration
     back = StereoCalibration.from_dict(json.loads(json.dumps(d)))
     assert back.left == cal.left and np.allclose(back.rotation, cal.rotation)
     assert back.rms["rms_stereo"] == pytest.approx(cal.rms_stereo)
