@@ -16,7 +16,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from oaworkstation.live.cameras import open_camera
 from oaworkstation.live.child_process import end_child_process
@@ -25,6 +25,13 @@ from oaworkstation.sensors.mavlink.sim_vehicle import SimulatedArduSub
 from oaworkstation.sensors.oculus.client import SonarClient
 from oaworkstation.sensors.oculus.simserver import SimulatedSonar
 from oaworkstation.sensors.zed.capture import CaptureThread
+
+if TYPE_CHECKING:
+    import subprocess
+
+    from oaworkstation.live.child_process import PipeConnection
+    from oaworkstation.sensors.oculus.types import ReceivedPing
+    from oaworkstation.sensors.zed.camera import StereoCamera
 
 
 class DeviceUnavailable(RuntimeError):
@@ -114,8 +121,8 @@ class SonarAdapter(DeviceAdapter):
         self.port = int(port if port is not None else settings["sonar.port"])
         self.status_port = int(status_port if status_port is not None else settings["sonar.status_port"])
         self.confirm_timeout_s = confirm_timeout_s
-        self.client = None
-        self._latest = None
+        self.client: SonarClient | None = None  # made by start()
+        self._latest: ReceivedPing | None = None
         self._cond = threading.Condition()
 
     def fire_settings(self) -> dict:
@@ -204,6 +211,11 @@ class _CameraSettings(DeviceAdapter):
     """Read-back and apply of the live camera settings, shared by both camera adapters."""
 
     reopen_keys: tuple[str, ...] = ("resolution",)
+    options: dict[str, Any]  # the camera's open options (each subclass sets them)
+
+    def info(self) -> dict:
+        """The camera's current settings and counters."""
+        raise NotImplementedError
 
     def _is_open(self) -> bool:
         raise NotImplementedError
@@ -247,8 +259,8 @@ class CameraAdapter(_CameraSettings):
         self.settings = settings
         self.backend = backend or settings["camera.backend"]
         self.options = options
-        self.camera = None
-        self.capture = None
+        self.camera: StereoCamera | None = None  # open between start() and stop()
+        self.capture: CaptureThread | None = None
         self._on_data: Callable | None = None
 
     def _open(self) -> None:
@@ -311,6 +323,7 @@ class CameraAdapter(_CameraSettings):
         self._open()
 
     def _set(self, name: str, value: Any) -> None:
+        assert self.camera is not None  # apply() checks _is_open() first
         self.camera.set(**{name: value})
 
 
@@ -328,12 +341,12 @@ class ProcessCameraAdapter(_CameraSettings):
     def __init__(self, settings) -> None:
         self.settings = settings
         self.options = {"resolution": settings["camera.resolution"], "fps": settings["camera.fps"]}
-        self.proc = None
-        self.conn = None
+        self.proc: subprocess.Popen[bytes] | None = None  # the camera process, between start() and stop()
+        self.conn: PipeConnection | None = None
         self._reader: threading.Thread | None = None
         self._on_data: Callable | None = None
         self._info: dict = {}
-        self._reply = None
+        self._reply: tuple | None = None
         self._reply_ready = threading.Event()
         self._lock = threading.Lock()
         self.frames = 0
@@ -370,8 +383,11 @@ class ProcessCameraAdapter(_CameraSettings):
 
     def _read(self) -> None:
         while True:
+            conn = self.conn
+            if conn is None:  # stopped
+                return
             try:
-                kind, *rest = self.conn.recv()
+                kind, *rest = conn.recv()
             except (EOFError, OSError, ValueError):
                 return
             except Exception as exc:  # a cut message: the link is gone
@@ -394,9 +410,11 @@ class ProcessCameraAdapter(_CameraSettings):
 
     def _request(self, msg: tuple, timeout: float = 5.0) -> tuple:
         self._reply_ready.clear()
+        assert self.conn is not None  # callers check that the process runs
         self.conn.send(msg)
         if not self._reply_ready.wait(timeout):
             raise TimeoutError("the camera process did not answer")
+        assert self._reply is not None  # the reader sets it before the event
         return self._reply
 
     def stop(self) -> None:
@@ -434,6 +452,7 @@ class ProcessCameraAdapter(_CameraSettings):
 
     def _reopen(self) -> None:
         on_data = self._on_data
+        assert on_data is not None  # set by start(), which opened the camera
         self.stop()
         self.start(on_data)
 
@@ -453,7 +472,7 @@ class VehicleAdapter(DeviceAdapter):
     def __init__(self, settings, connection: str | None = None) -> None:
         self.settings = settings
         self.connection = connection or settings["vehicle.connection"]
-        self.link = None
+        self.link: VehicleLink | None = None  # made by start()
 
     def start(self, on_data: Callable[[Any], None]) -> None:
         self.link = VehicleLink(self.connection)

@@ -15,9 +15,15 @@ import threading
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from oaworkstation.live.models import RecordingStatus
+
+if TYPE_CHECKING:
+    from oaworkstation.recording.session import SessionWriter
+    from oaworkstation.recording.stereo_session import StereoSessionWriter
+    from oaworkstation.sensors.mavlink.tlog import TlogWriter
+    from oaworkstation.sensors.oculus.log import OculusLogWriter
 
 
 def new_session_dir(base: str | Path) -> Path:
@@ -38,10 +44,10 @@ class Recorder:
         self._lock = threading.Lock()
         self.active = False
         self.root: Path | None = None
-        self.session = None
-        self.stereo = None
-        self.sonar_log = None
-        self.tlog = None
+        self.session: SessionWriter | None = None  # the writers exist while recording
+        self.stereo: StereoSessionWriter | None = None
+        self.sonar_log: OculusLogWriter | None = None
+        self.tlog: TlogWriter | None = None
         self.t0 = 0.0
         self.counts = {"stereo": 0, "sonar": 0, "telemetry": 0}
         self.drops = {"stereo": 0, "sonar": 0, "telemetry": 0}
@@ -104,6 +110,7 @@ class Recorder:
             duration_s = time.monotonic() - self.t0
             stereo, sonar_log, tlog, session = self.stereo, self.sonar_log, self.tlog, self.session
             self.stereo = self.sonar_log = self.tlog = None
+        assert session is not None  # start() made it before going active
         if stereo is not None:
             stats = stereo.close(timeout=30.0)
             self.drops["stereo"] = int(stats.get("dropped", len(stats.get("dropped_indices", []))))
