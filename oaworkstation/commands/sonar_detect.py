@@ -15,9 +15,13 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Iterable
 
 from oaworkstation.commands.track import add_image_arguments, image_options
 from oaworkstation.errors import UsageError
+
+if TYPE_CHECKING:
+    from oaworkstation.workflows.track_session import PolarFrame
 
 
 def register_detect(ss: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -33,6 +37,7 @@ def register_detect(ss: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from oaworkstation.workflows import track_session as wf
 
+    frames: Iterable[PolarFrame]  # images are all read (and checked) first; a log is streamed
     if args.images is not None:
         if args.file is not None:
             raise UsageError("give either FILE or --images, not both")

@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 import time
+from typing import TYPE_CHECKING
 
 from oaworkstation.commands.arguments import (
     add_command,
@@ -18,6 +19,9 @@ from oaworkstation.commands.arguments import (
     staged_output,
 )
 from oaworkstation.specs import RESOLUTION_NAMES
+
+if TYPE_CHECKING:
+    import numpy as np
 
 MAX_RECORD_SECONDS = 86400.0  # one recording of at most a day: longer asks are typos (ms for s)
 
@@ -90,7 +94,7 @@ def _frames(args, UsageError) -> int:
         reader = StereoSessionReader(args.session)
     except MetadataError as exc:
         raise UsageError(str(exc)) from None
-    times = reader.times_s() if len(reader) else []
+    times: np.ndarray | list[float] = reader.times_s() if len(reader) else []
     for e, t in zip(reader.entries, times):
         print(json.dumps({"frame_index": e.frame_index, "t_s": round(float(t), 6),
                           "monotonic_ns": e.stamp.monotonic_ns, "wall_ns": e.stamp.wall_ns,

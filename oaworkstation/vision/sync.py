@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from oaworkstation.measures.marks import SyncPair
 
@@ -75,8 +76,8 @@ def _window_max(times: np.ndarray, values: np.ndarray, window_s: float) -> np.nd
     return out
 
 
-def still_from_telemetry(times_s: np.ndarray, roll_deg: np.ndarray, pitch_deg: np.ndarray,
-                         yaw_deg: np.ndarray, depth_m: np.ndarray,
+def still_from_telemetry(times_s: npt.ArrayLike, roll_deg: npt.ArrayLike, pitch_deg: npt.ArrayLike,
+                         yaw_deg: npt.ArrayLike, depth_m: npt.ArrayLike,
                          thresholds: StillnessThresholds = StillnessThresholds()) -> np.ndarray:
     """Per-sample stillness (bool) from attitude and depth: all rates small over the window."""
     t = np.asarray(times_s, dtype=float)

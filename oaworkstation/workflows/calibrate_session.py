@@ -238,7 +238,7 @@ def _station_frames(streams: SessionStreams, per_station: int,
         idx = np.unique(np.linspace(0, len(frames) - 1, min(len(frames), 8 * per_station)).round().astype(int))
         return [int(frames[i]) for i in idx]
     labels = station_labels(streams.stereo_times_s, streams.still, min_station_s=thresholds.min_station_s)
-    out = []
+    out: list[int] = []
     for st in sorted(set(labels) - {-1}):
         members = np.flatnonzero(labels == st)
         n = min(per_station, len(members))
@@ -284,10 +284,10 @@ def detect_stereo_marks(streams: SessionStreams, frames: list[int], *, min_views
         members = np.flatnonzero(labels == k)
         clusters.append((np.median(xyz[members], axis=0), members, len({found[i][0] for i in members})))
     most = max(c[2] for c in clusters)
-    clusters = [(c, m) for c, m, n in clusters if n >= max(min_views, min_view_fraction * most)]
-    clusters.sort(key=lambda c: (round(float(c[0][1]), 2), float(c[0][0])))
+    kept = [(c, m) for c, m, n in clusters if n >= max(min_views, min_view_fraction * most)]
+    kept.sort(key=lambda c: (round(float(c[0][1]), 2), float(c[0][0])))
     marks, centres = [], {}
-    for tid, (centre, members) in enumerate(clusters, start=1):
+    for tid, (centre, members) in enumerate(kept, start=1):
         centres[tid] = centre
         seen = set()
         for i in members:
@@ -353,7 +353,7 @@ def associate_echoes(predicted_fan: dict[int, np.ndarray], detected_fan: np.ndar
 
 def _ping_images(streams: SessionStreams, positions: set[int]) -> dict[int, Any]:
     """The decoded pings at the given log positions (one pass over the log)."""
-    out = {}
+    out: dict[int, Any] = {}
     if not positions:
         return out
     last = max(positions)
@@ -552,12 +552,12 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
             continue
         xyz_c, cov_c = est.in_camera(pose)
         xyz_c, cov_c = flip @ xyz_c, flip @ cov_c @ flip.T + np.eye(3) * xyz_sigma_floor_m ** 2
-        use_mark = sonar_sigmas == "marks" and m.sigma is not None
+        mark_sigma = m.sigma if sonar_sigmas == "marks" else None  # else the sonar model's
         rows.append(Observation(
             frame=pair.stereo_frame, target=m.target, range_m=float(m.range_m), azimuth_deg=float(m.azimuth_deg),
             xyz_m=(float(xyz_c[0]), float(xyz_c[1]), float(xyz_c[2])), cov_xyz_m2=cov_c,
-            sigma_range_m=float(m.sigma[0]) if use_mark else None,
-            sigma_azimuth_deg=float(m.sigma[1]) if use_mark else None,
+            sigma_range_m=float(mark_sigma[0]) if mark_sigma is not None else None,
+            sigma_azimuth_deg=float(mark_sigma[1]) if mark_sigma is not None else None,
             source=f"{marks_path.name} sonar mark (ping {m.frame}, target {m.target}, stereo frame "
                    f"{pair.stereo_frame})"))
         frames[pair.stereo_frame] = {"sonar_ping": pair.sonar_ping, "dt_s": pair.dt_s, "station": pair.station,
