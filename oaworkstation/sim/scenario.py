@@ -108,3 +108,13 @@ class PoolScenario:
         gt.mkdir(parents=True, exist_ok=True)
         write_json_atomic(gt / "world.json", self.ground_truth_dict(resolution))
         self.trajectory.write_camera_csv(gt / "trajectory.csv", self.rig.camera_to_body)
+
+
+def plate_survey_scenario(seed: int = 0, duration_s: float = 120.0, *, return_to_start: bool = False,
+                          rig: Rig | None = None, world: PoolWorld | None = None) -> PoolScenario:
+    """The pool with :func:`oaworkstation.sim.trajectory.plate_survey` (the plate always in view): SLAM tests."""
+    rig = rig or Rig()
+    world = world or make_pool_world(seed=seed)
+    tr = traj.plate_survey(world, rig, duration_s=duration_s, seed=seed, return_to_start=return_to_start)
+    return PoolScenario(world=world, rig=rig, trajectory=tr,
+                        preset="pool-plate-survey-loop" if return_to_start else "pool-plate-survey", seed=seed)

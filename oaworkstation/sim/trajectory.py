@@ -341,3 +341,43 @@ def approach(world: PoolWorld, rig: Rig, target_id: int = 1, duration_s: float =
     b = np.array([end_xy[0], end_xy[1], 0.45, 0.0, np.radians(-5), yaw])
     return _sample([(duration_s * 0.1, a, a, 0), (duration_s * 0.8, a, b, -1), (duration_s * 0.1, b, b, 1)],
                    "approach")
+
+
+def plate_survey(world: PoolWorld, rig: Rig, duration_s: float = 120.0, seed: int = 0, height_m: float = 0.55,
+                 n_lines: int = 4, return_to_start: bool = False) -> Trajectory:
+    """A survey that keeps the plate in the camera's view: constant heading (+x), crabbing between lines.
+
+    For visual SLAM tests: the lawnmower's heading turns sweep the view off the plate
+    onto blank water. Here the vehicle faces +x all along, runs the legs forwards and
+    backwards and steps sideways between them; the forward-looking, tilted camera sees
+    the plate ahead. ``return_to_start`` adds a last leg back to the first waypoint
+    (a loop for loop-closure tests).
+    """
+    rng = np.random.default_rng(seed)
+    look_ahead = height_m / np.tan(np.radians(rig.tilt_down_deg))
+    x0 = 0.25 - look_ahead * 0.6
+    x1 = world.plate_size_m[0] - look_ahead - 0.1
+    ys = np.linspace(0.25, world.plate_size_m[1] - 0.25, n_lines)
+    waypoints = []
+    for i, y in enumerate(ys):
+        a, b = (x0, x1) if i % 2 == 0 else (x1, x0)
+        waypoints += [(a, y), (b, y)]
+    if return_to_start:
+        waypoints.append(waypoints[0])
+    waypoints = np.array(waypoints)
+    seg_len = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
+    t_wp = np.concatenate([[0.0], np.cumsum(seg_len)]) / seg_len.sum() * duration_s
+    n = max(2, int(round(duration_s * SAMPLE_RATE_HZ)) + 1)
+    t = np.linspace(0.0, duration_s, n)
+    pos = np.empty((n, 3))
+    for k in range(len(waypoints) - 1):
+        m = (t >= t_wp[k]) & (t <= t_wp[k + 1])
+        tau = (t[m] - t_wp[k]) / max(t_wp[k + 1] - t_wp[k], 1e-9)
+        pos[m, :2] = waypoints[k] + (waypoints[k + 1] - waypoints[k]) * _min_jerk(tau)[:, None]
+    phase = rng.uniform(0, 2 * np.pi, 4)
+    yaw = np.pi / 2 + np.radians(6.0) * np.sin(2 * np.pi * t / 13.0 + phase[3])  # NED yaw: +x is east
+    pitch = np.radians(5.0) * np.sin(2 * np.pi * t / 11.0 + phase[0])
+    roll = np.radians(4.0) * np.sin(2 * np.pi * t / 7.0 + phase[1])
+    pos[:, 2] = height_m + 0.06 * np.sin(2 * np.pi * t / 17.0 + phase[2])
+    return Trajectory(t=t, position_world=pos, rpy=np.stack([roll, pitch, yaw], axis=1),
+                      station=np.full(n, -1), name="pool-plate-survey")

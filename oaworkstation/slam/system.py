@@ -42,6 +42,12 @@ class SlamParams:
     ba_loss: str = "HUBER"
     ba_loss_px: float = 1.5
     ba_iterations: int = 8
+    relocalise_min_inliers: int = 30
+    loop_min_gap_keyframes: int = 40  # a revisit is a keyframe at least this much older
+    loop_check_every: int = 3  # keyframes
+    loop_cooldown_keyframes: int = 30
+    loop_min_matches: int = 60
+    loop_min_inliers: int = 40
     global_adjustment: bool = False  # finish() adjusts all keyframes at once (the offline pass)
     global_iterations: int = 30
     features: FeatureParams = field(default_factory=FeatureParams)
@@ -56,6 +62,8 @@ class Keyframe:
     point_ids: np.ndarray  # (n,)
     left_px: np.ndarray  # (n, 2)
     right_x: np.ndarray  # (n,) NaN if unmatched
+    descriptors: np.ndarray | None = None  # (m, 32) ORB at the sightings that ORB could describe
+    descriptor_point_ids: np.ndarray | None = None  # (m,)
 
 
 @dataclass
@@ -111,6 +119,10 @@ class StereoSLAM:
         self._velocity = np.eye(4)  # camera(k) from camera(k-1)
         self._kf_tracked = 0
         self._initialised = False
+        self._orb = cv2.ORB_create(nfeatures=1000, edgeThreshold=19, patchSize=31, fastThreshold=10)
+        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        self._last_loop_kf = -10**9
+        self.loop_events: list[dict] = []
 
     def set_initial_world_to_camera(self, world_to_camera: np.ndarray) -> None:
         """The first keyframe's pose (e.g. R1 so that the world is the left camera, not the rectified one)."""
@@ -177,6 +189,7 @@ class StereoSLAM:
             self.points[int(i)] = X
             self.point_colour[int(i)] = c
         kf = Keyframe(len(self.keyframes), index, time_s, world_to_camera.copy(), ids, px.astype(np.float64), right_x)
+        self._describe_keyframe(kf, gray_l)
         self.keyframes.append(kf)
         self._px, self._ids = px, ids
         self._world_to_camera = world_to_camera
@@ -201,27 +214,41 @@ class StereoSLAM:
         return values[:, ::-1].astype(np.uint8) if image.ndim == 3 else values.astype(np.uint8)  # BGR -> RGB
 
     def _track(self, gray_l, gray_r, time_s, index, colour) -> FrameResult:
-        predicted = self._velocity @ self._world_to_camera
-        pred_px = None
-        if self._ids.size:
-            world = np.array([self.points[i] for i in self._ids])
-            pred_px, z = self._project(world, predicted)
-            pred_px = np.where((z > 0)[:, None], pred_px, self._px).astype(np.float32)
-        px, ok = track_klt(self._prev_gray, gray_l, self._px, self.p.features, pred_px)
-        if pred_px is not None and np.count_nonzero(ok) < self.p.min_inliers:
-            px2, ok2 = track_klt(self._prev_gray, gray_l, self._px, self.p.features, None)
-            if np.count_nonzero(ok2) > np.count_nonzero(ok):
-                px, ok = px2, ok2
-        px, ids = px[ok], self._ids[ok]
-        tracked = len(ids)
-        pose, inliers = self._solve_pnp(px, ids, predicted)
-        if pose is None:
-            return self._lost(index, time_s, tracked, gray_l)
+        if self.state == LOST:
+            # the last tracks are stale: only the keyframe map can place this frame (no silent jump)
+            found = self._relocalise(gray_l)
+            if found is None:
+                return self._lost(index, time_s, 0, gray_l)
+            pose, px, ids = found
+            self.relocalisations += 1
+            inliers = np.ones(len(ids), bool)
+            tracked = len(ids)
+        else:
+            predicted = self._velocity @ self._world_to_camera
+            pred_px = None
+            if self._ids.size:
+                world = np.array([self.points[i] for i in self._ids])
+                pred_px, z = self._project(world, predicted)
+                pred_px = np.where((z > 0)[:, None], pred_px, self._px).astype(np.float32)
+            px, ok = track_klt(self._prev_gray, gray_l, self._px, self.p.features, pred_px)
+            if pred_px is not None and np.count_nonzero(ok) < self.p.min_inliers:
+                px2, ok2 = track_klt(self._prev_gray, gray_l, self._px, self.p.features, None)
+                if np.count_nonzero(ok2) > np.count_nonzero(ok):
+                    px, ok = px2, ok2
+            px, ids = px[ok], self._ids[ok]
+            tracked = len(ids)
+            pose, inliers = self._solve_pnp(px, ids, predicted)
+            if pose is None:
+                found = self._relocalise(gray_l)
+                if found is None:
+                    return self._lost(index, time_s, tracked, gray_l)
+                pose, px, ids = found
+                inliers = np.ones(len(ids), bool)
         px, ids = px[inliers], ids[inliers]
-        self._velocity = pose @ _invert(self._world_to_camera)
+        was_lost = self.state == LOST
+        self._velocity = np.eye(4) if was_lost else pose @ _invert(self._world_to_camera)
         self._world_to_camera = pose
         self._px, self._ids = px, ids
-        was_lost = self.state == LOST
         state = RELOCALISED if was_lost else TRACKING
         is_kf = self._need_keyframe(pose, len(ids)) or was_lost
         if is_kf:
@@ -262,14 +289,137 @@ class StereoSLAM:
             self.lost_events += 1
         self.state = LOST
         self.frames.append((index, time_s, -1, None, LOST))
-        relocalised = self._relocalise(gray_l)
-        if not relocalised:
-            self._velocity = np.eye(4)
+        self._velocity = np.eye(4)
         return FrameResult(index, time_s, LOST, None, tracked, 0, False, 0.0)
 
-    def _relocalise(self, gray_l) -> bool:
-        """Hook for relocalisation against the keyframe map; the base tracker keeps the last tracks."""
-        return False
+    # ---------------------------------------------------------------- place recognition
+    def _describe_keyframe(self, kf: Keyframe, gray: np.ndarray) -> None:
+        """ORB descriptors at the keyframe's sightings (for relocalisation and loop detection)."""
+        kps, desc = self._describe(gray, kf.left_px)
+        if desc is None or not kps:
+            kf.descriptors, kf.descriptor_point_ids = np.empty((0, 32), np.uint8), np.empty(0, np.int64)
+            return
+        kf.descriptors = desc
+        kf.descriptor_point_ids = kf.point_ids[np.array([k.class_id for k in kps], dtype=np.int64)]
+
+    def _describe(self, gray: np.ndarray, px: np.ndarray):
+        """ORB descriptors at given corners, upright (angle 0) and at full resolution on both sides of a match,
+        so a keyframe's sightings and a query frame's corners are described alike; class_id = row in px."""
+        kps = [cv2.KeyPoint(float(x), float(y), 31.0, 0.0, 0.0, 0, i) for i, (x, y) in enumerate(px)]
+        return self._orb.compute(gray, kps)
+
+    def _query_features(self, gray: np.ndarray):
+        corners = detect_corners(gray, np.empty((0, 2)), self.p.features, max_new=1000)
+        if len(corners) == 0:
+            return [], None
+        return self._describe(gray, corners)
+
+    def _match_map(self, gray: np.ndarray, keyframes: list[Keyframe], min_matches: int):
+        """ORB in this frame matched (ratio test) to the map points of ``keyframes``: (px, point ids)."""
+        candidates = [kf for kf in keyframes if kf.descriptors is not None and len(kf.descriptors)]
+        if not candidates:
+            return None
+        kps, desc = self._query_features(gray)
+        if desc is None or len(kps) < min_matches:
+            return None
+        # one descriptor per map point (its newest sighting): several near-copies of one point would
+        # defeat the ratio test, whose second neighbour must be another point
+        candidates = sorted(candidates, key=lambda kf: -kf.id)
+        map_desc = np.vstack([kf.descriptors for kf in candidates])
+        map_ids = np.concatenate([kf.descriptor_point_ids for kf in candidates])
+        _, first = np.unique(map_ids, return_index=True)
+        map_desc, map_ids = map_desc[first], map_ids[first]
+        pairs = self._matcher.knnMatch(desc, map_desc, k=2)
+        px, ids, seen = [], [], set()
+        for m in pairs:
+            if len(m) < 2 or m[0].distance > 0.8 * m[1].distance or m[0].distance > 64:
+                continue
+            pid = int(map_ids[m[0].trainIdx])
+            if pid in seen or pid not in self.points:
+                continue
+            seen.add(pid)
+            px.append(kps[m[0].queryIdx].pt)
+            ids.append(pid)
+        if len(ids) < min_matches:
+            return None
+        return np.array(px, np.float32), np.array(ids, np.int64)
+
+    def _pnp_global(self, px: np.ndarray, ids: np.ndarray, min_inliers: int):
+        world = np.array([self.points[i] for i in ids], np.float64)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(world, px.astype(np.float64), self.K, None, iterationsCount=300,
+                                                 reprojectionError=self.p.pnp_reprojection_px, confidence=0.999,
+                                                 flags=cv2.SOLVEPNP_EPNP)
+        if not ok or inl is None or len(inl) < min_inliers:
+            return None
+        inl = inl.reshape(-1)
+        rvec, tvec = cv2.solvePnPRefineLM(world[inl], px[inl].astype(np.float64), self.K, None, rvec, tvec)
+        pose = _pose_from_rt(rvec, tvec)
+        proj, z = self._project(world, pose)
+        good = (np.linalg.norm(proj - px, axis=1) < self.p.pnp_reprojection_px) & (z > 0)
+        if np.count_nonzero(good) < min_inliers:
+            return None
+        return pose, px[good], ids[good]
+
+    def _relocalise(self, gray_l):
+        """Pose against the recent keyframes' map points by ORB matching + PnP RANSAC (same world: no jump)."""
+        recent = self.keyframes[-2 * self.p.window_keyframes:]
+        found = self._match_map(gray_l, recent, self.p.relocalise_min_inliers)
+        if found is None:
+            return None
+        return self._pnp_global(found[0], found[1], self.p.relocalise_min_inliers)
+
+    def _detect_loop(self, kf: Keyframe, gray: np.ndarray) -> None:
+        """Revisit of an old keyframe (descriptor voting): its points join this keyframe, then a global BA."""
+        n = len(self.keyframes)
+        if (kf.id - self._last_loop_kf < self.p.loop_cooldown_keyframes or n <= self.p.loop_min_gap_keyframes
+                or kf.id % self.p.loop_check_every):
+            return
+        old = self.keyframes[: n - self.p.loop_min_gap_keyframes]
+        kps, desc = self._query_features(gray)
+        if desc is None or len(kps) < self.p.loop_min_matches:
+            return
+        best, best_votes = None, 0
+        for cand in old[:: max(1, len(old) // 40)]:
+            if cand.descriptors is None or len(cand.descriptors) < self.p.loop_min_matches:
+                continue
+            pairs = self._matcher.knnMatch(desc, cand.descriptors, k=2)
+            votes = sum(1 for m in pairs if len(m) == 2 and m[0].distance < 0.75 * m[1].distance)
+            if votes > best_votes:
+                best, best_votes = cand, votes
+        if best is None or best_votes < self.p.loop_min_matches:
+            return
+        neighbours = [k for k in old if abs(k.id - best.id) <= 2]
+        found = self._match_map(gray, neighbours, self.p.loop_min_inliers)
+        if found is None:
+            return
+        solved = self._pnp_global(found[0], found[1], self.p.loop_min_inliers)
+        if solved is None:
+            return
+        pose, px, ids = solved
+        correction = float(np.linalg.norm((_invert(pose) - _invert(kf.world_to_camera))[:3, 3]))
+        new = ~np.isin(ids, kf.point_ids)
+        kf.point_ids = np.concatenate([kf.point_ids, ids[new]])
+        kf.left_px = np.vstack([kf.left_px, px[new].astype(np.float64)])
+        kf.right_x = np.concatenate([kf.right_x, np.full(np.count_nonzero(new), np.nan)])
+        self._adjust(self.keyframes, {self.keyframes[0].id}, self.p.global_iterations)
+        self._world_to_camera = kf.world_to_camera.copy()
+        self._last_loop_kf = kf.id
+        self.loop_closures += 1
+        self.loop_events.append({"keyframe": kf.id, "matched_keyframe": best.id, "votes": best_votes,
+                                 "inliers": int(len(ids)), "correction_m": correction})
+
+    # ---------------------------------------------------------------- datum
+    def transform_world(self, new_from_old: np.ndarray) -> None:
+        """Re-express the whole map (keyframes, points, current pose) in another world frame (rigid)."""
+        new_from_old = np.asarray(new_from_old, float)
+        old_from_new = _invert(new_from_old)
+        for kf in self.keyframes:
+            kf.world_to_camera = kf.world_to_camera @ old_from_new
+        r, t = new_from_old[:3, :3], new_from_old[:3, 3]
+        for pid, X in self.points.items():
+            self.points[pid] = r @ X + t
+        if self._world_to_camera is not None:
+            self._world_to_camera = self._world_to_camera @ old_from_new
 
     def _need_keyframe(self, pose: np.ndarray, n_tracked: int) -> bool:
         kf = self.keyframes[-1]
@@ -321,6 +471,8 @@ class StereoSLAM:
         self._kf_tracked = len(ids)
         self._window_adjust()
         self._world_to_camera = self.keyframes[-1].world_to_camera.copy()
+        self._describe_keyframe(kf, gray_l)
+        self._detect_loop(kf, gray_l)
 
     def _window_adjust(self) -> None:
         n = self.p.window_keyframes

@@ -170,8 +170,10 @@ def adjust_stereo_keyframes(intrinsics: StereoIntrinsics, world_to_camera: dict[
             config.set_constant_rig_from_world_pose(frame_id)
     config.set_constant_cam_intrinsics(1)
     config.set_constant_cam_intrinsics(2)
+    built = time.perf_counter()
     adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, rec)
     summary = adjuster.solve()
+    solved = time.perf_counter()
     ceres_summary = summary.ceres_summary
     poses = {}
     for kf in kf_ids:
@@ -182,4 +184,6 @@ def adjust_stereo_keyframes(intrinsics: StereoIntrinsics, world_to_camera: dict[
     points = {pid: np.array(rec.point3D(cid).xyz) for pid, cid in colmap_point.items()}
     return BAResult(poses, points, float(ceres_summary.initial_cost), float(ceres_summary.final_cost),
                     int(ceres_summary.num_successful_steps + ceres_summary.num_unsuccessful_steps),
-                    time.perf_counter() - start, int(summary.num_residuals))
+                    time.perf_counter() - start, int(summary.num_residuals),
+                    {"build_s": built - start, "solve_s": solved - built, "points": len(colmap_point),
+                     "ceres_total_s": float(ceres_summary.total_time_in_seconds)})

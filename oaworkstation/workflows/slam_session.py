@@ -62,10 +62,53 @@ class SlamRun:
 
 
 # ------------------------------------------------------------------------- running
+class PlateDatumFinder:
+    """Looks for the coded plate in keyframes (vision's detector) until it fixes the map's datum.
+
+    The decoding is slow (about a second per image), so only every ``every``-th keyframe
+    is tried, up to ``max_tries``.
+    """
+
+    def __init__(self, layout: dict[int, np.ndarray], every: int = 5, max_tries: int = 6) -> None:
+        self.layout_ids = np.array(sorted(layout), dtype=np.int64)
+        self.layout_xyz = np.array([layout[i] for i in self.layout_ids], float)
+        self.layout = layout
+        self.every, self.max_tries = every, max_tries
+        self.tries = 0
+        self.datum = None
+        self.description = "first keyframe's left camera"
+
+    def offer(self, slam: StereoSLAM, left_rectified: np.ndarray, left_to_rect: np.ndarray) -> None:
+        from oaworkstation.slam.datum import plate_from_slam_world, plate_pose_from_targets
+        from oaworkstation.vision.coded_plate import detect_coded_targets
+
+        if self.datum is not None or self.tries >= self.max_tries or not slam.keyframes:
+            return
+        kf = slam.keyframes[-1]
+        if kf.id % self.every or slam.frames[-1][0] != kf.frame_index:
+            return
+        self.tries += 1
+        found = detect_coded_targets(left_rectified, plate=self.layout)
+        if not found:
+            return
+        ids = np.array([d.id for d in found])
+        px = np.array([d.center for d in found], float)
+        datum = plate_pose_from_targets(ids, px, self.layout_ids, self.layout_xyz, slam.K)
+        if datum is None:
+            return
+        slam.transform_world(plate_from_slam_world(datum, kf.world_to_camera))
+        self.datum = datum
+        self.description = (f"coded plate (keyframe {kf.id}: {datum.targets} targets, PnP rms "
+                            f"{datum.rms_px:.2f} px)")
+
+
 def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: SlamParams | None = None,
-             progress: Callable[[int], None] | None = None) -> SlamRun:
-    """Rectify and feed every pair; the world is the first keyframe's left camera frame."""
+             progress: Callable[[int], None] | None = None, plate: dict[int, np.ndarray] | None = None,
+             frame_filter: Callable[[StereoInput], StereoInput] | None = None) -> SlamRun:
+    """Rectify and feed every pair; the world is the plate's once it is seen (``plate``: id -> xyz),
+    else the first keyframe's left camera frame. ``frame_filter`` may alter frames (tests: a blackout)."""
     slam = StereoSLAM(rectifier.intrinsics, params)
+    finder = PlateDatumFinder(plate) if plate else None
     slam.set_initial_world_to_camera(rectifier.left_to_rectified())
     names, times, indices = {}, [], []
     checked = False
@@ -82,8 +125,12 @@ def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: 
             if rectifier.intrinsics.width == 0:
                 rectifier.intrinsics.width, rectifier.intrinsics.height = w, h
             checked = True
+        if frame_filter is not None:
+            frame = frame_filter(frame)
         left, right = rectifier.rectify(frame.left, frame.right)
-        slam.process(left, right, frame.time_s, frame.index)
+        result = slam.process(left, right, frame.time_s, frame.index)
+        if finder is not None and result.is_keyframe:
+            finder.offer(slam, left, rectifier.left_to_rectified())
         names[frame.index] = frame.name
         times.append(frame.time_s)
         indices.append(frame.index)
@@ -92,7 +139,8 @@ def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: 
     if not times:
         raise UsageError("no stereo frames to run on")
     slam.finish()
-    return SlamRun(slam, rectifier, names, np.array(times), np.array(indices))
+    return SlamRun(slam, rectifier, names, np.array(times), np.array(indices),
+                   finder.description if finder is not None else "first keyframe's left camera")
 
 
 def _read_image(path: str) -> np.ndarray:
@@ -304,8 +352,22 @@ def slam_on_session(session_root: str | Path, out: str | Path, *, ground_truth: 
         gt = Session(session_root).ground_truth_trajectory()
         if gt is not None:
             truth = (np.asarray(gt[0], float), np.asarray(gt[1], float))
-    run = run_slam(frames, rectifier, params)
+    run = run_slam(frames, rectifier, params, plate=session_plate_layout(session_root))
     return write_outputs(run, out, truth)
+
+
+def session_plate_layout(session_root: str | Path) -> dict[int, np.ndarray] | None:
+    """The coded plate's layout of a session (ground_truth/world.json, or plate.json / plate.csv beside it)."""
+    from oaworkstation.vision.coded_plate import read_plate
+
+    root = Path(session_root)
+    for candidate in (root / "plate.json", root / "plate.csv", root / "ground_truth" / "world.json"):
+        if candidate.is_file():
+            try:
+                return read_plate(candidate)
+            except ValueError:
+                continue
+    return None
 
 
 def slam_camera_poses(session_root: str | Path, params: SlamParams | None = None) -> dict[int, np.ndarray]:
@@ -319,7 +381,7 @@ def slam_camera_poses(session_root: str | Path, params: SlamParams | None = None
         rectifier = load_stereo_calibration(calibration_path)
     except CalibrationInputError as exc:
         raise UsageError(str(exc)) from None
-    run = run_slam(frames, rectifier, params)
+    run = run_slam(frames, rectifier, params, plate=session_plate_layout(session_root))
     times, poses, _ = run.camera_to_world()
     by_time = {round(float(t), 9): p for t, p in zip(times, poses)}
     return {int(i): by_time[round(float(t), 9)] for i, t in zip(run.frame_indices, run.frame_times)
