@@ -161,12 +161,14 @@ class OpenWaterWorld:
     seabed_z_m: float = 0.0
     texture_origin_xy: tuple[float, float] = (-60.0, -60.0)
     texture_cell_m: float = 0.25
-    texture: np.ndarray = field(default=None, repr=False)  # (nx, ny) multiplicative strength
+    texture: np.ndarray | None = field(default=None, repr=False)  # (nx, ny) multiplicative strength
 
     def objects(self) -> list[SeabedObject]:
         return list(self.targets) + list(self.rocks)
 
     def seabed_strength(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        if self.texture is None:
+            raise ValueError("this open-water world was made without a seabed texture")
         i = np.clip(((x - self.texture_origin_xy[0]) / self.texture_cell_m).astype(np.intp), 0,
                     self.texture.shape[0] - 1)
         j = np.clip(((y - self.texture_origin_xy[1]) / self.texture_cell_m).astype(np.intp), 0,
@@ -230,7 +232,7 @@ class OpenWaterScenario:
                                         0.5 if kind == "cylinder" else 0.7, float(rng.uniform(0, 180)),
                                         echo_size_m=0.0 if kind == "cylinder" else 0.12))
         start = np.array([rng.uniform(-2.0, 2.0), -start_distance_m])
-        rocks = []
+        rocks: list[SeabedObject] = []
         k = 100
         while len(rocks) < 40:
             xy = np.array([rng.uniform(-25.0, 25.0), rng.uniform(-35.0, 15.0)])
@@ -560,6 +562,7 @@ class OpenWaterSonarRenderer:
               mode: SonarMode, nr: int) -> np.ndarray:
         """Wall returns: elevation rays per beam, their hit ranges binned."""
         wall = self.world.wall
+        assert wall is not None  # the caller draws a wall only when the world has one
         half_v = math.radians(mode.vertical_aperture_deg) / 2.0
         n_el = 41
         d_el = 3.2 * half_v / n_el

@@ -326,6 +326,8 @@ def image_frames(pattern: str, fov_deg: float | None, min_range_m: float, max_ra
     import cv2
 
     check_image_geometry(fov_deg if bearings_file is None else (fov_deg or 1.0), min_range_m, max_range_m)
+    if fov_deg is None and bearings_file is None:
+        raise UsageError("polar images need a field of view (--fov-deg) or a bearing table (--bearings)")
     if not (math.isfinite(fps) and fps > 0):
         raise UsageError(f"--fps must be positive, got {fps:g}")
     paths = sorted(globmod.glob(str(pattern)))
@@ -346,11 +348,13 @@ def image_frames(pattern: str, fov_deg: float | None, min_range_m: float, max_ra
             if bearings_file is not None:
                 bearings = read_bearing_table(bearings_file, img.shape[1])
             else:
+                assert fov_deg is not None  # checked above: no bearing table, so a field of view
                 bearings = np.linspace(-fov_deg / 2.0, fov_deg / 2.0, img.shape[1])
         elif img.shape != shape:
             raise UsageError(f"{p}: {img.shape[1]}x{img.shape[0]} pixels, but the sequence started with "
                              f"{shape[1]}x{shape[0]} ({paths[0]})")
         res = (max_range_m - min_range_m) / (img.shape[0] - 1)
+        assert bearings is not None  # set with the first image's shape
         yield PolarFrame(Path(p).name, k / fps, img, bearings, res, first_range_m=min_range_m)
 
 

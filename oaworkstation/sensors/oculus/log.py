@@ -227,8 +227,9 @@ def _whole_records_end(path: Path, size_header: int) -> int:
             fh.seek(end)
 
 
-def read_messages(path: str | Path, report: ReadReport | None = None) -> Iterator[tuple[bytes, Stamp]]:
-    """(message bytes, receive stamp) for every network message in a log or raw stream.
+def read_messages(path: str | Path,
+                  report: ReadReport | None = None) -> Iterator[tuple[bytes | bytearray, Stamp]]:
+    """(message bytes, receive stamp) for every network message in a log or raw stream (bytes-like).
 
     ``report`` (optional) is filled with the counts and where a damaged or cut file stopped.
     """
