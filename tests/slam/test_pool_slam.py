@@ -1,0 +1,96 @@
+"""SLAM on the simulated pool: the plate survey at 15 fps, with and without a blackout, and the plate datum.
+
+The default suite renders 6 s of the 2-minute survey (90 VGA pairs) straight from the
+simulator; the slow test runs a whole simulated session (`OAW_SLOW=1`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from oaworkstation.slam.metrics import associate, trajectory_errors
+from oaworkstation.slam.system import LOST, RELOCALISED, TRACKING
+from oaworkstation.workflows.slam_session import StereoInput, run_slam
+
+FPS = 15.0
+
+
+@pytest.fixture(scope="module")
+def survey(tmp_path_factory):
+    from oaworkstation.sensors.zed.calibration import calibration_from_rig
+    from oaworkstation.sim.scenario import plate_survey_scenario
+    from oaworkstation.sim.stereo_render import StereoRenderer
+    from oaworkstation.slam.calibration import load_stereo_calibration
+
+    scenario = plate_survey_scenario(seed=0, duration_s=120.0)
+    path = tmp_path_factory.mktemp("calib") / "stereo_calibration.json"
+    calibration_from_rig(scenario.rig, "VGA").save(path)
+    renderer = StereoRenderer(scenario.world, scenario.rig, "VGA", seed=0)
+    times = np.arange(90) / FPS
+    frames = [renderer.render(scenario.camera_to_world(float(t)), frame_index=k) for k, t in enumerate(times)]
+    truth = scenario.camera_to_world_matrices(times)
+    _, layout_xyz = scenario.world.coded_target_array()
+    layout_ids = [t.id for t in scenario.world.coded_targets]
+    plate = {int(i): np.asarray(x, float) for i, x in zip(layout_ids, layout_xyz)}
+    return {"path": path, "load": lambda: load_stereo_calibration(path), "times": times, "frames": frames,
+            "truth": truth, "plate": plate}
+
+
+def _inputs(survey, black=None):
+    for k, (t, (left, right)) in enumerate(zip(survey["times"], survey["frames"])):
+        if black is not None and black[0] <= k < black[1]:
+            left, right = np.zeros_like(left), np.zeros_like(right)
+        yield StereoInput(k, float(t), left, right, f"frame {k}")
+
+
+def test_survey_tracked_to_a_centimetre_in_the_plate_frame(survey):
+    run = run_slam(_inputs(survey), survey["load"](), plate=survey["plate"])
+    states = [f[4] for f in run.slam.frames]
+    assert states.count(LOST) == 0
+    assert run.datum.startswith("coded plate")
+    times, poses, _ = run.camera_to_world()
+    errors = trajectory_errors(survey["times"], survey["truth"], times, poses)
+    assert errors.ate_rmse_m <= 0.01
+    assert errors.scale_error <= 0.01  # over 6 s (0.35 m of path); 0.3 % is checked on the 2-minute run
+    ri, ei = associate(survey["times"], times)
+    unaligned = np.linalg.norm(poses[ei, :3, 3] - survey["truth"][ri, :3, 3], axis=1)
+    assert unaligned.max() < 0.02  # the map is in the plate's frame, not merely alignable to it
+
+
+def test_blackout_lost_then_relocalised_within_a_second(survey):
+    black = (30, 60)  # 2 s of black frames
+    run = run_slam(_inputs(survey, black), survey["load"]())
+    states = {f[0]: f[4] for f in run.slam.frames}
+    assert all(states[k] == LOST for k in range(*black))
+    assert all(states[k] == TRACKING for k in range(black[0]))
+    back = next(k for k in range(black[1], 90) if states[k] != LOST)
+    assert states[back] == RELOCALISED
+    assert (back - black[1]) / FPS <= 1.0
+    assert all(states[k] in (TRACKING,) for k in range(back + 1, 90))
+    assert run.slam.lost_events == 1 and run.slam.relocalisations == 1
+    times, poses, _ = run.camera_to_world()
+    errors = trajectory_errors(survey["times"], survey["truth"], times, poses)
+    assert errors.ate_rmse_m <= 0.02
+
+
+@pytest.mark.slow
+def test_two_minute_simulated_session(tmp_path):
+    """`oaw slam SESSION` on a whole simulated plate survey at 15 fps (renders 1800 VGA pairs)."""
+    import json
+
+    from oaworkstation.settings import Settings
+    from oaworkstation.sim.scenario import plate_survey_scenario
+    from oaworkstation.workflows.simulate_session import _write_session
+    from oaworkstation.workflows.slam_session import slam_on_session
+
+    scenario = plate_survey_scenario(seed=0, duration_s=120.0)
+    settings = Settings()
+    settings.set("sim.stereo_rate_hz", FPS)
+    _write_session(tmp_path / "session", scenario, preset=scenario.preset, seed=0, resolution="VGA",
+                   sensors=["stereo"], settings=settings)
+    summary = slam_on_session(tmp_path / "session", tmp_path / "out")
+    assert summary == json.loads((tmp_path / "out" / "slam.json").read_text())
+    assert summary["lost_events"] == 0 and summary["tracked_fraction"] == 1.0
+    assert summary["ate_rmse_m"] <= 0.01
+    assert summary["scale_error"] <= 0.003
