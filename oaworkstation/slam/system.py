@@ -112,6 +112,8 @@ class StereoSLAM:
         self.loop_closures = 0
         self.ba_ms: list[float] = []
         self.frame_ms: list[float] = []
+        self.frontend_ms: list[float] = []  # frame time less the back end (window BA, loop closure)
+        self._backend_s = 0.0
         self._prev_gray: np.ndarray | None = None
         self._px = np.empty((0, 2), np.float32)
         self._ids = np.empty(0, np.int64)
@@ -161,6 +163,7 @@ class StereoSLAM:
     # ---------------------------------------------------------------- the frame
     def process(self, left: np.ndarray, right: np.ndarray, time_s: float, index: int | None = None) -> FrameResult:
         t0 = time.perf_counter()
+        self._backend_s = 0.0
         index = len(self.frames) if index is None else index
         gray_l, gray_r = to_gray(left), to_gray(right)
         if not self._initialised:
@@ -170,6 +173,7 @@ class StereoSLAM:
         ms = (time.perf_counter() - t0) * 1000.0
         result.ms = ms
         self.frame_ms.append(ms)
+        self.frontend_ms.append(ms - self._backend_s * 1000.0)
         self._prev_gray = gray_l
         return result
 
@@ -370,6 +374,13 @@ class StereoSLAM:
 
     def _detect_loop(self, kf: Keyframe, gray: np.ndarray) -> None:
         """Revisit of an old keyframe (descriptor voting): its points join this keyframe, then a global BA."""
+        start = time.perf_counter()
+        try:
+            self._detect_loop_inner(kf, gray)
+        finally:
+            self._backend_s += time.perf_counter() - start
+
+    def _detect_loop_inner(self, kf: Keyframe, gray: np.ndarray) -> None:
         n = len(self.keyframes)
         if (kf.id - self._last_loop_kf < self.p.loop_cooldown_keyframes or n <= self.p.loop_min_gap_keyframes
                 or kf.id % self.p.loop_check_every):
@@ -504,6 +515,7 @@ class StereoSLAM:
                                          robust_loss=self.p.ba_loss, loss_scale_px=self.p.ba_loss_px,
                                          max_iterations=self.p.ba_iterations)
         self.ba_ms.append(result.seconds * 1000.0)
+        self._backend_s += result.seconds
         for kf in use:
             if kf.id in window_ids and kf.id not in fixed:
                 kf.world_to_camera = result.world_to_camera[kf.id]
