@@ -12,7 +12,7 @@ Three inputs (issue: the image-folder CLI):
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -34,7 +34,7 @@ class StereoRectifier:
     image_size: tuple[int, int] | None  # (w, h) the calibration is for; None = not stated (KITTI)
     left_map: tuple[np.ndarray, np.ndarray] | None = None  # None: images already rectified
     right_map: tuple[np.ndarray, np.ndarray] | None = None
-    rectified_from_left: np.ndarray = None  # 3x3 R1: left camera -> rectified left
+    rectified_from_left: np.ndarray = field(default_factory=lambda: np.eye(3))  # 3x3 R1: left camera -> rectified left
 
     def __post_init__(self) -> None:
         if self.rectified_from_left is None:
@@ -54,6 +54,7 @@ class StereoRectifier:
     def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.left_map is None:
             return left, right
+        assert self.right_map is not None  # the two maps come together
         return (cv2.remap(left, *self.left_map, cv2.INTER_LINEAR), cv2.remap(right, *self.right_map, cv2.INTER_LINEAR))
 
     def left_to_rectified(self) -> np.ndarray:

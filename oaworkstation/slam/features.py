@@ -93,7 +93,7 @@ def match_stereo(left_gray: np.ndarray, right_gray: np.ndarray, left_px: np.ndar
     n = len(left_px)
     if n == 0:
         return np.empty(0), np.zeros(0, bool)
-    p0 = np.asarray(left_px, np.float32).reshape(-1, 1, 2)
+    p0: np.ndarray = np.asarray(left_px, np.float32).reshape(-1, 1, 2)  # (n, 1, 2) as KLT wants, later (n, 2)
     guess = p0.copy()
     guess[:, 0, 0] -= np.broadcast_to(np.asarray(disparity_guess, np.float32), (n,))
     win = (params.klt_window, params.klt_window)

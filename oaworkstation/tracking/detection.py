@@ -167,7 +167,8 @@ def cfar_training_mean(z: np.ndarray, guard: tuple[int, int], train: tuple[int, 
     """Mean of the training ring around every cell: (outer box sum - guard box sum) / count."""
     g_r, g_b = guard
     o_r, o_b = g_r + train[0], g_b + train[1]
-    outer = cv2.boxFilter(z, -1, (2 * o_b + 1, 2 * o_r + 1), normalize=False, borderType=cv2.BORDER_REFLECT)
+    outer: np.ndarray = cv2.boxFilter(z, -1, (2 * o_b + 1, 2 * o_r + 1), normalize=False,
+                                      borderType=cv2.BORDER_REFLECT)  # z's float dtype
     inner = cv2.boxFilter(z, -1, (2 * g_b + 1, 2 * g_r + 1), normalize=False, borderType=cv2.BORDER_REFLECT)
     n_train = (2 * o_b + 1) * (2 * o_r + 1) - (2 * g_b + 1) * (2 * g_r + 1)
     outer -= inner
