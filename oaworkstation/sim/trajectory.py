@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 from oaworkstation.geometry.camera import project
 from oaworkstation.geometry.sonar import sonar_to_polar
@@ -26,7 +27,7 @@ WORLD_FROM_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 GRAVITY_WORLD = np.array([0.0, 0.0, -9.80665])
 
 
-def body_rotation_world(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+def body_rotation_world(roll: npt.ArrayLike, pitch: npt.ArrayLike, yaw: npt.ArrayLike) -> np.ndarray:
     """(N, 3, 3) body(FRD)->world(ENU) rotations from NED Euler angles (ZYX)."""
     roll, pitch, yaw = (np.atleast_1d(np.asarray(a, dtype=float)) for a in (roll, pitch, yaw))
     cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
@@ -289,11 +290,11 @@ def lawnmower(world: PoolWorld, rig: Rig, duration_s: float = 60.0, seed: int = 
     rng = np.random.default_rng(seed)
     x0, x1 = -0.55, world.plate_size_m[0] + 0.3
     ys = np.linspace(-0.1, world.plate_size_m[1] - 0.1, n_lines)
-    waypoints = []
+    corners: list[tuple[float, float]] = []
     for i, y in enumerate(ys):
         a, b = (x0, x1) if i % 2 == 0 else (x1, x0)
-        waypoints += [(a, y), (b, y)]
-    waypoints = np.array(waypoints)
+        corners += [(a, y), (b, y)]
+    waypoints = np.array(corners)
     seg_len = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
     total = seg_len.sum()
     t_wp = np.concatenate([[0.0], np.cumsum(seg_len)]) / total * duration_s
@@ -327,13 +328,14 @@ def approach(world: PoolWorld, rig: Rig, target_id: int = 1, duration_s: float =
     rng = np.random.default_rng(seed)
     top = world.cylinder(target_id).top_center_world
     # start from the side with the most room (the tank's long axis), jittered by the seed
-    best = None
+    best: tuple[float, np.ndarray] | None = None  # (room, direction)
     for beta in np.radians([180.0, 0.0, 90.0, -90.0]) + rng.uniform(-0.25, 0.25):
         u = np.array([np.cos(beta), np.sin(beta)])
         room = max((d for d in np.linspace(end_distance_m + 0.3, start_distance_m, 30)
                     if _in_tank(world, top[:2] + d * u, margin=0.25)), default=0.0)
         if best is None or room > best[0]:
             best = (room, u)
+    assert best is not None  # the first heading always sets it
     d0, u = best
     start_xy, end_xy = top[:2] + d0 * u, top[:2] + end_distance_m * u
     yaw = np.arctan2(-u[0], -u[1])
@@ -358,13 +360,13 @@ def plate_survey(world: PoolWorld, rig: Rig, duration_s: float = 120.0, seed: in
     x0 = 0.25 - look_ahead * 0.6
     x1 = world.plate_size_m[0] - look_ahead - 0.1
     ys = np.linspace(0.25, world.plate_size_m[1] - 0.25, n_lines)
-    waypoints = []
+    corners: list[tuple[float, float]] = []
     for i, y in enumerate(ys):
         a, b = (x0, x1) if i % 2 == 0 else (x1, x0)
-        waypoints += [(a, y), (b, y)]
+        corners += [(a, y), (b, y)]
     if return_to_start:
-        waypoints.append(waypoints[0])
-    waypoints = np.array(waypoints)
+        corners.append(corners[0])
+    waypoints = np.array(corners)
     seg_len = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
     t_wp = np.concatenate([[0.0], np.cumsum(seg_len)]) / seg_len.sum() * duration_s
     n = max(2, int(round(duration_s * SAMPLE_RATE_HZ)) + 1)
