@@ -17,7 +17,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import TYPE_CHECKING, Callable, Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -29,6 +29,9 @@ from oaworkstation.slam.metrics import trajectory_errors
 from oaworkstation.slam.system import LOST, SlamParams, StereoSLAM
 from oaworkstation.slam.trajectory_io import (TrajectoryFormatError, read_ground_truth, write_colmap_text,
                                               write_keyframes_csv, write_ply, write_tum)
+
+if TYPE_CHECKING:
+    from oaworkstation.slam.datum import PlateDatum
 
 OUTPUT_FILES = ("trajectory.tum", "keyframes.csv", "sparse.ply", "colmap", "slam.json")
 
@@ -75,7 +78,7 @@ class PlateDatumFinder:
         self.layout = layout
         self.every, self.max_tries = every, max_tries
         self.tries = 0
-        self.datum = None
+        self.datum: PlateDatum | None = None  # found on the first keyframe that sees the plate
         self.description = "first keyframe's left camera"
 
     def offer(self, slam: StereoSLAM, left_rectified: np.ndarray, left_to_rect: np.ndarray) -> None:
@@ -144,7 +147,7 @@ def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: 
 
 
 def _read_image(path: str) -> np.ndarray:
-    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    image: np.ndarray | None = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise UsageError(f"{path}: cannot read as an image")
     if image.dtype == np.uint16:
@@ -301,7 +304,7 @@ def _write_colmap(run: SlamRun, folder: Path, ids: np.ndarray, xyz: np.ndarray, 
     keyframes = []
     for kf in slam.keyframes:
         image_id = kf.id + 1
-        observations = []
+        observations: list[tuple[float, float, int]] = []  # (x, y, COLMAP point id)
         for (x, y), pid in zip(kf.left_px, kf.point_ids):
             cid = colmap_id.get(int(pid))
             if cid is None:
