@@ -36,7 +36,12 @@ def plate_pose_from_targets(ids: np.ndarray, pixels: np.ndarray, layout_ids: np.
     if not ok or inliers is None or len(inliers) < min_targets:
         return None
     inl = inliers.reshape(-1)
-    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], camera_matrix, None, rvec, tvec)
+    for _ in range(2):  # refine, then take back every target the refined pose explains
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], camera_matrix, None, rvec, tvec)
+        proj_all, _ = cv2.projectPoints(obj, rvec, tvec, camera_matrix, None)
+        inl = np.flatnonzero(np.linalg.norm(proj_all.reshape(-1, 2) - img, axis=1) < 3.0)
+        if len(inl) < min_targets:
+            return None
     proj, _ = cv2.projectPoints(obj[inl], rvec, tvec, camera_matrix, None)
     rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img[inl]) ** 2, axis=1))))
     if rms > max_rms_px:

@@ -1,0 +1,180 @@
+"""The SLAM package's parts: calibration readers, trajectory files, the window BA, the plate datum, sessions."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from oaworkstation.slam.calibration import CalibrationInputError, load_stereo_calibration
+from oaworkstation.slam.datum import plate_from_slam_world, plate_pose_from_targets
+from oaworkstation.slam.trajectory_io import read_ground_truth, read_tum, write_kitti_poses, write_tum
+from oaworkstation.slam.window_ba import BAObservations, StereoIntrinsics, adjust_stereo_keyframes
+
+
+def _poses(n, seed=0):
+    rng = np.random.default_rng(seed)
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.3, (n, 3))).as_matrix()
+    poses[:, :3, 3] = rng.normal(0, 2, (n, 3))
+    return poses
+
+
+def test_tum_and_kitti_round_trip(tmp_path):
+    poses = _poses(7)
+    times = np.arange(7) * 0.5 + 100
+    write_tum(tmp_path / "a.tum", times, poses)
+    t, p = read_tum(tmp_path / "a.tum")
+    assert np.allclose(t, times) and np.allclose(p, poses, atol=1e-8)
+    write_kitti_poses(tmp_path / "a.txt", poses)
+    t2, p2 = read_ground_truth(tmp_path / "a.txt", times)
+    assert np.allclose(p2, poses, atol=1e-8) and np.allclose(t2, times)
+
+
+def test_kitti_calib_labelled_and_bare_agree(shared_data, tmp_path):
+    bare = load_stereo_calibration(shared_data / "kitti" / "calib.txt").intrinsics
+    rows = (shared_data / "kitti" / "calib.txt").read_text().split("\n")[:2]
+    (tmp_path / "calib.txt").write_text(f"P0: {rows[0]}\nP1: {rows[1]}\nP2: {rows[0]}\n")
+    labelled = load_stereo_calibration(tmp_path / "calib.txt").intrinsics
+    assert labelled == bare
+    assert bare.fx == pytest.approx(707.0912) and bare.baseline_m == pytest.approx(0.5372, abs=1e-4)
+    (tmp_path / "bad.txt").write_text("1 2 3\n4 5 6\n")
+    with pytest.raises(CalibrationInputError, match="bad.txt: line 1: 3 numbers"):
+        load_stereo_calibration(tmp_path / "bad.txt")
+
+
+def test_opencv_folder_and_our_json_rectify_alike(tmp_path):
+    from oaworkstation.sensors.zed.calibration import calibration_from_rig
+    from oaworkstation.sim.rig import Rig
+
+    cal = calibration_from_rig(Rig(), "VGA")
+    cal.save(tmp_path / "cal.json")
+    folder = tmp_path / "opencv"
+    folder.mkdir()
+    fs = cv2.FileStorage(str(folder / "intrinsics.yml"), cv2.FILE_STORAGE_WRITE)
+    for key, value in (("M1", cal.left.matrix), ("D1", np.asarray(cal.left.dist_coeffs, float).reshape(1, -1)),
+                       ("M2", cal.right.matrix), ("D2", np.asarray(cal.right.dist_coeffs, float).reshape(1, -1))):
+        fs.write(key, value)
+    fs.release()
+    fs = cv2.FileStorage(str(folder / "extrinsics.yml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("R", cal.rotation)
+    fs.write("T", cal.translation_m.reshape(3, 1))
+    fs.release()
+    from_json = load_stereo_calibration(tmp_path / "cal.json")
+    from_folder = load_stereo_calibration(folder, (672, 376))
+    assert from_json.intrinsics == from_folder.intrinsics
+    assert from_json.intrinsics.baseline_m == pytest.approx(np.linalg.norm(cal.translation_m), rel=1e-6)
+    (folder / "extrinsics.yml").unlink()
+    with pytest.raises(CalibrationInputError, match="extrinsics.yml: missing"):
+        load_stereo_calibration(folder, (672, 376))
+
+
+def test_window_ba_recovers_poses_with_older_keyframes_fixed():
+    rng = np.random.default_rng(1)
+    intr = StereoIntrinsics(500, 500, 320, 240, 0.12, 640, 480)
+    points = {i: np.array([rng.uniform(-2, 2), rng.uniform(-1.5, 1.5), rng.uniform(3, 6)]) for i in range(250)}
+    truth = {}
+    for k in range(8):
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_rotvec([0.01 * k, 0.03 * k, 0]).as_matrix()
+        pose[:3, 3] = [-0.15 * k, 0.02 * k, 0.05 * k]
+        truth[k] = pose
+    rows = []
+    for k, pose in truth.items():
+        for i, x in points.items():
+            c = pose[:3, :3] @ x + pose[:3, 3]
+            u, v = 500 * c[0] / c[2] + 320, 500 * c[1] / c[2] + 240
+            if 0 < u < 640 and 0 < v < 480:
+                ur = 500 * (c[0] - 0.12) / c[2] + 320
+                rows.append((k, i, u + rng.normal(0, 0.3), v + rng.normal(0, 0.3),
+                             ur + rng.normal(0, 0.3) if i % 3 else np.nan))
+    rows = np.array(rows)
+    rows[5, 2] += 40.0  # one gross outlier: the robust loss must shrug it off
+    obs = BAObservations(rows[:, 0].astype(int), rows[:, 1].astype(int), rows[:, 2:4], rows[:, 4])
+    start = {k: p.copy() for k, p in truth.items()}
+    for k in range(2, 8):
+        start[k][:3, 3] += rng.normal(0, 0.03, 3)
+    noisy = {i: x + rng.normal(0, 0.05, 3) for i, x in points.items()}
+    result = adjust_stereo_keyframes(intr, start, noisy, obs, fixed={0, 1}, max_iterations=20)
+    assert np.allclose(result.world_to_camera[0], truth[0]) and np.allclose(result.world_to_camera[1], truth[1])
+    worst = max(np.linalg.norm(result.world_to_camera[k][:3, 3] - truth[k][:3, 3]) for k in truth)
+    assert worst < 0.005
+    assert result.final_cost < 0.01 * result.initial_cost
+
+
+def test_plate_datum_from_decoded_targets():
+    rng = np.random.default_rng(2)
+    k = np.array([[400.0, 0, 336], [0, 400.0, 188], [0, 0, 1]])
+    layout_ids = np.arange(1, 61)
+    layout_xyz = np.column_stack([np.repeat(np.arange(10), 6) * 0.09, np.tile(np.arange(6), 10) * 0.09, np.zeros(60)])
+    plate_to_camera = np.eye(4)
+    plate_to_camera[:3, :3] = Rotation.from_euler("xyz", [150, 10, 5], degrees=True).as_matrix()
+    plate_to_camera[:3, 3] = [-0.4, 0.1, 1.2]
+    cam = layout_xyz @ plate_to_camera[:3, :3].T + plate_to_camera[:3, 3]
+    px = cam[:, :2] / cam[:, 2:] * 400 + [336, 188] + rng.normal(0, 0.1, (60, 2))
+    seen = rng.permutation(60)[:25]
+    datum = plate_pose_from_targets(layout_ids[seen], px[seen], layout_ids, layout_xyz, k)
+    assert datum is not None and datum.targets == 25 and datum.rms_px < 0.3
+    assert np.allclose(datum.plate_to_camera[:3, 3], plate_to_camera[:3, 3], atol=2e-3)
+    world_to_camera = np.eye(4)  # SLAM world = this keyframe's camera
+    slam_to_plate = plate_from_slam_world(datum, world_to_camera)
+    assert np.allclose(slam_to_plate @ plate_to_camera, np.eye(4), atol=2e-3)
+    assert plate_pose_from_targets(layout_ids[seen[:5]], px[seen[:5]], layout_ids, layout_xyz, k) is None
+
+
+@pytest.fixture(scope="module")
+def short_session(tmp_path_factory):
+    """A 3 s simulated session at 15 fps: the first 3 s of the 2-minute plate survey."""
+    from oaworkstation.settings import Settings
+    from oaworkstation.sim.scenario import PoolScenario, plate_survey_scenario
+    from oaworkstation.sim.trajectory import Trajectory
+    from oaworkstation.workflows.simulate_session import _write_session
+
+    full = plate_survey_scenario(seed=0, duration_s=120.0)
+    tr = full.trajectory
+    keep = tr.t <= 3.0
+    short = Trajectory(t=tr.t[keep], position_world=tr.position_world[keep], rpy=tr.rpy[keep],
+                       station=tr.station[keep], name=tr.name)
+    scenario = PoolScenario(world=full.world, rig=full.rig, trajectory=short, preset=full.preset)
+    settings = Settings()
+    settings.set("sim.stereo_rate_hz", 15.0)
+    root = tmp_path_factory.mktemp("session") / "s"
+    _write_session(root, scenario, preset=scenario.preset, seed=0, resolution="VGA", sensors=["stereo"],
+                   settings=settings)
+    return root
+
+
+def test_oaw_slam_on_a_simulated_session(short_session, tmp_path, oaw, capsys):
+    out = tmp_path / "out"
+    assert oaw("oaworkstation.commands.slam", ["slam", str(short_session), "--out", str(out), "--global"]) == 0
+    summary = json.loads((out / "slam.json").read_text())
+    from oaworkstation.recording.session import Session
+
+    assert summary["frames"] == len(Session(short_session).stereo()) and summary["lost_events"] == 0
+    assert summary["datum"].startswith("coded plate")
+    assert summary["ate_rmse_m"] < 0.01  # the session's own ground truth, used without --ground-truth
+
+
+def test_camera_poses_for_the_calibration(short_session):
+    from oaworkstation.recording.session import Session
+    from oaworkstation.workflows.slam_session import slam_camera_poses
+
+    poses = slam_camera_poses(short_session)
+    reader = Session(short_session).stereo()
+    assert sorted(poses) == sorted(int(i) for i in reader.frame_indices)
+    ts, truth = Session(short_session).ground_truth_trajectory()
+    md = reader.metadata(len(reader) - 1)
+    t_true = md["sim"]["t_s"]
+    gt = truth[int(np.argmin(np.abs(ts - t_true)))]
+    assert np.linalg.norm(poses[int(reader.frame_indices[-1])][:3, 3] - gt[:3, 3]) < 0.02  # in the plate frame
+
+
+def test_session_errors(tmp_path, oaw, capsys):
+    (tmp_path / "empty").mkdir()
+    assert oaw("oaworkstation.commands.slam", ["slam", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "empty" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
