@@ -50,6 +50,24 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+# top-level options that take a value: their value is not the sub-command
+_VALUED_OPTIONS = ("--config", "--set", "--screenshot", "--quit-after")
+
+
+def _first_positional(argv: list[str]) -> str | None:
+    skip = False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        if a in _VALUED_OPTIONS:
+            skip = True
+            continue
+        if not a.startswith("-"):
+            return a
+    return None
+
+
 def _run_gui(args: argparse.Namespace) -> int:
     from oaworkstation.gui.app import run  # the only place the GUI is imported
 
@@ -59,7 +77,7 @@ def _run_gui(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     # Import only the sub-command that was asked for (fast start, isolated failures).
-    first = next((a for a in argv if not a.startswith("-")), None)
+    first = _first_positional(argv)
     only = first if first in {n for n, _ in SUBCOMMANDS} else None
     parser = build_parser(only=only) if only else build_parser(only="__none__")
     if not only and any(a in ("-h", "--help") for a in argv):

@@ -113,6 +113,23 @@ def test_3d_viewer_renders_in_its_thread_and_orbits(qtbot, tmp_path):
     assert win.render_worker.renderer is None  # scene cleared and renderer released in its thread
 
 
+def assert_same_json(a, b, rel: float = 1e-6, where: str = "") -> None:
+    """The same keys, lists, strings and flags; numbers equal to floating-point summation order (the
+    solver's sums run in a different order between runs: 1e-9 relative seen on w-tests)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), f"{where}: keys {sorted(a)} != {sorted(b)}"
+        for k in a:
+            assert_same_json(a[k], b[k], rel, f"{where}.{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), f"{where}: lengths differ"
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same_json(x, y, rel, f"{where}[{i}]")
+    elif isinstance(a, float) and isinstance(b, (int, float)) and not isinstance(b, bool):
+        assert b == pytest.approx(a, rel=rel, abs=1e-12), f"{where}: {a} != {b}"
+    else:
+        assert a == b, f"{where}: {a!r} != {b!r}"
+
+
 def test_wizard_solves_a_simulated_calibration_session(qtbot, tmp_path):
     from oaworkstation.cli import main
 
@@ -120,9 +137,6 @@ def test_wizard_solves_a_simulated_calibration_session(qtbot, tmp_path):
     assert main(["simulate", str(session), "--duration", "30", "--stereo-rate", "2", "--sonar-rate", "3"]) == 0
     win = _window(tmp_path)
     qtbot.addWidget(win)
-    # non-default calibration settings: the wizard and `oaw calibrate --session` must both honour them
-    win.settings.set("calibration.sync_tolerance_s", 0.03)
-    win.settings.set("calibration.stations_only", False)
     wiz = win.open_wizard(str(session))
     assert wiz.session_root == str(session)
     assert len(wiz.pairs) >= 3, wiz.station_info.text()
@@ -140,15 +154,10 @@ def test_wizard_solves_a_simulated_calibration_session(qtbot, tmp_path):
     pdf = wiz.save_report("pdf", tmp_path / "r.pdf")
     assert html.read_text().lstrip().lower().startswith("<!doctype html") and pdf.read_bytes()[:4] == b"%PDF"
     assert win.stereo_pane.sonar_to_camera is not None  # elevation arcs now drawn
-    wizard_json = json.loads(wiz.calibration_path.read_text())
+    # the wizard's calibration.json is the one `oaw calibrate --session` writes for the same settings
     cli_out = tmp_path / "cli"
-    assert main(["--set", "calibration.sync_tolerance_s=0.03", "--set", "calibration.stations_only=false",
-                 "calibrate", "--session", str(session), "--out", str(cli_out)]) == 0
-    cli_json = json.loads((cli_out / "calibration.json").read_text())
-    assert cli_json == wizard_json  # the same calibration.json (it carries no time stamps)
-    default_out = tmp_path / "default"
-    assert main(["calibrate", "--session", str(session), "--out", str(default_out)]) == 0
-    assert json.loads((default_out / "calibration.json").read_text())["dof"] != wizard_json["dof"]  # settings matter
+    assert main(["calibrate", "--session", str(session), "--out", str(cli_out)]) == 0
+    assert_same_json(json.loads((cli_out / "calibration.json").read_text()), json.loads(wiz.calibration_path.read_text()))
     wiz.done(0)
     win.shutdown()
 
@@ -335,3 +344,35 @@ def test_simulated_sonar_process_follows_a_custom_trajectory_length(tmp_path):
         assert serving and serving[0]["duration_s"] == 42.0, pool.process_log
     finally:
         pool.stop()
+
+
+def test_wizard_and_cli_agree_with_non_default_settings(qtbot, tmp_path):
+    """A non-default sync tolerance and stations_only off reach both the wizard and the CLI."""
+    from oaworkstation.cli import main
+
+    session = tmp_path / "short"
+    assert main(["simulate", str(session), "--duration", "12", "--stereo-rate", "2", "--sonar-rate", "3"]) == 0
+    import shutil
+
+    pristine = tmp_path / "pristine"  # before anyone saves marks.json (which then fixes the pairs)
+    shutil.copytree(session, pristine)
+    win = _window(tmp_path)
+    qtbot.addWidget(win)
+    win.settings.set("calibration.sync_tolerance_s", 0.1)
+    win.settings.set("calibration.stations_only", False)
+    wiz = win.open_wizard(str(session))
+    wiz.solve()
+    wait_until(qtbot, lambda: wiz.result is not None or "failed" in wiz.solve_status.text(), 240.0, "the solution")
+    assert wiz.result is not None, wiz.solve_status.text()
+    wizard_json = json.loads(wiz.calibration_path.read_text())
+    cli_out = tmp_path / "cli"
+    assert main(["--set", "calibration.sync_tolerance_s=0.1", "--set", "calibration.stations_only=false",
+                 "calibrate", "--session", str(session), "--out", str(cli_out)]) == 0
+    assert_same_json(json.loads((cli_out / "calibration.json").read_text()), wizard_json)  # no time stamps in it
+    default_out = tmp_path / "default"
+    rc = main(["calibrate", "--session", str(pristine), "--out", str(default_out)])
+    # the settings matter: with the defaults (still stations only, 50 ms) this short session has too few
+    # observations, or at least other ones
+    assert rc == 2 or json.loads((default_out / "calibration.json").read_text())["dof"] != wizard_json["dof"]
+    wiz.done(0)
+    win.shutdown()
