@@ -91,7 +91,8 @@ def number_in(low: float | None = None, high: float | None = None, *, kind: type
               low_open: bool = False, high_open: bool = False, unit: str = "") -> Callable[[str], float | int]:
     """An argparse type for a finite ``kind`` within [low, high] (open ends with low_open/high_open).
 
-    The returned callable has ``.describe`` (e.g. "a finite number in (0, 1]") for help texts.
+    The returned callable has ``.describe`` (e.g. "a finite number in (0, 1]") for help texts
+    and ``.bounds`` = (low, high, low_open, high_open, kind).
     """
     noun = "an integer" if kind is int else "a finite number"
     u = f" {unit}" if unit else ""
@@ -117,6 +118,8 @@ def number_in(low: float | None = None, high: float | None = None, *, kind: type
         return value
 
     convert.describe = describe  # type: ignore[attr-defined]
+    # the range itself, for tests and tools that generate values outside it
+    convert.bounds = (low, high, low_open, high_open, kind)  # type: ignore[attr-defined]
     convert.__name__ = "number"  # argparse names the type in "invalid <name> value" messages
     return convert
 

@@ -123,31 +123,33 @@ def _print(obj: dict) -> None:
         raise SystemExit(0) from None
 
 
-def _info(args: argparse.Namespace) -> int:
-    import logging
-
+def _read_pings(path, on_ping=None):
+    """Read every ping of a log or capture; returns the ReadReport. No ping at all is a UsageError
+    that says what the file held (empty, garbage, cut short, ...)."""
     from oaworkstation.errors import UsageError
-    from oaworkstation.sensors.oculus.codec import ping_summary
     from oaworkstation.sensors.oculus.log import LogError, ReadReport, read_pings
 
-    report = ReadReport(str(args.file))
-    reader_log = logging.getLogger("oaworkstation.sensors.oculus.log")
-    level = reader_log.level
-    reader_log.setLevel(logging.ERROR)  # its warnings are summed up below in one line
+    report = ReadReport(str(path), quiet=True)  # said here, in one line
     try:
-        for rp in read_pings(args.file, report):
-            _print(ping_summary(rp.ping))
+        for rp in read_pings(path, report):
+            if on_ping is not None:
+                on_ping(rp)
     except LogError as exc:
         raise UsageError(str(exc)) from None
     except OSError as exc:
-        raise UsageError(f"{args.file}: cannot read ({exc.strerror or exc})") from None
-    finally:
-        reader_log.setLevel(level)
-    damage = report.damage()
+        raise UsageError(f"{path}: cannot read ({exc.strerror or exc})") from None
     if report.pings == 0:
-        why = damage or (f"{args.file}: empty file" if report.size == 0 else
-                         f"{args.file}: {report.messages} messages in {report.size} bytes, none a sonar ping")
+        why = report.damage() or (f"{path}: empty file" if report.size == 0 else
+                                  f"{path}: {report.messages} messages in {report.size} bytes, none a sonar ping")
         raise UsageError(f"no sonar ping found: {why}")
+    return report
+
+
+def _info(args: argparse.Namespace) -> int:
+    from oaworkstation.sensors.oculus.codec import ping_summary
+
+    report = _read_pings(args.file, lambda rp: _print(ping_summary(rp.ping)))
+    damage = report.damage()
     if damage:
         print(f"oaw sonar info: warning: {damage}", file=sys.stderr)
     return 0
@@ -233,6 +235,9 @@ def _serve(args: argparse.Namespace) -> int:
     if args.replay is not None:
         if args.duration is not None:
             raise UsageError("--duration applies to --sim only (a replay runs at the recording's pace)")
+        damage = _read_pings(args.replay).damage()  # refuse a file with nothing to replay up front
+        if damage:
+            print(f"oaw sonar serve: warning: {damage}", file=sys.stderr)
     else:
         from oaworkstation.sim.scenario import PoolScenario
         from oaworkstation.workflows.simulate_session import MAX_DURATION_S

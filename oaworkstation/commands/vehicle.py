@@ -198,7 +198,8 @@ def run_listen(args: argparse.Namespace) -> int:
 
 def run_params(args: argparse.Namespace) -> int:
     from oaworkstation.errors import UsageError
-    from oaworkstation.sensors.mavlink.link import LinkError, ParamError, VehicleLink
+    from oaworkstation.sensors.mavlink.link import LinkError, ParamError, VehicleLink, is_tlog_connection
+    from oaworkstation.sensors.mavlink.tlog import TlogError, TlogTruncatedWarning
 
     _check_connection(args.connect)
     sets: list[tuple[str, float]] = []
@@ -207,23 +208,33 @@ def run_params(args: argparse.Namespace) -> int:
         try:
             if not sep or not name:
                 raise ValueError
-            sets.append((name.strip(), float(value)))
+            number = float(value)
+            if not math.isfinite(number):
+                raise ValueError
+            sets.append((name.strip(), number))
         except ValueError:
-            raise UsageError(f"--set {item!r}: use NAME=NUMBER") from None
+            raise UsageError(f"--set {item!r}: use NAME=NUMBER (a finite number)") from None
     link = VehicleLink(args.connect, realtime=False)
     try:
         link.start()
     except LinkError as exc:
         raise UsageError(str(exc)) from None
+    replay = is_tlog_connection(args.connect)
     try:
         out: dict = {}
-        if not sets and not args.get:
-            out = link.request_all_params(timeout=args.timeout)
-        for name in args.get:
-            out[name] = link.get_param(name, timeout=min(args.timeout, 5.0))
-        for name, value in sets:
-            out[name] = link.set_param(name, value, timeout=min(args.timeout, 5.0))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", TlogTruncatedWarning)  # said below in one line
+            if not sets and not args.get:
+                out = link.request_all_params(timeout=args.timeout)
+            for name in args.get:
+                out[name] = link.get_param(name, timeout=min(args.timeout, 5.0))
+            for name, value in sets:
+                out[name] = link.set_param(name, value, timeout=min(args.timeout, 5.0))
+    except TlogError as exc:
+        raise UsageError(str(exc)) from None
     except ParamError as exc:
+        if replay:
+            raise UsageError(str(exc)) from None
         print(f"oaw vehicle params: error: {exc}", file=sys.stderr)
         return 1
     except LinkError as exc:
@@ -231,5 +242,11 @@ def run_params(args: argparse.Namespace) -> int:
         return 1
     finally:
         link.stop()
+    cut = [str(w.message) for w in caught if issubclass(w.category, TlogTruncatedWarning)]
+    if replay and not out:
+        raise UsageError(f"--connect {args.connect}: no parameters recorded in it"
+                         f"{'; ' + cut[0] if cut else ''}")
+    if cut:
+        print(f"oaw vehicle params: warning: {cut[0]}", file=sys.stderr)
     print(json.dumps(out, sort_keys=True))
     return 0

@@ -8,10 +8,13 @@ writing goes through recording's stereo session writer.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import multiprocessing
 import os
+import signal
 import time
 from collections import deque
+from typing import Iterator
 
 import numpy as np
 
@@ -25,6 +28,21 @@ from oaworkstation.sensors.zed.simulated import (imu_rows, make_renderer, render
 from oaworkstation.sensors.zed.types import StereoFrame
 from oaworkstation.sim.imu import ImuModel
 from oaworkstation.specs import resolution_size
+
+
+@contextlib.contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """Block SIGINT in this thread while render workers may be spawned.
+
+    Ctrl-C reaches the whole process group: workers would die mid-import with a
+    KeyboardInterrupt traceback each. Spawned with SIGINT blocked, they leave the
+    interrupt to the parent, which stops submitting and cleans up.
+    """
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def record_simulated(scenario, session, *, rate_hz: float, clock, seed: int = 0, resolution: str = "VGA",
@@ -90,7 +108,8 @@ def record_simulated(scenario, session, *, rate_hz: float, clock, seed: int = 0,
                                             initargs=(scenario, resolution, seed)) as pool:
                     pending: deque = deque()
                     for k in range(first, n):
-                        pending.append(pool.submit(worker_render, k, poses[k]))
+                        with _sigint_blocked():  # a worker spawned now inherits the mask
+                            pending.append(pool.submit(worker_render, k, poses[k]))
                         if len(pending) >= 2 * n_workers:
                             submit(*pending.popleft().result())
                     while pending:

@@ -100,8 +100,13 @@ def test_listen_real_tlog_to_the_end(shared_data, tmp_path):
     ["vehicle", "params", "--connect", "udpin:127.0.0.1:0", "--set", "JS_GAIN_DEFAULT"],
 ])
 def test_usage_errors_exit_2(args, capsys):
-    assert oaw_main(args) == 2
-    assert "error" in capsys.readouterr().err
+    try:
+        status = oaw_main(args)
+    except SystemExit as exc:  # a value refused by its argument type: the parser exits 2
+        status = exc.code
+    assert status == 2
+    err = capsys.readouterr().err
+    assert "error" in err and len(err.strip().splitlines()) == 1
 
 
 def test_workstation_link_and_sim_process(sim_process):

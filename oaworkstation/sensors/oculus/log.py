@@ -64,6 +64,7 @@ class ReadReport:
     """
 
     path: str
+    quiet: bool = False        # True: the caller says the damage itself (no log warnings)
     size: int = 0
     messages: int = 0          # whole network messages read
     pings: int = 0             # valid SimplePingResults among them
@@ -72,6 +73,10 @@ class ReadReport:
     first_damage_at: int | None = None  # byte offset of the first damage
     stopped_at: int | None = None       # byte offset where a torn tail begins (file cut short)
     torn_bytes: int = 0                 # bytes of that unfinished record or message
+
+    def warn(self, message: str, *args) -> None:
+        if not self.quiet:
+            log.warning(message, *args)
 
     def _damage(self, offset: int | None) -> None:
         if offset is not None and self.first_damage_at is None:
@@ -154,7 +159,7 @@ def iter_records(path: str | Path, report: ReadReport | None = None) -> Iterator
             if not item:
                 return
             if len(item) < LOG_ITEM.size:
-                log.warning("%s: torn LogItem at byte %d (recording interrupted); stopping there", path, pos)
+                report.warn("%s: torn LogItem at byte %d (recording interrupted); stopping there", path, pos)
                 report.stopped_at, report.torn_bytes = pos, len(item)
                 return
             magic, size_header, rtype, version, t, compression, orig, psize = LOG_ITEM.unpack(item)
@@ -162,11 +167,11 @@ def iter_records(path: str | Path, report: ReadReport | None = None) -> Iterator
                 nxt = _resync(fh, pos + 1)
                 report._damage(pos)
                 if nxt is None:
-                    log.warning("%s: corrupt LogItem at byte %d and no later record; stopping", path, pos)
+                    report.warn("%s: corrupt LogItem at byte %d and no later record; stopping", path, pos)
                     report.skipped += 1
                     report.garbage_bytes += report.size - pos
                     return
-                log.warning("%s: corrupt LogItem at byte %d; resynchronised at byte %d", path, pos, nxt)
+                report.warn("%s: corrupt LogItem at byte %d; resynchronised at byte %d", path, pos, nxt)
                 report.skipped += 1
                 report.garbage_bytes += nxt - pos
                 fh.seek(nxt)
@@ -175,19 +180,19 @@ def iter_records(path: str | Path, report: ReadReport | None = None) -> Iterator
                 fh.seek(pos + size_header)
             payload = fh.read(psize)
             if len(payload) < psize:
-                log.warning("%s: torn record at byte %d (recording interrupted); stopping there", path, pos)
+                report.warn("%s: torn record at byte %d (recording interrupted); stopping there", path, pos)
                 report.stopped_at, report.torn_bytes = pos, report.size - pos
                 return
             if compression == 1:
                 try:
                     payload = zlib.decompress(payload[4:])  # qCompress: u32 big-endian size + zlib
                 except zlib.error as exc:
-                    log.warning("%s: record at byte %d: bad qCompress payload (%s); skipped", path, pos, exc)
+                    report.warn("%s: record at byte %d: bad qCompress payload (%s); skipped", path, pos, exc)
                     report.skipped += 1
                     report._damage(pos)
                     continue
             elif compression != 0:
-                log.warning("%s: record at byte %d: unknown compression %d; skipped", path, pos, compression)
+                report.warn("%s: record at byte %d: unknown compression %d; skipped", path, pos, compression)
                 report.skipped += 1
                 report._damage(pos)
                 continue
@@ -264,11 +269,11 @@ def read_messages(path: str | Path,
         report.skipped += parser.stats.malformed
         report.garbage_bytes += parser.stats.garbage_bytes
         if parser.stats.malformed or parser.stats.garbage_bytes:
-            log.warning("%s: %d malformed headers, %d garbage bytes skipped", path, parser.stats.malformed,
+            report.warn("%s: %d malformed headers, %d garbage bytes skipped", path, parser.stats.malformed,
                         parser.stats.garbage_bytes)
         if parser.pending_bytes:
             report.stopped_at, report.torn_bytes = report.size - parser.pending_bytes, parser.pending_bytes
-            log.warning("%s: cut short: the last %d bytes (from byte %d) are an unfinished message", path,
+            report.warn("%s: cut short: the last %d bytes (from byte %d) are an unfinished message", path,
                         report.torn_bytes, report.stopped_at)
 
 
@@ -281,7 +286,7 @@ def read_pings(path: str | Path, report: ReadReport | None = None) -> Iterator[R
     report = report if report is not None else ReadReport(str(path))
     for data, stamp in read_messages(path, report):
         if len(data) < codec.HEADER_SIZE or data[:2] != codec.MAGIC:
-            log.warning("%s: a record that is not an Oculus message; skipped", path)
+            report.warn("%s: a record that is not an Oculus message; skipped", path)
             report.skipped += 1
             continue
         try:
@@ -290,7 +295,7 @@ def read_pings(path: str | Path, report: ReadReport | None = None) -> Iterator[R
                 continue
             ping = codec.SimplePing.decode(data, h)
         except codec.ProtocolError as exc:
-            log.warning("%s: malformed ping skipped: %s", path, exc)
+            report.warn("%s: malformed ping skipped: %s", path, exc)
             report.skipped += 1
             continue
         report.pings += 1
