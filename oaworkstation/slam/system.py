@@ -125,6 +125,7 @@ class StereoSLAM:
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self._last_loop_kf = -10**9
         self.loop_events: list[dict] = []
+        self.loop_checks: list[tuple[int, int, int]] = []  # (keyframe, best old keyframe, votes): diagnostics
 
     def set_initial_world_to_camera(self, world_to_camera: np.ndarray) -> None:
         """The first keyframe's pose (e.g. R1 so that the world is the left camera, not the rectified one)."""
@@ -397,6 +398,7 @@ class StereoSLAM:
             votes = sum(1 for m in pairs if len(m) == 2 and m[0].distance < 0.75 * m[1].distance)
             if votes > best_votes:
                 best, best_votes = cand, votes
+        self.loop_checks.append((kf.id, best.id if best is not None else -1, best_votes))
         if best is None or best_votes < self.p.loop_min_matches:
             return
         neighbours = [k for k in old if abs(k.id - best.id) <= 2]

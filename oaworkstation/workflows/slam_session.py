@@ -27,8 +27,14 @@ from oaworkstation.fileio import write_json_atomic
 from oaworkstation.slam.calibration import CalibrationInputError, StereoRectifier, load_stereo_calibration
 from oaworkstation.slam.metrics import trajectory_errors
 from oaworkstation.slam.system import LOST, SlamParams, StereoSLAM
-from oaworkstation.slam.trajectory_io import (TrajectoryFormatError, read_ground_truth, write_colmap_text,
-                                              write_keyframes_csv, write_ply, write_tum)
+from oaworkstation.slam.trajectory_io import (
+    TrajectoryFormatError,
+    read_ground_truth,
+    write_colmap_text,
+    write_keyframes_csv,
+    write_ply,
+    write_tum,
+)
 
 if TYPE_CHECKING:
     from oaworkstation.slam.datum import PlateDatum
