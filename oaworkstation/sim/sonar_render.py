@@ -46,7 +46,7 @@ Limits: no multipath, no water-surface echo, no sidelobes; a cylinder's top echo
 not occluded by another cylinder standing in front of it.
 
 Eyeballing: ``python -m oaworkstation.sim.sonar_render OUT.png [--station N]
-[--mode HF] [--clean] [--fan]`` renders one ping of the pool-calibration preset.
+[--mode HF] [--clean]`` renders one ping of the pool-calibration preset.
 """
 
 from __future__ import annotations
@@ -777,36 +777,16 @@ class SonarRenderer:
 
 
 # --- eyeballing -------------------------------------------------------------------
-def polar_to_fan_image(image: SonarImage, width_px: int = 800) -> np.ndarray:
-    """The polar image resampled into a Cartesian fan (uint8 grey, sonar at bottom centre)."""
-    rmax = image.range_m
-    half = math.radians(float(np.max(np.abs(image.bearings_deg))))
-    x_half = rmax * math.sin(half)
-    scale = width_px / (2.0 * x_half)
-    height_px = int(math.ceil(rmax * scale))
-    xs = (np.arange(width_px) + 0.5) / scale - x_half
-    ys = rmax - (np.arange(height_px) + 0.5) / scale
-    xg, yg = np.meshgrid(xs, ys)
-    r = np.hypot(xg, yg)
-    az = np.degrees(np.arctan2(xg, yg))
-    bi = np.interp(az, image.bearings_deg, np.arange(image.n_beams), left=-1, right=-1)
-    ri = r / image.range_resolution_m - 0.5
-    inside = (bi >= 0) & (ri >= 0) & (ri <= image.n_ranges - 1)
-    b0 = np.clip(np.rint(bi).astype(int), 0, image.n_beams - 1)
-    r0 = np.clip(np.rint(ri).astype(int), 0, image.n_ranges - 1)
-    out = np.where(inside, image.intensity[r0, b0], 0.0)
-    return np.rint(np.clip(out, 0, 1) * 255).astype(np.uint8)
+def save_png(image: SonarImage, path: str | Path) -> Path:
+    """Write the polar image as PNG (far range at the top, beam 0 on the left).
 
-
-def save_png(image: SonarImage, path: str | Path, fan: bool = False) -> Path:
-    """Write the polar image (far range at the top, beam 0 on the left) or the fan as PNG."""
+    The fan drawing is the workstation's (sonar/fan.FanMapper, as the GUI and
+    scripts/make_sonar_image.py draw it), so the simulator has no mapper of its own.
+    """
     import cv2
 
     path = Path(path)
-    if fan:
-        pixels = polar_to_fan_image(image)
-    else:
-        pixels = np.rint(np.clip(image.intensity[::-1], 0, 1) * 255).astype(np.uint8)
+    pixels = np.rint(np.clip(image.intensity[::-1], 0, 1) * 255).astype(np.uint8)
     ok, buf = cv2.imencode(".png", pixels)
     if not ok:
         raise OSError(f"could not encode {path} as PNG")
@@ -814,7 +794,7 @@ def save_png(image: SonarImage, path: str | Path, fan: bool = False) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """python -m oaworkstation.sim.sonar_render OUT.png [--station N] [--mode HF] [--fan]."""
+    """python -m oaworkstation.sim.sonar_render OUT.png [--station N] [--mode HF]: the polar image."""
     from oaworkstation.sim.scenario import PoolScenario
 
     p = argparse.ArgumentParser(description="Render one simulated M750d ping as a PNG for eyeballing")
@@ -826,7 +806,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gain", type=float, default=50.0)
     p.add_argument("--clean", action="store_true", help="no speckle and no noise")
-    p.add_argument("--fan", action="store_true", help="Cartesian fan instead of the polar image")
     a = p.parse_args(argv)
     sc = PoolScenario.from_preset(a.preset, seed=a.seed)
     intervals = sc.trajectory.station_intervals()
@@ -838,11 +817,11 @@ def main(argv: list[str] | None = None) -> int:
     cfg = SonarRenderConfig(mode=M750D_HF if a.mode == "HF" else M750D_LF, range_m=a.range_m,
                             gain_percent=a.gain, speckle=not a.clean, noise=not a.clean)
     img = SonarRenderer(sc.world, seed=a.seed).render(sc.sonar_to_world(t), cfg)
-    print(save_png(img, a.out, fan=a.fan))
+    print(save_png(img, a.out))
     return 0
 
 
-__all__ = ["SonarRenderer", "SonarRenderConfig", "SonarImage", "save_png", "polar_to_fan_image",
+__all__ = ["SonarRenderer", "SonarRenderConfig", "SonarImage", "save_png",
            "vertical_pattern", "absorption_db_per_m", "M750D_LF", "M750D_HF", "M750D_MODES"]
 
 if __name__ == "__main__":

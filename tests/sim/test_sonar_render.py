@@ -12,8 +12,7 @@ from oaworkstation.specs import M750D_HF, M750D_LF
 from oaworkstation.geometry.sonar import oculus_like_bearings, sonar_to_polar
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.scenario import PoolScenario
-from oaworkstation.sim.sonar_render import (SonarImage, SonarRenderConfig, SonarRenderer, polar_to_fan_image,
-                                            save_png)
+from oaworkstation.sim.sonar_render import (SonarImage, SonarRenderConfig, SonarRenderer, save_png)
 from oaworkstation.sim.world import make_pool_world
 
 CLEAN = dict(speckle=False, noise=False)
@@ -312,19 +311,21 @@ def test_range_accumulation_is_exact():
     np.testing.assert_allclose(centred[7, 19:22], [0.0, 1.0, 0.0], atol=1e-6)  # a point at a bin centre
 
 
-def test_save_png_polar_and_fan(tmp_path, scenario, station_times, renderer):
+def test_save_png_polar_and_the_workstation_fan(tmp_path, scenario, station_times, renderer):
     import cv2
+
+    from oaworkstation.sonar.fan import FanMapper
 
     image = renderer.render(scenario.sonar_to_world(station_times[0]), SonarRenderConfig())
     polar = cv2.imread(str(save_png(image, tmp_path / "polar.png")), cv2.IMREAD_GRAYSCALE)
     assert polar.shape == (image.n_ranges, image.n_beams)
     np.testing.assert_array_equal(polar[::-1], image.samples(8))  # far range at the top
-    fan = polar_to_fan_image(image, width_px=400)
-    assert fan.dtype == np.uint8 and fan.shape[1] == 400
-    assert fan[-1, 0] == 0 and fan[-1, -1] == 0  # outside the fan
-    save_png(image, tmp_path / "fan.png", fan=True)
-    assert cv2.imread(str(tmp_path / "fan.png")) is not None
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["fan.png", "polar.png"]  # no .part left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["polar.png"]  # no .part left
+    # the simulated ping drawn by the workstation's one fan mapper: nothing outside the fan
+    mapper = FanMapper(image.bearings_deg, image.n_ranges, image.range_resolution_m, (400, 300))
+    fan = mapper.remap(image.samples(8))
+    assert fan.dtype == np.uint8 and fan.shape == (300, 400)
+    assert fan[0, 0] == 0 and fan[0, -1] == 0 and fan.max() > 0
 
 
 def test_main_writes_a_png(tmp_path):
