@@ -1,4 +1,4 @@
-"""Accuracy of the opto-acoustic calibration on the paper's pool replica (issue 6, part 7).
+"""Accuracy of the opto-acoustic calibration on the paper's pool replica.
 
 Monte Carlo over seeds (default 200; `--seeds N`) of the replica in
 oaworkstation.calibration.replica: 5 cylinders x 4 views at <= 2 m range, 750 kHz

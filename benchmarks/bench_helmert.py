@@ -1,4 +1,4 @@
-"""Speed of the opto-acoustic adjustment with all statistics (issue 6, Performance).
+"""Speed of the opto-acoustic adjustment with all statistics.
 
 Targets: 20 observations solved with all statistics (covariance, correlation,
 redundancy numbers, w-tests with iterative rejection, warnings) in <= 50 ms;

@@ -1,4 +1,4 @@
-"""MAVLink decoding speed: target >= 20,000 messages/s (issue 5).
+"""MAVLink decoding speed: target >= 20,000 messages/s.
 
 Three figures on the real ArduSub log (../shared/data/mavlink/ardusub_small.tlog,
 35,916 records):

@@ -1,6 +1,6 @@
 """Recording benchmark: stereo pairs through the writer pool at the ZED2's rates, and EXIF cost.
 
-Targets (issue 4): 672x376 pairs at 100 fps and 1280x720 pairs at 30 fps recorded
+Targets: 672x376 pairs at 100 fps and 1280x720 pairs at 30 fps recorded
 without a drop on this 2-core machine; EXIF write + read <= 1 ms per image.
 Frames are fed in real time (paced like a camera) for a few seconds each; the
 images are pool-like (smooth texture + sensor noise), so JPEG cost is realistic.

@@ -224,7 +224,7 @@ class CalibrationResult:
         return Transform(d @ t.rotation, d @ t.translation, t.scale)
 
     def to_json(self) -> dict[str, Any]:
-        """calibration.json, exactly the keys of issue 6."""
+        """calibration.json: the keys other tools read (calibration_file.py adds sonar_to_camera_opencv and source)."""
         def num(x: float) -> float:
             return float(x) if math.isfinite(x) else None  # type: ignore[return-value]
 

@@ -62,7 +62,7 @@ def blob_stats(image: SonarImage, rbin: float, beam: float, half_m: float = 0.05
     return (pk[0] + r0, pk[1] + b0), (c_r, c_b)
 
 
-# --- the done-when line: echo peaks at the true range and azimuth -------------------
+# --- acceptance: echo peaks at the true range and azimuth -------------------
 def test_cylinder_echo_peaks_at_true_range_and_azimuth(scenario, station_times, renderer):
     cfg = SonarRenderConfig(**CLEAN)
     for t in station_times:

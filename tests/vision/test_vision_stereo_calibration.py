@@ -189,7 +189,7 @@ def rendered_board_views():
 
 
 def test_rendered_flat_port_sequence_meets_the_acceptance(rendered_board_views):
-    """Issue 6 part 1: focal length within 0.5 % and baseline within 1 mm on simulated images."""
+    """Underwater stereo calibration: focal length within 0.5 % and baseline within 1 mm on simulated images."""
     from oaworkstation.vision.stereo_calibration import detect_views
 
     rig, lefts, rights = rendered_board_views

@@ -155,15 +155,15 @@ def test_record_simulated_bad_input(tmp_path):
         record_simulated(scenario, session, rate_hz=5, clock=SensorClock(EPOCH), seed=0, resolution="4K")
 
 
-def test_short_session_twin_of_done_when(tmp_path):
+def test_short_session_records_and_plays_back(tmp_path):
     """Small-scale twin of the 60 s check below (10 s at 5 fps)."""
     scenario, result = _simulate(tmp_path, duration=10.0, rate=5.0)
     assert _check_session(tmp_path, scenario, 5.0) == 50
 
 
 @pytest.mark.slow
-def test_done_when_60s_session_records_and_plays_back(tmp_path):
-    """Issue 4 'done when': a simulated 60 s session records and plays back with every
+def test_60s_session_records_and_plays_back(tmp_path):
+    """A simulated 60 s session records and plays back with every
     frame's metadata intact."""
     scenario, result = _simulate(tmp_path, duration=60.0, rate=5.0)
     assert result["frames"] == 300 and _check_session(tmp_path, scenario, 5.0) == 300

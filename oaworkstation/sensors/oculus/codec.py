@@ -517,7 +517,7 @@ def decode_message(data: bytes | bytearray | memoryview) -> Message:
 
 
 def ping_summary(ping: SimplePing) -> dict:
-    """The one-line JSON record of `oaw sonar info` and `oaw sonar listen` (keys fixed by issue 3)."""
+    """The one-line JSON record of `oaw sonar info` and `oaw sonar listen` (its keys are an interface other tools read)."""
     b = ping.bearings_deg
     return {
         "ping_id": int(ping.ping_id),
