@@ -33,7 +33,7 @@ def main(argv: list[str]) -> int:
     from oaworkstation.sonar.detect import detect_cylinder_echoes
     from oaworkstation.vision.cylinders import detect_cylinder_tops, projected_disk_center
     from oaworkstation.geometry.stereo import StereoCalibration
-from oaworkstation.vision.stereo_calibration import BoardSpec, View, calibrate_stereo
+    from oaworkstation.vision.stereo_calibration import BoardSpec, View, calibrate_stereo
     from oaworkstation.vision.survey import TargetObservation, triangulate_target
 
     sc = PoolScenario.from_preset("pool-calibration", seed=0, duration_s=60)

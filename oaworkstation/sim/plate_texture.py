@@ -74,8 +74,8 @@ def make_plate_texture(world: PoolWorld, px_per_m: float = 1000.0) -> PlanarText
     for cyl in world.cylinders:
         cx, cy = cyl.top_center_world[0], cyl.top_center_world[1]
         reach = cyl.radius_m + 0.03
-        c0 = max(0, int((cx - reach) * px_per_m)); c1 = min(w, int((cx + reach) * px_per_m) + 1)
-        r0 = max(0, int((cy - reach) * px_per_m)); r1 = min(h, int((cy + reach) * px_per_m) + 1)
+        c0, c1 = max(0, int((cx - reach) * px_per_m)), min(w, int((cx + reach) * px_per_m) + 1)
+        r0, r1 = max(0, int((cy - reach) * px_per_m)), min(h, int((cy + reach) * px_per_m) + 1)
         xs = (np.arange(c0, c1) + 0.5) / px_per_m - cx
         ys = (np.arange(r0, r1) + 0.5) / px_per_m - cy
         d = np.hypot(xs[None, :], ys[:, None]) - cyl.radius_m

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 import piexif
 import pytest
 
@@ -104,8 +106,6 @@ def test_exif_is_small_and_first():
     assert data[:4] == b"\xff\xd8\xff\xe1" and len(exif_bytes(_metadata())) < 4000
 
 
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 _json_values = st.recursive(
     st.none() | st.booleans() | st.integers(-2**53, 2**53) | st.floats(allow_nan=False, allow_infinity=False)

@@ -120,7 +120,7 @@ class StreamParser:
                     dsize, n_r, n_b, off, isz, msz = vals[10], vals[12], vals[13], vals[18], vals[19], vals[20]
                 else:
                     vals = PING_V1.unpack_from(buf, FIRE_V1_SIZE)
-                    dsize, n_r, n_b, off, isz, msz = vals[7], vals[9], vals[10], vals[11], vals[12], vals[13]
+                    dsize, n_r, n_b, off, isz, _msz = vals[7], vals[9], vals[10], vals[11], vals[12], vals[13]
                 if dsize > 3:
                     return f"dataSize {dsize}"
                 # Blueprint's own check: payloadSize + 16 == imageOffset + imageSize
