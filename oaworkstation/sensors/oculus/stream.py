@@ -117,7 +117,7 @@ class StreamParser:
             if len(buf) >= size:  # the ping structure has arrived: cross-check it
                 if v2:
                     vals = PING_V2.unpack_from(buf, FIRE_V2_SIZE)
-                    dsize, n_r, n_b, off, isz, msz = vals[10], vals[12], vals[13], vals[18], vals[19], vals[20]
+                    dsize, n_r, n_b, off, isz, _msz = vals[10], vals[12], vals[13], vals[18], vals[19], vals[20]
                 else:
                     vals = PING_V1.unpack_from(buf, FIRE_V1_SIZE)
                     dsize, n_r, n_b, off, isz, _msz = vals[7], vals[9], vals[10], vals[11], vals[12], vals[13]
