@@ -663,3 +663,30 @@ class SimulatedPool:
 
     def vehicle_adapter(self) -> VehicleAdapter:
         return VehicleAdapter(self.settings, connection=self.vehicle_connection or self.start_vehicle())
+
+
+def build_devices(settings, *, free_ports: bool = False, sonar: bool = True, stereo: bool = True,
+                  vehicle: bool = True, processes: bool = True) -> tuple[SimulatedPool | None, dict]:
+    """The device factories for the workers (called in each worker's thread).
+
+    ``processes``: the simulated sonar runs as its own process, as the real one does.
+    """
+    factories: dict = {}
+    if settings["sim.enabled"]:
+        pool = SimulatedPool(settings, free_ports=free_ports, processes=processes)
+        if sonar:
+            pool.prestart()
+        if sonar:
+            factories["sonar"] = pool.sonar_adapter
+        if stereo:
+            factories["stereo"] = pool.camera_adapter
+        if vehicle:
+            factories["vehicle"] = pool.vehicle_adapter
+        return pool, factories
+    if sonar:
+        factories["sonar"] = lambda: SonarAdapter(settings)
+    if stereo:
+        factories["stereo"] = lambda: CameraAdapter(settings)
+    if vehicle:
+        factories["vehicle"] = lambda: VehicleAdapter(settings)
+    return None, factories

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, TextIO
 
-from oaworkstation.live.devices import CameraAdapter, DeviceAdapter, SimulatedPool, SonarAdapter, VehicleAdapter
+from oaworkstation.live.devices import DeviceAdapter, SimulatedPool, VehicleAdapter, build_devices
 from oaworkstation.live.recorder import Recorder
 
 # session stream -> the device that feeds it
@@ -130,31 +130,16 @@ def free_bytes(path: Path) -> float:
 
 # ---------------------------------------------------------------------------- devices
 def device_factories(settings: Any, streams: tuple[str, ...]) -> tuple[SimulatedPool | None, dict]:
-    """The adapters the GUI would drive for these settings (the simulated pool when ``sim.enabled``).
+    """The adapters the GUI would drive for these settings (live/devices.build_devices, the same
+    function the GUI calls), for the wanted streams only.
 
     The simulated twins run on free loopback ports (nothing outside connects to a
     headless recorder's twins, and a GUI on the same machine keeps the standard ones)
     and the sonar and camera twins run as their own processes, as in the GUI.
     """
     wanted = {STREAM_DEVICES[s] for s in streams}
-    factories: dict[str, Callable[[], DeviceAdapter]] = {}
-    if settings["sim.enabled"]:
-        pool = SimulatedPool(settings, free_ports=True, processes=True)
-        if "sonar" in wanted:
-            pool.prestart()  # the sonar process takes seconds to start: launch it first
-            factories["sonar"] = pool.sonar_adapter
-        if "stereo" in wanted:
-            factories["stereo"] = pool.camera_adapter
-        if "vehicle" in wanted:
-            factories["vehicle"] = pool.vehicle_adapter
-        return pool, factories
-    if "sonar" in wanted:
-        factories["sonar"] = lambda: SonarAdapter(settings)
-    if "stereo" in wanted:
-        factories["stereo"] = lambda: CameraAdapter(settings)
-    if "vehicle" in wanted:
-        factories["vehicle"] = lambda: VehicleAdapter(settings)
-    return None, factories
+    return build_devices(settings, free_ports=True, sonar="sonar" in wanted, stereo="stereo" in wanted,
+                         vehicle="vehicle" in wanted, processes=True)
 
 
 class DeviceRunner:

@@ -78,10 +78,8 @@ class Recorder:
             if stereo:
                 from oaworkstation.recording.stereo_session import StereoSessionWriter
 
-                self.stereo = StereoSessionWriter(root, jpeg_quality=s["recording.jpeg_quality"],
-                                                  threads=s["recording.writer_threads"],
-                                                  queue_frames=s["recording.queue_frames"],
-                                                  camera=self.camera_info)
+                # every recording.* setting (quality, threads, queue, drop policy, fsync) applies
+                self.stereo = StereoSessionWriter.from_settings(root, s, camera=self.camera_info)
             if sonar:
                 from oaworkstation.sensors.oculus.log import OculusLogWriter
                 from oaworkstation.timebase import Stamp

@@ -40,7 +40,7 @@ def make_window(tmp_dir, *, render3d: bool = False, devices: tuple = ("sonar", "
                 settings_overrides: tuple = ()):
     from PyQt5.QtCore import QSettings
 
-    from oaworkstation.gui.app import build_devices
+    from oaworkstation.live.devices import build_devices
     from oaworkstation.gui.main_window import MainWindow
 
     started_at = time.monotonic()

@@ -233,7 +233,7 @@ def test_real_hardware_config_without_hardware_shows_why(qtbot, tmp_path):
     """`oaw --config FILE` with sim off: every device says why it is not there; nothing crashes."""
     import socket
 
-    from oaworkstation.gui.app import build_devices
+    from oaworkstation.live.devices import build_devices
     from oaworkstation.live.devices import free_port
     from oaworkstation.gui.main_window import MainWindow
     from oaworkstation.settings import Settings
