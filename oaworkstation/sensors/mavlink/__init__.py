@@ -5,6 +5,6 @@
   ``request_all_params``, ``get_param``, ``set_param`` (``ParamError`` when not confirmed).
 - sim_vehicle.py: ``SimulatedArduSub(scenario, out)``: the live twin, real MAVLink over UDP, fault knobs.
 - tlog.py: ``TlogReader``, ``replay_states(path)``, ``TlogWriter`` (crash-safe appends or atomic).
-- simulated.py: ``record_simulated`` for `oaw simulate` (telemetry/telemetry.tlog).
-- cli.py: `oaw vehicle sim | listen | params`.
+The telemetry of a simulated session is workflows/simulate_telemetry.py; `oaw vehicle sim |
+listen | params` is commands/vehicle.py.
 """
