@@ -20,6 +20,7 @@ SETTINGS_MODULES = [
     "oaworkstation.recording.params",
     "oaworkstation.calibration.params",
     "oaworkstation.settings.display_params",
+    "oaworkstation.tracking.params",
 ]
 
 
