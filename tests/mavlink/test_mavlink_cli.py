@@ -187,10 +187,14 @@ def test_record_simulated_session(tmp_path):
     assert not list((tmp_path / "s" / "telemetry").glob("*.part"))
     states = list(s.telemetry())
     assert len(states) == 81  # t_k = k / 10 over 8 s, both ends
-    ref_clock = SensorClock(epoch, latency_s=0.02, jitter_s=0.003, seed=1)
-    stamps = [ref_clock.stamp(k / 10).wall_ns / 1e9 for k in range(81)]
-    got = sorted(st.time_unix for st in states)
-    assert np.allclose(got, sorted(stamps), atol=2e-6)
+    # the receive-time model from first principles, not from the SensorClock the writer used:
+    # stamp_k = session start (wall) + t_k + latency + jitter, the jitter a delay |N(0, 3 ms)|
+    # (half-normal: never early, mean 3 ms x sqrt(2/pi) = 2.4 ms, std 3 ms x sqrt(1 - 2/pi) = 1.8 ms)
+    got = np.array(sorted(st.time_unix for st in states))
+    nominal = epoch.wall_ns / 1e9 + np.arange(81) / 10 + 0.02
+    jitter = got - nominal
+    assert jitter.min() > -2e-6 and jitter.max() < 5 * 0.003, jitter  # tlog stamps are whole microseconds
+    assert 0.0017 < jitter.mean() < 0.0031 and 0.0012 < jitter.std() < 0.0025, (jitter.mean(), jitter.std())
     for st in states[::7]:
         assert st.mode == "MANUAL" and st.vehicle_type == "submarine" and st.battery_v > 15
         k = int(round((st.time_boot_ms / 1000.0 - 120.0) * 10))

@@ -8,6 +8,8 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+
 from oaworkstation.sensors.oculus.log import read_pings
 
 KEYS = ["ping_id", "msg_version", "master_mode", "frequency_hz", "range_m", "gain_percent", "speed_of_sound_used",
@@ -32,12 +34,25 @@ def test_info_on_the_real_capture(shared_data):
     assert r["range_resolution_m"] == 0.0028421889710794315 and r["bearing_first_deg"] == -30.0
 
 
-def test_user_errors_exit_2(tmp_path):
-    assert oaw("sonar", "info", str(tmp_path / "missing.oculus")).returncode == 2
+def _one_error_line(r, *names: str) -> None:
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    for name in names:
+        assert name in lines[0], r.stderr
+
+
+def test_user_errors_exit_2(tmp_path, three_raw):
+    _one_error_line(oaw("sonar", "info", str(tmp_path / "missing.oculus")), "missing.oculus")
     bad = tmp_path / "bad.oculus"
     bad.write_bytes(b"\x44\x33\x22\x11 too short")
-    r = oaw("sonar", "info", str(bad))
-    assert r.returncode == 2 and "bad.oculus" in r.stderr
+    _one_error_line(oaw("sonar", "info", str(bad)), "bad.oculus")
+    # files without the log magic are read as raw streams: nothing usable in them is exit 2 as well
+    (tmp_path / "empty.raw").write_bytes(b"")
+    (tmp_path / "random.raw").write_bytes(np.random.default_rng(5).integers(0, 256, 5000, dtype=np.uint8).tobytes())
+    (tmp_path / "hundred.raw").write_bytes(three_raw.read_bytes()[:100])
+    for name in ("empty.raw", "random.raw", "hundred.raw"):
+        _one_error_line(oaw("sonar", "info", str(tmp_path / name)), name)
+    _one_error_line(oaw("sonar", "info", str(tmp_path)), "folder")
     assert oaw("sonar", "listen", "--host", "127.0.0.1", "--count", "0").returncode == 2
     assert oaw("sonar", "serve", "--replay", str(tmp_path / "nope.raw")).returncode == 2
     assert oaw("sonar", "listen", "--host", "127.0.0.1", "--port", "70000").returncode == 2

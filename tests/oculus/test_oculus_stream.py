@@ -79,10 +79,23 @@ def test_lying_ping_header_resyncs_to_the_next_message(three):
 
 
 def test_corrupted_image_bytes_still_decode(three):
+    """Zeroed image bytes are not a framing error: the ping decodes with exactly those samples changed."""
     data = bytearray(three)
     data[5000:5100] = bytes(100)
     msgs = StreamParser().feed(bytes(data))
-    assert len(msgs) == 3
+    clean = StreamParser().feed(three)
+    assert _ids(msgs) == _ids(clean) == [415323, 415324, 415325]
+    hit, clean_first = SimplePing.decode(msgs[0].data), SimplePing.decode(clean[0].data)
+    assert (hit.n_ranges, hit.n_beams, hit.range_resolution_m) == (clean_first.n_ranges, clean_first.n_beams,
+                                                                  clean_first.range_resolution_m)
+    np.testing.assert_array_equal(hit.bearings_deg, clean_first.bearings_deg)
+    a, b = np.frombuffer(hit.sample_bytes(), np.uint8), np.frombuffer(clean_first.sample_bytes(), np.uint8)
+    changed = np.flatnonzero(a != b)
+    offset = hit.image_offset  # where the samples start in the message
+    assert changed.size > 0 and changed.min() >= 5000 - offset and changed.max() < 5100 - offset
+    assert not a[5000 - offset:5100 - offset].any()
+    for m, c in zip(msgs[1:], clean[1:]):  # the other pings are untouched
+        assert m.data == c.data
 
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])

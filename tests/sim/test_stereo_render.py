@@ -306,7 +306,10 @@ def test_degenerate_poses_still_render(scenario, clean):
              Transform(np.diag([1.0, -1.0, -1.0]), [5.0, 5.0, 3.0])]
     for pose in poses:
         left, right = clean.render(pose)
-        assert left.shape == (376, 672, 3) and np.isfinite(left).all() and left.std() >= 0
+        # both eyes are whole pictures of the scene (walls, surface, floor): not blank, not constant
+        for eye in (left, right):
+            assert eye.shape == (376, 672, 3) and eye.dtype == np.uint8
+            assert eye.std() > 5, (pose.translation, eye.std())
     up, _ = clean.render(poses[0])
     assert up[..., 0].mean() > up[..., 2].mean()  # the lit surface through blue water
 

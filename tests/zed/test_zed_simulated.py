@@ -50,7 +50,16 @@ def _check_session(root, scenario, rate, seed=3) -> int:
         imu = md["imu"]
         assert len(imu["orientation_xyzw"]) == 4 and len(imu["linear_acceleration_mps2"]) == 3
         f_true = scenario.trajectory.acceleration_world([k / rate])[0] - GRAVITY_WORLD  # specific force
-        assert np.linalg.norm(imu["linear_acceleration_mps2"]) == pytest.approx(np.linalg.norm(f_true), abs=0.3)
+        # the vector in the IMU (camera) frame, f = R_camera_to_world^T f_world: a wrong frame, a
+        # transposed rotation or a flipped sign is off by ~g in some component. Tolerance: bias
+        # (0.02 m/s^2 std, 4 sigma) + white noise (0.03 m/s^2 std, 4 sigma) per component
+        f_camera = scenario.camera_to_world(k / rate).rotation.T @ f_true
+        np.testing.assert_allclose(imu["linear_acceleration_mps2"], f_camera, atol=0.2)
+        # the orientation is camera-to-world: it maps the measured specific force back to f_world
+        from scipy.spatial.transform import Rotation
+
+        camera_to_world = Rotation.from_quat(imu["orientation_xyzw"]).as_matrix()
+        np.testing.assert_allclose(camera_to_world @ np.asarray(imu["linear_acceleration_mps2"]), f_true, atol=0.2)
         assert set(md["temperatures_c"]) == {"imu", "left", "right"}
         assert md["camera"]["serial_number"] == scenario.rig.serial_number and md["camera"]["resolution"] == "VGA"
         assert md["exposure"]["exposure_time_s"] > 0
@@ -137,8 +146,15 @@ def test_live_twin_paced_on_live_time():
     assert all(f is not None for f in frames)
     ts = [f.metadata["sim"]["t_s"] for f in frames]
     walls = np.array([f.stamp.wall_ns for f in frames]) * 1e-9
-    # frames on the 10 Hz wall-clock grid, t = wall time modulo the duration, stamp = tick + latency
-    np.testing.assert_allclose(np.diff(walls), 0.1, atol=0.02 + 0.1 * cam.missed_ticks)
+    # frames on the 10 Hz wall-clock grid, t = wall time modulo the duration, stamp = tick + latency:
+    # every stamp minus the latency sits on a multiple of 0.1 s (jitter is 0), and consecutive frames
+    # are whole ticks apart; a tick skipped on a loaded machine is allowed, but each one must be
+    # a tick the camera reports as missed (not a frame off the grid)
+    grid = (walls - 0.02) * 10.0
+    np.testing.assert_allclose(grid, np.round(grid), atol=0.01)
+    steps = np.round(np.diff(walls) / 0.1).astype(int)
+    assert np.all(steps >= 1), steps
+    assert int(np.sum(steps - 1)) <= cam.missed_ticks, (steps, cam.missed_ticks)
     for f, t in zip(frames, ts):
         assert t == pytest.approx(scenario.live_time(f.stamp.wall_ns * 1e-9 - 0.02), abs=1e-3)
         np.testing.assert_allclose(f.metadata["sdk_pose"]["camera_to_world"], scenario.camera_to_world(t).matrix)
