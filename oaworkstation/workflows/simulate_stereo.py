@@ -81,6 +81,7 @@ def record_simulated(scenario, session, *, rate_hz: float, clock, seed: int = 0,
     t_start = time.perf_counter()
 
     def submit(k: int, left: np.ndarray, right: np.ndarray) -> None:
+        assert imu is not None  # frames exist only when n > 0, and then the IMU was sampled
         md = build_metadata(k, stamps[k], camera=camera, exposure=exposure,
                             **frame_fields(scenario, float(ts[k]), rows[k], imu.temperature_c[k], poses[k]))
         writer.write(StereoFrame(k, left, right, stamps[k], md))
