@@ -40,7 +40,11 @@ class DeviceUnavailable(RuntimeError):
 
 def _die_with_parent() -> None:
     """preexec_fn of the simulator processes: SIGTERM when the workstation dies (Linux prctl),
-    so a killed workstation never leaves a simulated sonar holding its port."""
+    so a killed workstation never leaves a simulated sonar holding its port.
+
+    PR_SET_PDEATHSIG fires when the *thread* that started the child ends, not the process:
+    start a child from a thread that lives as long as the child (the GUI's device QThreads,
+    oaw record's DeviceRunner threads), never from a short-lived one."""
     try:
         import ctypes
         import signal
