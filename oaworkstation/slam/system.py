@@ -48,6 +48,10 @@ class SlamParams:
     loop_cooldown_keyframes: int = 30
     loop_min_matches: int = 60
     loop_min_inliers: int = 40
+    # a revisit whose pose disagrees with the live estimate by less than this is only recorded: on the
+    # simulated plate survey a 5.5 mm loop correction through the global BA raised the end-point error
+    # from 7.8 to 18 mm (not understood yet), so small discrepancies are left to the window BA
+    loop_min_correction_m: float = 0.02
     global_adjustment: bool = False  # finish() adjusts all keyframes at once (the offline pass)
     global_iterations: int = 30
     features: FeatureParams = field(default_factory=FeatureParams)
@@ -410,16 +414,19 @@ class StereoSLAM:
             return
         pose, px, ids = solved
         correction = float(np.linalg.norm((_invert(pose) - _invert(kf.world_to_camera))[:3, 3]))
+        self._last_loop_kf = kf.id
+        self.loop_closures += 1
+        event = {"keyframe": kf.id, "matched_keyframe": best.id, "votes": best_votes, "inliers": int(len(ids)),
+                 "correction_m": correction, "corrected": correction >= self.p.loop_min_correction_m}
+        self.loop_events.append(event)
+        if not event["corrected"]:
+            return
         new = ~np.isin(ids, kf.point_ids)
         kf.point_ids = np.concatenate([kf.point_ids, ids[new]])
         kf.left_px = np.vstack([kf.left_px, px[new].astype(np.float64)])
         kf.right_x = np.concatenate([kf.right_x, np.full(np.count_nonzero(new), np.nan)])
         self._adjust(self.keyframes, {self.keyframes[0].id}, self.p.global_iterations)
         self._world_to_camera = kf.world_to_camera.copy()
-        self._last_loop_kf = kf.id
-        self.loop_closures += 1
-        self.loop_events.append({"keyframe": kf.id, "matched_keyframe": best.id, "votes": best_votes,
-                                 "inliers": int(len(ids)), "correction_m": correction})
 
     # ---------------------------------------------------------------- datum
     def transform_world(self, new_from_old: np.ndarray) -> None:
