@@ -30,7 +30,9 @@ SUBCOMMANDS: list[tuple[str, str]] = [
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    from oaworkstation.commands.arguments import OneLineArgumentParser, positive_float
+
+    parser = OneLineArgumentParser(
         prog="oaw",
         description="Opto-acoustic workstation. Without a sub-command it starts the GUI "
         "(on the simulated pool unless --config names real hardware).",
@@ -39,8 +41,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override one setting, e.g. --set sonar.range_m=5")
     parser.add_argument("--screenshot", help="save a screenshot of the main window to FILE")
-    parser.add_argument("--quit-after", type=float, default=None, metavar="SECONDS",
-                        help="quit the GUI after SECONDS (with --screenshot: take it then)")
+    parser.add_argument("--quit-after", type=positive_float, default=None, metavar="SECONDS",
+                        help=f"quit the GUI after SECONDS, {positive_float.describe} (with --screenshot: take it then)")
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     sub = parser.add_subparsers(dest="command")
     for name, module in SUBCOMMANDS:
@@ -79,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     # Import only the sub-command that was asked for (fast start, isolated failures).
     first = _first_positional(argv)
     only = first if first in {n for n, _ in SUBCOMMANDS} else None
-    parser = build_parser(only=only) if only else build_parser(only="__none__")
+    # an unknown sub-command gets the full parser, so its error lists the choices
+    parser = build_parser(only=only) if only else build_parser(only="__none__" if first is None else None)
     if not only and any(a in ("-h", "--help") for a in argv):
         parser = build_parser()
     try:
