@@ -1,0 +1,118 @@
+"""Dense depth for one rectified stereo pair, with a per-pixel confidence and depth sigma.
+
+Semi-global matching (OpenCV StereoSGBM, Hirschmueller 2008) on the rectified
+pair; SGBM's own left-right check (``disp12MaxDiff``: a pixel whose disparity
+the right-to-left pass does not confirm within 1 px is dropped), its uniqueness
+test and its speckle filter (small disconnected disparity blobs are dropped).
+Depth z = f B / d; first-order propagation gives sigma_z = z^2 / (f B) * sigma_d,
+with sigma_d per pixel from the confidence: a textured pixel whose disparity
+agrees with its neighbours has sigma_d near ``base_sigma_disparity_px``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DepthParams:
+    """Matcher settings (VGA defaults: depth 0.35 m and beyond at f = 353 px, B = 12 cm)."""
+
+    num_disparities: int = 80  # multiple of 16 (nearest depth f B / 80: 0.6 m at VGA)
+    min_disparity: int = 0
+    block_size: int = 5
+    uniqueness_ratio: int = 10
+    speckle_window: int = 100  # pixels: blobs smaller than this are dropped
+    speckle_range: int = 2  # disparity steps (x16 internally) within one blob
+    lr_max_diff: int = 1  # left-right consistency tolerance (px)
+    base_sigma_disparity_px: float = 0.15
+    min_confidence: float = 0.25
+    max_sigma_depth_m: float = 0.008  # pixels whose depth is worse than this are not fused
+
+    def matcher(self) -> cv2.StereoSGBM:
+        channels = 1
+        return cv2.StereoSGBM.create(
+            minDisparity=self.min_disparity, numDisparities=self.num_disparities, blockSize=self.block_size,
+            P1=8 * channels * self.block_size ** 2, P2=32 * channels * self.block_size ** 2,
+            disp12MaxDiff=self.lr_max_diff, uniquenessRatio=self.uniqueness_ratio,
+            speckleWindowSize=self.speckle_window, speckleRange=self.speckle_range,
+            mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+
+    def max_depth_m(self, focal_px: float, baseline_m: float) -> float:
+        """Range at which a fully confident pixel's sigma reaches ``max_sigma_depth_m``."""
+        return float(np.sqrt(self.max_sigma_depth_m * focal_px * baseline_m / self.base_sigma_disparity_px))
+
+
+@dataclass
+class DepthMap:
+    """Depth (m, 0 where invalid) in the rectified left camera, its sigma and confidence."""
+
+    depth_m: np.ndarray  # float32 (H, W)
+    sigma_m: np.ndarray  # float32 (H, W), inf where invalid
+    confidence: np.ndarray  # float32 (H, W) in [0, 1]
+    disparity_px: np.ndarray  # float32 (H, W), NaN where invalid
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.depth_m > 0
+
+
+class DenseStereo:
+    """Reusable matcher for one rectified geometry (focal length f px, baseline B m)."""
+
+    def __init__(self, focal_px: float, baseline_m: float, params: DepthParams | None = None) -> None:
+        if not focal_px > 0 or not baseline_m > 0:
+            raise ValueError(f"focal length {focal_px} px and baseline {baseline_m} m must be positive")
+        self.focal_px, self.baseline_m = float(focal_px), float(baseline_m)
+        self.params = params or DepthParams()
+        self._sgbm = self.params.matcher()
+
+    def compute(self, left_rectified: np.ndarray, right_rectified: np.ndarray) -> DepthMap:
+        p = self.params
+        gl = left_rectified if left_rectified.ndim == 2 else cv2.cvtColor(left_rectified, cv2.COLOR_BGR2GRAY)
+        gr = right_rectified if right_rectified.ndim == 2 else cv2.cvtColor(right_rectified, cv2.COLOR_BGR2GRAY)
+        raw = self._sgbm.compute(gl, gr)  # int16, disparity x 16, < min_disparity*16 where invalid
+        disparity = raw.astype(np.float32) / 16.0
+        valid = raw > (p.min_disparity * 16)
+        # the matcher's left border (num_disparities columns) cannot be matched
+        valid[:, : p.min_disparity + p.num_disparities] = False
+        confidence = self._confidence(gl, disparity, valid)
+        valid &= confidence >= p.min_confidence
+        fb = self.focal_px * self.baseline_m
+        depth = np.zeros_like(disparity)
+        depth[valid] = fb / disparity[valid]
+        sigma_d = p.base_sigma_disparity_px / np.maximum(confidence, 1e-3)
+        sigma = np.full_like(disparity, np.inf)
+        sigma[valid] = depth[valid] ** 2 / fb * sigma_d[valid]
+        keep = valid & (sigma <= p.max_sigma_depth_m)
+        depth[~keep] = 0.0
+        sigma[~keep] = np.inf
+        disparity[~valid] = np.nan
+        return DepthMap(depth, sigma.astype(np.float32), confidence, disparity)
+
+    @staticmethod
+    def _confidence(gray: np.ndarray, disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """Texture x local disparity agreement, each in [0, 1].
+
+        Texture: the local mean gradient magnitude against 8 grey levels per pixel
+        (where matching cost curves are sharp). Agreement: the 5 x 5 standard
+        deviation of valid disparities (a pixel on a smooth surface agrees with
+        its neighbours within a fraction of a pixel; at depth edges and on
+        mismatches it does not).
+        """
+        g = gray.astype(np.float32)
+        gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+        texture = cv2.blur(np.sqrt(gx * gx + gy * gy), (5, 5)) / 8.0
+        texture = np.clip(texture, 0.0, 1.0)
+        w = valid.astype(np.float32)
+        d = np.where(valid, disparity, 0.0).astype(np.float32)
+        n = cv2.blur(w, (5, 5))
+        mean = cv2.blur(d, (5, 5)) / np.maximum(n, 1e-6)
+        mean_sq = cv2.blur(d * d, (5, 5)) / np.maximum(n, 1e-6)
+        std = np.sqrt(np.maximum(mean_sq - mean * mean, 0.0))
+        agreement = np.clip(1.0 - std / 1.5, 0.0, 1.0) * np.clip(n * 25.0 / 12.0, 0.0, 1.0)
+        return (texture * agreement).astype(np.float32)

@@ -1,0 +1,91 @@
+"""TSDF fusion of posed depth maps into a coloured mesh and a point cloud with normals.
+
+open3d's tensor VoxelBlockGrid (Curless & Levoy's truncated signed distance,
+hashed voxel blocks so only the surveyed surface costs memory, CPU device);
+the mesh is its marching-cubes surface with vertex colours, the cloud the
+zero crossings with normals from the TSDF gradient. Voxels seen fewer than
+``min_weight`` times are not extracted (a surface that one noisy frame saw
+once is not yet a surface).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+
+DEPTH_SCALE = 10000.0  # depth images go to open3d as uint16 in 0.1 mm (up to 6.5 m)
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    voxel_m: float = 0.005
+    truncation_voxels: float = 4.0  # the SDF truncation band, in voxels (covers the depth noise)
+    max_depth_m: float = 3.0
+    min_weight: float = 3.0
+    block_resolution: int = 8
+    block_count: int = 200_000  # the hash map grows past this when needed
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.voxel_m) and self.voxel_m > 0):
+            raise ValueError(f"voxel size must be a finite number > 0, got {self.voxel_m}")
+        if not self.max_depth_m * DEPTH_SCALE < 65535:
+            raise ValueError(f"max depth {self.max_depth_m} m is beyond the 16-bit depth images' 6.5 m")
+
+
+def voxel_for_range(median_depth_m: float) -> float:
+    """Voxel size from the scene's range: 0.4 % of the median range, in whole millimetres,
+    2 mm to 5 cm (5 mm at the pool's 1.2-1.4 m)."""
+    v = round(0.004 * float(median_depth_m), 3)
+    return float(min(max(v, 0.002), 0.05))
+
+
+class TsdfModel:
+    """Integrates (colour, depth, camera pose) frames of one pinhole camera; extracts the mesh and the cloud."""
+
+    def __init__(self, width: int, height: int, fx: float, fy: float, cx: float, cy: float,
+                 params: FusionParams | None = None) -> None:
+        self.params = params or FusionParams()
+        self.size = (int(width), int(height))
+        self.device = o3c.Device("CPU:0")
+        self.K = o3c.Tensor(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], float), o3c.float64)
+        self.grid = o3d.t.geometry.VoxelBlockGrid(
+            attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+            attr_channels=((1), (1), (3)), voxel_size=self.params.voxel_m,
+            block_resolution=self.params.block_resolution, block_count=self.params.block_count,
+            device=self.device)
+        self.frames = 0
+
+    def integrate(self, color_bgr: np.ndarray, depth_m: np.ndarray, camera_to_world: np.ndarray) -> None:
+        """One frame: depth in metres (0 = no data) in the camera whose pose is ``camera_to_world``."""
+        p = self.params
+        depth = np.asarray(depth_m, np.float32)
+        if depth.shape[::-1] != self.size or color_bgr.shape[1::-1] != self.size:
+            raise ValueError(f"frame {depth.shape[::-1]} does not match the camera's {self.size}")
+        d16 = np.where((depth > 0) & (depth < p.max_depth_m), np.rint(depth * DEPTH_SCALE), 0).astype(np.uint16)
+        if not d16.any():
+            self.frames += 1
+            return
+        depth_img = o3d.t.geometry.Image(o3c.Tensor(d16))
+        color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(color_bgr[..., ::-1])))
+        extrinsic = o3c.Tensor(np.linalg.inv(np.asarray(camera_to_world, float)), o3c.float64)
+        blocks = self.grid.compute_unique_block_coordinates(depth_img, self.K, extrinsic, DEPTH_SCALE,
+                                                            p.max_depth_m, p.truncation_voxels)
+        self.grid.integrate(blocks, depth_img, color_img, self.K, self.K, extrinsic, DEPTH_SCALE, p.max_depth_m,
+                            p.truncation_voxels)
+        self.frames += 1
+
+    def mesh(self) -> o3d.geometry.TriangleMesh:
+        """The marching-cubes surface as a legacy mesh (vertex colours in [0, 1], vertex normals)."""
+        mesh = self.grid.extract_triangle_mesh(weight_threshold=self.params.min_weight).to_legacy()
+        if len(mesh.vertices) and not mesh.has_vertex_normals():
+            mesh.compute_vertex_normals()
+        return mesh
+
+    def cloud(self) -> o3d.geometry.PointCloud:
+        cloud = self.grid.extract_point_cloud(weight_threshold=self.params.min_weight).to_legacy()
+        if len(cloud.points) and not cloud.has_normals():
+            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4 * self.params.voxel_m, max_nn=30))
+        return cloud

@@ -1,0 +1,419 @@
+"""`oaw model`: the 3D model of a session's surveyed area, with its targets.
+
+Poses, first found wins (model.json says which):
+1. ``poses`` = an `oaw slam` output folder (keyframes.csv, the SLAM frame: the plate's
+   where SLAM saw it), or a ``slam/`` folder inside the session;
+2. a simulated session's ground truth (ground_truth/trajectory.csv, the pool world);
+3. the ZED SDK pose in each frame's EXIF metadata (``sdk_pose.camera_to_world``).
+
+Per keyframe: rectify, dense depth (model/depth.py), TSDF integration
+(model/fusion.py); on every ``detect_every``-th keyframe the coded targets
+(vision/coded_plate.py) and cylinder tops (vision/cylinders.py) are detected and
+placed in the model by ray intersection (model/targets.py). Outputs: mesh.ply,
+cloud.ply, targets.csv, model.json, overview.png, staged beside ``out`` and
+renamed at the end (nothing half-written).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from oaworkstation.errors import UsageError
+from oaworkstation.fileio import write_json_atomic, write_text_atomic
+from oaworkstation.model.depth import DenseStereo, DepthParams
+from oaworkstation.model.fusion import FusionParams, TsdfModel, voxel_for_range
+from oaworkstation.model.targets import PlacedTarget, cluster_points, place_targets
+from oaworkstation.progress import Progress
+from oaworkstation.workflows.staging import staged_output
+
+OUTPUT_FILES = ("mesh.ply", "cloud.ply", "targets.csv", "model.json", "overview.png")
+CYLINDER_TOP_DIAMETER_RANGE_M = (0.06, 0.125)  # the pool's tops are 90 mm across
+
+
+@dataclass
+class ModelOptions:
+    voxel_m: float | None = None  # None: from the scene's range
+    poses: Path | None = None
+    detect_every: int = 4  # target detection on every n-th keyframe (about a second an image)
+    max_detection_frames: int = 60
+    min_motion_m: float = 0.01  # a frame becomes a keyframe after this much motion ...
+    min_rotation_deg: float = 1.0  # ... or this much rotation
+    depth: DepthParams = field(default_factory=DepthParams)
+    render: bool = True
+    quiet: bool = False
+
+
+@dataclass
+class PoseSet:
+    source: str
+    frame: str
+    by_frame: dict[int, np.ndarray]  # stereo frame index -> left camera_to_world (4x4)
+
+
+# ------------------------------------------------------------------------- poses
+def _slam_poses(folder: Path) -> PoseSet:
+    from scipy.spatial.transform import Rotation
+
+    path = folder / "keyframes.csv"
+    if not path.is_file():
+        raise UsageError(f"--poses {folder}: no keyframes.csv (give an `oaw slam` output folder)")
+    by_frame: dict[int, np.ndarray] = {}
+    try:
+        with path.open(newline="") as f:
+            for n, row in enumerate(csv.DictReader(f), 2):
+                try:
+                    q = [float(row[k]) for k in ("qx", "qy", "qz", "qw")]
+                    t = [float(row[k]) for k in ("tx", "ty", "tz")]
+                    frame = int(row["frame"])
+                except (KeyError, TypeError, ValueError):
+                    raise UsageError(f"{path}: row {n}: needs numeric frame, tx..tz, qx..qw") from None
+                if not np.all(np.isfinite(q + t)) or np.linalg.norm(q) < 1e-6:
+                    raise UsageError(f"{path}: row {n}: non-finite pose or zero quaternion")
+                pose = np.eye(4)
+                pose[:3, :3] = Rotation.from_quat(q).as_matrix()
+                pose[:3, 3] = t
+                by_frame[frame] = pose
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{path}: cannot read ({exc})") from None
+    if not by_frame:
+        raise UsageError(f"{path}: no keyframes")
+    datum = "SLAM world"
+    try:
+        import json
+
+        datum = str(json.loads((folder / "slam.json").read_text()).get("datum", datum))
+    except (OSError, ValueError):
+        pass
+    return PoseSet(f"slam ({folder})", datum, by_frame)
+
+
+def _frame_metadata(reader, pos: int) -> dict:
+    """A frame's EXIF metadata from the file head, else from the whole file (a head cut mid-EXIF)."""
+    from oaworkstation.sensors.zed.exif import MetadataError
+
+    try:
+        return reader.metadata(pos)
+    except MetadataError:
+        try:
+            return reader.load(pos).metadata
+        except MetadataError as exc:
+            raise UsageError(str(exc)) from None
+
+
+def choose_poses(session, reader, poses_dir: Path | None) -> PoseSet:
+    """The pose source by the module's order of preference."""
+    if poses_dir is None and (session.root / "slam" / "keyframes.csv").is_file():
+        poses_dir = session.root / "slam"
+    if poses_dir is not None:
+        return _slam_poses(Path(poses_dir))
+    gt = session.ground_truth_trajectory()
+    if gt is not None:
+        times, poses = np.asarray(gt[0], float), np.asarray(gt[1], float)
+        by_frame = {}
+        for pos in range(len(reader)):
+            md = _frame_metadata(reader, pos)
+            t = (md.get("sim") or {}).get("t_s")
+            if t is None:
+                continue
+            k = int(np.argmin(np.abs(times - float(t))))
+            if abs(times[k] - float(t)) <= 0.006:
+                by_frame[int(reader.entry(pos).frame_index)] = poses[k]
+        if by_frame:
+            return PoseSet("ground truth (simulated)", "pool world W (plate corner, z up)", by_frame)
+    by_frame = {}
+    frame_name = "ZED SDK world"
+    for pos in range(len(reader)):
+        sdk = (_frame_metadata(reader, pos).get("sdk_pose") or {})
+        pose = sdk.get("camera_to_world")
+        if pose is not None:
+            arr = np.asarray(pose, float)
+            if arr.shape == (4, 4) and np.all(np.isfinite(arr)):
+                by_frame[int(reader.entry(pos).frame_index)] = arr
+                frame_name = str(sdk.get("frame", frame_name))
+    if by_frame:
+        return PoseSet("ZED SDK pose (EXIF)", frame_name, by_frame)
+    raise UsageError(f"{session.root}: no poses: give --poses (an `oaw slam` output), or a session with "
+                     f"ground truth or ZED SDK poses in its frames")
+
+
+def select_keyframes(frame_indices: list[int], poses: dict[int, np.ndarray], min_motion_m: float,
+                     min_rotation_deg: float) -> list[int]:
+    """Frames in order that moved at least ``min_motion_m`` or turned ``min_rotation_deg`` since the last one."""
+    out: list[int] = []
+    last = None
+    for i in frame_indices:
+        pose = poses.get(i)
+        if pose is None:
+            continue
+        if last is not None:
+            moved = np.linalg.norm(pose[:3, 3] - last[:3, 3])
+            cos = (np.trace(last[:3, :3].T @ pose[:3, :3]) - 1) / 2
+            turned = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+            if moved < min_motion_m and turned < min_rotation_deg:
+                continue
+        out.append(i)
+        last = pose
+    return out
+
+
+# ------------------------------------------------------------------------- model
+@dataclass
+class ModelResult:
+    mesh: object
+    cloud: object
+    targets: list[PlacedTarget]
+    summary: dict
+    rectified_K: np.ndarray
+    keyframe_poses: np.ndarray  # rectified left camera_to_world of every fused keyframe
+    image_size: tuple[int, int]
+    max_depth_m: float
+    border_px: int
+
+
+def open_stereo(session_root: str | Path):
+    from oaworkstation.geometry.stereo import CalibrationError
+    from oaworkstation.recording.session import Session, SessionError
+    from oaworkstation.sensors.zed.exif import MetadataError
+
+    try:
+        session = Session(session_root)
+        if not session.has("stereo"):
+            raise SessionError("no stereo sensor in session.json")
+        reader = session.stereo()
+    except (SessionError, MetadataError, OSError, ValueError) as exc:
+        raise UsageError(f"{session_root}: not a session with a stereo stream ({exc})") from None
+    if len(reader) == 0:
+        raise UsageError(f"{session_root}: the session has no stereo frames")
+    try:
+        calibration = reader.calibration()
+    except (CalibrationError, OSError, ValueError) as exc:
+        raise UsageError(f"{session_root}: stereo calibration: {exc}") from None
+    return session, reader, calibration
+
+
+def build_model(session_root: str | Path, options: ModelOptions | None = None) -> ModelResult:
+    """Run the whole model (no files written): see the module docstring."""
+    from oaworkstation.sensors.zed.exif import MetadataError
+    from oaworkstation.vision.coded_plate import detect_coded_targets
+    from oaworkstation.vision.cylinders import detect_cylinder_tops
+    from oaworkstation.workflows.slam_session import session_plate_layout
+
+    opt = options or ModelOptions()
+    t_start = time.monotonic()
+    session, reader, calibration = open_stereo(session_root)
+    poses = choose_poses(session, reader, opt.poses)
+    positions = {int(reader.entry(p).frame_index): p for p in range(len(reader))}
+    keyframes = select_keyframes(sorted(positions), poses.by_frame, opt.min_motion_m, opt.min_rotation_deg)
+    if not keyframes:
+        raise UsageError(f"{session_root}: no stereo frame has a pose from {poses.source}")
+    maps = calibration.rectification_maps()
+    P1 = maps.projection_left
+    K = P1[:3, :3].copy()
+    fx, baseline = float(P1[0, 0]), maps.baseline_m
+    left_to_rect = np.eye(4)
+    left_to_rect[:3, :3] = maps.rectify_left
+    rect_to_left = np.linalg.inv(left_to_rect)
+    stereo = DenseStereo(fx, baseline, opt.depth)
+    max_depth = opt.depth.max_depth_m(fx, baseline)
+    w, h = maps.image_size
+    plate = session_plate_layout(session_root)
+    n_detect = max(1, min(opt.max_detection_frames, -(-len(keyframes) // max(opt.detect_every, 1))))
+    detect_at = set(np.linspace(0, len(keyframes) - 1, n_detect).round().astype(int).tolist())
+
+    model: TsdfModel | None = None
+    voxel = opt.voxel_m
+    pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # frames held until the voxel is known
+    coded_obs: list[tuple[int, float, float, float, float, int]] = []  # (id, u, v, depth, sigma, slot)
+    cyl_obs: list[tuple[float, float, float, float, float, np.ndarray, int]] = []  # (u, v, sigma_px, depth, sigma, world point, slot)
+    kf_poses: list[np.ndarray] = []
+    depth_ms, fuse_ms, detect_ms, valid_fraction = [], [], [], []
+
+    def fuse(color, depth, pose) -> None:
+        nonlocal model
+        if model is None:
+            model = TsdfModel(w, h, fx, float(P1[1, 1]), float(P1[0, 2]), float(P1[1, 2]),
+                              FusionParams(voxel_m=float(voxel), max_depth_m=max_depth))
+        t0 = time.perf_counter()
+        model.integrate(color, depth, pose)
+        fuse_ms.append((time.perf_counter() - t0) * 1e3)
+
+    with Progress(len(keyframes), "keyframes", command="model", quiet=opt.quiet, unit="kf") as progress:
+        for slot, frame_index in enumerate(keyframes):
+            try:
+                frame = reader.load(positions[frame_index])
+            except MetadataError as exc:
+                raise UsageError(str(exc)) from None
+            if frame.left.shape[1::-1] != (w, h):
+                raise UsageError(f"{reader.entry(positions[frame_index]).left}: image {frame.left.shape[1]} x "
+                                 f"{frame.left.shape[0]} does not match the calibration's {w} x {h}")
+            left, right = maps.rectify(frame.left, frame.right)
+            t0 = time.perf_counter()
+            dm = stereo.compute(left, right)
+            depth_ms.append((time.perf_counter() - t0) * 1e3)
+            valid_fraction.append(float(dm.valid.mean()))
+            rect_to_world = poses.by_frame[frame_index] @ rect_to_left
+            kf_poses.append(rect_to_world)
+            if voxel is None:
+                pending.append((left, dm.depth_m, rect_to_world))
+                if len(pending) >= 5 or slot == len(keyframes) - 1:
+                    depths = np.concatenate([p[1][p[1] > 0] for p in pending])
+                    voxel = voxel_for_range(float(np.median(depths)) if depths.size else 1.0)
+                    for item in pending:
+                        fuse(*item)
+                    pending.clear()
+            else:
+                fuse(left, dm.depth_m, rect_to_world)
+            if slot in detect_at:
+                t0 = time.perf_counter()
+                for det in detect_coded_targets(left, plate=plate):
+                    z, sz = _depth_at(dm, *det.center)
+                    if z > 0:
+                        coded_obs.append((int(det.id), float(det.center[0]), float(det.center[1]), z, sz, slot))
+                for ell in detect_cylinder_tops(left):
+                    u, v = ell.center
+                    z, sz = _depth_at(dm, u, v)
+                    if not z > 0:
+                        continue
+                    diameter = ell.major_px * z / fx
+                    if not CYLINDER_TOP_DIAMETER_RANGE_M[0] <= diameter <= CYLINDER_TOP_DIAMETER_RANGE_M[1]:
+                        continue
+                    p_cam = np.array([(u - P1[0, 2]) / fx * z, (v - P1[1, 2]) / P1[1, 1] * z, z])
+                    p_world = rect_to_world[:3, :3] @ p_cam + rect_to_world[:3, 3]
+                    cyl_obs.append((u, v, max(float(ell.sigma_px), 0.3), z, sz, p_world, slot))
+                detect_ms.append((time.perf_counter() - t0) * 1e3)
+            progress.update()
+    assert model is not None and voxel is not None
+    t0 = time.perf_counter()
+    mesh = model.mesh()
+    cloud = model.cloud()
+    extract_ms = (time.perf_counter() - t0) * 1e3
+    poses_arr = np.array(kf_poses)
+    targets: list[PlacedTarget] = []
+    if coded_obs:
+        ids = np.array([o[0] for o in coded_obs])
+        px = np.array([o[1:3] for o in coded_obs])
+        z = np.array([o[3:5] for o in coded_obs])
+        slots = np.array([o[5] for o in coded_obs])
+        targets += place_targets(np.array([f"T{i}" for i in ids]), px, poses_arr[slots], K, 0.3, z[:, 0], z[:, 1],
+                                 kind="coded", min_views=2)
+    if cyl_obs:
+        groups = cluster_points(np.array([o[5] for o in cyl_obs]), 0.04)
+        px = np.array([o[:2] for o in cyl_obs])
+        sig = np.array([o[2] for o in cyl_obs])
+        z = np.array([o[3:5] for o in cyl_obs])
+        slots = np.array([o[6] for o in cyl_obs])
+        placed = place_targets(groups, px, poses_arr[slots], K, sig, z[:, 0], z[:, 1], kind="cylinder", min_views=3)
+        placed.sort(key=lambda t: (round(float(t.xyz[0]), 2), float(t.xyz[1])))
+        for n, t in enumerate(placed, 1):
+            t.label = f"C{n}"
+        targets += placed
+    elapsed = time.monotonic() - t_start
+    duration = float(session.manifest.get("duration_s") or 0.0) or _session_duration(reader)
+    summary = {
+        "session": str(session_root),
+        "pose_source": poses.source,
+        "frame": poses.frame,
+        "voxel_m": float(voxel),
+        "max_depth_m": max_depth,
+        "frames": len(reader),
+        "keyframes": len(keyframes),
+        "detection_keyframes": len(detect_at),
+        "mesh_vertices": len(mesh.vertices),
+        "mesh_triangles": len(mesh.triangles),
+        "cloud_points": len(cloud.points),
+        "targets": len(targets),
+        "coded_targets": sum(t.kind == "coded" for t in targets),
+        "cylinder_tops": sum(t.kind == "cylinder" for t in targets),
+        "valid_depth_fraction_median": float(np.median(valid_fraction)),
+        "dense_depth_ms_median": float(np.median(depth_ms)),
+        "integration_ms_median": float(np.median(fuse_ms)),
+        "detection_ms_median": float(np.median(detect_ms)) if detect_ms else 0.0,
+        "extraction_ms": extract_ms,
+        "elapsed_s": elapsed,
+        "session_duration_s": duration,
+    }
+    return ModelResult(mesh, cloud, targets, summary, K, poses_arr, (w, h), max_depth,
+                       opt.depth.min_disparity + opt.depth.num_disparities)
+
+
+def _depth_at(dm, u: float, v: float, half: int = 2) -> tuple[float, float]:
+    """Median depth and its sigma (the patch's median sigma over sqrt(n / 4): neighbouring
+    disparities are correlated through the matching window) in a small patch; 0 where none."""
+    iu, iv = int(round(u)), int(round(v))
+    sl = (slice(max(iv - half, 0), iv + half + 1), slice(max(iu - half, 0), iu + half + 1))
+    depth, sigma = dm.depth_m[sl], dm.sigma_m[sl]
+    ok = depth > 0
+    n = int(ok.sum())
+    if n < 5:
+        return 0.0, float("inf")
+    return float(np.median(depth[ok])), float(np.median(sigma[ok]) / np.sqrt(max(n / 4.0, 1.0)))
+
+
+def _session_duration(reader) -> float:
+    t = reader.times_s()
+    return float(t[-1] - t[0]) if len(t) > 1 else 0.0
+
+
+def targets_csv(targets: list[PlacedTarget]) -> str:
+    buf = io.StringIO()
+    wr = csv.writer(buf, lineterminator="\n")
+    wr.writerow(["label", "kind", "x_m", "y_m", "z_m", "sigma_x_m", "sigma_y_m", "sigma_z_m",
+                 "cov_xy_m2", "cov_xz_m2", "cov_yz_m2", "views", "rms_m"])
+    for t in targets:
+        s, c = t.sigma, t.covariance
+        wr.writerow([t.label, t.kind, *(f"{v:.6f}" for v in t.xyz), *(f"{v:.6f}" for v in s),
+                     *(f"{v:.3e}" for v in (c[0, 1], c[0, 2], c[1, 2])), t.views, f"{t.rms_m:.6f}"])
+    return buf.getvalue()
+
+
+def read_targets_csv(path: str | Path) -> list[dict]:
+    """targets.csv rows with numbers as floats (tests, reports)."""
+    with Path(path).open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for k in list(r):
+            if k not in ("label", "kind"):
+                r[k] = float(r[k])
+    return rows
+
+
+def write_model(result: ModelResult, out_dir: Path, *, render: bool = True) -> dict:
+    """Every output file into ``out_dir`` (a staging folder)."""
+    import open3d as o3d
+
+    if not o3d.io.write_triangle_mesh(str(out_dir / "mesh.ply"), result.mesh, write_ascii=False):
+        raise OSError(f"{out_dir / 'mesh.ply'}: open3d could not write the mesh")
+    if not o3d.io.write_point_cloud(str(out_dir / "cloud.ply"), result.cloud, write_ascii=False):
+        raise OSError(f"{out_dir / 'cloud.ply'}: open3d could not write the cloud")
+    write_text_atomic(out_dir / "targets.csv", targets_csv(result.targets))
+    summary = dict(result.summary)
+    if render:
+        from oaworkstation.model.render import render_overview
+
+        t0 = time.perf_counter()
+        xyz = np.array([t.xyz for t in result.targets]).reshape(-1, 3)
+        render_overview(out_dir / "mesh.ply", xyz, [t.kind for t in result.targets], out_dir / "overview.png")
+        summary["render_s"] = time.perf_counter() - t0
+    summary["files"] = [f for f in OUTPUT_FILES if (out_dir / f).is_file()]
+    write_json_atomic(out_dir / "model.json", summary, trailing_newline=True)
+    return summary
+
+
+def model_session(session_root: str | Path, out: str | Path, options: ModelOptions | None = None, *,
+                  force: bool = False) -> dict:
+    """build_model + write_model, staged beside ``out`` (renamed at the end)."""
+    opt = options or ModelOptions()
+    open_stereo(session_root)  # a session without stereo fails before anything is staged
+    with staged_output(out, replace=force, flag="--out") as stage:
+        result = build_model(session_root, opt)
+        try:
+            summary = write_model(result, stage, render=opt.render)
+        except RuntimeError as exc:
+            raise UsageError(f"--out {out}: {exc}") from None
+    return summary
