@@ -301,7 +301,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
         z = np.array([o[3:5] for o in coded_obs])
         slots = np.array([o[5] for o in coded_obs])
         targets += place_targets(np.array([f"T{i}" for i in ids]), px, poses_arr[slots], K, 0.3, z[:, 0], z[:, 1],
-                                 kind="coded", min_views=2)
+                                 kind="coded", min_views=1)
     if cyl_obs:
         groups = cluster_points(np.array([o[5] for o in cyl_obs]), 0.04)
         px = np.array([o[:2] for o in cyl_obs])
@@ -327,6 +327,8 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
         "mesh_vertices": len(mesh.vertices),
         "mesh_triangles": len(mesh.triangles),
         "cloud_points": len(cloud.points),
+        "coded_observations": len(coded_obs),
+        "cylinder_observations": len(cyl_obs),
         "targets": len(targets),
         "coded_targets": sum(t.kind == "coded" for t in targets),
         "cylinder_tops": sum(t.kind == "cylinder" for t in targets),
