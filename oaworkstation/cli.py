@@ -26,6 +26,8 @@ SUBCOMMANDS: list[tuple[str, str]] = [
     ("slam", "oaworkstation.commands.slam"),
     ("ba", "oaworkstation.commands.ba"),
     ("track", "oaworkstation.commands.track"),
+    ("model", "oaworkstation.commands.model"),
+    ("export", "oaworkstation.commands.export"),
 ]
 
 
