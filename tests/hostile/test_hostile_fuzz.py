@@ -217,3 +217,19 @@ def test_calibration_image_reader(stereo_jpeg, fuzz_dir) -> None:
 
     check()
     assert seen.n >= EXAMPLES
+
+
+def test_damaged_exif_count_is_refused_quickly(stereo_jpeg) -> None:
+    """Found by the fuzzing above: a value count of ~2^31 made piexif loop for ~100 s per frame."""
+    import time
+
+    from oaworkstation.sensors.zed.exif import MetadataError, parse_metadata
+
+    data = bytearray(stereo_jpeg)
+    i = data.find(b"\x92\x86\x00\x07")  # the UserComment entry (big-endian TIFF): tag, type UNDEFINED
+    assert i > 0
+    data[i + 4:i + 8] = (0x7FFFFFFF).to_bytes(4, "big")
+    t0 = time.perf_counter()
+    with pytest.raises(MetadataError, match="0x9286"):
+        parse_metadata(bytes(data), "damaged.jpg")
+    assert time.perf_counter() - t0 < 1.0

@@ -148,11 +148,53 @@ def _app1_exif(data: bytes) -> bytes | None:
     return None
 
 
+# TIFF field types -> bytes per value (TIFF 6.0, section 2; EXIF 2.3 adds none of its own)
+_TIFF_TYPE_SIZE = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 6: 1, 7: 1, 8: 2, 9: 4, 10: 8, 11: 4, 12: 8}
+_IFD_POINTERS = (0x8769, 0x8825, 0xA005)  # Exif, GPS and Interoperability sub-IFDs
+
+
+def _check_tiff_bounds(tiff: bytes, source: str) -> None:
+    """Refuse an EXIF block whose IFD entries point or reach past its end.
+
+    piexif trusts the counts: a damaged count (billions of values) makes it loop
+    for minutes. Walking the IFDs first bounds the work by the block's size.
+    """
+    if len(tiff) < 8 or tiff[:2] not in (b"II", b"MM"):
+        raise MetadataError(f"{source}: EXIF block has no TIFF header")
+    order = "little" if tiff[:2] == b"II" else "big"
+
+    def u(at: int, size: int) -> int:
+        if at < 0 or at + size > len(tiff):
+            raise MetadataError(f"{source}: EXIF block damaged (offset {at} past its {len(tiff)} bytes)")
+        return int.from_bytes(tiff[at:at + size], order)
+
+    pending, seen = [(u(4, 4), True)], set()  # (IFD offset, in the IFD0 -> IFD1 chain)
+    while pending:
+        ifd, chained = pending.pop()
+        if ifd == 0 or ifd in seen:
+            continue
+        seen.add(ifd)
+        n = u(ifd, 2)
+        for k in range(n):
+            entry = ifd + 2 + 12 * k
+            tag, kind, count = u(entry, 2), u(entry + 2, 2), u(entry + 4, 4)
+            size = count * _TIFF_TYPE_SIZE.get(kind, 1)
+            if size > 4:
+                offset = u(entry + 8, 4)
+                if offset + size > len(tiff):
+                    raise MetadataError(f"{source}: EXIF tag 0x{tag:04X} claims {count} values past the block's end")
+            if tag in _IFD_POINTERS:
+                pending.append((u(entry + 8, 4), False))
+        if chained:  # only IFD0 links to a next IFD (IFD1, the thumbnail's); sub-IFDs need not end in 0
+            pending.append((u(ifd + 2 + 12 * n, 4), True))
+
+
 def read_exif_tags(data: bytes, source: str = "<jpeg>") -> dict:
     """All EXIF IFDs as piexif gives them (for tests and tools)."""
     raw = _app1_exif(data) if data[:2] == b"\xff\xd8" else None
     if raw is None:
         raise MetadataError(f"{source}: no EXIF block")
+    _check_tiff_bounds(raw[6:], source)  # after the "Exif\0\0" identifier
     try:
         return piexif.load(raw)
     except Exception as exc:  # piexif raises bare ValueError/struct.error on garbage
