@@ -86,8 +86,10 @@ def test_click_a_cylinder_in_the_sonar_pane(live, qtbot):
     wait_until(qtbot, lambda: len(live.marks.marks("sonar")) > n_before, 2.0, "a sonar mark")
     mark = live.marks.marks("sonar")[-1]
     r_ref, a_ref = mark.refined
-    assert r_ref == pytest.approx(rng, abs=0.02), (mark, rng, az)
-    assert a_ref == pytest.approx(az, abs=1.2), (mark, rng, az)
+    # the same accuracy the refinement has without the GUI (tests/vision/test_vision_sonar_detect.py):
+    # a click that only stayed where it landed (2.5 cm, 1.5 deg off) fails this
+    assert r_ref == pytest.approx(rng, abs=0.006), (mark, rng, az)
+    assert a_ref == pytest.approx(az, abs=0.3), (mark, rng, az)
     # the cursor read-out is exact at the clicked point
     pane._on_mouse_moved(scene_pt)
     assert f"{rng + 0.025:.2f}"[:-1] in pane.cursor_label.text()
@@ -211,20 +213,45 @@ def test_record_10_s_and_read_the_session_back(live, qtbot):
     live.back_to_live()
 
 
+def _frame_sim_time(mark, scenario) -> float:
+    """The live twin's simulation time of a stereo mark's frame, from its host receive stamp.
+
+    The twin renders at t = wall time (mod duration) and the host stamps it a latency later;
+    the mark keeps the monotonic stamp, so map it to wall time with the clocks' present offset.
+    """
+    from oaworkstation.settings import Settings
+
+    wall_s = (mark.stamp_ns + time.time_ns() - time.monotonic_ns()) * 1e-9
+    return scenario.live_time(wall_s - Settings()["sim.stereo_latency_s"])
+
+
 def test_stereo_candidates_are_detected_and_confirmed(live, qtbot):
-    wait_until(qtbot, lambda: live.candidate_worker is not None and live.candidate_worker.runs > 0
-               and bool(live.marks.candidates("left")), 12.0, "stereo candidates")
+    sc = live.pool.scenario
+
+    def at_station() -> bool:
+        cands = live.marks.candidates("left")
+        if not (live.candidate_worker is not None and cands and cands[0].stamp_ns is not None):
+            return False
+        t = _frame_sim_time(cands[0], sc)
+        return sc.is_still(max(t - 0.3, 0.0)) and sc.is_still(t) and sc.is_still(t + 0.3)
+
+    wait_until(qtbot, at_station, 30.0, "stereo candidates of a frame at a still station")
     pane = live.stereo_pane
     cands = live.marks.candidates("left")
+    t = _frame_sim_time(cands[0], sc)
     n = pane.confirm_candidates()
     assert n == len(cands) > 0 and not live.marks.candidates("left")
-    # each confirmed candidate's 3D point is a real cylinder top (within 3 cm), seen from some pose
-    sc = live.pool.scenario
+    # each confirmed candidate's 3D point is a true cylinder top, within 3 cm, once taken to the
+    # world with the camera pose of its frame
     _, tops = sc.world.cylinder_array()
     confirmed = [m for m in live.marks.marks("left") if m.source == "detected"]
     assert len(confirmed) == n
-    pts = [live.marks.points_camera[m.key] for m in confirmed]
-    assert all(0.2 < p[2] < 4.0 for p in pts)
+    camera_to_world = sc.camera_to_world(t).matrix
+    for m in confirmed:
+        p = live.marks.points_camera[m.key]
+        world = camera_to_world[:3, :3] @ p + camera_to_world[:3, 3]
+        miss = np.linalg.norm(tops - world, axis=1).min()
+        assert miss < 0.03, (m.key, world, miss)
 
 
 def test_vehicle_parameters_read_back_and_set_over_mavlink(live, qtbot):

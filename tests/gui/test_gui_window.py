@@ -260,7 +260,8 @@ connection = "udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
     win.show()
     wait_until(qtbot, lambda: win.health.devices["stereo"].state in ("error", "not available"), 10.0,
                "the camera's error")
-    assert "no-such-session" in win.health.devices["stereo"].message or win.health.devices["stereo"].message
+    message = win.health.devices["stereo"].message
+    assert "no-such-session" in message, message  # the operator is told which session is missing
     assert "stereo" in win.stereo_pane.status_label.text()
     qtbot.wait(1500)
     # no sonar on that port and no vehicle talking: the links stay down, the panes wait
