@@ -23,6 +23,9 @@ def _render(mesh_path: str, markers: np.ndarray, kinds: list[str], out_path: str
 
     rendering = o3d.visualization.rendering
     mesh = o3d.io.read_triangle_mesh(mesh_path)
+    if len(mesh.vertices):  # the CPU renderer's time grows with the triangles: 2 mm detail is not visible here
+        extent0 = float(np.max(mesh.get_axis_aligned_bounding_box().get_extent()))
+        mesh = mesh.simplify_vertex_clustering(voxel_size=max(extent0 / 250.0, 1e-4))
     mesh.compute_vertex_normals()
     renderer = rendering.OffscreenRenderer(int(size[0]), int(size[1]))
     try:
@@ -56,7 +59,7 @@ def _render(mesh_path: str, markers: np.ndarray, kinds: list[str], out_path: str
 
 
 def render_overview(mesh_path: str | Path, markers_xyz: np.ndarray, kinds: list[str], out_path: str | Path,
-                    size: tuple[int, int] = (1280, 960), timeout_s: float = 300.0) -> None:
+                    size: tuple[int, int] = (960, 720), timeout_s: float = 300.0) -> None:
     """Render ``mesh_path`` with markers to ``out_path`` (PNG) in a child process; RuntimeError on failure."""
     ctx = multiprocessing.get_context("spawn")
     proc = ctx.Process(target=_render, args=(str(mesh_path), np.asarray(markers_xyz, float).reshape(-1, 3),

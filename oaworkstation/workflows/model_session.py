@@ -345,8 +345,8 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
 
 
 def _depth_at(dm, u: float, v: float, half: int = 2) -> tuple[float, float]:
-    """Median depth and its sigma (the patch's median sigma over sqrt(n / 4): neighbouring
-    disparities are correlated through the matching window) in a small patch; 0 where none."""
+    """Median depth and its sigma (the patch's median pixel sigma: neighbouring disparities share
+    the matching window, so the patch is not n independent measurements) in a small patch; 0 where none."""
     iu, iv = int(round(u)), int(round(v))
     sl = (slice(max(iv - half, 0), iv + half + 1), slice(max(iu - half, 0), iu + half + 1))
     depth, sigma = dm.depth_m[sl], dm.sigma_m[sl]
@@ -354,7 +354,7 @@ def _depth_at(dm, u: float, v: float, half: int = 2) -> tuple[float, float]:
     n = int(ok.sum())
     if n < 5:
         return 0.0, float("inf")
-    return float(np.median(depth[ok])), float(np.median(sigma[ok]) / np.sqrt(max(n / 4.0, 1.0)))
+    return float(np.median(depth[ok])), float(np.median(sigma[ok]))
 
 
 def _session_duration(reader) -> float:
