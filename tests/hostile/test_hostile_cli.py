@@ -105,16 +105,19 @@ def _bad_numbers(action: argparse.Action) -> list[tuple[str, str]]:
     bounds = getattr(kind, "bounds", None)
     out = [("nan", "nan"), ("inf", "inf")]
     if bounds is not None:
+        # a range type of commands/arguments.py: its conversion is shared by every option and tested
+        # in full on a few (the cases); per option check that NaN and its range are applied
         low, high, low_open, _high_open, number = bounds
+        ranged = []
         if low is not None and (low > 0 or (low == 0 and low_open)):
-            out.append(("zero", "0"))
+            ranged.append(("zero", "0"))
         if low is not None and low >= 0:
-            out.append(("negative", "-1"))
+            ranged.append(("negative", "-1"))
         elif low is not None:
-            out.append(("below", str(low - 1)))
+            ranged.append(("below", str(low - 1)))
         if high is not None:
-            out.append(("huge", str(int(high) * 1000 + 1000) if number is int else f"{high * 1e6 + 1e6:g}"))
-        return out
+            ranged.append(("huge", str(int(high) * 1000 + 1000) if number is int else f"{high * 1e6 + 1e6:g}"))
+        return [("nan", "nan")] + ranged[:1] + [c for c in ranged[1:] if c[0] == "huge"]
     if kind is int:
         return [("nan", "nan"), ("fraction", "0.5")]
     if kind is float or (kind is None and action.metavar in NUMERIC_METAVARS):
