@@ -116,3 +116,56 @@ class DenseStereo:
         std = np.sqrt(np.maximum(mean_sq - mean * mean, 0.0))
         agreement = np.clip(1.0 - std / 1.5, 0.0, 1.0) * np.clip(n * 25.0 / 12.0, 0.0, 1.0)
         return (texture * agreement).astype(np.float32)
+
+
+def fit_disparity_plane(disparity: np.ndarray, mask: np.ndarray, min_pixels: int = 40,
+                        max_rms_px: float = 0.5) -> np.ndarray | None:
+    """(a, b, c) of d = a u + b v + c over the valid disparities in ``mask``; None when too few or not planar.
+
+    A plane in space is a plane in (u, v, d) for a rectified pair, so the fit is
+    linear; one pass drops pixels beyond 3 x the first fit's rms (a neighbour's rim).
+    """
+    v, u = np.nonzero(mask & np.isfinite(disparity))
+    if len(u) < min_pixels:
+        return None
+    A = np.stack([u, v, np.ones(len(u))], axis=1).astype(float)
+    d = disparity[v, u].astype(float)
+    coef = np.linalg.lstsq(A, d, rcond=None)[0]
+    res = d - A @ coef
+    keep = np.abs(res) <= 3 * max(float(np.sqrt(np.mean(res ** 2))), 0.05)
+    if keep.sum() < min_pixels:
+        return None
+    coef = np.linalg.lstsq(A[keep], d[keep], rcond=None)[0]
+    rms = float(np.sqrt(np.mean((d[keep] - A[keep] @ coef) ** 2)))
+    return coef if rms <= max_rms_px else None
+
+
+def fill_parallel_plane(dm: DepthMap, patch: np.ndarray, surround_plane: np.ndarray, centre_uv: tuple[float, float],
+                        centre_disparity_px: float, focal_px: float, baseline_m: float,
+                        sigma_disparity_px: float) -> int:
+    """Fill an untextured patch (a cylinder's plain top) with the plane parallel to its surroundings
+    through one measured point; returns the number of pixels filled.
+
+    SGBM finds no disparity inside a uniform face, and the fused surface then sags
+    to whatever its rim gives. Planes parallel to a plane n.X = h have disparities
+    d = fB (n . ray) / h, i.e. the surroundings' (a, b, c) scaled by h_plate / h_patch;
+    the scale comes from the patch's own disparity at ``centre_uv`` (measured by the
+    caller, e.g. by correlating the whole face with its rim across the pair).
+    """
+    u0, v0 = centre_uv
+    a, b, c = (float(x) for x in surround_plane)
+    at_centre = a * u0 + b * v0 + c
+    if not (at_centre > 0 and centre_disparity_px > 0):
+        return 0
+    scale = centre_disparity_px / at_centre
+    v, u = np.nonzero(patch)
+    d = scale * (a * u + b * v + c)
+    ok = d > 0
+    v, u, d = v[ok], u[ok], d[ok].astype(np.float32)
+    fb = focal_px * baseline_m
+    z = fb / d
+    dm.disparity_px[v, u] = d
+    dm.depth_m[v, u] = z
+    dm.sigma_m[v, u] = z * z / fb * sigma_disparity_px
+    dm.confidence[v, u] = 1.0
+    return int(len(u))

@@ -26,7 +26,7 @@ import numpy as np
 
 from oaworkstation.errors import UsageError
 from oaworkstation.fileio import write_json_atomic, write_text_atomic
-from oaworkstation.model.depth import DenseStereo, DepthParams
+from oaworkstation.model.depth import DenseStereo, DepthMap, DepthParams, fill_parallel_plane, fit_disparity_plane
 from oaworkstation.model.fusion import FusionParams, TsdfModel, voxel_for_range
 from oaworkstation.model.targets import PlacedTarget, cluster_points, place_targets
 from oaworkstation.progress import Progress
@@ -41,6 +41,7 @@ class ModelOptions:
     voxel_m: float | None = None  # None: from the scene's range
     poses: Path | None = None
     detect_every: int = 4  # target detection on every n-th keyframe (about a second an image)
+    top_fill_every: int = 1  # cylinder tops found and filled as planes on every n-th keyframe (0: never)
     max_detection_frames: int = 60
     min_motion_m: float = 0.01  # a frame becomes a keyframe after this much motion ...
     min_rotation_deg: float = 1.0  # ... or this much rotation
@@ -232,7 +233,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
     coded_obs: list[tuple[int, float, float, float, float, int]] = []  # (id, u, v, depth, sigma, slot)
     cyl_obs: list[tuple[float, float, float, float, float, np.ndarray, int]] = []  # (u, v, sigma_px, depth, sigma, world point, slot)
     kf_poses: list[np.ndarray] = []
-    depth_ms, fuse_ms, detect_ms, valid_fraction = [], [], [], []
+    depth_ms, fuse_ms, detect_ms, fill_ms, valid_fraction = [], [], [], [], []
 
     def fuse(color, depth, pose) -> None:
         nonlocal model
@@ -259,6 +260,11 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
             valid_fraction.append(float(dm.valid.mean()))
             rect_to_world = poses.by_frame[frame_index] @ rect_to_left
             kf_poses.append(rect_to_world)
+            tops: list = []
+            if opt.top_fill_every > 0 and (slot % opt.top_fill_every == 0 or slot in detect_at):
+                t0 = time.perf_counter()
+                tops = fill_cylinder_tops(dm, left, right, fx, baseline)
+                fill_ms.append((time.perf_counter() - t0) * 1e3)
             if voxel is None:
                 pending.append((left, dm.depth_m, rect_to_world))
                 if len(pending) >= 5 or slot == len(keyframes) - 1:
@@ -275,7 +281,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
                     z, sz = _depth_at(dm, *det.center)
                     if z > 0:
                         coded_obs.append((int(det.id), float(det.center[0]), float(det.center[1]), z, sz, slot))
-                for ell in detect_cylinder_tops(left):
+                for ell in (tops if opt.top_fill_every > 0 else detect_cylinder_tops(left)):
                     u, v = ell.center
                     z, sz = _depth_at(dm, u, v)
                     if not z > 0:
@@ -336,12 +342,60 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
         "dense_depth_ms_median": float(np.median(depth_ms)),
         "integration_ms_median": float(np.median(fuse_ms)),
         "detection_ms_median": float(np.median(detect_ms)) if detect_ms else 0.0,
+        "top_fill_ms_median": float(np.median(fill_ms)) if fill_ms else 0.0,
         "extraction_ms": extract_ms,
         "elapsed_s": elapsed,
         "session_duration_s": duration,
     }
     return ModelResult(mesh, cloud, targets, summary, K, poses_arr, (w, h), max_depth,
                        opt.depth.min_disparity + opt.depth.num_disparities)
+
+
+def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_m: float,
+                       sigma_disparity_px: float = 0.15) -> list:
+    """Cylinder tops in the rectified left image, each filled in ``dm`` as a plane parallel to the
+    plate around it (model/depth.py fill_parallel_plane); returns the tops filled.
+
+    The top's own disparity is that of its rim: the same sub-pixel ellipse fit
+    (vision/cylinders.py refine_ellipse) in the right image, started where the
+    surrounding plane's disparity puts it (the 2 cm step is under a pixel at the
+    pool's range). Correlating the face with its rim is biased toward the plate
+    here: the face is uniform, so the textured plate inside the window decides the match.
+    Tops whose size at that range is not a cylinder's are left alone.
+    """
+    import cv2
+
+    from oaworkstation.vision.cylinders import detect_cylinder_tops, refine_ellipse
+
+    filled = []
+    h, w = dm.depth_m.shape
+    for ell in detect_cylinder_tops(left):
+        (u, v), axes, ang = ell.center, (ell.major_px, ell.minor_px), ell.angle_deg
+        ring = np.zeros((h, w), np.uint8)
+        cv2.ellipse(ring, ((u, v), (2.6 * axes[0], 2.6 * axes[1]), ang), 1, -1)
+        cv2.ellipse(ring, ((u, v), (1.6 * axes[0], 1.6 * axes[1]), ang), 0, -1)
+        plane = fit_disparity_plane(dm.disparity_px, ring.astype(bool))
+        if plane is None:
+            continue
+        d_plate = float(plane[0] * u + plane[1] * v + plane[2])
+        if not d_plate > 0:
+            continue
+        diameter = ell.major_px * baseline_m / d_plate  # major_px * z / f, z = f B / d
+        if not CYLINDER_TOP_DIAMETER_RANGE_M[0] <= diameter <= CYLINDER_TOP_DIAMETER_RANGE_M[1]:
+            continue
+        right_ell = refine_ellipse(right, (u - d_plate, v), ell.major_px, initial=(ell.major_px, ell.minor_px, ang))
+        if right_ell is None or abs(right_ell.center[1] - v) > 1.0 or abs(right_ell.major_px / ell.major_px - 1) > 0.1:
+            continue
+        d_top = u - right_ell.center[0]
+        # a top stands on the plate: nearer than it, by less than a tenth of the range
+        if not d_plate <= d_top <= 1.1 * d_plate:
+            continue
+        patch = np.zeros((h, w), np.uint8)
+        cv2.ellipse(patch, ((u, v), (0.9 * axes[0], 0.9 * axes[1]), ang), 1, -1)
+        if fill_parallel_plane(dm, patch.astype(bool), plane, (u, v), d_top, focal_px, baseline_m,
+                               sigma_disparity_px):
+            filled.append(ell)
+    return filled
 
 
 def _depth_at(dm, u: float, v: float, half: int = 2) -> tuple[float, float]:
