@@ -53,6 +53,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    default=None, metavar="DEG",
                    help="sonar vertical aperture (a finite number in (0, 180) deg; default 20, the M750d at 750 kHz)")
     p.add_argument("--fix-scale", action="store_true", help="fix the scale lambda to 1")
+    p.add_argument("--poses", choices=("auto", "ground-truth", "sdk", "slam"), default="auto",
+                   help="camera poses of a --session's target survey: auto (default) takes the simulator's ground "
+                        "truth, else the ZED SDK pose in the frames' EXIF, else runs the workstation's visual SLAM; "
+                        "slam always runs SLAM; the report names the source")
     p.add_argument("--install", action="store_true",
                    help="also make the result the workstation's active calibration (in the user's configuration "
                         "folder, $XDG_CONFIG_HOME/oaworkstation/calib; OAW_CALIB_DIR overrides)")
@@ -104,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {out}: exists and is not a folder")
     settings = _settings(args)
     options = SessionCalibrationOptions.from_settings(
-        settings, convention=args.camera_frame,
+        settings, convention=args.camera_frame, pose_source=args.poses,
         vertical_aperture_deg=args.vertical_aperture_deg,
         adjustment={"sigma_range_m": args.sigma_range,
                     "sigma_azimuth_deg": args.sigma_azimuth_deg,

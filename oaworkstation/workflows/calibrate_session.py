@@ -96,21 +96,26 @@ def _frame_metadata(stereo, position: int) -> dict:
         return {}
 
 
-def _load_poses(session, stereo, frames: np.ndarray, times_s: np.ndarray,
-                metadata: list[dict]) -> tuple[dict[int, Transform], str]:
-    """camera_to_world per stereo frame: ground truth (simulated), else the SDK pose."""
+POSE_SOURCES = ("auto", "ground-truth", "sdk", "slam")
+
+
+def _ground_truth_poses(session, frames: np.ndarray, times_s: np.ndarray, metadata: list[dict]) -> dict:
     gt = session.ground_truth_trajectory()
-    if gt is not None:
-        ts, mats = gt
-        poses = {}
-        for f, t, md in zip(frames, times_s, metadata):
-            t_true = (md.get("sim") or {}).get("t_s", t)
-            k = int(np.clip(np.searchsorted(ts, t_true), 1, len(ts) - 1))
-            a, b = ts[k - 1], ts[k]
-            s = 0.0 if b <= a else float(np.clip((t_true - a) / (b - a), 0, 1))
-            m = mats[k - 1] if s < 0.5 else mats[k]  # trajectory.csv is 100 Hz; stations are still
-            poses[int(f)] = Transform.from_matrix(m)
-        return poses, "simulator ground truth (ground_truth/trajectory.csv)"
+    if gt is None:
+        return {}
+    ts, mats = gt
+    poses = {}
+    for f, t, md in zip(frames, times_s, metadata):
+        t_true = (md.get("sim") or {}).get("t_s", t)
+        k = int(np.clip(np.searchsorted(ts, t_true), 1, len(ts) - 1))
+        a, b = ts[k - 1], ts[k]
+        s = 0.0 if b <= a else float(np.clip((t_true - a) / (b - a), 0, 1))
+        m = mats[k - 1] if s < 0.5 else mats[k]  # trajectory.csv is 100 Hz; stations are still
+        poses[int(f)] = Transform.from_matrix(m)
+    return poses
+
+
+def _sdk_poses(frames: np.ndarray, metadata: list[dict]) -> dict:
     poses = {}
     for f, md in zip(frames, metadata):
         pose = (md.get("sdk_pose") or {}).get("camera_to_world")
@@ -119,11 +124,45 @@ def _load_poses(session, stereo, frames: np.ndarray, times_s: np.ndarray,
                 poses[int(f)] = Transform.from_matrix(np.asarray(pose, dtype=float))
             except ValueError:
                 continue
-    if poses:
-        return poses, "ZED SDK pose (EXIF metadata)"
-    raise PipelineError(f"{session.root}: no camera poses: the session is not simulated and its frames carry no "
-                        f"ZED SDK pose (sdk_pose) in their metadata; the target survey needs the camera poses "
-                        f"(record with the ZED SDK, or run SLAM/SfM first)")
+    return poses
+
+
+def _slam_poses(session) -> dict:
+    from oaworkstation.errors import UsageError
+    from oaworkstation.workflows.slam_session import slam_camera_poses
+
+    try:
+        return {int(f): Transform.from_matrix(m) for f, m in slam_camera_poses(session.root).items()}
+    except UsageError as exc:
+        raise PipelineError(f"{session.root}: SLAM poses: {exc}") from None
+
+
+def _load_poses(session, stereo, frames: np.ndarray, times_s: np.ndarray,
+                metadata: list[dict], source: str = "auto") -> tuple[dict[int, Transform], str]:
+    """camera_to_world per stereo frame, and where it came from.
+
+    "auto": the simulator's ground truth, else the ZED SDK pose in the EXIF, else the
+    workstation's own visual SLAM on the session's stereo frames.
+    """
+    if source not in POSE_SOURCES:
+        raise PipelineError(f"pose source {source!r} is not one of {', '.join(POSE_SOURCES)}")
+    if source in ("auto", "ground-truth"):
+        poses = _ground_truth_poses(session, frames, times_s, metadata)
+        if poses:
+            return poses, "simulator ground truth (ground_truth/trajectory.csv)"
+        if source == "ground-truth":
+            raise PipelineError(f"{session.root}: no ground truth (not a simulated session)")
+    if source in ("auto", "sdk"):
+        poses = _sdk_poses(frames, metadata)
+        if poses:
+            return poses, "ZED SDK pose (EXIF metadata)"
+        if source == "sdk":
+            raise PipelineError(f"{session.root}: no frame carries a ZED SDK pose (sdk_pose) in its metadata")
+    poses = _slam_poses(session)
+    if not poses:
+        raise PipelineError(f"{session.root}: no camera poses: visual SLAM placed no stereo frame of the session "
+                            f"(and it has neither ground truth nor ZED SDK poses)")
+    return poses, f"visual SLAM on the session's stereo frames ({len(poses)} of {len(frames)} frames placed)"
 
 
 def _stillness(session, stereo, stereo_times_s: np.ndarray, thresholds: StillnessThresholds,
@@ -178,7 +217,7 @@ def _stillness(session, stereo, stereo_times_s: np.ndarray, thresholds: Stillnes
 
 def read_streams(session_root: str | Path, *, stereo_calibration: str | Path | None = None,
                  thresholds: StillnessThresholds = StillnessThresholds(),
-                 use_image_motion: bool = True) -> SessionStreams:
+                 use_image_motion: bool = True, pose_source: str = "auto") -> SessionStreams:
     """Open a session and read the listings, poses and stillness the pipeline needs."""
     from oaworkstation.sensors.zed.exif import MetadataError
     from oaworkstation.geometry.stereo import CalibrationError
@@ -212,10 +251,10 @@ def read_streams(session_root: str | Path, *, stereo_calibration: str | Path | N
         raise PipelineError(f"{session.file('sonar', 'log')}: {exc}") from None
     if not sonar_times:
         raise PipelineError(f"{session.file('sonar', 'log')}: no sonar pings")
-    poses, pose_source = _load_poses(session, stereo, frames, times, metadata)
+    poses, pose_text = _load_poses(session, stereo, frames, times, metadata, pose_source)
     still, still_source = _stillness(session, stereo, times, thresholds, use_image_motion, metadata)
     return SessionStreams(Path(session_root), session, stereo, frames, times, np.asarray(sonar_times),
-                          len(sonar_times), cal, poses, pose_source, still, still_source, aperture)
+                          len(sonar_times), cal, poses, pose_text, still, still_source, aperture)
 
 
 def session_pairs(streams: SessionStreams, *, tolerance_s: float = 0.050, stations_only: bool = True,
@@ -470,7 +509,8 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
                        per_station: int = 1, convention: str = "opencv", detect: str = "auto",
                        save_marks: bool = True, prior_sonar_to_camera: Transform | None = None,
                        stereo_calibration: str | Path | None = None, with_sonar_views: bool = True,
-                       xyz_sigma_floor_m: float = 0.001, sonar_sigmas: str = "defaults"):
+                       xyz_sigma_floor_m: float = 0.001, sonar_sigmas: str = "defaults",
+                       pose_source: str = "auto"):
     """The opto-acoustic observations of a session (rows of OBS.csv plus provenance).
 
     ``detect``: "auto" detects marks when the session has none (and saves them
@@ -490,7 +530,7 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
         raise ValueError(f"detect must be auto, always or never, got {detect!r}")
     if convention not in ("opencv", "photogrammetric"):
         raise PipelineError(f"camera frame convention {convention!r} is not opencv or photogrammetric")
-    streams = read_streams(session_root, stereo_calibration=stereo_calibration)
+    streams = read_streams(session_root, stereo_calibration=stereo_calibration, pose_source=pose_source)
     notes = [f"poses: {streams.pose_source}", f"stillness: {streams.still_source}"]
     marks_path = streams.session.marks_path
     try:
@@ -597,6 +637,7 @@ class SessionCalibrationOptions:
     convention: str = "opencv"
     default_vertical_aperture_deg: float = 20.0  # when the session does not say (its sonar mode does)
     vertical_aperture_deg: float | None = None  # an explicit value overrides the session's
+    pose_source: str = "auto"  # auto (ground truth, else ZED SDK, else SLAM), ground-truth, sdk, slam
     adjustment: dict = field(default_factory=dict)  # CalibrationOptions fields, aperture excepted
 
     @classmethod
@@ -627,7 +668,8 @@ class SessionCalibrationOptions:
 def session_observations(session_root: str | Path, options: SessionCalibrationOptions) -> Any:
     """The observation set of a session under these options (the opencv convention, then converted)."""
     obs = build_observations(session_root, tolerance_s=options.tolerance_s, stations_only=options.stations_only,
-                             per_station=options.per_station, detect=options.detect)
+                             per_station=options.per_station, detect=options.detect,
+                             pose_source=options.pose_source)
     return obs.to_convention(options.convention) if options.convention != "opencv" else obs
 
 
