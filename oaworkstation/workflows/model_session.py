@@ -383,16 +383,24 @@ def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_
         diameter = ell.major_px * baseline_m / d_plate  # major_px * z / f, z = f B / d
         if not CYLINDER_TOP_DIAMETER_RANGE_M[0] <= diameter <= CYLINDER_TOP_DIAMETER_RANGE_M[1]:
             continue
+        patch = np.zeros((h, w), np.uint8)
+        cv2.ellipse(patch, ((u, v), (0.9 * axes[0], 0.9 * axes[1]), ang), 1, -1)
+        inside = patch.astype(bool)
+        # whatever SGBM put inside a plain face is its rim smeared inwards: cleared, filled or not
+        dm.depth_m[inside] = 0.0
+        dm.sigma_m[inside] = np.inf
         right_ell = refine_ellipse(right, (u - d_plate, v), ell.major_px, initial=(ell.major_px, ell.minor_px, ang))
-        if right_ell is None or abs(right_ell.center[1] - v) > 1.0 or abs(right_ell.major_px / ell.major_px - 1) > 0.1:
+        # the same face in the pair: same row, same shape (a fit that took in a neighbour or lost
+        # part of the rim moves its centre by a fraction of what its axes changed)
+        if (right_ell is None or abs(right_ell.center[1] - v) > 0.5
+                or abs(right_ell.major_px - ell.major_px) > max(0.04 * ell.major_px, 0.5)
+                or abs(right_ell.minor_px - ell.minor_px) > max(0.06 * ell.minor_px, 0.5)):
             continue
         d_top = u - right_ell.center[0]
         # a top stands on the plate: nearer than it, by less than a tenth of the range
         if not d_plate <= d_top <= 1.1 * d_plate:
             continue
-        patch = np.zeros((h, w), np.uint8)
-        cv2.ellipse(patch, ((u, v), (0.9 * axes[0], 0.9 * axes[1]), ang), 1, -1)
-        if fill_parallel_plane(dm, patch.astype(bool), plane, (u, v), d_top, focal_px, baseline_m,
+        if fill_parallel_plane(dm, inside, plane, (u, v), d_top, focal_px, baseline_m,
                                sigma_disparity_px):
             filled.append(ell)
     return filled
