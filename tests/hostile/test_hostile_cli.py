@@ -174,7 +174,7 @@ FILE_READERS: dict[str, tuple[tuple[str, ...], str, str | None]] = {
                     "raw_cut.raw"),
     "sonar detect": (("sonar", "detect", "{input}"), ".raw", "raw_cut.raw"),
     "vehicle listen": (("vehicle", "listen", "--connect", "{input}"), ".tlog", "tlog_cut.tlog"),
-    "vehicle params": (("vehicle", "params", "--connect", "{input}", "--timeout", "5"), ".tlog", "tlog_cut.tlog"),
+    "vehicle params": (("vehicle", "params", "--connect", "{input}", "--timeout", "20"), ".tlog", "tlog_cut.tlog"),
     "zed info": (("zed", "info", "{input}"), ".conf", "conf_cut.conf"),
     "ba": (("ba", "{input}"), ".txt", "bal_cut.txt"),
     "calibrate": (("calibrate", "{input}", "--out", "{out}"), ".csv", None),
