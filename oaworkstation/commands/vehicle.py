@@ -199,7 +199,7 @@ def run_listen(args: argparse.Namespace) -> int:
 def run_params(args: argparse.Namespace) -> int:
     from oaworkstation.errors import UsageError
     from oaworkstation.sensors.mavlink.link import LinkError, ParamError, VehicleLink, is_tlog_connection
-    from oaworkstation.sensors.mavlink.tlog import TlogError, TlogTruncatedWarning
+    from oaworkstation.sensors.mavlink.tlog import TlogError, TlogReader, TlogTruncatedWarning
 
     _check_connection(args.connect)
     sets: list[tuple[str, float]] = []
@@ -214,22 +214,22 @@ def run_params(args: argparse.Namespace) -> int:
             sets.append((name.strip(), number))
         except ValueError:
             raise UsageError(f"--set {item!r}: use NAME=NUMBER (a finite number)") from None
+    replay = is_tlog_connection(args.connect)
+    if replay:  # the replay thread would print it in two lines; said below in one
+        warnings.simplefilter("ignore", TlogTruncatedWarning)
     link = VehicleLink(args.connect, realtime=False)
     try:
         link.start()
     except LinkError as exc:
         raise UsageError(str(exc)) from None
-    replay = is_tlog_connection(args.connect)
     try:
         out: dict = {}
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", TlogTruncatedWarning)  # said below in one line
-            if not sets and not args.get:
-                out = link.request_all_params(timeout=args.timeout)
-            for name in args.get:
-                out[name] = link.get_param(name, timeout=min(args.timeout, 5.0))
-            for name, value in sets:
-                out[name] = link.set_param(name, value, timeout=min(args.timeout, 5.0))
+        if not sets and not args.get:
+            out = link.request_all_params(timeout=args.timeout)
+        for name in args.get:
+            out[name] = link.get_param(name, timeout=min(args.timeout, 5.0))
+        for name, value in sets:
+            out[name] = link.set_param(name, value, timeout=min(args.timeout, 5.0))
     except TlogError as exc:
         raise UsageError(str(exc)) from None
     except ParamError as exc:
@@ -242,7 +242,13 @@ def run_params(args: argparse.Namespace) -> int:
         return 1
     finally:
         link.stop()
-    cut = [str(w.message) for w in caught if issubclass(w.category, TlogTruncatedWarning)]
+    cut = []
+    if replay:
+        scan = TlogReader(args.connect)
+        for _ in scan.raw_records():
+            pass
+        if scan.stats.truncated:
+            cut.append(scan.truncation_message())
     if replay and not out:
         raise UsageError(f"--connect {args.connect}: no parameters recorded in it"
                          f"{'; ' + cut[0] if cut else ''}")
