@@ -21,8 +21,9 @@ import numpy as np
 class DepthParams:
     """Matcher settings (VGA defaults: depth 0.35 m and beyond at f = 353 px, B = 12 cm)."""
 
-    num_disparities: int = 80  # multiple of 16 (nearest depth f B / 80: 0.6 m at VGA)
-    min_disparity: int = 0
+    num_disparities: int = 64  # multiple of 16: disparities min .. min + 64 (0.53 m at VGA) are searched
+    min_disparity: int = 16  # farthest depth f B / 16: 2.65 m at VGA, past max_depth_m (1.6 m); the
+    # search costs in proportion to the range, and 0-16 px is beyond the usable depth anyway
     block_size: int = 5
     uniqueness_ratio: int = 10
     speckle_window: int = 100  # pixels: blobs smaller than this are dropped

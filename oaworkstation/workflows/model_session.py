@@ -228,6 +228,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
     detect_at = set(np.linspace(0, len(keyframes) - 1, n_detect).round().astype(int).tolist())
 
     model: TsdfModel | None = None
+    median_range = float("nan")
     voxel = opt.voxel_m
     pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # frames held until the voxel is known
     coded_obs: list[tuple[int, float, float, float, float, int]] = []  # (id, u, v, depth, sigma, slot)
@@ -269,7 +270,8 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
                 pending.append((left, dm.depth_m, rect_to_world))
                 if len(pending) >= 5 or slot == len(keyframes) - 1:
                     depths = np.concatenate([p[1][p[1] > 0] for p in pending])
-                    voxel = voxel_for_range(float(np.median(depths)) if depths.size else 1.0)
+                    median_range = float(np.median(depths)) if depths.size else 1.0
+                    voxel = voxel_for_range(median_range, fx, baseline, opt.depth.base_sigma_disparity_px)
                     for item in pending:
                         fuse(*item)
                     pending.clear()
@@ -326,6 +328,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
         "pose_source": poses.source,
         "frame": poses.frame,
         "voxel_m": float(voxel),
+        "voxel_rule_median_range_m": median_range,
         "max_depth_m": max_depth,
         "frames": len(reader),
         "keyframes": len(keyframes),
