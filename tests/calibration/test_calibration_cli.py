@@ -89,15 +89,23 @@ def test_bad_csv_exit_2_and_nothing_written(tmp_path, calib, capsys, edit, messa
     assert not list(tmp_path.glob(".oaw-calibrate-*"))
 
 
+def _exit_status(argv: list[str]) -> int:
+    """main()'s status; a value refused by its argument type exits 2 from the parser."""
+    try:
+        return main(argv)
+    except SystemExit as exc:
+        return int(exc.code)
+
+
 def test_usage_errors_exit_2(tmp_path, calib, capsys):
     obs = _csv(tmp_path)
-    assert main(["calibrate", "--out", str(tmp_path / "x")]) == 2
-    assert main(["calibrate", str(obs), "--session", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
-    assert main(["calibrate", str(obs), "--out", str(tmp_path / "x"), "--sigma-range", "-1"]) == 2
-    assert main(["calibrate", str(obs), "--out", str(tmp_path / "x"), "--vertical-aperture-deg", "0"]) == 2
+    assert _exit_status(["calibrate", "--out", str(tmp_path / "x")]) == 2
+    assert _exit_status(["calibrate", str(obs), "--session", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
+    assert _exit_status(["calibrate", str(obs), "--out", str(tmp_path / "x"), "--sigma-range", "-1"]) == 2
+    assert _exit_status(["calibrate", str(obs), "--out", str(tmp_path / "x"), "--vertical-aperture-deg", "0"]) == 2
     (tmp_path / "afile").write_text("x")
-    assert main(["calibrate", str(obs), "--out", str(tmp_path / "afile")]) == 2
-    assert main(["calibrate", "--session", str(tmp_path / "nosuch"), "--out", str(tmp_path / "x")]) == 2
+    assert _exit_status(["calibrate", str(obs), "--out", str(tmp_path / "afile")]) == 2
+    assert _exit_status(["calibrate", "--session", str(tmp_path / "nosuch"), "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert "exactly one" in err and "--sigma-range" in err and "no such folder" in err
     assert not (tmp_path / "x").exists()
