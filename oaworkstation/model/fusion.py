@@ -40,8 +40,9 @@ def voxel_for_range(median_depth_m: float, focal_px: float, baseline_m: float, s
     (z^2 / (f B) x sigma_d), rounded up to whole millimetres, 2 mm to 5 cm.
 
     Voxels finer than one frame's depth noise cost memory and integration time
-    without resolving more surface. The pool's VGA survey (f 353 px, B 12 cm,
-    0.15 px, median range 1.1-1.3 m) gives 5 mm, the issue's default there.
+    without resolving more surface. The simulated pool survey (rectified VGA f 402 px,
+    B 12 cm, 0.15 px) fuses pixels at a median range of 1.0-1.1 m: 3.4 mm, so 4 mm;
+    the issue's 5 mm there corresponds to a median range of 1.2-1.3 m.
     """
     z = float(median_depth_m)
     sigma = z * z / (float(focal_px) * float(baseline_m)) * float(sigma_disparity_px)

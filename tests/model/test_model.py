@@ -10,8 +10,24 @@ import cv2
 import numpy as np
 import pytest
 
-from oaworkstation.model.depth import DenseStereo, DepthParams
+from oaworkstation.model.depth import DenseStereo, DepthMap, DepthParams, fill_parallel_plane, fit_disparity_plane
+from oaworkstation.model.fusion import voxel_for_range
 from oaworkstation.model.targets import fuse_point_observations
+
+# 3 sigma two-sided in 3-D: the chi-square (3 dof) quantile at 0.9973 (scipy.stats.chi2.ppf(0.9973, 3))
+CHI2_3DOF_3SIGMA = 14.1563
+
+
+def within_3_sigma(rows: list[dict], truth: dict[str, np.ndarray]) -> np.ndarray:
+    """Per targets.csv row: the truth inside the 3-D 3-sigma ellipsoid of its covariance."""
+    out = []
+    for t in rows:
+        c = np.array([[t["sigma_x_m"] ** 2, t["cov_xy_m2"], t["cov_xz_m2"]],
+                      [t["cov_xy_m2"], t["sigma_y_m"] ** 2, t["cov_yz_m2"]],
+                      [t["cov_xz_m2"], t["cov_yz_m2"], t["sigma_z_m"] ** 2]])
+        r = np.array([t["x_m"], t["y_m"], t["z_m"]]) - truth[t["label"]]
+        out.append(float(r @ np.linalg.solve(c, r)) <= CHI2_3DOF_3SIGMA)
+    return np.array(out)
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -42,6 +58,43 @@ def test_depth_of_a_textured_plane_and_its_sigma():
     assert np.median(np.abs(dm.depth_m[dm.valid] - z)) < 0.005
     expected = z ** 2 / (f * b) * 0.15
     assert np.median(dm.sigma_m[dm.valid]) == pytest.approx(expected, rel=1.0)
+
+
+def test_chi2_quantile_is_the_3d_three_sigma_one():
+    from scipy.stats import chi2, norm
+
+    assert chi2.ppf(0.9973, 3) == pytest.approx(CHI2_3DOF_3SIGMA, abs=1e-3)
+    assert 2 * norm.cdf(3) - 1 == pytest.approx(0.9973, abs=1e-4)
+
+
+def test_plain_face_filled_as_the_plane_parallel_to_its_surroundings():
+    # a tilted plane n.X = h seen by f = 400 px, B = 0.12 m; a plain disk 2 cm nearer, parallel to it
+    f, b, cx, cy, w, h = 400.0, 0.12, 320.0, 180.0, 640, 360
+    n = np.array([0.0, -0.5, 1.0]) / np.linalg.norm([0.0, -0.5, 1.0])
+    h_plate, h_top = 1.2, 1.18
+    uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    n_dot_ray = n[0] * (uu - cx) / f + n[1] * (vv - cy) / f + n[2]
+    plate_d = (f * b * n_dot_ray / h_plate).astype(np.float32)
+    top_d = f * b * n_dot_ray / h_top
+    disk = (uu - 300) ** 2 + (vv - 200) ** 2 < 25 ** 2
+    ring = ((uu - 300) ** 2 + (vv - 200) ** 2 > 40 ** 2) & ((uu - 300) ** 2 + (vv - 200) ** 2 < 65 ** 2)
+    noisy = plate_d + np.random.default_rng(0).normal(0, 0.1, plate_d.shape).astype(np.float32)
+    disparity = np.where(disk, np.nan, noisy).astype(np.float32)
+    depth = np.where(disk, 0.0, f * b / noisy).astype(np.float32)
+    dm = DepthMap(depth, np.full_like(depth, 0.004), np.ones_like(depth), disparity)
+    plane = fit_disparity_plane(dm.disparity_px, ring)
+    assert plane is not None
+    filled = fill_parallel_plane(dm, disk, plane, (300.0, 200.0), float(top_d[200, 300]), f, b, 0.15)
+    assert filled == disk.sum()
+    assert np.max(np.abs(dm.depth_m[disk] - f * b / top_d[disk])) < 1e-3  # the top's plane, not the plate's
+    assert np.all(np.isfinite(dm.sigma_m[disk]))
+
+
+def test_voxel_from_the_range():
+    assert voxel_for_range(1.25, 353.0, 0.12, 0.15) == pytest.approx(0.006)  # sigma 5.5 mm -> 6 mm
+    assert voxel_for_range(1.05, 401.6, 0.12, 0.15) == pytest.approx(0.004)  # sigma 3.4 mm -> 4 mm
+    assert voxel_for_range(0.2, 401.6, 0.12, 0.15) == pytest.approx(0.002)  # the floor
+    assert voxel_for_range(20.0, 401.6, 0.12, 0.15) == pytest.approx(0.05)  # the ceiling
 
 
 def test_point_fusion_covariance_shrinks_with_views():
@@ -75,9 +128,7 @@ def test_model_on_simulated_survey(survey, tmp_path):
     truth = {f"T{t['id']}": np.array(t["xyz"]) for t in Session(survey).ground_truth()["coded_targets"]}
     rows = [t for t in read_targets_csv(out / "targets.csv") if t["kind"] == "coded"]
     assert len(rows) == summary["coded_targets"] >= 5
-    within = [all(abs(t[f"{a}_m"] - truth[t["label"]][i]) <= 3 * t[f"sigma_{a}_m"] for i, a in enumerate("xyz"))
-              for t in rows]
-    assert np.mean(within) >= 0.9  # the issue's 98 % is checked on the full survey (slow test)
+    assert np.mean(within_3_sigma(rows, truth)) >= 0.9  # the issue's 98 %: the full survey (slow test)
     g = Session(survey).ground_truth()
     vertices = np.asarray(mesh.vertices)
     errors = surface_errors(vertices, tuple(g["plate_size_m"]), np.array([c["xyz"] for c in g["cylinders"]]), 0.09)
@@ -124,3 +175,39 @@ def test_unwritable_output_and_session_without_stereo(survey, tmp_path):
     assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".m")]
     r = oaw("export", str(bare), "--video", str(tmp_path / "v.mp4"))
     assert r.returncode == 2 and not (tmp_path / "v.mp4").exists()
+
+
+@pytest.mark.slow
+def test_full_pool_survey_meets_the_issue(tmp_path):
+    """The issue's done-when figures on the 2-minute pool-survey, ground-truth poses."""
+    import time
+
+    from oaworkstation.model.metrics import seen_plate_cells, surface_errors
+    from oaworkstation.recording.session import Session
+    from oaworkstation.workflows.model_session import ModelOptions, build_model, targets_csv
+
+    session = tmp_path / "s"
+    r = oaw("simulate", str(session), "--preset", "pool-survey", "--duration", "120", "--sensors", "stereo",
+            timeout=1200)
+    assert r.returncode == 0, r.stderr
+    t0 = time.monotonic()
+    result = build_model(session, ModelOptions(render=False, quiet=True))
+    wall = time.monotonic() - t0
+    g = Session(session).ground_truth()
+    plate = tuple(g["plate_size_m"])
+    seen = seen_plate_cells(plate, result.keyframe_poses, result.rectified_K, result.image_size,
+                            result.max_depth_m, border_px=result.border_px)
+    tops = np.array([c["xyz"] for c in g["cylinders"]])
+    e = surface_errors(np.asarray(result.mesh.vertices), plate, tops, 0.09, seen)
+    (tmp_path / "targets.csv").write_text(targets_csv(result.targets))
+    from oaworkstation.workflows.model_session import read_targets_csv
+
+    rows = [t for t in read_targets_csv(tmp_path / "targets.csv") if t["kind"] == "coded"]
+    truth = {f"T{t['id']}": np.array(t["xyz"]) for t in g["coded_targets"]}
+    figures = {**e.as_dict(), "coded": len(rows), "wall_s": wall}
+    assert e.plate_rms_m <= 0.003 and e.plate_p95_m <= 0.008, figures
+    heights = np.array(e.cylinder_heights_m)
+    assert np.all(np.abs(heights - tops[:, 2]) <= 0.002), figures
+    assert e.coverage >= 0.95, figures
+    assert len(rows) >= 20 and np.mean(within_3_sigma(rows, truth)) >= 0.98, figures
+    assert wall <= 120.0, figures
