@@ -19,6 +19,7 @@ from __future__ import annotations
 import csv
 import io
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -236,25 +237,44 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
     kf_poses: list[np.ndarray] = []
     depth_ms, fuse_ms, detect_ms, fill_ms, valid_fraction = [], [], [], [], []
 
+    # Three stages overlap on the machine's cores (OpenCV and open3d release the GIL):
+    # frames are read and rectified one ahead, each keyframe's TSDF integration runs
+    # while the next one's depth is matched; integrations stay in order, one at a time.
+    loader = ThreadPoolExecutor(1, thread_name_prefix="model-frames")
+    integrator = ThreadPoolExecutor(1, thread_name_prefix="model-tsdf")
+    last_fuse: list[Future] = []
+
+    def integrate(color, depth, pose) -> None:
+        t0 = time.perf_counter()
+        model.integrate(color, depth, pose)
+        fuse_ms.append((time.perf_counter() - t0) * 1e3)
+
     def fuse(color, depth, pose) -> None:
         nonlocal model
         if model is None:
             model = TsdfModel(w, h, fx, float(P1[1, 1]), float(P1[0, 2]), float(P1[1, 2]),
                               FusionParams(voxel_m=float(voxel), max_depth_m=max_depth))
-        t0 = time.perf_counter()
-        model.integrate(color, depth, pose)
-        fuse_ms.append((time.perf_counter() - t0) * 1e3)
+        if last_fuse:
+            last_fuse.pop().result()  # at most one frame waiting: bounded memory, errors surface here
+        last_fuse.append(integrator.submit(integrate, color, depth, pose))
 
-    with Progress(len(keyframes), "keyframes", command="model", quiet=opt.quiet, unit="kf") as progress:
+    def load_rectified(frame_index: int) -> tuple[np.ndarray, np.ndarray]:
+        try:
+            frame = reader.load(positions[frame_index])
+        except MetadataError as exc:
+            raise UsageError(str(exc)) from None
+        if frame.left.shape[1::-1] != (w, h):
+            raise UsageError(f"{reader.entry(positions[frame_index]).left}: image {frame.left.shape[1]} x "
+                             f"{frame.left.shape[0]} does not match the calibration's {w} x {h}")
+        return maps.rectify(frame.left, frame.right)
+
+    with Progress(len(keyframes), "keyframes", command="model", quiet=opt.quiet, unit="kf") as progress, \
+            loader, integrator:
+        next_frame = loader.submit(load_rectified, keyframes[0])
         for slot, frame_index in enumerate(keyframes):
-            try:
-                frame = reader.load(positions[frame_index])
-            except MetadataError as exc:
-                raise UsageError(str(exc)) from None
-            if frame.left.shape[1::-1] != (w, h):
-                raise UsageError(f"{reader.entry(positions[frame_index]).left}: image {frame.left.shape[1]} x "
-                                 f"{frame.left.shape[0]} does not match the calibration's {w} x {h}")
-            left, right = maps.rectify(frame.left, frame.right)
+            left, right = next_frame.result()
+            if slot + 1 < len(keyframes):
+                next_frame = loader.submit(load_rectified, keyframes[slot + 1])
             t0 = time.perf_counter()
             dm = stereo.compute(left, right)
             depth_ms.append((time.perf_counter() - t0) * 1e3)
@@ -296,6 +316,8 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
                     cyl_obs.append((u, v, max(float(ell.sigma_px), 0.3), z, sz, p_world, slot))
                 detect_ms.append((time.perf_counter() - t0) * 1e3)
             progress.update()
+        if last_fuse:
+            last_fuse.pop().result()
     assert model is not None and voxel is not None
     t0 = time.perf_counter()
     mesh = model.mesh()
@@ -374,24 +396,31 @@ def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_
     h, w = dm.depth_m.shape
     for ell in detect_cylinder_tops(left):
         (u, v), axes, ang = ell.center, (ell.major_px, ell.minor_px), ell.angle_deg
-        ring = np.zeros((h, w), np.uint8)
-        cv2.ellipse(ring, ((u, v), (2.6 * axes[0], 2.6 * axes[1]), ang), 1, -1)
-        cv2.ellipse(ring, ((u, v), (1.6 * axes[0], 1.6 * axes[1]), ang), 0, -1)
-        plane = fit_disparity_plane(dm.disparity_px, ring.astype(bool))
+        # everything in a window around the top (whole-image masks cost more than the detection)
+        half = int(np.ceil(1.3 * ell.major_px)) + 2
+        x0, y0 = max(int(u) - half, 0), max(int(v) - half, 0)
+        x1, y1 = min(int(u) + half + 1, w), min(int(v) + half + 1, h)
+        win = (slice(y0, y1), slice(x0, x1))
+        local = DepthMap(dm.depth_m[win], dm.sigma_m[win], dm.confidence[win], dm.disparity_px[win])
+        lu, lv = u - x0, v - y0
+        ring = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.ellipse(ring, ((lu, lv), (2.6 * axes[0], 2.6 * axes[1]), ang), 1, -1)
+        cv2.ellipse(ring, ((lu, lv), (1.6 * axes[0], 1.6 * axes[1]), ang), 0, -1)
+        plane = fit_disparity_plane(local.disparity_px, ring.astype(bool))
         if plane is None:
             continue
-        d_plate = float(plane[0] * u + plane[1] * v + plane[2])
+        d_plate = float(plane[0] * lu + plane[1] * lv + plane[2])
         if not d_plate > 0:
             continue
         diameter = ell.major_px * baseline_m / d_plate  # major_px * z / f, z = f B / d
         if not CYLINDER_TOP_DIAMETER_RANGE_M[0] <= diameter <= CYLINDER_TOP_DIAMETER_RANGE_M[1]:
             continue
-        patch = np.zeros((h, w), np.uint8)
-        cv2.ellipse(patch, ((u, v), (0.9 * axes[0], 0.9 * axes[1]), ang), 1, -1)
+        patch = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.ellipse(patch, ((lu, lv), (0.9 * axes[0], 0.9 * axes[1]), ang), 1, -1)
         inside = patch.astype(bool)
         # whatever SGBM put inside a plain face is its rim smeared inwards: cleared, filled or not
-        dm.depth_m[inside] = 0.0
-        dm.sigma_m[inside] = np.inf
+        local.depth_m[inside] = 0.0
+        local.sigma_m[inside] = np.inf
         right_ell = refine_ellipse(right, (u - d_plate, v), ell.major_px, initial=(ell.major_px, ell.minor_px, ang))
         # the same face in the pair: same row, same shape (a fit that took in a neighbour or lost
         # part of the rim moves its centre by a fraction of what its axes changed)
@@ -403,8 +432,7 @@ def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_
         # a top stands on the plate: nearer than it, by less than a tenth of the range
         if not d_plate <= d_top <= 1.1 * d_plate:
             continue
-        if fill_parallel_plane(dm, inside, plane, (u, v), d_top, focal_px, baseline_m,
-                               sigma_disparity_px):
+        if fill_parallel_plane(local, inside, plane, (lu, lv), d_top, focal_px, baseline_m, sigma_disparity_px):
             filled.append(ell)
     return filled
 
