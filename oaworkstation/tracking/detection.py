@@ -100,6 +100,12 @@ class PingDetections:
     first_range_m: float = 0.0    # range of pooled row 0's centre
     normalised: np.ndarray | None = field(default=None, repr=False)  # pooled image / row background
     background: np.ndarray | None = field(default=None, repr=False)  # (n_rows_pooled,) row background
+    at_edge: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    # (N,) bool: the blob touches the first or last beam (cut by the fan's edge)
+
+    def __post_init__(self) -> None:
+        if self.at_edge.shape != self.range_m.shape:
+            self.at_edge = np.zeros(self.range_m.shape, dtype=bool)
 
     def __len__(self) -> int:
         return int(self.range_m.size)
@@ -324,8 +330,9 @@ def detect(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: floa
     m = lab_keep[lab]
     mask[rows[m], cols[m]] = True
     s = strongest
+    at_edge = (c_min <= 0) | (c_max >= n_beams - 1)
     return PingDetections(range_m[s], bearing[s], extent[s], depth[s], width[s], peak[s], snr_db[s], shadow[s],
-                          ncell[s], t, mask, pool, r0_pooled, z if keep_normalised else None, bg)
+                          ncell[s], t, mask, pool, r0_pooled, z if keep_normalised else None, bg, at_edge[s])
 
 
 def _full_scale(dtype: np.dtype) -> float:

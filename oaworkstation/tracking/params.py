@@ -42,6 +42,12 @@ SECTION = declare("tracking", "Pilot assist (sonar detection and tracking)", [
           3600.0),
     Param("init_snr_db", float, _T.init_snr_db, "tracker: SNR a detection needs to start a track", "dB", 0.0,
           60.0),
+    Param("steady_pd", float, _T.steady_pd, "tracker: confirmation test, a real echo's detection rate", "", 0.05,
+          0.999),
+    Param("intermittent_pd", float, _T.intermittent_pd,
+          "tracker: confirmation test, a fluctuating scatterer's rate (fish, speckle)", "", 0.01, 0.99),
+    Param("snr_drop_db", float, _T.snr_drop_db, "tracker: a detection this much weaker than a track's echo is "
+          "not its echo", "dB", 1.0, 60.0),
     Param("optical_range_m", float, 2.0, "guidance: the camera sees the target nearer than this", "m", 0.1, 20.0),
 ])
 
@@ -70,5 +76,7 @@ def configs_from_settings(settings: Mapping[str, Any] | None = None) -> tuple[De
                         confirm_window=get("confirm_window", _T.confirm_window),
                         delete_after_s=get("delete_after_s", _T.delete_after_s),
                         max_out_of_view_s=get("max_out_of_view_s", _T.max_out_of_view_s),
-                        init_snr_db=get("init_snr_db", _T.init_snr_db))
+                        init_snr_db=get("init_snr_db", _T.init_snr_db), steady_pd=get("steady_pd", _T.steady_pd),
+                        intermittent_pd=get("intermittent_pd", _T.intermittent_pd),
+                        snr_drop_db=get("snr_drop_db", _T.snr_drop_db))
     return det, prof, warn, trk

@@ -70,6 +70,8 @@ class PilotAssist:
         geometry = (image.shape, round(float(range_resolution_m), 9), float(bearings_deg[0]), float(bearings_deg[-1]))
         if geometry != self._geometry:  # a range or mode change: the profile history no longer compares
             self.monitor.reset()
+            if self._geometry is not None:
+                self.tracker.forget_amplitudes()
             self._geometry = geometry
         collision = self.monitor.update(time_s, prof, bearings_deg, v_sonar)
         meas = place_detections(det.range_m, det.bearing_deg, det.extent_m, det.snr_db,
@@ -78,7 +80,11 @@ class PilotAssist:
         max_range = det.first_range_m + image.shape[0] * range_resolution_m
         fov = FieldOfView(sonar_to_world, self.detector.min_range_m, max_range, float(bearings_deg[0]),
                           float(bearings_deg[-1]))
-        tracks = self.tracker.step(time_s, meas, fov)
+        # echoes cut by the fan's edge (their centroid is pulled inwards) are not tracked
+        whole = ~det.at_edge
+        tracked = meas if whole.all() else Measurements(meas.xy[whole], meas.z[whole], meas.cov[whole],
+                                                        meas.snr_db[whole], meas.index[whole])
+        tracks = self.tracker.step(time_s, tracked, fov)
         if heading_deg is None:
             fwd = sonar_to_world.rotation[:, 1]
             heading_deg = math.degrees(math.atan2(fwd[0], fwd[1]))

@@ -14,10 +14,15 @@ amplifies grows slowly and never makes a step.
 The warning fires when an obstacle inside the heading sector (default +-15
 deg) is nearer than a distance (default 1 m) or its time to contact at the
 closing speed is under a limit (default 5 s). The closing speed is the
-vehicle's velocity along the obstacle's bearing, but only while the sector's
-nearest range is measured to be shrinking at that speed (at least half of
-it): the seabed seen ahead stays at the same slant range while the vehicle
-flies level over it and must not raise a warning, a wall does not.
+vehicle's velocity along the obstacle's bearing, but never more than the rate
+at which the sector's nearest range is measured to shrink, and only while
+that rate is surely (its lower confidence bound) at least half of it. A wall ahead closes at the vehicle's speed;
+the seabed seen ahead moves with the vehicle: it stays at the same slant range
+in level flight, and in a gentle descent its leading edge closes at a fraction
+of the speed (the descent rate over the sine of the beam's lower edge), which
+is the real time to reach it. Both the nearest range and its rate are robust
+to single-ping outliers (a speckle edge on one ping): the range is the median
+of the last pings', the rate a Theil-Sen slope over the recent history.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.stats import theilslopes
 
 from oaworkstation.tracking.detection import PingDetections
 
@@ -91,6 +97,8 @@ class WarningConfig:
     time_to_contact_s: float = 5.0  # warn when contact is sooner than this
     min_beams: int = 3              # beams that must agree (one speckle beam does not warn)
     history_s: float = 1.5          # how far back the sector's range rate is measured
+    median_pings: int = 3           # the nearest range is the median of this many last pings
+    closing_confidence: float = 0.9  # the measured closing's lower bound at this confidence must confirm it
 
 
 @dataclass(frozen=True)
@@ -131,16 +139,21 @@ class CollisionMonitor:
         hist.append((float(time_s), nearest))
         while hist and hist[0][0] < time_s - cfg.history_s:
             hist.popleft()
-        measured = self._measured_closing()
+        recent = [r for _, r in list(hist)[-cfg.median_pings:]]
+        # one ping's outlier (nearer or clear) does not move the median of the last few
+        nearest = float(np.median(recent)) if sum(map(math.isfinite, recent)) * 2 > len(recent) else math.nan
+        if not math.isfinite(nearest):
+            bearing = math.nan
+        measured, surely = self._measured_closing()
         closing = math.nan
         if math.isfinite(nearest):
             if velocity_sonar_xy is not None:
                 vx, vy = velocity_sonar_xy
                 a = math.radians(bearing)
                 along = vx * math.sin(a) + vy * math.cos(a)
-                if along > 0 and math.isfinite(measured) and measured >= 0.5 * along:
-                    closing = along
-            elif math.isfinite(measured) and measured > 0.05:
+                if along > 0 and math.isfinite(surely) and surely >= 0.5 * along:
+                    closing = min(along, measured)
+            elif math.isfinite(surely) and surely > 0.05:
                 closing = measured
         ttc = nearest / closing if math.isfinite(closing) and closing > 0 else math.nan
         reason = ""
@@ -150,12 +163,19 @@ class CollisionMonitor:
             reason = "time to contact"
         return CollisionStatus(bool(reason), reason, nearest, bearing, closing, ttc)
 
-    def _measured_closing(self) -> float:
-        """-(d range / dt) of the sector's nearest range over the history (least squares)."""
+    def _measured_closing(self) -> tuple[float, float]:
+        """(closing, its lower confidence bound) in m/s: -(d range / dt) of the sector's nearest range
+        over the history.
+
+        Theil-Sen (the median of the pairwise slopes), so that a few outlying pings do not make a
+        closing, with its ``closing_confidence`` interval: the nearest range of a speckled seabed
+        edge jumps by tens of centimetres from ping to ping, and a closing is only taken as
+        measured when even its lower bound is one. A wall's edge is crisp: its bound is tight.
+        """
         pts = [(t, r) for t, r in self._history if math.isfinite(r)]
         if len(pts) < 4 or pts[-1][0] - pts[0][0] < 0.5 * self.config.history_s:
-            return math.nan
+            return math.nan, math.nan
         t = np.array([q[0] for q in pts])
         r = np.array([q[1] for q in pts])
-        t = t - t.mean()
-        return float(-np.dot(t, r - r.mean()) / max(np.dot(t, t), 1e-9))
+        slope, _, low, high = theilslopes(r, t, alpha=self.config.closing_confidence)
+        return float(-slope), float(-high)

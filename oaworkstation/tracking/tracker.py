@@ -20,12 +20,37 @@ elevation enters the measurement covariance as a uniform spread over the
 vertical aperture. Heights (z) are kept as a running mean, not filtered:
 an FLS does not observe them.
 
+Amplitude: each track keeps a running mean of its echo's SNR, and a detection
+more than ``snr_drop_db`` weaker than that cannot update it (a steady echo does
+not drop by that much from one ping to the next; a speckle spot near a
+coasting track's widened gate does, and would otherwise drag the track along
+with the vehicle). The reference is forgotten when the sonar's range or mode
+changes (``forget_amplitudes``): the SNR of one echo differs between range
+settings. A track missed for more than ``reacquire_after_s`` is re-acquired
+only by a detection as strong as a new track needs (``init_snr_db``).
+
 Track life: a detection that no track takes starts a tentative track when its
-SNR reaches ``init_snr_db`` and it lies outside every track's gate; M of the
-last N pings *in which the track was inside the fan* must hit for it to be
-confirmed; a track is deleted after ``delete_after_s`` seconds of misses while
-inside the fan (tentative tracks as soon as M hits have become impossible), or
-when it has been out of view for ``max_out_of_view_s``. Out of view (the
+SNR reaches ``init_snr_db`` and it lies outside every track's gate. To be
+confirmed a track needs M hits in the last N pings *in which it was inside the
+fan*, and it must pass a sequential probability-ratio test (Wald's SPRT) on
+its in-view hits and misses: hypothesis H1, a steady echo detected with
+probability ``steady_pd`` on every ping, against H0, an intermittent one
+(``intermittent_pd``): a fluctuating scatterer near the threshold, such as a
+fish of a school (Rayleigh-fluctuating, detected on some pings and not on
+others), a patch of speckle, or a wandering track that hops between them.
+The score is confirmed at ln((1 - beta) / alpha) and the track dropped at
+ln(beta / (1 - alpha)) (alpha = ``false_confirm_probability``, beta =
+``missed_confirm_probability``). Sliding M-of-N alone confirms an echo seen
+on 60 % of the pings sooner or later; the SPRT does not.
+The test is weighted by the clutter density around the track: with mu the
+mean number of *other* detections falling in its gate per ping (measured on
+the track's own pings, an exponential average), a hit would also happen with
+probability 1 - exp(-mu) without any target, so a hit counts for
+ln(P1 / P0) with Pi = 1 - (1 - pd_i) exp(-mu): inside a school, where other
+fish fall in every gate, hits are worth little and misses as much as ever.
+A track is deleted after ``delete_after_s`` seconds of misses while
+inside the fan (tentative tracks as soon as the SPRT rejects them), or when it has been out of view for
+``max_out_of_view_s``. Out of view (the
 range was stepped down, or the vehicle turned away) a track only coasts: that
 is what keeps the ids of static targets through range changes and sweeps.
 """
@@ -56,6 +81,15 @@ class TrackerConfig:
     delete_after_s: float = 3.0        # confirmed: seconds of in-view misses before deletion
     max_out_of_view_s: float = 120.0   # any track: seconds out of view before deletion
     init_snr_db: float = 12.0          # a detection must be this strong to start a track
+    steady_pd: float = 0.9             # SPRT H1: a real target's per-ping detection probability ...
+    intermittent_pd: float = 0.6       # ... H0: a fluctuating scatterer's (fish, speckle)
+    false_confirm_probability: float = 1e-3   # SPRT alpha
+    missed_confirm_probability: float = 0.05  # SPRT beta
+    clutter_smoothing: float = 0.2     # weight of a ping in the gate's clutter-count average
+    snr_drop_db: float = 6.0           # a detection this much weaker than a track's echo is not its echo
+    snr_smoothing: float = 0.2         # weight of a hit in the track's running SNR
+    reacquire_after_s: float = 1.0     # missed this long: only a detection of init_snr_db re-acquires it
+    coast_velocity_time_s: float = 2.0  # ... and its velocity decays with this time constant
     sigma_bearing_deg: float = 0.4     # bearing noise floor of a detection
     sigma_range_bins: float = 1.5      # range noise floor, in range bins
     extent_fraction: float = 0.15      # a blob of extent e adds e * this to both sigmas
@@ -67,9 +101,38 @@ class TrackerConfig:
     merge_sigma: float = 2.0           # two tracks closer than this many sigmas are one ...
     merge_distance_m: float = 0.5      # ... or closer than this (one object's echo split in two blobs)
 
+    def __post_init__(self) -> None:
+        if not 0.0 < self.intermittent_pd < self.steady_pd < 1.0:
+            raise ValueError(f"need 0 < intermittent_pd < steady_pd < 1, got {self.intermittent_pd!r} and "
+                             f"{self.steady_pd!r}")
+        for name in ("false_confirm_probability", "missed_confirm_probability"):
+            v = getattr(self, name)
+            if not 0.0 < v < 0.5:
+                raise ValueError(f"{name} must be in (0, 0.5), got {v!r}")
+
     @property
     def gate(self) -> float:
         return float(chi2.ppf(self.gate_probability, 2))
+
+    @property
+    def confirm_score(self) -> float:
+        """SPRT upper threshold ln((1 - beta) / alpha)."""
+        return math.log((1.0 - self.missed_confirm_probability) / self.false_confirm_probability)
+
+    @property
+    def reject_score(self) -> float:
+        """SPRT lower threshold ln(beta / (1 - alpha))."""
+        return math.log(self.missed_confirm_probability / (1.0 - self.false_confirm_probability))
+
+    def hit_score(self, clutter_in_gate: float | np.ndarray) -> float | np.ndarray:
+        """ln(P1 / P0) of a hit when ``clutter_in_gate`` other detections fall in the gate per ping."""
+        keep = np.exp(-np.asarray(clutter_in_gate, dtype=float))
+        return np.log((1.0 - (1.0 - self.steady_pd) * keep) / (1.0 - (1.0 - self.intermittent_pd) * keep))
+
+    @property
+    def miss_score(self) -> float:
+        """ln((1 - pd1) / (1 - pd0)) of a miss (the clutter term cancels)."""
+        return math.log((1.0 - self.steady_pd) / (1.0 - self.intermittent_pd))
 
 
 @dataclass(frozen=True)
@@ -145,6 +208,9 @@ class Track:
     updated: bool = True
     miss_in_view_s: float = 0.0  # time inside the fan since the last hit
     last_detection: int = -1    # index of the detection that updated it on the last ping (-1: none)
+    score: float = 0.0          # SPRT log-likelihood ratio, steady vs intermittent echo
+    clutter_in_gate: float = 0.0  # mean number of other detections in its gate per in-view ping
+    snr_db: float = math.nan    # running mean of its echo's SNR (NaN: none since the last range change)
 
     @property
     def confirmed(self) -> bool:
@@ -176,15 +242,31 @@ class MultiTargetTracker:
         self.deleted: list[Track] = []
 
     # --- filter -----------------------------------------------------------------------
-    def _predict(self, dt: float) -> None:
+    def _predict(self, dt: float, time_s: float) -> None:
+        """Constant velocity while a track is being hit; once it has been missed for
+        ``reacquire_after_s`` its velocity decays (time constant ``coast_velocity_time_s``).
+
+        Static targets are the common case: a track that coasts (out of view, or not seen
+        for a while) is far more likely to have stayed than to go on at its last velocity
+        estimate, and a velocity integrated over a long coast both moves it away from its
+        object and widens its gate until unrelated echoes fall inside and drag it off.
+        """
         if not self.tracks or dt <= 0:
             return
-        q = self.config.process_noise
-        f = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
+        cfg = self.config
+        q = cfg.process_noise
+        tau = cfg.coast_velocity_time_s
+        lost = np.array([time_s - t.last_hit_s > cfg.reacquire_after_s for t in self.tracks])
+        decay = np.where(lost, math.exp(-dt / tau), 1.0)                  # (T,)
+        reach = np.where(lost, tau * (1.0 - decay), dt)                     # position gain of the velocity
+        f = np.zeros((len(self.tracks), 4, 4))
+        f[:, 0, 0] = f[:, 1, 1] = 1.0
+        f[:, 0, 2] = f[:, 1, 3] = reach
+        f[:, 2, 2] = f[:, 3, 3] = decay
         qm = q * np.array([[dt ** 3 / 3, 0, dt ** 2 / 2, 0], [0, dt ** 3 / 3, 0, dt ** 2 / 2],
                            [dt ** 2 / 2, 0, dt, 0], [0, dt ** 2 / 2, 0, dt]])
-        xs = np.stack([t.x for t in self.tracks]) @ f.T
-        ps = f @ np.stack([t.p for t in self.tracks]) @ f.T + qm
+        xs = np.einsum("tij,tj->ti", f, np.stack([t.x for t in self.tracks]))
+        ps = f @ np.stack([t.p for t in self.tracks]) @ f.transpose(0, 2, 1) + qm
         for t, x, p in zip(self.tracks, xs, ps):
             t.x, t.p = x, p
 
@@ -195,10 +277,18 @@ class MultiTargetTracker:
         if dt < 0:
             raise ValueError(f"pings out of order: {time_s} s after {self._time} s")
         self._time = time_s
-        self._predict(dt)
+        self._predict(dt, time_s)
+        if fov is not None and meas.xy.shape[0]:
+            # an echo at the fan's edge is cut by it (its centroid pulled inwards): not used, as tracks
+            # there are out of view
+            usable = fov.contains(np.c_[meas.xy, meas.z], cfg.view_margin_deg)
+            if not usable.all():
+                meas = Measurements(meas.xy[usable], meas.z[usable], meas.cov[usable], meas.snr_db[usable],
+                                    meas.index[usable])
         n_t, n_d = len(self.tracks), meas.xy.shape[0]
         assigned_t = np.full(n_t, -1)
         gated_any = np.zeros(n_d, dtype=bool)
+        in_gate = np.zeros(n_t)
         if n_t and n_d:
             hx = np.stack([t.x[:2] for t in self.tracks])             # (T, 2)
             hp = np.stack([t.p[:2, :2] for t in self.tracks])          # (T, 2, 2)
@@ -209,6 +299,14 @@ class MultiTargetTracker:
                   + s[..., 0, 0] * nu[..., 1] ** 2) / det
             inside = d2 < cfg.gate
             gated_any = inside.any(axis=0)
+            in_gate = inside.sum(axis=1).astype(float)
+            ref = np.array([t.snr_db for t in self.tracks])[:, None]
+            weak = np.isfinite(ref) & (meas.snr_db[None, :] < ref - cfg.snr_drop_db)
+            # a track missed for a while (its gate has grown) is re-acquired only by an echo as strong
+            # as a new track needs
+            lost = np.array([time_s - t.last_hit_s > cfg.reacquire_after_s for t in self.tracks])[:, None]
+            weak |= lost & (meas.snr_db[None, :] < cfg.init_snr_db)
+            inside &= ~weak  # counted as clutter around the track, never its echo
             cost = np.where(inside, d2 + np.log(det), _BIG)
             # confirmed tracks first: a tentative track never steals a confirmed one's detection
             prio = np.array([0.0 if t.confirmed else 1e3 for t in self.tracks])[:, None]
@@ -218,12 +316,19 @@ class MultiTargetTracker:
             assigned_t[rows[ok]] = cols[ok]
         in_view = (fov.contains(np.stack([t.position_world for t in self.tracks]), cfg.view_margin_deg)
                    if (fov is not None and n_t) else np.ones(n_t, dtype=bool))
+        w = cfg.clutter_smoothing
         for i, t in enumerate(self.tracks):
             j = assigned_t[i]
             t.updated = j >= 0
             t.last_detection = int(meas.index[j]) if j >= 0 else -1
+            if j >= 0 or in_view[i]:  # the clutter around it, then the SPRT on this ping's hit or miss
+                t.clutter_in_gate += w * (in_gate[i] - (1.0 if j >= 0 else 0.0) - t.clutter_in_gate)
+                if t.status == TENTATIVE:
+                    t.score += float(cfg.hit_score(t.clutter_in_gate)) if j >= 0 else cfg.miss_score
             if j >= 0:
                 self._update(t, meas.xy[j], meas.cov[j], meas.z[j])
+                snr = float(meas.snr_db[j])
+                t.snr_db = snr if not math.isfinite(t.snr_db) else t.snr_db + cfg.snr_smoothing * (snr - t.snr_db)
                 t.last_hit_s = time_s
                 t.hits += 1
                 t.history.append(True)
@@ -242,10 +347,15 @@ class MultiTargetTracker:
         for j in np.flatnonzero(~used & ~gated_any & (meas.snr_db >= cfg.init_snr_db)):
             if taken.size and np.min(np.hypot(*(taken - meas.xy[j]).T)) < cfg.merge_distance_m:
                 continue  # a second blob of an object already tracked
-            self._birth(time_s, meas.xy[j], meas.cov[j], meas.z[j], int(meas.index[j]))
+            self._birth(time_s, meas.xy[j], meas.cov[j], meas.z[j], int(meas.index[j]), float(meas.snr_db[j]))
             taken = np.vstack([taken, meas.xy[j][None]])
         self._manage(time_s)
         return list(self.tracks)
+
+    def forget_amplitudes(self) -> None:
+        """Drop every track's SNR reference (call when the sonar's range or mode changes)."""
+        for t in self.tracks:
+            t.snr_db = math.nan
 
     def _update(self, t: Track, xy: np.ndarray, r: np.ndarray, z: float) -> None:
         h = np.zeros((2, 4))
@@ -258,11 +368,14 @@ class MultiTargetTracker:
         t.z_count += 1
         t.z += (z - t.z) / min(t.z_count, 20)
 
-    def _birth(self, time_s: float, xy: np.ndarray, r: np.ndarray, z: float, det_index: int) -> None:
+    def _birth(self, time_s: float, xy: np.ndarray, r: np.ndarray, z: float, det_index: int,
+               snr_db: float = math.nan) -> None:
         p = np.zeros((4, 4))
         p[:2, :2] = r
         p[2, 2] = p[3, 3] = self.config.initial_speed_sigma ** 2
         t = Track(self._next_id, np.r_[xy, 0.0, 0.0], p, float(z), time_s, time_s)
+        t.score = float(self.config.hit_score(0.0))
+        t.snr_db = float(snr_db)
         t.history = deque([True], maxlen=self.config.confirm_window)
         t.last_detection = det_index
         self._next_id += 1
@@ -272,11 +385,10 @@ class MultiTargetTracker:
         cfg = self.config
         keep = []
         for t in self.tracks:
-            misses_possible = cfg.confirm_window - cfg.confirm_hits
             if t.status == TENTATIVE:
-                if sum(t.history) >= cfg.confirm_hits:
+                if sum(t.history) >= cfg.confirm_hits and t.score >= cfg.confirm_score:
                     t.status = CONFIRMED
-                elif len(t.history) - sum(t.history) > misses_possible:
+                elif t.score <= cfg.reject_score:
                     self.deleted.append(t)
                     continue
             else:

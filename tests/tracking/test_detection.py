@@ -144,3 +144,19 @@ def test_warning_on_a_closing_wall_not_on_a_constant_seabed():
     assert fired_at is not None and fired_at > 1.0
     # time to contact 5 s at 0.5 m/s: 2.5 m, once the closing has been measured
     assert 2.0 < fired_at <= 2.6
+
+
+def test_no_warning_from_a_one_ping_outlier_or_a_seabed_edge_closing_slower_than_the_vehicle():
+    """The seabed's leading edge seen in a gentle descent closes at a fraction of the speed; a single
+    ping's speckle edge nearer than the rest is an outlier; neither makes a time-to-contact warning."""
+    bearings = np.linspace(-65, 65, 257)
+    seabed, outlier = CollisionMonitor(), CollisionMonitor()
+    for k in range(150):
+        t = k * 0.1
+        s = seabed.update(t, np.full(257, 4.0 - 0.2 * t * 0.5), bearings, (0.0, 0.5))  # closes at 0.1 m/s
+        assert not s.warning or s.nearest_m < 1.0, (t, s)
+        prof = np.full(257, 3.4)
+        if k % 20 == 10:
+            prof[120:140] = 2.3  # one ping: a speckle edge
+        o = outlier.update(t, prof, bearings, (0.0, 0.5))
+        assert not o.warning, (t, o)

@@ -25,9 +25,7 @@ def test_short_approach_through_two_range_steps(tmp_path):
     s = r.summary
     assert len(s["range_steps_s"]) == 3  # 40 -> 10 -> 3 m
     assert s["detected_targets"] == 1
-    # known open problem: a spurious time-to-contact warning ~2.3 m ahead after the 40 -> 10 m
-    # step (see the slow tests, which keep the no-warning criterion)
-    check_run(s, no_warning=False)
+    check_run(s)  # no warning: the seabed's edge after the 40 -> 10 m step closes slower than the vehicle
     out = write_simulated_outputs(r, tmp_path / "out")
     assert (out / "track_summary.json").is_file()
 

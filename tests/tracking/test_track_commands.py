@@ -70,7 +70,7 @@ def test_sonar_detect_images_finds_the_echo(tmp_path, capsys):
 
 
 def test_track_images_writes_the_three_outputs(tmp_path, capsys):
-    write_sequence(tmp_path / "seq", n=15)
+    write_sequence(tmp_path / "seq", n=20)  # a steady echo: confirmed after 17 hits (the SPRT of tracker.py)
     out = tmp_path / "out"
     assert run(["track", "--images", str(tmp_path / "seq" / "*.png"), "--fov-deg", "60", "--min-range", "1",
                 "--max-range", "5", "--fps", "5", "--out", str(out)]) == 0
@@ -79,7 +79,7 @@ def test_track_images_writes_the_three_outputs(tmp_path, capsys):
     with open(out / "tracks.csv") as fh:
         rows = list(csv.reader(fh))
     assert rows[0] == TRACK_COLUMNS
-    assert summary["confirmed_tracks"] == 1 and summary["pings"] == 15
+    assert summary["confirmed_tracks"] == 1 and summary["pings"] == 20
     assert json.loads((out / "track_summary.json").read_text())["detections"] == summary["detections"]
     confirmed = {r[1] for r in rows[1:] if r[2] == "confirmed"}
     assert len(confirmed) == 1

@@ -113,3 +113,80 @@ def test_guidance_figures_and_elevation_arc():
     assert px.shape == (11, 2)
     assert np.allclose(px[:, 0], 336.0, atol=1e-6)  # straight ahead: a vertical line through the centre
     assert px[0, 1] > px[-1, 1]  # lowest elevation lowest in the image (y down)
+
+
+def run_single_echo(pd, n=200, seed=0, snr=None, cfg=None):
+    """One static point seen with probability ``pd`` per ping from a still sonar; the tracks' states."""
+    rng = np.random.default_rng(seed)
+    cfg = cfg or TrackerConfig()
+    trk = MultiTargetTracker(cfg)
+    pose = sonar_pose(0.0, 0.0, 0.0)
+    fov = FieldOfView(pose, 0.5, 40.0, -65.0, 65.0)
+    confirmed = set()
+    for k in range(n):
+        seen = rng.random() < pd
+        r, b = observe(np.array([[2.0, 12.0, 0.0]]), pose, rng)
+        r, b = (r, b) if seen else (r[:0], b[:0])
+        meas = place_detections(r, b, np.full(r.size, 0.1), np.full(r.size, 15.0 if snr is None else snr), 0.04,
+                                pose, cfg)
+        confirmed |= {t.id for t in trk.step(k * 0.1, meas, fov) if t.confirmed}
+    return confirmed
+
+
+def test_a_steady_echo_is_confirmed_an_intermittent_one_is_not():
+    # sliding 6-of-8 alone would confirm an echo seen on 60 % of the pings within a few seconds;
+    # the sequential test asks for a consistent echo
+    assert len(run_single_echo(1.0, n=30)) == 1
+    assert len(run_single_echo(0.95, n=100)) == 1
+    for seed in range(5):
+        assert run_single_echo(0.6, n=300, seed=seed) == set(), seed
+
+
+def test_the_sprt_thresholds_and_the_clutter_weighting():
+    cfg = TrackerConfig()
+    assert math.isclose(cfg.confirm_score, math.log(0.95 / 1e-3))
+    # a steady echo needs ceil(A / ln(0.9 / 0.6)) hits in open water
+    assert math.ceil(cfg.confirm_score / float(cfg.hit_score(0.0))) == 17
+    # where other detections keep falling in the gate a hit is worth less; a miss as much as ever
+    assert float(cfg.hit_score(1.0)) < 0.5 * float(cfg.hit_score(0.0))
+    assert math.isclose(cfg.miss_score, math.log(0.1 / 0.4))
+
+
+def test_a_coasting_track_stays_where_its_object_was():
+    """Out of view, a static target's track neither runs off at its last velocity nor widens without bound."""
+    rng = np.random.default_rng(3)
+    cfg = TrackerConfig()
+    trk = MultiTargetTracker(cfg)
+    target = np.array([[3.0, 10.0, 0.0]])
+    for k in range(400):
+        t = k * 0.1
+        heading = 0.0 if t < 10 else 120.0  # the vehicle turns away at 10 s: the target leaves the fan
+        pose = sonar_pose(0.0, 0.0, heading)
+        r, b = observe(target, pose, rng)
+        if t >= 10:
+            r, b = r[:0], b[:0]
+        meas = place_detections(r, b, np.full(r.size, 0.1), np.full(r.size, 20.0), 0.04, pose, cfg)
+        tracks = trk.step(t, meas, FieldOfView(pose, 0.5, 40.0, -65.0, 65.0))
+    (tr,) = [t for t in tracks if t.confirmed]
+    assert np.hypot(*(tr.x[:2] - target[0, :2])) < 0.3
+    assert np.hypot(*tr.x[2:4]) < 0.02
+    assert tr.sigma_xy_m < 1.5
+
+
+def test_a_much_weaker_detection_does_not_update_a_strong_track():
+    cfg = TrackerConfig()
+    trk = MultiTargetTracker(cfg)
+    pose = sonar_pose(0.0, 0.0, 0.0)
+    fov = FieldOfView(pose, 0.5, 40.0, -65.0, 65.0)
+    for k in range(30):
+        meas = place_detections(np.array([12.0]), np.array([0.0]), np.array([0.1]), np.array([25.0]), 0.04, pose,
+                                cfg)
+        trk.step(k * 0.1, meas, fov)
+    (tr,) = trk.tracks
+    # a speckle spot 20 cm off, 12 dB weaker: clutter beside the track, not its echo
+    meas = place_detections(np.array([12.2]), np.array([0.0]), np.array([0.02]), np.array([13.0]), 0.04, pose, cfg)
+    trk.step(3.0, meas, fov)
+    assert not tr.updated and abs(tr.x[1] - 12.0) < 0.02
+    trk.forget_amplitudes()  # a range change: the next echo sets the reference again
+    trk.step(3.1, meas, fov)
+    assert tr.updated
