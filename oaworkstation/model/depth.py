@@ -29,6 +29,14 @@ class DepthParams:
     speckle_window: int = 100  # pixels: blobs smaller than this are dropped
     speckle_range: int = 2  # disparity steps (x16 internally) within one blob
     lr_max_diff: int = 1  # left-right consistency tolerance (px)
+    # SGBM's smoothness penalties per window pixel: P1 for a 1 px disparity step between
+    # neighbours, P2 for a larger one. OpenCV's customary 8 biases a slanted surface (the
+    # plate under a tilted camera) toward its paths' start: 3WAY aggregates along paths
+    # from one side only, and the steps a slant needs are penalised. Measured on simulated
+    # pool frames against the true plate: median disparity error -0.10 px at 8, -0.02 px
+    # at 2 (noise 0.30 -> 0.36 px, which the fusion averages; a bias it cannot).
+    p1_per_pixel: int = 2
+    p2_per_pixel: int = 32
     base_sigma_disparity_px: float = 0.15
     min_confidence: float = 0.25
     max_sigma_depth_m: float = 0.008  # pixels whose depth is worse than this are not fused
@@ -37,7 +45,8 @@ class DepthParams:
         channels = 1
         return cv2.StereoSGBM.create(
             minDisparity=self.min_disparity, numDisparities=self.num_disparities, blockSize=self.block_size,
-            P1=8 * channels * self.block_size ** 2, P2=32 * channels * self.block_size ** 2,
+            P1=self.p1_per_pixel * channels * self.block_size ** 2,
+            P2=self.p2_per_pixel * channels * self.block_size ** 2,
             disp12MaxDiff=self.lr_max_diff, uniquenessRatio=self.uniqueness_ratio,
             speckleWindowSize=self.speckle_window, speckleRange=self.speckle_range,
             mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
