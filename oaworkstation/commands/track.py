@@ -17,7 +17,7 @@ import argparse
 import json
 from pathlib import Path
 
-from oaworkstation.commands.arguments import (NON_NEGATIVE, POSITIVE, add_command, existing_file,
+from oaworkstation.commands.arguments import (NON_NEGATIVE, POSITIVE, add_command, existing_file, finite_float,
                                               non_negative_float, output_folder, positive_float)
 from oaworkstation.errors import UsageError
 
@@ -38,7 +38,7 @@ def add_image_arguments(p: argparse.ArgumentParser) -> None:
     """--images/--fov-deg/--min-range/--max-range/--bearings (shared with `oaw sonar detect`)."""
     p.add_argument("--images", metavar="GLOB", default=None,
                    help="polar images (rows = range bins R0..R1, columns = beams), e.g. 'pings/*.png'")
-    p.add_argument("--fov-deg", type=float, default=None, metavar="F",
+    p.add_argument("--fov-deg", type=finite_float, default=None, metavar="F",
                    help=f"horizontal field of view, beams linearly spaced over it ({POSITIVE})")
     p.add_argument("--min-range", type=non_negative_float, default=None, metavar="R0",
                    help=f"range of the first row, metres ({NON_NEGATIVE})")

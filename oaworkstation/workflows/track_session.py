@@ -360,14 +360,20 @@ def image_frames(pattern: str, fov_deg: float | None, min_range_m: float, max_ra
 
 def oculus_frames(path: str | Path) -> Iterator[PolarFrame]:
     """The pings of an .oculus log or a raw Oculus byte stream (a stationary sonar)."""
-    from oaworkstation.sensors.oculus.log import LogError, read_pings
+    import sys
+
+    from oaworkstation.sensors.oculus.log import LogError, ReadReport, read_pings
 
     path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"{path}: is a folder, not a sonar file")
     if not path.is_file():
         raise UsageError(f"{path}: no such file")
+    report = ReadReport(str(path), quiet=True)  # the damage is said here, in one line
+    k = -1
     try:
         t0 = None
-        for k, rp in enumerate(read_pings(path)):
+        for k, rp in enumerate(read_pings(path, report)):
             p = rp.ping
             wall = rp.stamp.wall_ns * 1e-9
             if t0 is None:
@@ -377,6 +383,13 @@ def oculus_frames(path: str | Path) -> Iterator[PolarFrame]:
                              float(p.range_resolution_m))
     except LogError as exc:
         raise UsageError(str(exc)) from None
+    damage = report.damage()
+    if damage and damage.startswith(f"{path}: "):
+        damage = damage[len(f"{path}: "):]
+    if k < 0:
+        raise UsageError(f"{path}: no ping in the file" + (f" ({damage})" if damage else ""))
+    if damage:
+        print(f"warning: {path}: {k + 1} pings read; {damage}", file=sys.stderr)
 
 
 def detect_frames(frames: Iterable[PolarFrame], detector: DetectorConfig | None = None,
@@ -481,14 +494,27 @@ class TelemetryPose:
             dt = np.diff(self.t)[:, None]
             xy[1:] = np.cumsum(0.5 * (self.v_world[1:] + self.v_world[:-1]) * dt, axis=0)
         self.xy = xy
+        self._rpy_unwrapped = np.unwrap(self.rpy, axis=0) if len(rows) else self.rpy
 
     def at(self, time_unix: float) -> tuple[Transform | None, float | None, np.ndarray | None]:
+        """Sonar pose, heading (deg) and velocity at ``time_unix``, interpolated between states.
+
+        Linear in time (angles unwrapped first): telemetry comes at 4-10 Hz while a vehicle
+        can yaw at tens of degrees a second, so the nearest state alone would misplace
+        detections by degrees of bearing. Outside the states' span the end state is held.
+        """
         if self.t.size == 0:
             return None, None, None
-        i = int(np.clip(np.searchsorted(self.t, time_unix), 0, self.t.size - 1))
-        roll, pitch, yaw = self.rpy[i]
-        b2w = Transform(self._rot(roll, pitch, yaw)[0], np.r_[self.xy[i], -self.depth[i]])
-        vel = np.r_[self.v_world[i], 0.0]
+        if self.t.size == 1:
+            roll, pitch, yaw = self.rpy[0]
+            xy, depth, v = self.xy[0], float(self.depth[0]), self.v_world[0]
+        else:
+            roll, pitch, yaw = (float(np.interp(time_unix, self.t, self._rpy_unwrapped[:, k])) for k in range(3))
+            xy = np.array([np.interp(time_unix, self.t, self.xy[:, k]) for k in range(2)])
+            depth = float(np.interp(time_unix, self.t, self.depth))
+            v = np.array([np.interp(time_unix, self.t, self.v_world[:, k]) for k in range(2)])
+        b2w = Transform(self._rot(roll, pitch, yaw)[0], np.r_[xy, -depth])
+        vel = np.r_[v, 0.0]
         return b2w @ self.sonar_to_body, math.degrees(yaw) % 360.0, vel
 
 
