@@ -32,7 +32,7 @@ SUBCOMMANDS: list[tuple[str, str]] = [
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    from oaworkstation.commands.arguments import OneLineArgumentParser, positive_float
+    from oaworkstation.commands.arguments import OneLineArgumentParser, output_file, positive_float
 
     parser = OneLineArgumentParser(
         prog="oaw",
@@ -42,7 +42,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--config", help="settings file (TOML or JSON) for real hardware")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override one setting, e.g. --set sonar.range_m=5")
-    parser.add_argument("--screenshot", help="save a screenshot of the main window to FILE")
+    parser.add_argument("--screenshot", type=output_file, metavar="FILE",
+                        help="save a screenshot of the main window to FILE (PNG)")
     parser.add_argument("--quit-after", type=positive_float, default=None, metavar="SECONDS",
                         help=f"quit the GUI after SECONDS, {positive_float.describe} (with --screenshot: take it then)")
     parser.add_argument("--version", action="store_true", help="print the version and exit")
