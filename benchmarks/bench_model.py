@@ -24,6 +24,46 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def stage_times(session: Path, voxel_m: float, samples: int = 20) -> dict:
+    """Dense depth and integration one at a time on ``samples`` frames (in the model they overlap
+    on the two cores, so their own clocks there include waiting for each other), wall and CPU."""
+    import numpy as np
+
+    from oaworkstation.model.depth import DenseStereo, DepthParams
+    from oaworkstation.model.fusion import FusionParams, TsdfModel
+    from oaworkstation.workflows.model_session import choose_poses, open_stereo
+
+    sess, reader, calibration = open_stereo(session)
+    poses = choose_poses(sess, reader, None)
+    maps = calibration.rectification_maps()
+    P1 = maps.projection_left
+    left_to_rect = np.eye(4)
+    left_to_rect[:3, :3] = maps.rectify_left
+    stereo = DenseStereo(float(P1[0, 0]), maps.baseline_m, DepthParams())
+    w, h = maps.image_size
+    tsdf = TsdfModel(w, h, P1[0, 0], P1[1, 1], P1[0, 2], P1[1, 2],
+                     FusionParams(voxel_m=voxel_m, max_depth_m=DepthParams().max_depth_m(P1[0, 0], maps.baseline_m)))
+    walls: dict[str, list[float]] = {"depth": [], "integration": []}
+    cpus: dict[str, list[float]] = {"depth": [], "integration": []}
+    for pos in np.linspace(0, len(reader) - 1, samples).round().astype(int):
+        pose = poses.by_frame.get(int(reader.entry(int(pos)).frame_index))
+        if pose is None:
+            continue
+        frame = reader.load(int(pos))
+        left, right = maps.rectify(frame.left, frame.right)
+        t0, c0 = time.perf_counter(), time.process_time()
+        dm = stereo.compute(left, right)
+        t1, c1 = time.perf_counter(), time.process_time()
+        tsdf.integrate(left, dm.depth_m, pose @ np.linalg.inv(left_to_rect))
+        t2, c2 = time.perf_counter(), time.process_time()
+        walls["depth"].append((t1 - t0) * 1e3)
+        cpus["depth"].append((c1 - c0) * 1e3)
+        walls["integration"].append((t2 - t1) * 1e3)
+        cpus["integration"].append((c2 - c1) * 1e3)
+    return {f"{k}_alone_{kind}_ms_median": float(np.median(v[k]))
+            for kind, v in (("wall", walls), ("cpu", cpus)) for k in v}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=20.0)
@@ -40,6 +80,7 @@ def main() -> None:
         result = build_model(session, ModelOptions(render=False, quiet=True))
         wall, cpu = time.monotonic() - t0, time.process_time() - cpu0
         load_after = os.getloadavg()
+        stages = stage_times(session, result.summary["voxel_m"])
     s = result.summary
     figures = {
         "keyframes": s["keyframes"],
@@ -47,6 +88,9 @@ def main() -> None:
         "dense_depth_ratio_to_60ms": s["dense_depth_ms_median"] / 60.0,
         "integration_ms_median": s["integration_ms_median"],
         "integration_ratio_to_30ms": s["integration_ms_median"] / 30.0,
+        **stages,
+        "dense_depth_alone_ratio_to_60ms": stages["depth_alone_wall_ms_median"] / 60.0,
+        "integration_alone_ratio_to_30ms": stages["integration_alone_wall_ms_median"] / 30.0,
         "top_fill_ms_median": s["top_fill_ms_median"],
         "model_wall_s": wall,
         "model_cpu_s": cpu,
