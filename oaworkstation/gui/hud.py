@@ -24,12 +24,20 @@ class TelemetryHud(QWidget):
         self.telemetry = telemetry
         self.health = health
         self._dirty = True
+        self.guidance: dict | None = None  # tracking.guidance.Guidance.to_dict() of the selected target
         telemetry.subscribe(self._changed)
         health.subscribe(self._changed)
         self.setMinimumSize(300, 200)
 
     def sizeHint(self) -> QSize:
         return QSize(420, 260)
+
+    def set_guidance(self, assist: Any) -> None:
+        """The pilot-assist frame of the newest ping (its guidance is drawn); repaints only on a change."""
+        g = getattr(assist, "guidance", None)
+        if g != self.guidance:
+            self.guidance = g
+            self.update()
 
     def _changed(self, *_: Any) -> None:
         self._dirty = True
@@ -64,6 +72,15 @@ class TelemetryHud(QWidget):
         p.setFont(QFont("Sans", 11, QFont.Bold))
         p.drawText(QPointF(x, 22 + 18 * len(lines) + 4), "ARMED" if armed else ("DISARMED" if armed is not None
                                                                                  else "no vehicle"))
+        g = self.guidance
+        if g is not None:  # guidance to the selected sonar target
+            p.setFont(QFont("Sans", 10, QFont.Bold))
+            p.setPen(QColor(120, 255, 160) if g.get("in_optical_range") else QColor(230, 230, 230))
+            tta = g.get("time_to_arrival_s")
+            text = (f"target #{g['track_id']}  {g['range_m']:.1f} m  {g['bearing_deg']:+.0f}\N{DEGREE SIGN}  "
+                    f"closing {g['closing_m_s']:+.2f} m/s" + (f"  arrival {tta:.0f} s" if tta is not None else "")
+                    + ("  IN OPTICAL RANGE" if g.get("in_optical_range") else ""))
+            p.drawText(QPointF(8, top_h - 4), text)
         # device health rows
         p.setFont(QFont("Monospace", 9))
         y = top_h + 4

@@ -84,6 +84,8 @@ class MainWindow(QMainWindow):
         self.stereo_pane = StereoPane(settings, self.marks)
         self.param_table = ParameterTable(self.params, router=self._route_param)
         self.hud = TelemetryHud(self.telemetry, self.health)
+        self.sonar_pane.assistUpdated.connect(self.hud.set_guidance)  # pilot assist: guidance in the HUD
+        self.telemetry.subscribe(self.sonar_pane.preparer.pilot_assist.update_vehicle)  # its pose
         self.session_bar = SessionBar(self.recording)
         self.log_panel = LogPanel(self.log, self.health)
         self.host = WorkerHost(self)

@@ -23,6 +23,7 @@ from PyQt5.QtWidgets import (QComboBox, QSizePolicy, QDoubleSpinBox, QHBoxLayout
 
 from oaworkstation.live.marks import LiveMarks
 from oaworkstation.live.models import RateMeter
+from oaworkstation.live.pilot_assist import LivePilotAssist
 from oaworkstation.live.sonar_frames import PreparedPing, SonarFramePreparer
 from oaworkstation.sonar.colormaps import sonar_lut
 
@@ -57,6 +58,7 @@ class SonarPane(QWidget):
     """The live (or replayed) sonar fan."""
 
     markAdded = pyqtSignal(object)  # a measures.marks.Mark
+    assistUpdated = pyqtSignal(object)  # a live.pilot_assist.AssistFrame (detections, tracks, guidance)
 
     def __init__(self, settings, marks: LiveMarks, parent: QWidget | None = None) -> None:
         super().__init__(parent)
@@ -72,6 +74,9 @@ class SonarPane(QWidget):
         self._rect_set = False
         # fan raster (width, height) px, the view scales it; remap and candidates in the device thread
         self.preparer = SonarFramePreparer((900, 560), detect=bool(settings["display.candidates"]))
+        # pilot assist (detection, obstacle profile, tracking) on every ping, in the device thread
+        self.preparer.pilot_assist = LivePilotAssist(settings)
+        self.assist = None  # the AssistFrame on screen
 
         pg.setConfigOptions(imageAxisOrder="row-major", antialias=False)
         self.glw = pg.GraphicsLayoutWidget()
@@ -87,6 +92,14 @@ class SonarPane(QWidget):
                                                symbol="+")
         self.view.addItem(self.cand_scatter)
         self.view.addItem(self.mark_scatter)
+        # pilot assist overlays: detections, obstacle profile, track tails, tracks and their ids
+        self.det_scatter = pg.ScatterPlotItem(size=5, pen=None, brush=pg.mkBrush(255, 230, 60, 200))
+        self.profile_curve = pg.PlotCurveItem(pen=pg.mkPen((255, 80, 60, 200), width=2), connect="finite")
+        self.tail_curve = pg.PlotCurveItem(pen=pg.mkPen((120, 255, 160, 150), width=1), connect="finite")
+        self.track_scatter = pg.ScatterPlotItem(pxMode=False, brush=None)
+        self.track_labels: list[Any] = []
+        for item in (self.profile_curve, self.det_scatter, self.tail_curve, self.track_scatter):
+            self.view.addItem(item)
         self.cursor_label = QLabel("range -- m   azimuth -- deg")
         self.status_label = QLabel("sonar: waiting for pings")
         self.status_label.setWordWrap(False)  # updated per frame: no re-layout (wrapping re-lays out the window)
@@ -171,11 +184,48 @@ class SonarPane(QWidget):
             self._rect_set = True
         if cands is not None:
             self._set_candidates(cands, received, index)
+        assist = getattr(prepared, "assist", None)
+        if assist is not None:
+            self._draw_assist(assist)
         self.draws += 1
         self.meter.tick()
-        self.status_label.setStyleSheet("")
-        self.status_label.setText(f"ping {ping.ping_id}  range {ping.range_m:.2f} m  {ping.n_beams} beams x "
-                                  f"{ping.n_ranges} ranges  {self.meter.rate():.1f} Hz")
+        text = (f"ping {ping.ping_id}  range {ping.range_m:.2f} m  {ping.n_beams} beams x "
+                f"{ping.n_ranges} ranges  {self.meter.rate():.1f} Hz")
+        if assist is not None:
+            n_conf = sum(1 for t in assist.tracks if t.status != "tentative")
+            text += f"  tracks {n_conf}  {assist.process_ms:.0f} ms"
+        warning = assist.warning_text if assist is not None and assist.warning else ""
+        self.status_label.setStyleSheet("color: #ff5040; font-weight: bold" if warning else "")
+        self.status_label.setText(f"{warning}  |  {text}" if warning else text)
+
+    def _draw_assist(self, a: Any) -> None:
+        """Detections, the obstacle profile, tracks (1-sigma circles, ids, tails) of one AssistFrame."""
+        self.assist = a
+        self.det_scatter.setData(pos=a.detections_xy) if len(a.detections_xy) else self.det_scatter.clear()
+        self.profile_curve.setData(a.profile_xy[:, 0], a.profile_xy[:, 1])
+        shown = [t for t in a.tracks if t.status != "tentative"]
+        if shown:
+            xs = np.concatenate([np.r_[t.tail_xy[:, 0], np.nan] for t in shown])
+            ys = np.concatenate([np.r_[t.tail_xy[:, 1], np.nan] for t in shown])
+            self.tail_curve.setData(xs, ys)
+            self.track_scatter.setData(
+                pos=[(t.x_m, t.y_m) for t in shown], size=[max(2.0 * t.sigma_m, 0.05) for t in shown],
+                pen=[pg.mkPen((80, 255, 120) if t.status == "confirmed" else (255, 170, 60), width=2) for t in shown])
+        else:
+            self.tail_curve.setData([], [])
+            self.track_scatter.clear()
+        while len(self.track_labels) < len(shown):  # reused text items (at most one per shown track)
+            label = pg.TextItem("", color=(120, 255, 160), anchor=(0, 1))
+            self.view.addItem(label)
+            self.track_labels.append(label)
+        for k, label in enumerate(self.track_labels):
+            if k < len(shown):
+                label.setText(f"#{shown[k].track_id}")
+                label.setPos(shown[k].x_m, shown[k].y_m)
+                label.show()
+            else:
+                label.hide()
+        self.assistUpdated.emit(a)
 
     def _set_candidates(self, cands: list, received: Any, index: int) -> None:
         from dataclasses import replace

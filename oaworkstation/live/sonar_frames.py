@@ -2,7 +2,9 @@
 
 Each ping is remapped from polar to the fan raster (one cv2.remap with cached maps,
 which releases the interpreter lock) and, about once a second, searched for
-cylinder echoes, which become candidate marks. The UI thread then only colours and
+cylinder echoes, which become candidate marks; with pilot assist on, every ping
+also goes through detection, the obstacle profile and tracking
+(live/pilot_assist.py). The UI thread then only colours and
 uploads the newest prepared ping.
 """
 
@@ -28,6 +30,7 @@ class PreparedPing:
     mapper: FanMapper
     fan: np.ndarray
     candidates: list[Mark] | None
+    assist: Any = None  # live.pilot_assist.AssistFrame of this ping (pilot assist on), else None
 
 
 class SonarFramePreparer:
@@ -43,6 +46,7 @@ class SonarFramePreparer:
         self._mapper: FanMapper | None = None
         self._mapper_key: tuple | None = None
         self._last_detect = 0.0
+        self.pilot_assist: Any = None  # a live.pilot_assist.LivePilotAssist: run on every ping when set
 
     def mapper_for(self, ping: Any) -> FanMapper:
         bearings = np.asarray(ping.bearings_deg, float)
@@ -68,4 +72,5 @@ class SonarFramePreparer:
                 echoes = []
             stamp = getattr(getattr(received, "stamp", None), "monotonic_ns", None)
             candidates = echo_marks(echoes, frame=frame, stamp_ns=stamp)
-        return PreparedPing(received, mapper, fan, candidates)
+        assist = self.pilot_assist.process(received) if self.pilot_assist is not None else None
+        return PreparedPing(received, mapper, fan, candidates, assist)

@@ -1,0 +1,70 @@
+"""Pilot assist live: every ping of the simulated pool goes through detection and tracking in the
+sonar's device thread, and the tracks appear on the fan at the cylinders; the HUD shows the
+guidance to the nearest confirmed track."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from oaworkstation.geometry.sonar import sonar_to_polar
+
+
+@pytest.fixture(scope="module")
+def window(qapp, tmp_path_factory):
+    from tests.gui.conftest import make_window
+
+    win = make_window(tmp_path_factory.mktemp("assist"), devices=("sonar", "vehicle"))
+    yield win
+    hung = win.shutdown()
+    win.close()
+    win.deleteLater()
+    qapp.processEvents()
+    assert not hung, f"workers did not stop: {hung}"
+
+
+def cylinders_in_fan(scenario, t: float, range_m: float) -> np.ndarray:
+    """(n, 2) fan-plane metres of the cylinders inside the fan and the vertical beam at time t."""
+    _, tops = scenario.world.cylinder_array()
+    rng, az, el = sonar_to_polar(scenario.sonar_to_world(t).inverse().apply(tops))
+    ok = (rng > 0.3) & (rng < range_m - 0.1) & (np.abs(np.degrees(az)) < 60) & (np.abs(np.degrees(el)) < 8)
+    return np.c_[rng * np.sin(az), rng * np.cos(az)][ok]
+
+
+def test_tracks_appear_on_the_fan_at_the_cylinders(window, qtbot):
+    pane = window.sonar_pane
+    sc = window.pool.scenario
+    found = {}
+
+    def on_a_cylinder() -> bool:
+        a, ping = pane.assist, pane.ping
+        if a is None or ping is None:
+            return False
+        t = (ping.stamp.wall_ns * 1e-9) % sc.duration
+        if not (sc.is_still(t) and sc.is_still(max(t - 1.0, 0.0))):
+            return False
+        cyl = cylinders_in_fan(sc, t, ping.ping.range_m)
+        conf = [tr for tr in a.tracks if tr.status != "tentative"]
+        for tr in conf:
+            if cyl.size and np.min(np.hypot(*(cyl - [tr.x_m, tr.y_m]).T)) < 0.08:
+                found.update(track=tr, assist=a)
+                return True
+        return False
+
+    qtbot.waitUntil(on_a_cylinder, timeout=40000)
+    tr, a = found["track"], found["assist"]
+    # processed in the sonar's device thread, not the UI thread
+    assert a.extra["thread"] != threading.get_ident()
+    # drawn: the track's circle and id on the fan, the detections and the profile
+    assert len(pane.track_scatter.data) >= 1
+    assert any(lab.isVisible() and lab.toPlainText() == f"#{tr.track_id}" for lab in pane.track_labels)
+    assert len(pane.det_scatter.data) >= 1
+    assert np.isfinite(pane.profile_curve.getData()[1]).any()
+    assert "tracks" in pane.status_label.text()
+    # the HUD has the guidance to the nearest confirmed track
+    qtbot.waitUntil(lambda: window.hud.guidance is not None, timeout=5000)
+    g = window.hud.guidance
+    assert g["track_id"] in {t.track_id for t in pane.assist.tracks if t.status != "tentative"}
+    assert g["range_m"] > 0
