@@ -76,8 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     sys.setswitchinterval(0.001)  # as oaworkstation.gui.app.run does
     app = QApplication.instance() or QApplication(sys.argv[:1])
     from oaworkstation.gui.app import apply_dark_palette
-    from oaworkstation.live.devices import build_devices
     from oaworkstation.gui.main_window import MainWindow
+    from oaworkstation.live.devices import build_devices
     from oaworkstation.settings import Settings
 
     tmp = Path(tempfile.mkdtemp(prefix="oaw-bench-gui-"))

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from oaworkstation.sensors.zed.exif import (build_metadata, encode_jpeg, exif_bytes, insert_exif, parse_metadata)
 from oaworkstation.recording.stereo_session import StereoSessionReader, StereoSessionWriter
+from oaworkstation.sensors.zed.exif import build_metadata, encode_jpeg, exif_bytes, insert_exif, parse_metadata
 from oaworkstation.sensors.zed.types import StereoFrame
 from oaworkstation.specs import resolution_size
 from oaworkstation.timebase import Stamp

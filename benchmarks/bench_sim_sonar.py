@@ -14,9 +14,9 @@ import time
 
 import numpy as np
 
-from oaworkstation.specs import M750D_HF, M750D_LF
 from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.sim.sonar_render import SonarRenderConfig, SonarRenderer
+from oaworkstation.specs import M750D_HF, M750D_LF
 
 TARGET_MS = 30.0
 

@@ -27,12 +27,12 @@ def _best(fn, repeat: int = 5) -> float:
 def main(argv: list[str]) -> int:
     from oaworkstation.geometry.camera import project
     from oaworkstation.geometry.rotations import opk_to_matrix
+    from oaworkstation.geometry.stereo import StereoCalibration
     from oaworkstation.sim.scenario import PoolScenario
     from oaworkstation.sim.sonar_render import SonarRenderConfig, SonarRenderer
     from oaworkstation.sim.stereo_render import StereoRenderer
     from oaworkstation.sonar.detect import detect_cylinder_echoes
     from oaworkstation.vision.cylinders import detect_cylinder_tops, projected_disk_center
-    from oaworkstation.geometry.stereo import StereoCalibration
     from oaworkstation.vision.stereo_calibration import BoardSpec, View, calibrate_stereo
     from oaworkstation.vision.survey import TargetObservation, triangulate_target
 

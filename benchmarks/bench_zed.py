@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from oaworkstation.sensors.zed.calibration import calibration_from_rig
-from oaworkstation.specs import ZED_RESOLUTIONS
 from oaworkstation.sim.rig import Rig
+from oaworkstation.specs import ZED_RESOLUTIONS
 
 
 def bench_rectification() -> None:
@@ -67,10 +67,10 @@ def bench_live_twin(n: int = 20) -> None:
 def bench_session(tmp: Path) -> bool:
     from oaworkstation.recording.session import SessionWriter
     from oaworkstation.recording.stereo_session import StereoSessionReader
-    from oaworkstation.workflows.simulate_stereo import record_simulated
     from oaworkstation.sim.clock import SensorClock
-    from oaworkstation.timebase import SessionEpoch
     from oaworkstation.sim.scenario import PoolScenario
+    from oaworkstation.timebase import SessionEpoch
+    from oaworkstation.workflows.simulate_stereo import record_simulated
 
     scenario = PoolScenario.from_preset("pool-calibration", seed=0, duration_s=60)
     epoch = SessionEpoch.now()

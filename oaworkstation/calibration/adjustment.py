@@ -46,10 +46,18 @@ from scipy import stats as _stats
 from scipy.spatial.transform import Rotation
 
 from oaworkstation.calibration.observations import (
-    CONVENTION_TEXT, MIN_TARGETS, Id, ObservationSet,
+    CONVENTION_TEXT,
+    MIN_TARGETS,
+    Id,
+    ObservationSet,
 )
 from oaworkstation.geometry.rotations import (
-    OPENCV_FROM_PHOTOGRAMMETRIC, matrix_to_opk, opk_to_matrix, rot_x, rot_y, rot_z,
+    OPENCV_FROM_PHOTOGRAMMETRIC,
+    matrix_to_opk,
+    opk_to_matrix,
+    rot_x,
+    rot_y,
+    rot_z,
 )
 from oaworkstation.geometry.sonar import polar_to_sonar, sonar_to_polar
 from oaworkstation.geometry.transforms import Transform

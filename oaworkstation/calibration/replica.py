@@ -24,12 +24,12 @@ import numpy as np
 from oaworkstation.calibration.observations import Observation, ObservationSet
 from oaworkstation.geometry.camera import project
 from oaworkstation.geometry.rotations import OPENCV_FROM_PHOTOGRAMMETRIC
-from oaworkstation.specs import M750D_LF
 from oaworkstation.geometry.sonar import sonar_to_polar
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.rig import Rig
 from oaworkstation.sim.trajectory import body_rotation_world
 from oaworkstation.sim.world import PoolWorld, make_pool_world
+from oaworkstation.specs import M750D_LF
 
 
 @dataclass

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import time
 
+from PyQt5.QtCore import Qt
 from PyQt5.QtGui import QBrush, QColor
 from PyQt5.QtWidgets import QPlainTextEdit, QSplitter, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget
-from PyQt5.QtCore import Qt
 
 from oaworkstation.live.models import DeviceHealth, HealthModel, LogModel
 

@@ -13,23 +13,23 @@ import time
 from typing import Any
 
 import numpy as np
-from PyQt5.QtCore import QObject, QSettings, QTimer, Qt, pyqtSignal
+from PyQt5.QtCore import QObject, QSettings, Qt, QTimer, pyqtSignal
 from PyQt5.QtWidgets import QAction, QDockWidget, QLabel, QMainWindow, QWidget
 
-from oaworkstation.live.devices import SimulatedPool
+from oaworkstation.geometry.outlines import fan_footprint_sonar
 from oaworkstation.gui.hud import TelemetryHud
 from oaworkstation.gui.log_panel import LogPanel
-from oaworkstation.live.marks import LiveMarks
-from oaworkstation.live.models import (HealthModel, LogModel, ParameterModel, RecordingModel, SceneModel, TelemetryModel)
-from oaworkstation.geometry.outlines import fan_footprint_sonar
 from oaworkstation.gui.param_table import ParameterTable
 from oaworkstation.gui.playback import PlaybackWorker
-from oaworkstation.live.recorder import Recorder
 from oaworkstation.gui.session_bar import SessionBar
 from oaworkstation.gui.sonar_pane import SonarPane
 from oaworkstation.gui.stereo_pane import StereoPane
 from oaworkstation.gui.viewer3d import RenderWorker, Viewer3DWidget, pool_plate_outline
 from oaworkstation.gui.workers import DeviceWorker, FrameThrottle, WorkerHost
+from oaworkstation.live.devices import SimulatedPool
+from oaworkstation.live.marks import LiveMarks
+from oaworkstation.live.models import HealthModel, LogModel, ParameterModel, RecordingModel, SceneModel, TelemetryModel
+from oaworkstation.live.recorder import Recorder
 
 LAYOUT_VERSION = 2  # bump when the dock set changes (old saved states are then ignored)
 DEVICE_OF_SECTION = {"sonar": "sonar", "camera": "stereo", "ardusub": "vehicle"}

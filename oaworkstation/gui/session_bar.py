@@ -3,12 +3,11 @@ warning; playback of a recorded session with a timeline slider, play/pause, spee
 
 from __future__ import annotations
 
-
 from PyQt5.QtCore import pyqtSignal
 from PyQt5.QtWidgets import QFileDialog, QWidget
 
-from oaworkstation.live.models import RecordingModel, RecordingStatus
 from oaworkstation.gui.resources import load_form
+from oaworkstation.live.models import RecordingModel, RecordingStatus
 
 
 class SessionBar(QWidget):

@@ -13,8 +13,8 @@ import pyqtgraph as pg
 from PyQt5.QtCore import Qt, pyqtSignal
 from PyQt5.QtWidgets import QCheckBox, QHBoxLayout, QLabel, QPushButton, QSizePolicy, QVBoxLayout, QWidget
 
-from oaworkstation.live.marks import LiveMarks, stereo_depth_sigma_m, stereo_mark
 from oaworkstation.geometry.sonar_in_camera import elevation_arc_pixels
+from oaworkstation.live.marks import LiveMarks, stereo_depth_sigma_m, stereo_mark
 from oaworkstation.live.models import RateMeter
 
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 from PyQt5.QtCore import QObject, QPoint, QSize, Qt, pyqtSignal, pyqtSlot
-from PyQt5.QtGui import QImage, QPainter, QColor, QFont
+from PyQt5.QtGui import QColor, QFont, QImage, QPainter
 from PyQt5.QtWidgets import QWidget
 
 from oaworkstation.live.child_process import end_child_process

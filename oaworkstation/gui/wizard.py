@@ -16,9 +16,20 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from PyQt5.QtCore import QObject, QThread, Qt, pyqtSignal, pyqtSlot
-from PyQt5.QtWidgets import (QDialog, QFileDialog, QHBoxLayout, QLabel, QListWidget, QListWidgetItem,
-                             QPushButton, QStackedWidget, QTextBrowser, QVBoxLayout, QWidget)
+from PyQt5.QtCore import QObject, Qt, QThread, pyqtSignal, pyqtSlot
+from PyQt5.QtWidgets import (
+    QDialog,
+    QFileDialog,
+    QHBoxLayout,
+    QLabel,
+    QListWidget,
+    QListWidgetItem,
+    QPushButton,
+    QStackedWidget,
+    QTextBrowser,
+    QVBoxLayout,
+    QWidget,
+)
 
 
 def run_calibration(session_root: str | Path, settings, out_dir: str | Path) -> tuple[Any, Path, Path]:
@@ -183,7 +194,7 @@ class CalibrationWizard(QDialog):
         sensors = ", ".join(sorted(s.sensors)) or "none"
         self.session_label.setText(f"{root}<br>sensors: {sensors}<br>source: {s.manifest.get('source')}")
         try:
-            from oaworkstation.workflows.calibrate_session import (SessionCalibrationOptions, suggest_station_pairs)
+            from oaworkstation.workflows.calibrate_session import SessionCalibrationOptions, suggest_station_pairs
 
             options = SessionCalibrationOptions.from_settings(self.settings)
             self.pairs, source = suggest_station_pairs(root, options)

@@ -16,7 +16,7 @@ import time
 import traceback
 from typing import Any, Callable
 
-from PyQt5.QtCore import QObject, QThread, QTimer, Qt, QMetaObject, pyqtSignal, pyqtSlot
+from PyQt5.QtCore import QMetaObject, QObject, Qt, QThread, QTimer, pyqtSignal, pyqtSlot
 
 from oaworkstation.live.devices import DeviceAdapter, DeviceUnavailable
 from oaworkstation.live.models import LatestSlot, RateMeter

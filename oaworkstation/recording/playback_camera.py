@@ -12,9 +12,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from oaworkstation.sensors.zed.exif import MetadataError
 from oaworkstation.recording.stereo_session import SkippedFrame, StereoSessionReader
 from oaworkstation.sensors.zed.camera import StereoCamera
+from oaworkstation.sensors.zed.exif import MetadataError
 from oaworkstation.sensors.zed.types import CameraError, EndOfStream, StereoFrame
 from oaworkstation.specs import resolution_from_size
 from oaworkstation.timebase import Stamp

@@ -32,8 +32,16 @@ from typing import Callable, Iterator
 import numpy as np
 
 from oaworkstation.fileio import write_bytes_atomic, write_text_atomic
-from oaworkstation.sensors.zed.exif import (MetadataError, build_metadata, decode_jpeg, encode_jpeg, parse_metadata, read_metadata, stamp_of)
 from oaworkstation.recording.writer_pool import WriterPool
+from oaworkstation.sensors.zed.exif import (
+    MetadataError,
+    build_metadata,
+    decode_jpeg,
+    encode_jpeg,
+    parse_metadata,
+    read_metadata,
+    stamp_of,
+)
 from oaworkstation.sensors.zed.types import StereoFrame
 from oaworkstation.timebase import Stamp
 

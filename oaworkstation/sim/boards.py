@@ -21,7 +21,6 @@ from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.stereo_render import TexturedPlane
 
 
-
 @dataclass(frozen=True)
 class BoardTexture:
     """A printed board: texture, size, and corner coordinates (N, 3) in its plane frame."""

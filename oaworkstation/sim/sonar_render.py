@@ -61,10 +61,10 @@ import scipy.ndimage as ndi
 import scipy.sparse as sp
 
 from oaworkstation.fileio import write_bytes_atomic
-from oaworkstation.specs import M750D_HF, M750D_LF, M750D_MODES, SonarMode
 from oaworkstation.geometry.sonar import oculus_like_bearings
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.world import PoolWorld
+from oaworkstation.specs import M750D_HF, M750D_LF, M750D_MODES, SonarMode
 
 # --- acoustic model constants (relative units; the image is normalised) -------------
 PLATE_MU = 0.30           # plate backscatter strength (rough painted sheet: bright)

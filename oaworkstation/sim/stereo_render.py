@@ -50,12 +50,17 @@ import numpy as np
 
 from oaworkstation.geometry.camera import CameraIntrinsics, project
 from oaworkstation.geometry.transforms import Transform
-from oaworkstation.sim.plate_texture import (FLOOR_PX_PER_M, PLATE_PX_PER_M, PlanarTexture,
-                                             floor_texture_for, plate_texture_for)
+from oaworkstation.sim.plate_texture import (
+    FLOOR_PX_PER_M,
+    PLATE_PX_PER_M,
+    PlanarTexture,
+    floor_texture_for,
+    plate_texture_for,
+)
 from oaworkstation.sim.render_rays import undistorted_pixel_grid
-from oaworkstation.specs import ZED_RESOLUTIONS
 from oaworkstation.sim.rig import Rig
 from oaworkstation.sim.world import PoolWorld
+from oaworkstation.specs import ZED_RESOLUTIONS
 
 MAX_RANGE_M = 8.0  # range look-up tables span 0..MAX_RANGE_M in 256 steps (3.1 cm)
 _ANISO = 0.35  # pyramid level = isotropic footprint + this x log2(1 / cos(incidence))

@@ -34,14 +34,28 @@ from typing import Any
 import numpy as np
 
 from oaworkstation.geometry.rotations import OPENCV_FROM_PHOTOGRAMMETRIC, rot_x
-from oaworkstation.specs import M750D_MODES
 from oaworkstation.geometry.sonar import sonar_to_polar
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.measures.marks import Mark, MarkSet, SyncPair
-from oaworkstation.vision.survey import SurveyError, TargetEstimate, TargetObservation, cluster_points, triangulate_target
-from oaworkstation.vision.sync import (StillnessThresholds, image_motion, pick_per_station, station_labels,
-                                       still_at, still_from_image_motion, still_from_imu, still_from_telemetry,
-                                       synchronise)
+from oaworkstation.specs import M750D_MODES
+from oaworkstation.vision.survey import (
+    SurveyError,
+    TargetEstimate,
+    TargetObservation,
+    cluster_points,
+    triangulate_target,
+)
+from oaworkstation.vision.sync import (
+    StillnessThresholds,
+    image_motion,
+    pick_per_station,
+    station_labels,
+    still_at,
+    still_from_image_motion,
+    still_from_imu,
+    still_from_telemetry,
+    synchronise,
+)
 
 log = logging.getLogger(__name__)
 
@@ -219,9 +233,9 @@ def read_streams(session_root: str | Path, *, stereo_calibration: str | Path | N
                  thresholds: StillnessThresholds = StillnessThresholds(),
                  use_image_motion: bool = True, pose_source: str = "auto") -> SessionStreams:
     """Open a session and read the listings, poses and stillness the pipeline needs."""
-    from oaworkstation.sensors.zed.exif import MetadataError
     from oaworkstation.geometry.stereo import CalibrationError
     from oaworkstation.sensors.zed.calibration import load_calibration
+    from oaworkstation.sensors.zed.exif import MetadataError
 
     session = _open(session_root)
     try:

@@ -14,10 +14,10 @@ import sys
 import time
 from dataclasses import replace
 
-from oaworkstation.specs import M750D_LF
 from oaworkstation.sensors.oculus import codec
 from oaworkstation.sensors.oculus.config import speed_of_sound_from_salinity
 from oaworkstation.sensors.oculus.log import OculusLogWriter
+from oaworkstation.specs import M750D_LF
 
 LOG_PATH = "sonar/sonar.oculus"
 SIM_DEVICE_ID = 7892

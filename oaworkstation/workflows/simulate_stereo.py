@@ -20,11 +20,20 @@ import numpy as np
 
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.recording.stereo_session import StereoSessionWriter
-from oaworkstation.sensors.zed.calibration import (calibration_from_rig, factory_calibrations_from_rig,
-                                                   write_factory_conf)
+from oaworkstation.sensors.zed.calibration import (
+    calibration_from_rig,
+    factory_calibrations_from_rig,
+    write_factory_conf,
+)
 from oaworkstation.sensors.zed.exif import build_metadata
-from oaworkstation.sensors.zed.simulated import (imu_rows, make_renderer, render_pair, worker_init, worker_render,
-                                                 frame_fields)
+from oaworkstation.sensors.zed.simulated import (
+    frame_fields,
+    imu_rows,
+    make_renderer,
+    render_pair,
+    worker_init,
+    worker_render,
+)
 from oaworkstation.sensors.zed.types import StereoFrame
 from oaworkstation.sim.imu import ImuModel
 from oaworkstation.specs import resolution_size

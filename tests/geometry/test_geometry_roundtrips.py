@@ -6,9 +6,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from oaworkstation.geometry.camera import CameraIntrinsics, pixel_rays, project
-from oaworkstation.geometry.rotations import (OPENCV_FROM_PHOTOGRAMMETRIC, is_rotation, matrix_to_opk,
-                                              opk_to_matrix, rot_x, rot_y, rot_z)
-from oaworkstation.geometry.sonar import (elevation_arc, fan_xy, oculus_like_bearings, polar_to_sonar, sonar_to_polar)
+from oaworkstation.geometry.rotations import (
+    OPENCV_FROM_PHOTOGRAMMETRIC,
+    is_rotation,
+    matrix_to_opk,
+    opk_to_matrix,
+    rot_x,
+    rot_y,
+    rot_z,
+)
+from oaworkstation.geometry.sonar import elevation_arc, fan_xy, oculus_like_bearings, polar_to_sonar, sonar_to_polar
 from oaworkstation.geometry.transforms import Transform, invert_matrix, transform_points
 from oaworkstation.geometry.triangulation import triangulate_rays, triangulate_stereo
 

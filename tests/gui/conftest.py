@@ -40,8 +40,8 @@ def make_window(tmp_dir, *, render3d: bool = False, devices: tuple = ("sonar", "
                 settings_overrides: tuple = ()):
     from PyQt5.QtCore import QSettings
 
-    from oaworkstation.live.devices import build_devices
     from oaworkstation.gui.main_window import MainWindow
+    from oaworkstation.live.devices import build_devices
 
     started_at = time.monotonic()
     settings = make_settings(tmp_dir, *settings_overrides)

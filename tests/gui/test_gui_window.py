@@ -3,9 +3,8 @@ thread, the calibration wizard on a simulated session, the `oaw` entry point's e
 
 from __future__ import annotations
 
-import json
-
 import argparse
+import json
 import subprocess
 import sys
 import threading
@@ -76,8 +75,8 @@ def test_parameter_table_without_devices_applies_local_settings(qtbot, tmp_path)
 
 def test_3d_viewer_renders_in_its_thread_and_orbits(qtbot, tmp_path):
     """One open3d renderer per process: this is the only test that creates one."""
-    from oaworkstation.sim.scenario import PoolScenario
     from oaworkstation.geometry.outlines import fan_footprint_sonar
+    from oaworkstation.sim.scenario import PoolScenario
 
     win = _window(tmp_path, render3d=True)
     qtbot.addWidget(win)
@@ -201,9 +200,9 @@ def test_screenshot_is_written_atomically(qtbot, tmp_path):
 def test_opto_acoustic_calibration_draws_sonar_marks_as_elevation_arcs(qtbot, tmp_path):
     import json
 
+    from oaworkstation.measures.marks import Mark
     from oaworkstation.sensors.zed.calibration import calibration_from_rig
     from oaworkstation.sim.rig import Rig
-    from oaworkstation.measures.marks import Mark
 
     rig = Rig()
     t = rig.sonar_to_camera
@@ -233,9 +232,8 @@ def test_real_hardware_config_without_hardware_shows_why(qtbot, tmp_path):
     """`oaw --config FILE` with sim off: every device says why it is not there; nothing crashes."""
     import socket
 
-    from oaworkstation.live.devices import build_devices
-    from oaworkstation.live.devices import free_port
     from oaworkstation.gui.main_window import MainWindow
+    from oaworkstation.live.devices import build_devices, free_port
     from oaworkstation.settings import Settings
 
     cfg = tmp_path / "hardware.toml"
@@ -307,8 +305,8 @@ def test_oaw_screenshot_quit_after_exits_cleanly(tmp_path):
 def test_3d_view_says_why_when_rendering_is_unavailable(qtbot, tmp_path):
     from PyQt5.QtCore import QThread
 
-    from oaworkstation.live.models import SceneModel
     from oaworkstation.gui.viewer3d import RenderWorker, Viewer3DWidget
+    from oaworkstation.live.models import SceneModel
 
     worker = RenderWorker(python=str(tmp_path / "no-python-here"))
     view = Viewer3DWidget(SceneModel(), worker)

@@ -8,14 +8,14 @@ import threading
 import numpy as np
 import pytest
 
-from oaworkstation.geometry.sonar import oculus_like_bearings, polar_to_sonar
-from oaworkstation.live.marks import LiveMarks
-from oaworkstation.geometry.sonar_in_camera import elevation_arc_pixels
-from oaworkstation.live.models import LatestSlot, OrbitCamera, ParameterModel, SceneModel
 from oaworkstation.geometry.outlines import frustum_lines
+from oaworkstation.geometry.sonar import oculus_like_bearings, polar_to_sonar
+from oaworkstation.geometry.sonar_in_camera import elevation_arc_pixels
+from oaworkstation.live.marks import LiveMarks
+from oaworkstation.live.models import LatestSlot, OrbitCamera, ParameterModel, SceneModel
+from oaworkstation.settings import Settings, SettingsError
 from oaworkstation.sonar.colormaps import sonar_lut
 from oaworkstation.sonar.fan import FanMapper
-from oaworkstation.settings import Settings, SettingsError
 
 
 def test_latest_slot_wakes_once_and_counts_skips():

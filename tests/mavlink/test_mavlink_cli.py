@@ -15,12 +15,12 @@ import pytest
 from oaworkstation.cli import main as oaw_main
 from oaworkstation.recording.session import Session, SessionWriter
 from oaworkstation.sensors.mavlink.link import VehicleLink
-from oaworkstation.workflows.simulate_telemetry import record_simulated
 from oaworkstation.sensors.mavlink.state import LISTEN_KEYS
 from oaworkstation.sensors.mavlink.tlog import TlogReader
 from oaworkstation.sim.clock import SensorClock
-from oaworkstation.timebase import SessionEpoch
 from oaworkstation.sim.scenario import PoolScenario
+from oaworkstation.timebase import SessionEpoch
+from oaworkstation.workflows.simulate_telemetry import record_simulated
 
 OAW = [sys.executable, "-m", "oaworkstation"]
 VENV_BIN = Path(sys.executable).parent

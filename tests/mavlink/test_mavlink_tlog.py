@@ -14,8 +14,15 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from oaworkstation.sensors.mavlink.state import LISTEN_KEYS, StateDecoder
-from oaworkstation.sensors.mavlink.tlog import (TlogError, TlogReader, TlogTruncatedWarning, TlogWriter,
-                                                iter_messages, read_params, replay_states)
+from oaworkstation.sensors.mavlink.tlog import (
+    TlogError,
+    TlogReader,
+    TlogTruncatedWarning,
+    TlogWriter,
+    iter_messages,
+    read_params,
+    replay_states,
+)
 
 VENV_BIN = Path(sys.executable).parent
 

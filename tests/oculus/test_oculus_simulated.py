@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from oaworkstation.recording.session import Session, SessionWriter
-from oaworkstation.workflows.simulate_sonar import record_simulated
 from oaworkstation.sim.clock import SensorClock
-from oaworkstation.timebase import SessionEpoch
 from oaworkstation.sim.scenario import PoolScenario
+from oaworkstation.timebase import SessionEpoch
+from oaworkstation.workflows.simulate_sonar import record_simulated
 
 
 def test_record_simulated_session(tmp_path):

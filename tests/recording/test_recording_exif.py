@@ -5,12 +5,24 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from hypothesis import given, settings
-from hypothesis import strategies as st
 import piexif
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from oaworkstation.sensors.zed.exif import (METADATA_SCHEMA_VERSION, MetadataError, build_metadata, decode_jpeg, encode_jpeg, exif_bytes, insert_exif, parse_metadata, read_exif_tags, read_jpeg, read_metadata)
+from oaworkstation.sensors.zed.exif import (
+    METADATA_SCHEMA_VERSION,
+    MetadataError,
+    build_metadata,
+    decode_jpeg,
+    encode_jpeg,
+    exif_bytes,
+    insert_exif,
+    parse_metadata,
+    read_exif_tags,
+    read_jpeg,
+    read_metadata,
+)
 from oaworkstation.timebase import Stamp
 
 WALL_NS = 1_765_619_873_123_456_789  # 2025-12-13 09:57:53.123456789 UTC

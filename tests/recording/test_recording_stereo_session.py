@@ -12,9 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from oaworkstation.recording.stereo_session import StereoSessionReader, StereoSessionWriter, read_index, rebuild_index
 from oaworkstation.sensors.zed.exif import MetadataError, build_metadata, encode_jpeg
-from oaworkstation.recording.stereo_session import (StereoSessionReader, StereoSessionWriter, read_index,
-                                                    rebuild_index)
 from oaworkstation.sensors.zed.types import StereoFrame
 from oaworkstation.timebase import SessionEpoch
 

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from oaworkstation.geometry.transforms import Transform
-from oaworkstation.sim.coded_targets import (N_SECTORS, N_TARGET_IDS, decode_target_code, draw_targets,
-                                             encode_target_id)
+from oaworkstation.sim.coded_targets import N_SECTORS, N_TARGET_IDS, decode_target_code, draw_targets, encode_target_id
 from oaworkstation.sim.rig import Rig
 from oaworkstation.sim.stereo_render import StereoRenderer
 from oaworkstation.sim.world import make_pool_world

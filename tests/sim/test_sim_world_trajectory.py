@@ -9,13 +9,17 @@ from oaworkstation.geometry.camera import project
 from oaworkstation.geometry.rotations import matrix_to_opk
 from oaworkstation.geometry.sonar import sonar_to_polar
 from oaworkstation.sim.clock import SensorClock
-from oaworkstation.timebase import SessionEpoch
 from oaworkstation.sim.imu import ImuModel
 from oaworkstation.sim.rig import Rig, paper_sonar_to_camera_opencv
 from oaworkstation.sim.scenario import PoolScenario
-from oaworkstation.sim.trajectory import (body_rotation_world, cylinders_visible, euler_from_body_rotation,
-                                          read_camera_csv)
+from oaworkstation.sim.trajectory import (
+    body_rotation_world,
+    cylinders_visible,
+    euler_from_body_rotation,
+    read_camera_csv,
+)
 from oaworkstation.sim.world import make_pool_world
+from oaworkstation.timebase import SessionEpoch
 
 
 def test_world_is_the_papers_pool():

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 
-from oaworkstation.specs import M750D_HF, M750D_LF
 from oaworkstation.geometry.sonar import oculus_like_bearings, sonar_to_polar
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.scenario import PoolScenario
-from oaworkstation.sim.sonar_render import (SonarImage, SonarRenderConfig, SonarRenderer, save_png)
+from oaworkstation.sim.sonar_render import SonarImage, SonarRenderConfig, SonarRenderer, save_png
 from oaworkstation.sim.world import make_pool_world
+from oaworkstation.specs import M750D_HF, M750D_LF
 
 CLEAN = dict(speckle=False, noise=False)
 

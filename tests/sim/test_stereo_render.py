@@ -11,9 +11,9 @@ import pytest
 from oaworkstation.geometry.camera import image_rays, project
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.render_rays import undistorted_pixel_grid
-from oaworkstation.specs import ZED_RESOLUTIONS
 from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.sim.stereo_render import MotionBlur, StereoRenderer, TexturedPlane
+from oaworkstation.specs import ZED_RESOLUTIONS
 
 
 @pytest.fixture(scope="module")

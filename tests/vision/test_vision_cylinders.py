@@ -5,12 +5,16 @@ import pytest
 
 from oaworkstation.geometry.camera import project
 from oaworkstation.geometry.sonar import sonar_to_polar
+from oaworkstation.geometry.sonar_in_camera import elevation_arc_pixels
 from oaworkstation.sensors.zed.calibration import calibration_from_rig
 from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.sim.stereo_render import StereoRenderer
-from oaworkstation.vision.cylinders import (detect_cylinder_tops, match_stereo, projected_disk_center,
-                                            stereo_mark_refinement)
-from oaworkstation.geometry.sonar_in_camera import elevation_arc_pixels
+from oaworkstation.vision.cylinders import (
+    detect_cylinder_tops,
+    match_stereo,
+    projected_disk_center,
+    stereo_mark_refinement,
+)
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from oaworkstation.measures.marks import Mark, MarkSet, MarksError, SyncPair
+from oaworkstation.measures.marks import Mark, MarksError, MarkSet, SyncPair
 
 
 def _marks():

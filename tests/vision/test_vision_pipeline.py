@@ -9,9 +9,15 @@ import pytest
 from oaworkstation.cli import main
 from oaworkstation.geometry.sonar import sonar_to_polar
 from oaworkstation.geometry.transforms import Transform
-from oaworkstation.recording.session import Session
 from oaworkstation.measures.marks import MarkSet
-from oaworkstation.workflows.calibrate_session import (PipelineError, associate_echoes, build_observations, read_streams, session_pairs)
+from oaworkstation.recording.session import Session
+from oaworkstation.workflows.calibrate_session import (
+    PipelineError,
+    associate_echoes,
+    build_observations,
+    read_streams,
+    session_pairs,
+)
 
 
 @pytest.fixture(scope="module")
@@ -128,9 +134,9 @@ def test_sdk_pose_without_ground_truth(session_dir, tmp_path):
 
 
 def test_session_without_poses_stops_with_a_clear_message(session_dir, tmp_path):
-    from oaworkstation.sensors.zed.exif import build_metadata
     from oaworkstation.recording.session import SessionWriter
     from oaworkstation.recording.stereo_session import StereoSessionWriter
+    from oaworkstation.sensors.zed.exif import build_metadata
     from oaworkstation.sensors.zed.types import StereoFrame
     from oaworkstation.timebase import SessionEpoch
 

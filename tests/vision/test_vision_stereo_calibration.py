@@ -11,8 +11,13 @@ from oaworkstation.geometry.camera import CameraIntrinsics, project
 from oaworkstation.geometry.rotations import opk_to_matrix
 from oaworkstation.geometry.stereo import StereoCalibration
 from oaworkstation.sim.rig import Rig
-from oaworkstation.vision.stereo_calibration import (BoardSpec, CalibrationInputError, View,
-                                                     calibrate_stereo, select_views)
+from oaworkstation.vision.stereo_calibration import (
+    BoardSpec,
+    CalibrationInputError,
+    View,
+    calibrate_stereo,
+    select_views,
+)
 
 
 def _board_poses(rng, n, obj, inside):

@@ -7,8 +7,13 @@ from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.rig import Rig
 from oaworkstation.sim.trajectory import body_rotation_world
 from oaworkstation.vision.cylinders import projected_disk_center
-from oaworkstation.vision.survey import (SurveyError, TargetObservation, camera_frame_coordinates, cluster_points,
-                                         triangulate_target)
+from oaworkstation.vision.survey import (
+    SurveyError,
+    TargetObservation,
+    camera_frame_coordinates,
+    cluster_points,
+    triangulate_target,
+)
 
 
 def _views(n, seed):

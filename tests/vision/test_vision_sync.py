@@ -3,8 +3,16 @@
 import numpy as np
 import pytest
 
-from oaworkstation.vision.sync import (image_motion, nearest_pairs, pick_per_station, station_labels,
-                                       still_at, still_from_image_motion, still_from_telemetry, synchronise)
+from oaworkstation.vision.sync import (
+    image_motion,
+    nearest_pairs,
+    pick_per_station,
+    station_labels,
+    still_at,
+    still_from_image_motion,
+    still_from_telemetry,
+    synchronise,
+)
 
 
 def test_nearest_within_tolerance_one_ping_per_frame():

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from oaworkstation.sensors.zed.exif import build_metadata
-from oaworkstation.recording.stereo_session import StereoSessionReader, StereoSessionWriter
 from oaworkstation.live.cameras import open_camera
+from oaworkstation.recording.stereo_session import StereoSessionReader, StereoSessionWriter
 from oaworkstation.sensors.zed.camera import StereoCamera
 from oaworkstation.sensors.zed.capture import CaptureThread
+from oaworkstation.sensors.zed.exif import build_metadata
 from oaworkstation.sensors.zed.sdk import sdk_available
 from oaworkstation.sensors.zed.types import CameraError, EndOfStream, StereoFrame
 from oaworkstation.sensors.zed.uvc import split_side_by_side
@@ -225,9 +225,9 @@ def test_zed_sdk_backend_without_pyzed_says_so():
 
 
 def test_settings_build_camera_and_writer(tmp_path):
-    from oaworkstation.settings import Settings
     from oaworkstation.live.cameras import open_camera_from_settings
     from oaworkstation.recording.playback_camera import PlaybackStereoCamera
+    from oaworkstation.settings import Settings
 
     _session(tmp_path / "s", n=3)
     settings = Settings()

@@ -11,7 +11,14 @@ import pytest
 
 from oaworkstation.geometry.camera import project
 from oaworkstation.geometry.stereo import CalibrationError, StereoCalibration
-from oaworkstation.sensors.zed.calibration import (calibration_from_rig, factory_calibrations_from_rig, format_factory_conf, load_calibration, parse_factory_conf, write_factory_conf)
+from oaworkstation.sensors.zed.calibration import (
+    calibration_from_rig,
+    factory_calibrations_from_rig,
+    format_factory_conf,
+    load_calibration,
+    parse_factory_conf,
+    write_factory_conf,
+)
 from oaworkstation.sim.rig import FACTORY_INTRINSICS, Rig
 from oaworkstation.sim.scenario import PoolScenario
 

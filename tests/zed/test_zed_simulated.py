@@ -8,16 +8,16 @@ import time
 import numpy as np
 import pytest
 
+from oaworkstation.live.cameras import open_camera
 from oaworkstation.recording.session import Session, SessionWriter
 from oaworkstation.recording.stereo_session import StereoSessionReader
 from oaworkstation.sensors.zed.calibration import load_calibration
-from oaworkstation.live.cameras import open_camera
 from oaworkstation.sensors.zed.simulated import SimulatedStereoCamera
-from oaworkstation.workflows.simulate_stereo import record_simulated
 from oaworkstation.sim.clock import SensorClock
-from oaworkstation.timebase import SessionEpoch
 from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.sim.trajectory import GRAVITY_WORLD
+from oaworkstation.timebase import SessionEpoch
+from oaworkstation.workflows.simulate_stereo import record_simulated
 
 EPOCH = SessionEpoch(10_000_000_000, 1_765_600_000_000_000_000)
 

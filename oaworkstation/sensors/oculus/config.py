@@ -5,10 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from oaworkstation.specs import M750D_MODES, SonarMode
 from oaworkstation.sensors.oculus import codec
 from oaworkstation.sensors.oculus.params import SECTION
 from oaworkstation.settings.schema import SettingsError
+from oaworkstation.specs import M750D_MODES, SonarMode
 
 # settings of the [sonar] section that go into the fire message
 DEVICE_KEYS = tuple(p.name for p in SECTION.params if p.device) + ("fire_version",)

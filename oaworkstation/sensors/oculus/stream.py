@@ -14,9 +14,21 @@ from dataclasses import asdict, dataclass
 from typing import Iterable, Iterator
 
 from oaworkstation.sensors.oculus import codec
-from oaworkstation.sensors.oculus.codec import (FIRE_V1_SIZE, FIRE_V2_SIZE, HEADER, HEADER_SIZE, MAGIC,
-                                                MSG_DUMMY, MSG_SIMPLE_FIRE, MSG_SIMPLE_PING_RESULT,
-                                                PING_V1, PING_V1_SIZE, PING_V2, PING_V2_SIZE, Header)
+from oaworkstation.sensors.oculus.codec import (
+    FIRE_V1_SIZE,
+    FIRE_V2_SIZE,
+    HEADER,
+    HEADER_SIZE,
+    MAGIC,
+    MSG_DUMMY,
+    MSG_SIMPLE_FIRE,
+    MSG_SIMPLE_PING_RESULT,
+    PING_V1,
+    PING_V1_SIZE,
+    PING_V2,
+    PING_V2_SIZE,
+    Header,
+)
 
 # Largest payload we accept for messages we do not decode (logs, user config, the full ping).
 MAX_OTHER_PAYLOAD = 4 * 1024 * 1024

@@ -13,6 +13,7 @@ import numpy as np
 
 from oaworkstation.timebase import Stamp
 
+
 class CameraError(RuntimeError):
     """A camera that cannot be opened, configured or read; the message says which and why."""
 
