@@ -11,8 +11,8 @@ from typing import Any
 
 from oaworkstation.recording.playback_camera import PlaybackStereoCamera
 from oaworkstation.sensors.zed.backends import BACKENDS as DEVICE_BACKENDS
-from oaworkstation.sensors.zed.camera import StereoCamera
 from oaworkstation.sensors.zed.backends import open_camera as open_device_camera
+from oaworkstation.sensors.zed.camera import StereoCamera
 from oaworkstation.sensors.zed.types import CameraError
 
 BACKENDS: tuple[str, ...] = (*DEVICE_BACKENDS, "playback")

@@ -7,8 +7,7 @@ from oaworkstation.geometry.sonar import sonar_to_polar
 from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.sim.sonar_render import SonarRenderConfig, SonarRenderer
 from oaworkstation.sonar.detect import detect_cylinder_echoes
-from oaworkstation.sonar.refine import (azimuth_to_beam, beam_to_azimuth_deg, refine_echo,
-                                        sonar_mark_from_fan_pixel)
+from oaworkstation.sonar.refine import azimuth_to_beam, beam_to_azimuth_deg, refine_echo, sonar_mark_from_fan_pixel
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +57,8 @@ def test_refinement_moves_a_rough_click_onto_the_echo(pings):
 
 
 def test_fan_pixel_click_becomes_a_refined_sonar_mark(pings):
-    from oaworkstation.sonar.fan import FanMapper
     from oaworkstation.measures.marks import MarksError
+    from oaworkstation.sonar.fan import FanMapper
 
     img, rng, az = pings[1]
     mapper = FanMapper(img.bearings_deg, img.n_ranges, img.range_resolution_m, size=(800, 500))
