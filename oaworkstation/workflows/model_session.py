@@ -260,7 +260,9 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
             last_fuse.pop().result()  # at most one frame waiting: bounded memory, errors surface here
         last_fuse.append(integrator.submit(integrate, color, depth, pose))
 
-    def load_rectified(frame_index: int) -> tuple[np.ndarray, np.ndarray]:
+    def load_rectified(frame_index: int, slot: int) -> tuple[np.ndarray, np.ndarray, list | None]:
+        """The rectified pair and, where tops are to be filled, the left image's cylinder-top
+        candidates (they need no depth: found here, beside the previous keyframe's matching)."""
         try:
             frame = reader.load(positions[frame_index])
         except MetadataError as exc:
@@ -268,15 +270,17 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
         if frame.left.shape[1::-1] != (w, h):
             raise UsageError(f"{reader.entry(positions[frame_index]).left}: image {frame.left.shape[1]} x "
                              f"{frame.left.shape[0]} does not match the calibration's {w} x {h}")
-        return maps.rectify(frame.left, frame.right)
+        left, right = maps.rectify(frame.left, frame.right)
+        fill_here = opt.top_fill_every > 0 and (slot % opt.top_fill_every == 0 or slot in detect_at)
+        return left, right, (detect_cylinder_tops(left) if fill_here else None)
 
     with Progress(len(keyframes), "keyframes", command="model", quiet=opt.quiet, unit="kf") as progress, \
             loader, integrator:
-        next_frame = loader.submit(load_rectified, keyframes[0])
+        next_frame = loader.submit(load_rectified, keyframes[0], 0)
         for slot, frame_index in enumerate(keyframes):
-            left, right = next_frame.result()
+            left, right, candidates = next_frame.result()
             if slot + 1 < len(keyframes):
-                next_frame = loader.submit(load_rectified, keyframes[slot + 1])
+                next_frame = loader.submit(load_rectified, keyframes[slot + 1], slot + 1)
             t0 = time.perf_counter()
             dm = stereo.compute(left, right)
             depth_ms.append((time.perf_counter() - t0) * 1e3)
@@ -284,9 +288,9 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
             rect_to_world = poses.by_frame[frame_index] @ rect_to_left
             kf_poses.append(rect_to_world)
             tops: list = []
-            if opt.top_fill_every > 0 and (slot % opt.top_fill_every == 0 or slot in detect_at):
+            if candidates is not None:
                 t0 = time.perf_counter()
-                tops = fill_cylinder_tops(dm, left, right, fx, baseline)
+                tops = fill_cylinder_tops(dm, left, right, fx, baseline, candidates=candidates)
                 fill_ms.append((time.perf_counter() - t0) * 1e3)
             if voxel is None:
                 pending.append((left, dm.depth_m, rect_to_world))
@@ -379,7 +383,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
 
 
 def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_m: float,
-                       sigma_disparity_px: float = 0.15) -> list:
+                       sigma_disparity_px: float = 0.15, candidates: list | None = None) -> list:
     """Cylinder tops in the rectified left image, each filled in ``dm`` as a plane parallel to the
     plate around it (model/depth.py fill_parallel_plane); returns the tops filled.
 
@@ -388,7 +392,8 @@ def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_
     surrounding plane's disparity puts it (the 2 cm step is under a pixel at the
     pool's range). Correlating the face with its rim is biased toward the plate
     here: the face is uniform, so the textured plate inside the window decides the match.
-    Tops whose size at that range is not a cylinder's are left alone.
+    Tops whose size at that range is not a cylinder's are left alone. ``candidates``:
+    the left image's detect_cylinder_tops, when already found (by the frame loader).
     """
     import cv2
 
@@ -396,7 +401,7 @@ def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_
 
     filled = []
     h, w = dm.depth_m.shape
-    for ell in detect_cylinder_tops(left):
+    for ell in (detect_cylinder_tops(left) if candidates is None else candidates):
         (u, v), axes, ang = ell.center, (ell.major_px, ell.minor_px), ell.angle_deg
         # everything in a window around the top (whole-image masks cost more than the detection)
         half = int(np.ceil(1.3 * ell.major_px)) + 2
