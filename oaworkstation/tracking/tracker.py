@@ -411,18 +411,20 @@ class MultiTargetTracker:
             return tracks
         xy = np.stack([t.x[:2] for t in tracks])
         pc = np.stack([t.p[:2, :2] for t in tracks])
-        drop = set()
-        lim = self.config.merge_sigma ** 2
-        for i in range(len(tracks)):
-            for j in range(i + 1, len(tracks)):
-                if i in drop or j in drop:
-                    continue
-                d = xy[i] - xy[j]
-                s = pc[i] + pc[j]
-                if d @ d < self.config.merge_distance_m ** 2 or d @ np.linalg.solve(s, d) < lim:
-                    a, b = tracks[i], tracks[j]
-                    older_first = (a.confirmed, -a.id) >= (b.confirmed, -b.id)
-                    drop.add(j if older_first else i)
+        # every pair at once: squared distance and Mahalanobis distance (closed-form 2 x 2 inverse)
+        d = xy[:, None] - xy[None]                                   # (T, T, 2)
+        s = pc[:, None] + pc[None]                                   # (T, T, 2, 2)
+        det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
+        m2 = (s[..., 1, 1] * d[..., 0] ** 2 - 2 * s[..., 0, 1] * d[..., 0] * d[..., 1]
+              + s[..., 0, 0] * d[..., 1] ** 2) / np.maximum(det, 1e-18)
+        close = (np.einsum("ijk,ijk->ij", d, d) < self.config.merge_distance_m ** 2) | (m2 < self.config.merge_sigma ** 2)
+        drop: set[int] = set()
+        for i, j in zip(*np.nonzero(np.triu(close, 1))):  # few pairs: in index order, as before
+            if i in drop or j in drop:
+                continue
+            a, b = tracks[i], tracks[j]
+            older_first = (a.confirmed, -a.id) >= (b.confirmed, -b.id)
+            drop.add(int(j) if older_first else int(i))
         for k in drop:
             self.deleted.append(tracks[k])
         return [t for k, t in enumerate(tracks) if k not in drop]
