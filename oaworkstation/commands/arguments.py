@@ -28,7 +28,7 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Callable, NoReturn
+from typing import NoReturn
 
 from oaworkstation.errors import UsageError
 from oaworkstation.workflows.staging import Interrupted, interrupts_raise, staged_output, writable_anchor
@@ -87,8 +87,37 @@ def _number(text: str, kind: type) -> float | int:
     return value
 
 
+class NumberType:
+    """An argparse type for a finite number within a range, that can name its range.
+
+    A class rather than a closure so that ``describe`` and ``bounds`` are typed
+    attributes (help texts and the hostile-input tests read them).
+    """
+
+    # argparse names the type in "invalid <name> value" messages
+    __name__ = "number"
+
+    def __init__(self, low: float | None, high: float | None, kind: type,
+                 low_open: bool, high_open: bool, describe: str) -> None:
+        self.describe = describe
+        # the range itself, for tests and tools that generate values outside it
+        self.bounds: tuple[float | None, float | None, bool, bool, type] = (low, high, low_open, high_open, kind)
+
+    def __call__(self, text: str) -> float | int:
+        low, high, low_open, high_open, kind = self.bounds
+        value = _number(text, kind)
+        if low is not None and (value < low or (low_open and value == low)):
+            raise argparse.ArgumentTypeError(f"{text} is out of range: must be {self.describe}")
+        if high is not None and (value > high or (high_open and value == high)):
+            raise argparse.ArgumentTypeError(f"{text} is out of range: must be {self.describe}")
+        return value
+
+    def __repr__(self) -> str:
+        return f"NumberType({self.describe!r})"
+
+
 def number_in(low: float | None = None, high: float | None = None, *, kind: type = float,
-              low_open: bool = False, high_open: bool = False, unit: str = "") -> Callable[[str], float | int]:
+              low_open: bool = False, high_open: bool = False, unit: str = "") -> NumberType:
     """An argparse type for a finite ``kind`` within [low, high] (open ends with low_open/high_open).
 
     The returned callable has ``.describe`` (e.g. "a finite number in (0, 1]") for help texts
@@ -108,20 +137,7 @@ def number_in(low: float | None = None, high: float | None = None, *, kind: type
         describe = f"{noun} {'<' if high_open else '<='} {fmt(high)}{u}"
     else:
         describe = noun
-
-    def convert(text: str) -> float | int:
-        value = _number(text, kind)
-        if low is not None and (value < low or (low_open and value == low)):
-            raise argparse.ArgumentTypeError(f"{text} is out of range: must be {describe}")
-        if high is not None and (value > high or (high_open and value == high)):
-            raise argparse.ArgumentTypeError(f"{text} is out of range: must be {describe}")
-        return value
-
-    convert.describe = describe  # type: ignore[attr-defined]
-    # the range itself, for tests and tools that generate values outside it
-    convert.bounds = (low, high, low_open, high_open, kind)  # type: ignore[attr-defined]
-    convert.__name__ = "number"  # argparse names the type in "invalid <name> value" messages
-    return convert
+    return NumberType(low, high, kind, low_open, high_open, describe)
 
 
 finite_float = number_in()

@@ -125,7 +125,7 @@ class StereoSLAM:
         self._velocity = np.eye(4)  # camera(k) from camera(k-1)
         self._kf_tracked = 0
         self._initialised = False
-        self._orb = cv2.ORB_create(nfeatures=1000, edgeThreshold=19, patchSize=31, fastThreshold=10)
+        self._orb = cv2.ORB.create(nfeatures=1000, edgeThreshold=19, patchSize=31, fastThreshold=10)
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self._last_loop_kf = -10**9
         self.loop_events: list[dict] = []
@@ -223,6 +223,8 @@ class StereoSLAM:
         return values[:, ::-1].astype(np.uint8) if image.ndim == 3 else values.astype(np.uint8)  # BGR -> RGB
 
     def _track(self, gray_l, gray_r, time_s, index, colour) -> FrameResult:
+        # _initialise set the pose and process() the previous image before any frame is tracked
+        assert self._world_to_camera is not None and self._prev_gray is not None
         if self.state == LOST:
             # the last tracks are stale: only the keyframe map can place this frame (no silent jump)
             found = self._relocalise(gray_l)
@@ -236,7 +238,7 @@ class StereoSLAM:
             predicted = self._velocity @ self._world_to_camera
             pred_px = None
             if self._ids.size:
-                world = np.array([self.points[i] for i in self._ids])
+                world = np.array([self.points[int(i)] for i in self._ids])
                 pred_px, z = self._project(world, predicted)
                 pred_px = np.where((z > 0)[:, None], pred_px, self._px).astype(np.float32)
             px, ok = track_klt(self._prev_gray, gray_l, self._px, self.p.features, pred_px)
@@ -334,7 +336,7 @@ class StereoSLAM:
         # one descriptor per map point (its newest sighting): several near-copies of one point would
         # defeat the ratio test, whose second neighbour must be another point
         candidates = sorted(candidates, key=lambda kf: -kf.id)
-        map_desc = np.vstack([kf.descriptors for kf in candidates])
+        map_desc = np.vstack([kf.descriptors for kf in candidates if kf.descriptors is not None])
         map_ids = np.concatenate([kf.descriptor_point_ids for kf in candidates])
         _, first = np.unique(map_ids, return_index=True)
         map_desc, map_ids = map_desc[first], map_ids[first]
@@ -462,9 +464,10 @@ class StereoSLAM:
 
     def _add_keyframe(self, gray_l, gray_r, time_s, index, colour) -> None:
         pose = self._world_to_camera
+        assert pose is not None  # keyframes are added only after the map is initialised
         camera_to_world = _invert(pose)
         # stereo matches for the tracked map points: guess from their predicted depth
-        world = np.array([self.points[i] for i in self._ids]) if self._ids.size else np.empty((0, 3))
+        world = np.array([self.points[int(i)] for i in self._ids]) if self._ids.size else np.empty((0, 3))
         if len(world):
             _, z = self._project(world, pose)
             guess = self.intr.fx * self.intr.baseline_m / np.maximum(z, 1e-3)

@@ -25,7 +25,7 @@ import json
 from datetime import datetime, timezone
 from fractions import Fraction
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import piexif
@@ -161,7 +161,7 @@ def _check_tiff_bounds(tiff: bytes, source: str) -> None:
     """
     if len(tiff) < 8 or tiff[:2] not in (b"II", b"MM"):
         raise MetadataError(f"{source}: EXIF block has no TIFF header")
-    order = "little" if tiff[:2] == b"II" else "big"
+    order: Literal["little", "big"] = "little" if tiff[:2] == b"II" else "big"
 
     def u(at: int, size: int) -> int:
         if at < 0 or at + size > len(tiff):
