@@ -247,6 +247,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
     last_fuse: list[Future] = []
 
     def integrate(color, depth, pose) -> None:
+        assert model is not None
         t0 = time.perf_counter()
         model.integrate(color, depth, pose)
         fuse_ms.append((time.perf_counter() - t0) * 1e3)
@@ -254,6 +255,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
     def fuse(color, depth, pose) -> None:
         nonlocal model
         if model is None:
+            assert voxel is not None
             model = TsdfModel(w, h, fx, float(P1[1, 1]), float(P1[0, 2]), float(P1[1, 2]),
                               FusionParams(voxel_m=float(voxel), max_depth_m=max_depth))
         if last_fuse:
@@ -334,17 +336,19 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
     if coded_obs:
         ids = np.array([o[0] for o in coded_obs])
         px = np.array([o[1:3] for o in coded_obs])
-        z = np.array([o[3:5] for o in coded_obs])
+        depth_sigma = np.array([o[3:5] for o in coded_obs])
         slots = np.array([o[5] for o in coded_obs])
-        targets += place_targets(np.array([f"T{i}" for i in ids]), px, poses_arr[slots], K, 0.3, z[:, 0], z[:, 1],
+        targets += place_targets(np.array([f"T{i}" for i in ids]), px, poses_arr[slots], K, 0.3,
+                                 depth_sigma[:, 0], depth_sigma[:, 1],
                                  kind="coded", min_views=1)
     if cyl_obs:
         groups = cluster_points(np.array([o[5] for o in cyl_obs]), 0.04)
         px = np.array([o[:2] for o in cyl_obs])
         sig = np.array([o[2] for o in cyl_obs])
-        z = np.array([o[3:5] for o in cyl_obs])
+        depth_sigma = np.array([o[3:5] for o in cyl_obs])
         slots = np.array([o[6] for o in cyl_obs])
-        placed = place_targets(groups, px, poses_arr[slots], K, sig, z[:, 0], z[:, 1], kind="cylinder", min_views=3)
+        placed = place_targets(groups, px, poses_arr[slots], K, sig, depth_sigma[:, 0], depth_sigma[:, 1],
+                               kind="cylinder", min_views=3)
         placed.sort(key=lambda t: (round(float(t.xyz[0]), 2), float(t.xyz[1])))
         for n, t in enumerate(placed, 1):
             t.label = f"C{n}"

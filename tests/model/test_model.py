@@ -180,13 +180,12 @@ def test_unwritable_output_and_session_without_stereo(survey, tmp_path):
 @pytest.mark.slow
 def test_full_pool_survey_meets_the_issue(tmp_path):
     """The issue's done-when figures on the 2-minute pool-survey, ground-truth poses."""
+    import os
     import time
 
     from oaworkstation.model.metrics import seen_plate_cells, surface_errors
     from oaworkstation.recording.session import Session
     from oaworkstation.workflows.model_session import ModelOptions, build_model, targets_csv
-
-    import os
 
     session = tmp_path / "s"
     r = oaw("simulate", str(session), "--preset", "pool-survey", "--duration", "120", "--sensors", "stereo",
