@@ -178,6 +178,7 @@ def test_unwritable_output_and_session_without_stereo(survey, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # a 2-minute simulation and its model on a shared 2-core machine
 def test_full_pool_survey_meets_the_issue(tmp_path):
     """The issue's done-when figures on the 2-minute pool-survey, ground-truth poses."""
     import os
