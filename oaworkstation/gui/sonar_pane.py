@@ -19,7 +19,10 @@ import numpy as np
 import pyqtgraph as pg
 from PyQt5.QtCore import QPointF, Qt, pyqtSignal
 from PyQt5.QtWidgets import (QComboBox, QSizePolicy, QDoubleSpinBox, QHBoxLayout, QLabel, QListWidget, QListWidgetItem,
-                             QPushButton, QVBoxLayout, QWidget)
+                             QPushButton, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget)
+
+TRACK_TABLE_COLUMNS = ("id", "status", "range m", "bearing deg", "sigma m")
+TRACK_TABLE_PERIOD_S = 0.2  # the table is refreshed at most 5 times a second (text widgets are slow)
 
 from oaworkstation.live.marks import LiveMarks
 from oaworkstation.live.models import RateMeter
@@ -139,6 +142,15 @@ class SonarPane(QWidget):
         low.addWidget(self.candidates, 1)
         low.addWidget(confirm)
         lay.addLayout(low)
+        # confirmed tracks; a click selects the guidance target (none selected: the nearest)
+        self.track_table = QTableWidget(0, len(TRACK_TABLE_COLUMNS))
+        self.track_table.setHorizontalHeaderLabels(list(TRACK_TABLE_COLUMNS))
+        self.track_table.setMaximumHeight(110)
+        self.track_table.setEditTriggers(QTableWidget.NoEditTriggers)
+        self.track_table.setSelectionBehavior(QTableWidget.SelectRows)
+        self.track_table.cellClicked.connect(self._select_track_row)
+        self._table_shown_at = 0.0
+        lay.addWidget(self.track_table)
 
         self.glw.scene().sigMouseMoved.connect(self._on_mouse_moved)
         self.glw.scene().sigMouseClicked.connect(self._on_mouse_clicked)
@@ -225,7 +237,27 @@ class SonarPane(QWidget):
                 label.show()
             else:
                 label.hide()
+        self._fill_track_table(shown)
         self.assistUpdated.emit(a)
+
+    def _fill_track_table(self, shown: list) -> None:
+        import time
+
+        now = time.monotonic()
+        if now - self._table_shown_at < TRACK_TABLE_PERIOD_S:
+            return
+        self._table_shown_at = now
+        self.track_table.setRowCount(len(shown))
+        for row, t in enumerate(shown):
+            rng, az = polar_of(t.x_m, t.y_m)
+            for col, text in enumerate((str(t.track_id), t.status, f"{rng:.2f}", f"{az:+.1f}", f"{t.sigma_m:.2f}")):
+                self.track_table.setItem(row, col, QTableWidgetItem(text))
+
+    def _select_track_row(self, row: int, _col: int = 0) -> None:
+        """The clicked track becomes the guidance target."""
+        item = self.track_table.item(row, 0)
+        if item is not None and self.preparer.pilot_assist is not None:
+            self.preparer.pilot_assist.select(int(item.text()))
 
     def _set_candidates(self, cands: list, received: Any, index: int) -> None:
         from dataclasses import replace

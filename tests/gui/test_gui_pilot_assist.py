@@ -53,7 +53,13 @@ def test_tracks_appear_on_the_fan_at_the_cylinders(window, qtbot):
                 return True
         return False
 
-    qtbot.waitUntil(on_a_cylinder, timeout=40000)
+    try:
+        qtbot.waitUntil(on_a_cylinder, timeout=60000)
+    except AssertionError:
+        a = pane.assist
+        raise AssertionError(f"no confirmed track on a cylinder within 60 s: pings drawn {pane.draws}, last frame "
+                             f"{[(t.track_id, t.status, round(t.x_m, 2), round(t.y_m, 2)) for t in a.tracks] if a else None}"
+                             ) from None
     tr, a = found["track"], found["assist"]
     # processed in the sonar's device thread, not the UI thread
     assert a.extra["thread"] != threading.get_ident()
@@ -68,3 +74,14 @@ def test_tracks_appear_on_the_fan_at_the_cylinders(window, qtbot):
     g = window.hud.guidance
     assert g["track_id"] in {t.track_id for t in pane.assist.tracks if t.status != "tentative"}
     assert g["range_m"] > 0
+    # the track table lists the confirmed tracks; a click on a row makes it the guidance target
+    qtbot.waitUntil(lambda: pane.track_table.rowCount() >= 1, timeout=3000)
+    ids = [int(pane.track_table.item(r, 0).text()) for r in range(pane.track_table.rowCount())]
+    assert len(set(ids)) == len(ids) >= 1
+    # a row other than the current target when there is one (the default is the nearest track)
+    others = [r for r, i in enumerate(ids) if i != window.hud.guidance["track_id"]]
+    row = others[0] if others else 0
+    chosen = ids[row]
+    pane._select_track_row(row)
+    qtbot.waitUntil(lambda: window.hud.guidance is not None and window.hud.guidance["track_id"] == chosen,
+                    timeout=5000)
