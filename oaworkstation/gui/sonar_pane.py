@@ -78,7 +78,7 @@ class SonarPane(QWidget):
         # fan raster (width, height) px, the view scales it; remap and candidates in the device thread
         self.preparer = SonarFramePreparer((900, 560), detect=bool(settings["display.candidates"]))
         # pilot assist (detection, obstacle profile, tracking) on every ping, in the device thread
-        self.preparer.pilot_assist = LivePilotAssist(settings)
+        self.preparer.pilot_assist = LivePilotAssist(settings) if settings["tracking.live"] else None
         self.assist = None  # the AssistFrame on screen
 
         pg.setConfigOptions(imageAxisOrder="row-major", antialias=False)
@@ -239,6 +239,11 @@ class SonarPane(QWidget):
                 label.hide()
         self._fill_track_table(shown)
         self.assistUpdated.emit(a)
+
+    def update_vehicle(self, state: Any) -> None:
+        """The latest telemetry, for pilot assist's pose (any thread; cheap)."""
+        if self.preparer.pilot_assist is not None:
+            self.preparer.pilot_assist.update_vehicle(state)
 
     def _fill_track_table(self, shown: list) -> None:
         import time

@@ -48,6 +48,7 @@ SECTION = declare("tracking", "Pilot assist (sonar detection and tracking)", [
           "tracker: confirmation test, a fluctuating scatterer's rate (fish, speckle)", "", 0.01, 0.99),
     Param("snr_drop_db", float, _T.snr_drop_db, "tracker: a detection this much weaker than a track's echo is "
           "not its echo", "dB", 1.0, 60.0),
+    Param("live", bool, True, "run pilot assist on every live sonar ping (detections and tracks on the fan)"),
     Param("optical_range_m", float, 2.0, "guidance: the camera sees the target nearer than this", "m", 0.1, 20.0),
 ])
 
