@@ -18,17 +18,29 @@ from typing import Any
 import numpy as np
 import pyqtgraph as pg
 from PyQt5.QtCore import QPointF, Qt, pyqtSignal
-from PyQt5.QtWidgets import (QComboBox, QSizePolicy, QDoubleSpinBox, QHBoxLayout, QLabel, QListWidget, QListWidgetItem,
-                             QPushButton, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget)
-
-TRACK_TABLE_COLUMNS = ("id", "status", "range m", "bearing deg", "sigma m")
-TRACK_TABLE_PERIOD_S = 0.2  # the table is refreshed at most 5 times a second (text widgets are slow)
+from PyQt5.QtWidgets import (
+    QComboBox,
+    QDoubleSpinBox,
+    QHBoxLayout,
+    QLabel,
+    QListWidget,
+    QListWidgetItem,
+    QPushButton,
+    QSizePolicy,
+    QTableWidget,
+    QTableWidgetItem,
+    QVBoxLayout,
+    QWidget,
+)
 
 from oaworkstation.live.marks import LiveMarks
 from oaworkstation.live.models import RateMeter
 from oaworkstation.live.pilot_assist import LivePilotAssist
 from oaworkstation.live.sonar_frames import PreparedPing, SonarFramePreparer
 from oaworkstation.sonar.colormaps import sonar_lut
+
+TRACK_TABLE_COLUMNS = ("id", "status", "range m", "bearing deg", "sigma m")
+TRACK_TABLE_PERIOD_S = 0.2  # the table is refreshed at most 5 times a second (text widgets are slow)
 
 
 def fan_view_rect(mapper: Any) -> tuple[float, float, float, float]:
@@ -319,8 +331,8 @@ class SonarPane(QWidget):
         refined onto the echo (sonar.refine); a click off any echo keeps the
         clicked position unrefined.
         """
-        from oaworkstation.sonar.refine import sonar_mark_from_fan_pixel
         from oaworkstation.measures.marks import MarksError
+        from oaworkstation.sonar.refine import sonar_mark_from_fan_pixel
 
         m = self.mapper
         u, v = metres_to_pixel(m, x_m, y_m)

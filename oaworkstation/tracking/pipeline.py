@@ -16,10 +16,21 @@ import numpy as np
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.tracking.detection import DetectorConfig, PingDetections, detect
 from oaworkstation.tracking.guidance import Guidance, guidance_to, select_track
-from oaworkstation.tracking.profile import (CollisionMonitor, CollisionStatus, ProfileConfig, WarningConfig,
-                                            obstacle_profile)
-from oaworkstation.tracking.tracker import (FieldOfView, Measurements, MultiTargetTracker, Track, TrackerConfig,
-                                            place_detections)
+from oaworkstation.tracking.profile import (
+    CollisionMonitor,
+    CollisionStatus,
+    ProfileConfig,
+    WarningConfig,
+    obstacle_profile,
+)
+from oaworkstation.tracking.tracker import (
+    FieldOfView,
+    Measurements,
+    MultiTargetTracker,
+    Track,
+    TrackerConfig,
+    place_detections,
+)
 
 
 @dataclass

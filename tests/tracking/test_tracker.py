@@ -9,7 +9,7 @@ import numpy as np
 from oaworkstation.geometry.camera import CameraIntrinsics
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.tracking.guidance import elevation_arc_pixels, guidance_to, select_track
-from oaworkstation.tracking.tracker import (FieldOfView, MultiTargetTracker, TrackerConfig, place_detections)
+from oaworkstation.tracking.tracker import FieldOfView, MultiTargetTracker, TrackerConfig, place_detections
 
 
 def sonar_pose(x, y, heading_deg):
