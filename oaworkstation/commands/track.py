@@ -17,8 +17,16 @@ import argparse
 import json
 from pathlib import Path
 
-from oaworkstation.commands.arguments import (NON_NEGATIVE, POSITIVE, add_command, existing_file, finite_float,
-                                              non_negative_float, output_folder, positive_float)
+from oaworkstation.commands.arguments import (
+    NON_NEGATIVE,
+    POSITIVE,
+    add_command,
+    existing_file,
+    finite_float,
+    non_negative_float,
+    output_folder,
+    positive_float,
+)
 from oaworkstation.errors import UsageError
 
 

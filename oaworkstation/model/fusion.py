@@ -58,10 +58,10 @@ class TsdfModel:
         self.params = params or FusionParams()
         self.size = (int(width), int(height))
         self.device = o3c.Device("CPU:0")
-        self.K = o3c.Tensor(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], float), o3c.float64)
+        self.K = o3c.Tensor(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], float), o3c.float64)  # type: ignore[call-overload]  # open3d's stubs miss the str / numpy overloads its bindings take
         self.grid = o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-            attr_channels=((1), (1), (3)), voxel_size=self.params.voxel_m,
+            attr_channels=((1), (1), (3)), voxel_size=self.params.voxel_m,  # type: ignore[arg-type]  # open3d's stubs miss the str / numpy overloads its bindings take
             block_resolution=self.params.block_resolution, block_count=self.params.block_count,
             device=self.device)
         self.frames = 0
@@ -76,9 +76,9 @@ class TsdfModel:
         if not d16.any():
             self.frames += 1
             return
-        depth_img = o3d.t.geometry.Image(o3c.Tensor(d16))
-        color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(color_bgr[..., ::-1])))
-        extrinsic = o3c.Tensor(np.linalg.inv(np.asarray(camera_to_world, float)), o3c.float64)
+        depth_img = o3d.t.geometry.Image(o3c.Tensor(d16))  # type: ignore[call-overload]  # open3d's stubs miss the str / numpy overloads its bindings take
+        color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(color_bgr[..., ::-1])))  # type: ignore[call-overload]  # open3d's stubs miss the str / numpy overloads its bindings take
+        extrinsic = o3c.Tensor(np.linalg.inv(np.asarray(camera_to_world, float)), o3c.float64)  # type: ignore[call-overload]  # open3d's stubs miss the str / numpy overloads its bindings take
         blocks = self.grid.compute_unique_block_coordinates(depth_img, self.K, extrinsic, DEPTH_SCALE,
                                                             p.max_depth_m, p.truncation_voxels)
         self.grid.integrate(blocks, depth_img, color_img, self.K, self.K, extrinsic, DEPTH_SCALE, p.max_depth_m,

@@ -22,7 +22,7 @@ def _render(mesh_path: str, markers: np.ndarray, kinds: list[str], out_path: str
     import open3d as o3d
 
     rendering = o3d.visualization.rendering
-    mesh = o3d.io.read_triangle_mesh(mesh_path)
+    mesh = o3d.io.read_triangle_mesh(mesh_path)  # type: ignore[arg-type]  # open3d's stubs miss the str / numpy overloads its bindings take
     if len(mesh.vertices):  # the CPU renderer's time grows with the triangles: 2 mm detail is not visible here
         extent0 = float(np.max(mesh.get_axis_aligned_bounding_box().get_extent()))
         mesh = mesh.simplify_vertex_clustering(voxel_size=max(extent0 / 250.0, 1e-4))

@@ -493,9 +493,9 @@ def write_model(result: ModelResult, out_dir: Path, *, render: bool = True) -> d
     """Every output file into ``out_dir`` (a staging folder)."""
     import open3d as o3d
 
-    if not o3d.io.write_triangle_mesh(str(out_dir / "mesh.ply"), result.mesh, write_ascii=False):
+    if not o3d.io.write_triangle_mesh(str(out_dir / "mesh.ply"), result.mesh, write_ascii=False):  # type: ignore[arg-type]  # open3d's stubs miss the str / numpy overloads its bindings take
         raise OSError(f"{out_dir / 'mesh.ply'}: open3d could not write the mesh")
-    if not o3d.io.write_point_cloud(str(out_dir / "cloud.ply"), result.cloud, write_ascii=False):
+    if not o3d.io.write_point_cloud(str(out_dir / "cloud.ply"), result.cloud, write_ascii=False):  # type: ignore[arg-type]  # open3d's stubs miss the str / numpy overloads its bindings take
         raise OSError(f"{out_dir / 'cloud.ply'}: open3d could not write the cloud")
     write_text_atomic(out_dir / "targets.csv", targets_csv(result.targets))
     summary = dict(result.summary)

@@ -167,9 +167,9 @@ def test_cli_marks(session_dir, capsys):
     assert main(["stereo", "marks", str(session_dir), "--force"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["sonar"] >= 25 and out["left"] == out["right"] > 0
-    with pytest.raises(SystemExit) as refused:  # SESSION is checked by its argument type
-        main(["stereo", "marks", str(session_dir / "nope")])
-    assert refused.value.code == 2
+    # SESSION is checked by its argument type: one line, exit 2 (main returns argparse's status)
+    assert main(["stereo", "marks", str(session_dir / "nope")]) == 2
+    assert "no such folder" in capsys.readouterr().err
 
 
 def test_echo_association_survives_offsets_and_clutter():
