@@ -166,8 +166,13 @@ def stereo_depth_sigma_m(depth_m: float, calibration: Any, disparity_sigma_px: f
 
 def stereo_candidates(frame: Any, calibration: Any) -> list[tuple[Mark, Mark, np.ndarray]]:
     """(left Mark, right Mark, point in the left camera frame) of each matched cylinder top
-    (vision.cylinders: MSER tops with sub-pixel rims, matched on the epipolar line by size)."""
-    from oaworkstation.vision.cylinders import detect_cylinder_tops, match_stereo
+    (vision.cylinders: MSER tops with sub-pixel rims, matched on the epipolar line by size).
+
+    The disparity of each pair comes from correlating the whole left top against the right
+    image (vision.cylinders.correlate_in_right), as for a click: two independent ellipse
+    fits err by up to ~2 px on far oblique tops, ~5 cm of depth per pixel at 1.4 m."""
+    from oaworkstation.geometry.triangulation import triangulate_stereo
+    from oaworkstation.vision.cylinders import correlate_in_right, detect_cylinder_tops, match_stereo
 
     left = detect_cylinder_tops(frame.left)
     right = detect_cylinder_tops(frame.right)
@@ -176,11 +181,18 @@ def stereo_candidates(frame: Any, calibration: Any) -> list[tuple[Mark, Mark, np
     idx = max(int(getattr(frame, "index", 0)), 0)
     for i, c in enumerate(match_stereo(left, right, calibration)):
         score = float(min(1.0, max(0.0, c.left.contrast / 100.0)))
+        right_center = c.right.center
+        xyz = np.asarray(c.xyz_camera, float)
+        matched = correlate_in_right(frame.left, frame.right, c.left, c.right.center, c.right)
+        if matched is not None:
+            right_center = matched
+            xyz = triangulate_stereo(np.array([c.left.center]), np.array([matched]), calibration.left,
+                                     calibration.right, calibration.rotation, calibration.translation_m)[0]
         ml = Mark(target=CANDIDATE_TARGET_BASE + i, frame=idx, sensor="left", position=c.left.center, source="detected",
                   refined=c.left.center, score=score, stamp_ns=stamp)
-        mr = Mark(target=CANDIDATE_TARGET_BASE + i, frame=idx, sensor="right", position=c.right.center, source="detected",
-                  refined=c.right.center, score=score, stamp_ns=stamp)
-        out.append((ml, mr, np.asarray(c.xyz_camera, float)))
+        mr = Mark(target=CANDIDATE_TARGET_BASE + i, frame=idx, sensor="right", position=tuple(right_center),
+                  source="detected", refined=tuple(right_center), score=score, stamp_ns=stamp)
+        out.append((ml, mr, np.asarray(xyz, float)))
     return out
 
 
