@@ -181,17 +181,17 @@ def stereo_candidates(frame: Any, calibration: Any) -> list[tuple[Mark, Mark, np
     idx = max(int(getattr(frame, "index", 0)), 0)
     for i, c in enumerate(match_stereo(left, right, calibration)):
         score = float(min(1.0, max(0.0, c.left.contrast / 100.0)))
-        right_center = c.right.center
+        right_center: tuple[float, float] = (float(c.right.center[0]), float(c.right.center[1]))
         xyz = np.asarray(c.xyz_camera, float)
         matched = correlate_in_right(frame.left, frame.right, c.left, c.right.center, c.right)
         if matched is not None:
-            right_center = matched
+            right_center = (float(matched[0]), float(matched[1]))
             xyz = triangulate_stereo(np.array([c.left.center]), np.array([matched]), calibration.left,
                                      calibration.right, calibration.rotation, calibration.translation_m)[0]
         ml = Mark(target=CANDIDATE_TARGET_BASE + i, frame=idx, sensor="left", position=c.left.center, source="detected",
                   refined=c.left.center, score=score, stamp_ns=stamp)
-        mr = Mark(target=CANDIDATE_TARGET_BASE + i, frame=idx, sensor="right", position=tuple(right_center),
-                  source="detected", refined=tuple(right_center), score=score, stamp_ns=stamp)
+        mr = Mark(target=CANDIDATE_TARGET_BASE + i, frame=idx, sensor="right", position=right_center,
+                  source="detected", refined=right_center, score=score, stamp_ns=stamp)
         out.append((ml, mr, np.asarray(xyz, float)))
     return out
 
