@@ -239,16 +239,9 @@ def _serve(args: argparse.Namespace) -> int:
         if damage:
             print(f"oaw sonar serve: warning: {damage}", file=sys.stderr)
     else:
-        from oaworkstation.sim.scenario import PoolScenario
-        from oaworkstation.workflows.simulate_session import MAX_DURATION_S
+        from oaworkstation.workflows.simulate_session import scenario_for
 
-        limit = MAX_DURATION_S[args.preset]
-        if args.duration is not None and args.duration > limit:
-            raise UsageError(f"--duration {args.duration:g}: the {args.preset} preset supports up to {limit:g} s")
-        try:
-            scenario = PoolScenario.from_preset(args.preset, seed=args.seed, duration_s=args.duration)
-        except (ValueError, RuntimeError) as exc:
-            raise UsageError(f"--preset {args.preset} --seed {args.seed}: {exc}") from None
+        scenario = scenario_for(args.preset, args.seed, args.duration)
     faults = Faults(args.drop_every, args.stall_every, args.stall_s, args.garbage_every, args.latency)
     sonar = SimulatedSonar(scenario, args.host, args.port, args.status_port, args.replay, faults=faults,
                            seed=args.seed)

@@ -101,16 +101,9 @@ def _check_connection(conn: str) -> None:
 def run_sim(args: argparse.Namespace) -> int:
     from oaworkstation.errors import UsageError
     from oaworkstation.sensors.mavlink.sim_vehicle import SimulatedArduSub
-    from oaworkstation.sim.scenario import PoolScenario
-    from oaworkstation.workflows.simulate_session import MAX_DURATION_S
+    from oaworkstation.workflows.simulate_session import scenario_for
 
-    limit = MAX_DURATION_S[args.preset]
-    if args.duration is not None and args.duration > limit:
-        raise UsageError(f"--duration {args.duration:g}: the {args.preset} preset supports up to {limit:g} s")
-    try:
-        scenario = PoolScenario.from_preset(args.preset, seed=args.seed, duration_s=args.duration)
-    except (ValueError, RuntimeError) as exc:
-        raise UsageError(f"--preset {args.preset} --seed {args.seed}: {exc}") from None
+    scenario = scenario_for(args.preset, args.seed, args.duration)
     try:
         sim = SimulatedArduSub(scenario, out=args.out, system_id=args.system_id, loss=args.loss,
                                corrupt=args.corrupt, latency_s=args.latency, seed=args.seed)

@@ -34,6 +34,18 @@ SIM_RECORDERS: dict[str, tuple[Callable[..., Any], str, str]] = {
 MAX_DURATION_S: dict[str, float] = {"pool-calibration": 200.0, "pool-survey": 3600.0, "approach": 3600.0}
 
 
+def scenario_for(preset: str, seed: int, duration_s: float | None) -> PoolScenario:
+    """The preset's scenario, its duration refused up front past what the preset supports;
+    every command that simulates the pool (simulate, sonar serve, vehicle sim) builds it here."""
+    limit = MAX_DURATION_S.get(preset)
+    if duration_s is not None and limit is not None and not 0 < duration_s <= limit:
+        raise UsageError(f"--duration {duration_s:g}: the {preset} preset supports durations up to {limit:g} s")
+    try:
+        return PoolScenario.from_preset(preset, seed=seed, duration_s=duration_s)
+    except (ValueError, RuntimeError) as exc:  # RuntimeError: no trajectory fits (too many stations)
+        raise UsageError(f"--preset {preset} --seed {seed}: {exc}") from None
+
+
 def simulate_session(out: Path, *, preset: str, seed: int = 0, duration_s: float | None = None,
                      rates: dict[str, float | None] | None = None, resolution: str = "VGA",
                      sensors: list[str] | None = None, force: bool = False,
@@ -50,13 +62,7 @@ def simulate_session(out: Path, *, preset: str, seed: int = 0, duration_s: float
                 settings.set(SIM_RECORDERS[name][1], rate, where=f"--{name}-rate")
             except SettingsError as exc:
                 raise UsageError(str(exc)) from None
-    limit = MAX_DURATION_S.get(preset)
-    if duration_s is not None and limit is not None and not 0 < duration_s <= limit:
-        raise UsageError(f"--duration {duration_s:g}: the {preset} preset supports durations up to {limit:g} s")
-    try:
-        scenario = PoolScenario.from_preset(preset, seed=seed, duration_s=duration_s)
-    except (ValueError, RuntimeError) as exc:  # RuntimeError: no trajectory fits (too many stations)
-        raise UsageError(f"--preset {preset} --seed {seed}: {exc}") from None
+    scenario = scenario_for(preset, seed, duration_s)
     out = Path(out)
     # written in a staging folder beside out and moved in when complete: an error, Ctrl-C or
     # SIGTERM leaves out as it was (no half session that a rerun would refuse as "not empty")
