@@ -13,11 +13,12 @@ and candidates come from oaworkstation.sonar.detect.
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
 import pyqtgraph as pg
-from PyQt5.QtCore import QPointF, Qt, pyqtSignal
+from PyQt5.QtCore import QPointF, Qt, QTimer, pyqtSignal
 from PyQt5.QtWidgets import (
     QComboBox,
     QDoubleSpinBox,
@@ -40,7 +41,12 @@ from oaworkstation.live.sonar_frames import PreparedPing, SonarFramePreparer
 from oaworkstation.sonar.colormaps import sonar_lut
 
 TRACK_TABLE_COLUMNS = ("id", "status", "range m", "bearing deg", "sigma m")
-TRACK_TABLE_PERIOD_S = 0.2  # the table is refreshed at most 5 times a second (text widgets are slow)
+# Pilot-assist overlays and the track table are redrawn at most this often (5 Hz): redrawing
+# every item and text on each ping made the UI stall and the fan rate drop (bench_gui); a change
+# of the warning or of the set of confirmed tracks is drawn at once, the fan image on every ping.
+ASSIST_DRAW_PERIOD_S = 0.2
+SELECT_RADIUS_SIGMAS = 3.0  # a fan click this many sigmas from a confirmed track selects it ...
+SELECT_RADIUS_MIN_M = 0.3  # ... or this close, whichever is larger
 
 
 def fan_view_rect(mapper: Any) -> tuple[float, float, float, float]:
@@ -91,7 +97,18 @@ class SonarPane(QWidget):
         self.preparer = SonarFramePreparer((900, 560), detect=bool(settings["display.candidates"]))
         # pilot assist (detection, obstacle profile, tracking) on every ping, in the device thread
         self.preparer.pilot_assist = LivePilotAssist(settings) if settings["tracking.live"] else None
-        self.assist = None  # the AssistFrame on screen
+        self.assist = None  # the AssistFrame on screen (overlays, table, assistUpdated)
+        self.latest_assist = None  # the newest AssistFrame (drawn when the period is over)
+        self.assist_period_s = ASSIST_DRAW_PERIOD_S
+        self.assist_draws = 0
+        self.table_fills = 0
+        self.selected_track_id: int | None = None  # the pilot's choice (None: the nearest confirmed track)
+        self._assist_key: tuple | None = None
+        self._assist_drawn_at = -math.inf
+        self._table_rows: list[tuple[str, ...]] = []
+        self._assist_timer = QTimer(self)  # draws a deferred frame when its period ends (pings may stop)
+        self._assist_timer.setSingleShot(True)
+        self._assist_timer.timeout.connect(self._draw_latest_assist)
 
         pg.setConfigOptions(imageAxisOrder="row-major", antialias=False)
         self.glw = pg.GraphicsLayoutWidget()
@@ -161,7 +178,6 @@ class SonarPane(QWidget):
         self.track_table.setEditTriggers(QTableWidget.NoEditTriggers)
         self.track_table.setSelectionBehavior(QTableWidget.SelectRows)
         self.track_table.cellClicked.connect(self._select_track_row)
-        self._table_shown_at = 0.0
         lay.addWidget(self.track_table)
 
         self.glw.scene().sigMouseMoved.connect(self._on_mouse_moved)
@@ -210,7 +226,7 @@ class SonarPane(QWidget):
             self._set_candidates(cands, received, index)
         assist = getattr(prepared, "assist", None)
         if assist is not None:
-            self._draw_assist(assist)
+            self._offer_assist(assist)
         self.draws += 1
         self.meter.tick()
         text = (f"ping {ping.ping_id}  range {ping.range_m:.2f} m  {ping.n_beams} beams x "
@@ -222,19 +238,46 @@ class SonarPane(QWidget):
         self.status_label.setStyleSheet("color: #ff5040; font-weight: bold" if warning else "")
         self.status_label.setText(f"{warning}  |  {text}" if warning else text)
 
-    def _draw_assist(self, a: Any) -> None:
+    @staticmethod
+    def _assist_state(a: Any) -> tuple:
+        """What must reach the screen at once: the warning, the set of confirmed track ids, the target."""
+        target = a.guidance["track_id"] if a.guidance is not None else None
+        return bool(a.warning), frozenset(t.track_id for t in a.tracks if t.status != "tentative"), target
+
+    def _offer_assist(self, a: Any) -> None:
+        """Draw a ping's AssistFrame now if its period is over or its state changed, else later."""
+        self.latest_assist = a
+        now = time.monotonic()
+        wait_s = self._assist_drawn_at + self.assist_period_s - now
+        if wait_s <= 0 or self._assist_state(a) != self._assist_key:
+            self._assist_timer.stop()
+            self._draw_assist(a, now)
+        elif not self._assist_timer.isActive():
+            self._assist_timer.start(max(1, int(math.ceil(wait_s * 1000))))
+
+    def _draw_latest_assist(self) -> None:
+        a = self.latest_assist
+        if a is not None and a is not self.assist:
+            self._draw_assist(a, time.monotonic())
+
+    def _draw_assist(self, a: Any, now: float | None = None) -> None:
         """Detections, the obstacle profile, tracks (1-sigma circles, ids, tails) of one AssistFrame."""
         self.assist = a
+        self._assist_key = self._assist_state(a)
+        self._assist_drawn_at = time.monotonic() if now is None else now
+        self.assist_draws += 1
         self.det_scatter.setData(pos=a.detections_xy) if len(a.detections_xy) else self.det_scatter.clear()
         self.profile_curve.setData(a.profile_xy[:, 0], a.profile_xy[:, 1])
         shown = [t for t in a.tracks if t.status != "tentative"]
+        target = self.target_track_id()
         if shown:
             xs = np.concatenate([np.r_[t.tail_xy[:, 0], np.nan] for t in shown])
             ys = np.concatenate([np.r_[t.tail_xy[:, 1], np.nan] for t in shown])
             self.tail_curve.setData(xs, ys)
             self.track_scatter.setData(
                 pos=[(t.x_m, t.y_m) for t in shown], size=[max(2.0 * t.sigma_m, 0.05) for t in shown],
-                pen=[pg.mkPen((80, 255, 120) if t.status == "confirmed" else (255, 170, 60), width=2) for t in shown])
+                pen=[pg.mkPen(self._track_colour(t, target), width=3 if t.track_id == target else 2)
+                     for t in shown])
         else:
             self.tail_curve.setData([], [])
             self.track_scatter.clear()
@@ -244,7 +287,9 @@ class SonarPane(QWidget):
             self.track_labels.append(label)
         for k, label in enumerate(self.track_labels):
             if k < len(shown):
-                label.setText(f"#{shown[k].track_id}")
+                text = f"#{shown[k].track_id}"
+                if label.toPlainText() != text:
+                    label.setText(text)
                 label.setPos(shown[k].x_m, shown[k].y_m)
                 label.show()
             else:
@@ -252,29 +297,79 @@ class SonarPane(QWidget):
         self._fill_track_table(shown)
         self.assistUpdated.emit(a)
 
+    @staticmethod
+    def _track_colour(t: Any, target: int | None) -> tuple[int, int, int]:
+        if t.track_id == target:
+            return (255, 80, 255)  # the guidance target
+        return (80, 255, 120) if t.status == "confirmed" else (255, 170, 60)
+
+    def target_track_id(self) -> int | None:
+        """The guidance target on screen: the newest guidance's track, else the pilot's choice."""
+        g = getattr(self.assist, "guidance", None) if self.assist is not None else None
+        if g is not None:
+            return int(g["track_id"])
+        return self.selected_track_id
+
     def update_vehicle(self, state: Any) -> None:
         """The latest telemetry, for pilot assist's pose (any thread; cheap)."""
         if self.preparer.pilot_assist is not None:
             self.preparer.pilot_assist.update_vehicle(state)
 
     def _fill_track_table(self, shown: list) -> None:
-        import time
-
-        now = time.monotonic()
-        if now - self._table_shown_at < TRACK_TABLE_PERIOD_S:
-            return
-        self._table_shown_at = now
-        self.track_table.setRowCount(len(shown))
-        for row, t in enumerate(shown):
+        """Rewrite only the cells whose text changed (a table refill costs milliseconds)."""
+        rows = []
+        for t in shown:
             rng, az = polar_of(t.x_m, t.y_m)
-            for col, text in enumerate((str(t.track_id), t.status, f"{rng:.2f}", f"{az:+.1f}", f"{t.sigma_m:.2f}")):
-                self.track_table.setItem(row, col, QTableWidgetItem(text))
+            rows.append((str(t.track_id), t.status, f"{rng:.2f}", f"{az:+.1f}", f"{t.sigma_m:.2f}"))
+        if rows == self._table_rows:
+            return
+        self.table_fills += 1
+        table = self.track_table
+        table.setUpdatesEnabled(False)
+        try:
+            if table.rowCount() != len(rows):
+                table.setRowCount(len(rows))
+            for r, texts in enumerate(rows):
+                old = self._table_rows[r] if r < len(self._table_rows) else None
+                for c, text in enumerate(texts):
+                    if old is not None and old[c] == text and table.item(r, c) is not None:
+                        continue
+                    item = table.item(r, c)
+                    if item is None:
+                        table.setItem(r, c, QTableWidgetItem(text))
+                    else:
+                        item.setText(text)
+        finally:
+            table.setUpdatesEnabled(True)
+        self._table_rows = rows
 
     def _select_track_row(self, row: int, _col: int = 0) -> None:
         """The clicked track becomes the guidance target."""
         item = self.track_table.item(row, 0)
-        if item is not None and self.preparer.pilot_assist is not None:
-            self.preparer.pilot_assist.select(int(item.text()))
+        if item is not None:
+            self.select_track(int(item.text()))
+
+    def select_track(self, track_id: int | None) -> None:
+        """Make ``track_id`` the guidance target (None: back to the nearest confirmed track)."""
+        self.selected_track_id = track_id
+        if self.preparer.pilot_assist is not None:
+            self.preparer.pilot_assist.select(track_id)
+        self.status_label.setText("guidance target: nearest confirmed track" if track_id is None
+                                  else f"guidance target: track #{track_id}")
+
+    def track_near(self, x_m: float, y_m: float) -> int | None:
+        """The confirmed track on screen nearest to a fan point, if within max(3 sigma, 0.3 m) of it."""
+        a = self.assist if self.assist is not None else self.latest_assist
+        if a is None:
+            return None
+        best, best_d = None, math.inf
+        for t in a.tracks:
+            if t.status == "tentative":
+                continue
+            d = math.hypot(t.x_m - x_m, t.y_m - y_m)
+            if d <= max(SELECT_RADIUS_SIGMAS * t.sigma_m, SELECT_RADIUS_MIN_M) and d < best_d:
+                best, best_d = t.track_id, d
+        return best
 
     def _set_candidates(self, cands: list, received: Any, index: int) -> None:
         from dataclasses import replace
@@ -319,9 +414,18 @@ class SonarPane(QWidget):
                                   else "outside the fan")
 
     def _on_mouse_clicked(self, event) -> None:
+        """Shift-click: guidance back to the nearest track; a click on a confirmed track selects it;
+        anywhere else it marks the echo under the click."""
         if event.button() != Qt.LeftButton or self.ping is None:
             return
+        if event.modifiers() & Qt.ShiftModifier:
+            self.select_track(None)
+            return
         x, y = self.scene_to_fan(event.scenePos())
+        track_id = self.track_near(x, y)
+        if track_id is not None:
+            self.select_track(track_id)
+            return
         self.mark_at(x, y)
 
     def mark_at(self, x_m: float, y_m: float):

@@ -1,6 +1,7 @@
 """Pilot assist live: every ping of the simulated pool goes through detection and tracking in the
 sonar's device thread, and the tracks appear on the fan at the cylinders; the HUD shows the
-guidance to the nearest confirmed track."""
+guidance to the nearest confirmed track; a click on the fan near a track selects it as the target.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import threading
 
 import numpy as np
 import pytest
+from PyQt5.QtCore import Qt
 
 from oaworkstation.geometry.sonar import sonar_to_polar
 
@@ -85,3 +87,64 @@ def test_tracks_appear_on_the_fan_at_the_cylinders(window, qtbot):
     pane._select_track_row(row)
     qtbot.waitUntil(lambda: window.hud.guidance is not None and window.hud.guidance["track_id"] == chosen,
                     timeout=5000)
+
+
+def _click_fan(qtbot, pane, x_m: float, y_m: float, modifier=None) -> None:
+    """A real mouse click on the fan view at fan metres (x, y)."""
+    pos = pane.glw.mapFromScene(pane.fan_to_scene(x_m, y_m))
+    qtbot.mouseClick(pane.glw.viewport(), Qt.LeftButton, modifier or Qt.NoModifier, pos)
+
+
+def test_overlays_redraw_at_most_at_their_rate_while_the_fan_follows_every_ping(window, qtbot):
+    from oaworkstation.gui.sonar_pane import ASSIST_DRAW_PERIOD_S
+
+    pane = window.sonar_pane
+    qtbot.waitUntil(lambda: pane.assist is not None, timeout=30000)
+    draws0, assist0 = pane.draws, pane.assist_draws
+    keys = []
+    pane.assistUpdated.connect(lambda a: keys.append(pane._assist_state(a)))
+    qtbot.wait(4000)
+    pings, overlays = pane.draws - draws0, pane.assist_draws - assist0
+    changes = sum(1 for a, b in zip(keys, keys[1:]) if a != b)
+    assert pings >= 20, f"only {pings} pings drawn in 4 s"
+    # overlays at most every period, plus one per change of state (drawn at once)
+    assert overlays <= 4.0 / ASSIST_DRAW_PERIOD_S + 2 + changes, (pings, overlays, changes)
+    assert overlays < pings
+
+
+def test_a_click_on_the_fan_selects_a_track_and_shift_click_goes_back_to_the_nearest(window, qtbot):
+    pane = window.sonar_pane
+    assist = pane.preparer.pilot_assist
+
+    def confirmed():
+        return [t for t in (pane.assist.tracks if pane.assist else []) if t.status != "tentative"]
+
+    qtbot.waitUntil(lambda: len(confirmed()) >= 1, timeout=60000)
+    target = window.hud.guidance["track_id"] if window.hud.guidance else None
+    tracks = confirmed()
+    pick = next((t for t in tracks if t.track_id != target), tracks[0])
+    n_marks = len(window.marks.marks("sonar"))
+    _click_fan(qtbot, pane, pick.x_m + 0.05, pick.y_m)  # near, not on, the track
+    assert assist.assist.selected_id == pick.track_id
+    assert len(window.marks.marks("sonar")) == n_marks  # a selection, not a mark
+    qtbot.waitUntil(lambda: window.hud.guidance is not None and window.hud.guidance["track_id"] == pick.track_id,
+                    timeout=5000)
+    qtbot.waitUntil(lambda: pane.target_track_id() == pick.track_id, timeout=3000)
+    # shift-click: back to the nearest confirmed track
+    _click_fan(qtbot, pane, pick.x_m, pick.y_m, Qt.ShiftModifier)
+    assert assist.assist.selected_id is None and pane.selected_track_id is None
+    assert len(window.marks.marks("sonar")) == n_marks
+    # a click away from every track keeps marking the echo under it
+    far = None
+    for r in np.linspace(0.4, pane.ping.ping.range_m - 0.1, 25):
+        for az in np.radians(np.linspace(-50, 50, 21)):
+            x, y = r * np.sin(az), r * np.cos(az)
+            if pane.track_near(x, y) is None and all(np.hypot(t.x_m - x, t.y_m - y) > 0.5 for t in pane.assist.tracks):
+                far = (x, y)
+                break
+        if far:
+            break
+    assert far is not None
+    _click_fan(qtbot, pane, *far)
+    assert len(window.marks.marks("sonar")) == n_marks + 1
+    assert assist.assist.selected_id is None
