@@ -20,19 +20,27 @@ def _rate_type(key: str):
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from oaworkstation.workflows.simulate_session import MAX_DURATION_S
+    from oaworkstation.sim.open_water import PRESET as OPEN_WATER
+    from oaworkstation.workflows.simulate_session import MAX_DURATION_S, SESSION_PRESETS
 
-    p = add_command(sub, "simulate", help="write a simulated pool session with ground truth",
+    p = add_command(sub, "simulate", help="write a simulated pool or open-water session with ground truth",
                     description="Simulate the paper's pool (section 6) and write a session: ground truth, "
                                 "stereo JPEG+EXIF, sonar log and telemetry tlog, all from one trajectory. "
+                                f"The {OPEN_WATER} preset (a search, then an approach from 30 m to 1.5 m "
+                                "toward 2-3 seabed targets among rocks, a fish school crossing the fan, the "
+                                "sonar's range stepping 40 -> 10 -> 3 m) writes the sonar log and the telemetry "
+                                "only: the stereo renderer draws the pool, not open water. "
                                 "The session is written beside OUT_DIR and moved in only when complete: "
-                                "an error or an interrupt (Ctrl-C, SIGTERM) leaves nothing behind.")
+                                "an error or an interrupt (Ctrl-C, SIGTERM) leaves nothing behind. Progress "
+                                "goes to stderr (a bar on a terminal, plain lines otherwise) unless --quiet.")
     p.add_argument("out_dir", type=output_folder, metavar="OUT_DIR",
                    help="session folder to create (must be absent or empty unless --force)")
-    p.add_argument("--preset", choices=PRESETS, default="pool-calibration",
-                   help="trajectory: still stations for the calibration, a lawnmower survey, or an approach "
-                        "(default pool-calibration)")
+    p.add_argument("--preset", choices=SESSION_PRESETS, default="pool-calibration",
+                   help="trajectory: still stations for the calibration, a lawnmower survey, an approach in "
+                        f"the pool, or {OPEN_WATER} (sonar and telemetry only) (default pool-calibration)")
     limits = ", ".join(f"{k} {DEFAULT_DURATION_S[k]:g} s, at most {MAX_DURATION_S[k]:g} s" for k in PRESETS)
+    limits += (f", {OPEN_WATER} the whole approach (80-120 s, from the seeded speed; a shorter duration "
+               "cuts it short)")
     p.add_argument("--duration", type=number_in(0.0, low_open=True, unit="s"), default=None, metavar="SECONDS",
                    help=f"trajectory length, > 0 (defaults and limits: {limits})")
     p.add_argument("--seed", type=seed_int, default=0,
@@ -43,12 +51,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help=f"{par.description} ({kind.describe}; default {par.default:g})")
     p.add_argument("--resolution", default="VGA", choices=("2K", "FHD", "HD", "VGA"),
                    help="stereo image size (default VGA)")
-    p.add_argument("--sensors", default="stereo,sonar,telemetry",
-                   help="comma-separated subset of stereo,sonar,telemetry, or 'none' (ground truth only)")
+    p.add_argument("--sensors", default=None,
+                   help="comma-separated subset of stereo,sonar,telemetry, or 'none' (ground truth only); "
+                        f"default all three, sonar,telemetry for {OPEN_WATER}")
     p.add_argument("--force", action="store_true",
                    help="replace an existing session in OUT_DIR (the old one is removed only when the new "
                         "one is complete)")
+    add_progress_arguments(p)
     p.set_defaults(func=run)
+
+
+def add_progress_arguments(p: argparse.ArgumentParser) -> None:
+    """--quiet, and the hidden --progress-interval (seconds between plain progress lines; tests
+    set it small so that a short job prints some)."""
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--progress-interval", type=number_in(0.0, unit="s"), default=5.0, help=argparse.SUPPRESS)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -56,16 +73,19 @@ def run(args: argparse.Namespace) -> int:
     from oaworkstation.workflows.simulate_session import simulate_session
     from oaworkstation.workflows.staging import Interrupted
 
-    text = args.sensors.strip()
-    sensors = [] if text == "none" else [s.strip() for s in text.split(",") if s.strip()]
-    if not sensors and text != "none":
-        raise UsageError("--sensors: give a comma-separated subset of stereo,sonar,telemetry, or 'none'")
-    if len(set(sensors)) != len(sensors):
-        raise UsageError(f"--sensors {args.sensors}: a sensor is named twice")
+    sensors: list[str] | None = None
+    if args.sensors is not None:
+        text = args.sensors.strip()
+        sensors = [] if text == "none" else [s.strip() for s in text.split(",") if s.strip()]
+        if not sensors and text != "none":
+            raise UsageError("--sensors: give a comma-separated subset of stereo,sonar,telemetry, or 'none'")
+        if len(set(sensors)) != len(sensors):
+            raise UsageError(f"--sensors {args.sensors}: a sensor is named twice")
     rates = {"stereo": args.stereo_rate, "sonar": args.sonar_rate, "telemetry": args.telemetry_rate}
     try:
         summary = simulate_session(args.out_dir, preset=args.preset, seed=args.seed, duration_s=args.duration,
-                                   rates=rates, resolution=args.resolution, sensors=sensors, force=args.force)
+                                   rates=rates, resolution=args.resolution, sensors=sensors, force=args.force,
+                                   quiet=args.quiet, progress_interval_s=args.progress_interval)
     except Interrupted as exc:
         print(f"oaw simulate: interrupted ({exc}): {args.out_dir} left as it was, nothing written",
               file=sys.stderr, flush=True)

@@ -27,18 +27,24 @@ from oaworkstation.commands.arguments import (
     output_folder,
     positive_float,
 )
+from oaworkstation.commands.simulate import add_progress_arguments
 from oaworkstation.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(sub, "track", help="detect and track sonar targets over a session or polar images",
                     description="Pilot assist offline: per-ping detection, obstacle profile and multi-target "
-                                "tracking; writes tracks.csv, detections.csv and track_summary.json.")
+                                "tracking; writes tracks.csv, detections.csv and track_summary.json. A simulated "
+                                "open-water-approach session (oaw simulate --preset open-water-approach) is also "
+                                "scored against its ground truth (targets, detected_targets, pd, "
+                                "false_tracks_per_min, id_switches, position_rmse_m in the summary). Progress "
+                                "goes to stderr (a bar on a terminal, plain lines otherwise) unless --quiet.")
     p.add_argument("session", nargs="?", type=Path, metavar="SESSION", help="a recorded session folder")
     add_image_arguments(p)
     p.add_argument("--fps", type=positive_float, default=None, metavar="F",
                    help=f"frame rate of the image sequence ({POSITIVE}; with --images)")
     p.add_argument("--out", type=output_folder, required=True, metavar="DIR", help="output folder")
+    add_progress_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -77,12 +83,14 @@ def run(args: argparse.Namespace) -> int:
         fov, r0, r1 = image_options(args)
         if args.fps is None:
             raise UsageError("--images needs --fps")
-        summary = wf.track_images(args.images, fov, r0, r1, args.fps, args.out, args.bearings)
+        summary = wf.track_images(args.images, fov, r0, r1, args.fps, args.out, args.bearings,
+                                  quiet=args.quiet, progress_interval_s=args.progress_interval)
     else:
         if args.session is None:
             raise UsageError("a SESSION folder or --images is needed")
         if not args.session.is_dir():
             raise UsageError(f"{args.session}: no such session folder")
-        summary = wf.track_session(args.session, args.out)
+        summary = wf.track_session(args.session, args.out, quiet=args.quiet,
+                                   progress_interval_s=args.progress_interval)
     print(json.dumps(summary))
     return 0

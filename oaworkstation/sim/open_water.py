@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 import scipy.ndimage as ndi
 
-from oaworkstation.fileio import write_json_atomic
+from oaworkstation.fileio import write_json_atomic, write_text_atomic
 from oaworkstation.geometry.sonar import oculus_like_bearings
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.rig import Rig
@@ -71,6 +71,7 @@ SPECKLE_BEAM_SIGMA = 1.7      # Gaussian correlation of the complex field, beams
 SPECKLE_RANGE_SIGMA = 1.0     # ... and range bins
 SPECKLE_BANK_ROWS = 6144
 MAX_RANGE_BINS = 1000
+WATER_SURFACE_Z_M = 20.0      # the flat seabed 20 m deep
 RANGE_STEPS = ((8.5, 40.0), (2.7, 10.0), (0.0, 3.0))  # (distance to the primary target above which, range)
 
 
@@ -104,7 +105,15 @@ class SeabedObject:
 
     def to_dict(self) -> dict:
         return {"id": self.id, "kind": self.kind, "position_world": [float(v) for v in self.position_world],
-                "ts_db": self.ts_db, "size_m": self.size_m, "height_m": self.height_m, "axis_deg": self.axis_deg}
+                "ts_db": self.ts_db, "size_m": self.size_m, "height_m": self.height_m, "axis_deg": self.axis_deg,
+                "echo_size_m": self.echo_size_m}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SeabedObject":
+        """The inverse of :meth:`to_dict` (a session's ground truth read back for scoring)."""
+        return cls(int(d["id"]), str(d["kind"]), np.asarray(d["position_world"], dtype=float), float(d["ts_db"]),
+                   float(d["size_m"]), float(d["height_m"]), float(d.get("axis_deg", 0.0)),
+                   float(d.get("echo_size_m", 0.0)))
 
 
 @dataclass
@@ -130,9 +139,22 @@ class FishSchool:
         return self.centre0_world + self.velocity_world * (t - self.start_s)
 
     def to_dict(self) -> dict:
+        """Every parameter, so that each fish's position at any time can be recomputed from the file."""
         return {"centre0_world": self.centre0_world.tolist(), "velocity_world": self.velocity_world.tolist(),
                 "n_fish": int(self.offsets0.shape[0]), "start_s": self.start_s, "ts_db": self.ts_db,
-                "radius_m": float(np.sqrt(np.mean(np.sum(self.offsets0 ** 2, axis=1))))}
+                "radius_m": float(np.sqrt(np.mean(np.sum(self.offsets0 ** 2, axis=1)))),
+                "position_model": "centre0_world + velocity_world (t - start_s) + offsets0 "
+                                  "+ wander_amp_m sin(wander_phase + wander_rate (t - start_s))",
+                "wander_amp_m": self.wander_amp_m, "offsets0": self.offsets0.tolist(),
+                "wander_phase": self.wander_phase.tolist(), "wander_rate": self.wander_rate.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FishSchool":
+        return cls(np.asarray(d["centre0_world"], dtype=float), np.asarray(d["velocity_world"], dtype=float),
+                   np.asarray(d["offsets0"], dtype=float).reshape(-1, 3),
+                   np.asarray(d["wander_phase"], dtype=float).reshape(-1, 3),
+                   np.asarray(d["wander_rate"], dtype=float).reshape(-1, 3), float(d["wander_amp_m"]),
+                   float(d["start_s"]), float(d["ts_db"]))
 
 
 @dataclass(frozen=True)
@@ -150,6 +172,11 @@ class Wall:
         return {"point_world": self.point_world.tolist(), "normal_world": self.normal_world.tolist(),
                 "height_m": self.height_m}
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "Wall":
+        return cls(np.asarray(d["point_world"], dtype=float), np.asarray(d["normal_world"], dtype=float),
+                   float(d["height_m"]))
+
 
 @dataclass
 class OpenWaterWorld:
@@ -159,6 +186,7 @@ class OpenWaterWorld:
     wall: Wall | None
     seed: int = 0
     seabed_z_m: float = 0.0
+    water_surface_z_m: float = WATER_SURFACE_Z_M  # the seabed lies this deep: what the depth gauge reads
     texture_origin_xy: tuple[float, float] = (-60.0, -60.0)
     texture_cell_m: float = 0.25
     texture: np.ndarray | None = field(default=None, repr=False)  # (nx, ny) multiplicative strength
@@ -176,10 +204,20 @@ class OpenWaterWorld:
         return self.texture[i, j]
 
     def to_dict(self) -> dict:
-        return {"seabed_z_m": self.seabed_z_m, "targets": [o.to_dict() for o in self.targets],
+        return {"seabed_z_m": self.seabed_z_m, "water_surface_z_m": self.water_surface_z_m,
+                "targets": [o.to_dict() for o in self.targets],
                 "rocks": [o.to_dict() for o in self.rocks],
                 "fish_school": self.school.to_dict() if self.school else None,
                 "wall": self.wall.to_dict() if self.wall else None}
+
+    @classmethod
+    def from_dict(cls, d: dict, seed: int = 0) -> "OpenWaterWorld":
+        """The world of a ground-truth file, without the seabed texture (enough to score, not to render)."""
+        return cls([SeabedObject.from_dict(o) for o in d["targets"]], [SeabedObject.from_dict(o) for o in d["rocks"]],
+                   FishSchool.from_dict(d["fish_school"]) if d.get("fish_school") else None,
+                   Wall.from_dict(d["wall"]) if d.get("wall") else None, seed=int(seed),
+                   seabed_z_m=float(d.get("seabed_z_m", 0.0)),
+                   water_surface_z_m=float(d.get("water_surface_z_m", WATER_SURFACE_Z_M)))
 
 
 def _texture(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -307,19 +345,97 @@ class OpenWaterScenario:
               and abs(e) < self.mode.vertical_aperture_deg / 2)
         return ok, r, b, e
 
-    def ground_truth_dict(self) -> dict:
-        return {"schema_version": 1, "preset": self.preset, "seed": self.seed, "duration_s": self.duration,
-                "speed_m_s": self.speed_m_s, "search_s": self.search_s, "ping_rate_hz": self.ping_rate_hz,
-                "range_steps": [{"start_s": float(a), "range_m": float(b)}
-                                for a, b in zip(self.range_times_s, self.range_values_m)],
-                "sonar_to_body": self.rig.sonar_to_body.to_dict(), **self.world.to_dict()}
+    def attitude_rpy(self, t: float) -> np.ndarray:
+        """Roll, pitch, yaw (rad, NED; yaw in [-pi, pi)) as the autopilot reports them."""
+        rpy = self.trajectory.body_state([t])[1][0].copy()
+        rpy[2] = (rpy[2] + np.pi) % (2 * np.pi) - np.pi
+        return rpy
 
-    def write_ground_truth(self, out_dir: Path) -> None:
-        """ground_truth/world.json and ground_truth/trajectory.csv (atomic)."""
+    def depth_m(self, t: float) -> float:
+        """The depth gauge's reading: the body origin's depth under the surface."""
+        return float(self.world.water_surface_z_m - self.trajectory.body_state([t])[0][0][2])
+
+    def ground_truth_dict(self, resolution: str = "VGA") -> dict:
+        d = {"schema_version": 1, "preset": self.preset, "seed": self.seed, "duration_s": self.duration,
+             "speed_m_s": self.speed_m_s, "search_s": self.search_s, "ping_rate_hz": self.ping_rate_hz,
+             "sonar_mode": self.mode.name,
+             "range_steps": [{"start_s": float(a), "range_m": float(b)}
+                             for a, b in zip(self.range_times_s, self.range_values_m)],
+             "sonar_to_body": self.rig.sonar_to_body.to_dict(),
+             "camera_position_body_m": [float(v) for v in self.rig.camera_position_body_m],
+             "files": {"vehicle": "ground_truth/vehicle.csv", "trajectory": "ground_truth/trajectory.csv",
+                       "fish_school": "ground_truth/fish_school.csv" if self.world.school else None},
+             **self.world.to_dict()}
+        # the pool's keys too (sonar_to_camera, camera_to_body, tilt, camera): readers of either find the rig
+        d.update(self.rig.to_dict(resolution))
+        return d
+
+    def write_ground_truth(self, out_dir: Path, resolution: str = "VGA") -> dict[str, str]:
+        """ground_truth/: world.json (targets, rocks, fish school, wall, range steps, rig),
+        trajectory.csv (left camera, as the pool presets), vehicle.csv (body pose, depth and the
+        sonar's range at 100 Hz) and fish_school.csv (the school's centre at 10 Hz); atomic writes.
+        Returns the files by role, relative to ``out_dir``."""
         gt = Path(out_dir) / "ground_truth"
         gt.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(gt / "world.json", self.ground_truth_dict())
+        write_json_atomic(gt / "world.json", self.ground_truth_dict(resolution))
         self.trajectory.write_camera_csv(gt / "trajectory.csv", self.rig.camera_to_body)
+        tr = self.trajectory
+        pos, rpy = tr.position_world, tr.rpy
+        ranges = self.range_values_m[np.clip(np.searchsorted(self.range_times_s, tr.t, side="right") - 1, 0, None)]
+        rows = ["time_s,x_m,y_m,z_m,roll_deg,pitch_deg,yaw_deg,depth_m,sonar_range_m"]
+        deg = np.degrees(rpy)
+        depth = self.world.water_surface_z_m - pos[:, 2]
+        rows += [f"{t:.4f},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f},{a[0]:.6f},{a[1]:.6f},{a[2]:.6f},{dz:.6f},{r:g}"
+                 for t, p, a, dz, r in zip(tr.t, pos, deg, depth, ranges)]
+        write_text_atomic(gt / "vehicle.csv", "\n".join(rows) + "\n")
+        files = {"world": "ground_truth/world.json", "trajectory": "ground_truth/trajectory.csv",
+                 "vehicle": "ground_truth/vehicle.csv"}
+        if self.world.school is not None:
+            ts = np.arange(0.0, self.duration + 1e-9, 0.1)
+            lines = ["time_s,x_m,y_m,z_m,spread_m"]
+            for t in ts:
+                f = self.world.school.positions(float(t))
+                c = f.mean(axis=0)
+                spread = float(np.sqrt(np.mean(np.sum((f - c) ** 2, axis=1))))
+                lines.append(f"{t:.2f},{c[0]:.4f},{c[1]:.4f},{c[2]:.4f},{spread:.4f}")
+            write_text_atomic(gt / "fish_school.csv", "\n".join(lines) + "\n")
+            files["fish_school"] = "ground_truth/fish_school.csv"
+        return files
+
+    @classmethod
+    def from_ground_truth(cls, gt_dir: str | Path) -> "OpenWaterScenario":
+        """The scenario of a written session's ground_truth/ (world.json and vehicle.csv): enough to
+        score a run against (targets, fish, fan and range at every time); not to render (no texture).
+        Raises ValueError naming the file when it is not an open-water ground truth."""
+        import json
+
+        gt_dir = Path(gt_dir)
+        world_path, vehicle_path = gt_dir / "world.json", gt_dir / "vehicle.csv"
+        try:
+            d = json.loads(world_path.read_text())
+            if d.get("preset") != PRESET:
+                raise ValueError(f"preset {d.get('preset')!r}, not {PRESET}")
+            world = OpenWaterWorld.from_dict(d, seed=int(d.get("seed", 0)))
+            s2c = Transform.from_matrix(np.asarray(d["sonar_to_camera"]["matrix"], dtype=float))
+            cpb = [float(v) for v in d["camera_position_body_m"]]
+            rig = Rig(tilt_down_deg=float(d["tilt_down_deg"]), camera_position_body_m=(cpb[0], cpb[1], cpb[2]),
+                      sonar_to_camera=s2c)
+            steps = d["range_steps"]
+            times = np.array([float(st["start_s"]) for st in steps])
+            values = np.array([float(st["range_m"]) for st in steps])
+        except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
+            raise ValueError(f"{world_path}: not an {PRESET} ground truth ({exc})") from None
+        try:
+            rows = np.loadtxt(vehicle_path, delimiter=",", skiprows=1, ndmin=2)
+            if rows.shape[1] < 7 or rows.shape[0] < 2:
+                raise ValueError(f"{rows.shape[0]} rows of {rows.shape[1]} columns")
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{vehicle_path}: unreadable ({exc})") from None
+        traj = Trajectory(t=rows[:, 0], position_world=rows[:, 1:4], rpy=np.radians(rows[:, 4:7]),
+                          station=np.full(rows.shape[0], -1), name=PRESET)
+        mode = M750D_LF
+        return cls(world, rig, traj, times, values, float(d.get("speed_m_s", 0.0)), float(d.get("search_s", 0.0)),
+                   seed=int(d.get("seed", 0)), ping_rate_hz=float(d.get("ping_rate_hz", 10.0)), mode=mode)
 
 
 def _approach_trajectory(start_xy: np.ndarray, target: np.ndarray, speed: float, search_s: float,

@@ -7,14 +7,19 @@ a simulated session has exactly the layout and timing quirks of a recorded one.
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Union
 
 from oaworkstation.errors import UsageError
+from oaworkstation.progress import Progress
 from oaworkstation.recording.session import SessionError, SessionWriter
 from oaworkstation.settings import Settings, SettingsError
 from oaworkstation.sim.clock import SensorClock
+from oaworkstation.sim.open_water import PRESET as OPEN_WATER_PRESET
+from oaworkstation.sim.open_water import OpenWaterScenario
+from oaworkstation.sim.scenario import PRESETS as POOL_PRESETS
 from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.timebase import SessionEpoch
 from oaworkstation.workflows import simulate_sonar, simulate_stereo, simulate_telemetry
@@ -31,7 +36,19 @@ SIM_RECORDERS: dict[str, tuple[Callable[..., Any], str, str]] = {
 # distinct stations that see all five cylinders: 20 fit for every seed tried (0-7),
 # 30 fail for most seeds (a 20000-try search, ~25 s, then "could not find N stations").
 # The others are bounded by the sim.duration_s setting's one hour.
-MAX_DURATION_S: dict[str, float] = {"pool-calibration": 200.0, "pool-survey": 3600.0, "approach": 3600.0}
+# The open-water approach (search, then 30 m -> 1.5 m) lasts 80-120 s depending on the seeded
+# speed; a shorter --duration cuts the approach short, a longer one changes nothing (the
+# vehicle holds its station 3 s and the session ends), so its limit is only a sanity bound.
+MAX_DURATION_S: dict[str, float] = {"pool-calibration": 200.0, "pool-survey": 3600.0, "approach": 3600.0,
+                                    OPEN_WATER_PRESET: 600.0}
+
+# every preset `oaw simulate` writes; sonar serve and vehicle sim keep to the pool's
+SESSION_PRESETS: tuple[str, ...] = tuple(POOL_PRESETS) + (OPEN_WATER_PRESET,)
+
+# sensors each preset can render (the pool's stereo renderer draws the pool, not open water)
+PRESET_SENSORS: dict[str, tuple[str, ...]] = {OPEN_WATER_PRESET: ("sonar", "telemetry")}
+
+Scenario = Union[PoolScenario, OpenWaterScenario]
 
 
 def scenario_for(preset: str, seed: int, duration_s: float | None) -> PoolScenario:
@@ -46,15 +63,53 @@ def scenario_for(preset: str, seed: int, duration_s: float | None) -> PoolScenar
         raise UsageError(f"--preset {preset} --seed {seed}: {exc}") from None
 
 
+def session_scenario_for(preset: str, seed: int, duration_s: float | None) -> Scenario:
+    """:func:`scenario_for`, plus the open-water approach (a session-only preset)."""
+    if preset != OPEN_WATER_PRESET:
+        return scenario_for(preset, seed, duration_s)
+    limit = MAX_DURATION_S[preset]
+    if duration_s is not None and not 0 < duration_s <= limit:
+        raise UsageError(f"--duration {duration_s:g}: the {preset} preset supports durations up to {limit:g} s")
+    try:
+        return OpenWaterScenario.from_preset(seed=seed, duration_s=duration_s)
+    except ValueError as exc:
+        raise UsageError(f"--preset {preset} --seed {seed}: {exc}") from None
+
+
+def default_sensors(preset: str) -> list[str]:
+    """The sensors a session of ``preset`` gets when --sensors is not given."""
+    return list(PRESET_SENSORS.get(preset, tuple(SIM_RECORDERS)))
+
+
+def _sample_count(name: str, duration_s: float, rate_hz: float) -> int | None:
+    """Frames (stereo) or pings (sonar) a recorder will write, for the progress total."""
+    if name == "stereo":
+        return int(math.ceil(duration_s * rate_hz - 1e-9))
+    if name == "sonar":
+        return simulate_sonar.ping_count(duration_s, rate_hz)
+    return None  # telemetry: written in one pass
+
+
 def simulate_session(out: Path, *, preset: str, seed: int = 0, duration_s: float | None = None,
                      rates: dict[str, float | None] | None = None, resolution: str = "VGA",
                      sensors: list[str] | None = None, force: bool = False,
-                     settings: Settings | None = None) -> dict:
-    """Write the session into ``out``; returns the summary `oaw simulate` prints."""
-    sensors = list(SIM_RECORDERS) if sensors is None else sensors
+                     settings: Settings | None = None, quiet: bool = False,
+                     progress_interval_s: float = 5.0) -> dict:
+    """Write the session into ``out``; returns the summary `oaw simulate` prints.
+
+    Progress (a bar on a terminal, plain lines every ``progress_interval_s`` otherwise) goes
+    to stderr unless ``quiet``.
+    """
+    sensors = default_sensors(preset) if sensors is None else sensors
     unknown = [s for s in sensors if s not in SIM_RECORDERS]
     if unknown:
         raise UsageError(f"--sensors: unknown {', '.join(unknown)} (choose from {', '.join(SIM_RECORDERS)})")
+    allowed = PRESET_SENSORS.get(preset)
+    if allowed is not None:
+        refused = [s for s in sensors if s not in allowed]
+        if refused:
+            raise UsageError(f"--sensors {','.join(refused)}: the {preset} preset renders only "
+                             f"{' and '.join(allowed)} (the stereo renderer draws the pool, not open water)")
     settings = settings or Settings()
     for name, rate in (rates or {}).items():
         if rate is not None:
@@ -62,18 +117,26 @@ def simulate_session(out: Path, *, preset: str, seed: int = 0, duration_s: float
                 settings.set(SIM_RECORDERS[name][1], rate, where=f"--{name}-rate")
             except SettingsError as exc:
                 raise UsageError(str(exc)) from None
-    scenario = scenario_for(preset, seed, duration_s)
+    scenario = session_scenario_for(preset, seed, duration_s)
+    if isinstance(scenario, OpenWaterScenario):
+        # the approach's own ping rate unless one is given (the pool's 15 Hz default would make
+        # a 40 m, 1000-bin log half as large again for nothing); the ground truth records it
+        if (rates or {}).get("sonar") is None:
+            settings.set("sim.sonar_rate_hz", scenario.ping_rate_hz, where="open-water-approach")
+        scenario.ping_rate_hz = float(settings["sim.sonar_rate_hz"])
     out = Path(out)
     # written in a staging folder beside out and moved in when complete: an error, Ctrl-C or
     # SIGTERM leaves out as it was (no half session that a rerun would refuse as "not empty")
     with interrupts_raise(), staged_output(out, replace=force) as stage:
         summary = _write_session(stage, scenario, preset=preset, seed=seed, resolution=resolution,
-                                 sensors=sensors, settings=settings)
+                                 sensors=sensors, settings=settings, quiet=quiet,
+                                 progress_interval_s=progress_interval_s)
     return {"session": str(out), **summary}
 
 
-def _write_session(root: Path, scenario: PoolScenario, *, preset: str, seed: int, resolution: str,
-                   sensors: list[str], settings: Settings) -> dict:
+def _write_session(root: Path, scenario: Scenario, *, preset: str, seed: int, resolution: str,
+                   sensors: list[str], settings: Settings, quiet: bool = False,
+                   progress_interval_s: float = 5.0) -> dict:
     epoch = SessionEpoch.now()
     try:
         session = SessionWriter(root, source="simulated", epoch=epoch, extra={
@@ -81,20 +144,38 @@ def _write_session(root: Path, scenario: PoolScenario, *, preset: str, seed: int
                            "resolution": resolution}})
     except SessionError as exc:
         raise UsageError(str(exc)) from None
-    scenario.write_ground_truth(root, resolution)
-    session.add_sensor("ground_truth", "ground_truth",
-                       {"world": "ground_truth/world.json", "trajectory": "ground_truth/trajectory.csv"})
+    if isinstance(scenario, OpenWaterScenario):
+        gt_files = scenario.write_ground_truth(root, resolution)
+    else:
+        scenario.write_ground_truth(root, resolution)
+        gt_files = {"world": "ground_truth/world.json", "trajectory": "ground_truth/trajectory.csv"}
+    session.add_sensor("ground_truth", "ground_truth", gt_files)
     jitter = settings["sim.jitter_s"]
     for i, name in enumerate(sensors):
         record, rate_key, latency_key = SIM_RECORDERS[name]
+        rate = settings[rate_key]
         clock = SensorClock(epoch, latency_s=settings[latency_key], jitter_s=jitter, seed=seed * 31 + i)
-        print(f"simulate: {name} at {settings[rate_key]:g} Hz ...", file=sys.stderr, flush=True)
-        record(scenario, session, rate_hz=settings[rate_key], clock=clock, seed=seed, resolution=resolution)
+        if not quiet:
+            print(f"oaw simulate: {name} at {rate:g} Hz ...", file=sys.stderr, flush=True)
+        unit = {"stereo": "frame", "sonar": "ping"}.get(name, "record")
+        with Progress(_sample_count(name, scenario.duration, rate), name, command="simulate", quiet=quiet,
+                      interval_s=progress_interval_s, unit=unit) as bar:
+            def step(done: int, total: int, bar: Progress = bar) -> None:
+                bar.update(done - bar.count)
+
+            record(scenario, session, rate_hz=rate, clock=clock, seed=seed, resolution=resolution,
+                   progress=step)
     stereo = session.manifest["sensors"].get("stereo")
     if stereo and "calibration" in stereo.get("files", {}):
         # the calibration used: the rig's true in-water stereo calibration (as if Dataset 1 had been run)
         session.manifest["calibration"] = {"stereo": stereo["files"]["calibration"],
                                            "source": "simulated ground truth", "opto_acoustic": None}
     session.finish()
-    return {"preset": preset, "seed": seed, "duration_s": scenario.duration,
-            "sensors": sorted(session.manifest["sensors"])}
+    summary: dict = {"preset": preset, "seed": seed, "duration_s": scenario.duration,
+                     "sensors": sorted(session.manifest["sensors"])}
+    if isinstance(scenario, OpenWaterScenario):
+        summary.update({"targets": len(scenario.world.targets), "fish_school": scenario.world.school is not None,
+                        "range_steps": [{"start_s": float(a), "range_m": float(b)}
+                                        for a, b in zip(scenario.range_times_s, scenario.range_values_m)],
+                        "stereo": "none: the stereo renderer draws the pool only"})
+    return summary

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -60,10 +60,17 @@ def write_simulated_tlog(scenario: Any, path: str | Path, *, rate_hz: float, clo
 
 
 def record_simulated(scenario: Any, session: Any, *, rate_hz: float, clock: Any, seed: int = 0,
-                     resolution: str = "VGA") -> Path:
-    """`oaw simulate`'s telemetry: telemetry/telemetry.tlog, registered in the session manifest."""
+                     resolution: str = "VGA", progress: Callable[[int, int], None] | None = None) -> Path:
+    """`oaw simulate`'s telemetry: telemetry/telemetry.tlog, registered in the session manifest.
+
+    ``progress(done, total)`` is called once, with the record count, when the tlog is written
+    (it is built in one vectorised pass: there is nothing to report before).
+    """
     path = session.path(*TLOG_REL.split("/"))
     count = write_simulated_tlog(scenario, path, rate_hz=rate_hz, clock=clock, seed=seed)
+    if progress is not None:
+        progress(count, count)
     session.add_sensor("telemetry", "telemetry", {"tlog": TLOG_REL}, rate_hz=rate_hz, records=count,
+                       latency_s=getattr(clock, "latency_s", None),
                        vehicle={"system_id": 1, "component_id": 1, "type": "submarine", "autopilot": "ArduSub"})
     return path

@@ -29,13 +29,14 @@ import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
 from oaworkstation.errors import UsageError
 from oaworkstation.fileio import write_json_atomic, write_text_atomic
 from oaworkstation.geometry.transforms import Transform
+from oaworkstation.progress import Progress
 from oaworkstation.tracking.detection import DetectorConfig, detect, validate_polar
 from oaworkstation.tracking.pipeline import PilotAssist, PingResult
 from oaworkstation.tracking.profile import ProfileConfig, obstacle_profile
@@ -169,10 +170,15 @@ def _small_rotation(rng: np.random.Generator, sigma_deg: float) -> np.ndarray:
 
 
 class _Scorer:
-    """Ground-truth scoring of a simulated run (Pd, false tracks, id switches, RMSE, warnings)."""
+    """Ground-truth scoring of a simulated run (Pd, false tracks, id switches, RMSE, warnings).
 
-    def __init__(self, scenario):
+    ``tracker_to_world_xy``: where the tracker's frame origin lies in the ground truth's
+    (zero in memory; a session's dead-reckoned frame starts at the vehicle's first position).
+    """
+
+    def __init__(self, scenario, tracker_to_world_xy: np.ndarray | None = None):
         self.sc = scenario
+        self.offset_xy = np.zeros(2) if tracker_to_world_xy is None else np.asarray(tracker_to_world_xy, float)
         self.targets = list(scenario.world.targets)
         self.rocks = np.array([r.position_world[:2] for r in scenario.world.rocks]).reshape(-1, 2)
         self.pd_pairs = {t.id: [0, 0] for t in self.targets}
@@ -183,8 +189,9 @@ class _Scorer:
         self.duration = 0.0
 
     def add(self, t: float, res: PingResult, sonar_xy: np.ndarray) -> None:
+        """One ping at ground-truth time ``t``; ``sonar_xy``: the true sonar position (world)."""
         self.duration = t
-        det_xy = res.measurements.xy
+        det_xy = res.measurements.xy + self.offset_xy
         for tgt in self.targets:
             inside, rng, _, _ = self.sc.in_fan(t, tgt.position_world)
             if not inside:
@@ -193,7 +200,7 @@ class _Scorer:
             lim = 0.5 + 0.03 * rng
             if det_xy.shape[0] and np.min(np.hypot(*(det_xy - tgt.position_world[:2]).T)) <= lim:
                 self.pd_pairs[tgt.id][0] += 1
-        conf = [tr for tr in res.tracks if tr.confirmed]
+        conf = [_Placed(tr, self.offset_xy) for tr in res.tracks if tr.confirmed]
         school = self.sc.world.school.positions(t)[:, :2] if self.sc.world.school is not None else np.zeros((0, 2))
         for tr in conf:
             label = "false"
@@ -260,6 +267,15 @@ class _Scorer:
         return out
 
 
+class _Placed:
+    """A track seen in the ground truth's frame (its position shifted; id and status as they are)."""
+
+    def __init__(self, track, offset_xy: np.ndarray):
+        self.id, self.updated = track.id, track.updated
+        self.x = np.asarray(track.x, dtype=float).copy()
+        self.x[:2] += offset_xy
+
+
 # --- inputs: image sequences, sonar logs, sessions ------------------------------------------
 @dataclass
 class PolarFrame:
@@ -274,6 +290,7 @@ class PolarFrame:
     sonar_to_world: Transform | None = None
     heading_deg: float | None = None
     velocity_world: np.ndarray | None = None
+    truth_time_s: float | None = None    # simulated sessions: the simulation's time of the ping
 
 
 def read_bearing_table(path: str | Path, n_beams: int | None = None) -> np.ndarray:
@@ -410,8 +427,13 @@ def detect_frames(frames: Iterable[PolarFrame], detector: DetectorConfig | None 
                "profile": [None if not math.isfinite(v) else round(float(v), 4) for v in prof]}
 
 
-def track_frames(frames: Iterable[PolarFrame], assist: PilotAssist | None = None) -> TrackRun:
-    """Detection and tracking over frames; frames without a pose are a stationary sonar at the origin."""
+def track_frames(frames: Iterable[PolarFrame], assist: PilotAssist | None = None,
+                 progress: Progress | None = None,
+                 on_ping: Callable[[PolarFrame, PingResult], None] | None = None) -> TrackRun:
+    """Detection and tracking over frames; frames without a pose are a stationary sonar at the origin.
+
+    ``on_ping(frame, result)`` sees every ping's result (the ground-truth scoring of a session).
+    """
     pa = assist or PilotAssist()
     run = TrackRun()
     still = Transform.identity()
@@ -427,6 +449,10 @@ def track_frames(frames: Iterable[PolarFrame], assist: PilotAssist | None = None
         res = pa.process_frame(f.time_s, f.image, f.bearings_deg, f.range_resolution_m,
                                f.sonar_to_world or still, f.heading_deg, f.velocity_world, f.first_range_m)
         run.add(k, res)
+        if on_ping is not None:
+            on_ping(f, res)
+        if progress is not None:
+            progress.update()
     return run
 
 
@@ -445,13 +471,15 @@ def session_frames(root: str | Path) -> Iterator[PolarFrame]:
     except Exception as exc:  # an unreadable tlog: track without poses, but say so
         raise UsageError(f"{root}: telemetry unreadable ({exc})") from None
     pose = TelemetryPose(states, _sonar_to_body(s))
+    latency = float(s.sensors["sonar"].get("latency_s") or 0.0)
     for k, rp in enumerate(s.sonar_pings()):
         p = rp.ping
         t = s.time_s(rp.stamp.monotonic_ns) if rp.stamp.monotonic_ns else k * 0.1
         wall = rp.stamp.wall_ns * 1e-9
         s2w, heading, vel = pose.at(wall)
         yield PolarFrame(f"ping{k}", t, np.asarray(p.image), np.asarray(p.bearings_deg, dtype=float),
-                         float(p.range_resolution_m), sonar_to_world=s2w, heading_deg=heading, velocity_world=vel)
+                         float(p.range_resolution_m), sonar_to_world=s2w, heading_deg=heading, velocity_world=vel,
+                         truth_time_s=t - latency)
 
 
 def _sonar_to_body(session) -> Transform:
@@ -482,8 +510,9 @@ class TelemetryPose:
         rows = [st for st in states if st.roll_deg is not None and st.pitch_deg is not None
                 and (st.yaw_deg is not None or st.heading_deg is not None)]
         self.t = np.array([st.time_unix for st in rows], dtype=float)
+        # ATTITUDE's yaw (a float) before VFR_HUD's heading (whole degrees: 0.5 deg is 26 cm at 30 m)
         self.rpy = np.array([[math.radians(st.roll_deg), math.radians(st.pitch_deg),
-                              math.radians(st.heading_deg if st.heading_deg is not None else st.yaw_deg)]
+                              math.radians(st.yaw_deg if st.yaw_deg is not None else st.heading_deg)]
                              for st in rows]).reshape(-1, 3)
         self.depth = np.array([st.depth_m if st.depth_m is not None else 0.0 for st in rows], dtype=float)
         v = np.array([st.velocity_ned_m_s if st.velocity_ned_m_s is not None else (0.0, 0.0, 0.0) for st in rows],
@@ -518,19 +547,93 @@ class TelemetryPose:
         return b2w @ self.sonar_to_body, math.degrees(yaw) % 360.0, vel
 
 
-def track_session(root: str | Path, out_dir: str | Path, assist: PilotAssist | None = None) -> dict:
-    """`oaw track SESSION --out DIR`: detection and tracking over a recorded session's pings."""
-    run = track_frames(session_frames(root), assist)
+def track_session(root: str | Path, out_dir: str | Path, assist: PilotAssist | None = None, *,
+                  quiet: bool = False, progress_interval_s: float = 5.0) -> dict:
+    """`oaw track SESSION --out DIR`: detection and tracking over a recorded session's pings.
+
+    A simulated open-water session (its ground_truth/world.json names the preset) is also
+    scored against its ground truth, as the in-memory simulation is; the tracker's frame is the
+    telemetry's dead-reckoned one, so the truth is compared after shifting it by where that
+    frame starts (the vehicle's true position at the first telemetry state).
+    """
+    scoring = _session_scoring(root)
+    with Progress(_session_ping_count(root), "pings", command="track", quiet=quiet,
+                  interval_s=progress_interval_s, unit="ping") as progress:
+        run = track_frames(session_frames(root), assist, progress, scoring.add if scoring else None)
+    if scoring is not None:
+        run.summary_extra.update(scoring.summary(run))
     write_outputs(run, out_dir)
     return run.summary()
 
 
+class _SessionScoring:
+    """The ground truth of a simulated open-water session, fed ping by ping."""
+
+    def __init__(self, scenario, tracker_to_world_xy: np.ndarray, origin_world: np.ndarray):
+        self.scenario = scenario
+        self.scorer = _Scorer(scenario, tracker_to_world_xy)
+        self.origin_world = origin_world
+
+    def add(self, frame: PolarFrame, res: PingResult) -> None:
+        t = frame.truth_time_s if frame.truth_time_s is not None else frame.time_s
+        self.scorer.add(float(t), res, self.scenario.sonar_to_world(float(t)).translation[:2])
+
+    def summary(self, run: TrackRun) -> dict:
+        out = self.scorer.summary(run)
+        out["pose_source"] = "telemetry: attitude, depth, dead-reckoned velocity"
+        out["tracker_frame_origin_world"] = [float(v) for v in self.origin_world]
+        return out
+
+
+def _session_ping_count(root: str | Path) -> int | None:
+    """The manifest's sonar ping count (a recorder that wrote it), for the progress total."""
+    from oaworkstation.recording.session import Session, SessionError
+
+    try:
+        n = Session(root).sensors.get("sonar", {}).get("pings")
+    except (SessionError, ValueError, OSError, AttributeError):
+        return None
+    return int(n) if isinstance(n, int) and n > 0 else None
+
+
+def _session_scoring(root: str | Path) -> _SessionScoring | None:
+    """Scoring for a session whose ground truth is an open-water approach; None for any other."""
+    from oaworkstation.recording.session import Session, SessionError
+    from oaworkstation.sim.open_water import PRESET, OpenWaterScenario
+
+    try:
+        s = Session(root)
+        gt = s.ground_truth()
+    except (SessionError, ValueError, OSError):
+        return None  # session_frames says what is wrong with the session
+    if not gt or gt.get("preset") != PRESET:
+        return None
+    try:
+        sc = OpenWaterScenario.from_ground_truth(Path(root) / "ground_truth")
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    # the dead-reckoned frame: x = y = 0 at the first telemetry state with an attitude, z = -depth
+    t0 = 0.0
+    if s.has("telemetry"):
+        latency = float(s.sensors["telemetry"].get("latency_s") or 0.0)
+        for st in s.telemetry():
+            if st.roll_deg is not None and st.pitch_deg is not None:
+                t0 = (st.time_unix - s.epoch.wall_ns * 1e-9) - latency
+                break
+    body0 = sc.body_to_world(max(t0, 0.0)).translation
+    origin = np.array([body0[0], body0[1], sc.world.water_surface_z_m])
+    return _SessionScoring(sc, origin[:2], origin)
+
+
 def track_images(pattern: str, fov_deg: float | None, min_range_m: float, max_range_m: float, fps: float,
                  out_dir: str | Path, bearings_file: str | Path | None = None,
-                 assist: PilotAssist | None = None) -> dict:
+                 assist: PilotAssist | None = None, *, quiet: bool = False,
+                 progress_interval_s: float = 5.0) -> dict:
     """`oaw track --images GLOB ...`: the same over an image sequence (a stationary sonar)."""
     frames = list(image_frames(pattern, fov_deg, min_range_m, max_range_m, bearings_file, fps))  # all checked first
-    run = track_frames(frames, assist)
+    with Progress(len(frames), "images", command="track", quiet=quiet, interval_s=progress_interval_s,
+                  unit="image") as progress:
+        run = track_frames(frames, assist, progress)
     write_outputs(run, out_dir)
     return run.summary()
 
