@@ -6,6 +6,9 @@ simulated open-water pings (seabed, targets, rocks, fish, speckle) at 40 m range
 rendered once beforehand; the tracker runs on them in order, so its cost (gating,
 assignment, track management over tens of tracks) is included.
 
+The wall-clock median is the figure the target is about; the thread's CPU time is printed
+beside it because on a shared machine the wall clock also counts time spent waiting for a core.
+
 Run: .venv/bin/python benchmarks/bench_tracking.py [--pings N]
 """
 
@@ -48,17 +51,20 @@ def main() -> int:
     for (n_ranges, bits), target in TARGETS_MS.items():
         data = pings(n_ranges, bits, a.pings)
         pa = PilotAssist()
-        times, n_tracks, n_det = [], 0, 0
+        times, cpu, n_tracks, n_det = [], [], 0, 0
         for t, img, bearings, res, s2w in data:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             r = pa.process(t, img, bearings, res, s2w)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
             n_tracks = max(n_tracks, len(r.tracks))
             n_det += len(r.detections)
         ms = np.array(times[5:]) * 1e3
         med = float(np.median(ms))
+        cpu_med = float(np.median(np.array(cpu[5:]) * 1e3))
         print(f"  512 x {n_ranges} {bits:2d}-bit: median {med:6.2f} ms, p90 {np.percentile(ms, 90):6.2f} ms, "
               f"max {ms.max():6.2f} ms  (target {target:.0f} ms, ratio {med / target:.2f}); "
+              f"CPU median {cpu_med:5.2f} ms (ratio {cpu_med / target:.2f}); "
               f"{n_det / len(data):.1f} detections/ping, up to {n_tracks} tracks")
     return 0
 

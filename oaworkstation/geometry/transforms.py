@@ -66,13 +66,23 @@ class Transform:
         return matrix_to_opk(self.rotation, degrees=degrees)
 
     # algebra ------------------------------------------------------------
+    @classmethod
+    def _checked_already(cls, rotation: np.ndarray, translation: np.ndarray, scale: float) -> "Transform":
+        """A transform from parts derived from valid ones (an inverse, a product): no re-validation,
+        which costs more than the algebra itself on the per-ping paths."""
+        out = object.__new__(cls)
+        object.__setattr__(out, "rotation", rotation)
+        object.__setattr__(out, "translation", translation)
+        object.__setattr__(out, "scale", float(scale))
+        return out
+
     def inverse(self) -> "Transform":
         r_inv = self.rotation.T
-        return Transform(r_inv, -(r_inv @ self.translation) / self.scale, 1.0 / self.scale)
+        return Transform._checked_already(r_inv, -(r_inv @ self.translation) / self.scale, 1.0 / self.scale)
 
     def __matmul__(self, other: "Transform") -> "Transform":
         """(self @ other).apply(p) == self.apply(other.apply(p))."""
-        return Transform(
+        return Transform._checked_already(
             self.rotation @ other.rotation,
             self.scale * (self.rotation @ other.translation) + self.translation,
             self.scale * other.scale,

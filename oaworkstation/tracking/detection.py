@@ -102,6 +102,7 @@ class PingDetections:
     background: np.ndarray | None = field(default=None, repr=False)  # (n_rows_pooled,) row background
     at_edge: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     # (N,) bool: the blob touches the first or last beam (cut by the fan's edge)
+    pooled: np.ndarray | None = field(default=None, repr=False)  # the pooled image (keep_normalised only)
 
     def __post_init__(self) -> None:
         if self.at_edge.shape != self.range_m.shape:
@@ -150,6 +151,31 @@ def pool_rows(x: np.ndarray, factor: int) -> np.ndarray:
     return out
 
 
+def pooled_float(image: np.ndarray, factor: int) -> np.ndarray:
+    """``pool_rows(to_float(image), factor)`` in one pass: OpenCV adds the integer rows straight
+    into float32 (a fifth of the time of converting first, on a 1000-bin ping)."""
+    a = np.asarray(image)
+    if factor <= 1 or a.dtype not in (np.uint8, np.uint16, np.int16, np.float32):
+        return pool_rows(to_float(a), factor)
+    n = (a.shape[0] // factor) * factor
+    acc: np.ndarray = cv2.add(a[0:n:factor], a[1:n:factor], dtype=cv2.CV_32F)
+    for k in range(2, factor):
+        acc = cv2.add(acc, a[k:n:factor], dtype=cv2.CV_32F)
+    acc *= np.float32(1.0 / (factor * _full_scale(a.dtype)))
+    return acc
+
+
+def row_median(x: np.ndarray) -> np.ndarray:
+    """np.median(x, axis=1) by partitioning a contiguous copy (six times faster than np.median here)."""
+    c = np.ascontiguousarray(x)
+    n = c.shape[1]
+    k = n // 2
+    if n % 2:
+        return np.partition(c, k, axis=1)[:, k]
+    part = np.partition(c, (k - 1, k), axis=1)
+    return 0.5 * (part[:, k - 1] + part[:, k])
+
+
 def row_background(x: np.ndarray, first_row: int, window_rows: int) -> np.ndarray:
     """Range-dependent background: per-row median over beams, smoothed along range.
 
@@ -160,7 +186,7 @@ def row_background(x: np.ndarray, first_row: int, window_rows: int) -> np.ndarra
     n = x.shape[0]
     step = max(1, x.shape[1] // 96)
     sub = x[:, ::step]
-    med = np.median(sub, axis=1).astype(np.float32)
+    med: np.ndarray = row_median(sub).astype(np.float32)
     if first_row > 0:
         med[:first_row] = med[min(first_row, n - 1)]
     k = max(3, int(window_rows) | 1)
@@ -237,9 +263,8 @@ def detect(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: floa
     image = np.asarray(image)
     bearings_deg = np.asarray(bearings_deg, dtype=float)
     validate_polar(image, bearings_deg, float(range_resolution_m))
-    raw = to_float(image)
-    pool = max(1, int(math.ceil(raw.shape[0] / cfg.max_rows)))
-    x = pool_rows(raw, pool)
+    pool = max(1, int(math.ceil(image.shape[0] / cfg.max_rows)))
+    x = pooled_float(image, pool)
     res = range_resolution_m * pool
     n_rows, n_beams = x.shape
     r0 = 0.5 * range_resolution_m if first_range_m is None else float(first_range_m)
@@ -270,17 +295,25 @@ def detect(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: floa
         mc = ((rc > np.float32(tc)) & (zc > snr_min)).view(np.uint8)
         mc[:first_c] = 0
         if mc.any():
-            up = cv2.resize(mc, (nb_c * f, nr_c * f), interpolation=cv2.INTER_NEAREST).view(bool)
-            mask[:nr_c * f, :nb_c * f] |= up
+            coarse = cv2.findNonZero(mc).reshape(-1, 2)
+            if coarse.shape[0] <= 64:  # a few coarse cells: set their blocks (cheaper than upsampling)
+                for c_col, c_row in coarse:
+                    mask[c_row * f:(c_row + 1) * f, c_col * f:(c_col + 1) * f] = True
+            else:
+                up = cv2.resize(mc, (nb_c * f, nr_c * f), interpolation=cv2.INTER_NEAREST).view(bool)
+                mask[:nr_c * f, :nb_c * f] |= up
     mask[:first] = False
     empty = np.zeros(0)
     if not mask.any():
         return PingDetections(empty, empty, empty, empty, empty, empty, empty, empty, empty.astype(int), t, mask,
-                              pool, r0_pooled, z if keep_normalised else None, bg)
+                              pool, r0_pooled, z if keep_normalised else None, bg,
+                              pooled=x if keep_normalised else None)
     # group crossings of one echo: dilate across beams and range, then label the dilated mask
     grown = cv2.dilate(mask.view(np.uint8), np.ones((3, 3), np.uint8))
     n_lab, labels = cv2.connectedComponents(grown, connectivity=8)
-    rows, cols = np.nonzero(mask)
+    # the crossings in row-major order, as np.nonzero gives them (OpenCV's scan is 30x faster)
+    points = cv2.findNonZero(mask.view(np.uint8)).reshape(-1, 2)
+    rows, cols = points[:, 1].astype(np.intp), points[:, 0].astype(np.intp)
     lab = labels[rows, cols]
     w = z[rows, cols].astype(np.float64)
     count = np.bincount(lab, minlength=n_lab)
@@ -291,7 +324,8 @@ def detect(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: floa
     if rows.size == 0:
         mask[:] = False
         return PingDetections(empty, empty, empty, empty, empty, empty, empty, empty, empty.astype(int), t, mask,
-                              pool, r0_pooled, z if keep_normalised else None, bg)
+                              pool, r0_pooled, z if keep_normalised else None, bg,
+                              pooled=x if keep_normalised else None)
     uniq, lab_c = np.unique(lab, return_inverse=True)
     nb = uniq.size
     wsum = np.bincount(lab_c, weights=w, minlength=nb)
@@ -332,7 +366,8 @@ def detect(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: floa
     s = strongest
     at_edge = (c_min <= 0) | (c_max >= n_beams - 1)
     return PingDetections(range_m[s], bearing[s], extent[s], depth[s], width[s], peak[s], snr_db[s], shadow[s],
-                          ncell[s], t, mask, pool, r0_pooled, z if keep_normalised else None, bg, at_edge[s])
+                          ncell[s], t, mask, pool, r0_pooled, z if keep_normalised else None, bg, at_edge[s],
+                          pooled=x if keep_normalised else None)
 
 
 def _full_scale(dtype: np.dtype) -> float:
@@ -346,7 +381,7 @@ def _shadow_scores(z: np.ndarray, r_max: np.ndarray, c_min: np.ndarray, c_max: n
     Uses one cumulative-sum table so that each blob costs four look-ups per box.
     """
     n_rows, n_beams = z.shape
-    ii = cv2.integral(z.astype(np.float64, copy=False))  # (n_rows + 1, n_beams + 1)
+    ii = cv2.integral(z, sdepth=cv2.CV_64F)  # (n_rows + 1, n_beams + 1), sums in float64
 
     def box(r0, r1, c0, c1):  # sums of z[r0:r1, c0:c1] (vectorised; empty boxes -> 0)
         r0, r1 = np.clip(r0, 0, n_rows), np.clip(r1, 0, n_rows)

@@ -28,12 +28,13 @@ of the last pings', the rate a Theil-Sen slope over the recent history.
 from __future__ import annotations
 
 import math
+import statistics
 from collections import deque
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import cv2
 import numpy as np
-from scipy.stats import theilslopes
 
 from oaworkstation.tracking.detection import PingDetections
 
@@ -57,36 +58,41 @@ def obstacle_profile(det: PingDetections, range_resolution_m: float, min_range_m
     cfg = config or ProfileConfig()
     if det.normalised is None or det.background is None:
         raise ValueError("obstacle_profile needs detect(..., keep_normalised=True)")
-    x = det.normalised * det.background[:, None]  # the pooled image, background put back
+    x = det.pooled if det.pooled is not None else det.normalised * det.background[:, None]  # the pooled image
     n_rows, n_beams = x.shape
     res = range_resolution_m * det.pool
     first = min(max(int(math.ceil((min_range_m - det.first_range_m) / res)), 0), n_rows)
     win = (int(round(cfg.edge_window_m / res)) if cfg.edge_window_m > 0
            else int(np.clip(round(0.01 * n_rows), 4, 32)))
-    if cfg.beams_smooth > 1:
-        x = cv2.blur(x, (cfg.beams_smooth, 1), borderType=cv2.BORDER_REPLICATE)
-    # ahead[i] = mean x[i : i + win] (a box anchored at its first row); behind[i] = ahead[i - win - 1]
-    ahead = cv2.blur(x, (1, win), anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+    # ahead[i] = mean x[i : i + win] (a box anchored at its first row) over beams_smooth beams (speckle);
+    # behind[i] = ahead[i - win - 1]. One 2-D box: replicated borders make it equal to the two 1-D ones
+    k_b = max(int(cfg.beams_smooth), 1)
+    ahead = cv2.blur(x, (k_b, win), anchor=(k_b // 2, 0), borderType=cv2.BORDER_REPLICATE)
     behind = np.empty_like(ahead)
     behind[win + 1:] = ahead[:n_rows - win - 1]
     behind[:win + 1] = ahead[:1]
     # quietest nearer water: cumulative minimum of the row background from the minimum range on
     quiet = np.minimum.accumulate(det.background[first:]) if first < n_rows else det.background[-1:]
-    quiet = np.r_[np.full(first, quiet[0] if quiet.size else 1.0), quiet][:n_rows].astype(np.float32)
+    quiet = np.concatenate([np.full(first, quiet[0] if quiet.size else 1.0), quiet])[:n_rows].astype(np.float32)
     edge = ((ahead > behind * np.float32(10 ** (cfg.edge_ratio_db / 20.0)))
             & (ahead > quiet[:, None] * np.float32(10 ** (cfg.edge_level_db / 20.0))))
     edge[:first + win + 1] = False
     hit = edge
-    if det.mask.any() and cfg.blob_snr_db is not None and len(det):
+    if len(det) and cfg.blob_snr_db is not None and det.mask.any():
         # strong compact echoes (a hull's highlight, a reflector) count too; weak CFAR blobs
-        # (speckle, fish) do not make an obstacle
-        strong = det.normalised > np.float32(10.0 ** (cfg.blob_snr_db / 20.0))
-        hit = edge | (det.mask & strong)
+        # (speckle, fish) do not make an obstacle. The mask is sparse: test its cells only
+        cells = cv2.findNonZero(det.mask.view(np.uint8)).reshape(-1, 2)
+        m_rows, m_cols = cells[:, 1], cells[:, 0]
+        strong = det.normalised[m_rows, m_cols] > np.float32(10.0 ** (cfg.blob_snr_db / 20.0))
+        hit[m_rows[strong], m_cols[strong]] = True
     hit[:first] = False
-    any_hit = hit.any(axis=0)
-    row = np.argmax(hit, axis=0)
-    out = det.first_range_m + row * res
-    out[~any_hit] = np.nan
+    out = np.full(n_beams, np.nan)
+    if not hit.any():
+        return out
+    # nearest hit per beam: OpenCV lists the hits in row-major order, so a beam's first is its nearest
+    points = cv2.findNonZero(hit.view(np.uint8)).reshape(-1, 2)
+    beams, first_index = np.unique(points[:, 0], return_index=True)
+    out[beams] = det.first_range_m + points[first_index, 1] * res
     return out
 
 
@@ -141,7 +147,7 @@ class CollisionMonitor:
             hist.popleft()
         recent = [r for _, r in list(hist)[-cfg.median_pings:]]
         # one ping's outlier (nearer or clear) does not move the median of the last few
-        nearest = float(np.median(recent)) if sum(map(math.isfinite, recent)) * 2 > len(recent) else math.nan
+        nearest = statistics.median(recent) if sum(map(math.isfinite, recent)) * 2 > len(recent) else math.nan
         if not math.isfinite(nearest):
             bearing = math.nan
         measured, surely = self._measured_closing()
@@ -177,5 +183,35 @@ class CollisionMonitor:
             return math.nan, math.nan
         t = np.array([q[0] for q in pts])
         r = np.array([q[1] for q in pts])
-        slope, _, low, high = theilslopes(r, t, alpha=self.config.closing_confidence)
-        return float(-slope), float(-high)
+        slope, _, high = theil_sen(t, r, self.config.closing_confidence)
+        return -slope, -high
+
+
+def _tie_term(values: np.ndarray) -> float:
+    """Sum of k (k - 1) (2k + 5) over groups of k equal values (Sen's tie correction)."""
+    _, k = np.unique(values, return_counts=True)
+    k = k[k > 1].astype(float)
+    return float(np.sum(k * (k - 1) * (2 * k + 5)))
+
+
+def theil_sen(x: np.ndarray, y: np.ndarray, confidence: float) -> tuple[float, float, float]:
+    """(slope, low, high): the median pairwise slope and its two-sided ``confidence`` interval.
+
+    The estimator and the interval of Sen (1968, eq. 2.6), as scipy.stats.theilslopes
+    computes them (tests compare the two), without its per-call overhead (about 2 ms,
+    too much on every ping).
+    """
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    dx = x[:, None] - x[None, :]
+    pos = dx > 0
+    slopes = np.sort((y[:, None] - y[None, :])[pos] / dx[pos])
+    if slopes.size == 0:
+        return math.nan, math.nan, math.nan
+    alpha = 1.0 - confidence if confidence > 0.5 else confidence
+    z = NormalDist().inv_cdf(alpha / 2.0)
+    n, nt = y.size, slopes.size
+    sigma = math.sqrt(max((n * (n - 1) * (2 * n + 5) - _tie_term(x) - _tie_term(y)) / 18.0, 0.0))
+    upper = min(int(np.round((nt - z * sigma) / 2.0)), nt - 1)
+    lower = max(int(np.round((nt + z * sigma) / 2.0)) - 1, 0)
+    return float(np.median(slopes)), float(slopes[lower]), float(slopes[upper])

@@ -60,6 +60,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -110,8 +111,9 @@ class TrackerConfig:
             if not 0.0 < v < 0.5:
                 raise ValueError(f"{name} must be in (0, 0.5), got {v!r}")
 
-    @property
+    @cached_property
     def gate(self) -> float:
+        """The chi-square gate (2 dof); cached: scipy's ppf costs about 0.4 ms, every ping."""
         return float(chi2.ppf(self.gate_probability, 2))
 
     @property
@@ -145,9 +147,13 @@ class FieldOfView:
     min_bearing_deg: float
     max_bearing_deg: float
 
+    @cached_property
+    def world_to_sonar(self) -> Transform:
+        return self.sonar_to_world.inverse()
+
     def contains(self, points_world: np.ndarray, margin_deg: float = 0.0) -> np.ndarray:
         """Which world points (N, 3) are inside the fan (horizontally: elevation is unknown)."""
-        q = self.sonar_to_world.inverse().apply(np.atleast_2d(points_world))
+        q = self.world_to_sonar.apply(np.atleast_2d(points_world))
         r = np.linalg.norm(q, axis=1)
         b = np.degrees(np.arctan2(q[:, 0], q[:, 1]))
         return ((r > self.min_range_m) & (r < 0.98 * self.max_range_m)
@@ -317,6 +323,10 @@ class MultiTargetTracker:
         in_view = (fov.contains(np.stack([t.position_world for t in self.tracks]), cfg.view_margin_deg)
                    if (fov is not None and n_t) else np.ones(n_t, dtype=bool))
         w = cfg.clutter_smoothing
+        hit = np.flatnonzero(assigned_t >= 0)
+        if hit.size:  # the Kalman updates of every hit track at once
+            self._update_many([self.tracks[i] for i in hit], meas.xy[assigned_t[hit]], meas.cov[assigned_t[hit]],
+                              meas.z[assigned_t[hit]])
         for i, t in enumerate(self.tracks):
             j = assigned_t[i]
             t.updated = j >= 0
@@ -326,7 +336,6 @@ class MultiTargetTracker:
                 if t.status == TENTATIVE:
                     t.score += float(cfg.hit_score(t.clutter_in_gate)) if j >= 0 else cfg.miss_score
             if j >= 0:
-                self._update(t, meas.xy[j], meas.cov[j], meas.z[j])
                 snr = float(meas.snr_db[j])
                 t.snr_db = snr if not math.isfinite(t.snr_db) else t.snr_db + cfg.snr_smoothing * (snr - t.snr_db)
                 t.last_hit_s = time_s
@@ -357,16 +366,26 @@ class MultiTargetTracker:
         for t in self.tracks:
             t.snr_db = math.nan
 
-    def _update(self, t: Track, xy: np.ndarray, r: np.ndarray, z: float) -> None:
-        h = np.zeros((2, 4))
-        h[0, 0] = h[1, 1] = 1.0
-        s = t.p[:2, :2] + r
-        k = t.p[:, :2] @ np.linalg.inv(s)
-        t.x = t.x + k @ (xy - t.x[:2])
-        ikh = np.eye(4) - k @ h
-        t.p = ikh @ t.p @ ikh.T + k @ r @ k.T  # Joseph form: stays symmetric positive
-        t.z_count += 1
-        t.z += (z - t.z) / min(t.z_count, 20)
+    @staticmethod
+    def _update_many(tracks: list[Track], xy: np.ndarray, r: np.ndarray, z: np.ndarray) -> None:
+        """``_update`` of several tracks in one batch of 4 x 4 products (the per-track numpy calls
+        cost more than the arithmetic)."""
+        x = np.stack([t.x for t in tracks])                            # (k, 4)
+        p = np.stack([t.p for t in tracks])                            # (k, 4, 4)
+        s = p[:, :2, :2] + r
+        det = s[:, 0, 0] * s[:, 1, 1] - s[:, 0, 1] * s[:, 1, 0]
+        s_inv = np.empty_like(s)
+        s_inv[:, 0, 0], s_inv[:, 1, 1] = s[:, 1, 1] / det, s[:, 0, 0] / det
+        s_inv[:, 0, 1], s_inv[:, 1, 0] = -s[:, 0, 1] / det, -s[:, 1, 0] / det
+        k = p[:, :, :2] @ s_inv                                        # (k, 4, 2)
+        x = x + np.einsum("kij,kj->ki", k, xy - x[:, :2])
+        ikh = np.broadcast_to(np.eye(4), p.shape).copy()
+        ikh[:, :, :2] -= k
+        p = ikh @ p @ ikh.transpose(0, 2, 1) + k @ r @ k.transpose(0, 2, 1)  # Joseph form
+        for t, xi, pi, zi in zip(tracks, x, p, z):
+            t.x, t.p = xi, pi
+            t.z_count += 1
+            t.z += (float(zi) - t.z) / min(t.z_count, 20)
 
     def _birth(self, time_s: float, xy: np.ndarray, r: np.ndarray, z: float, det_index: int,
                snr_db: float = math.nan) -> None:
