@@ -76,6 +76,8 @@ class MainWindow(QMainWindow):
         self.scene = SceneModel()
         self.recording = RecordingModel()
         self.recorder = Recorder(settings)
+        self.sonar_to_camera: Any = None  # the sonar mount: the opto-acoustic calibration, else the rig's
+        self._rig_sonar_to_camera: Any = None
         self._restore_display_settings()
         self._unsub_settings = settings.subscribe(self._setting_changed)
 
@@ -522,6 +524,7 @@ class MainWindow(QMainWindow):
         return wiz
 
     def _calibration_done(self, sonar_to_camera: Any) -> None:
+        self.sonar_to_camera = sonar_to_camera
         self.stereo_pane.set_opto_acoustic(sonar_to_camera, self.settings["calibration.vertical_aperture_deg"])
         self.log.info("opto-acoustic calibration applied: sonar marks are drawn as elevation arcs")
 
@@ -554,8 +557,32 @@ class MainWindow(QMainWindow):
         fan_world = sc.sonar_to_world(t).apply(footprint_sonar)
         self.scene.set_pose(sc.camera_to_world(t).matrix, fan_world)
 
+    def sonar_mount(self) -> Any:
+        """sonar_to_camera for placing sonar tracks: the calibration once applied, else the
+        simulated pool's rig, else the default rig (the paper's mount)."""
+        if self.sonar_to_camera is not None:
+            return self.sonar_to_camera
+        if self._rig_sonar_to_camera is None:
+            from oaworkstation.sim.rig import Rig
+
+            rig = self.pool.make_scenario().rig if self.pool is not None else Rig()
+            self._rig_sonar_to_camera = rig.sonar_to_camera
+        return self._rig_sonar_to_camera
+
+    def _update_scene_tracks(self) -> None:
+        """The confirmed sonar tracks on screen into the 3D scene (at the slow tick: each change
+        costs a 3D render, 100+ ms of CPU in the renderer process)."""
+        a = self.sonar_pane.assist
+        if a is None or self.mode != "live":
+            return
+        shown = [t for t in a.tracks if t.status != "tentative"]
+        self.scene.set_sonar_tracks(np.array([(t.x_m, t.y_m) for t in shown]).reshape(-1, 2),
+                                    [t.track_id for t in shown], self.sonar_pane.target_track_id(),
+                                    self.sonar_mount().matrix)
+
     def _slow_tick(self) -> None:
         self._update_pose()
+        self._update_scene_tracks()
         self.recording.update(self.recorder.status())
         parts = []
         for name, h in sorted(self.health.devices.items()):

@@ -7,6 +7,10 @@ frame. The OffscreenRenderer therefore lives in its own process, which owns it
 for its lifetime: requests (scene snapshot + camera) come in over a pipe,
 images go back. On ``None`` it clears the scene (destroying a renderer with
 geometry still in it aborts) and exits.
+
+Sonar tracks are points of a fixed pixel size (visible at 1 m as at 30 m); the
+offscreen renderer has no 3D text, so their ids are written into the rendered
+image at the points' projections through the renderer's own camera matrices.
 """
 
 from __future__ import annotations
@@ -17,6 +21,11 @@ import numpy as np
 
 from oaworkstation.geometry.outlines import frustum_lines
 from oaworkstation.live.child_process import PipeConnection
+
+TRACK_RGB = (0.3, 1.0, 0.45)  # confirmed sonar tracks
+TARGET_RGB = (1.0, 0.3, 1.0)  # the guidance target (as on the fan)
+TRACK_POINT_PX = 12.0
+TARGET_POINT_PX = 18.0
 
 
 class SceneRenderer:
@@ -30,6 +39,7 @@ class SceneRenderer:
         self.renderer = rendering.OffscreenRenderer(int(width), int(height))
         self.renderer.scene.set_background([0.08, 0.10, 0.14, 1.0])
         self.version = -1
+        self.labels: list[tuple[str, np.ndarray, tuple[float, float, float]]] = []
 
     def _material(self, shader: str = "unlitLine", color=(1, 1, 1), width: float = 2.0, size: float = 4.0):
         m = self.rendering.MaterialRecord()
@@ -85,6 +95,41 @@ class SceneRenderer:
         if len(snap["fan_footprint"]) >= 2:
             scene.add_geometry("fan", self._polyline(snap["fan_footprint"]),
                                self._material(color=(0.2, 0.8, 1.0), width=2.0))
+        tracks = np.asarray(snap.get("tracks", np.zeros((0, 3))), float).reshape(-1, 3)
+        ids = list(snap.get("track_ids", []))
+        selected = snap.get("selected_track")
+        is_target = np.array([i == selected for i in ids], bool)
+        for name, pts, rgb, size in (("tracks", tracks[~is_target], TRACK_RGB, TRACK_POINT_PX),
+                                     ("target", tracks[is_target], TARGET_RGB, TARGET_POINT_PX)):
+            if len(pts):
+                scene.add_geometry(name, o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)),
+                                   self._material("defaultUnlit", rgb, size=size))
+        self.labels = [(f"#{i}", p, TARGET_RGB if i == selected else TRACK_RGB) for i, p in zip(ids, tracks)]
+
+    def project(self, points_world: np.ndarray, width: int, height: int) -> np.ndarray:
+        """(n, 2) pixels of world points through the current camera (NaN behind it)."""
+        cam = self.renderer.scene.camera
+        m = np.asarray(cam.get_projection_matrix(), float) @ np.asarray(cam.get_view_matrix(), float)
+        p = np.c_[np.asarray(points_world, float).reshape(-1, 3), np.ones(len(points_world))] @ m.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ndc = p[:, :2] / p[:, 3:4]
+        px = np.c_[(ndc[:, 0] + 1) * 0.5 * width, (1 - ndc[:, 1]) * 0.5 * height]
+        px[p[:, 3] <= 0] = np.nan
+        return px
+
+    def _draw_labels(self, img: np.ndarray) -> np.ndarray:
+        """The track ids beside their points, written into the rendered RGB image."""
+        if not self.labels:
+            return img
+        import cv2
+
+        h, w = img.shape[:2]
+        px = self.project(np.array([p for _, p, _ in self.labels]), w, h)
+        for (text, _, rgb), (u, v) in zip(self.labels, px):
+            if np.isfinite(u) and np.isfinite(v) and -50 < u < w and 0 < v < h + 20:
+                cv2.putText(img, text, (int(u) + 8, int(v) - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                            tuple(int(255 * c) for c in rgb), 1, cv2.LINE_AA)
+        return img
 
     def render(self, snap: dict, cam: dict) -> np.ndarray:
         if snap["version"] != self.version:
@@ -92,7 +137,8 @@ class SceneRenderer:
             self.version = snap["version"]
         self.renderer.setup_camera(float(cam["fov"]), np.asarray(cam["center"], np.float32),
                                    np.asarray(cam["eye"], np.float32), np.asarray(cam["up"], np.float32))
-        return np.asarray(self.renderer.render_to_image()).copy()
+        img = np.array(np.asarray(self.renderer.render_to_image())[..., :3], order="C")  # a copy: cv2 writes
+        return self._draw_labels(img)
 
     def close(self) -> None:
         if self.renderer is not None:

@@ -418,6 +418,9 @@ class SceneModel(Observable):
         self.targets: np.ndarray = np.zeros((0, 3))
         self.fan_footprint: np.ndarray = np.zeros((0, 3))  # closed polyline in world
         self.plate: np.ndarray = np.zeros((0, 3))  # closed polyline (plate outline)
+        self.tracks: np.ndarray = np.zeros((0, 3))  # confirmed sonar tracks in world
+        self.track_ids: list[int] = []
+        self.selected_track: int | None = None  # the guidance target, highlighted
         self._lock = threading.Lock()
 
     def _changed(self) -> None:
@@ -454,6 +457,39 @@ class SceneModel(Observable):
         self._changed()
         return True
 
+    def set_tracks(self, positions_world: np.ndarray, ids: Iterable[int], selected: int | None = None,
+                   min_step_m: float = 0.02) -> bool:
+        """Confirmed tracks in world; returns False (no re-render) when the ids, the target and
+        every position are as before within ``min_step_m`` (a steady track jitters by millimetres)."""
+        pos = np.asarray(positions_world, float).reshape(-1, 3)
+        ids = [int(i) for i in ids]
+        if len(ids) != len(pos):
+            raise ValueError(f"set_tracks: {len(ids)} ids for {len(pos)} positions")
+        with self._lock:
+            if (ids == self.track_ids and selected == self.selected_track
+                    and (not len(pos) or float(np.max(np.linalg.norm(pos - self.tracks, axis=1))) < min_step_m)):
+                return False
+            self.tracks, self.track_ids, self.selected_track = pos, ids, selected
+        self._changed()
+        return True
+
+    def set_sonar_tracks(self, xy_sonar: np.ndarray, ids: Iterable[int], selected: int | None,
+                         sonar_to_camera: np.ndarray, min_step_m: float = 0.02) -> bool:
+        """Tracks given in the sonar plane (x right, y forward, metres), placed in world through
+        the current camera pose and the sonar mount: ``camera_to_world @ sonar_to_camera``.
+
+        The sonar measures no elevation: the tracks are put at zero elevation, as the tracker
+        assumes. Without a current pose nothing can be placed (returns False, tracks cleared).
+        """
+        xy = np.asarray(xy_sonar, float).reshape(-1, 2)
+        with self._lock:
+            pose = self.current_pose
+        if pose is None:
+            return self.set_tracks(np.zeros((0, 3)), [], None)
+        sonar_to_world = pose @ np.asarray(sonar_to_camera, float)
+        pts = np.c_[xy, np.zeros(len(xy))] @ sonar_to_world[:3, :3].T + sonar_to_world[:3, 3]
+        return self.set_tracks(pts, ids, selected, min_step_m)
+
     def add_keyframe(self, camera_to_world: np.ndarray) -> None:
         with self._lock:
             self.camera_poses.append(np.asarray(camera_to_world, float))
@@ -472,4 +508,7 @@ class SceneModel(Observable):
                 "targets": self.targets.copy(),
                 "fan_footprint": self.fan_footprint.copy(),
                 "plate": self.plate.copy(),
+                "tracks": self.tracks.copy(),
+                "track_ids": list(self.track_ids),
+                "selected_track": self.selected_track,
             }

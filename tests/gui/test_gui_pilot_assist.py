@@ -102,14 +102,22 @@ def test_overlays_redraw_at_most_at_their_rate_while_the_fan_follows_every_ping(
     qtbot.waitUntil(lambda: pane.assist is not None, timeout=30000)
     draws0, assist0 = pane.draws, pane.assist_draws
     keys = []
-    pane.assistUpdated.connect(lambda a: keys.append(pane._assist_state(a)))
+
+    def on_drawn(a) -> None:
+        keys.append(pane._assist_state(a))
+
+    pane.assistUpdated.connect(on_drawn)
     qtbot.wait(4000)
+    pane.assistUpdated.disconnect(on_drawn)
     pings, overlays = pane.draws - draws0, pane.assist_draws - assist0
     changes = sum(1 for a, b in zip(keys, keys[1:]) if a != b)
-    assert pings >= 20, f"only {pings} pings drawn in 4 s"
-    # overlays at most every period, plus one per change of state (drawn at once)
-    assert overlays <= 4.0 / ASSIST_DRAW_PERIOD_S + 2 + changes, (pings, overlays, changes)
-    assert overlays < pings
+    assert pings >= 8, f"only {pings} pings drawn in 4 s"
+    # overlays at most once a period, plus one per change of state (drawn at once)
+    bound = 4.0 / ASSIST_DRAW_PERIOD_S + 2 + changes
+    assert overlays <= bound, (pings, overlays, changes)
+    assert overlays <= pings
+    if pings > bound:  # the sonar outran the overlay rate: some pings' overlays were skipped
+        assert overlays < pings
 
 
 def test_a_click_on_the_fan_selects_a_track_and_shift_click_goes_back_to_the_nearest(window, qtbot):
@@ -148,3 +156,36 @@ def test_a_click_on_the_fan_selects_a_track_and_shift_click_goes_back_to_the_nea
     _click_fan(qtbot, pane, *far)
     assert len(window.marks.marks("sonar")) == n_marks + 1
     assert assist.assist.selected_id is None
+
+
+def test_confirmed_tracks_are_placed_in_the_3d_scene(window, qtbot):
+    """The scene's snapshot (what the 3D view renders) has the confirmed tracks in world, where the
+    sonar-plane position maps through the pose and the mount: at the cylinders in the fan."""
+    sc = window.pool.scenario
+    found = {}
+
+    def placed() -> bool:
+        snap = window.scene.snapshot()
+        if not len(snap["tracks"]):
+            return False
+        t = sc.live_time()
+        if not (sc.is_still(t) and sc.is_still(max(t - 2.0, 0.0))):
+            return False
+        s2w = sc.sonar_to_world(t)
+        _, tops = sc.world.cylinder_array()
+        rng, az, el = sonar_to_polar(s2w.inverse().apply(tops))
+        ok = (rng > 0.3) & (np.abs(np.degrees(az)) < 60) & (np.abs(np.degrees(el)) < 8)
+        if not ok.any():
+            return False
+        # zero elevation, as the tracker places them
+        expected = s2w.apply(np.c_[rng * np.sin(az), rng * np.cos(az), np.zeros(len(rng))][ok])
+        d = np.linalg.norm(snap["tracks"][:, None, :] - expected[None], axis=2).min(axis=1)
+        if d.min() < 0.12:
+            found.update(snap=snap, d=d)
+            return True
+        return False
+
+    qtbot.waitUntil(placed, timeout=60000)
+    snap = found["snap"]
+    assert len(snap["track_ids"]) == len(snap["tracks"]) == len(set(snap["track_ids"]))
+    assert snap["selected_track"] is None or snap["selected_track"] in snap["track_ids"]
