@@ -573,15 +573,24 @@ class _SessionScoring:
         self.scenario = scenario
         self.scorer = _Scorer(scenario, tracker_to_world_xy)
         self.origin_world = origin_world
+        self.pose_errors: list[float] = []   # horizontal, the telemetry pose against the truth, per ping
 
     def add(self, frame: PolarFrame, res: PingResult) -> None:
         t = frame.truth_time_s if frame.truth_time_s is not None else frame.time_s
-        self.scorer.add(float(t), res, self.scenario.sonar_to_world(float(t)).translation[:2])
+        sonar_xy = self.scenario.sonar_to_world(float(t)).translation[:2]
+        self.scorer.add(float(t), res, sonar_xy)
+        if frame.sonar_to_world is not None:
+            placed = frame.sonar_to_world.translation[:2] + self.origin_world[:2]
+            self.pose_errors.append(float(np.hypot(*(placed - sonar_xy))))
 
     def summary(self, run: TrackRun) -> dict:
         out = self.scorer.summary(run)
         out["pose_source"] = "telemetry: attitude, depth, dead-reckoned velocity"
         out["tracker_frame_origin_world"] = [float(v) for v in self.origin_world]
+        if self.pose_errors:
+            # what dead reckoning adds to every track's error (MAVLink velocities are whole cm/s)
+            e = np.asarray(self.pose_errors)
+            out["pose_error_m"] = {"median": float(np.median(e)), "max": float(e.max()), "last": float(e[-1])}
         return out
 
 
