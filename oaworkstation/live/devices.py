@@ -12,6 +12,7 @@ ArduSub over loopback UDP) for the default start-up and the tests.
 
 from __future__ import annotations
 
+import os
 import socket
 import threading
 import time
@@ -38,9 +39,15 @@ class DeviceUnavailable(RuntimeError):
     """A device (or the package that drives it) is not available: the message says why."""
 
 
+SIMULATOR_NICENESS = 5  # the simulated sensors' processes run below the workstation's priority
+
+
 def _die_with_parent() -> None:
     """preexec_fn of the simulator processes: SIGTERM when the workstation dies (Linux prctl),
-    so a killed workstation never leaves a simulated sonar holding its port.
+    so a killed workstation never leaves a simulated sonar holding its port; and a lower
+    scheduling priority (``SIMULATOR_NICENESS``): on the dive the sensors render on their own
+    hardware, so on the simulated pool their rendering must not take the cores the UI thread
+    and the processing need (on two cores the pool's twins alone use about one).
 
     PR_SET_PDEATHSIG fires when the *thread* that started the child ends, not the process:
     start a child from a thread that lives as long as the child (the GUI's device QThreads,
@@ -51,6 +58,10 @@ def _die_with_parent() -> None:
 
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
     except Exception:
+        pass
+    try:
+        os.nice(SIMULATOR_NICENESS)
+    except OSError:
         pass
 
 
