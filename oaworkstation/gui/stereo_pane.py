@@ -1,7 +1,8 @@
 """Stereo panes: left and right, raw or rectified; click-to-mark in the left image
 (refined, matched in the right, triangulated, 3D read-out); candidates; and, once
 an opto-acoustic calibration exists, every sonar mark drawn in the left image as
-its elevation arc.
+its elevation arc, and the pilot-assist guidance target's arc in its own colour
+(the hand-off: where the camera should find the target the sonar tracks).
 """
 
 from __future__ import annotations
@@ -16,6 +17,9 @@ from PyQt5.QtWidgets import QCheckBox, QHBoxLayout, QLabel, QPushButton, QSizePo
 from oaworkstation.geometry.sonar_in_camera import elevation_arc_pixels
 from oaworkstation.live.marks import LiveMarks, stereo_depth_sigma_m, stereo_mark
 from oaworkstation.live.models import RateMeter
+
+MARK_ARC_RGB = (255, 210, 40)
+TARGET_ARC_RGB = (255, 80, 255)  # the guidance target, as on the fan and in the 3D view
 
 
 class StereoPane(QWidget):
@@ -51,6 +55,14 @@ class StereoPane(QWidget):
         self.view_r.addItem(self.marks_r)
         self.view_l.addItem(self.cands_l)
         self.arc_items: list[Any] = []
+        # the guidance target: (track id, slant range m, azimuth deg) in the sonar frame, and its arc
+        self.target: tuple[int, float, float] | None = None
+        self.target_arc = pg.PlotCurveItem(connect="finite", pen=pg.mkPen(TARGET_ARC_RGB, width=3))
+        self.target_label = pg.TextItem("", color=TARGET_ARC_RGB, anchor=(0, 1))
+        for item in (self.target_arc, self.target_label):
+            item.setZValue(10)
+            item.hide()
+            self.view_l.addItem(item)
 
         self.candidate_points: dict = {}  # candidate key -> 3D point (left camera)
         self.confirm_button = QPushButton("Confirm candidates")
@@ -198,6 +210,49 @@ class StereoPane(QWidget):
             self.view_l.removeItem(item)
         self.arc_items = []
         for px in self.arcs():
-            item = pg.PlotCurveItem(px[:, 0], px[:, 1], connect="finite", pen=pg.mkPen((255, 210, 40), width=2))
+            item = pg.PlotCurveItem(px[:, 0], px[:, 1], connect="finite", pen=pg.mkPen(MARK_ARC_RGB, width=2))
             self.view_l.addItem(item)
             self.arc_items.append(item)
+        self._draw_target_arc()
+
+    # the guidance target's arc ------------------------------------------------
+    def set_assist(self, assist: Any) -> None:
+        """A pilot-assist frame (live.pilot_assist.AssistFrame): its guidance target's arc is drawn."""
+        g = getattr(assist, "guidance", None) if assist is not None else None
+        target = None
+        if g is not None and g.get("sonar_range_m") is not None and g.get("sonar_azimuth_deg") is not None:
+            target = (int(g["track_id"]), round(float(g["sonar_range_m"]), 3), round(float(g["sonar_azimuth_deg"]), 2))
+        if target != self.target:
+            self.target = target
+            self._draw_target_arc()
+
+    def target_arc_pixels(self) -> np.ndarray | None:
+        """The target's arc in the left image, NaN outside it; None without a target, without the
+        stereo or opto-acoustic calibration, or when no part of the arc falls in the image."""
+        if self.target is None or self.sonar_to_camera is None or self.calibration is None:
+            return None
+        intr = self.calibration.left
+        px = elevation_arc_pixels(self.target[1], self.target[2], self.sonar_to_camera, intr,
+                                  self.vertical_aperture_deg)
+        with np.errstate(invalid="ignore"):
+            inside = (np.isfinite(px).all(axis=1) & (px[:, 0] >= 0) & (px[:, 0] <= intr.width)
+                      & (px[:, 1] >= 0) & (px[:, 1] <= intr.height))
+        if inside.sum() < 2:
+            return None
+        out = px.copy()
+        out[~inside] = np.nan
+        return out
+
+    def _draw_target_arc(self) -> None:
+        target, px = self.target, self.target_arc_pixels()
+        if target is None or px is None:
+            self.target_arc.hide()
+            self.target_label.hide()
+            return
+        self.target_arc.setData(px[:, 0], px[:, 1])
+        ok = np.flatnonzero(np.isfinite(px).all(axis=1))
+        top = px[ok[0]] if px[ok[0], 1] <= px[ok[-1], 1] else px[ok[-1]]  # the label at the arc's upper end
+        self.target_label.setText(f"target #{target[0]}")
+        self.target_label.setPos(float(top[0]), float(top[1]))
+        self.target_arc.show()
+        self.target_label.show()
