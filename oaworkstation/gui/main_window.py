@@ -9,6 +9,7 @@ the threads and the simulated twins, then saves the layout.
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Any
 
@@ -26,6 +27,7 @@ from oaworkstation.gui.sonar_pane import SonarPane
 from oaworkstation.gui.stereo_pane import StereoPane
 from oaworkstation.gui.viewer3d import RenderWorker, Viewer3DWidget, pool_plate_outline
 from oaworkstation.gui.workers import DeviceWorker, FrameThrottle, WorkerHost
+from oaworkstation.live.coarse_model import CoarseModelWorker, pose_of
 from oaworkstation.live.devices import SimulatedPool
 from oaworkstation.live.marks import LiveMarks
 from oaworkstation.live.models import HealthModel, LogModel, ParameterModel, RecordingModel, SceneModel, TelemetryModel
@@ -135,6 +137,8 @@ class MainWindow(QMainWindow):
         self.workers: dict[str, DeviceWorker] = {}
         self.playback: PlaybackWorker | None = None
         self.candidate_worker = None
+        self.coarse_model: CoarseModelWorker | None = None  # the live coarse model (model.live)
+        self._coarse_version = 0
         self._timer = QTimer(self)
         self._timer.setInterval(500)
         self._timer.timeout.connect(self._slow_tick)
@@ -307,6 +311,35 @@ class MainWindow(QMainWindow):
         if self.mode == "live":
             self.stereo_pane.show_frame(frame)
             self._first("stereo")
+            if self.coarse_model is not None:  # at most once a period, and only when the child is idle
+                self.coarse_model.offer(frame.left, frame.right, pose_of(frame))
+
+    def _start_coarse_model(self, calibration: Any) -> None:
+        """The live coarse model's process, started off the UI thread (it imports open3d: seconds)."""
+        if self.coarse_model is not None or not self.settings["model.live"]:
+            return
+        worker = CoarseModelWorker(calibration, period_s=self.settings["model.live_period_s"],
+                                   voxel_m=self.settings["model.live_voxel_m"])
+        self.coarse_model = worker
+
+        def start() -> None:
+            try:
+                worker.start()
+            except Exception as exc:  # also a window closed while it started (its pipe closed under it)
+                if not self._closed:
+                    self.log.warning(f"live coarse model not started: {exc}")
+
+        threading.Thread(target=start, name="coarse-model-start", daemon=True).start()
+
+    def _update_coarse_model(self) -> None:
+        """The newest coarse cloud into the 3D scene (a re-render), when there is a new one."""
+        worker = self.coarse_model
+        if worker is None or worker.version == self._coarse_version:
+            return
+        cloud = worker.latest()
+        if cloud is not None:
+            self._coarse_version = worker.version
+            self.scene.set_model_cloud(cloud.points_world, cloud.colors)
 
     def _draw_state(self, state: Any) -> None:
         if self.mode == "live":
@@ -405,6 +438,7 @@ class MainWindow(QMainWindow):
         if cal is not None:
             self.stereo_pane.set_calibration(cal)
             self.recorder.calibration = cal
+            self._start_coarse_model(cal)
             if self.candidate_worker is not None:
                 self.candidate_worker.calibration = cal
 
@@ -584,6 +618,7 @@ class MainWindow(QMainWindow):
     def _slow_tick(self) -> None:
         self._update_pose()
         self._update_scene_tracks()
+        self._update_coarse_model()
         self.recording.update(self.recorder.status())
         parts = []
         for name, h in sorted(self.health.devices.items()):
@@ -606,6 +641,8 @@ class MainWindow(QMainWindow):
             except Exception as exc:
                 self.log.error(f"recording not closed cleanly: {exc}")
         self.viewer.close_view()
+        if self.coarse_model is not None:
+            self.coarse_model.stop()
         hung = self.host.stop_all()
         if self.pool is not None:
             self.pool.stop()

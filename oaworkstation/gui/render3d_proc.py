@@ -80,6 +80,11 @@ class SceneRenderer:
             if snap["point_colors"] is not None:
                 pc.colors = o3d.utility.Vector3dVector(np.asarray(snap["point_colors"], float))
             scene.add_geometry("points", pc, self._material("defaultUnlit", (0.7, 0.8, 0.9), size=2.0))
+        model = np.asarray(snap.get("model_points", np.zeros((0, 3))), float).reshape(-1, 3)
+        if len(model):  # the live coarse model, in its fused colours
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model))
+            pc.colors = o3d.utility.Vector3dVector(np.asarray(snap["model_colors"], float).reshape(-1, 3))
+            scene.add_geometry("model", pc, self._material("defaultUnlit", (1.0, 1.0, 1.0), size=3.0))
         if len(snap["targets"]):
             pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(snap["targets"]))
             scene.add_geometry("targets", pc, self._material("defaultUnlit", (1.0, 0.55, 0.1), size=9.0))

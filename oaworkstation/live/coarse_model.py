@@ -117,6 +117,10 @@ def child_main() -> None:
 
     proto_out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)  # open3d and OpenCV must not write into the protocol stream
+    try:
+        os.nice(5)  # a background sketch: it yields to the UI and the sensors' processing
+    except OSError:
+        pass
     conn = PipeConnection(sys.stdin.buffer, proto_out)
     cal_dict, voxel_m, scale, max_points = conn.recv()
     try:
@@ -155,6 +159,8 @@ class CoarseModelWorker:
         self._reader: threading.Thread | None = None
         self._lock = threading.Lock()
         self._busy = False
+        self._ready = False
+        self._stopping = False
         self._last_offer = -1e9
         self._latest: CoarseCloud | None = None
         self.version = 0          # bumps with every published cloud
@@ -169,11 +175,14 @@ class CoarseModelWorker:
         self.conn = PipeConnection(self.proc.stdout, self.proc.stdin)
         self.conn.send((self.calibration.to_dict(), self.voxel_m, self.scale, self.max_points))
         kind, payload = self.conn.recv()
-        if kind != "ready":
+        if kind != "ready" or self._stopping:  # a bad calibration, or stopped while starting
             self.stop()
-            raise RuntimeError(f"coarse model process: {payload}")
+            if kind != "ready":
+                raise RuntimeError(f"coarse model process: {payload}")
+            return
         self._reader = threading.Thread(target=self._read, name="coarse-model", daemon=True)
         self._reader.start()
+        self._ready = True
 
     def _read(self) -> None:
         while True:
@@ -192,7 +201,7 @@ class CoarseModelWorker:
     def offer(self, left: np.ndarray, right: np.ndarray, camera_to_world: np.ndarray | None,
               now: float | None = None) -> bool:
         """Send this pair if a period has passed and the child is idle; True when it was sent."""
-        if camera_to_world is None or self.conn is None:
+        if camera_to_world is None or not self._ready:
             return False
         now = time.monotonic() if now is None else now
         with self._lock:
@@ -215,5 +224,6 @@ class CoarseModelWorker:
     def stop(self) -> None:
         from oaworkstation.live.child_process import end_child_process
 
+        self._ready, self._stopping = False, True
         end_child_process(self.conn, self.proc, self._reader)
         self.conn = self.proc = self._reader = None

@@ -421,6 +421,8 @@ class SceneModel(Observable):
         self.tracks: np.ndarray = np.zeros((0, 3))  # confirmed sonar tracks in world
         self.track_ids: list[int] = []
         self.selected_track: int | None = None  # the guidance target, highlighted
+        self.model_points: np.ndarray = np.zeros((0, 3))  # the live coarse model (world)
+        self.model_colors: np.ndarray = np.zeros((0, 3))
         self._lock = threading.Lock()
 
     def _changed(self) -> None:
@@ -490,6 +492,16 @@ class SceneModel(Observable):
         pts = np.c_[xy, np.zeros(len(xy))] @ sonar_to_world[:3, :3].T + sonar_to_world[:3, 3]
         return self.set_tracks(pts, ids, selected, min_step_m)
 
+    def set_model_cloud(self, points_world: np.ndarray, colors: np.ndarray) -> None:
+        """The live coarse model's newest cloud (replaces the previous one)."""
+        pts = np.asarray(points_world, float).reshape(-1, 3)
+        cols = np.asarray(colors, float).reshape(-1, 3)
+        if len(cols) != len(pts):
+            raise ValueError(f"set_model_cloud: {len(cols)} colours for {len(pts)} points")
+        with self._lock:
+            self.model_points, self.model_colors = pts, cols
+        self._changed()
+
     def add_keyframe(self, camera_to_world: np.ndarray) -> None:
         with self._lock:
             self.camera_poses.append(np.asarray(camera_to_world, float))
@@ -511,4 +523,6 @@ class SceneModel(Observable):
                 "tracks": self.tracks.copy(),
                 "track_ids": list(self.track_ids),
                 "selected_track": self.selected_track,
+                "model_points": self.model_points.copy(),
+                "model_colors": self.model_colors.copy(),
             }

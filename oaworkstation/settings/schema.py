@@ -21,6 +21,7 @@ SETTINGS_MODULES = [
     "oaworkstation.calibration.params",
     "oaworkstation.settings.display_params",
     "oaworkstation.tracking.params",
+    "oaworkstation.model.params",
 ]
 
 

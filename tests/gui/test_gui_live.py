@@ -297,3 +297,18 @@ def test_camera_setting_and_rectified_view(live, qtbot):
         assert not np.array_equal(left, frame.left[..., ::-1])
     finally:
         pane.rectified.setChecked(False)
+
+
+def test_coarse_model_grows_in_the_3d_view(live, qtbot):
+    """The live coarse model fuses a frame about once a second and its cloud lies on the pool's plate."""
+    wait_until(qtbot, lambda: live.coarse_model is not None and live.coarse_model.version >= 2, 60.0,
+               "two coarse-model clouds")
+    first = live.coarse_model.latest()
+    wait_until(qtbot, lambda: live.coarse_model.latest().frames >= first.frames + 3, 30.0, "three more fused frames")
+    assert live.coarse_model.last_error is None
+    wait_until(qtbot, lambda: len(live.scene.model_points) >= len(first.points_world), 3.0, "the scene's cloud")
+    snap = live.scene.snapshot()
+    pts = snap["model_points"]
+    assert len(pts) >= len(first.points_world) > 500 and snap["model_colors"].shape == pts.shape
+    on_plate = np.abs(pts[:, 2]) < 0.1  # the plate's top is z = 0; cylinders stand 2 cm above it
+    assert on_plate.mean() > 0.5 and np.median(np.abs(pts[on_plate, 2])) < 0.02
