@@ -21,6 +21,7 @@ def _rate_type(key: str):
 
 def register(sub: argparse._SubParsersAction) -> None:
     from oaworkstation.sim.open_water import PRESET as OPEN_WATER
+    from oaworkstation.sim.open_water import OpenWaterScenario
     from oaworkstation.workflows.simulate_session import MAX_DURATION_S, SESSION_PRESETS
 
     p = add_command(sub, "simulate", help="write a simulated pool or open-water session with ground truth",
@@ -40,15 +41,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                         f"the pool, or {OPEN_WATER} (sonar and telemetry only) (default pool-calibration)")
     limits = ", ".join(f"{k} {DEFAULT_DURATION_S[k]:g} s, at most {MAX_DURATION_S[k]:g} s" for k in PRESETS)
     limits += (f", {OPEN_WATER} the whole approach (80-120 s, from the seeded speed; a shorter duration "
-               "cuts it short)")
+               f"cuts it short), at most {MAX_DURATION_S[OPEN_WATER]:g} s")
     p.add_argument("--duration", type=number_in(0.0, low_open=True, unit="s"), default=None, metavar="SECONDS",
                    help=f"trajectory length, > 0 (defaults and limits: {limits})")
     p.add_argument("--seed", type=seed_int, default=0,
                    help=f"random seed of the world, trajectory and sensor noise ({SEED}; default 0)")
     for sensor in SENSORS:
         kind, par = _rate_type(f"{sensor}_rate_hz")
+        default = f"default {par.default:g}"
+        if sensor == "sonar":  # a 40 m ping is 1000 x 512 bytes: the whole approach at 10 Hz is ~0.5 GB
+            default += (f"; {OPEN_WATER}: the approach's {OpenWaterScenario.ping_rate_hz:g} Hz, ~0.5 MB per ping "
+                        "(1000 range bins x 512 beams)")
         p.add_argument(f"--{sensor}-rate", type=kind, default=None, metavar="HZ",
-                       help=f"{par.description} ({kind.describe}; default {par.default:g})")
+                       help=f"{par.description} ({kind.describe}; {default})")
     p.add_argument("--resolution", default="VGA", choices=("2K", "FHD", "HD", "VGA"),
                    help="stereo image size (default VGA)")
     p.add_argument("--sensors", default=None,

@@ -332,7 +332,9 @@ class OpenWaterScenario:
         return (b - a) / (min(t + h, self.duration) - max(t - h, 0.0))
 
     def ping_times(self) -> np.ndarray:
-        return np.arange(0.0, self.duration, 1.0 / self.ping_rate_hz)
+        """t_k = k / rate over the run: the same pings as a written session's sonar log."""
+        n = int(math.floor(self.duration * self.ping_rate_hz - 1e-9)) + 1
+        return np.arange(n) / self.ping_rate_hz
 
     def in_fan(self, t: float, p_world: np.ndarray, margin_deg: float = 1.0,
                min_range_m: float = 0.5) -> tuple[bool, float, float, float]:
@@ -489,6 +491,9 @@ def _approach_trajectory(start_xy: np.ndarray, target: np.ndarray, speed: float,
         pos.append(pos[-1])
         yaw.append(yaw[-1])
         t += dt
+    if duration_s is not None:  # a run of the length asked for: cut in the search, the approach or the hold
+        keep = max(int(np.searchsorted(np.asarray(ts), duration_s + 1e-9)), 2)
+        ts, pos, yaw = ts[:keep], pos[:keep], yaw[:keep]
     pos_a = np.asarray(pos)
     n = len(ts)
     rpy = np.zeros((n, 3))

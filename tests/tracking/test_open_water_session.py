@@ -74,17 +74,17 @@ def test_track_progress_lines_and_quiet(written, tmp_path, capsys):
     n = Session(root).sensors["sonar"]["pings"]
     err = capsys.readouterr().err.splitlines()
     lines = [ln for ln in err if ln.startswith("oaw track: pings: ")]
-    assert len(lines) >= 10 and lines[-1].startswith(f"oaw track: pings: {n}/{n} ")
+    assert len(lines) >= 20 and lines[-1].startswith(f"oaw track: pings: {n}/{n} ")
     assert cli.main(["track", str(root), "--out", str(tmp_path / "b"), "--quiet"]) == 0
     assert capsys.readouterr().err == ""
 
 
 def test_simulate_progress_lines_and_quiet(tmp_path, capsys):
-    argv = ["simulate", "--preset", "open-water-approach", "--duration", "2", "--sonar-rate", "5"]
+    argv = ["simulate", "--preset", "open-water-approach", "--duration", "3", "--sonar-rate", "5"]
     assert cli.main(argv + [str(tmp_path / "a"), "--progress-interval", "0"]) == 0
     err = capsys.readouterr().err.splitlines()
     sonar = [ln for ln in err if ln.startswith("oaw simulate: sonar: ")]
-    assert len(sonar) >= 5 and any(ln.startswith("oaw simulate: telemetry") for ln in err)
+    assert len(sonar) >= 10 and any(ln.startswith("oaw simulate: telemetry") for ln in err)
     assert cli.main(argv + [str(tmp_path / "b"), "--quiet"]) == 0
     assert capsys.readouterr().err == ""
 
