@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -160,9 +161,14 @@ def read_stereo_json(path: Path) -> StereoRectifier:
         if isinstance(exc, CalibrationError):
             raise CalibrationInputError(str(exc)) from None
         raise CalibrationInputError(f"{path}: cannot read as our stereo calibration JSON ({exc})") from None
+    return rectifier_from_calibration(cal, str(path))
+
+
+def rectifier_from_calibration(cal: Any, source: str) -> StereoRectifier:
+    """The rectifier of our stereo calibration model (geometry.stereo.StereoCalibration)."""
     return _rectifier_from_model(cal.left.matrix, np.asarray(cal.left.dist_coeffs, float).reshape(-1),
                                  cal.right.matrix, np.asarray(cal.right.dist_coeffs, float).reshape(-1),
-                                 cal.rotation, cal.translation_m, cal.image_size, str(path))
+                                 cal.rotation, cal.translation_m, cal.image_size, source)
 
 
 def load_stereo_calibration(path: str | Path, image_size: tuple[int, int] | None = None) -> StereoRectifier:

@@ -1,0 +1,222 @@
+"""Live SLAM: the open stereo SLAM on the live (or played-back) frames, in a child process (Qt-free).
+
+The front end and the window bundle adjustment take tens to hundreds of
+milliseconds per frame and hold the interpreter lock for part of it, so, like
+the 3D renderer, SLAM runs in its own process. ``LiveSlamWorker.offer`` sends
+a frame only when the child is idle: SLAM then runs at the rate it can keep
+(the frames in between are skipped, as a real-time tracker on a slow machine
+does), never queueing behind the camera.
+
+Each processed frame comes back as a ``SlamUpdate``: the tracking state
+(TRACKING / LOST / RELOCALISED), the left camera's camera_to_world, tracked
+features, keyframes and the frame's time in ms; after every keyframe also the
+keyframes' poses and a thinned sparse cloud, for the 3D view. The map's datum
+is the coded plate's frame once a keyframe has seen the plate (the offline
+workflow's PlateDatumFinder), else the first keyframe's left camera. "reset"
+starts a new map.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+MAX_CLOUD_POINTS = 20000
+
+
+@dataclass(frozen=True)
+class SlamUpdate:
+    """One processed frame, as the HUD and the 3D view use it."""
+
+    frame_index: int
+    time_s: float
+    state: str
+    camera_to_world: np.ndarray | None        # left camera, 4x4 (None while LOST)
+    tracked: int
+    keyframes: int
+    ms: float
+    frames: int                               # frames processed since the map (re)started
+    lost_events: int
+    relocalisations: int
+    datum: str
+    keyframe_times: np.ndarray | None = None  # (k,) with the keyframe poses, after a keyframe
+    keyframe_poses: np.ndarray | None = None  # (k, 4, 4) left camera_to_world
+    points_world: np.ndarray | None = None    # (m, 3) thinned sparse cloud
+    extra: dict = field(default_factory=dict)
+
+
+class _SlamSession:
+    """The child's state: one map, rebuilt on reset."""
+
+    def __init__(self, calibration: Any, plate: dict[int, np.ndarray] | None, max_points: int) -> None:
+        from oaworkstation.slam.calibration import rectifier_from_calibration
+
+        self.rectifier = rectifier_from_calibration(calibration, "live stereo calibration")
+        self.plate, self.max_points = plate, max_points
+        self.reset()
+
+    def reset(self) -> None:
+        from oaworkstation.slam.system import StereoSLAM
+        from oaworkstation.workflows.slam_session import PlateDatumFinder
+
+        self.slam = StereoSLAM(self.rectifier.intrinsics)
+        self.slam.set_initial_world_to_camera(self.rectifier.left_to_rectified())
+        self.finder = PlateDatumFinder(self.plate) if self.plate else None
+        self.frames = 0
+
+    def process(self, left: np.ndarray, right: np.ndarray, time_s: float, index: int) -> SlamUpdate:
+        h, w = left.shape[:2]
+        self.rectifier.check_size(w, h, f"frame {index}")
+        rl, rr = self.rectifier.rectify(left, right)
+        t0 = time.perf_counter()
+        r = self.slam.process(rl, rr, time_s, index)
+        if self.finder is not None and r.is_keyframe:
+            self.finder.offer(self.slam, rl, self.rectifier.left_to_rectified())
+        ms = 1e3 * (time.perf_counter() - t0)
+        self.frames += 1
+        left_to_rect = self.rectifier.left_to_rectified()
+        pose = None if r.camera_to_world is None else np.asarray(r.camera_to_world) @ left_to_rect
+        s = self.slam
+        datum = self.finder.description if self.finder is not None else "first keyframe's left camera"
+        kf_times = kf_poses = pts = None
+        if r.is_keyframe or self.frames == 1:
+            kf_times = np.array([kf.time_s for kf in s.keyframes])
+            kf_poses = np.array([np.linalg.inv(kf.world_to_camera) @ left_to_rect for kf in s.keyframes])
+            _, xyz, _ = s.map_points()
+            if len(xyz) > self.max_points:
+                xyz = xyz[np.linspace(0, len(xyz) - 1, self.max_points).astype(np.intp)]
+            pts = xyz.astype(np.float32)
+        return SlamUpdate(index, time_s, r.state, pose, r.tracked, len(s.keyframes), ms, self.frames,
+                          s.lost_events, s.relocalisations, datum, kf_times, kf_poses, pts)
+
+
+def child_main() -> None:
+    """Child entry: (calibration dict, plate layout, max points), then (left, right, time, index) or "reset"."""
+    from oaworkstation.geometry.stereo import StereoCalibration
+    from oaworkstation.live.child_process import PipeConnection
+
+    proto_out = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)  # nothing else may write into the protocol stream
+    conn = PipeConnection(sys.stdin.buffer, proto_out)
+    cal_dict, plate, max_points = conn.recv()
+    try:
+        session = _SlamSession(StereoCalibration.from_dict(cal_dict, "live SLAM"), plate, max_points)
+    except Exception as exc:
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("ready", None))
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            return
+        if msg is None:
+            return
+        if msg == "reset":
+            session.reset()
+            conn.send(("reset", None))
+            continue
+        left, right, time_s, index = msg
+        try:
+            conn.send(("update", session.process(left, right, time_s, index)))
+        except Exception as exc:
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+class LiveSlamWorker:
+    """SLAM in its own process; ``offer`` from any thread, ``latest`` for the HUD and the 3D view."""
+
+    def __init__(self, calibration: Any, plate: dict[int, np.ndarray] | None = None,
+                 max_points: int = MAX_CLOUD_POINTS) -> None:
+        self.calibration, self.plate, self.max_points = calibration, plate, int(max_points)
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.conn: Any = None
+        self._reader: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._busy = self._ready = self._stopping = False
+        self._latest: SlamUpdate | None = None
+        self._keyframes: SlamUpdate | None = None  # the newest update that carried keyframes and cloud
+        self.version = 0
+        self.offered = 0
+        self.last_error: str | None = None
+
+    def start(self) -> None:
+        from oaworkstation.live.child_process import PipeConnection
+
+        cmd = [sys.executable, "-c", "from oaworkstation.live.slam_worker import child_main; child_main()"]
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+        self.conn = PipeConnection(self.proc.stdout, self.proc.stdin)
+        plate = None if self.plate is None else {int(k): np.asarray(v, float) for k, v in self.plate.items()}
+        self.conn.send((self.calibration.to_dict(), plate, self.max_points))
+        kind, payload = self.conn.recv()
+        if kind != "ready" or self._stopping:
+            self.stop()
+            if kind != "ready":
+                raise RuntimeError(f"SLAM process: {payload}")
+            return
+        self._reader = threading.Thread(target=self._read, name="live-slam", daemon=True)
+        self._reader.start()
+        self._ready = True
+
+    def _read(self) -> None:
+        while True:
+            try:
+                kind, payload = self.conn.recv()
+            except (EOFError, OSError, ValueError):
+                return
+            with self._lock:
+                self._busy = False
+                if kind == "update":
+                    self._latest = payload
+                    if payload.keyframe_poses is not None:
+                        self._keyframes = payload
+                    self.version += 1
+                elif kind == "reset":
+                    self._latest = self._keyframes = None
+                    self.version += 1
+                else:
+                    self.last_error = str(payload)
+
+    def offer(self, left: np.ndarray, right: np.ndarray, time_s: float, index: int) -> bool:
+        """Send this pair when the child is idle; True when it was sent."""
+        if not self._ready:
+            return False
+        with self._lock:
+            if self._busy:
+                return False
+            self._busy = True
+        try:
+            self.conn.send((left, right, float(time_s), int(index)))
+        except (OSError, ValueError):
+            with self._lock:
+                self._busy = False
+            return False
+        self.offered += 1
+        return True
+
+    def reset(self) -> None:
+        """Start a new map (the "Reset map" action); sent after the frame in flight."""
+        if not self._ready:
+            return
+        with self._lock:
+            self._busy = True
+        self.conn.send("reset")
+
+    def latest(self) -> tuple[SlamUpdate | None, SlamUpdate | None]:
+        """(the newest update, the newest one carrying keyframes and the sparse cloud)."""
+        with self._lock:
+            return self._latest, self._keyframes
+
+    def stop(self) -> None:
+        from oaworkstation.live.child_process import end_child_process
+
+        self._ready, self._stopping = False, True
+        end_child_process(self.conn, self.proc, self._reader)
+        self.conn = self.proc = self._reader = None
