@@ -499,7 +499,10 @@ class TelemetryPose:
     """Sonar pose from telemetry: attitude and heading, depth, dead-reckoned horizontal position.
 
     The horizontal position integrates the reported NED velocity when there is one
-    (none: the vehicle is taken as holding its position, x = y = 0).
+    (none: the vehicle is taken as holding its position, x = y = 0). GLOBAL_POSITION_INT
+    gives it in whole cm/s, a bias that adds up (0.3 cm/s over a 60 s approach is 20 cm);
+    VFR_HUD's groundspeed is a float of the same estimate, so where the two agree within
+    that rounding the velocity keeps its direction and takes VFR_HUD's magnitude.
     """
 
     def __init__(self, states: list, sonar_to_body: Transform):
@@ -517,6 +520,7 @@ class TelemetryPose:
         self.depth = np.array([st.depth_m if st.depth_m is not None else 0.0 for st in rows], dtype=float)
         v = np.array([st.velocity_ned_m_s if st.velocity_ned_m_s is not None else (0.0, 0.0, 0.0) for st in rows],
                      dtype=float).reshape(-1, 3)
+        v[:, :2] *= _speed_scale(v, [st.groundspeed_m_s for st in rows])[:, None]
         self.v_world = np.c_[v[:, 1], v[:, 0]] if v.size else np.zeros((0, 2))  # ENU from NED
         xy = np.zeros((len(rows), 2))
         if len(rows) > 1:
@@ -545,6 +549,17 @@ class TelemetryPose:
         b2w = Transform(self._rot(roll, pitch, yaw)[0], np.r_[xy, -depth])
         vel = np.r_[v, 0.0]
         return b2w @ self.sonar_to_body, math.degrees(yaw) % 360.0, vel
+
+
+def _speed_scale(v_ned: np.ndarray, groundspeed: list) -> np.ndarray:
+    """Per state: VFR_HUD groundspeed / |GLOBAL_POSITION_INT velocity| where both are there and agree
+    within the velocity's cm/s rounding (the same estimate, one rounded), else 1."""
+    h = np.hypot(v_ned[:, 0], v_ned[:, 1])
+    gs = np.array([np.nan if g is None else float(g) for g in groundspeed], dtype=float)
+    # half a cm/s on each axis, float32 slack; only above 10 cm/s, where that is a few per cent at most
+    # (a real tlog's VFR_HUD comes at its own rate: slower states agree by chance, and scale by far more)
+    ok = np.isfinite(gs) & (h >= 0.1) & (np.abs(gs - h) <= 0.0075)
+    return np.where(ok, gs / np.where(h > 0, h, 1.0), 1.0)
 
 
 def track_session(root: str | Path, out_dir: str | Path, assist: PilotAssist | None = None, *,
