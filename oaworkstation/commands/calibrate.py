@@ -57,6 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="camera poses of a --session's target survey: auto (default) takes the simulator's ground "
                         "truth, else the ZED SDK pose in the frames' EXIF, else runs the workstation's visual SLAM; "
                         "slam always runs SLAM; the report names the source")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress on stderr (by default a bar on a terminal, plain lines otherwise)")
     p.add_argument("--install", action="store_true",
                    help="also make the result the workstation's active calibration (in the user's configuration "
                         "folder, $XDG_CONFIG_HOME/oaworkstation/calib; OAW_CALIB_DIR overrides)")
@@ -124,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         root = Path(args.session)
         try:
-            obs = session_observations(root, options)
+            obs = session_observations(root, options, quiet=args.quiet)
         except (ObservationError, PipelineError, ValueError, FileNotFoundError, KeyError) as exc:
             raise UsageError(f"--session {args.session}: {exc}") from None
         source = str(root.resolve())

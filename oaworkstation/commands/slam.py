@@ -37,6 +37,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--global", dest="global_ba", action="store_true",
                         help="after the live pass, a global bundle adjustment over all keyframes")
     parser.add_argument("--window", type=int, default=10, help="keyframes in the sliding window (default 10)")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress on stderr (by default a bar on a terminal, plain lines otherwise)")
     parser.set_defaults(func=run)
     return parser
 
@@ -59,13 +61,14 @@ def run(args: argparse.Namespace) -> int:
         if missing:
             raise UsageError(f"image folders need --left, --right and --calibration (missing {', '.join(missing)})")
         summary = slam_session.slam_on_folders(args.left, args.right, args.calibration, args.out, fps=args.fps,
-                                               times_file=args.times, ground_truth=args.ground_truth, params=params)
+                                               times_file=args.times, ground_truth=args.ground_truth, params=params,
+                                               quiet=args.quiet)
     else:
         if args.session is None:
             raise UsageError("give a SESSION folder, or --left/--right/--calibration for image folders")
         if args.fps is not None or args.times is not None:
             raise UsageError("--fps/--times are for image folders; a session has its own time stamps")
         summary = slam_session.slam_on_session(args.session, args.out, ground_truth=args.ground_truth,
-                                               params=params)
+                                               params=params, quiet=args.quiet)
     print(json.dumps(summary))
     return 0

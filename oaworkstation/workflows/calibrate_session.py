@@ -37,6 +37,7 @@ from oaworkstation.geometry.rotations import OPENCV_FROM_PHOTOGRAMMETRIC, rot_x
 from oaworkstation.geometry.sonar import sonar_to_polar
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.measures.marks import Mark, MarkSet, SyncPair
+from oaworkstation.progress import Progress
 from oaworkstation.specs import M750D_MODES
 from oaworkstation.vision.survey import (
     SurveyError,
@@ -58,6 +59,13 @@ from oaworkstation.vision.sync import (
 )
 
 log = logging.getLogger(__name__)
+
+# progress of the long steps (a bar on a terminal, plain lines otherwise) goes to stderr
+# only when a caller passes quiet=False (`oaw calibrate`); the wizard and tests stay silent
+
+
+def _steps(total: int | None, label: str, quiet: bool) -> Progress:
+    return Progress(total, label, command="calibrate", quiet=quiet, unit="frame")
 
 DEFAULT_PRIOR_SONAR_TO_CAMERA = Transform(rot_x(np.pi / 2), np.zeros(3))  # sonar +Y along camera +z
 
@@ -141,18 +149,19 @@ def _sdk_poses(frames: np.ndarray, metadata: list[dict]) -> dict:
     return poses
 
 
-def _slam_poses(session) -> dict:
+def _slam_poses(session, quiet: bool = True) -> dict:
     from oaworkstation.errors import UsageError
     from oaworkstation.workflows.slam_session import slam_camera_poses
 
     try:
-        return {int(f): Transform.from_matrix(m) for f, m in slam_camera_poses(session.root).items()}
+        return {int(f): Transform.from_matrix(m)
+                for f, m in slam_camera_poses(session.root, quiet=quiet, command="calibrate").items()}
     except UsageError as exc:
         raise PipelineError(f"{session.root}: SLAM poses: {exc}") from None
 
 
 def _load_poses(session, stereo, frames: np.ndarray, times_s: np.ndarray,
-                metadata: list[dict], source: str = "auto") -> tuple[dict[int, Transform], str]:
+                metadata: list[dict], source: str = "auto", quiet: bool = True) -> tuple[dict[int, Transform], str]:
     """camera_to_world per stereo frame, and where it came from.
 
     "auto": the simulator's ground truth, else the ZED SDK pose in the EXIF, else the
@@ -172,7 +181,7 @@ def _load_poses(session, stereo, frames: np.ndarray, times_s: np.ndarray,
             return poses, "ZED SDK pose (EXIF metadata)"
         if source == "sdk":
             raise PipelineError(f"{session.root}: no frame carries a ZED SDK pose (sdk_pose) in its metadata")
-    poses = _slam_poses(session)
+    poses = _slam_poses(session, quiet)
     if not poses:
         raise PipelineError(f"{session.root}: no camera poses: visual SLAM placed no stereo frame of the session "
                             f"(and it has neither ground truth nor ZED SDK poses)")
@@ -180,7 +189,8 @@ def _load_poses(session, stereo, frames: np.ndarray, times_s: np.ndarray,
 
 
 def _stillness(session, stereo, stereo_times_s: np.ndarray, thresholds: StillnessThresholds,
-               use_image_motion: bool = True, metadata: list[dict] | None = None) -> tuple[np.ndarray | None, str]:
+               use_image_motion: bool = True, metadata: list[dict] | None = None,
+               quiet: bool = True) -> tuple[np.ndarray | None, str]:
     """Per stereo frame: is the vehicle still? Telemetry (else the camera's IMU) AND image motion."""
     sources, still = [], None
     if session.has("telemetry"):
@@ -215,13 +225,15 @@ def _stillness(session, stereo, stereo_times_s: np.ndarray, thresholds: Stillnes
         import cv2
 
         frames = []
-        for i in range(len(stereo)):
-            path = stereo.entries[i].left
-            data = path.read_bytes()
-            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_4) if data else None
-            if img is None:  # image_motion counts an undecodable frame as moving: never a station
-                log.warning("%s: cannot be decoded (%d bytes); counted as a moving frame", path, len(data))
-            frames.append(img)
+        with _steps(len(stereo), "image motion", quiet) as progress:
+            for i in range(len(stereo)):
+                path = stereo.entries[i].left
+                data = path.read_bytes()
+                img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_4) if data else None
+                if img is None:  # image_motion counts an undecodable frame as moving: never a station
+                    log.warning("%s: cannot be decoded (%d bytes); counted as a moving frame", path, len(data))
+                frames.append(img)
+                progress.update()
         motion = image_motion(frames)
         st_img = still_from_image_motion(stereo_times_s, motion, thresholds)
         still = st_img if still is None else (still & st_img)
@@ -231,8 +243,9 @@ def _stillness(session, stereo, stereo_times_s: np.ndarray, thresholds: Stillnes
 
 def read_streams(session_root: str | Path, *, stereo_calibration: str | Path | None = None,
                  thresholds: StillnessThresholds = StillnessThresholds(),
-                 use_image_motion: bool = True, pose_source: str = "auto") -> SessionStreams:
-    """Open a session and read the listings, poses and stillness the pipeline needs."""
+                 use_image_motion: bool = True, pose_source: str = "auto", quiet: bool = True) -> SessionStreams:
+    """Open a session and read the listings, poses and stillness the pipeline needs (``quiet``: no
+    progress on stderr)."""
     from oaworkstation.geometry.stereo import CalibrationError
     from oaworkstation.sensors.zed.calibration import load_calibration
     from oaworkstation.sensors.zed.exif import MetadataError
@@ -246,7 +259,11 @@ def read_streams(session_root: str | Path, *, stereo_calibration: str | Path | N
         raise PipelineError(f"{stereo.index_path}: no stereo frames")
     frames = stereo.frame_indices
     times = stereo.times_s(session.epoch.monotonic_ns)
-    metadata = [_frame_metadata(stereo, i) for i in range(len(stereo))]
+    metadata = []
+    with _steps(len(stereo), "frame metadata", quiet) as progress:
+        for i in range(len(stereo)):
+            metadata.append(_frame_metadata(stereo, i))
+            progress.update()
     try:
         cal = load_calibration(stereo_calibration) if stereo_calibration is not None else stereo.calibration()
         res = next(((m.get("camera") or {}).get("resolution") for m in metadata if m.get("camera")), None)
@@ -265,8 +282,8 @@ def read_streams(session_root: str | Path, *, stereo_calibration: str | Path | N
         raise PipelineError(f"{session.file('sonar', 'log')}: {exc}") from None
     if not sonar_times:
         raise PipelineError(f"{session.file('sonar', 'log')}: no sonar pings")
-    poses, pose_text = _load_poses(session, stereo, frames, times, metadata, pose_source)
-    still, still_source = _stillness(session, stereo, times, thresholds, use_image_motion, metadata)
+    poses, pose_text = _load_poses(session, stereo, frames, times, metadata, pose_source, quiet)
+    still, still_source = _stillness(session, stereo, times, thresholds, use_image_motion, metadata, quiet)
     return SessionStreams(Path(session_root), session, stereo, frames, times, np.asarray(sonar_times),
                           len(sonar_times), cal, poses, pose_text, still, still_source, aperture)
 
@@ -306,7 +323,7 @@ def _frame_position(streams: SessionStreams) -> dict[int, int]:
 
 
 def detect_stereo_marks(streams: SessionStreams, frames: list[int], *, min_views: int = 2,
-                        min_view_fraction: float = 0.35) -> tuple[list[Mark], dict[int, np.ndarray]]:
+                        min_view_fraction: float = 0.35, quiet: bool = True) -> tuple[list[Mark], dict[int, np.ndarray]]:
     """Cylinder tops in the given stereo frames with proposed target ids.
 
     Ids: the tops triangulated in each frame are put into the world with the
@@ -320,14 +337,16 @@ def detect_stereo_marks(streams: SessionStreams, frames: list[int], *, min_views
 
     pos = _frame_position(streams)
     found = []  # (frame, StereoCandidate, xyz_world)
-    for f in frames:
-        if f not in streams.poses:
-            continue
-        frame = streams.stereo.load(pos[f])
-        left = detect_cylinder_tops(frame.left)
-        right = detect_cylinder_tops(frame.right)
-        for cand in match_stereo(left, right, streams.calibration):
-            found.append((f, cand, streams.poses[f].apply(cand.xyz_camera), int(frame.stamp.monotonic_ns)))
+    with _steps(len(frames), "cylinder tops in the survey frames", quiet) as progress:
+        for f in frames:
+            progress.update()
+            if f not in streams.poses:
+                continue
+            frame = streams.stereo.load(pos[f])
+            left = detect_cylinder_tops(frame.left)
+            right = detect_cylinder_tops(frame.right)
+            for cand in match_stereo(left, right, streams.calibration):
+                found.append((f, cand, streams.poses[f].apply(cand.xyz_camera), int(frame.stamp.monotonic_ns)))
     if not found:
         return [], {}
     xyz = np.array([w for _, _, w, _ in found])
@@ -481,9 +500,9 @@ def detect_session_marks(session_root: str | Path, *, tolerance_s: float = 0.050
                          per_station: int = 1, survey_frames_per_station: int = 4,
                          prior_sonar_to_camera: Transform | None = None, save: bool = False,
                          streams: SessionStreams | None = None,
-                         stereo_calibration: str | Path | None = None) -> MarkSet:
+                         stereo_calibration: str | Path | None = None, quiet: bool = True) -> MarkSet:
     """Automatic marks of a calibration session (both sensors, proposed ids), optionally saved."""
-    streams = streams or read_streams(session_root, stereo_calibration=stereo_calibration)
+    streams = streams or read_streams(session_root, stereo_calibration=stereo_calibration, quiet=quiet)
     thresholds = StillnessThresholds()
     pairs = pick_per_station(session_pairs(streams, tolerance_s=tolerance_s, stations_only=stations_only,
                                            thresholds=thresholds), per_station) if stations_only else \
@@ -494,7 +513,7 @@ def detect_session_marks(session_root: str | Path, *, tolerance_s: float = 0.050
                             + f" within {tolerance_s * 1000:.0f} ms")
     frames = sorted(set(_station_frames(streams, survey_frames_per_station, thresholds))
                     | {p.stereo_frame for p in pairs})
-    stereo_marks, _ = detect_stereo_marks(streams, frames)
+    stereo_marks, _ = detect_stereo_marks(streams, frames, quiet=quiet)
     ms = MarkSet(stereo_marks, pairs=pairs)
     targets, notes = survey_targets(streams, ms)
     if not targets:
@@ -524,7 +543,7 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
                        save_marks: bool = True, prior_sonar_to_camera: Transform | None = None,
                        stereo_calibration: str | Path | None = None, with_sonar_views: bool = True,
                        xyz_sigma_floor_m: float = 0.001, sonar_sigmas: str = "defaults",
-                       pose_source: str = "auto"):
+                       pose_source: str = "auto", quiet: bool = True):
     """The opto-acoustic observations of a session (rows of OBS.csv plus provenance).
 
     ``detect``: "auto" detects marks when the session has none (and saves them
@@ -544,7 +563,8 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
         raise ValueError(f"detect must be auto, always or never, got {detect!r}")
     if convention not in ("opencv", "photogrammetric"):
         raise PipelineError(f"camera frame convention {convention!r} is not opencv or photogrammetric")
-    streams = read_streams(session_root, stereo_calibration=stereo_calibration, pose_source=pose_source)
+    streams = read_streams(session_root, stereo_calibration=stereo_calibration, pose_source=pose_source,
+                           quiet=quiet)
     notes = [f"poses: {streams.pose_source}", f"stillness: {streams.still_source}"]
     marks_path = streams.session.marks_path
     try:
@@ -559,7 +579,7 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
             raise PipelineError(f"{marks_path}: the session has no sonar marks (mark the targets, or detect them)")
         marks = detect_session_marks(session_root, tolerance_s=tolerance_s, stations_only=stations_only,
                                      per_station=per_station, prior_sonar_to_camera=prior_sonar_to_camera,
-                                     streams=streams, save=False)
+                                     streams=streams, save=False, quiet=quiet)
         notes.append(f"marks detected automatically ({len(marks.select(sensor='sonar'))} sonar, "
                      f"{len(marks.select(sensor='left'))} left, {len(marks.select(sensor='right'))} right)")
         if save_marks and not had_marks:
@@ -679,11 +699,13 @@ class SessionCalibrationOptions:
         return CalibrationOptions(vertical_aperture_deg=aperture, **self.adjustment)
 
 
-def session_observations(session_root: str | Path, options: SessionCalibrationOptions) -> Any:
-    """The observation set of a session under these options (the opencv convention, then converted)."""
+def session_observations(session_root: str | Path, options: SessionCalibrationOptions, *,
+                         quiet: bool = True) -> Any:
+    """The observation set of a session under these options (the opencv convention, then converted);
+    ``quiet=False`` shows the progress of the long steps on stderr."""
     obs = build_observations(session_root, tolerance_s=options.tolerance_s, stations_only=options.stations_only,
                              per_station=options.per_station, detect=options.detect,
-                             pose_source=options.pose_source)
+                             pose_source=options.pose_source, quiet=quiet)
     return obs.to_convention(options.convention) if options.convention != "opencv" else obs
 
 
@@ -716,11 +738,12 @@ def write_calibration_outputs(result: Any, out: str | Path, *, source: str | Non
     return {name: out / name for name in names}
 
 
-def calibrate_session(session_root: str | Path, options: SessionCalibrationOptions, out: str | Path) -> Any:
+def calibrate_session(session_root: str | Path, options: SessionCalibrationOptions, out: str | Path, *,
+                      quiet: bool = True) -> Any:
     """Observations -> Helmert adjustment -> calibration.json + report in out; returns the result."""
     from oaworkstation.calibration.adjustment import solve
 
-    obs = session_observations(session_root, options)
+    obs = session_observations(session_root, options, quiet=quiet)
     result = solve(obs, options.calibration_options(obs))
     write_calibration_outputs(result, out, source=str(Path(session_root).resolve()))
     return result

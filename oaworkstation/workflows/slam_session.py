@@ -24,6 +24,7 @@ import numpy as np
 
 from oaworkstation.errors import UsageError
 from oaworkstation.fileio import write_json_atomic
+from oaworkstation.progress import Progress
 from oaworkstation.slam.calibration import CalibrationInputError, StereoRectifier, load_stereo_calibration
 from oaworkstation.slam.metrics import trajectory_errors
 from oaworkstation.slam.system import LOST, SlamParams, StereoSLAM
@@ -333,9 +334,22 @@ def _ground_truth(path: str | Path | None, frame_times: np.ndarray):
         raise UsageError(str(exc)) from None
 
 
+def _run_with_progress(frames: Iterable[StereoInput], total: int, rectifier: StereoRectifier,
+                       params: SlamParams | None, plate: dict[int, np.ndarray] | None, quiet: bool,
+                       command: str) -> SlamRun:
+    """run_slam with a progress bar / plain lines on stderr (``quiet``: none): a 2-minute session is
+    a few minutes of SLAM on two cores, and its last step (finish: the global BA) is not counted."""
+    with Progress(total, "SLAM frames", command=command, quiet=quiet, unit="frame") as bar:
+        def step(done: int) -> None:
+            bar.update(done - bar.count)
+
+        return run_slam(frames, rectifier, params, progress=step, plate=plate)
+
+
 def slam_on_folders(left_glob: str, right_glob: str, calibration: str | Path, out: str | Path, *,
                     fps: float | None = None, times_file: str | Path | None = None,
-                    ground_truth: str | Path | None = None, params: SlamParams | None = None) -> dict:
+                    ground_truth: str | Path | None = None, params: SlamParams | None = None,
+                    quiet: bool = True) -> dict:
     times = read_times(times_file) if times_file is not None else None
     lefts, rights, times = folder_frames(left_glob, right_glob, times, fps)
     first = _read_image(lefts[0])
@@ -344,12 +358,12 @@ def slam_on_folders(left_glob: str, right_glob: str, calibration: str | Path, ou
     except CalibrationInputError as exc:
         raise UsageError(str(exc)) from None
     truth = _ground_truth(ground_truth, times)  # read before the run: a bad file fails fast
-    run = run_slam(iter_folder(lefts, rights, times), rectifier, params)
+    run = _run_with_progress(iter_folder(lefts, rights, times), len(lefts), rectifier, params, None, quiet, "slam")
     return write_outputs(run, out, truth)
 
 
 def slam_on_session(session_root: str | Path, out: str | Path, *, ground_truth: str | Path | None = None,
-                    params: SlamParams | None = None) -> dict:
+                    params: SlamParams | None = None, quiet: bool = True) -> dict:
     from oaworkstation.recording.session import Session
 
     frames, calibration_path, stamps = iter_session(session_root)
@@ -364,7 +378,8 @@ def slam_on_session(session_root: str | Path, out: str | Path, *, ground_truth: 
         gt = Session(session_root).ground_truth_trajectory()
         if gt is not None:
             truth = (np.asarray(gt[0], float), np.asarray(gt[1], float))
-    run = run_slam(frames, rectifier, params, plate=session_plate_layout(session_root))
+    run = _run_with_progress(frames, len(stamps), rectifier, params, session_plate_layout(session_root), quiet,
+                             "slam")
     return write_outputs(run, out, truth)
 
 
@@ -382,18 +397,20 @@ def session_plate_layout(session_root: str | Path) -> dict[int, np.ndarray] | No
     return None
 
 
-def slam_camera_poses(session_root: str | Path, params: SlamParams | None = None) -> dict[int, np.ndarray]:
+def slam_camera_poses(session_root: str | Path, params: SlamParams | None = None, *, quiet: bool = True,
+                      command: str = "slam") -> dict[int, np.ndarray]:
     """camera_to_world (4x4, left camera) per stereo frame index: what the calibration needs on SLAM poses.
 
     Frames SLAM could not place (LOST) are absent. The world is the plate's where a datum
     was set, otherwise the first keyframe's left camera.
     """
-    frames, calibration_path, _ = iter_session(session_root)
+    frames, calibration_path, stamps = iter_session(session_root)
     try:
         rectifier = load_stereo_calibration(calibration_path)
     except CalibrationInputError as exc:
         raise UsageError(str(exc)) from None
-    run = run_slam(frames, rectifier, params, plate=session_plate_layout(session_root))
+    run = _run_with_progress(frames, len(stamps), rectifier, params, session_plate_layout(session_root), quiet,
+                             command)
     times, poses, _ = run.camera_to_world()
     by_time = {round(float(t), 9): p for t, p in zip(times, poses)}
     return {int(i): by_time[round(float(t), 9)] for i, t in zip(run.frame_indices, run.frame_times)
