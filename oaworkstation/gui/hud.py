@@ -25,6 +25,8 @@ class TelemetryHud(QWidget):
         self.health = health
         self._dirty = True
         self.guidance: dict | None = None  # tracking.guidance.Guidance.to_dict() of the selected target
+        self.slam_text: str = ""  # live SLAM: state, tracked features, keyframes, ms per frame
+        self.slam_state: str = ""
         telemetry.subscribe(self._changed)
         health.subscribe(self._changed)
         self.setMinimumSize(300, 200)
@@ -37,6 +39,12 @@ class TelemetryHud(QWidget):
         g = getattr(assist, "guidance", None)
         if g != self.guidance:
             self.guidance = g
+            self.update()
+
+    def set_slam(self, state: str, text: str) -> None:
+        """Live SLAM's state line; repaints only on a change."""
+        if (state, text) != (self.slam_state, self.slam_text):
+            self.slam_state, self.slam_text = state, text
             self.update()
 
     def _changed(self, *_: Any) -> None:
@@ -72,6 +80,11 @@ class TelemetryHud(QWidget):
         p.setFont(QFont("Sans", 11, QFont.Bold))
         p.drawText(QPointF(x, 22 + 18 * len(lines) + 4), "ARMED" if armed else ("DISARMED" if armed is not None
                                                                                  else "no vehicle"))
+        if self.slam_text:  # live SLAM's tracking state
+            p.setFont(QFont("Sans", 10, QFont.Bold))
+            p.setPen({"TRACKING": QColor(120, 220, 120), "RELOCALISED": QColor(240, 200, 80)}.get(
+                self.slam_state, QColor(240, 80, 60)))
+            p.drawText(QPointF(8, top_h - 22), self.slam_text)
         g = self.guidance
         if g is not None:  # guidance to the selected sonar target
             p.setFont(QFont("Sans", 10, QFont.Bold))

@@ -32,6 +32,7 @@ from oaworkstation.live.devices import SimulatedPool
 from oaworkstation.live.marks import LiveMarks
 from oaworkstation.live.models import HealthModel, LogModel, ParameterModel, RecordingModel, SceneModel, TelemetryModel
 from oaworkstation.live.recorder import Recorder
+from oaworkstation.live.slam_worker import LiveSlamWorker
 
 LAYOUT_VERSION = 2  # bump when the dock set changes (old saved states are then ignored)
 DEVICE_OF_SECTION = {"sonar": "sonar", "camera": "stereo", "ardusub": "vehicle"}
@@ -139,6 +140,9 @@ class MainWindow(QMainWindow):
         self.candidate_worker = None
         self.coarse_model: CoarseModelWorker | None = None  # the live coarse model (model.live)
         self._coarse_version = 0
+        self.live_slam: LiveSlamWorker | None = None  # live SLAM (slam.live)
+        self._slam_version = 0
+        self._slam_keyframes_version = -1
         self._timer = QTimer(self)
         self._timer.setInterval(500)
         self._timer.timeout.connect(self._slow_tick)
@@ -210,6 +214,10 @@ class MainWindow(QMainWindow):
         act = QAction("Reset layout", self)
         act.triggered.connect(self._default_layout)
         v.addAction(act)
+        t = self.menuBar().addMenu("&SLAM")
+        act = QAction("Reset map", self)
+        act.triggered.connect(self.reset_slam_map)
+        t.addAction(act)
 
     def _restore_layout(self) -> None:
         if int(self.qsettings.value("layout_version", 0) or 0) != LAYOUT_VERSION:
@@ -313,6 +321,57 @@ class MainWindow(QMainWindow):
             self._first("stereo")
             if self.coarse_model is not None:  # at most once a period, and only when the child is idle
                 self.coarse_model.offer(frame.left, frame.right, pose_of(frame))
+            if self.live_slam is not None:  # whenever SLAM is idle: it keeps the rate it can
+                self.live_slam.offer(frame.left, frame.right, frame.stamp.wall_ns * 1e-9, frame.index)
+
+    def _start_live_slam(self, calibration: Any) -> None:
+        """Live SLAM's process, started off the UI thread; on the simulated pool the coded plate's
+        layout gives the map its datum (the plate's frame, as the offline workflow)."""
+        if self.live_slam is not None or not self.settings["slam.live"]:
+            return
+        plate = None
+        if self.pool is not None:
+            ids, xyz = self.pool.make_scenario().world.coded_target_array()
+            plate = {int(i): p for i, p in zip(ids, xyz)}
+        worker = LiveSlamWorker(calibration, plate)
+        self.live_slam = worker
+
+        def start() -> None:
+            try:
+                worker.start()
+            except Exception as exc:
+                if not self._closed:
+                    self.log.warning(f"live SLAM not started: {exc}")
+
+        threading.Thread(target=start, name="live-slam-start", daemon=True).start()
+
+    def reset_slam_map(self) -> None:
+        """The "Reset map" action: live SLAM starts a new map."""
+        if self.live_slam is not None:
+            self.live_slam.reset()
+            self._slam_keyframes_version = -1
+            self.scene.set_slam(np.zeros((0, 3)), np.zeros((0, 3)))
+            self.log.info("SLAM: map reset")
+
+    def _update_live_slam(self) -> None:
+        """Live SLAM's newest state into the HUD and its trajectory and cloud into the 3D scene."""
+        worker = self.live_slam
+        if worker is None or worker.version == self._slam_version:
+            return
+        self._slam_version = worker.version
+        latest, with_kf = worker.latest()
+        if latest is None:
+            return
+        self.hud.set_slam(latest.state, f"SLAM {latest.state}  {latest.tracked} features  {latest.keyframes} kf  "
+                                        f"{latest.ms:.0f} ms  datum: {latest.datum.split(' (')[0]}")
+        if with_kf is None:
+            return
+        path = with_kf.keyframe_poses[:, :3, 3]
+        if latest.camera_to_world is not None:
+            path = np.vstack([path, latest.camera_to_world[:3, 3]])
+        new_cloud = with_kf.frame_index != self._slam_keyframes_version
+        self._slam_keyframes_version = with_kf.frame_index
+        self.scene.set_slam(path, with_kf.points_world if new_cloud else None)
 
     def _start_coarse_model(self, calibration: Any) -> None:
         """The live coarse model's process, started off the UI thread (it imports open3d: seconds)."""
@@ -439,6 +498,7 @@ class MainWindow(QMainWindow):
             self.stereo_pane.set_calibration(cal)
             self.recorder.calibration = cal
             self._start_coarse_model(cal)
+            self._start_live_slam(cal)
             if self.candidate_worker is not None:
                 self.candidate_worker.calibration = cal
 
@@ -619,6 +679,7 @@ class MainWindow(QMainWindow):
         self._update_pose()
         self._update_scene_tracks()
         self._update_coarse_model()
+        self._update_live_slam()
         self.recording.update(self.recorder.status())
         parts = []
         for name, h in sorted(self.health.devices.items()):
@@ -643,6 +704,8 @@ class MainWindow(QMainWindow):
         self.viewer.close_view()
         if self.coarse_model is not None:
             self.coarse_model.stop()
+        if self.live_slam is not None:
+            self.live_slam.stop()
         hung = self.host.stop_all()
         if self.pool is not None:
             self.pool.stop()

@@ -85,6 +85,14 @@ class SceneRenderer:
             pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model))
             pc.colors = o3d.utility.Vector3dVector(np.asarray(snap["model_colors"], float).reshape(-1, 3))
             scene.add_geometry("model", pc, self._material("defaultUnlit", (1.0, 1.0, 1.0), size=3.0))
+        slam_points = np.asarray(snap.get("slam_points", np.zeros((0, 3))), float).reshape(-1, 3)
+        if len(slam_points):  # live SLAM's sparse map
+            scene.add_geometry("slam_points", o3d.geometry.PointCloud(o3d.utility.Vector3dVector(slam_points)),
+                               self._material("defaultUnlit", (0.95, 0.95, 0.75), size=2.0))
+        slam_path = np.asarray(snap.get("slam_trajectory", np.zeros((0, 3))), float).reshape(-1, 3)
+        if len(slam_path) >= 2:  # the estimated trajectory, beside the true one (green) in simulation
+            scene.add_geometry("slam_trajectory", self._polyline(slam_path),
+                               self._material(color=(1.0, 0.5, 0.1), width=2.0))
         if len(snap["targets"]):
             pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(snap["targets"]))
             scene.add_geometry("targets", pc, self._material("defaultUnlit", (1.0, 0.55, 0.1), size=9.0))

@@ -423,6 +423,8 @@ class SceneModel(Observable):
         self.selected_track: int | None = None  # the guidance target, highlighted
         self.model_points: np.ndarray = np.zeros((0, 3))  # the live coarse model (world)
         self.model_colors: np.ndarray = np.zeros((0, 3))
+        self.slam_trajectory: np.ndarray = np.zeros((0, 3))  # live SLAM: keyframe positions, then the current
+        self.slam_points: np.ndarray = np.zeros((0, 3))      # live SLAM's sparse cloud
         self._lock = threading.Lock()
 
     def _changed(self) -> None:
@@ -502,6 +504,16 @@ class SceneModel(Observable):
             self.model_points, self.model_colors = pts, cols
         self._changed()
 
+    def set_slam(self, positions_world: np.ndarray, points_world: np.ndarray | None = None) -> None:
+        """Live SLAM's estimated trajectory (keyframe positions, then the current one) and,
+        when given, its sparse cloud."""
+        pos = np.asarray(positions_world, float).reshape(-1, 3)
+        with self._lock:
+            self.slam_trajectory = pos
+            if points_world is not None:
+                self.slam_points = np.asarray(points_world, float).reshape(-1, 3)
+        self._changed()
+
     def add_keyframe(self, camera_to_world: np.ndarray) -> None:
         with self._lock:
             self.camera_poses.append(np.asarray(camera_to_world, float))
@@ -525,4 +537,6 @@ class SceneModel(Observable):
                 "selected_track": self.selected_track,
                 "model_points": self.model_points.copy(),
                 "model_colors": self.model_colors.copy(),
+                "slam_trajectory": self.slam_trajectory.copy(),
+                "slam_points": self.slam_points.copy(),
             }

@@ -104,6 +104,10 @@ def child_main() -> None:
 
     proto_out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)  # nothing else may write into the protocol stream
+    try:
+        os.nice(5)  # it runs back to back: below the UI thread, it takes what the machine has left
+    except OSError:
+        pass
     conn = PipeConnection(sys.stdin.buffer, proto_out)
     cal_dict, plate, max_points = conn.recv()
     try:

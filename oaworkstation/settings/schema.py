@@ -22,6 +22,7 @@ SETTINGS_MODULES = [
     "oaworkstation.settings.display_params",
     "oaworkstation.tracking.params",
     "oaworkstation.model.params",
+    "oaworkstation.slam.params",
 ]
 
 

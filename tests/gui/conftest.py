@@ -33,7 +33,9 @@ def _leftover_threads(before: set[int], timeout_s: float = 5.0) -> list[str]:
 def make_settings(tmp_dir, *extra: str):
     from oaworkstation.settings import Settings
 
-    return Settings.load(None, [f"recording.directory={tmp_dir}/sessions", "recording.low_disk_mb=0", *extra])
+    # live SLAM takes a core of its own: off unless a test asks for it (tests/gui/test_gui_slam.py)
+    return Settings.load(None, [f"recording.directory={tmp_dir}/sessions", "recording.low_disk_mb=0", "slam.live=false",
+                                *extra])
 
 
 def make_window(tmp_dir, *, render3d: bool = False, devices: tuple = ("sonar", "stereo", "vehicle"),
