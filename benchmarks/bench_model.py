@@ -92,6 +92,9 @@ def main() -> None:
         "dense_depth_alone_ratio_to_60ms": stages["depth_alone_wall_ms_median"] / 60.0,
         "integration_alone_ratio_to_30ms": stages["integration_alone_wall_ms_median"] / 30.0,
         "top_fill_ms_median": s["top_fill_ms_median"],
+        "coded_detection_ms_median": s["coded_detection_ms_median"],  # in the frame loader thread
+        "extraction_ms": s["extraction_ms"],
+        "voxel_blocks": s["voxel_blocks"],
         "model_wall_s": wall,
         "model_cpu_s": cpu,
         "cores": os.cpu_count(),

@@ -1,8 +1,9 @@
 """`oaw model`: the 3D model of a session's surveyed area, with its targets.
 
 Poses, first found wins (model.json says which):
-1. ``poses`` = an `oaw slam` output folder (keyframes.csv, the SLAM frame: the plate's
-   where SLAM saw it), or a ``slam/`` folder inside the session;
+1. ``poses`` = an `oaw slam` output folder (keyframes.csv, and every tracked frame from
+   trajectory.tum; the SLAM frame: the plate's where SLAM saw it), or a ``slam/`` folder
+   inside the session;
 2. a simulated session's ground truth (ground_truth/trajectory.csv, the pool world);
 3. the ZED SDK pose in each frame's EXIF metadata (``sdk_pose.camera_to_world``).
 
@@ -11,7 +12,8 @@ their plain faces filled as planes (fill_cylinder_tops: SGBM has no disparity
 inside them), TSDF integration (model/fusion.py; overlapping the next keyframe's
 matching in a worker thread); on every ``detect_every``-th keyframe the coded targets
 (vision/coded_plate.py) and cylinder tops (vision/cylinders.py) are detected and
-placed in the model by ray intersection (model/targets.py). Outputs: mesh.ply,
+placed in the model by ray intersection (model/targets.py). The voxel is the median depth
+sigma of the first keyframes' pixels (model/fusion.voxel_for_depth_sigmas). Outputs: mesh.ply,
 cloud.ply, targets.csv, model.json, overview.png, staged beside ``out`` and
 renamed at the end (nothing half-written).
 """
@@ -30,7 +32,7 @@ import numpy as np
 from oaworkstation.errors import UsageError
 from oaworkstation.fileio import write_json_atomic, write_text_atomic
 from oaworkstation.model.depth import DenseStereo, DepthMap, DepthParams, fill_parallel_plane, fit_disparity_plane
-from oaworkstation.model.fusion import FusionParams, TsdfModel, voxel_for_range
+from oaworkstation.model.fusion import FusionParams, TsdfModel, blocks_for_keyframes, voxel_for_depth_sigmas
 from oaworkstation.model.targets import PlacedTarget, cluster_points, place_targets
 from oaworkstation.progress import Progress
 from oaworkstation.workflows.staging import staged_output
@@ -61,7 +63,10 @@ class PoseSet:
 
 
 # ------------------------------------------------------------------------- poses
-def _slam_poses(folder: Path) -> PoseSet:
+def _slam_poses(folder: Path, frame_times: dict[int, float] | None = None) -> PoseSet:
+    """The keyframes' poses, and where ``frame_times`` (frame index -> the time SLAM was given) and
+    trajectory.tum are there, every frame SLAM tracked: the fusion averages the depth noise over
+    all of them (a SLAM run keeps about one frame in three as a keyframe)."""
     from scipy.spatial.transform import Rotation
 
     path = folder / "keyframes.csv"
@@ -73,20 +78,35 @@ def _slam_poses(folder: Path) -> PoseSet:
             for n, row in enumerate(csv.DictReader(f), 2):
                 try:
                     q = [float(row[k]) for k in ("qx", "qy", "qz", "qw")]
-                    t = [float(row[k]) for k in ("tx", "ty", "tz")]
+                    xyz = [float(row[k]) for k in ("tx", "ty", "tz")]
                     frame = int(row["frame"])
                 except (KeyError, TypeError, ValueError):
                     raise UsageError(f"{path}: row {n}: needs numeric frame, tx..tz, qx..qw") from None
-                if not np.all(np.isfinite(q + t)) or np.linalg.norm(q) < 1e-6:
+                if not np.all(np.isfinite(q + xyz)) or np.linalg.norm(q) < 1e-6:
                     raise UsageError(f"{path}: row {n}: non-finite pose or zero quaternion")
                 pose = np.eye(4)
                 pose[:3, :3] = Rotation.from_quat(q).as_matrix()
-                pose[:3, 3] = t
+                pose[:3, 3] = xyz
                 by_frame[frame] = pose
     except (OSError, UnicodeDecodeError) as exc:
         raise UsageError(f"{path}: cannot read ({exc})") from None
     if not by_frame:
         raise UsageError(f"{path}: no keyframes")
+    tum = folder / "trajectory.tum"
+    if frame_times and tum.is_file():
+        from oaworkstation.slam.trajectory_io import TrajectoryFormatError, read_tum
+
+        try:
+            times, camera_to_world = read_tum(tum)
+        except TrajectoryFormatError as exc:
+            raise UsageError(str(exc)) from None
+        order = np.argsort(times)
+        times, camera_to_world = times[order], camera_to_world[order]
+        for frame, t in frame_times.items():
+            k = int(np.clip(np.searchsorted(times, t), 1, max(len(times) - 1, 1)))
+            near = min((j for j in (k - 1, k) if 0 <= j < len(times)), key=lambda j: abs(times[j] - t))
+            if abs(times[near] - t) <= 1e-3 and frame not in by_frame:  # TUM keeps microseconds
+                by_frame[frame] = camera_to_world[near]
     datum = "SLAM world"
     try:
         import json
@@ -115,7 +135,13 @@ def choose_poses(session, reader, poses_dir: Path | None) -> PoseSet:
     if poses_dir is None and (session.root / "slam" / "keyframes.csv").is_file():
         poses_dir = session.root / "slam"
     if poses_dir is not None:
-        return _slam_poses(Path(poses_dir))
+        stamps = reader.times_s()
+        # the time each frame was given to SLAM (workflows/slam_session.iter_session: the simulated
+        # capture time where the frame has one, else its stamp)
+        frame_times = {int(reader.entry(pos).frame_index):
+                       float((_frame_metadata(reader, pos).get("sim") or {}).get("t_s", stamps[pos]))
+                       for pos in range(len(reader))}
+        return _slam_poses(Path(poses_dir), frame_times)
     gt = session.ground_truth_trajectory()
     if gt is not None:
         times, poses = np.asarray(gt[0], float), np.asarray(gt[1], float)
@@ -231,13 +257,13 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
     detect_at = set(np.linspace(0, len(keyframes) - 1, n_detect).round().astype(int).tolist())
 
     model: TsdfModel | None = None
-    median_range = float("nan")
+    median_range = median_sigma = float("nan")
     voxel = opt.voxel_m
-    pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # frames held until the voxel is known
+    pending: list[tuple[np.ndarray, DepthMap, np.ndarray]] = []  # frames held until the voxel is known
     coded_obs: list[tuple[int, float, float, float, float, int]] = []  # (id, u, v, depth, sigma, slot)
     cyl_obs: list[tuple[float, float, float, float, float, np.ndarray, int]] = []  # (u, v, sigma_px, depth, sigma, world point, slot)
     kf_poses: list[np.ndarray] = []
-    depth_ms, fuse_ms, detect_ms, fill_ms, valid_fraction = [], [], [], [], []
+    depth_ms, fuse_ms, detect_ms, fill_ms, coded_ms, valid_fraction = [], [], [], [], [], []
 
     # Three stages overlap on the machine's cores (OpenCV and open3d release the GIL):
     # frames are read and rectified one ahead, each keyframe's TSDF integration runs
@@ -257,14 +283,17 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
         if model is None:
             assert voxel is not None
             model = TsdfModel(w, h, fx, float(P1[1, 1]), float(P1[0, 2]), float(P1[1, 2]),
-                              FusionParams(voxel_m=float(voxel), max_depth_m=max_depth))
+                              FusionParams(voxel_m=float(voxel), max_depth_m=max_depth,
+                                           block_count=blocks_for_keyframes(len(keyframes), float(voxel))))
         if last_fuse:
             last_fuse.pop().result()  # at most one frame waiting: bounded memory, errors surface here
         last_fuse.append(integrator.submit(integrate, color, depth, pose))
 
-    def load_rectified(frame_index: int, slot: int) -> tuple[np.ndarray, np.ndarray, list | None]:
-        """The rectified pair and, where tops are to be filled, the left image's cylinder-top
-        candidates (they need no depth: found here, beside the previous keyframe's matching)."""
+    def load_rectified(frame_index: int, slot: int) -> tuple[np.ndarray, np.ndarray, list | None, list | None]:
+        """The rectified pair, where tops are to be filled the left image's cylinder-top candidates,
+        and on detection keyframes its coded targets: neither needs depth, so they are found here,
+        beside the previous keyframe's matching, not after it (the coded detector takes about as
+        long as the matching on the frames it runs on)."""
         try:
             frame = reader.load(positions[frame_index])
         except MetadataError as exc:
@@ -274,13 +303,18 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
                              f"{frame.left.shape[0]} does not match the calibration's {w} x {h}")
         left, right = maps.rectify(frame.left, frame.right)
         fill_here = opt.top_fill_every > 0 and (slot % opt.top_fill_every == 0 or slot in detect_at)
-        return left, right, (detect_cylinder_tops(left) if fill_here else None)
+        coded = None
+        if slot in detect_at:
+            t0 = time.perf_counter()
+            coded = detect_coded_targets(left, plate=plate)
+            coded_ms.append((time.perf_counter() - t0) * 1e3)
+        return left, right, (detect_cylinder_tops(left) if fill_here else None), coded
 
     with Progress(len(keyframes), "keyframes", command="model", quiet=opt.quiet, unit="kf") as progress, \
             loader, integrator:
         next_frame = loader.submit(load_rectified, keyframes[0], 0)
         for slot, frame_index in enumerate(keyframes):
-            left, right, candidates = next_frame.result()
+            left, right, candidates, coded = next_frame.result()
             if slot + 1 < len(keyframes):
                 next_frame = loader.submit(load_rectified, keyframes[slot + 1], slot + 1)
             t0 = time.perf_counter()
@@ -295,19 +329,21 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
                 tops = fill_cylinder_tops(dm, left, right, fx, baseline, candidates=candidates)
                 fill_ms.append((time.perf_counter() - t0) * 1e3)
             if voxel is None:
-                pending.append((left, dm.depth_m, rect_to_world))
+                pending.append((left, dm, rect_to_world))
                 if len(pending) >= 5 or slot == len(keyframes) - 1:
-                    depths = np.concatenate([p[1][p[1] > 0] for p in pending])
-                    median_range = float(np.median(depths)) if depths.size else 1.0
-                    voxel = voxel_for_range(median_range, fx, baseline, opt.depth.base_sigma_disparity_px)
-                    for item in pending:
-                        fuse(*item)
+                    depths = np.concatenate([p[1].depth_m[p[1].valid] for p in pending])
+                    sigmas = np.concatenate([p[1].sigma_m[p[1].valid] for p in pending])
+                    median_range = float(np.median(depths)) if depths.size else float("nan")
+                    median_sigma = float(np.median(sigmas)) if sigmas.size else float("nan")
+                    voxel = voxel_for_depth_sigmas(sigmas) if sigmas.size else FusionParams().voxel_m
+                    for color, held, pose in pending:
+                        fuse(color, held.depth_m, pose)
                     pending.clear()
             else:
                 fuse(left, dm.depth_m, rect_to_world)
             if slot in detect_at:
                 t0 = time.perf_counter()
-                for det in detect_coded_targets(left, plate=plate):
+                for det in coded or ():
                     z, sz = _depth_at(dm, *det.center)
                     if z > 0:
                         coded_obs.append((int(det.id), float(det.center[0]), float(det.center[1]), z, sz, slot))
@@ -329,7 +365,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
     assert model is not None and voxel is not None
     t0 = time.perf_counter()
     mesh = model.mesh()
-    cloud = model.cloud()
+    cloud = model.cloud(mesh)
     extract_ms = (time.perf_counter() - t0) * 1e3
     poses_arr = np.array(kf_poses)
     targets: list[PlacedTarget] = []
@@ -361,10 +397,12 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
         "frame": poses.frame,
         "voxel_m": float(voxel),
         "voxel_rule_median_range_m": median_range,
+        "voxel_rule_median_depth_sigma_m": median_sigma,
         "max_depth_m": max_depth,
         "frames": len(reader),
         "keyframes": len(keyframes),
         "detection_keyframes": len(detect_at),
+        "voxel_blocks": model.blocks,
         "mesh_vertices": len(mesh.vertices),
         "mesh_triangles": len(mesh.triangles),
         "cloud_points": len(cloud.points),
@@ -377,6 +415,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
         "dense_depth_ms_median": float(np.median(depth_ms)),
         "integration_ms_median": float(np.median(fuse_ms)),
         "detection_ms_median": float(np.median(detect_ms)) if detect_ms else 0.0,
+        "coded_detection_ms_median": float(np.median(coded_ms)) if coded_ms else 0.0,
         "top_fill_ms_median": float(np.median(fill_ms)) if fill_ms else 0.0,
         "extraction_ms": extract_ms,
         "elapsed_s": elapsed,

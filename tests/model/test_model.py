@@ -97,6 +97,36 @@ def test_voxel_from_the_range():
     assert voxel_for_range(20.0, 401.6, 0.12, 0.15) == pytest.approx(0.05)  # the ceiling
 
 
+def test_voxel_from_the_fused_pixels_depth_sigmas():
+    from oaworkstation.model.fusion import blocks_for_keyframes, voxel_for_depth_sigmas
+
+    sigmas = np.array([0.003, 0.0042, 0.0045, np.inf, 0.007])  # inf: a pixel that is not fused
+    assert voxel_for_depth_sigmas(sigmas) == pytest.approx(0.005)  # median 4.35 mm -> 5 mm
+    assert voxel_for_depth_sigmas(np.array([1e-4])) == pytest.approx(0.002)  # the floor
+    with pytest.raises(ValueError, match="no finite"):
+        voxel_for_depth_sigmas(np.array([np.inf]))
+    assert blocks_for_keyframes(577, 0.005) == 115_400
+    assert blocks_for_keyframes(10, 0.005) == 10_000 and blocks_for_keyframes(10_000, 0.002) == 400_000
+
+
+def test_cloud_from_the_mesh_vertices_with_normals():
+    from oaworkstation.model.fusion import FusionParams, TsdfModel
+
+    f, w, h = 300.0, 160, 120
+    model = TsdfModel(w, h, f, f, w / 2, h / 2, FusionParams(voxel_m=0.01, min_weight=1.0))
+    colour = np.full((h, w, 3), 128, np.uint8)
+    for dx in (-0.02, 0.0, 0.02):  # a wall 1 m ahead, seen from three places
+        pose = np.eye(4)
+        pose[0, 3] = dx
+        model.integrate(colour, np.ones((h, w), np.float32), pose)
+    mesh = model.mesh()
+    from_mesh = model.cloud(mesh)
+    assert len(from_mesh.points) == len(mesh.vertices) > 100 and from_mesh.has_normals()
+    assert from_mesh.has_colors()
+    assert np.allclose(np.median(np.asarray(from_mesh.points)[:, 2]), 1.0, atol=0.01)
+    assert abs(np.median(np.asarray(from_mesh.normals)[:, 2])) > 0.9
+
+
 def test_point_fusion_covariance_shrinks_with_views():
     x = np.array([1.0, 2.0, 0.0])
     d = np.tile([0.0, 0.0, 1.0], (4, 1))
