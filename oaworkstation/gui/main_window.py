@@ -676,10 +676,11 @@ class MainWindow(QMainWindow):
                                     self.sonar_mount().matrix)
 
     def _slow_tick(self) -> None:
-        self._update_pose()
-        self._update_scene_tracks()
-        self._update_coarse_model()
-        self._update_live_slam()
+        with self.scene.batch():  # the tick's scene changes make one re-render, not one each
+            self._update_pose()
+            self._update_scene_tracks()
+            self._update_coarse_model()
+            self._update_live_slam()
         self.recording.update(self.recorder.status())
         parts = []
         for name, h in sorted(self.health.devices.items()):

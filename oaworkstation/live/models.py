@@ -11,8 +11,9 @@ from __future__ import annotations
 import math
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -426,10 +427,28 @@ class SceneModel(Observable):
         self.slam_trajectory: np.ndarray = np.zeros((0, 3))  # live SLAM: keyframe positions, then the current
         self.slam_points: np.ndarray = np.zeros((0, 3))      # live SLAM's sparse cloud
         self._lock = threading.Lock()
+        self._batch_depth = 0  # batch() is for the UI thread, which makes the scene's changes
+        self._batch_changed = False
 
     def _changed(self) -> None:
         self.version += 1
-        self.notify(self.version)
+        if self._batch_depth:
+            self._batch_changed = True
+        else:
+            self.notify(self.version)
+
+    @contextmanager
+    def batch(self) -> Iterator[None]:
+        """Changes inside notify once at the end: the pose and the tracks of one tick are one
+        re-render, not two (each costs 100+ ms of the renderer's CPU)."""
+        self._batch_depth += 1
+        try:
+            yield
+        finally:
+            self._batch_depth -= 1
+            if not self._batch_depth and self._batch_changed:
+                self._batch_changed = False
+                self.notify(self.version)
 
     def set_static(self, *, targets: np.ndarray | None = None, plate: np.ndarray | None = None,
                    points: np.ndarray | None = None, point_colors: np.ndarray | None = None) -> None:

@@ -119,3 +119,19 @@ def test_the_renderer_draws_tracks_with_ids_and_the_target_highlighted(renderer)
     again = _render(renderer, scene.snapshot(), cam)
     assert not colour_near(*px[0], "green", image=again) and not colour_near(*px[1], "magenta", image=again)
     assert np.mean(np.abs(again.astype(int) - empty.astype(int)).max(axis=2) > 30) < 0.002
+
+
+def test_a_batch_of_scene_changes_notifies_once():
+    scene = SceneModel()
+    seen = []
+    scene.subscribe(seen.append)
+    with scene.batch():
+        scene.set_pose(np.eye(4))
+        scene.set_tracks(np.zeros((1, 3)), [1])
+        with scene.batch():
+            scene.set_tracks(np.ones((1, 3)), [1])
+        assert seen == []
+    assert seen == [scene.version] and scene.version == 3
+    with scene.batch():  # nothing changed: no notification
+        scene.set_tracks(np.ones((1, 3)), [1])
+    assert len(seen) == 1
