@@ -25,6 +25,7 @@ class TelemetryHud(QWidget):
         self.health = health
         self._dirty = True
         self.guidance: dict | None = None  # tracking.guidance.Guidance.to_dict() of the selected target
+        self.chosen_track: int | None = None  # the pilot's choice (None: guidance goes to the nearest track)
         self.slam_text: str = ""  # live SLAM: state, tracked features, keyframes, ms per frame
         self.slam_state: str = ""
         telemetry.subscribe(self._changed)
@@ -46,6 +47,23 @@ class TelemetryHud(QWidget):
         if (state, text) != (self.slam_state, self.slam_text):
             self.slam_state, self.slam_text = state, text
             self.update()
+
+    def set_selection(self, track_id: int | None) -> None:
+        """The pilot's chosen target (None: the nearest), so the HUD says which guidance it shows."""
+        if track_id != self.chosen_track:
+            self.chosen_track = track_id
+            self.update()
+
+    def guidance_text(self) -> str:
+        """The guidance line: target, range, relative bearing, closing, arrival, how it was chosen."""
+        g = self.guidance
+        if g is None:
+            return ""
+        tta = g.get("time_to_arrival_s")
+        how = "chosen" if self.chosen_track is not None and g["track_id"] == self.chosen_track else "nearest"
+        return (f"target #{g['track_id']} ({how})  {g['range_m']:.1f} m  {g['bearing_deg']:+.0f}\N{DEGREE SIGN}  "
+                f"closing {g['closing_m_s']:+.2f} m/s" + (f"  arrival {tta:.0f} s" if tta is not None else "")
+                + ("  IN OPTICAL RANGE" if g.get("in_optical_range") else ""))
 
     def _changed(self, *_: Any) -> None:
         self._dirty = True
@@ -89,11 +107,7 @@ class TelemetryHud(QWidget):
         if g is not None:  # guidance to the selected sonar target
             p.setFont(QFont("Sans", 10, QFont.Bold))
             p.setPen(QColor(120, 255, 160) if g.get("in_optical_range") else QColor(230, 230, 230))
-            tta = g.get("time_to_arrival_s")
-            text = (f"target #{g['track_id']}  {g['range_m']:.1f} m  {g['bearing_deg']:+.0f}\N{DEGREE SIGN}  "
-                    f"closing {g['closing_m_s']:+.2f} m/s" + (f"  arrival {tta:.0f} s" if tta is not None else "")
-                    + ("  IN OPTICAL RANGE" if g.get("in_optical_range") else ""))
-            p.drawText(QPointF(8, top_h - 4), text)
+            p.drawText(QPointF(8, top_h - 4), self.guidance_text())
         # device health rows
         p.setFont(QFont("Monospace", 9))
         y = top_h + 4

@@ -91,6 +91,7 @@ class MainWindow(QMainWindow):
         self.hud = TelemetryHud(self.telemetry, self.health)
         self.sonar_pane.assistUpdated.connect(self.hud.set_guidance)  # pilot assist: guidance in the HUD
         self.sonar_pane.assistUpdated.connect(self.stereo_pane.set_assist)  # and the target's arc in the image
+        self.sonar_pane.targetSelected.connect(self.hud.set_selection)  # the HUD says chosen or nearest
         self.telemetry.subscribe(self.sonar_pane.update_vehicle)  # pilot assist's pose
         self.session_bar = SessionBar(self.recording)
         self.log_panel = LogPanel(self.log, self.health)

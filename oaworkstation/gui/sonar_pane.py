@@ -80,6 +80,7 @@ class SonarPane(QWidget):
 
     markAdded = pyqtSignal(object)  # a measures.marks.Mark
     assistUpdated = pyqtSignal(object)  # a live.pilot_assist.AssistFrame (detections, tracks, guidance)
+    targetSelected = pyqtSignal(object)  # the pilot's chosen track id, or None (the nearest confirmed track)
 
     def __init__(self, settings, marks: LiveMarks, parent: QWidget | None = None) -> None:
         super().__init__(parent)
@@ -356,6 +357,7 @@ class SonarPane(QWidget):
             self.preparer.pilot_assist.select(track_id)
         self.status_label.setText("guidance target: nearest confirmed track" if track_id is None
                                   else f"guidance target: track #{track_id}")
+        self.targetSelected.emit(track_id)
 
     def track_near(self, x_m: float, y_m: float) -> int | None:
         """The confirmed track on screen nearest to a fan point, if within max(3 sigma, 0.3 m) of it."""

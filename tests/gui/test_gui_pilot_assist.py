@@ -138,12 +138,16 @@ def test_a_click_on_the_fan_selects_a_track_and_shift_click_goes_back_to_the_nea
     qtbot.waitUntil(lambda: window.hud.guidance is not None and window.hud.guidance["track_id"] == pick.track_id,
                     timeout=5000)
     qtbot.waitUntil(lambda: pane.target_track_id() == pick.track_id, timeout=3000)
+    # the HUD says the target is the pilot's choice
+    assert window.hud.chosen_track == pick.track_id
+    assert window.hud.guidance_text().startswith(f"target #{pick.track_id} (chosen)")
     # the stereo pane follows the target (its arc is drawn once the calibrations are known)
     qtbot.waitUntil(lambda: window.stereo_pane.target is not None and window.stereo_pane.target[0] == pick.track_id,
                     timeout=3000)
     # shift-click: back to the nearest confirmed track
     _click_fan(qtbot, pane, pick.x_m, pick.y_m, Qt.ShiftModifier)
     assert assist.assist.selected_id is None and pane.selected_track_id is None
+    assert window.hud.chosen_track is None
     assert len(window.marks.marks("sonar")) == n_marks
     # a click away from every track keeps marking the echo under it
     far = None
