@@ -46,7 +46,9 @@ class ModelOptions:
     voxel_m: float | None = None  # None: from the scene's range
     poses: Path | None = None
     detect_every: int = 4  # target detection on every n-th keyframe (about a second an image)
-    top_fill_every: int = 1  # cylinder tops found and filled as planes on every n-th keyframe (0: never)
+    # cylinder tops found on every keyframe (0: never) and filled as planes on every n-th; on the
+    # others their faces are only cleared (the fill's right-image ellipse fit is its cost)
+    top_fill_every: int = 1
     max_detection_frames: int = 60
     min_motion_m: float = 0.01  # a frame becomes a keyframe after this much motion ...
     min_rotation_deg: float = 1.0  # ... or this much rotation
@@ -302,7 +304,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
             raise UsageError(f"{reader.entry(positions[frame_index]).left}: image {frame.left.shape[1]} x "
                              f"{frame.left.shape[0]} does not match the calibration's {w} x {h}")
         left, right = maps.rectify(frame.left, frame.right)
-        fill_here = opt.top_fill_every > 0 and (slot % opt.top_fill_every == 0 or slot in detect_at)
+        fill_here = opt.top_fill_every > 0
         coded = None
         if slot in detect_at:
             t0 = time.perf_counter()
@@ -326,7 +328,8 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
             tops: list = []
             if candidates is not None:
                 t0 = time.perf_counter()
-                tops = fill_cylinder_tops(dm, left, right, fx, baseline, candidates=candidates)
+                fill = slot % opt.top_fill_every == 0 or slot in detect_at
+                tops = fill_cylinder_tops(dm, left, right, fx, baseline, candidates=candidates, fill=fill)
                 fill_ms.append((time.perf_counter() - t0) * 1e3)
             if voxel is None:
                 pending.append((left, dm, rect_to_world))
@@ -426,7 +429,8 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
 
 
 def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_m: float,
-                       sigma_disparity_px: float = 0.15, candidates: list | None = None) -> list:
+                       sigma_disparity_px: float = 0.15, candidates: list | None = None,
+                       fill: bool = True) -> list:
     """Cylinder tops in the rectified left image, each filled in ``dm`` as a plane parallel to the
     plate around it (model/depth.py fill_parallel_plane); returns the tops filled.
 
@@ -436,7 +440,8 @@ def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_
     pool's range). Correlating the face with its rim is biased toward the plate
     here: the face is uniform, so the textured plate inside the window decides the match.
     Tops whose size at that range is not a cylinder's are left alone. ``candidates``:
-    the left image's detect_cylinder_tops, when already found (by the frame loader).
+    the left image's detect_cylinder_tops, when already found (by the frame loader). ``fill``
+    False: the faces are only cleared (no right-image fit; nothing returned).
     """
     import cv2
 
@@ -471,6 +476,8 @@ def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_
         # whatever SGBM put inside a plain face is its rim smeared inwards: cleared, filled or not
         local.depth_m[inside] = 0.0
         local.sigma_m[inside] = np.inf
+        if not fill:
+            continue
         right_ell = refine_ellipse(right, (u - d_plate, v), ell.major_px, initial=(ell.major_px, ell.minor_px, ang))
         # the same face in the pair: same row, same shape (a fit that took in a neighbour or lost
         # part of the rim moves its centre by a fraction of what its axes changed)
