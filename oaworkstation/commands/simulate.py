@@ -38,7 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="session folder to create (must be absent or empty unless --force)")
     p.add_argument("--preset", choices=SESSION_PRESETS, default="pool-calibration",
                    help="trajectory: still stations for the calibration, a lawnmower survey, an approach in "
-                        f"the pool, or {OPEN_WATER} (sonar and telemetry only) (default pool-calibration)")
+                        "the pool, a plate survey (the plate always in view: SLAM and the 3-D model), or "
+                        f"{OPEN_WATER} (sonar and telemetry only) (default pool-calibration)")
     limits = ", ".join(f"{k} {DEFAULT_DURATION_S[k]:g} s, at most {MAX_DURATION_S[k]:g} s" for k in PRESETS)
     limits += (f", {OPEN_WATER} the whole approach (80-120 s, from the seeded speed; a shorter duration "
                f"cuts it short), at most {MAX_DURATION_S[OPEN_WATER]:g} s")
@@ -62,6 +63,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true",
                    help="replace an existing session in OUT_DIR (the old one is removed only when the new "
                         "one is complete)")
+    p.add_argument("--return-to-start", action="store_true",
+                   help="plate-survey: the survey ends where it began (a loop for SLAM to close)")
+    p.add_argument("--blackout", type=number_in(0.0, unit="s"), default=None, metavar="START_S",
+                   help="the vehicle's lights go off at START_S for --blackout-duration seconds: the camera "
+                        "sees black frames (SLAM is LOST, then relocalises)")
+    p.add_argument("--blackout-duration", type=number_in(0.0, low_open=True, unit="s"), default=2.0,
+                   metavar="SECONDS", help="length of the --blackout (default 2 s)")
     add_progress_arguments(p)
     p.set_defaults(func=run)
 
@@ -90,7 +98,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         summary = simulate_session(args.out_dir, preset=args.preset, seed=args.seed, duration_s=args.duration,
                                    rates=rates, resolution=args.resolution, sensors=sensors, force=args.force,
-                                   quiet=args.quiet, progress_interval_s=args.progress_interval)
+                                   quiet=args.quiet, progress_interval_s=args.progress_interval,
+                                   return_to_start=args.return_to_start,
+                                   blackout_s=(None if args.blackout is None
+                                               else (args.blackout, args.blackout + args.blackout_duration)))
     except Interrupted as exc:
         print(f"oaw simulate: interrupted ({exc}): {args.out_dir} left as it was, nothing written",
               file=sys.stderr, flush=True)

@@ -5,7 +5,7 @@ from oaworkstation.settings.schema import Param, declare
 SECTION = declare("sim", "Simulated pool", [
     Param("enabled", bool, True, "run on the simulated pool instead of hardware"),
     Param("preset", str, "pool-calibration", "trajectory preset",
-          choices=("pool-calibration", "pool-survey", "approach")),
+          choices=("pool-calibration", "pool-survey", "approach", "plate-survey")),
     Param("seed", int, 0, "random seed of the world and trajectory", minimum=0),
     Param("duration_s", float, 60.0, "trajectory length (live twins loop it)", "s", 5.0, 3600.0),
     Param("stereo_rate_hz", float, 5.0, "stereo frame rate in simulated sessions", "Hz", 0.5, 100.0),

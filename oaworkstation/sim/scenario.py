@@ -20,8 +20,8 @@ from oaworkstation.sim import trajectory as traj
 from oaworkstation.sim.rig import Rig
 from oaworkstation.sim.world import PoolWorld, make_pool_world
 
-PRESETS = ("pool-calibration", "pool-survey", "approach")
-DEFAULT_DURATION_S = {"pool-calibration": 60.0, "pool-survey": 60.0, "approach": 30.0}
+PRESETS = ("pool-calibration", "pool-survey", "approach", "plate-survey")
+DEFAULT_DURATION_S = {"pool-calibration": 60.0, "pool-survey": 60.0, "approach": 30.0, "plate-survey": 120.0}
 
 
 @dataclass
@@ -32,24 +32,42 @@ class PoolScenario:
     preset: str = "custom"
     seed: int = 0
     sonar_range_m: float = 2.0
+    # (start, end) seconds when the vehicle's lights are off (the camera sees nothing), or None
+    blackout_s: tuple[float, float] | None = None
 
     @classmethod
     def from_preset(cls, preset: str = "pool-calibration", seed: int = 0, duration_s: float | None = None,
-                    rig: Rig | None = None, world: PoolWorld | None = None) -> "PoolScenario":
+                    rig: Rig | None = None, world: PoolWorld | None = None, *, return_to_start: bool = False,
+                    blackout_s: tuple[float, float] | None = None) -> "PoolScenario":
+        """``return_to_start`` (plate-survey only): the survey ends where it began (a loop to close);
+        ``blackout_s``: the lights are off over that interval (SLAM's loss and relocalisation)."""
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
         duration = DEFAULT_DURATION_S[preset] if duration_s is None else float(duration_s)
         if not duration > 0:
             raise ValueError(f"duration must be positive, got {duration_s}")
+        if return_to_start and preset != "plate-survey":
+            raise ValueError(f"a return to the start is a plate-survey option, not one of {preset}")
+        if blackout_s is not None:
+            a, b = (float(v) for v in blackout_s)
+            if not 0 <= a < b <= duration:
+                raise ValueError(f"blackout {a:g}-{b:g} s must lie inside the {duration:g} s trajectory")
+            blackout_s = (a, b)
         rig = rig or Rig()
         world = world or make_pool_world(seed=seed)
         if preset == "pool-calibration":
             tr = traj.fixed_stations(world, rig, duration_s=duration, seed=seed)
         elif preset == "pool-survey":
             tr = traj.lawnmower(world, rig, duration_s=duration, seed=seed)
+        elif preset == "plate-survey":
+            tr = traj.plate_survey(world, rig, duration_s=duration, seed=seed, return_to_start=return_to_start)
         else:
             tr = traj.approach(world, rig, duration_s=duration, seed=seed)
-        return cls(world=world, rig=rig, trajectory=tr, preset=preset, seed=seed)
+        return cls(world=world, rig=rig, trajectory=tr, preset=preset, seed=seed, blackout_s=blackout_s)
+
+    def is_dark(self, t: float) -> bool:
+        """Whether the lights are off at simulation time t."""
+        return self.blackout_s is not None and self.blackout_s[0] <= t < self.blackout_s[1]
 
     @property
     def duration(self) -> float:
@@ -100,6 +118,8 @@ class PoolScenario:
         d.update(self.rig.to_dict(resolution))
         d["stations"] = [{"station": s, "start_s": a, "end_s": b}
                          for s, a, b in self.trajectory.station_intervals()]
+        if self.blackout_s is not None:
+            d["blackout_s"] = list(self.blackout_s)
         return d
 
     def write_ground_truth(self, out_dir: Path, resolution: str = "VGA") -> None:

@@ -40,7 +40,7 @@ SIM_RECORDERS: dict[str, tuple[Callable[..., Any], str, str]] = {
 # speed; a shorter --duration cuts the approach short, a longer one changes nothing (the
 # vehicle holds its station 3 s and the session ends), so its limit is only a sanity bound.
 MAX_DURATION_S: dict[str, float] = {"pool-calibration": 200.0, "pool-survey": 3600.0, "approach": 3600.0,
-                                    OPEN_WATER_PRESET: 600.0}
+                                    "plate-survey": 3600.0, OPEN_WATER_PRESET: 600.0}
 
 # every preset `oaw simulate` writes; sonar serve and vehicle sim keep to the pool's
 SESSION_PRESETS: tuple[str, ...] = tuple(POOL_PRESETS) + (OPEN_WATER_PRESET,)
@@ -51,22 +51,30 @@ PRESET_SENSORS: dict[str, tuple[str, ...]] = {OPEN_WATER_PRESET: ("sonar", "tele
 Scenario = Union[PoolScenario, OpenWaterScenario]
 
 
-def scenario_for(preset: str, seed: int, duration_s: float | None) -> PoolScenario:
+def scenario_for(preset: str, seed: int, duration_s: float | None, *, return_to_start: bool = False,
+                 blackout_s: tuple[float, float] | None = None) -> PoolScenario:
     """The preset's scenario, its duration refused up front past what the preset supports;
     every command that simulates the pool (simulate, sonar serve, vehicle sim) builds it here."""
     limit = MAX_DURATION_S.get(preset)
     if duration_s is not None and limit is not None and not 0 < duration_s <= limit:
         raise UsageError(f"--duration {duration_s:g}: the {preset} preset supports durations up to {limit:g} s")
+    if return_to_start and preset != "plate-survey":
+        raise UsageError(f"--return-to-start: only the plate-survey preset returns to its start, not {preset}")
     try:
-        return PoolScenario.from_preset(preset, seed=seed, duration_s=duration_s)
+        return PoolScenario.from_preset(preset, seed=seed, duration_s=duration_s, return_to_start=return_to_start,
+                                        blackout_s=blackout_s)
     except (ValueError, RuntimeError) as exc:  # RuntimeError: no trajectory fits (too many stations)
-        raise UsageError(f"--preset {preset} --seed {seed}: {exc}") from None
+        where = "--blackout" if blackout_s is not None and "blackout" in str(exc) else f"--preset {preset} --seed {seed}"
+        raise UsageError(f"{where}: {exc}") from None
 
 
-def session_scenario_for(preset: str, seed: int, duration_s: float | None) -> Scenario:
+def session_scenario_for(preset: str, seed: int, duration_s: float | None, *, return_to_start: bool = False,
+                         blackout_s: tuple[float, float] | None = None) -> Scenario:
     """:func:`scenario_for`, plus the open-water approach (a session-only preset)."""
     if preset != OPEN_WATER_PRESET:
-        return scenario_for(preset, seed, duration_s)
+        return scenario_for(preset, seed, duration_s, return_to_start=return_to_start, blackout_s=blackout_s)
+    if return_to_start or blackout_s is not None:
+        raise UsageError(f"--return-to-start and --blackout are pool options; {preset} has no camera")
     limit = MAX_DURATION_S[preset]
     if duration_s is not None and not 0 < duration_s <= limit:
         raise UsageError(f"--duration {duration_s:g}: the {preset} preset supports durations up to {limit:g} s")
@@ -94,7 +102,8 @@ def simulate_session(out: Path, *, preset: str, seed: int = 0, duration_s: float
                      rates: dict[str, float | None] | None = None, resolution: str = "VGA",
                      sensors: list[str] | None = None, force: bool = False,
                      settings: Settings | None = None, quiet: bool = False,
-                     progress_interval_s: float = 5.0) -> dict:
+                     progress_interval_s: float = 5.0, return_to_start: bool = False,
+                     blackout_s: tuple[float, float] | None = None) -> dict:
     """Write the session into ``out``; returns the summary `oaw simulate` prints.
 
     Progress (a bar on a terminal, plain lines every ``progress_interval_s`` otherwise) goes
@@ -117,7 +126,7 @@ def simulate_session(out: Path, *, preset: str, seed: int = 0, duration_s: float
                 settings.set(SIM_RECORDERS[name][1], rate, where=f"--{name}-rate")
             except SettingsError as exc:
                 raise UsageError(str(exc)) from None
-    scenario = session_scenario_for(preset, seed, duration_s)
+    scenario = session_scenario_for(preset, seed, duration_s, return_to_start=return_to_start, blackout_s=blackout_s)
     if isinstance(scenario, OpenWaterScenario):
         # the approach's own ping rate unless one is given (the pool's 15 Hz default would make
         # a 40 m, 1000-bin log half as large again for nothing); the ground truth records it

@@ -54,6 +54,12 @@ def _sigint_blocked() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
+def dark_frame(shape: tuple[int, ...], seed: int, k: int) -> np.ndarray:
+    """What the camera sees with the lights off: black with the sensor's read noise (a few DN)."""
+    rng = np.random.default_rng([seed, k, 7])
+    return np.clip(rng.normal(3.0, 2.0, shape), 0, 255).astype(np.uint8)
+
+
 def record_simulated(scenario, session, *, rate_hz: float, clock, seed: int = 0, resolution: str = "VGA",
                      jpeg_quality: int = 90, workers: int | None = None, parallel: bool | None = None,
                      renderer=None, progress=None) -> dict:
@@ -91,6 +97,8 @@ def record_simulated(scenario, session, *, rate_hz: float, clock, seed: int = 0,
 
     def submit(k: int, left: np.ndarray, right: np.ndarray) -> None:
         assert imu is not None  # frames exist only when n > 0, and then the IMU was sampled
+        if getattr(scenario, "is_dark", None) is not None and scenario.is_dark(float(ts[k])):
+            left, right = dark_frame(left.shape, seed, k), dark_frame(left.shape, seed, k + 1_000_003)
         md = build_metadata(k, stamps[k], camera=camera, exposure=exposure,
                             **frame_fields(scenario, float(ts[k]), rows[k], imu.temperature_c[k], poses[k]))
         writer.write(StereoFrame(k, left, right, stamps[k], md))
