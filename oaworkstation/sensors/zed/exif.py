@@ -22,10 +22,11 @@ A reader returns the image and this dict; every failure names the file.
 from __future__ import annotations
 
 import json
+import struct
 from datetime import datetime, timezone
 from fractions import Fraction
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import piexif
@@ -157,36 +158,42 @@ def _check_tiff_bounds(tiff: bytes, source: str) -> None:
     """Refuse an EXIF block whose IFD entries point or reach past its end.
 
     piexif trusts the counts: a damaged count (billions of values) makes it loop
-    for minutes. Walking the IFDs first bounds the work by the block's size.
+    for minutes. Walking the IFDs first bounds the work by the block's size
+    (struct reads: this runs on every frame a session reader opens).
     """
     if len(tiff) < 8 or tiff[:2] not in (b"II", b"MM"):
         raise MetadataError(f"{source}: EXIF block has no TIFF header")
-    order: Literal["little", "big"] = "little" if tiff[:2] == b"II" else "big"
+    e = "<" if tiff[:2] == b"II" else ">"
+    u16, u32, entry_fmt = struct.Struct(e + "H"), struct.Struct(e + "I"), struct.Struct(e + "HHII")
+    end = len(tiff)
 
-    def u(at: int, size: int) -> int:
-        if at < 0 or at + size > len(tiff):
-            raise MetadataError(f"{source}: EXIF block damaged (offset {at} past its {len(tiff)} bytes)")
-        return int.from_bytes(tiff[at:at + size], order)
+    def past(at: int) -> MetadataError:
+        return MetadataError(f"{source}: EXIF block damaged (offset {at} past its {end} bytes)")
 
-    pending, seen = [(u(4, 4), True)], set()  # (IFD offset, in the IFD0 -> IFD1 chain)
-    while pending:
-        ifd, chained = pending.pop()
-        if ifd == 0 or ifd in seen:
-            continue
-        seen.add(ifd)
-        n = u(ifd, 2)
-        for k in range(n):
-            entry = ifd + 2 + 12 * k
-            tag, kind, count = u(entry, 2), u(entry + 2, 2), u(entry + 4, 4)
-            size = count * _TIFF_TYPE_SIZE.get(kind, 1)
-            if size > 4:
-                offset = u(entry + 8, 4)
-                if offset + size > len(tiff):
+    try:
+        pending, seen = [(u32.unpack_from(tiff, 4)[0], True)], set()  # (IFD offset, in the IFD0 -> IFD1 chain)
+        while pending:
+            ifd, chained = pending.pop()
+            if ifd == 0 or ifd in seen:
+                continue
+            seen.add(ifd)
+            if ifd + 2 > end:
+                raise past(ifd)
+            n = u16.unpack_from(tiff, ifd)[0]
+            if ifd + 2 + 12 * n > end:
+                raise past(ifd + 2 + 12 * n)
+            for tag, kind, count, value in entry_fmt.iter_unpack(tiff[ifd + 2:ifd + 2 + 12 * n]):
+                size = count * _TIFF_TYPE_SIZE.get(kind, 1)
+                if size > 4 and value + size > end:
                     raise MetadataError(f"{source}: EXIF tag 0x{tag:04X} claims {count} values past the block's end")
-            if tag in _IFD_POINTERS:
-                pending.append((u(entry + 8, 4), False))
-        if chained:  # only IFD0 links to a next IFD (IFD1, the thumbnail's); sub-IFDs need not end in 0
-            pending.append((u(ifd + 2 + 12 * n, 4), True))
+                if tag in _IFD_POINTERS:
+                    pending.append((value, False))
+            if chained:  # only IFD0 links to a next IFD (IFD1, the thumbnail's); sub-IFDs need not end in 0
+                if ifd + 6 + 12 * n > end:
+                    raise past(ifd + 2 + 12 * n)
+                pending.append((u32.unpack_from(tiff, ifd + 2 + 12 * n)[0], True))
+    except struct.error:
+        raise past(end) from None
 
 
 def read_exif_tags(data: bytes, source: str = "<jpeg>") -> dict:
