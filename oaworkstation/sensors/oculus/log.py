@@ -21,6 +21,7 @@ get ``Stamp(0, 0)``; their order in the file is the only time information.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import struct
 import time
@@ -125,6 +126,11 @@ def is_oculus_log(path: str | Path) -> bool:
     return len(head) == 4 and struct.unpack("<I", head)[0] == FILE_MAGIC
 
 
+def _plausible_time(t: float) -> bool:
+    """A log's wall-clock stamp (seconds since 1970): finite and within +-3000 years."""
+    return math.isfinite(t) and abs(t) < 1e11
+
+
 def _read_header(fh: BinaryIO, path: Path) -> LogHeader:
     raw = fh.read(LOG_HEADER.size)
     if len(raw) < LOG_HEADER.size:
@@ -136,6 +142,8 @@ def _read_header(fh: BinaryIO, path: Path) -> LogHeader:
         raise LogError(f"{path}: LogHeader.sizeHeader {size} is implausible")
     if enc != 0:
         raise LogError(f"{path}: encrypted .oculus logs (encryption {enc}) are not supported")
+    if not _plausible_time(t):
+        raise LogError(f"{path}: LogHeader time {t!r} is not a time (damaged header)")
     fh.seek(size)
     return LogHeader(size, source.split(b"\0", 1)[0].decode("ascii", "replace"), version, enc, key, t)
 
@@ -193,6 +201,11 @@ def iter_records(path: str | Path, report: ReadReport | None = None) -> Iterator
                     continue
             elif compression != 0:
                 report.warn("%s: record at byte %d: unknown compression %d; skipped", path, pos, compression)
+                report.skipped += 1
+                report._damage(pos)
+                continue
+            if not _plausible_time(t):  # a damaged stamp: the record cannot be placed in time
+                report.warn("%s: record at byte %d: time %r is not a time; skipped", path, pos, t)
                 report.skipped += 1
                 report._damage(pos)
                 continue
