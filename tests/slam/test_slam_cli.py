@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import cv2
@@ -71,7 +72,9 @@ def test_folder_run_writes_every_output(kitti12, oaw, capsys):
 
 def _check_fails(oaw, capsys, argv, out, *fragments):
     assert oaw(SLAM, argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    # the error is one line; progress lines before it (every 5 s on a slow machine) are not part of it
+    err = [line for line in capsys.readouterr().err.strip().splitlines()
+           if not re.match(r"^oaw slam: SLAM frames: \d+", line)]
     assert len(err) == 1, err
     for f in fragments:
         assert f in err[0], err[0]
