@@ -261,8 +261,12 @@ def slam_summary(run: SlamRun, truth: tuple[np.ndarray, np.ndarray] | None) -> d
     }
     if truth is not None:
         times, poses, _ = run.camera_to_world()
-        errors = trajectory_errors(truth[0], truth[1], times, poses)
-        summary.update(errors.as_dict())
+        try:
+            errors = trajectory_errors(truth[0], truth[1], times, poses)
+        except ValueError as exc:  # too few tracked poses to compare (a very short or lost run): say so
+            summary["ground_truth_note"] = f"no trajectory errors: {exc}"
+        else:
+            summary.update(errors.as_dict())
     return summary
 
 

@@ -139,3 +139,20 @@ def test_existing_output_is_replaced_whole(kitti12, oaw, capsys):
         (kitti12 / "r" / f"{k:06d}.png").unlink()
     assert oaw(SLAM, _args(kitti12, out)) == 0
     assert not (out / "stale.txt").exists() and (out / "slam.json").exists()
+
+
+def test_too_short_to_score_writes_outputs_and_says_why(tmp_path):
+    """A session whose tracked poses are too few to compare with its truth: outputs, a note, no traceback."""
+    import subprocess
+    import sys
+
+    session, out = tmp_path / "s", tmp_path / "o"
+    run = [sys.executable, "-m", "oaworkstation"]
+    subprocess.run([*run, "simulate", str(session), "--preset", "pool-survey", "--duration", "3", "--sensors",
+                    "stereo", "--quiet"], check=True, capture_output=True, timeout=300)
+    r = subprocess.run([*run, "slam", str(session), "--out", str(out), "--quiet"], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["ground_truth_note"].startswith("no trajectory errors: only") and "ate_rmse_m" not in summary
+    assert (out / "trajectory.tum").is_file() and json.loads((out / "slam.json").read_text()) == summary
