@@ -23,14 +23,15 @@ def wait_until(qtbot, predicate, timeout_s: float, what: str) -> None:
 @pytest.fixture(scope="module")
 def slam_window(qapp, tmp_path_factory):
     before = {t.ident for t in threading.enumerate()}
-    # the live twins replay the scenario in a loop on the wall clock (live_time = wall time mod its
-    # duration): a wrap teleports the camera back to the start. Choose the duration that puts the
-    # start of the loop at about now, so the minute this test needs is one continuous survey
+    # the plate survey (the plate in view throughout). The live twins replay the scenario in a loop
+    # on the wall clock (live_time = wall time mod its duration): a wrap teleports the camera back to
+    # the start. Choose the duration that puts the start of the loop at about now, so the minute this
+    # test needs is one continuous survey
     now = time.time()
-    duration = min(range(120, 201), key=lambda d: (now + 5.0) % d)
+    duration = min(range(150, 241), key=lambda d: (now + 5.0) % d)
     win = make_window(tmp_path_factory.mktemp("slam"), devices=("stereo",),
                       settings_overrides=("slam.live=true", "model.live=false", "tracking.live=false",
-                                          f"sim.duration_s={duration}"))
+                                          "sim.preset=plate-survey", f"sim.duration_s={duration}"))
     yield win
     hung = win.shutdown()
     win.close()
