@@ -28,7 +28,7 @@ def slam_window(qapp, tmp_path_factory):
     # the start. Choose the duration that puts the start of the loop at about now, so the minute this
     # test needs is one continuous survey
     now = time.time()
-    duration = min(range(150, 241), key=lambda d: (now + 5.0) % d)
+    duration = min(range(600, 701), key=lambda d: (now + 5.0) % d)  # slow: SLAM keeps up under load
     win = make_window(tmp_path_factory.mktemp("slam"), devices=("stereo",),
                       settings_overrides=("slam.live=true", "model.live=false", "tracking.live=false",
                                           "sim.preset=plate-survey", f"sim.duration_s={duration}"))
