@@ -53,3 +53,92 @@ class PipeConnection:
                 f.close()
             except OSError:
                 pass
+
+
+class IdleChildWorker:
+    """A child process fed one message at a time, only when it has answered the last (Qt-free).
+
+    The live coarse model and live SLAM share this: ``start`` launches ``module``'s
+    ``child_main`` and sends it ``config``; the child answers ("ready", None) or ("error",
+    text), then one (kind, payload) reply per message. ``send_if_idle`` drops a message
+    while one is in flight, so the child keeps its own rate and never queues behind a
+    sensor. Subclasses keep their results in ``_on_reply`` (called under ``_lock``).
+    """
+
+    name = "child"
+
+    def __init__(self) -> None:
+        import threading
+
+        self.proc: Any = None
+        self.conn: Any = None
+        self._reader: Any = None
+        self._lock = threading.Lock()
+        self._busy = self._ready = self._stopping = False
+        self.version = 0          # bumps with every result the child published
+        self.offered = 0
+        self.last_error: str | None = None
+
+    def _start_child(self, module: str, config: Any) -> None:
+        import subprocess
+        import sys
+        import threading
+
+        cmd = [sys.executable, "-c", f"from {module} import child_main; child_main()"]
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+        self.conn = PipeConnection(self.proc.stdout, self.proc.stdin)
+        self.conn.send(config)
+        kind, payload = self.conn.recv()
+        if kind != "ready" or self._stopping:  # a bad configuration, or stopped while starting
+            self.stop()
+            if kind != "ready":
+                raise RuntimeError(f"{self.name} process: {payload}")
+            return
+        self._reader = threading.Thread(target=self._read, name=self.name, daemon=True)
+        self._reader.start()
+        self._ready = True
+
+    def _read(self) -> None:
+        while True:
+            try:
+                kind, payload = self.conn.recv()
+            except (EOFError, OSError, ValueError):
+                return
+            with self._lock:
+                self._busy = False
+                if kind == "error":
+                    self.last_error = str(payload)
+                else:
+                    self._on_reply(kind, payload)
+
+    def _on_reply(self, kind: str, payload: Any) -> None:
+        raise NotImplementedError
+
+    def _claim(self) -> bool:
+        """Mark the child busy if it is ready and idle (call under ``_lock``)."""
+        if not self._ready or self._busy:
+            return False
+        self._busy = True
+        return True
+
+    def _send_claimed(self, message: Any) -> bool:
+        """Send a message after ``_claim``; on a broken pipe the claim is released."""
+        try:
+            self.conn.send(message)
+        except (OSError, ValueError):
+            with self._lock:
+                self._busy = False
+            return False
+        self.offered += 1
+        return True
+
+    def send_if_idle(self, message: Any) -> bool:
+        with self._lock:
+            if not self._claim():
+                return False
+        return self._send_claimed(message)
+
+    def stop(self) -> None:
+        self._ready, self._stopping = False, True
+        end_child_process(self.conn, self.proc, self._reader)
+        self.conn = self.proc = self._reader = None

@@ -20,14 +20,14 @@ newest cloud. Poses are camera_to_world of the left camera: the frame's own
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from oaworkstation.live.child_process import IdleChildWorker
 
 COARSE_VOXEL_M = 0.02
 COARSE_SCALE = 0.5
@@ -147,83 +147,40 @@ def child_main() -> None:
         conn.send(("cloud", CoarseCloud(pts, cols, model.tsdf.frames, 1e3 * (time.perf_counter() - t0))))
 
 
-class CoarseModelWorker:
+class CoarseModelWorker(IdleChildWorker):
     """The coarse model in its own process; ``offer`` from any thread, ``latest`` for the viewer."""
+
+    name = "coarse-model"
 
     def __init__(self, calibration: Any, period_s: float = COARSE_PERIOD_S, voxel_m: float = COARSE_VOXEL_M,
                  scale: float = COARSE_SCALE, max_points: int = COARSE_MAX_POINTS) -> None:
+        super().__init__()
         self.calibration, self.period_s = calibration, float(period_s)
         self.voxel_m, self.scale, self.max_points = float(voxel_m), float(scale), int(max_points)
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.conn: Any = None
-        self._reader: threading.Thread | None = None
-        self._lock = threading.Lock()
-        self._busy = False
-        self._ready = False
-        self._stopping = False
         self._last_offer = -1e9
         self._latest: CoarseCloud | None = None
-        self.version = 0          # bumps with every published cloud
-        self.offered = 0
-        self.last_error: str | None = None
 
     def start(self) -> None:
-        from oaworkstation.live.child_process import PipeConnection
+        self._start_child("oaworkstation.live.coarse_model",
+                          (self.calibration.to_dict(), self.voxel_m, self.scale, self.max_points))
 
-        cmd = [sys.executable, "-c", "from oaworkstation.live.coarse_model import child_main; child_main()"]
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
-        self.conn = PipeConnection(self.proc.stdout, self.proc.stdin)
-        self.conn.send((self.calibration.to_dict(), self.voxel_m, self.scale, self.max_points))
-        kind, payload = self.conn.recv()
-        if kind != "ready" or self._stopping:  # a bad calibration, or stopped while starting
-            self.stop()
-            if kind != "ready":
-                raise RuntimeError(f"coarse model process: {payload}")
-            return
-        self._reader = threading.Thread(target=self._read, name="coarse-model", daemon=True)
-        self._reader.start()
-        self._ready = True
-
-    def _read(self) -> None:
-        while True:
-            try:
-                kind, payload = self.conn.recv()
-            except (EOFError, OSError, ValueError):
-                return
-            with self._lock:
-                self._busy = False
-                if kind == "cloud":
-                    self._latest = payload
-                    self.version += 1
-                else:
-                    self.last_error = str(payload)
+    def _on_reply(self, kind: str, payload: Any) -> None:
+        if kind == "cloud":
+            self._latest = payload
+            self.version += 1
 
     def offer(self, left: np.ndarray, right: np.ndarray, camera_to_world: np.ndarray | None,
               now: float | None = None) -> bool:
         """Send this pair if a period has passed and the child is idle; True when it was sent."""
-        if camera_to_world is None or not self._ready:
+        if camera_to_world is None:
             return False
         now = time.monotonic() if now is None else now
         with self._lock:
-            if self._busy or now - self._last_offer < self.period_s:
+            if now - self._last_offer < self.period_s or not self._claim():
                 return False
-            self._busy, self._last_offer = True, now
-        try:
-            self.conn.send((left, right, np.asarray(camera_to_world, float)))
-        except (OSError, ValueError):
-            with self._lock:
-                self._busy = False
-            return False
-        self.offered += 1
-        return True
+            self._last_offer = now
+        return self._send_claimed((left, right, np.asarray(camera_to_world, float)))
 
     def latest(self) -> CoarseCloud | None:
         with self._lock:
             return self._latest
-
-    def stop(self) -> None:
-        from oaworkstation.live.child_process import end_child_process
-
-        self._ready, self._stopping = False, True
-        end_child_process(self.conn, self.proc, self._reader)
-        self.conn = self.proc = self._reader = None

@@ -19,14 +19,14 @@ starts a new map.
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from oaworkstation.live.child_process import IdleChildWorker
 
 MAX_CLOUD_POINTS = 20000
 
@@ -134,76 +134,35 @@ def child_main() -> None:
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
 
-class LiveSlamWorker:
+class LiveSlamWorker(IdleChildWorker):
     """SLAM in its own process; ``offer`` from any thread, ``latest`` for the HUD and the 3D view."""
+
+    name = "live-slam"
 
     def __init__(self, calibration: Any, plate: dict[int, np.ndarray] | None = None,
                  max_points: int = MAX_CLOUD_POINTS) -> None:
+        super().__init__()
         self.calibration, self.plate, self.max_points = calibration, plate, int(max_points)
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.conn: Any = None
-        self._reader: threading.Thread | None = None
-        self._lock = threading.Lock()
-        self._busy = self._ready = self._stopping = False
         self._latest: SlamUpdate | None = None
         self._keyframes: SlamUpdate | None = None  # the newest update that carried keyframes and cloud
-        self.version = 0
-        self.offered = 0
-        self.last_error: str | None = None
 
     def start(self) -> None:
-        from oaworkstation.live.child_process import PipeConnection
-
-        cmd = [sys.executable, "-c", "from oaworkstation.live.slam_worker import child_main; child_main()"]
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
-        self.conn = PipeConnection(self.proc.stdout, self.proc.stdin)
         plate = None if self.plate is None else {int(k): np.asarray(v, float) for k, v in self.plate.items()}
-        self.conn.send((self.calibration.to_dict(), plate, self.max_points))
-        kind, payload = self.conn.recv()
-        if kind != "ready" or self._stopping:
-            self.stop()
-            if kind != "ready":
-                raise RuntimeError(f"SLAM process: {payload}")
-            return
-        self._reader = threading.Thread(target=self._read, name="live-slam", daemon=True)
-        self._reader.start()
-        self._ready = True
+        self._start_child("oaworkstation.live.slam_worker", (self.calibration.to_dict(), plate, self.max_points))
 
-    def _read(self) -> None:
-        while True:
-            try:
-                kind, payload = self.conn.recv()
-            except (EOFError, OSError, ValueError):
-                return
-            with self._lock:
-                self._busy = False
-                if kind == "update":
-                    self._latest = payload
-                    if payload.keyframe_poses is not None:
-                        self._keyframes = payload
-                    self.version += 1
-                elif kind == "reset":
-                    self._latest = self._keyframes = None
-                    self.version += 1
-                else:
-                    self.last_error = str(payload)
+    def _on_reply(self, kind: str, payload: Any) -> None:
+        if kind == "update":
+            self._latest = payload
+            if payload.keyframe_poses is not None:
+                self._keyframes = payload
+            self.version += 1
+        elif kind == "reset":
+            self._latest = self._keyframes = None
+            self.version += 1
 
     def offer(self, left: np.ndarray, right: np.ndarray, time_s: float, index: int) -> bool:
         """Send this pair when the child is idle; True when it was sent."""
-        if not self._ready:
-            return False
-        with self._lock:
-            if self._busy:
-                return False
-            self._busy = True
-        try:
-            self.conn.send((left, right, float(time_s), int(index)))
-        except (OSError, ValueError):
-            with self._lock:
-                self._busy = False
-            return False
-        self.offered += 1
-        return True
+        return self.send_if_idle((left, right, float(time_s), int(index)))
 
     def reset(self) -> None:
         """Start a new map (the "Reset map" action); sent after the frame in flight."""
@@ -217,10 +176,3 @@ class LiveSlamWorker:
         """(the newest update, the newest one carrying keyframes and the sparse cloud)."""
         with self._lock:
             return self._latest, self._keyframes
-
-    def stop(self) -> None:
-        from oaworkstation.live.child_process import end_child_process
-
-        self._ready, self._stopping = False, True
-        end_child_process(self.conn, self.proc, self._reader)
-        self.conn = self.proc = self._reader = None
