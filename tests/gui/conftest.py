@@ -63,6 +63,11 @@ def live(qapp, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("live")
     win = make_window(tmp)
     yield win
+    close_window(win, qapp, before)
+
+
+def close_window(win, qapp, before: set[int]) -> None:
+    """Shut a test window down and check that every worker stopped and no thread was left running."""
     hung = win.shutdown()
     win.close()
     win.deleteLater()

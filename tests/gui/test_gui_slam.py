@@ -3,14 +3,13 @@ estimated trajectory, which after 20 s lies within 2 cm of the true one; "Reset 
 
 from __future__ import annotations
 
-import gc
 import threading
 import time
 
 import numpy as np
 import pytest
 
-from tests.gui.conftest import _leftover_threads, make_window
+from tests.gui.conftest import close_window, make_window
 
 
 def wait_until(qtbot, predicate, timeout_s: float, what: str) -> None:
@@ -33,13 +32,7 @@ def slam_window(qapp, tmp_path_factory):
                       settings_overrides=("slam.live=true", "model.live=false", "tracking.live=false",
                                           "sim.preset=plate-survey", f"sim.duration_s={duration}"))
     yield win
-    hung = win.shutdown()
-    win.close()
-    win.deleteLater()
-    qapp.processEvents()
-    gc.collect()
-    assert not hung, f"workers did not stop: {hung}"
-    assert not _leftover_threads(before)
+    close_window(win, qapp, before)
 
 
 def test_live_slam_follows_the_true_trajectory(slam_window, qtbot):
