@@ -75,10 +75,34 @@ class Observation:
     sigma_xyz_m: float | None = None
     cov_xyz_m2: np.ndarray | None = None
     source: str = ""  # e.g. "OBS.csv row 3" or "marks.json sonar mark 12"
+    # d(xyz_m)/dt in the same camera frame at the ping's time (m/s): the target's apparent motion
+    # while the vehicle moves. With it the adjustment can estimate the sonar-camera clock offset
+    # (xyz_obs = lambda R P_S + T + offset * velocity); None or zeros: a still frame.
+    velocity_xyz_m_s: tuple[float, float, float] | None = None
+    time_s: float | None = None  # the ping's session time, for the report
 
     @property
     def key(self) -> tuple[Id, Id]:
         return (self.frame, self.target)
+
+
+@dataclass(frozen=True)
+class PlateOnset:
+    """The range in one beam of one ping at which the plate's plane enters the vertical beam.
+
+    The plane is known in the camera frame of ``frame`` (the set's convention):
+    ``plane_normal . X = plane_offset_m`` with a unit normal. The onset is modelled as
+    the range at which the ray at this bearing and the effective beam-edge elevation
+    (a global unknown of the adjustment) meets the plane.
+    """
+
+    frame: Id
+    bearing_deg: float
+    range_m: float
+    plane_normal: tuple[float, float, float]
+    plane_offset_m: float
+    sigma_range_m: float | None = None
+    source: str = ""
 
 
 @dataclass(frozen=True)
@@ -108,6 +132,7 @@ class ObservationSet:
     sonar_views: list[SonarView] | None = None
     vertical_aperture_deg: float | None = None  # from the sonar mode, when the source knows it
     notes: list[str] = field(default_factory=list)
+    plate_onsets: list[PlateOnset] = field(default_factory=list)  # the plate's echo onset, beam by beam
 
     def __post_init__(self) -> None:
         if self.convention not in CONVENTIONS:
@@ -158,9 +183,14 @@ class ObservationSet:
             return self
         d = np.diag([1.0, -1.0, -1.0])
         rows = [replace(o, xyz_m=(o.xyz_m[0], -o.xyz_m[1], -o.xyz_m[2]),
-                        cov_xyz_m2=None if o.cov_xyz_m2 is None else d @ np.asarray(o.cov_xyz_m2) @ d)
+                        cov_xyz_m2=None if o.cov_xyz_m2 is None else d @ np.asarray(o.cov_xyz_m2) @ d,
+                        velocity_xyz_m_s=None if o.velocity_xyz_m_s is None else
+                        (o.velocity_xyz_m_s[0], -o.velocity_xyz_m_s[1], -o.velocity_xyz_m_s[2]))
                 for o in self.observations]
-        return replace(self, observations=rows, convention=convention)
+        # n . X = d stays true with X' = D X and n' = D n (D is its own inverse)
+        onsets = [replace(p, plane_normal=(p.plane_normal[0], -p.plane_normal[1], -p.plane_normal[2]))
+                  for p in self.plate_onsets]
+        return replace(self, observations=rows, convention=convention, plate_onsets=onsets)
 
     def subset(self, keep: Sequence[bool] | np.ndarray) -> "ObservationSet":
         keep = np.asarray(keep, dtype=bool)
