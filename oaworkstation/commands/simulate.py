@@ -22,7 +22,7 @@ def _rate_type(key: str):
 def register(sub: argparse._SubParsersAction) -> None:
     from oaworkstation.sim.open_water import PRESET as OPEN_WATER
     from oaworkstation.sim.open_water import OpenWaterScenario
-    from oaworkstation.workflows.simulate_session import MAX_DURATION_S, SESSION_PRESETS
+    from oaworkstation.workflows.simulate_session import MAX_CLOCK_OFFSET_S, MAX_DURATION_S, SESSION_PRESETS
 
     p = add_command(sub, "simulate", help="write a simulated pool or open-water session with ground truth",
                     description="Simulate the paper's pool (section 6) and write a session: ground truth, "
@@ -70,6 +70,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "sees black frames (SLAM is LOST, then relocalises)")
     p.add_argument("--blackout-duration", type=number_in(0.0, low_open=True, unit="s"), default=2.0,
                    metavar="SECONDS", help="length of the --blackout (default 2 s)")
+    p.add_argument("--clock-offset", type=number_in(-MAX_CLOCK_OFFSET_S, MAX_CLOCK_OFFSET_S, unit="s"), default=0.0,
+                   metavar="SECONDS",
+                   help="the sonar's host stamps are SECONDS later than true (negative: earlier), as with an "
+                        "unknown sonar-camera clock offset; ground_truth/clock.json records it and the offset "
+                        "`oaw calibrate --clock-offset` should find (it adds the sonar's latency minus the "
+                        "camera's, -0.033 s by default) (default 0)")
     add_progress_arguments(p)
     p.set_defaults(func=run)
 
@@ -101,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
                                    quiet=args.quiet, progress_interval_s=args.progress_interval,
                                    return_to_start=args.return_to_start,
                                    blackout_s=(None if args.blackout is None
-                                               else (args.blackout, args.blackout + args.blackout_duration)))
+                                               else (args.blackout, args.blackout + args.blackout_duration)),
+                                   clock_offset_s=args.clock_offset)
     except Interrupted as exc:
         print(f"oaw simulate: interrupted ({exc}): {args.out_dir} left as it was, nothing written",
               file=sys.stderr, flush=True)

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Callable, Union
 
 from oaworkstation.errors import UsageError
+from oaworkstation.fileio import write_json_atomic
 from oaworkstation.progress import Progress
 from oaworkstation.recording.session import SessionError, SessionWriter
 from oaworkstation.settings import Settings, SettingsError
@@ -50,6 +51,11 @@ PRESET_SENSORS: dict[str, tuple[str, ...]] = {OPEN_WATER_PRESET: ("sonar", "tele
 
 Scenario = Union[PoolScenario, OpenWaterScenario]
 
+# ground_truth/clock.json (clock_truth): the receive-time models and the sonar-camera offset
+CLOCK_TRUTH_PATH = "ground_truth/clock.json"
+# --clock-offset bound: a sonar whose stamps are seconds off is a broken setup, not an offset to estimate
+MAX_CLOCK_OFFSET_S = 2.0
+
 
 def scenario_for(preset: str, seed: int, duration_s: float | None, *, return_to_start: bool = False,
                  blackout_s: tuple[float, float] | None = None) -> PoolScenario:
@@ -84,6 +90,32 @@ def session_scenario_for(preset: str, seed: int, duration_s: float | None, *, re
         raise UsageError(f"--preset {preset} --seed {seed}: {exc}") from None
 
 
+def clock_truth(clocks: dict[str, SensorClock], settings: Settings, clock_offset_s: float) -> dict:
+    """ground_truth/clock.json: the receive-time model of each sensor and the sonar-camera offset.
+
+    ``sonar_minus_camera_offset_s`` is what `oaw calibrate --clock-offset` estimates: the sonar's
+    host stamp minus the camera's host stamp of one instant, on average. It is the simulated
+    ``--clock-offset`` plus the latency difference of the two models (sim.sonar_latency_s -
+    sim.stereo_latency_s: 0.012 - 0.045 = -0.033 s by default); both sensors' half-normal jitters
+    have the same mean and cancel. Null when the session lacks either sensor.
+    """
+    def model(name: str) -> dict:
+        latency_key = SIM_RECORDERS[name][2]
+        c = clocks.get(name)
+        return {"latency_s": float(settings[latency_key]), "jitter_s": float(settings["sim.jitter_s"]),
+                "stamp_offset_s": float(c.stamp_offset_s) if c else 0.0,
+                "mean_stamp_delay_s": float(c.mean_stamp_delay_s()) if c else None, "simulated": c is not None}
+
+    sensors = {name: model(name) for name in SIM_RECORDERS}
+    both = "sonar" in clocks and "stereo" in clocks
+    effective = clocks["sonar"].mean_stamp_delay_s() - clocks["stereo"].mean_stamp_delay_s() if both else None
+    return {"schema_version": 1, "sonar_clock_offset_s": float(clock_offset_s),
+            "sonar_minus_camera_offset_s": None if effective is None else float(effective),
+            "definition": "sonar host stamp minus camera host stamp of one instant (mean): the simulated "
+                          "sonar clock offset plus sonar latency minus camera latency; the equal jitters cancel",
+            "sensors": sensors}
+
+
 def default_sensors(preset: str) -> list[str]:
     """The sensors a session of ``preset`` gets when --sensors is not given."""
     return list(PRESET_SENSORS.get(preset, tuple(SIM_RECORDERS)))
@@ -103,16 +135,22 @@ def simulate_session(out: Path, *, preset: str, seed: int = 0, duration_s: float
                      sensors: list[str] | None = None, force: bool = False,
                      settings: Settings | None = None, quiet: bool = False,
                      progress_interval_s: float = 5.0, return_to_start: bool = False,
-                     blackout_s: tuple[float, float] | None = None) -> dict:
+                     blackout_s: tuple[float, float] | None = None, clock_offset_s: float = 0.0) -> dict:
     """Write the session into ``out``; returns the summary `oaw simulate` prints.
 
     Progress (a bar on a terminal, plain lines every ``progress_interval_s`` otherwise) goes
-    to stderr unless ``quiet``.
+    to stderr unless ``quiet``. ``clock_offset_s``: the sonar's host stamps are that much later
+    than its latency model gives (negative: earlier); ground_truth/clock.json records it with
+    the offset a calibration should find (:func:`clock_truth`).
     """
     sensors = default_sensors(preset) if sensors is None else sensors
     unknown = [s for s in sensors if s not in SIM_RECORDERS]
     if unknown:
         raise UsageError(f"--sensors: unknown {', '.join(unknown)} (choose from {', '.join(SIM_RECORDERS)})")
+    if not math.isfinite(clock_offset_s) or abs(clock_offset_s) > MAX_CLOCK_OFFSET_S:
+        raise UsageError(f"--clock-offset {clock_offset_s:g}: give seconds within +-{MAX_CLOCK_OFFSET_S:g}")
+    if clock_offset_s != 0 and "sonar" not in sensors:
+        raise UsageError(f"--clock-offset {clock_offset_s:g}: offsets the sonar's stamps, but the session has no sonar")
     allowed = PRESET_SENSORS.get(preset)
     if allowed is not None:
         refused = [s for s in sensors if s not in allowed]
@@ -139,18 +177,18 @@ def simulate_session(out: Path, *, preset: str, seed: int = 0, duration_s: float
     with interrupts_raise(), staged_output(out, replace=force) as stage:
         summary = _write_session(stage, scenario, preset=preset, seed=seed, resolution=resolution,
                                  sensors=sensors, settings=settings, quiet=quiet,
-                                 progress_interval_s=progress_interval_s)
+                                 progress_interval_s=progress_interval_s, clock_offset_s=clock_offset_s)
     return {"session": str(out), **summary}
 
 
 def _write_session(root: Path, scenario: Scenario, *, preset: str, seed: int, resolution: str,
                    sensors: list[str], settings: Settings, quiet: bool = False,
-                   progress_interval_s: float = 5.0) -> dict:
+                   progress_interval_s: float = 5.0, clock_offset_s: float = 0.0) -> dict:
     epoch = SessionEpoch.now()
     try:
         session = SessionWriter(root, source="simulated", epoch=epoch, extra={
             "simulation": {"preset": preset, "seed": seed, "duration_s": scenario.duration,
-                           "resolution": resolution}})
+                           "resolution": resolution, "sonar_clock_offset_s": float(clock_offset_s)}})
     except SessionError as exc:
         raise UsageError(str(exc)) from None
     if isinstance(scenario, OpenWaterScenario):
@@ -158,12 +196,17 @@ def _write_session(root: Path, scenario: Scenario, *, preset: str, seed: int, re
     else:
         scenario.write_ground_truth(root, resolution)
         gt_files = {"world": "ground_truth/world.json", "trajectory": "ground_truth/trajectory.csv"}
-    session.add_sensor("ground_truth", "ground_truth", gt_files)
     jitter = settings["sim.jitter_s"]
-    for i, name in enumerate(sensors):
-        record, rate_key, latency_key = SIM_RECORDERS[name]
+    clocks = {name: SensorClock(epoch, latency_s=settings[SIM_RECORDERS[name][2]], jitter_s=jitter, seed=seed * 31 + i,
+                                stamp_offset_s=clock_offset_s if name == "sonar" else 0.0)
+              for i, name in enumerate(sensors)}
+    (root / CLOCK_TRUTH_PATH).parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(root / CLOCK_TRUTH_PATH, clock_truth(clocks, settings, clock_offset_s))
+    session.add_sensor("ground_truth", "ground_truth", {**gt_files, "clock": CLOCK_TRUTH_PATH})
+    for name in sensors:
+        record, rate_key, _ = SIM_RECORDERS[name]
         rate = settings[rate_key]
-        clock = SensorClock(epoch, latency_s=settings[latency_key], jitter_s=jitter, seed=seed * 31 + i)
+        clock = clocks[name]
         if not quiet:
             print(f"oaw simulate: {name} at {rate:g} Hz ...", file=sys.stderr, flush=True)
         unit = {"stereo": "frame", "sonar": "ping"}.get(name, "record")
