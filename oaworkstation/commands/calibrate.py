@@ -2,7 +2,7 @@
 
     oaw calibrate OBS.csv --out DIR [--camera-frame opencv|photogrammetric] [--sigma-range M]
                   [--sigma-azimuth-deg D] [--sigma-xyz M] [--vertical-aperture-deg 20] [--fix-scale]
-    oaw calibrate --session DIR --out DIR [same options]
+    oaw calibrate --session DIR --out DIR [same options] [--plan]
 
 Writes DIR/calibration.json, DIR/report.html and DIR/report.pdf; with --install
 the calibration also becomes the workstation's active one (in the user's
@@ -59,6 +59,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "slam always runs SLAM; the report names the source")
     p.add_argument("--quiet", action="store_true",
                    help="no progress on stderr (by default a bar on a terminal, plain lines otherwise)")
+    p.add_argument("--plan", action="store_true",
+                   help="with --session: after the solve, print the next three stations (camera position over the "
+                        "plate, heading, tilt) that most reduce the weakest std and write DIR/plan.json")
     p.add_argument("--install", action="store_true",
                    help="also make the result the workstation's active calibration (in the user's configuration "
                         "folder, $XDG_CONFIG_HOME/oaworkstation/calib; OAW_CALIB_DIR overrides)")
@@ -105,6 +108,8 @@ def run(args: argparse.Namespace) -> int:
 
     if (args.obs is None) == (args.session is None):
         raise UsageError("give either OBS.csv or --session DIR (exactly one)")
+    if getattr(args, "plan", False) and args.obs is not None:
+        raise UsageError("--plan needs --session DIR: OBS.csv has no camera poses, so no plate frame to plan in")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a folder")
@@ -134,11 +139,29 @@ def run(args: argparse.Namespace) -> int:
         result = solve(obs, options.calibration_options(obs))
     except (ObservationError, ValueError) as exc:
         raise UsageError(str(exc)) from None
+    plan = None
+    if getattr(args, "plan", False):
+        from oaworkstation.calibration.planning import PlanningError
+        from oaworkstation.workflows.plan_session import plan_session
+
+        try:  # before anything is written: a plan that fails leaves --out as it was
+            plan = plan_session(args.session, result)
+        except PlanningError as exc:
+            raise UsageError(f"--plan: {exc}") from None
     try:
         written = write_calibration_outputs(result, out, source=source)
     except OSError as exc:
         raise UsageError(f"--out {out}: cannot write ({exc})") from None
     print_summary(result)
+    if plan is not None:
+        from oaworkstation.workflows.plan_session import plan_lines, write_plan
+
+        for line in plan_lines(plan):
+            print(line)
+        try:
+            written["plan.json"] = write_plan(plan, out / "plan.json")
+        except OSError as exc:
+            raise UsageError(f"--out {out}: cannot write plan.json ({exc})") from None
     print(f"wrote {', '.join(str(p) for p in written.values())}")
     if args.install:
         try:
