@@ -45,6 +45,7 @@ from scipy.special import ndtr
 from oaworkstation.calibration.adjustment import PARAMETER_NAMES, CalibrationOptions, CalibrationResult
 from oaworkstation.calibration.observations import Id, Observation, ObservationSet
 from oaworkstation.geometry.camera import CameraIntrinsics, project
+from oaworkstation.geometry.outlines import fan_footprint_sonar
 from oaworkstation.geometry.rotations import opk_to_matrix
 from oaworkstation.geometry.sonar import sonar_to_polar
 from oaworkstation.geometry.transforms import Transform
@@ -437,6 +438,14 @@ class Plan:
     n_feasible: int
     notes: list[str] = field(default_factory=list)
     candidates: Candidates | None = None  # the grid and its forward model (not written to plan.json)
+    model: SensorModel | None = None  # the forward model at the current estimate
+
+    def fan_footprints_world(self) -> list[np.ndarray]:
+        """Each suggestion's sonar fan outline (closed polyline, plate frame) at the current estimate."""
+        if self.model is None:
+            return []
+        fan = fan_footprint_sonar(self.model.range_m, self.model.horizontal_aperture_deg)
+        return [(s.camera_to_world @ self.model.sonar_to_camera).apply(fan) for s in self.suggestions]
 
     def to_json(self) -> dict[str, Any]:
         return {"criterion": self.criterion, "goal_stds": {k: float(v) for k, v in zip(PARAMETER_NAMES, GOAL_STDS)},
@@ -490,8 +499,13 @@ def plan_next_stations(observations: ObservationSet, result: CalibrationResult,
                        camera: CameraIntrinsics, *, n_suggestions: int = 3, criterion: str = "minimax",
                        grid: StationGrid | None = None, min_targets: int = 3,
                        target_covariances_world: dict[Id, np.ndarray] | None = None,
-                       water_surface_z_m: float | None = None, expected_information: bool = True) -> Plan:
-    """The next stations that most reduce the weakest std (see the module's docstring)."""
+                       water_surface_z_m: float | None = None, expected_information: bool = False) -> Plan:
+    """The next stations that most reduce the weakest std (see the module's docstring).
+
+    ``expected_information``: weight each predicted target's information by its chance of
+    falling inside the fan given the estimate's covariance (measured on the replica: no better
+    than the point prediction, 29/30 wins against random either way; off by default).
+    """
     from oaworkstation.calibration.adjustment import predicted_covariance
 
     if criterion not in CRITERIA:
@@ -535,7 +549,7 @@ def plan_next_stations(observations: ObservationSet, result: CalibrationResult,
         notes.append(f"only {len(chosen)} feasible station(s) on the grid")
     return Plan(suggestions, criterion, np.sqrt(np.maximum(np.diag(base), 0.0) * factor),
                 float(criterion_values(base[None], free, criterion)[0]), factor, len(cands), n_feasible, notes,
-                cands)
+                cands, model)
 
 
 # ---------------------------------------------------------------------------
