@@ -8,6 +8,9 @@ for its lifetime: requests (scene snapshot + camera) come in over a pipe,
 images go back. On ``None`` it clears the scene (destroying a renderer with
 geometry still in it aborts) and exits.
 
+The calibration planner's next stations are ghost vehicles: wireframes (a camera frustum
+and a vehicle-sized box), the next one brightest, each with its sonar fan and a label.
+
 Sonar tracks are points of a fixed pixel size (visible at 1 m as at 30 m); the
 offscreen renderer has no 3D text, so their ids are written into the rendered
 image at the points' projections through the renderer's own camera matrices.
@@ -26,6 +29,25 @@ TRACK_RGB = (0.3, 1.0, 0.45)  # confirmed sonar tracks
 TARGET_RGB = (1.0, 0.3, 1.0)  # the guidance target (as on the fan)
 TRACK_POINT_PX = 12.0
 TARGET_POINT_PX = 18.0
+GHOST_RGB = ((0.85, 0.95, 1.0), (0.6, 0.75, 0.85), (0.45, 0.55, 0.65))  # next station brightest
+# a BlueROV2-sized box (m) around the camera, level, in a frame x right, y forward, z up at the camera
+GHOST_BOX_M = ((-0.17, 0.17), (-0.42, 0.03), (-0.22, 0.03))
+
+
+def ghost_vehicle_lines(camera_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A wireframe vehicle at a planned station: the camera frustum and a level, vehicle-sized box
+    behind the camera along its heading (world frame points and index pairs)."""
+    m = np.asarray(camera_to_world, float)
+    f_pts, f_lines = frustum_lines(m, 0.25)
+    axis = m[:3, 2]
+    heading = np.array([axis[0], axis[1], 0.0])
+    heading = heading / n if (n := float(np.linalg.norm(heading))) > 1e-9 else np.array([0.0, 1.0, 0.0])
+    right = np.array([heading[1], -heading[0], 0.0])
+    (x0, x1), (y0, y1), (z0, z1) = GHOST_BOX_M
+    corners = np.array([[x, y, z] for x in (x0, x1) for y in (y0, y1) for z in (z0, z1)])
+    box = m[:3, 3] + corners[:, 0:1] * right + corners[:, 1:2] * heading + corners[:, 2:3] * np.array([0, 0, 1.0])
+    edges = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7], [0, 4], [1, 5], [2, 6], [3, 7]])
+    return np.vstack([f_pts, box]), np.vstack([f_lines, edges + len(f_pts)])
 
 
 class SceneRenderer:
@@ -118,6 +140,15 @@ class SceneRenderer:
                 scene.add_geometry(name, o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)),
                                    self._material("defaultUnlit", rgb, size=size))
         self.labels = [(f"#{i}", p, TARGET_RGB if i == selected else TRACK_RGB) for i, p in zip(ids, tracks)]
+        ghost_fans = snap.get("ghost_fans", [])
+        for k, pose in enumerate(snap.get("ghost_stations", [])):  # the planner's next stations
+            rgb = GHOST_RGB[min(k, len(GHOST_RGB) - 1)]
+            pts, lines = ghost_vehicle_lines(pose)
+            scene.add_geometry(f"ghost{k}", self._lineset(pts, lines), self._material(color=rgb, width=2.0))
+            if k < len(ghost_fans) and len(ghost_fans[k]) >= 2:
+                scene.add_geometry(f"ghost_fan{k}", self._polyline(ghost_fans[k]),
+                                   self._material(color=rgb, width=1.0))
+            self.labels.append((f"next {k + 1}", np.asarray(pose, float)[:3, 3], rgb))
 
     def project(self, points_world: np.ndarray, width: int, height: int) -> np.ndarray:
         """(n, 2) pixels of world points through the current camera (NaN behind it)."""

@@ -5,7 +5,10 @@ in a worker thread, show the report and save it as HTML and PDF.
 Every step is the Qt-free session workflow (workflows/calibrate_session.py), the
 one `oaw calibrate --session` runs, with the options read from the same settings:
 ``suggest_station_pairs`` for the stations, ``measures.marks`` for marks.json and
-``calibrate_session`` for the solve, calibration.json and the report.
+``calibrate_session`` for the solve, calibration.json and the report. After each solve
+the planner (``workflows/plan_session.plan_session``, as `oaw calibrate --plan`) names
+the next stations; the report page lists them and the main window's 3D view shows them
+as ghost vehicles.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ class SolveWorker(QObject):
     """Runs the calibration off the UI thread."""
 
     done = pyqtSignal(object, str, str)
+    planned = pyqtSignal(object, str)  # the plan (or None) and why there is none
     failed = pyqtSignal(str)
 
     def __init__(self, session_root: str, settings, out_dir: str) -> None:
@@ -58,6 +62,12 @@ class SolveWorker(QObject):
         except Exception as exc:
             self.failed.emit(f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=2)}")
             return
+        try:  # the next stations; a calibration without a plan is still a calibration
+            from oaworkstation.workflows.plan_session import plan_session
+
+            self.planned.emit(plan_session(self.session_root, result), "")
+        except Exception as exc:
+            self.planned.emit(None, f"{type(exc).__name__}: {exc}")
         self.done.emit(result, str(html), str(pdf))
 
 
@@ -76,6 +86,7 @@ class CalibrationWizard(QDialog):
         self.session_root: str | None = None
         self.pairs: list = []
         self.result = None
+        self.plan = None  # the planner's next stations after the last solve
         self.html_path: Path | None = None
         self.pdf_path: Path | None = None
         self._thread: QThread | None = None
@@ -130,6 +141,9 @@ class CalibrationWizard(QDialog):
         # 5 report
         p5 = QWidget()
         self.report_view = QTextBrowser()
+        self.plan_label = QLabel("")
+        self.plan_label.setWordWrap(True)
+        self.plan_label.setTextInteractionFlags(Qt.TextSelectableByMouse)
         save_html = QPushButton("Save HTML...")
         save_html.clicked.connect(lambda: self._save_as("html"))
         save_pdf = QPushButton("Save PDF...")
@@ -139,6 +153,7 @@ class CalibrationWizard(QDialog):
                                        "workstation applies it at every start")
         self.install_button.clicked.connect(self.install)
         l5 = QVBoxLayout(p5)
+        l5.addWidget(self.plan_label)
         l5.addWidget(self.report_view, 1)
         row = QHBoxLayout()
         row.addWidget(self.install_button)
@@ -255,6 +270,7 @@ class CalibrationWizard(QDialog):
         self._worker.moveToThread(self._thread)
         self._thread.started.connect(self._worker.start)
         self._worker.done.connect(self._solved)
+        self._worker.planned.connect(self._planned)
         self._worker.failed.connect(self._failed)
         self._thread.start()
 
@@ -286,6 +302,25 @@ class CalibrationWizard(QDialog):
             self.calibrated.emit(result.sonar_to_camera_opencv())
         except Exception as exc:
             self.log.warning(f"calibration result not applied to the panes: {exc}")
+
+    def _planned(self, plan: Any, why: str) -> None:
+        """Show the next station on the report page and the next three as ghosts in the 3D view."""
+        self.plan = plan
+        scene = getattr(self.parent(), "scene", None)
+        if plan is None or not plan.suggestions:
+            self.plan_label.setText(f"No next station suggested: {why or 'no feasible station on the grid'}")
+            if scene is not None:
+                scene.set_ghost_stations([])
+            return
+        from oaworkstation.workflows.plan_session import plan_lines
+
+        lines = plan_lines(plan)
+        self.plan_label.setText("<b>Next station</b>: " + plan.suggestions[0].text()
+                                + "<br>then: " + "<br>".join(line.strip() for line in lines[2:]))
+        for line in lines:
+            self.log.info(f"plan: {line.strip()}")
+        if scene is not None:
+            scene.set_ghost_stations([s.camera_to_world.matrix for s in plan.suggestions], plan.fan_footprints_world())
 
     @property
     def calibration_path(self) -> Path:

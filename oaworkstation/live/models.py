@@ -426,6 +426,8 @@ class SceneModel(Observable):
         self.model_colors: np.ndarray = np.zeros((0, 3))
         self.slam_trajectory: np.ndarray = np.zeros((0, 3))  # live SLAM: keyframe positions, then the current
         self.slam_points: np.ndarray = np.zeros((0, 3))      # live SLAM's sparse cloud
+        self.ghost_stations: list[np.ndarray] = []  # planned calibration stations: camera_to_world 4x4
+        self.ghost_fans: list[np.ndarray] = []  # their sonar fans' footprints in world (closed polylines)
         self._lock = threading.Lock()
         self._batch_depth = 0  # batch() is for the UI thread, which makes the scene's changes
         self._batch_changed = False
@@ -533,6 +535,18 @@ class SceneModel(Observable):
                 self.slam_points = np.asarray(points_world, float).reshape(-1, 3)
         self._changed()
 
+    def set_ghost_stations(self, camera_to_world: Iterable[np.ndarray],
+                           fan_footprints_world: Iterable[np.ndarray] | None = None) -> None:
+        """The calibration planner's next stations, drawn as ghost vehicles (first = next to fly);
+        an empty list clears them."""
+        poses = [np.asarray(m, float).reshape(4, 4) for m in camera_to_world]
+        fans = [np.asarray(f, float).reshape(-1, 3) for f in (fan_footprints_world or [])]
+        if fans and len(fans) != len(poses):
+            raise ValueError(f"set_ghost_stations: {len(fans)} fans for {len(poses)} stations")
+        with self._lock:
+            self.ghost_stations, self.ghost_fans = poses, fans
+        self._changed()
+
     def add_keyframe(self, camera_to_world: np.ndarray) -> None:
         with self._lock:
             self.camera_poses.append(np.asarray(camera_to_world, float))
@@ -558,4 +572,6 @@ class SceneModel(Observable):
                 "model_colors": self.model_colors.copy(),
                 "slam_trajectory": self.slam_trajectory.copy(),
                 "slam_points": self.slam_points.copy(),
+                "ghost_stations": [p.copy() for p in self.ghost_stations],
+                "ghost_fans": [f.copy() for f in self.ghost_fans],
             }
