@@ -197,3 +197,62 @@ def test_planner_beats_random_stations_in_90_percent_of_trials():
     share, ratio = _monte_carlo(100)
     print(f"planner better than random in {share * 100:.0f} % of 100 trials; median ratio {ratio:.2f}")
     assert share >= 0.90, share
+
+
+# --------------------------------------------------------------------------- the session glue and the command
+def _set_with_frames(convention: str = "opencv") -> ObservationSet:
+    rep = make_replica(5, 4, "paper")
+    rows = pl.simulate_station_rows(TRUE_MODEL, TARGETS, rep.camera_to_world, np.random.default_rng(1),
+                                    sigma_range_m=0.0, sigma_azimuth_deg=0.0, sigma_xyz_m=0.0)
+    frames = {j + 1: {"camera_to_world": c.matrix.tolist()} for j, c in enumerate(rep.camera_to_world)}
+    return ObservationSet(rows, frames=frames).to_convention(convention)
+
+
+@pytest.mark.parametrize("convention", ["opencv", "photogrammetric"])
+def test_targets_in_the_plate_frame_from_the_rows_and_their_poses(convention):
+    from oaworkstation.workflows.plan_session import targets_in_plate_frame
+
+    targets, _ = targets_in_plate_frame(_set_with_frames(convention))
+    assert sorted(targets) == sorted(TARGETS)
+    for tid, xyz in targets.items():
+        np.testing.assert_allclose(xyz, TARGETS[tid], atol=1e-9)
+
+
+def test_no_poses_no_plan():
+    from oaworkstation.workflows.plan_session import targets_in_plate_frame
+
+    with pytest.raises(pl.PlanningError, match="plate frame is unknown"):
+        targets_in_plate_frame(make_replica(5, 4, "paper").observations)
+
+
+def test_plan_with_obs_csv_is_refused_in_one_line(tmp_path, capsys):
+    from oaworkstation.cli import main
+
+    csv = tmp_path / "obs.csv"
+    make_replica(2, 4).observations.write_csv(csv)
+    out = tmp_path / "out"
+    assert main(["calibrate", str(csv), "--out", str(out), "--plan"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--plan needs --session" in err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_calibrate_session_plan_writes_plan_json(tmp_path, capsys):
+    """`oaw simulate` then `oaw calibrate --session --plan`: three stations printed and in plan.json."""
+    from oaworkstation.cli import main
+
+    session = tmp_path / "session"
+    assert main(["simulate", str(session), "--duration", "30", "--stereo-rate", "2", "--sonar-rate", "3",
+                 "--quiet"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "out"
+    assert main(["calibrate", "--session", str(session), "--out", str(out), "--plan", "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    doc = json.loads((out / "plan.json").read_text())
+    assert len(doc["suggestions"]) == 3 and doc["criterion"] == "minimax"
+    for k, s in enumerate(doc["suggestions"], start=1):
+        assert len(s["position_m"]) == 3 and 0 <= s["tilt_deg"] <= 45 and s["std_after"] < s["std_before"]
+        assert s["weakest_parameter"] in pl.PARAMETER_NAMES
+        assert f"  {k}. camera at" in printed
+    assert "plan.json" in printed
