@@ -68,6 +68,14 @@ COMPONENTS = ("range", "azimuth", "x", "y", "z")
 _TO_REPORTED = np.array([1.0, 1.0, 1.0, 180.0 / math.pi, 180.0 / math.pi, 180.0 / math.pi, 1.0])
 ROTATION_IDX = (3, 4, 5)
 SCALE_IDX = 6
+# Two more global unknowns after the seven: the sonar-camera clock offset (s) and the effective
+# elevation of the vertical beam's lower edge at which the plate's echo starts (rad). Each is free
+# only when the data can see it (moving rows with velocities; plate-onset rows).
+CLOCK_IDX = 7
+ONSET_IDX = 8
+N_GLOBAL = 9
+_TO_REPORTED_ALL = np.append(_TO_REPORTED, [1.0, 180.0 / math.pi])
+VARIANCE_GROUPS = ("range", "azimuth", "target", "plate")
 
 
 @dataclass
@@ -93,9 +101,18 @@ class CalibrationOptions:
     multi_start: bool = True
     max_iterations: int = 200
     correlation_warning: float = 0.9
+    # the eighth parameter: needs rows with velocity_xyz_m_s (moving frames)
+    estimate_clock_offset: bool = False
+    # the plate's echo onset per beam (ObservationSet.plate_onsets): a-priori range sigma of one onset
+    use_plate_onsets: bool = True
+    sigma_onset_m: float = 0.01
+    # Helmert/Foerstner variance component estimation per group (range, azimuth, target, plate)
+    variance_components: bool = True
+    vce_min_redundancy: float = 5.0  # a group with less redundancy keeps its a-priori sigma
 
     def __post_init__(self) -> None:
-        for name in ("sigma_range_m", "sigma_azimuth_deg", "sigma_xyz_m", "vertical_aperture_deg", "critical_w"):
+        for name in ("sigma_range_m", "sigma_azimuth_deg", "sigma_xyz_m", "vertical_aperture_deg", "critical_w",
+                     "sigma_onset_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
@@ -179,6 +196,51 @@ class Rejection:
                 + (f"; all w: {all_w}" if all_w else ""))
 
 
+@dataclass(frozen=True)
+class VarianceComponent:
+    """One observation group's sigma as the data estimate it (Foerstner's iterative VCE).
+
+    ``estimated`` = a_priori * sqrt(factor); its std from the chi-square spread of
+    v'Pv over ``redundancy`` degrees of freedom, sigma / sqrt(2 r). ``estimable`` is
+    False when the group has too little redundancy (it then keeps its a-priori sigma).
+    """
+
+    group: str
+    unit: str
+    a_priori: float
+    estimated: float
+    std: float
+    factor: float
+    redundancy: float
+    n: int
+    estimable: bool
+
+    def to_json(self) -> dict[str, Any]:
+        return {"unit": self.unit, "a_priori": self.a_priori, "estimated": self.estimated, "std": self.std,
+                "factor": self.factor, "redundancy": self.redundancy, "observations": self.n,
+                "estimable": self.estimable}
+
+
+@dataclass
+class PlateOnsetSummary:
+    """What the plate-echo rows did in the adjustment."""
+
+    used: int
+    rejected: int
+    frames: int
+    onset_elevation_deg: float
+    onset_elevation_std_deg: float
+    rms_residual_m: float
+    residuals_m: np.ndarray  # (used,)
+    bearings_deg: np.ndarray  # (used,)
+    frame_ids: list
+
+    def to_json(self) -> dict[str, Any]:
+        return {"used": self.used, "rejected": self.rejected, "frames": self.frames,
+                "onset_elevation_deg": {"value": self.onset_elevation_deg, "std": self.onset_elevation_std_deg},
+                "rms_residual_m": self.rms_residual_m}
+
+
 @dataclass
 class CalibrationResult:
     """The estimate with its full statistics; :meth:`to_json` is calibration.json."""
@@ -203,6 +265,14 @@ class CalibrationResult:
     elevation_correlation: dict[str, float]  # rotation angle -> max |corr| with an elevation
     observation_set: ObservationSet | None = None
     notes: list[str] = field(default_factory=list)
+    # the eighth parameter (None when not estimated) and the moving rows it rests on
+    clock_offset_s: float | None = None
+    clock_offset_std_s: float | None = None
+    moving_observations: int = 0
+    plate: PlateOnsetSummary | None = None
+    variance_components: list[VarianceComponent] = field(default_factory=list)
+    variance_components_used: bool = False  # the covariance (and estimate) come from the VCE weights
+    variance_components_note: str = ""
 
     @property
     def sigma0(self) -> float:
@@ -249,6 +319,15 @@ class CalibrationResult:
                 "w_test": num(o.w_test), "rejected": bool(o.rejected)} for o in self.observations],
             "warnings": list(self.warnings),
             "convention": CONVENTION_TEXT[self.convention],
+            "variance_components": {v.group: v.to_json() for v in self.variance_components},
+            "variance_components_used": bool(self.variance_components_used),
+            "variance_components_note": self.variance_components_note,
+            "clock_offset": {"estimated": self.clock_offset_s is not None,
+                             "value_s": None if self.clock_offset_s is None else num(self.clock_offset_s),
+                             "std_s": None if self.clock_offset_std_s is None else num(self.clock_offset_std_s),
+                             "moving_observations": int(self.moving_observations)},
+            "plate_onsets": self.plate.to_json() if self.plate is not None else
+            {"used": 0, "rejected": 0, "frames": 0, "onset_elevation_deg": None, "rms_residual_m": None},
         }
 
 
@@ -274,51 +353,118 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+def _onset_arrays(observations: ObservationSet, sigma_onset_m: float) -> dict[str, np.ndarray]:
+    rows = observations.plate_onsets
+    m = len(rows)
+    normal = np.array([p.plane_normal for p in rows], dtype=float).reshape(m, 3)
+    norm = np.linalg.norm(normal, axis=1) if m else np.zeros(0)
+    return {"on_bearing_rad": np.radians([p.bearing_deg for p in rows]).astype(float).reshape(m),
+            "on_range_m": np.array([p.range_m for p in rows], dtype=float).reshape(m),
+            "on_normal": normal / np.where(norm > 0, norm, 1.0)[:, None],
+            "on_offset_m": np.array([p.plane_offset_m for p in rows], dtype=float).reshape(m)
+            / np.where(norm > 0, norm, 1.0),
+            "on_sigma_m": np.array([sigma_onset_m if p.sigma_range_m is None else p.sigma_range_m for p in rows],
+                                   dtype=float).reshape(m)}
+
+
 class _Problem:
-    """Observed arrays and weights of the rows in use."""
+    """Observed arrays and weights of the rows in use: target rows and plate-onset rows."""
 
     def __init__(self, arrays: dict[str, np.ndarray]):
+        self.arrays = arrays
         self.rho = arrays["range_m"]
         self.alpha = arrays["azimuth_rad"]
         self.xyz = arrays["xyz_m"]
         self.s_r = arrays["sigma_range_m"]
         self.s_a = arrays["sigma_azimuth_rad"]
         self.cov_xyz = arrays["cov_xyz_m2"]
+        self.vel = arrays.get("velocity_m_s", np.zeros_like(self.xyz))
         self.p_r = 1.0 / self.s_r ** 2
         self.p_a = 1.0 / self.s_a ** 2
         self.w_xyz = np.linalg.inv(self.cov_xyz)
         self.n = self.rho.size
+        self.on_theta = arrays.get("on_bearing_rad", np.zeros(0))
+        self.on_r = arrays.get("on_range_m", np.zeros(0))
+        self.on_n = arrays.get("on_normal", np.zeros((0, 3)))
+        self.on_d = arrays.get("on_offset_m", np.zeros(0))
+        self.on_s = arrays.get("on_sigma_m", np.zeros(0))
+        self.p_on = 1.0 / self.on_s ** 2 if self.on_s.size else np.zeros(0)
+        self.m = self.on_r.size
 
-    def subset(self, keep: np.ndarray) -> "_Problem":
-        return _Problem({"range_m": self.rho[keep], "azimuth_rad": self.alpha[keep], "xyz_m": self.xyz[keep],
-                         "sigma_range_m": self.s_r[keep], "sigma_azimuth_rad": self.s_a[keep],
-                         "cov_xyz_m2": self.cov_xyz[keep]})
+    _ROW_KEYS = ("range_m", "azimuth_rad", "xyz_m", "sigma_range_m", "sigma_azimuth_rad", "cov_xyz_m2",
+                 "velocity_m_s")
+    _ONSET_KEYS = ("on_bearing_rad", "on_range_m", "on_normal", "on_offset_m", "on_sigma_m")
 
-    def misclosure(self, g: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """e = l - f(g, u): range (n,), azimuth (n,), xyz (n, 3)."""
+    def subset(self, keep: np.ndarray, keep_onsets: np.ndarray | None = None) -> "_Problem":
+        a = {k: v[keep] for k, v in self.arrays.items() if k in self._ROW_KEYS}
+        for k in self._ONSET_KEYS:
+            if k in self.arrays:
+                a[k] = self.arrays[k] if keep_onsets is None else self.arrays[k][keep_onsets]
+        return _Problem(a)
+
+    def reweighted(self, factors: dict[str, float]) -> "_Problem":
+        """The same rows with each group's variances times its factor (VCE)."""
+        a = dict(self.arrays)
+        a["sigma_range_m"] = self.s_r * math.sqrt(factors.get("range", 1.0))
+        a["sigma_azimuth_rad"] = self.s_a * math.sqrt(factors.get("azimuth", 1.0))
+        a["cov_xyz_m2"] = self.cov_xyz * factors.get("target", 1.0)
+        if self.m:
+            a["on_sigma_m"] = self.on_s * math.sqrt(factors.get("plate", 1.0))
+        return _Problem(a)
+
+    def misclosure(self, g: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
+        """e = l - f(g, u): range (n,), azimuth (n,), xyz (n, 3), plate onsets (m,)."""
         r = opk_to_matrix(g[3], g[4], g[5])
         p = polar_to_sonar(u[:, 0], u[:, 1], u[:, 2])
-        pred = g[6] * p @ r.T + g[:3]
-        return self.rho - u[:, 0], _wrap(self.alpha - u[:, 1]), self.xyz - pred
+        pred = g[6] * p @ r.T + g[:3] + g[CLOCK_IDX] * self.vel
+        e_on = self.on_r - self.onset_model(g)[0] if self.m else np.zeros(0)
+        return self.rho - u[:, 0], _wrap(self.alpha - u[:, 1]), self.xyz - pred, e_on
 
-    def cost(self, e: tuple[np.ndarray, np.ndarray, np.ndarray]) -> float:
-        er, ea, e3 = e
+    def cost(self, e: tuple[np.ndarray, ...]) -> float:
+        er, ea, e3, eo = e
         return float(np.sum(self.p_r * er ** 2) + np.sum(self.p_a * ea ** 2)
-                     + np.einsum("ni,nij,nj->", e3, self.w_xyz, e3))
+                     + np.einsum("ni,nij,nj->", e3, self.w_xyz, e3) + np.sum(self.p_on * eo ** 2))
+
+    def onset_model(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted onset ranges (m,) and their Jacobian (m, N_GLOBAL).
+
+        The ray at bearing theta and the edge elevation delta_e, u = (cos d sin t, cos d cos t, sin d)
+        in the sonar frame, meets the plane n . X = d (camera frame) where n . (lambda R r u + T) = d:
+        r = (d - n . T) / (lambda n . R u).
+        """
+        r_mat, dr = _rotation_with_derivatives(g)
+        lam, de = g[6], g[ONSET_IDX]
+        th = self.on_theta
+        cd, sd = math.cos(de), math.sin(de)
+        u = np.stack([cd * np.sin(th), cd * np.cos(th), np.full(th.shape, sd)], axis=1)
+        du = np.stack([-sd * np.sin(th), -sd * np.cos(th), np.full(th.shape, cd)], axis=1)
+        q = np.einsum("mi,mi->m", self.on_n, u @ r_mat.T)
+        q = np.where(np.abs(q) > 1e-9, q, 1e-9)
+        num = self.on_d - self.on_n @ g[:3]
+        pred = num / (lam * q)
+        jac = np.zeros((self.m, N_GLOBAL))
+        jac[:, :3] = -self.on_n / (lam * q)[:, None]
+        fac = -num / (lam * q ** 2)
+        for k in range(3):
+            jac[:, 3 + k] = fac * np.einsum("mi,mi->m", self.on_n, u @ dr[k].T)
+        jac[:, 6] = -pred / lam
+        jac[:, ONSET_IDX] = fac * np.einsum("mi,mi->m", self.on_n, du @ r_mat.T)
+        return pred, jac
 
     def jacobians(self, g: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Of the xyz rows: by the 7 parameters A (n, 3, 7) and by u_i B (n, 3, 3)."""
+        """Of the xyz rows: by the global unknowns A (n, 3, N_GLOBAL) and by u_i B (n, 3, 3)."""
         r, dr = _rotation_with_derivatives(g)
         lam = g[6]
         rho, al, de = u[:, 0], u[:, 1], u[:, 2]
         ca, sa, cd, sd = np.cos(al), np.sin(al), np.cos(de), np.sin(de)
         p = np.stack([rho * cd * sa, rho * cd * ca, rho * sd], axis=1)
         n = p.shape[0]
-        a = np.empty((n, 3, 7))
+        a = np.zeros((n, 3, N_GLOBAL))
         a[:, :, :3] = np.eye(3)
         for k in range(3):
             a[:, :, 3 + k] = lam * p @ dr[k].T
         a[:, :, 6] = p @ r.T
+        a[:, :, CLOCK_IDX] = self.vel
         dp = np.empty((n, 3, 3))  # columns: d/drho, d/dalpha, d/ddelta
         dp[:, :, 0] = np.stack([cd * sa, cd * ca, sd], axis=1)
         dp[:, :, 1] = np.stack([rho * cd * ca, -rho * cd * sa, np.zeros(n)], axis=1)
@@ -336,6 +482,7 @@ class _Normals:
     b_l: np.ndarray
     a: np.ndarray
     b: np.ndarray
+    a_on: np.ndarray  # (m, N_GLOBAL) of the plate-onset rows
 
 
 def _normals(pb: _Problem, g: np.ndarray, u: np.ndarray, e, free_g: np.ndarray,
@@ -343,7 +490,7 @@ def _normals(pb: _Problem, g: np.ndarray, u: np.ndarray, e, free_g: np.ndarray,
     a, b = pb.jacobians(g, u)
     a[:, :, ~free_g] = 0.0
     b[fixed_el, :, 2] = 0.0
-    er, ea, e3 = e
+    er, ea, e3, eo = e
     wa = np.einsum("nij,njk->nik", pb.w_xyz, a)
     wb = np.einsum("nij,njk->nik", pb.w_xyz, b)
     n_gg = np.einsum("nji,njk->ik", a, wa)
@@ -355,6 +502,13 @@ def _normals(pb: _Problem, g: np.ndarray, u: np.ndarray, e, free_g: np.ndarray,
     b_l = np.einsum("nji,nj->ni", wb, e3)
     b_l[:, 0] += pb.p_r * er
     b_l[:, 1] += pb.p_a * ea
+    if pb.m:
+        a_on = pb.onset_model(g)[1]
+        a_on[:, ~free_g] = 0.0
+        n_gg += a_on.T @ (pb.p_on[:, None] * a_on)
+        b_g += a_on.T @ (pb.p_on * eo)
+    else:
+        a_on = np.zeros((0, N_GLOBAL))
     # fixed parameters and fixed elevations: identity rows, zero right-hand side
     for k in np.flatnonzero(~free_g):
         n_gg[k, :] = 0.0
@@ -364,15 +518,15 @@ def _normals(pb: _Problem, g: np.ndarray, u: np.ndarray, e, free_g: np.ndarray,
     n_ll[fixed_el, :, 2] = 0.0
     n_ll[fixed_el, 2, 2] = 1.0
     b_l[fixed_el, 2] = 0.0
-    return _Normals(n_gg, n_gl, n_ll, b_g, b_l, a, b)
+    return _Normals(n_gg, n_gl, n_ll, b_g, b_l, a, b, a_on)
 
 
 def _solve_step(nm: _Normals, mu: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Damped step (N + mu diag N) dx = b by reduction onto the 7 parameters; also the predicted reduction."""
+    """Damped step (N + mu diag N) dx = b by reduction onto the global unknowns; also the predicted reduction."""
     n_ll = nm.n_ll.copy()
     n_gg = nm.n_gg.copy()
     idx = np.arange(3)
-    d = np.arange(7)
+    d = np.arange(n_gg.shape[0])
     dl = nm.n_ll[:, idx, idx] * mu
     dgg = nm.n_gg[d, d] * mu
     n_ll[:, idx, idx] += dl
@@ -391,7 +545,7 @@ def _solve_step(nm: _Normals, mu: float) -> tuple[np.ndarray, np.ndarray, float]
 def _elevations_from(pb: _Problem, g: np.ndarray) -> np.ndarray:
     """Elevation of each target in the sonar frame of the transform g (its best single guess)."""
     r = opk_to_matrix(g[3], g[4], g[5])
-    p_s = (pb.xyz - g[:3]) @ r / g[6]
+    p_s = (pb.xyz - g[CLOCK_IDX] * pb.vel - g[:3]) @ r / g[6]
     return sonar_to_polar(p_s)[2]
 
 
@@ -443,7 +597,7 @@ def _levenberg_marquardt(pb: _Problem, g0: np.ndarray, u0: np.ndarray, free_g: n
         cost_new = pb.cost(e_new)
         gain = (cost - cost_new) / pred if pred > 0 else -1.0
         step_small = (np.max(np.abs(dg[:3])) < 1e-9 and np.max(np.abs(dg[3:])) < 1e-9
-                      and np.max(np.abs(du)) < 1e-9)
+                      and (du.size == 0 or np.max(np.abs(du)) < 1e-9))
         if cost_new <= cost:
             rel = (cost - cost_new) / max(cost, 1e-300)
             g, u, e, fixed, cost = g_new, u_new, e_new, new_fixed, cost_new
@@ -474,14 +628,22 @@ def _similarity(src: np.ndarray, dst: np.ndarray, fix_scale: bool) -> tuple[np.n
     return r, lam, cd - lam * r @ cs
 
 
+def _full_vector(g7: np.ndarray, onset_elevation0: float) -> np.ndarray:
+    """The seven transform parameters followed by clock offset 0 and the onset elevation's start."""
+    g = np.zeros(N_GLOBAL)
+    g[:7] = g7[:7]
+    g[ONSET_IDX] = onset_elevation0
+    return g
+
+
 def _closed_form_start(pb: _Problem, delta0: float, half_ap: float | None, fix_scale: bool,
-                       iterations: int = 8) -> np.ndarray:
+                       onset_elevation0: float, iterations: int = 8) -> np.ndarray:
     """Similarity of the sonar points at assumed elevations, alternating with the elevations it implies."""
     delta = np.full(pb.n, delta0)
-    g = np.zeros(7)
+    g = _full_vector(np.array([0, 0, 0, 0, 0, 0, 1.0]), onset_elevation0)
     for _ in range(iterations):
         r, lam, t = _similarity(polar_to_sonar(pb.rho, pb.alpha, delta), pb.xyz, fix_scale)
-        g = np.concatenate([t, matrix_to_opk(r), [lam]])
+        g = _full_vector(np.concatenate([t, matrix_to_opk(r), [lam]]), onset_elevation0)
         new = _elevations_from(pb, g)
         if half_ap is not None:
             new = np.clip(new, -half_ap, half_ap)
@@ -497,10 +659,18 @@ def _normalise_angles(g: np.ndarray) -> np.ndarray:
     return out
 
 
+def _free_globals(pb: _Problem, options: CalibrationOptions) -> np.ndarray:
+    free_g = np.ones(N_GLOBAL, bool)
+    free_g[SCALE_IDX] = not options.fix_scale
+    free_g[CLOCK_IDX] = bool(options.estimate_clock_offset and np.any(np.abs(pb.vel) > 0))
+    free_g[ONSET_IDX] = pb.m > 0
+    return free_g
+
+
 def _fit(pb: _Problem, options: CalibrationOptions, warm: _Fit | None = None) -> _Fit:
     half_ap = math.radians(options.vertical_aperture_deg) / 2 if options.bound_elevations else None
-    free_g = np.ones(7, bool)
-    free_g[SCALE_IDX] = not options.fix_scale
+    onset0 = -math.radians(options.vertical_aperture_deg) / 2
+    free_g = _free_globals(pb, options)
     starts: list[tuple[np.ndarray, np.ndarray | None]] = []
     user = options.initial_vector()
     if warm is not None:
@@ -508,7 +678,7 @@ def _fit(pb: _Problem, options: CalibrationOptions, warm: _Fit | None = None) ->
     elif user is not None:
         if options.fix_scale:
             user[SCALE_IDX] = 1.0
-        starts.append((user, None))
+        starts.append((_full_vector(user, onset0), None))
     best: _Fit | None = None
 
     def run(g0: np.ndarray, u0: np.ndarray | None) -> None:
@@ -525,14 +695,14 @@ def _fit(pb: _Problem, options: CalibrationOptions, warm: _Fit | None = None) ->
         run(g0, u0)
     if warm is None and (user is None or options.multi_start):
         # closed-form starts; more elevation guesses only when the fit is poor (a wrong basin)
-        run(_closed_form_start(pb, 0.0, half_ap, options.fix_scale), None)
+        run(_closed_form_start(pb, 0.0, half_ap, options.fix_scale, onset0), None)
         dof = max(2 * pb.n - options.n_parameters, 1)
         assert best is not None  # the run() just above kept its fit
         # a wrong basin misfits by centimetres (s0 >> 1); one gross error alone does not trigger this
-        if options.multi_start and best.cost > 25.0 * dof:
+        if options.multi_start and best.cost > 25.0 * (dof + pb.m):
             h = half_ap if half_ap is not None else math.radians(10.0)
             for d0 in (0.5 * h, -0.5 * h):
-                run(_closed_form_start(pb, d0, half_ap, options.fix_scale), None)
+                run(_closed_form_start(pb, d0, half_ap, options.fix_scale, onset0), None)
     assert best is not None
     best.g = _normalise_angles(best.g)
     return best
@@ -543,7 +713,7 @@ def _fit(pb: _Problem, options: CalibrationOptions, warm: _Fit | None = None) ->
 # ---------------------------------------------------------------------------
 @dataclass
 class _Stats:
-    q_gg: np.ndarray  # cofactor (7, 7), internal units
+    q_gg: np.ndarray  # cofactor (N_GLOBAL, N_GLOBAL), internal units
     cost: float
     dof: int
     v_r: np.ndarray
@@ -553,11 +723,13 @@ class _Stats:
     redundancy: np.ndarray  # (n, 5)
     el_std: np.ndarray  # cofactor sqrt of each elevation (radians, unscaled)
     el_corr: np.ndarray  # (n, 3) correlation of omega, phi, kappa with each elevation
+    v_on: np.ndarray  # (m,) plate-onset residuals (m)
+    w_on: np.ndarray  # (m,)
+    redundancy_on: np.ndarray  # (m,)
 
 
 def _statistics(pb: _Problem, fit: _Fit, options: CalibrationOptions) -> _Stats:
-    free_g = np.ones(7, bool)
-    free_g[SCALE_IDX] = not options.fix_scale
+    free_g = _free_globals(pb, options)
     e = pb.misclosure(fit.g, fit.u)
     # The aperture is an inequality: an elevation held at the edge is still an unknown for the
     # covariance (treating it as known would make the rotation stds falsely small).
@@ -569,13 +741,13 @@ def _statistics(pb: _Problem, fit: _Fit, options: CalibrationOptions) -> _Stats:
     q_gg = np.linalg.inv(s)
     q_gg[~free_g, :] = 0.0
     q_gg[:, ~free_g] = 0.0
-    q_gl = -np.einsum("ij,njk->nik", q_gg, k)  # (n, 7, 3)
-    kt = np.swapaxes(k, 1, 2)  # (n, 3, 7)
+    q_gl = -np.einsum("ij,njk->nik", q_gg, k)  # (n, N_GLOBAL, 3)
+    kt = np.swapaxes(k, 1, 2)  # (n, 3, N_GLOBAL)
     q_ll = inv_ll + kt @ q_gg @ k  # (n, 3, 3)
     n = pb.n
-    # full 5 x 10 Jacobian rows of each observation: [A | B]; J Q J' = C Q_gg C' + B N_ll^-1 B'
+    # full 5 x (N_GLOBAL + 3) Jacobian rows of each observation: [A | B]; J Q J' = C Q_gg C' + B N_ll^-1 B'
     # with C = A - B N_ll^-1 N_lg (the parameters' influence after the local unknowns adapt)
-    a5 = np.zeros((n, 5, 7))
+    a5 = np.zeros((n, 5, N_GLOBAL))
     a5[:, 2:, :] = nm.a
     b5 = np.zeros((n, 5, 3))
     b5[:, 0, 0] = 1.0
@@ -593,22 +765,61 @@ def _statistics(pb: _Problem, fit: _Fit, options: CalibrationOptions) -> _Stats:
     p[:, 2:, 2:] = pb.w_xyz
     q_vv = q_l - q_hat
     redundancy = np.einsum("nii->ni", q_vv @ p)
-    er, ea, e3 = e
+    er, ea, e3, eo = e
     v = np.concatenate([-er[:, None], -ea[:, None], -e3], axis=1)  # v = adjusted - observed
     pv = np.einsum("nij,nj->ni", p, v)
     denom = np.einsum("nii->ni", p @ q_vv @ p)
     ok = denom > 1e-10 * np.einsum("nii->ni", p)
     w = np.where(ok, pv / np.sqrt(np.where(ok, denom, 1.0)), 0.0)
+    # plate-onset rows have no local unknowns: Q_vv = Q_l - A Q_gg A'
+    if pb.m:
+        qv_on = pb.on_s ** 2 - np.einsum("mi,ij,mj->m", nm.a_on, q_gg, nm.a_on)
+        red_on = qv_on * pb.p_on
+        v_on = -eo
+        ok_on = qv_on > 1e-10 * pb.on_s ** 2
+        w_on = np.where(ok_on, v_on / np.sqrt(np.where(ok_on, qv_on, 1.0)), 0.0)
+    else:
+        v_on = w_on = red_on = np.zeros(0)
     n_free = int(free_g.sum())
-    dof = 5 * n - (n_free + 3 * n)
+    dof = 5 * n - (n_free + 3 * n) + pb.m
     el_var = q_ll[:, 2, 2]
     el_std = np.sqrt(np.maximum(el_var, 0.0))
     rot_std = np.sqrt(np.maximum(np.diag(q_gg)[3:6], 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
         el_corr = q_gl[:, 3:6, 2] / (rot_std[None, :] * el_std[:, None])
     el_corr = np.nan_to_num(el_corr)
-    return _Stats(q_gg, pb.cost(e), dof, v[:, 0], v[:, 1], v[:, 2:], w, redundancy, el_std, el_corr)
+    return _Stats(q_gg, pb.cost(e), dof, v[:, 0], v[:, 1], v[:, 2:], w, redundancy, el_std, el_corr,
+                  v_on, w_on, red_on)
 
+
+def _group_sums(pb: _Problem, st: _Stats) -> dict[str, tuple[float, float, int]]:
+    """v'Pv, redundancy and count of each variance group at the current weights."""
+    vpv_xyz = float(np.einsum("ni,nij,nj->", st.v_xyz, pb.w_xyz, st.v_xyz))
+    out = {"range": (float(np.sum(pb.p_r * st.v_r ** 2)), float(np.sum(st.redundancy[:, 0])), pb.n),
+           "azimuth": (float(np.sum(pb.p_a * st.v_a ** 2)), float(np.sum(st.redundancy[:, 1])), pb.n),
+           "target": (vpv_xyz, float(np.sum(st.redundancy[:, 2:])), pb.n)}
+    if pb.m:
+        out["plate"] = (float(np.sum(pb.p_on * st.v_on ** 2)), float(np.sum(st.redundancy_on)), pb.m)
+    return out
+
+
+def predicted_covariance(observations: ObservationSet, options: CalibrationOptions,
+                         parameters: Sequence[float]) -> np.ndarray:
+    """The 7 parameters' covariance (reported units, a-priori weights, factor 1) of a design.
+
+    Each row's elevation comes from ``parameters`` (7 values in PARAMETER_NAMES order, degrees), so
+    only the geometry of the rows matters: what a planned station would add. Plate-onset rows and the
+    clock offset take part as in :func:`solve`.
+    """
+    arrays = observations.arrays(options.sigma_range_m, options.sigma_azimuth_deg, options.sigma_xyz_m)
+    if options.use_plate_onsets and observations.plate_onsets:
+        arrays.update(_onset_arrays(observations, options.sigma_onset_m))
+    pb = _Problem(arrays)
+    g = _full_vector(np.asarray(parameters, dtype=float).reshape(7) / _TO_REPORTED,
+                     -math.radians(options.vertical_aperture_deg) / 2)
+    u = np.stack([pb.rho, pb.alpha, _elevations_from(pb, g)], axis=1)
+    st = _statistics(pb, _Fit(g, u, np.zeros(pb.n, bool), 0.0, 0, True), options)
+    return st.q_gg[:7, :7] * np.outer(_TO_REPORTED, _TO_REPORTED)
 
 # ---------------------------------------------------------------------------
 # the solver
@@ -622,6 +833,9 @@ def solve(observations: ObservationSet, options: CalibrationOptions | None = Non
     n_par = options.n_parameters
     observations.validate(n_parameters=n_par)
     arrays = observations.arrays(options.sigma_range_m, options.sigma_azimuth_deg, options.sigma_xyz_m)
+    with_onsets = bool(options.use_plate_onsets and observations.plate_onsets)
+    if with_onsets:
+        arrays.update(_onset_arrays(observations, options.sigma_onset_m))
     full = _Problem(arrays)
     n_all = full.n
     rows = observations.observations
@@ -634,6 +848,19 @@ def solve(observations: ObservationSet, options: CalibrationOptions | None = Non
     fit = _fit(full, options)
     total_iter = fit.iterations
     stats = _statistics(full, fit, options)
+    keep_on = np.ones(full.m, bool)
+    if full.m and options.reject_outliers:
+        # plate onsets: many weak rows from one extraction; drop every failing one per round
+        for _ in range(5):
+            bad = np.abs(stats.w_on) > options.critical_w
+            if not bad.any() or int((~bad).sum()) < max(3, full.m // 2):
+                break
+            idx_on = np.flatnonzero(keep_on)
+            keep_on[idx_on[bad]] = False
+            fit = _fit(full.subset(keep, keep_on), options,
+                       warm=_Fit(fit.g, fit.u, fit.fixed_el, fit.cost, 0, False))
+            total_iter += fit.iterations
+            stats = _statistics(full.subset(keep, keep_on), fit, options)
     frames_all = np.array([str(o.frame) for o in rows])
     round_no = 0
     while options.reject_outliers:
@@ -683,7 +910,7 @@ def solve(observations: ObservationSet, options: CalibrationOptions | None = Non
             removed.append(worst)
         if not removed:
             break
-        pb = full.subset(keep)
+        pb = full.subset(keep, keep_on)
         mask_in_used = np.ones(len(idx_used), bool)
         mask_in_used[removed] = False
         warm = _Fit(fit.g, fit.u[mask_in_used], fit.fixed_el[mask_in_used], fit.cost, 0, False)
@@ -692,32 +919,128 @@ def solve(observations: ObservationSet, options: CalibrationOptions | None = Non
         stats = _statistics(pb, fit, options)
         if stop:
             break
-    pb = full.subset(keep)
-    return _assemble(observations, options, full, pb, keep, fit, stats, rejections, rejected_w, warnings, total_iter)
+    pb = full.subset(keep, keep_on)
+    vce = _variance_components(pb, fit, options) if options.variance_components else None
+    return _assemble(observations, options, full, pb, keep, keep_on, fit, stats, rejections, rejected_w, warnings,
+                     total_iter, vce)
+
+
+@dataclass
+class _VceOutcome:
+    components: list[VarianceComponent]
+    used: bool
+    note: str
+    fit: _Fit
+    stats: _Stats
+    problem: _Problem
+
+
+_GROUP_UNITS = {"range": "m", "azimuth": "deg", "target": "m", "plate": "m"}
+
+
+def _group_prior(pb: _Problem, group: str) -> float:
+    """The group's typical a-priori sigma in reported units (the median over its rows)."""
+    if group == "range":
+        return float(np.median(pb.s_r))
+    if group == "azimuth":
+        return float(np.degrees(np.median(pb.s_a)))
+    if group == "target":
+        return float(np.median(np.sqrt(np.trace(pb.cov_xyz, axis1=1, axis2=2) / 3.0)))
+    return float(np.median(pb.on_s))
+
+
+def _variance_components(pb: _Problem, fit: _Fit, options: CalibrationOptions,
+                         max_rounds: int = 30) -> _VceOutcome:
+    """Foerstner's iterative variance component estimation: each group's factor f_k is updated by
+    v_k'P_k v_k / r_k (r_k its share of the redundancy) and the adjustment re-run until every ratio is 1.
+
+    The session is called consistent, and the VCE weights then give the estimate and its
+    covariance, when it converges and every group has at least ``vce_min_redundancy``; otherwise the
+    a-priori weights stay and the components are only reported.
+    """
+    factors = {g: 1.0 for g in VARIANCE_GROUPS if g != "plate" or pb.m}
+    cur_pb, cur_fit = pb, fit
+    st = _statistics(cur_pb, cur_fit, options)
+    sums = _group_sums(cur_pb, st)
+    estimable = {g: sums[g][1] >= options.vce_min_redundancy for g in factors}
+    converged = False
+    for _ in range(max_rounds):
+        ratios = {g: (sums[g][0] / sums[g][1] if estimable[g] and sums[g][1] > 0 else 1.0) for g in factors}
+        if all(abs(r - 1.0) < 1e-3 for r in ratios.values()):
+            converged = True
+            break
+        for g, r in ratios.items():
+            factors[g] = float(np.clip(factors[g] * max(r, 1e-6), 1e-6, 1e6))
+        cur_pb = pb.reweighted(factors)
+        cur_fit = _fit(cur_pb, options, warm=cur_fit)
+        st = _statistics(cur_pb, cur_fit, options)
+        sums = _group_sums(cur_pb, st)
+    comps = []
+    for g, f in factors.items():
+        prior = _group_prior(pb, g)
+        red = sums[g][1]
+        est = prior * math.sqrt(f)
+        comps.append(VarianceComponent(g, _GROUP_UNITS[g], prior, est,
+                                       est / math.sqrt(2 * red) if red > 0 else float("nan"), f, red, sums[g][2],
+                                       bool(estimable[g])))
+    bounded = any(f in (1e-6, 1e6) for f in factors.values())
+    used = converged and all(estimable.values()) and not bounded
+    if used:
+        note = "estimate and covariance from the variance components (every group estimable, converged)"
+    elif not converged:
+        note = "variance components did not converge: the a-priori sigmas were kept"
+    else:
+        weak = [g for g, e in estimable.items() if not e]
+        note = ("variance components reported only: too little redundancy in " + ", ".join(weak)
+                if weak else "variance components at their bounds: the a-priori sigmas were kept")
+    return _VceOutcome(comps, used, note, cur_fit, st, cur_pb)
 
 
 def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _Problem, pb: _Problem,
-              keep: np.ndarray, fit: _Fit, st: _Stats, rejections: list[Rejection],
-              rejected_w: dict[int, np.ndarray], warnings: list[str], iterations: int) -> CalibrationResult:
+              keep: np.ndarray, keep_on: np.ndarray, fit: _Fit, st: _Stats, rejections: list[Rejection],
+              rejected_w: dict[int, np.ndarray], warnings: list[str], iterations: int,
+              vce: _VceOutcome | None = None) -> CalibrationResult:
+    # the global test always speaks of the a-priori sigmas
     s02 = st.cost / st.dof if st.dof > 0 else float("nan")
-    factor = max(s02, 1.0) if options.covariance_factor == "conservative" else s02
-    cov_int = factor * st.q_gg
-    scale = np.outer(_TO_REPORTED, _TO_REPORTED)
-    cov = cov_int * scale
+    lo = float(_stats.chi2.ppf(options.chi2_alpha / 2, st.dof))
+    hi = float(_stats.chi2.ppf(1 - options.chi2_alpha / 2, st.dof))
+    passed = bool(lo <= st.cost <= hi)
+    chi2_apriori = st.cost
+    if vce is not None and vce.used:
+        fit, st, pb = vce.fit, vce.stats, vce.problem
+        s02_final = st.cost / st.dof if st.dof > 0 else float("nan")
+    else:
+        s02_final = s02
+    factor = max(s02_final, 1.0) if options.covariance_factor == "conservative" else s02_final
+    cov_all = factor * st.q_gg * np.outer(_TO_REPORTED_ALL, _TO_REPORTED_ALL)
+    cov = cov_all[:7, :7]
     stds = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
         corr = cov / np.outer(stds, stds)
     corr = np.nan_to_num(corr)
     np.fill_diagonal(corr, 1.0)
-    params = fit.g * _TO_REPORTED
-    lo = float(_stats.chi2.ppf(options.chi2_alpha / 2, st.dof))
-    hi = float(_stats.chi2.ppf(1 - options.chi2_alpha / 2, st.dof))
-    passed = bool(lo <= st.cost <= hi)
+    params = fit.g[:7] * _TO_REPORTED
+    free_g = _free_globals(pb, options)
+    clock = float(fit.g[CLOCK_IDX]) if free_g[CLOCK_IDX] else None
+    clock_std = float(math.sqrt(max(cov_all[CLOCK_IDX, CLOCK_IDX], 0.0))) if free_g[CLOCK_IDX] else None
+    moving = int(np.sum(np.any(np.abs(pb.vel) > 0, axis=1)))
+    plate = None
+    if full.m:
+        on_idx = np.flatnonzero(keep_on)
+        plate = PlateOnsetSummary(
+            used=int(keep_on.sum()), rejected=int((~keep_on).sum()),
+            frames=len({observations.plate_onsets[i].frame for i in on_idx}),
+            onset_elevation_deg=float(math.degrees(fit.g[ONSET_IDX])),
+            onset_elevation_std_deg=float(math.sqrt(max(cov_all[ONSET_IDX, ONSET_IDX], 0.0))),
+            rms_residual_m=float(np.sqrt(np.mean(st.v_on ** 2))) if st.v_on.size else float("nan"),
+            residuals_m=st.v_on.copy(),
+            bearings_deg=np.array([observations.plate_onsets[i].bearing_deg for i in on_idx]),
+            frame_ids=[observations.plate_onsets[i].frame for i in on_idx])
     half_ap_deg = options.vertical_aperture_deg / 2
     # rejected rows: their elevation and residuals against the final transform
     el_all = np.degrees(_elevations_from(full, fit.g))
     r = opk_to_matrix(fit.g[3], fit.g[4], fit.g[5])
-    p_s = (full.xyz - fit.g[:3]) @ r / fit.g[6]
+    p_s = (full.xyz - fit.g[CLOCK_IDX] * full.vel - fit.g[:3]) @ r / fit.g[6]
     rho_hat, az_hat, _ = sonar_to_polar(p_s)
     used_pos = {int(i): k for k, i in enumerate(np.flatnonzero(keep))}
     round_by_key = {(rj.frame, rj.target): rj.round for rj in rejections}
@@ -743,11 +1066,17 @@ def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _
                    for j, name in enumerate(("omega", "phi", "kappa"))}
     result = CalibrationResult(
         parameters=params, stds=stds, covariance=cov, correlation=corr, variance_factor=s02, dof=st.dof,
-        chi2=st.cost, chi2_bounds=(lo, hi), chi2_test_passed=passed, covariance_factor=float(factor),
+        chi2=chi2_apriori, chi2_bounds=(lo, hi), chi2_test_passed=passed, covariance_factor=float(factor),
         observations=results,
         rejections=rejections, warnings=[], convention=observations.convention, options=options,
         iterations=iterations, converged=fit.converged, elevation_correlation=el_corr_max,
-        observation_set=observations, notes=list(observations.notes))
+        observation_set=observations, notes=list(observations.notes),
+        clock_offset_s=clock, clock_offset_std_s=clock_std, moving_observations=moving if clock is not None else 0,
+        plate=plate, variance_components=vce.components if vce is not None else [],
+        variance_components_used=bool(vce is not None and vce.used),
+        variance_components_note=vce.note if vce is not None else "")
+    if options.estimate_clock_offset and clock is None:
+        result.notes.append("clock offset not estimated: no observation has a velocity (no moving frames)")
     result.warnings = geometry_warnings(result, pb) + warnings
     return result
 

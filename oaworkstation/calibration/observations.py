@@ -27,6 +27,8 @@ import numpy as np
 
 REQUIRED_COLUMNS = ("frame", "target", "range_m", "azimuth_deg", "x_m", "y_m", "z_m")
 OPTIONAL_COLUMNS = ("sigma_range_m", "sigma_azimuth_deg", "sigma_xyz_m")
+# the target's apparent velocity in the camera frame (Observation.velocity_xyz_m_s): all three or none
+VELOCITY_COLUMNS = ("vx_m_s", "vy_m_s", "vz_m_s")
 CONVENTIONS = ("opencv", "photogrammetric")
 CONVENTION_TEXT = {
     "opencv": "camera frame OpenCV (x right, y down, z forward), left ZED2 camera; "
@@ -172,8 +174,10 @@ class ObservationSet:
             else:
                 s = sigma_xyz_m if o.sigma_xyz_m is None else o.sigma_xyz_m
                 cov[i] = np.eye(3) * s * s
+        vel = np.array([(0.0, 0.0, 0.0) if o.velocity_xyz_m_s is None else o.velocity_xyz_m_s
+                        for o in self.observations], dtype=float).reshape(n, 3)
         return {"range_m": rng, "azimuth_rad": az, "xyz_m": xyz, "sigma_range_m": s_r,
-                "sigma_azimuth_rad": s_a, "cov_xyz_m2": cov}
+                "sigma_azimuth_rad": s_a, "cov_xyz_m2": cov, "velocity_m_s": vel}
 
     def to_convention(self, convention: str) -> "ObservationSet":
         """The same rows with xyz (and its covariance) in the other camera frame (diag(1, -1, -1))."""
@@ -247,7 +251,9 @@ class ObservationSet:
     @classmethod
     def read_csv(cls, path: str | Path, convention: str = "opencv", *, validate: bool = True,
                  n_parameters: int = 7) -> "ObservationSet":
-        """Read OBS.csv (header; frame,target,range_m,azimuth_deg,x_m,y_m,z_m [+ sigma columns])."""
+        """Read OBS.csv (header; frame,target,range_m,azimuth_deg,x_m,y_m,z_m [+ sigma columns]
+        [+ vx_m_s,vy_m_s,vz_m_s: the target's velocity in the camera frame, for the clock offset;
+        empty in a row of a still frame])."""
         path = Path(path)
         name = str(path)
         try:
@@ -271,6 +277,10 @@ class ObservationSet:
         if dup_cols:
             raise ObservationError(f"{name}: column(s) {', '.join(dup_cols)} appear more than once in the header")
         col = {h: i for i, h in enumerate(header)}
+        velocity_cols = [c for c in VELOCITY_COLUMNS if c in col]
+        if velocity_cols and len(velocity_cols) != len(VELOCITY_COLUMNS):
+            raise ObservationError(f"{name}: velocity column(s) {', '.join(velocity_cols)} without "
+                                   f"{', '.join(c for c in VELOCITY_COLUMNS if c not in col)} (give all three or none)")
         observations: list[Observation] = []
         first_row_of: dict[tuple[Id, Id], int] = {}
         row_no = 0
@@ -317,6 +327,24 @@ class ObservationSet:
                 if not (math.isfinite(v) and v > 0):
                     raise ObservationError(f"{label}: {c} must be a positive number, got {s!r}")
                 sig[c] = v
+            velocity: tuple[float, float, float] | None = None
+            if velocity_cols:
+                texts = [cell(c) for c in VELOCITY_COLUMNS]
+                if any(texts) and not all(texts):
+                    raise ObservationError(f"{label}: {', '.join(c for c, t in zip(VELOCITY_COLUMNS, texts) if not t)} "
+                                           f"empty while {', '.join(c for c, t in zip(VELOCITY_COLUMNS, texts) if t)} "
+                                           f"given (all three or none)")
+                if all(texts):
+                    v3 = []
+                    for c, t in zip(VELOCITY_COLUMNS, texts):
+                        try:
+                            v = float(t)
+                        except ValueError:
+                            raise ObservationError(f"{label}: {c} is not a number ({t!r})") from None
+                        if not math.isfinite(v):
+                            raise ObservationError(f"{label}: {c} is not a finite number ({t!r})")
+                        v3.append(v)
+                    velocity = (v3[0], v3[1], v3[2])
             frame, target = parse_id(frame_s), parse_id(target_s)
             key = (frame, target)
             if key in first_row_of:
@@ -327,7 +355,7 @@ class ObservationSet:
                 frame=frame, target=target, range_m=values["range_m"], azimuth_deg=values["azimuth_deg"],
                 xyz_m=(values["x_m"], values["y_m"], values["z_m"]),
                 sigma_range_m=sig["sigma_range_m"], sigma_azimuth_deg=sig["sigma_azimuth_deg"],
-                sigma_xyz_m=sig["sigma_xyz_m"], source=label))
+                sigma_xyz_m=sig["sigma_xyz_m"], velocity_xyz_m_s=velocity, source=label))
         if not observations:
             raise ObservationError(f"{name}: no data rows after the header")
         obs = cls(observations, convention=convention, source=name)
@@ -336,10 +364,13 @@ class ObservationSet:
         return obs
 
     def write_csv(self, path: str | Path) -> None:
-        """Write OBS.csv atomically (with the sigma columns when any row has one)."""
+        """Write OBS.csv atomically (with the sigma columns when any row has one, the velocity
+        columns when any row has a velocity)."""
         path = Path(path)
         with_sigma = any(getattr(o, c) is not None for o in self.observations for c in OPTIONAL_COLUMNS)
-        cols = list(REQUIRED_COLUMNS) + (list(OPTIONAL_COLUMNS) if with_sigma else [])
+        with_velocity = any(o.velocity_xyz_m_s is not None for o in self.observations)
+        cols = (list(REQUIRED_COLUMNS) + (list(OPTIONAL_COLUMNS) if with_sigma else [])
+                + (list(VELOCITY_COLUMNS) if with_velocity else []))
         part = path.with_name(path.name + ".part")
         with open(part, "w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh)
@@ -349,6 +380,9 @@ class ObservationSet:
                        *(repr(float(v)) for v in o.xyz_m)]
                 if with_sigma:
                     row += ["" if getattr(o, c) is None else repr(float(getattr(o, c))) for c in OPTIONAL_COLUMNS]
+                if with_velocity:
+                    row += (["", "", ""] if o.velocity_xyz_m_s is None
+                            else [repr(float(v)) for v in o.velocity_xyz_m_s])
                 w.writerow(row)
         part.replace(path)
 

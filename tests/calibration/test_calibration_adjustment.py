@@ -206,8 +206,10 @@ def test_weak_geometry_warnings_name_the_views():
     assert "tilt" in text and "height" in text
     assert res.elevation_correlation["omega"] > 0.9
     js = res.to_json()
+    # the keys other tools read stay; variance components, clock offset and plate onsets were added
     assert set(js) == {"parameters", "sigma0", "dof", "chi2_test_passed", "correlation", "observations",
-                       "warnings", "convention"}
+                       "warnings", "convention", "variance_components", "variance_components_used",
+                       "variance_components_note", "clock_offset", "plate_onsets"}
     assert list(js["parameters"]) == list(PARAMETER_NAMES)
     assert set(js["observations"][0]) == {"frame", "target", "elevation_deg", "residual_range_m",
                                           "residual_azimuth_deg", "w_test", "rejected"}

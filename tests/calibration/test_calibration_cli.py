@@ -14,7 +14,8 @@ from oaworkstation.calibration.replica import make_replica
 from oaworkstation.cli import main
 
 KEYS = {"parameters", "sigma0", "dof", "chi2_test_passed", "correlation", "observations", "warnings", "convention",
-        "sonar_to_camera_opencv", "source"}
+        "sonar_to_camera_opencv", "source", "variance_components", "variance_components_used",
+        "variance_components_note", "clock_offset", "plate_onsets"}
 
 
 @pytest.fixture
