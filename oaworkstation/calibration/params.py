@@ -13,4 +13,6 @@ SECTION = declare("calibration", "Opto-acoustic calibration", [
     Param("stations_only", bool, True, "use only pairs where the vehicle is still"),
     Param("critical_w", float, 3.29, "w-test critical value (Baarda; 3.29 = alpha 0.001)", "", 1.0, 10.0),
     Param("bound_elevations", bool, True, "hold the estimated elevations inside the vertical aperture"),
+    Param("estimate_clock_offset", bool, False,
+          "estimate the sonar-camera clock offset from the pings while the vehicle moves (they join the calibration)"),
 ])

@@ -53,6 +53,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    default=None, metavar="DEG",
                    help="sonar vertical aperture (a finite number in (0, 180) deg; default 20, the M750d at 750 kHz)")
     p.add_argument("--fix-scale", action="store_true", help="fix the scale lambda to 1")
+    p.add_argument("--clock-offset", action="store_true", default=None,
+                   help="also estimate the sonar-camera clock offset (sonar stamp minus camera stamp, s): the pings "
+                        "while the vehicle moves join a --session's calibration; OBS.csv needs the columns "
+                        "vx_m_s,vy_m_s,vz_m_s (the target's velocity in the camera frame) "
+                        "(setting calibration.estimate_clock_offset)")
     p.add_argument("--poses", choices=("auto", "ground-truth", "sdk", "slam"), default="auto",
                    help="camera poses of a --session's target survey: auto (default) takes the simulator's ground "
                         "truth, else the ZED SDK pose in the frames' EXIF, else runs the workstation's visual SLAM; "
@@ -116,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
     settings = _settings(args)
     options = SessionCalibrationOptions.from_settings(
         settings, convention=args.camera_frame, pose_source=args.poses,
-        vertical_aperture_deg=args.vertical_aperture_deg,
+        vertical_aperture_deg=args.vertical_aperture_deg, clock_offset=args.clock_offset,
         adjustment={"sigma_range_m": args.sigma_range,
                     "sigma_azimuth_deg": args.sigma_azimuth_deg,
                     "sigma_xyz_m": args.sigma_xyz,
@@ -127,6 +132,10 @@ def run(args: argparse.Namespace) -> int:
             obs = ObservationSet.read_csv(args.obs, convention=options.convention, n_parameters=n_par)
         except ObservationError as exc:
             raise UsageError(str(exc)) from None
+        if options.clock_offset and not any(o.velocity_xyz_m_s is not None for o in obs.observations):
+            raise UsageError(f"--clock-offset (calibration.estimate_clock_offset): {args.obs} has no velocities "
+                             f"(columns vx_m_s,vy_m_s,vz_m_s); the clock offset needs rows of moving frames "
+                             f"(or use --session)")
         source = str(Path(args.obs).resolve())
     else:
         root = Path(args.session)

@@ -27,11 +27,13 @@ alignment in the fan plane, which absorbs the prior's error (tens of cm).
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from oaworkstation.geometry.rotations import OPENCV_FROM_PHOTOGRAMMETRIC, rot_x
 from oaworkstation.geometry.sonar import sonar_to_polar
@@ -64,8 +66,8 @@ log = logging.getLogger(__name__)
 # only when a caller passes quiet=False (`oaw calibrate`); the wizard and tests stay silent
 
 
-def _steps(total: int | None, label: str, quiet: bool) -> Progress:
-    return Progress(total, label, command="calibrate", quiet=quiet, unit="frame")
+def _steps(total: int | None, label: str, quiet: bool, unit: str = "frame") -> Progress:
+    return Progress(total, label, command="calibrate", quiet=quiet, unit=unit)
 
 DEFAULT_PRIOR_SONAR_TO_CAMERA = Transform(rot_x(np.pi / 2), np.zeros(3))  # sonar +Y along camera +z
 
@@ -441,7 +443,7 @@ def detect_sonar_marks(streams: SessionStreams, pairs: list[SyncPair], targets: 
                        prior_sonar_to_camera: Transform = DEFAULT_PRIOR_SONAR_TO_CAMERA,
                        gate_m: float = 0.06) -> tuple[list[Mark], dict[int, Any]]:
     """Cylinder echoes in the paired pings, with the surveyed targets' ids."""
-    from oaworkstation.sonar.detect import detect_cylinder_echoes, echo_marks
+    from oaworkstation.sonar.detect import echo_marks
 
     pings = _ping_images(streams, {p.sonar_ping for p in pairs})
     camera_to_sonar = prior_sonar_to_camera.inverse()
@@ -451,20 +453,268 @@ def detect_sonar_marks(streams: SessionStreams, pairs: list[SyncPair], targets: 
         pose = streams.poses.get(pair.stereo_frame)
         if rp is None or pose is None:
             continue
-        ping = rp.ping
-        cands = detect_cylinder_echoes(ping.image, ping.bearings_deg, ping.range_resolution_m)
-        if not cands:
-            continue
-        pred = {}
-        for tid, est in targets.items():
-            xyz_c = pose.inverse().apply(est.xyz_world)
-            rng, az, _ = sonar_to_polar(camera_to_sonar.apply(xyz_c))
-            pred[tid] = np.array([rng * np.sin(az), rng * np.cos(az)])
-        det = np.array([c.fan_xy for c in cands])
-        matched = associate_echoes(pred, det, gate_m)
-        marks.extend(echo_marks([cands[j] for j in matched.values()], frame=pair.sonar_ping,
-                                stamp_ns=int(rp.stamp.monotonic_ns), targets=list(matched)))
+        world_to_camera = pose.inverse()
+        pred = {tid: _fan_xy(camera_to_sonar.apply(world_to_camera.apply(est.xyz_world)))
+                for tid, est in targets.items()}
+        cands, ids = _matched_echoes(rp.ping, pred, gate_m)
+        if cands:
+            marks.extend(echo_marks(cands, frame=pair.sonar_ping, stamp_ns=int(rp.stamp.monotonic_ns), targets=ids))
     return marks, pings
+
+
+def _fan_xy(points_sonar: np.ndarray) -> np.ndarray:
+    """Fan-plane coordinates (range sin(azimuth), range cos(azimuth)) of sonar-frame points (..., 3)."""
+    rng, az, _ = sonar_to_polar(np.asarray(points_sonar, float))
+    return np.stack([rng * np.sin(az), rng * np.cos(az)], axis=-1)
+
+
+def _matched_echoes(ping: Any, predicted_fan: dict[int, np.ndarray], gate_m: float) -> tuple[list, list[int]]:
+    """The cylinder echoes of one ping that match the predicted targets, and their target ids."""
+    from oaworkstation.sonar.detect import detect_cylinder_echoes
+
+    cands = detect_cylinder_echoes(ping.image, ping.bearings_deg, ping.range_resolution_m)
+    if not cands:
+        return [], []
+    matched = associate_echoes(predicted_fan, np.array([c.fan_xy for c in cands]), gate_m)
+    return [cands[j] for j in matched.values()], list(matched)
+
+
+# ------------------------------------------------------------------ moving segments (clock offset)
+# Largest sonar-camera clock offset the echo association allows for (s). The targets' fan positions
+# at a moving ping are predicted at the ping's stamp, so an offset moves every prediction by
+# offset x its fan velocity: the rigid alignment absorbs the common shift and turn, the gate the rest.
+MAX_CLOCK_OFFSET_S = 0.25
+MIN_MOVING_MATCHES = 3  # a ping with fewer matched echoes cannot check the rigid alignment
+
+
+INTERPOLATIONS = ("cubic", "linear")
+
+
+class CameraPoseInterpolator:
+    """camera_to_world at any camera-clock time between posed stereo frames.
+
+    A moving ping's stamp falls between frames, and the clock offset needs the target's camera
+    coordinates at that stamp and their rate. ``method`` "linear": SLERP of the rotation (scipy's
+    Slerp) and linear position between the two neighbouring frames; "cubic" (default): scipy's
+    RotationSpline and a cubic spline of the position through the frames of each run without a
+    gap (runs of fewer than 4 frames stay linear). Measured on the 60 s pool-calibration session
+    at 5 fps (target camera coordinates against the truth at the pings taken while moving):
+    linear interpolation errs by 0.5 mm rms and biases an offset regressed from the matched pings
+    by +4.6 ms (its error grows with the acceleration, which the pings that match three echoes
+    do not sample evenly); cubic errs by 0.4 mm with a bias of +0.1 ms. A time outside the frames
+    or inside a gap longer than ``max_gap_s`` (frames without a pose) is not covered.
+    """
+
+    def __init__(self, times_s: npt.ArrayLike, camera_to_world: npt.ArrayLike, max_gap_s: float,
+                 method: str = "cubic"):
+        from scipy.interpolate import CubicSpline
+        from scipy.spatial.transform import Rotation, RotationSpline, Slerp
+
+        if method not in INTERPOLATIONS:
+            raise ValueError(f"method must be one of {', '.join(INTERPOLATIONS)}, got {method!r}")
+        t = np.asarray(times_s, float).reshape(-1)
+        m = np.asarray(camera_to_world, float).reshape(-1, 4, 4)
+        if len(t) != len(m):
+            raise ValueError(f"{len(t)} times for {len(m)} poses")
+        order = np.argsort(t, kind="stable")
+        t, m = t[order], m[order]
+        keep = np.r_[True, np.diff(t) > 0]  # one pose per stamp
+        t, m = t[keep], m[keep]
+        if len(t) < 2:
+            raise ValueError("pose interpolation needs posed frames at two distinct times at least")
+        self.times_s = t
+        self.max_gap_s = float(max_gap_s)
+        self.method = method
+        # runs of frames without a gap: a spline must not reach across a missing pose
+        cuts = np.flatnonzero(np.diff(t) > self.max_gap_s) + 1
+        self._runs: list[tuple[float, float, Any, Any]] = []
+        for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(t)]):
+            if b - a < 2:
+                continue
+            tt, rot, pos = t[a:b], Rotation.from_matrix(m[a:b, :3, :3]), m[a:b, :3, 3]
+            if method == "cubic" and b - a >= 4:
+                self._runs.append((tt[0], tt[-1], RotationSpline(tt, rot), CubicSpline(tt, pos, axis=0)))
+            else:
+                self._runs.append((tt[0], tt[-1], Slerp(tt, rot),
+                                   lambda q, tt=tt, pos=pos: np.stack([np.interp(q, tt, pos[:, i]) for i in range(3)],
+                                                                      axis=-1)))
+
+    def covers(self, ts: npt.ArrayLike) -> np.ndarray:
+        """Per time: inside a run of frames, none of them more than max_gap_s apart."""
+        q = np.asarray(ts, float)
+        out = np.zeros(q.shape, dtype=bool)
+        for start, end, _, _ in self._runs:
+            out |= (q >= start) & (q <= end)
+        return out
+
+    def matrices(self, ts: npt.ArrayLike) -> np.ndarray:
+        """(n, 4, 4) camera_to_world at the times; a time no run covers takes the nearest run's end."""
+        q = np.asarray(ts, float).reshape(-1)
+        out = np.tile(np.eye(4), (len(q), 1, 1))
+        if not self._runs:
+            raise ValueError("no two posed frames lie within max_gap_s of each other")
+        starts = np.array([r[0] for r in self._runs])
+        ends = np.array([r[1] for r in self._runs])
+        # the run each time falls in (or the nearest one)
+        dist = np.maximum(starts[None] - q[:, None], 0) + np.maximum(q[:, None] - ends[None], 0)
+        which = np.argmin(dist, axis=1)
+        for k, (start, end, rotation, position) in enumerate(self._runs):
+            sel = which == k
+            if not sel.any():
+                continue
+            qq = np.clip(q[sel], start, end)
+            out[sel, :3, :3] = rotation(qq).as_matrix()
+            out[sel, :3, 3] = position(qq)
+        return out
+
+    def camera_coordinates(self, points_world: npt.ArrayLike, ts: npt.ArrayLike) -> np.ndarray:
+        """(n, k, 3): the k world points in the camera frame at each of the n times."""
+        p = np.asarray(points_world, float).reshape(-1, 3)
+        camera_to_world = self.matrices(ts)
+        r, c = camera_to_world[:, :3, :3], camera_to_world[:, :3, 3]
+        return np.einsum("nji,nkj->nki", r, p[None] - c[:, None])
+
+    def target_motion(self, points_world: npt.ArrayLike, ts: npt.ArrayLike,
+                      step_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Camera coordinates (n, k, 3) at the times and their rate (n, k, 3) in m/s: the central
+        difference of the interpolated pose over +-step_s (for "linear", one frame interval makes
+        it the frames' second-order difference blended between frames; for "cubic" a small step
+        is the spline's derivative)."""
+        if not step_s > 0:
+            raise ValueError(f"step_s must be positive, got {step_s}")
+        ts = np.asarray(ts, float).reshape(-1)
+        xyz = self.camera_coordinates(points_world, ts)
+        ahead = self.camera_coordinates(points_world, ts + step_s)
+        behind = self.camera_coordinates(points_world, ts - step_s)
+        return xyz, (ahead - behind) / (2.0 * step_s)
+
+
+def stereo_pose_interpolator(streams: SessionStreams,
+                             method: str = "cubic") -> tuple[CameraPoseInterpolator, float]:
+    """The interpolator over the session's posed stereo frames (at their host stamps) and the step
+    of the velocity's central difference: the frame interval (median) for "linear", 1/40 of it
+    for "cubic"."""
+    pos = _frame_position(streams)
+    posed = sorted((float(streams.stereo_times_s[pos[f]]), f) for f in streams.poses if f in pos)
+    if len(posed) < 3:
+        raise PipelineError(f"{streams.root}: {len(posed)} stereo frame(s) with a camera pose; the moving "
+                            f"segments need at least 3")
+    times = np.array([t for t, _ in posed])
+    interval = float(np.median(np.diff(times)))
+    if not interval > 0:
+        raise PipelineError(f"{streams.root}: the posed stereo frames share one stamp")
+    # a missing pose (a lost frame) leaves a gap the interpolation must not bridge
+    interp = CameraPoseInterpolator(times, np.array([streams.poses[f].matrix for _, f in posed]),
+                                    max_gap_s=1.5 * interval, method=method)
+    return interp, interval if method == "linear" else interval / 40.0
+
+
+def moving_ping_positions(streams: SessionStreams, interp: CameraPoseInterpolator, step_s: float,
+                          exclude: Iterable[int] = ()) -> np.ndarray:
+    """Log positions of the pings taken while the vehicle moves whose stamp (and +-step_s around it)
+    the stereo poses cover: not between two still frames, not among ``exclude`` (the station pairs)."""
+    t = streams.sonar_times_s
+    ok = interp.covers(t) & interp.covers(t - step_s) & interp.covers(t + step_s)
+    if streams.still is not None:
+        order = np.argsort(streams.stereo_times_s, kind="stable")
+        ts, still = streams.stereo_times_s[order], np.asarray(streams.still, bool)[order]
+        k = np.clip(np.searchsorted(ts, t, side="right"), 1, len(ts) - 1)
+        ok &= ~(still[k - 1] & still[k])
+    excluded = [p for p in exclude if 0 <= p < len(ok)]
+    ok[excluded] = False
+    return np.flatnonzero(ok)
+
+
+def _motion_gate(fan_xy: np.ndarray, fan_velocity: np.ndarray, gate_m: float, max_offset_s: float) -> float:
+    """The association gate at a moving ping: ``gate_m`` plus how far an offset of up to
+    ``max_offset_s`` moves the predictions apart beyond the rigid motion the alignment absorbs
+    (the residual of the fan velocities after their mean and a turn about the centroid)."""
+    if len(fan_xy) < 2:
+        return gate_m
+    d = fan_xy - fan_xy.mean(axis=0)
+    v = fan_velocity - fan_velocity.mean(axis=0)
+    perp = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    turn = float(np.sum(perp * v) / max(np.sum(d * d), 1e-12))
+    residual = np.linalg.norm(v - turn * perp, axis=1)
+    return gate_m + max_offset_s * float(residual.max())
+
+
+def moving_observations(streams: SessionStreams, targets: dict[int, TargetEstimate], *, exclude_pings: set[int],
+                        prior_sonar_to_camera: Transform = DEFAULT_PRIOR_SONAR_TO_CAMERA, gate_m: float = 0.06,
+                        max_offset_s: float = MAX_CLOCK_OFFSET_S, convention: str = "opencv",
+                        xyz_sigma_floor_m: float = 0.001, sonar_sigmas: str = "defaults",
+                        interpolation: str = "cubic", quiet: bool = True) -> tuple[list, dict, list[str]]:
+    """Observation rows of the pings taken while the vehicle moves, for the clock offset.
+
+    Per ping: the camera pose at the ping's stamp interpolated between the stereo frames
+    (:class:`CameraPoseInterpolator`, ``interpolation`` "cubic" or "linear"), the surveyed
+    targets' camera coordinates there and their rate (``velocity_xyz_m_s``),
+    and the cylinder echoes detected in the ping and associated with the targets predicted there
+    (the gate allowing for an offset of up to ``max_offset_s``). Frame ids are "ping<k>" (the
+    log position). Returns (rows, frame provenance, notes).
+    """
+    from oaworkstation.calibration.observations import Observation
+    from oaworkstation.sonar.detect import echo_marks
+
+    if not targets:
+        return [], {}, []
+    interp, step = stereo_pose_interpolator(streams, interpolation)
+    positions = moving_ping_positions(streams, interp, step, exclude_pings)
+    if len(positions) == 0:
+        return [], {}, ["moving segments: no ping while the vehicle moves between posed stereo frames"]
+    ids = sorted(targets)
+    world = np.array([targets[i].xyz_world for i in ids])
+    times = streams.sonar_times_s[positions]
+    xyz_all, vel_all = interp.target_motion(world, times, step)
+    poses = interp.matrices(times)
+    camera_to_sonar = prior_sonar_to_camera.inverse()
+    flip = OPENCV_FROM_PHOTOGRAMMETRIC if convention == "photogrammetric" else np.eye(3)
+    index = {int(p): i for i, p in enumerate(positions)}
+    rows: list = []
+    frames: dict = {}
+    few, speeds = 0, []
+    with _steps(len(positions), "echoes in the moving pings", quiet, unit="ping") as progress:
+        for k, rp in enumerate(streams.session.sonar_pings()):
+            i = index.get(k)
+            if i is None:
+                if k > positions[-1]:
+                    break
+                continue
+            progress.update()
+            fan = _fan_xy(camera_to_sonar.apply(xyz_all[i]))
+            fan_ahead = _fan_xy(camera_to_sonar.apply(xyz_all[i] + vel_all[i] * 0.01))
+            gate = _motion_gate(fan, (fan_ahead - fan) / 0.01, gate_m, max_offset_s)
+            cands, matched = _matched_echoes(rp.ping, {tid: fan[j] for j, tid in enumerate(ids)}, gate)
+            if len(cands) < MIN_MOVING_MATCHES:
+                few += 1
+                continue
+            frame_id = f"ping{k}"
+            pose = Transform.from_matrix(poses[i])
+            for mark in echo_marks(cands, frame=k, stamp_ns=int(rp.stamp.monotonic_ns), targets=matched):
+                j = ids.index(mark.target)
+                _, cov_c = targets[mark.target].in_camera(pose)
+                xyz_c = flip @ xyz_all[i, j]
+                cov_c = flip @ cov_c @ flip.T + np.eye(3) * xyz_sigma_floor_m ** 2
+                v_c = flip @ vel_all[i, j]
+                speeds.append(float(np.linalg.norm(v_c)))
+                mark_sigma = mark.sigma if sonar_sigmas == "marks" else None
+                rows.append(Observation(
+                    frame=frame_id, target=mark.target, range_m=float(mark.range_m),
+                    azimuth_deg=float(mark.azimuth_deg), xyz_m=(float(xyz_c[0]), float(xyz_c[1]), float(xyz_c[2])),
+                    cov_xyz_m2=cov_c,
+                    sigma_range_m=float(mark_sigma[0]) if mark_sigma is not None else None,
+                    sigma_azimuth_deg=float(mark_sigma[1]) if mark_sigma is not None else None,
+                    velocity_xyz_m_s=(float(v_c[0]), float(v_c[1]), float(v_c[2])), time_s=float(times[i]),
+                    source=f"detected echo of target {mark.target} in moving ping {k} (t = {times[i]:.3f} s)"))
+            frames[frame_id] = {"sonar_ping": k, "time_s": float(times[i]), "station": -1, "moving": True,
+                                "camera_to_world": poses[i].tolist(),
+                                "pose": f"interpolated between the stereo frames ({interpolation})"}
+    notes = [f"moving segments: {len(frames)} of {len(positions)} pings while moving give {len(rows)} rows "
+             f"(the others matched fewer than {MIN_MOVING_MATCHES} targets); target apparent speed median "
+             f"{np.median(speeds) if speeds else 0.0:.3f} m/s, max {max(speeds, default=0.0):.3f} m/s"]
+    if few:
+        log.info("%d moving pings matched fewer than %d targets", few, MIN_MOVING_MATCHES)
+    return rows, frames, notes
 
 
 # ------------------------------------------------------------------ survey
@@ -543,7 +793,8 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
                        save_marks: bool = True, prior_sonar_to_camera: Transform | None = None,
                        stereo_calibration: str | Path | None = None, with_sonar_views: bool = True,
                        xyz_sigma_floor_m: float = 0.001, sonar_sigmas: str = "defaults",
-                       pose_source: str = "auto", quiet: bool = True):
+                       pose_source: str = "auto", moving_segments: bool = False,
+                       max_clock_offset_s: float = MAX_CLOCK_OFFSET_S, quiet: bool = True):
     """The opto-acoustic observations of a session (rows of OBS.csv plus provenance).
 
     ``detect``: "auto" detects marks when the session has none (and saves them
@@ -553,6 +804,9 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
     survey does not see (stereo calibration, detector bias, pose errors).
     ``sonar_sigmas`` "marks" passes each sonar mark's own uncertainty as the
     row's sigmas; "defaults" leaves them to the adjustment's a-priori settings.
+    ``moving_segments`` adds the pings taken while the vehicle moves (:func:`moving_observations`,
+    rows with ``velocity_xyz_m_s``, for the clock offset); pairs outside stations are then left
+    to those rows.
     """
     from oaworkstation.calibration.observations import Observation, ObservationSet, SonarView
     from oaworkstation.measures.marks import MarksError
@@ -609,10 +863,14 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
     ping_to_pair = {p.sonar_ping: p for p in pairs}
     flip = OPENCV_FROM_PHOTOGRAMMETRIC if convention == "photogrammetric" else np.eye(3)
     rows, frames, used_pings = [], {}, set()
+    moving_pairs_skipped = 0
     for m in sorted(marks.select(sensor="sonar"), key=lambda m: (m.frame, m.target)):
         pair = ping_to_pair.get(m.frame)
         if pair is None:
             notes.append(f"sonar mark of target {m.target} in ping {m.frame}: not in a synchronised pair; skipped")
+            continue
+        if moving_segments and pair.station < 0:
+            moving_pairs_skipped += 1  # a nearest-frame pair while moving: the interpolated rows replace it
             continue
         est = targets.get(m.target)
         pose = streams.poses.get(pair.stereo_frame)
@@ -632,11 +890,21 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
             xyz_m=(float(xyz_c[0]), float(xyz_c[1]), float(xyz_c[2])), cov_xyz_m2=cov_c,
             sigma_range_m=float(mark_sigma[0]) if mark_sigma is not None else None,
             sigma_azimuth_deg=float(mark_sigma[1]) if mark_sigma is not None else None,
+            time_s=float(streams.sonar_times_s[pair.sonar_ping]) if 0 <= pair.sonar_ping < len(streams.sonar_times_s)
+            else None,
             source=f"{marks_path.name} sonar mark (ping {m.frame}, target {m.target}, stereo frame "
                    f"{pair.stereo_frame})"))
         frames[pair.stereo_frame] = {"sonar_ping": pair.sonar_ping, "dt_s": pair.dt_s, "station": pair.station,
                                      "camera_to_world": pose.matrix.tolist()}
         used_pings.add(pair.sonar_ping)
+    if moving_pairs_skipped:
+        notes.append(f"{moving_pairs_skipped} sonar mark(s) of pairs outside stations left to the moving-segment rows")
+    if moving_segments:
+        moving_rows, moving_frames, moving_notes = moving_observations(
+            streams, targets, exclude_pings=set(ping_to_pair), gate_m=0.06, max_offset_s=max_clock_offset_s,
+            prior_sonar_to_camera=prior_sonar_to_camera or DEFAULT_PRIOR_SONAR_TO_CAMERA, convention=convention,
+            xyz_sigma_floor_m=xyz_sigma_floor_m, sonar_sigmas=sonar_sigmas, quiet=quiet)
+        notes += moving_notes
     views = None
     if with_sonar_views and rows:
         views = []
@@ -655,6 +923,9 @@ def build_observations(session_root: str | Path, *, tolerance_s: float = 0.050, 
         s = est.sigma_xyz_m * 1000
         notes.append(f"target {tid}: world ({est.xyz_world[0]:.4f}, {est.xyz_world[1]:.4f}, {est.xyz_world[2]:.4f}) m "
                      f"+- ({s[0]:.1f}, {s[1]:.1f}, {s[2]:.1f}) mm from {est.n_views} frames, rms {est.rms_px:.2f} px")
+    if moving_segments:
+        rows += moving_rows
+        frames.update(moving_frames)
     return ObservationSet(rows, convention=convention, source=str(streams.root), frames=frames, sonar_views=views,
                           vertical_aperture_deg=streams.vertical_aperture_deg, notes=notes)
 
@@ -672,6 +943,8 @@ class SessionCalibrationOptions:
     default_vertical_aperture_deg: float = 20.0  # when the session does not say (its sonar mode does)
     vertical_aperture_deg: float | None = None  # an explicit value overrides the session's
     pose_source: str = "auto"  # auto (ground truth, else ZED SDK, else SLAM), ground-truth, sdk, slam
+    # estimate the sonar-camera clock offset: the pings while the vehicle moves join the calibration
+    clock_offset: bool = False
     adjustment: dict = field(default_factory=dict)  # CalibrationOptions fields, aperture excepted
 
     @classmethod
@@ -687,7 +960,8 @@ class SessionCalibrationOptions:
         fields_ = {"tolerance_s": settings["calibration.sync_tolerance_s"],
                    "stations_only": bool(settings["calibration.stations_only"]),
                    "convention": settings["calibration.camera_frame"],
-                   "default_vertical_aperture_deg": settings["calibration.vertical_aperture_deg"]}
+                   "default_vertical_aperture_deg": settings["calibration.vertical_aperture_deg"],
+                   "clock_offset": bool(settings["calibration.estimate_clock_offset"])}
         fields_.update({k: v for k, v in overrides.items() if v is not None})
         return cls(adjustment=adjustment, **fields_)
 
@@ -696,7 +970,8 @@ class SessionCalibrationOptions:
 
         aperture = (self.vertical_aperture_deg or getattr(observations, "vertical_aperture_deg", None)
                     or self.default_vertical_aperture_deg)
-        return CalibrationOptions(vertical_aperture_deg=aperture, **self.adjustment)
+        extra: dict[str, Any] = {"estimate_clock_offset": True} if self.clock_offset else {}
+        return CalibrationOptions(vertical_aperture_deg=aperture, **self.adjustment, **extra)
 
 
 def session_observations(session_root: str | Path, options: SessionCalibrationOptions, *,
@@ -705,7 +980,7 @@ def session_observations(session_root: str | Path, options: SessionCalibrationOp
     ``quiet=False`` shows the progress of the long steps on stderr."""
     obs = build_observations(session_root, tolerance_s=options.tolerance_s, stations_only=options.stations_only,
                              per_station=options.per_station, detect=options.detect,
-                             pose_source=options.pose_source, quiet=quiet)
+                             pose_source=options.pose_source, moving_segments=options.clock_offset, quiet=quiet)
     return obs.to_convention(options.convention) if options.convention != "opencv" else obs
 
 
