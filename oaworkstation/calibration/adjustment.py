@@ -966,7 +966,7 @@ def _variance_components(pb: _Problem, fit: _Fit, options: CalibrationOptions,
     converged = False
     for _ in range(max_rounds):
         ratios = {g: (sums[g][0] / sums[g][1] if estimable[g] and sums[g][1] > 0 else 1.0) for g in factors}
-        if all(abs(r - 1.0) < 1e-3 for r in ratios.values()):
+        if all(abs(r - 1.0) < 0.01 for r in ratios.values()):  # 1 % in variance, 0.5 % in sigma
             converged = True
             break
         for g, r in ratios.items():

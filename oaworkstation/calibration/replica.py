@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oaworkstation.calibration.observations import Observation, ObservationSet
+from oaworkstation.calibration.observations import Observation, ObservationSet, PlateOnset
 from oaworkstation.geometry.camera import project
 from oaworkstation.geometry.rotations import OPENCV_FROM_PHOTOGRAMMETRIC
 from oaworkstation.geometry.sonar import sonar_to_polar
@@ -141,8 +141,17 @@ def make_replica(seed: int, n_views: int = 4, layout: str = "paper", *, sigma_ra
                  sigma_azimuth_deg: float = 0.3, sigma_xyz_m: float = 0.003, range_m: float = 2.0,
                  vertical_aperture_deg: float = 20.0, gross_error_sigmas: float = 0.0,
                  gross_error_component: str = "range", convention: str = "opencv",
-                 rig: Rig | None = None, world: PoolWorld | None = None) -> Replica:
-    """Noisy observations of the five cylinders from n_views stations (5 n_views rows)."""
+                 rig: Rig | None = None, world: PoolWorld | None = None, onset_beams: int = 0,
+                 sigma_onset_m: float = 0.01, onset_elevation_deg: float | None = None,
+                 clock_offset_s: float = 0.0, moving: bool = False) -> Replica:
+    """Noisy observations of the five cylinders from n_views stations (5 n_views rows).
+
+    ``onset_beams`` > 0 adds that many plate-onset rows per view: the range at which the ray at the
+    beam's bearing and ``onset_elevation_deg`` (default: the lower -3 dB edge, -aperture/2) meets the
+    plate's plane z = 0, plus Gaussian noise. ``moving`` gives every view an apparent motion (the
+    vehicle translating at 0.1-0.3 m/s and yawing at 5-15 deg/s) and every row its velocity; the
+    camera coordinates are then taken ``clock_offset_s`` after the sonar's instant.
+    """
     rng = np.random.default_rng(seed)
     rig = rig or Rig()
     world = world or make_pool_world(0)
@@ -154,15 +163,27 @@ def make_replica(seed: int, n_views: int = 4, layout: str = "paper", *, sigma_ra
     if gross_error_sigmas:
         gross_idx = int(rng.integers(n))
     i = 0
+    onsets: list[PlateOnset] = []
+    edge = math.radians(-vertical_aperture_deg / 2 if onset_elevation_deg is None else onset_elevation_deg)
     for j, c2w in enumerate(poses):
         w2c = c2w.inverse()
         p_c = w2c.apply(tops)
         p_s = rig.sonar_to_camera.inverse().apply(p_c)
         rho, az, _ = sonar_to_polar(p_s)
+        vel = np.zeros_like(p_c)
+        if moving:
+            # camera-frame rate of the targets: -(w x p) - v for camera velocity v and rate w
+            speed = rng.uniform(0.1, 0.3) * _unit(rng.normal(size=3))
+            yaw_rate = math.radians(rng.uniform(5, 15)) * rng.choice([-1.0, 1.0])
+            w_cam = w2c.rotation @ np.array([0.0, 0.0, yaw_rate])  # world-vertical axis in the camera
+            vel = -np.cross(w_cam, p_c) - speed
+        if onset_beams:
+            onsets += _plate_onsets(rng, j + 1, w2c, rig, onset_beams, edge, range_m, sigma_onset_m, convention)
         for t, tid in enumerate(ids):
             r_obs = rho[t] + rng.normal(0, sigma_range_m)
             a_obs = math.degrees(az[t]) + rng.normal(0, sigma_azimuth_deg)
-            xyz = p_c[t] + rng.normal(0, sigma_xyz_m, 3)
+            xyz = p_c[t] + clock_offset_s * vel[t] + rng.normal(0, sigma_xyz_m, 3)
+            v_row = vel[t].copy()
             if i == gross_idx:
                 sign = rng.choice([-1.0, 1.0])
                 if gross_error_component == "range":
@@ -173,14 +194,45 @@ def make_replica(seed: int, n_views: int = 4, layout: str = "paper", *, sigma_ra
                     raise ValueError(f"gross_error_component must be range or azimuth, not {gross_error_component!r}")
             if convention == "photogrammetric":
                 xyz = OPENCV_FROM_PHOTOGRAMMETRIC @ xyz
+                v_row = OPENCV_FROM_PHOTOGRAMMETRIC @ v_row
             rows.append(Observation(frame=j + 1, target=int(tid), range_m=float(r_obs), azimuth_deg=float(a_obs),
                                     xyz_m=(float(xyz[0]), float(xyz[1]), float(xyz[2])),
+                                    velocity_xyz_m_s=(float(v_row[0]), float(v_row[1]), float(v_row[2]))
+                                    if moving else None,
                                     source=f"replica seed {seed} view {j + 1} target {tid}"))
             i += 1
     obs = ObservationSet(rows, convention=convention, source=f"replica (seed {seed}, {n_views} {layout} views)",
-                         vertical_aperture_deg=vertical_aperture_deg)
+                         vertical_aperture_deg=vertical_aperture_deg, plate_onsets=onsets)
     return Replica(obs, truth_vector(rig, convention), poses, gross_idx,
                    gross_error_component if gross_error_sigmas else None)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def _plate_onsets(rng: np.random.Generator, frame: int, world_to_camera: Transform, rig: Rig, n_beams: int,
+                  edge_rad: float, range_m: float, sigma_m: float, convention: str) -> list[PlateOnset]:
+    """Onset rows of one view: rays at the edge elevation over the fan meeting the plane z = 0."""
+    camera_to_world = world_to_camera.inverse()
+    sonar_to_world = camera_to_world @ rig.sonar_to_camera
+    half = math.radians(M750D_LF.horizontal_aperture_deg / 2 - 2.0)
+    theta = np.linspace(-half, half, n_beams)
+    u = np.stack([math.cos(edge_rad) * np.sin(theta), math.cos(edge_rad) * np.cos(theta),
+                  np.full(n_beams, math.sin(edge_rad))], axis=1)
+    d_w = sonar_to_world.apply_vector(u)
+    o_w = sonar_to_world.translation
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = -o_w[2] / d_w[:, 2] / sonar_to_world.scale
+    ok = np.isfinite(r) & (r > 0.3) & (r < range_m - 0.05)
+    # the plane z = 0 in the camera frame: n_c . X_c = d_c
+    n_c = world_to_camera.rotation @ np.array([0.0, 0.0, 1.0])
+    d_c = float(n_c @ world_to_camera.translation)
+    if convention == "photogrammetric":
+        n_c = OPENCV_FROM_PHOTOGRAMMETRIC @ n_c
+    return [PlateOnset(frame, float(math.degrees(t)), float(rr + rng.normal(0, sigma_m)),
+                       (float(n_c[0]), float(n_c[1]), float(n_c[2])), d_c, source=f"replica onset view {frame}")
+            for t, rr in zip(theta[ok], r[ok])]
 
 
 def make_large_replica(seed: int, n_observations: int, n_stations: int = 40, *, sigma_range_m: float = 0.004,

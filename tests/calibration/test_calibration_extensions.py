@@ -1,0 +1,101 @@
+"""The adjustment's additions: plate-onset rows, the clock offset, variance components, predicted covariance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from oaworkstation.calibration.adjustment import CalibrationOptions, predicted_covariance, solve
+from oaworkstation.calibration.replica import make_replica
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_plate_onsets_pin_omega_and_phi(seed: int) -> None:
+    with_plate = make_replica(seed, 10, "spread", onset_beams=40, onset_elevation_deg=-9.4)
+    plain = solve(make_replica(seed, 10, "spread").observations)
+    res = solve(with_plate.observations)
+    assert res.plate is not None and res.plate.used >= 300 and res.plate.frames == 10
+    # the edge elevation is an unknown: found where the replica put it
+    assert abs(res.plate.onset_elevation_deg + 9.4) <= 3 * res.plate.onset_elevation_std_deg
+    assert res.stds[3] <= 0.3 and res.stds[4] <= 0.3  # omega, phi
+    assert res.stds[3] < plain.stds[3] / 5 and res.stds[4] < plain.stds[4] / 3
+    assert np.all(np.abs(res.parameters - with_plate.truth) <= 3.5 * res.stds)
+    js = res.to_json()
+    assert js["plate_onsets"]["used"] == res.plate.used
+    assert js["plate_onsets"]["onset_elevation_deg"]["value"] == pytest.approx(res.plate.onset_elevation_deg)
+
+
+def test_plate_onsets_agree_in_both_conventions() -> None:
+    a = solve(make_replica(3, 8, "spread", onset_beams=30).observations)
+    b = solve(make_replica(3, 8, "spread", onset_beams=30, convention="photogrammetric").observations)
+    # the same noise draws: the same sonar in the other camera frame (omega differs by 180 deg)
+    assert a.plate is not None and b.plate is not None
+    assert b.plate.onset_elevation_deg == pytest.approx(a.plate.onset_elevation_deg, abs=1e-6)
+    assert np.allclose(a.stds, b.stds, rtol=1e-4, atol=1e-9)
+
+
+def test_a_gross_onset_is_rejected() -> None:
+    rep = make_replica(4, 8, "spread", onset_beams=30)
+    rows = list(rep.observations.plate_onsets)
+    from dataclasses import replace
+    rows[17] = replace(rows[17], range_m=rows[17].range_m + 0.2)
+    obs = replace(rep.observations, plate_onsets=rows)
+    res = solve(obs)
+    assert res.plate is not None and res.plate.rejected >= 1
+    assert res.plate.used == len(rows) - res.plate.rejected
+
+
+def test_clock_offset_is_recovered_from_moving_rows() -> None:
+    errs = []
+    for seed in range(4):
+        rep = make_replica(seed, 8, "spread", moving=True, clock_offset_s=0.08)
+        res = solve(rep.observations, CalibrationOptions(estimate_clock_offset=True))
+        assert res.clock_offset_s is not None and res.clock_offset_std_s is not None
+        assert res.moving_observations == 40
+        assert abs(res.clock_offset_s - 0.08) <= 3.5 * res.clock_offset_std_s
+        assert np.all(np.abs(res.parameters - rep.truth) <= 3.5 * res.stds)
+        errs.append(res.clock_offset_s - 0.08)
+    assert np.sqrt(np.mean(np.square(errs))) < 0.02
+    # not asked for, or no velocities: no eighth parameter
+    rep = make_replica(0, 8, "spread", moving=True, clock_offset_s=0.0)
+    assert solve(rep.observations).clock_offset_s is None
+    still = solve(make_replica(0, 8, "spread").observations, CalibrationOptions(estimate_clock_offset=True))
+    assert still.clock_offset_s is None and any("clock offset not estimated" in n for n in still.notes)
+    js = still.to_json()["clock_offset"]
+    assert js == {"estimated": False, "value_s": None, "std_s": None, "moving_observations": 0}
+
+
+def test_variance_components_find_the_true_sigmas() -> None:
+    true = {"range": 0.002, "azimuth": 0.15, "target": 0.0015}
+    ratios: dict[str, list[float]] = {k: [] for k in true}
+    for seed in range(3):
+        rep = make_replica(seed, 12, "spread", sigma_range_m=true["range"], sigma_azimuth_deg=true["azimuth"],
+                           sigma_xyz_m=true["target"])
+        res = solve(rep.observations)  # a-priori 4 mm, 0.3 deg, 3 mm: twice too pessimistic
+        assert not res.chi2_test_passed  # the a-priori test sees it
+        assert res.variance_components_used
+        comps = {v.group: v for v in res.variance_components}
+        for k, s in true.items():
+            assert comps[k].estimable and comps[k].a_priori == pytest.approx(2 * s)
+            assert abs(comps[k].estimated - s) <= 3 * comps[k].std
+            ratios[k].append(comps[k].estimated / s)
+        # the stds follow the data, not the a-priori sigmas
+        apriori = solve(rep.observations, CalibrationOptions(variance_components=False))
+        assert np.all(res.stds[:6] < apriori.stds[:6])
+    for k, r in ratios.items():
+        assert 0.7 < np.mean(r) < 1.3, (k, r)
+
+
+def test_variance_components_need_redundancy() -> None:
+    res = solve(make_replica(2, 2, "paper").observations, CalibrationOptions(vce_min_redundancy=50))
+    assert not res.variance_components_used and "too little redundancy" in res.variance_components_note
+    assert res.to_json()["variance_components_used"] is False
+
+
+def test_predicted_covariance_is_the_solve_covariance_of_exact_data() -> None:
+    rep = make_replica(3, 6, "spread", sigma_range_m=1e-7, sigma_azimuth_deg=1e-6, sigma_xyz_m=1e-7,
+                       onset_beams=20, sigma_onset_m=1e-7)
+    opts = CalibrationOptions(variance_components=False, covariance_factor="aposteriori")
+    res = solve(rep.observations, CalibrationOptions(variance_components=False))  # factor max(s0^2, 1) = 1
+    cov = predicted_covariance(rep.observations, opts, rep.truth)
+    assert np.allclose(np.sqrt(np.diag(cov)), res.stds, rtol=1e-3)
