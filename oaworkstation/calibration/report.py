@@ -238,7 +238,54 @@ def summary_lines(result: CalibrationResult) -> list[str]:
         + ("max(s0^2, 1), a fit better than the a-priori sigmas does not shrink the stds"
            if result.options.covariance_factor == "conservative" else "s0^2 (a posteriori)"),
         f"converged: {result.converged} ({result.iterations} iterations)",
-    ]
+    ] + extension_lines(result)
+
+
+_VC_LABEL = {"range": "range", "azimuth": "azimuth", "target": "target xyz", "plate": "plate onset"}
+
+
+def _vc_value(v: float, unit: str) -> str:
+    if not np.isfinite(v):
+        return "-"
+    return f"{v * 1000:.2f} mm" if unit == "m" else f"{v:.3f} deg"
+
+
+def variance_component_rows(result: CalibrationResult) -> list[tuple[str, str, str, str, str]]:
+    """(group, a-priori sigma, estimated sigma, its std, redundancy) per variance group."""
+    return [(_VC_LABEL.get(v.group, v.group), _vc_value(v.a_priori, v.unit),
+             _vc_value(v.estimated, v.unit) if v.estimable else "not estimable",
+             _vc_value(v.std, v.unit) if v.estimable else "-", f"{v.redundancy:.1f}")
+            for v in result.variance_components]
+
+
+def extension_lines(result: CalibrationResult) -> list[str]:
+    """Variance components, the clock offset and the plate-echo rows, as text lines."""
+    out = []
+    if result.variance_components:
+        out.append("variance components (group: a-priori sigma -> estimated +- std, redundancy):")
+        out += [f"  {g:>11}: {a} -> {e} +- {s}, r = {r}" for g, a, e, s, r in variance_component_rows(result)]
+        out.append(f"  {result.variance_components_note}")
+    if result.clock_offset_s is not None:
+        std = result.clock_offset_std_s if result.clock_offset_std_s is not None else float("nan")
+        out.append(f"sonar-camera clock offset: {result.clock_offset_s * 1000:+.1f} +- {std * 1000:.1f} ms "
+                   f"(sonar stamp minus camera stamp) from {result.moving_observations} moving observations")
+    if result.plate is not None:
+        pl = result.plate
+        out.append(f"plate echo onsets: {pl.used} used ({pl.rejected} rejected) in {pl.frames} views; beam-edge "
+                   f"elevation {pl.onset_elevation_deg:+.2f} +- {pl.onset_elevation_std_deg:.2f} deg; "
+                   f"rms residual {pl.rms_residual_m * 1000:.1f} mm")
+    return out
+
+
+def _vc_table(result: CalibrationResult) -> str:
+    if not result.variance_components:
+        return ""
+    e = html.escape
+    rows = "".join("<tr>" + "".join(f"<td>{e(c)}</td>" for c in row) + "</tr>"
+                   for row in variance_component_rows(result))
+    return ("<h2>Variance components</h2><table><tr><th>group</th><th>a-priori sigma</th><th>estimated sigma</th>"
+            f"<th>std</th><th>redundancy</th></tr>{rows}</table><p><small>{e(result.variance_components_note)}"
+            "</small></p>")
 
 
 def _html(result: CalibrationResult, images: dict[str, str], view_images: list[str]) -> str:
@@ -284,6 +331,7 @@ th{{background:#eee}} tr.rej td{{color:#b00;background:#fee}} img{{max-width:100
 R = Rx(omega) Ry(phi) Rz(kappa); stds = sqrt(diag(f (J^T P J)^-1)), f as below. The aperture bound on the
 elevations is not used to shrink the stds.</small></p>
 <h2>Adjustment</h2><ul>{''.join(f'<li>{e(s)}</li>' for s in summary_lines(result))}</ul>
+{_vc_table(result)}
 <h2>Warnings</h2><ul class="warn">{warn}</ul>
 <h2>Rejections (w-test, critical value {result.options.critical_w:g})</h2><ul>{rej}</ul>
 {f'<h2>Notes</h2><ul>{notes}</ul>' if notes else ''}
