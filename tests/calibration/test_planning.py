@@ -152,6 +152,24 @@ def test_criteria_differ_and_bad_criterion_is_refused():
         pl.plan_next_stations(rep.observations, res, TARGETS, M750D_LF, 0.31, CAMERA, grid=GRID)
 
 
+def test_plan_is_the_same_in_either_camera_convention_and_with_a_fixed_scale():
+    plans = {}
+    for conv in ("opencv", "photogrammetric"):
+        rep = make_replica(3, 4, "paper", convention=conv)
+        plans[conv] = pl.plan_next_stations(rep.observations, solve(rep.observations), TARGETS, M750D_LF, 2.0,
+                                            CAMERA, grid=GRID, n_suggestions=2)
+    a, b = plans["opencv"].suggestions, plans["photogrammetric"].suggestions
+    for s, t in zip(a, b):
+        np.testing.assert_allclose(s.position_m, t.position_m)
+        assert (s.heading_deg, s.tilt_deg, s.weakest_parameter) == (t.heading_deg, t.tilt_deg, t.weakest_parameter)
+        assert s.std_after == pytest.approx(t.std_after, rel=1e-3)
+    rep = make_replica(3, 4, "paper")
+    fixed = solve(rep.observations, CalibrationOptions(fix_scale=True))
+    plan = pl.plan_next_stations(rep.observations, fixed, TARGETS, M750D_LF, 2.0, CAMERA, grid=GRID)
+    assert all(s.stds_after[6] == 0.0 and s.weakest_parameter != "scale" for s in plan.suggestions)
+    assert plan.suggestions[-1].criterion_after < plan.criterion_now
+
+
 # --------------------------------------------------------------------------- the done-when line
 def _weakest(result) -> float:
     return float(np.max(result.stds / pl.GOAL_STDS))
