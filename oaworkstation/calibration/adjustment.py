@@ -966,7 +966,10 @@ def _variance_components(pb: _Problem, fit: _Fit, options: CalibrationOptions,
     converged = False
     for _ in range(max_rounds):
         ratios = {g: (sums[g][0] / sums[g][1] if estimable[g] and sums[g][1] > 0 else 1.0) for g in factors}
-        if all(abs(r - 1.0) < 0.01 for r in ratios.values()):  # 1 % in variance, 0.5 % in sigma
+        # converged when every ratio is within a tenth of the group's own relative std, sqrt(2 / r_k)
+        # (and 1 % at least): weakly separable groups drift on slowly towards a fixed point
+        if all(abs(r - 1.0) < max(0.01, 0.1 * math.sqrt(2.0 / max(sums[g][1], 1e-9)))
+               for g, r in ratios.items()):
             converged = True
             break
         for g, r in ratios.items():
