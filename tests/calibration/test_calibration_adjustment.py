@@ -65,7 +65,8 @@ def test_noise_free_replica_recovers_the_truth_exactly():
 
 def test_optimum_and_statistics_match_a_dense_independent_computation():
     rep = make_replica(11, 4)
-    opt = CalibrationOptions(bound_elevations=False, reject_outliers=False, covariance_factor="aposteriori")
+    opt = CalibrationOptions(bound_elevations=False, reject_outliers=False, covariance_factor="aposteriori",
+                             variance_components=False)
     res = solve(rep.observations, opt)
     z, jac, l_obs, sig = _dense(res, rep.observations, opt)
     n = len(rep.observations)
@@ -227,8 +228,9 @@ def test_chi_square_test_detects_wrong_sigmas():
 
 def test_conservative_covariance_factor():
     rep = make_replica(12, 4, sigma_range_m=0.001, sigma_azimuth_deg=0.075, sigma_xyz_m=0.00075)
-    cons = solve(rep.observations)  # a-priori sigmas 4x too pessimistic: s0^2 ~ 1/16
-    post = solve(rep.observations, CalibrationOptions(covariance_factor="aposteriori"))
+    # the a-priori weights alone (variance components would re-weight to s0^2 = 1)
+    cons = solve(rep.observations, CalibrationOptions(variance_components=False))  # 4x too pessimistic: s0^2 ~ 1/16
+    post = solve(rep.observations, CalibrationOptions(covariance_factor="aposteriori", variance_components=False))
     assert cons.variance_factor < 0.2 and cons.covariance_factor == 1.0
     assert post.covariance_factor == pytest.approx(post.variance_factor)
     assert np.allclose(post.stds, cons.stds * math.sqrt(post.variance_factor), rtol=1e-6)
