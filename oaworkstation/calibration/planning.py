@@ -36,7 +36,7 @@ chosen greedily, one after the other, each assuming the previous ones are flown.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -151,7 +151,8 @@ class SensorModel:
         """The fan of an M750d mode (datasheet apertures) at the range the sonar is set to."""
         if not (math.isfinite(range_m) and range_m > 0):
             raise PlanningError(f"the sonar range must be a positive number, got {range_m!r}")
-        return cls(sonar_to_camera, float(range_m), mode.horizontal_aperture_deg, mode.vertical_aperture_deg,
+        vertical = kw.pop("vertical_aperture_deg", None) or mode.vertical_aperture_deg
+        return cls(sonar_to_camera, float(range_m), mode.horizontal_aperture_deg, vertical,
                    camera, min_range_m=max(mode.min_range_m, 0.3), **kw)
 
 
@@ -494,6 +495,29 @@ def choose_stations(base_covariance: np.ndarray, info: np.ndarray, feasible: np.
     return chosen
 
 
+def weights_as_solved(observations: ObservationSet, result: CalibrationResult
+                      ) -> tuple[ObservationSet, CalibrationOptions, float]:
+    """The rows and options with the sigmas the result's covariance used, and the target group's
+    variance factor: with variance components in use every group's a-priori variances are scaled
+    by its estimated factor (the new rows will be marked by the same sonar and survey)."""
+    options = result.options
+    if not getattr(result, "variance_components_used", False):
+        return observations, options, 1.0
+    f = {v.group: float(v.factor) for v in getattr(result, "variance_components", []) if v.estimable}
+    fr, fa, ft, fp = (math.sqrt(f.get(g, 1.0)) for g in ("range", "azimuth", "target", "plate"))
+    rows = [replace(o, sigma_range_m=None if o.sigma_range_m is None else o.sigma_range_m * fr,
+                    sigma_azimuth_deg=None if o.sigma_azimuth_deg is None else o.sigma_azimuth_deg * fa,
+                    sigma_xyz_m=None if o.sigma_xyz_m is None else o.sigma_xyz_m * ft,
+                    cov_xyz_m2=None if o.cov_xyz_m2 is None else np.asarray(o.cov_xyz_m2, float) * ft ** 2)
+            for o in observations.observations]
+    onsets = [replace(p, sigma_range_m=None if p.sigma_range_m is None else p.sigma_range_m * fp)
+              for p in observations.plate_onsets]
+    scaled = replace(options, sigma_range_m=options.sigma_range_m * fr,
+                     sigma_azimuth_deg=options.sigma_azimuth_deg * fa, sigma_xyz_m=options.sigma_xyz_m * ft,
+                     sigma_onset_m=options.sigma_onset_m * fp)
+    return replace(observations, observations=rows, plate_onsets=onsets), scaled, ft ** 2
+
+
 def plan_next_stations(observations: ObservationSet, result: CalibrationResult,
                        targets_world: dict[Id, Sequence[float]], mode: SonarMode, range_m: float,
                        camera: CameraIntrinsics, *, n_suggestions: int = 3, criterion: str = "minimax",
@@ -510,21 +534,26 @@ def plan_next_stations(observations: ObservationSet, result: CalibrationResult,
 
     if criterion not in CRITERIA:
         raise PlanningError(f"criterion {criterion!r} is not one of {', '.join(CRITERIA)}")
-    options = result.options
     params = parameters_opencv(result)
     used = observations.subset([not o.rejected for o in result.observations]) \
         if len(result.observations) == len(observations) else observations
+    used, options, target_factor = weights_as_solved(used, result)
+    if target_covariances_world and target_factor != 1.0:
+        target_covariances_world = {k: np.asarray(v, float) * target_factor
+                                    for k, v in target_covariances_world.items()}
     base: np.ndarray = np.asarray(predicted_covariance(used.to_convention("opencv"), options, list(params)),
                                   dtype=float)
     free = _free_mask(options)
     factor = float(result.covariance_factor) if math.isfinite(result.covariance_factor) else 1.0
+    # the vertical aperture the adjustment bounded the elevations with (the mode's, unless overridden)
     model = SensorModel.for_mode(mode, range_m, transform_of(params), camera, water_surface_z_m=water_surface_z_m,
-                                 parameter_covariance=base * factor if expected_information else None)
+                                 parameter_covariance=base * factor if expected_information else None,
+                                 vertical_aperture_deg=options.vertical_aperture_deg)
     cands = candidate_stations(model, targets_world, grid, min_targets)
     n_feasible = int(cands.feasible.sum())
     if not n_feasible:
         raise PlanningError(f"none of the {len(cands)} grid stations sees {min_targets} target(s) in both the "
-                            f"fan ({range_m:g} m, {mode.horizontal_aperture_deg:g} x {mode.vertical_aperture_deg:g} "
+                            f"fan ({range_m:g} m, {model.horizontal_aperture_deg:g} x {model.vertical_aperture_deg:g} "
                             f"deg) and the image")
     info = candidate_information(cands, params, options, target_covariances_world)
     chosen = choose_stations(base, info, cands.feasible, free, n_suggestions, criterion)
@@ -542,13 +571,13 @@ def plan_next_stations(observations: ObservationSet, result: CalibrationResult,
             cands.positions_m[k].copy(), float(cands.headings_deg[k]), float(cands.tilts_deg[k]), cands.pose(k),
             cands.observed(k), PARAMETER_NAMES[weak], math.sqrt(max(cov[weak, weak], 0.0) * factor),
             float(stds_after[weak]), UNITS[weak], stds_after,
-            float(criterion_values(new[None], free, criterion)[0])))
+            float(criterion_values(new[None] * factor, free, criterion)[0])))
         cov = new
     notes = []
     if len(chosen) < n_suggestions:
         notes.append(f"only {len(chosen)} feasible station(s) on the grid")
     return Plan(suggestions, criterion, np.sqrt(np.maximum(np.diag(base), 0.0) * factor),
-                float(criterion_values(base[None], free, criterion)[0]), factor, len(cands), n_feasible, notes,
+                float(criterion_values(base[None] * factor, free, criterion)[0]), factor, len(cands), n_feasible, notes,
                 cands, model)
 
 
