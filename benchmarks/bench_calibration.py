@@ -9,8 +9,13 @@ simulator's rig (sonar_to_camera = the paper's Table 4 in OpenCV). Prints:
 - the share of trials where an injected 10-sigma gross error (range or azimuth,
   alternating) is the rejected observation (target >= 95 %),
 - the stds with 10 views spread in tilt and height (target: rotation <= 0.3 deg,
-  translation <= 1 cm).
-Run: .venv/bin/python benchmarks/bench_calibration.py [--seeds 200]
+  translation <= 1 cm),
+- the same 10 views with the plate's echo onset per beam as extra observations
+  (`--onset-beams` rows per view, `--sigma-onset` each: the figures
+  benchmarks/bench_plate_onset.py measured on rendered pings), beside the figures
+  without the plate: median omega and phi stds (target <= 0.3 deg) and the share of
+  trials with the truth inside +-3 sigma (target >= 98 % per parameter).
+Run: .venv/bin/python benchmarks/bench_calibration.py [--seeds 200] [--plate-only]
 """
 
 from __future__ import annotations
@@ -25,15 +30,20 @@ from oaworkstation.calibration.adjustment import PARAMETER_NAMES, solve
 from oaworkstation.calibration.replica import make_replica
 from oaworkstation.calibration.report import PAPER_TABLE4_PHOTOGRAMMETRIC
 
+# one onset per beam group: the rendered-ping figures of bench_plate_onset.py
+ONSET_BEAMS = 40
+SIGMA_ONSET_M = 0.01
+
 UNITS = (("X_OS", "cm", 100), ("Y_OS", "cm", 100), ("Z_OS", "cm", 100), ("omega", "deg", 1), ("phi", "deg", 1),
          ("kappa", "deg", 1), ("lambda", "", 1))
 
 
-def monte_carlo(seeds: int, n_views: int, layout: str, gross: float = 0.0, base: int = 0) -> dict:
+def monte_carlo(seeds: int, n_views: int, layout: str, gross: float = 0.0, base: int = 0, **replica) -> dict:
     errs, stds, found, rej = [], [], 0, []
     for s in range(seeds):
         comp = "range" if s % 2 else "azimuth"
-        rep = make_replica(base + s, n_views, layout, gross_error_sigmas=gross, gross_error_component=comp)
+        rep = make_replica(base + s, n_views, layout, gross_error_sigmas=gross, gross_error_component=comp,
+                           **replica)
         res = solve(rep.observations)
         errs.append(res.parameters - rep.truth)
         stds.append(res.stds)
@@ -61,8 +71,16 @@ def table(title: str, mc: dict, with_paper: bool) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=200)
-    n = ap.parse_args().seeds
+    ap.add_argument("--onset-beams", type=int, default=ONSET_BEAMS, help="plate-onset rows per view")
+    ap.add_argument("--sigma-onset", type=float, default=SIGMA_ONSET_M, help="sigma of one onset (m)")
+    ap.add_argument("--plate-only", action="store_true", help="only the 10 spread views with and without the plate")
+    args = ap.parse_args()
+    n = args.seeds
     t0 = time.perf_counter()
+    if args.plate_only:
+        plate_comparison(n, args.onset_beams, args.sigma_onset)
+        print(f"({time.perf_counter() - t0:.0f} s)")
+        return 0
     paper = monte_carlo(n, 4, "paper")
     table(f"paper replica, 5 targets x 4 views, {n} seeds (values in OpenCV frame; paper stds beside):", paper, True)
     worst = paper["inside"].min()
@@ -82,8 +100,28 @@ def main() -> int:
     print("  omega and phi shift the azimuth only by tan(elevation) sin/cos(azimuth) per radian (the elevation is")
     print("  free): with the five clustered targets inside a 20 deg aperture omega cannot reach 0.3 deg; the")
     print("  paper's 0.02 deg is not supported by its geometry.")
+    plate_comparison(n, args.onset_beams, args.sigma_onset, spread)
     print(f"({time.perf_counter() - t0:.0f} s)")
     return 0
+
+
+def plate_comparison(n: int, beams: int, sigma_onset_m: float, without: dict | None = None) -> None:
+    """10 spread views with and without the plate-onset rows, side by side."""
+    without = without or monte_carlo(n, 10, "spread", base=20_000)
+    plate = monte_carlo(n, 10, "spread", base=20_000, onset_beams=beams, sigma_onset_m=sigma_onset_m)
+    print(f"10 spread views with the plate's echo onset ({beams} beams per view, sigma {sigma_onset_m * 1000:.1f} mm "
+          f"each), {n} seeds, beside the same views without it:")
+    print(f"  {'param':>7} {'unit':>4} {'std, plate':>11} {'std, none':>10} {'in 3 sigma, plate':>18} "
+          f"{'in 3 sigma, none':>17}")
+    for k, (name, unit, f) in enumerate(UNITS):
+        print(f"  {name:>7} {unit:>4} {np.median(plate['stds'][:, k]) * f:11.3f} "
+              f"{np.median(without['stds'][:, k]) * f:10.3f} {plate['inside'][k] * 100:17.1f}% "
+              f"{without['inside'][k] * 100:16.1f}%")
+    med = np.median(plate["stds"], axis=0)
+    worst = plate["inside"].min()
+    print(f"  with the plate: median omega {med[3]:.3f}, phi {med[4]:.3f} deg (target <= 0.3: ratios "
+          f"{med[3] / 0.3:.2f}, {med[4] / 0.3:.2f}); truth inside +-3 sigma: worst parameter {worst * 100:.1f}% "
+          f"(target >= 98%, ratio {worst / 0.98:.3f})")
 
 
 if __name__ == "__main__":
