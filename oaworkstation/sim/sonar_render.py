@@ -89,6 +89,10 @@ NOISE_BANK_SIZE = 1 << 21
 GEOMETRY_CACHE_SIZE = 8
 TVG_MAX_RANGE_M = 5.0      # the TVG stops growing beyond this range
 DISK_TAPER_SIGMA = 0.4    # Gaussian taper of the top-disk scatterers, in radii
+GLINT_FRACTION = 0.33       # share of the top's echo energy in its rim highlights (glint); the face is steady
+GLINT_RIM_HIGHLIGHTS = 8    # rim highlights summed coherently per ping
+VERTICAL_SIDELOBE_ONE_WAY = 0.03  # one-way vertical sidelobe floor (-30 dB): multipath legs far off the lobe
+SURFACE_REFLECTION = 0.9    # |R|^2 of the calm water surface (pressure release, a little roughness loss)
 
 
 def absorption_db_per_m(frequency_hz: float) -> float:
@@ -672,32 +676,40 @@ class SonarRenderer:
 
     def _disk_echoes(self, g: _FanGeometry, config: SonarRenderConfig, world_to_sonar: Transform,
                      origin: np.ndarray) -> np.ndarray:
-        """(n_beams, n_ranges) echoes of the cylinders' top disks (before the pulse blur).
+        """(n_beams, n_ranges) echoes of the cylinders' top disks, their pulse included.
 
         Why this model: the calibration uses a cylinder's top centre as the target
-        point and the operator/detector marks the middle of the blob, so the echo must
-        peak and have its centroid at the top centre's (range, azimuth). A single
-        near-edge glint (the rim facing the sonar) would put the echo R cos(grazing),
-        about 35 mm or 9 range bins, short of the top centre and bias the calibration's
-        translation by as much. At 1-2 m a 90 mm aluminium disk is a few beams wide and
-        ~20 bins deep, and the beam pattern and the pulse merge its rim glints into
-        one bright spot; we model the top (face and rim) as a strong scatterer
-        distributed over the disk with a Gaussian taper in radius (sigma = 0.4 R),
-        symmetric about the centre. Rather than sampling that density with points
-        (a few hundred points leave a ripple of a few percent on the blob's flat top,
-        enough to move its peak by a bin or two), it is integrated in closed form: the
-        disk's Gaussian, mapped into (range, sin azimuth) by the Jacobian at the top
-        centre, is a 2-D Gaussian there; the horizontal beam pattern (Gaussian in sin
-        azimuth) adds its variance. Spreading, absorption and the vertical pattern are
-        taken at the top centre, so the echo is exactly symmetric about it (the pulse's
-        blur adds its variance in range). With
-        speckle on, each echo's power fluctuates from ping to ping (Gamma, 16 looks:
-        a strong, steady target) without moving.
+        point and the operator/detector marks the middle of the blob, so the echo's
+        expected power must be symmetric about the top centre's (range, azimuth). A
+        single near-edge glint (the rim facing the sonar) would put the echo
+        R cos(grazing), about 35 mm or 9 range bins, short of the top centre and bias
+        the calibration's translation by as much. At 1-2 m a 90 mm aluminium disk is a
+        few beams wide and ~20 bins deep. Its echo has two parts, both symmetric about
+        the centre in expectation:
+
+        - the face (``1 - GLINT_FRACTION`` of the energy): machined flat, smooth at the
+          wavelength scale, one rigid reflector: its echo keeps its shape from ping to
+          ping. A strong scatterer distributed over the disk with a Gaussian taper in
+          radius (sigma = ``DISK_TAPER_SIGMA`` R), integrated in closed form: the disk's
+          Gaussian, mapped into (range, sin azimuth) by the Jacobian at the top centre,
+          is a 2-D Gaussian there; the horizontal beam pattern (Gaussian in sin
+          azimuth) and the pulse add their variances.
+        - the rim (``GLINT_FRACTION``): a few highlights (edge diffraction, chamfer,
+          burrs) whose relative phases change with any sub-millimetre move of the
+          vehicle: glint. With speckle on they are discrete scatterers summed
+          coherently with the face (``_glint_echo``), so the blob's shape and the marked
+          centre wander from ping to ping around the top centre, as on a real sensor.
+          Without speckle the rim's expected power is imaged from ``RIM_MEAN_POINTS``
+          points evenly spaced on the rim, summed in power.
+
+        A weak surface-bounce ghost of each top (``_surface_ghost``) is added in both cases.
         """
         out = np.zeros((config.n_beams, g.n_ranges), dtype=np.float32)
         rot_ws = world_to_sonar.rotation
         step = g.beam_sin[1] - g.beam_sin[0]
         sigma_b = g.beam_bw_sin / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+        sigma_p = g.blur_sigma_bins * g.bin_m  # the pulse's power envelope, in metres
+        aperture = config.mode.vertical_aperture_deg
         for top, rad in zip(self._cyl_top, self._cyl_r):
             if origin[2] <= top[2]:
                 continue  # the top is seen only from above
@@ -707,39 +719,163 @@ class SonarRenderer:
             if q[1] <= 0 or h < 1e-9 or r_c >= config.range_m + 5 * rad:
                 continue
             delta_c = math.atan2(q[2], h)
-            if abs(delta_c) > VERTICAL_SPAN * math.radians(config.mode.vertical_aperture_deg):
+            if abs(delta_c) > VERTICAL_SPAN * math.radians(aperture):
                 continue
             s_c = q[0] / h
+            area = 2.0 * math.pi * (DISK_TAPER_SIGMA * rad) ** 2  # integral of the taper over the plane
+            # the top's energy without the vertical pattern: spreading, absorption, directivity
+            e0 = CYLINDER_TOP_SIGMA * area / r_c ** 4 * math.exp(-g.absorption_np_per_m * r_c) * g.beam_gain
+            # the image of energy 1 at a point: the unit-sum pulse over bins x the beam pattern
+            # (peak 1); the Gaussian density of _gaussian_echo integrates to 1 over (range, sin)
+            scale = g.bin_m * math.sqrt(2.0 * math.pi) * sigma_b
+            mean_power = e0 * float(vertical_pattern(delta_c, aperture)) * scale
             # Jacobian of (range, sin azimuth) w.r.t. world (x, y) on the disk
             dq = rot_ws[:, :2]  # dq/d(x, y)
             dr = (q / r_c) @ dq
             ds = np.array([q[1] ** 2, -q[0] * q[1], 0.0]) / h ** 3 @ dq
             jac = np.vstack([dr, ds])
-            cov = (DISK_TAPER_SIGMA * rad) ** 2 * (jac @ jac.T)
-            cov[1, 1] += sigma_b ** 2
-            cov[0, 0] += (g.blur_sigma_bins * g.bin_m) ** 2  # the pulse
-            inv = np.linalg.inv(cov)
-            norm = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(cov)))
-            area = 2.0 * math.pi * (DISK_TAPER_SIGMA * rad) ** 2  # integral of the taper over the plane
-            e = (CYLINDER_TOP_SIGMA * area * float(vertical_pattern(delta_c, config.mode.vertical_aperture_deg))
-                 / r_c ** 4 * math.exp(-g.absorption_np_per_m * r_c) * g.beam_gain)
+            blur = np.diag([sigma_p ** 2, sigma_b ** 2])  # the pulse and the beam
+            cov_face = (DISK_TAPER_SIGMA * rad) ** 2 * (jac @ jac.T) + blur
+            self._surface_ghost(out, g, config, world_to_sonar, top, r_c, delta_c, mean_power, cov_face)
             if config.speckle:
-                e *= float(self._rng.gamma(16.0, 1.0 / 16.0))
-            # window of +-4.5 sigma in beams and bins
-            sr, ss = math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1])
-            i0 = max(int(math.floor((r_c - 4.5 * sr) / g.bin_m)), 0)
-            i1 = min(int(math.ceil((r_c + 4.5 * sr) / g.bin_m)), g.n_ranges - 1)
-            k0 = max(int(math.floor((s_c - 4.5 * ss - g.beam_sin[0]) / step)), 0)
-            k1 = min(int(math.ceil((s_c + 4.5 * ss - g.beam_sin[0]) / step)), config.n_beams - 1)
-            if i0 > i1 or k0 > k1:
-                continue
-            dr_ = (np.arange(i0, i1 + 1) + 0.5) * g.bin_m - r_c
-            ds_ = g.beam_sin[k0:k1 + 1] - s_c
-            quad = (inv[0, 0] * dr_[None, :] ** 2 + 2.0 * inv[0, 1] * ds_[:, None] * dr_[None, :]
-                    + inv[1, 1] * ds_[:, None] ** 2)
-            amp = e * g.bin_m * math.sqrt(2.0 * math.pi) * sigma_b * norm
-            out[k0:k1 + 1, i0:i1 + 1] += (amp * np.exp(-0.5 * quad)).astype(np.float32)
+                # a point of energy 1 images to unit-sum pulse x peak-1 beam: rim power without the scale
+                self._glint_echo(out, g, config, world_to_sonar, top, rad, mean_power / scale,
+                                 (1.0 - GLINT_FRACTION) * mean_power, cov_face, sigma_b, sigma_p)
+            else:
+                self._gaussian_echo(out, g, r_c, s_c, cov_face, mean_power, step)
         return out
+
+    @staticmethod
+    def _gaussian_density(r_c: float, s_c: float, cov: np.ndarray, bins: np.ndarray,
+                          beam_sin: np.ndarray) -> np.ndarray:
+        """The 2-D Gaussian density N((r_c, s_c), cov) on (beams, bins): the closed-form echo's shape."""
+        inv = np.linalg.inv(cov)
+        norm = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(cov)))
+        dr_ = bins - r_c
+        ds_ = beam_sin - s_c
+        quad = (inv[0, 0] * dr_[None, :] ** 2 + 2.0 * inv[0, 1] * ds_[:, None] * dr_[None, :]
+                + inv[1, 1] * ds_[:, None] ** 2)
+        return norm * np.exp(-0.5 * quad)
+
+    @staticmethod
+    def _window(g: _FanGeometry, r_lo: float, r_hi: float, s_lo: float, s_hi: float) -> tuple[int, int, int, int]:
+        """Bins i0..i1 and beams k0..k1 (inclusive) covering [r_lo, r_hi] x [s_lo, s_hi]; empty if i0 > i1."""
+        step = g.beam_sin[1] - g.beam_sin[0]
+        i0 = max(int(math.floor(r_lo / g.bin_m)), 0)
+        i1 = min(int(math.ceil(r_hi / g.bin_m)), g.n_ranges - 1)
+        k0 = max(int(math.floor((s_lo - g.beam_sin[0]) / step)), 0)
+        k1 = min(int(math.ceil((s_hi - g.beam_sin[0]) / step)), g.beam_sin.size - 1)
+        return (i0, i1, k0, k1) if k0 <= k1 else (1, 0, 0, 0)
+
+    def _gaussian_echo(self, out: np.ndarray, g: _FanGeometry, r_c: float, s_c: float, cov: np.ndarray,
+                       power: float, step: float) -> None:
+        """Add ``power`` x the 2-D Gaussian density N((r_c, s_c), cov), over +-4.5 sigma."""
+        sr, ss = 4.5 * math.sqrt(cov[0, 0]), 4.5 * math.sqrt(cov[1, 1])
+        i0, i1, k0, k1 = self._window(g, r_c - sr, r_c + sr, s_c - ss, s_c + ss)
+        if i0 > i1:
+            return
+        bins = (np.arange(i0, i1 + 1) + 0.5) * g.bin_m
+        density = self._gaussian_density(r_c, s_c, cov, bins, g.beam_sin[k0:k1 + 1])
+        out[k0:k1 + 1, i0:i1 + 1] += (power * density).astype(np.float32)
+
+    @staticmethod
+    def _top_points_in_sonar(world_to_sonar: Transform, top: np.ndarray,
+                             xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Range and sin(azimuth) of points on the top's plane at world offsets ``xy`` (n, 2) from its centre."""
+        pts = np.column_stack([top[0] + xy[:, 0], top[1] + xy[:, 1], np.full(xy.shape[0], top[2])])
+        q = world_to_sonar.apply(pts)
+        return np.linalg.norm(q, axis=1), q[:, 0] / np.hypot(q[:, 0], q[:, 1])
+
+    @staticmethod
+    def _point_fields(g: _FanGeometry, r: np.ndarray, s: np.ndarray, bins: np.ndarray, beam_sin: np.ndarray,
+                      sigma_b: float, sigma_p: float) -> tuple[np.ndarray, np.ndarray]:
+        """Amplitude images of point scatterers: (n_beams, n) beam pattern and (n, n_bins) pulse.
+
+        Their squares are the two-way power beam pattern (peak 1) and the unit-sum power
+        pulse P(x) = bin / (sqrt(2 pi) sigma_p) exp(-x^2 / (2 sigma_p^2)).
+        """
+        pulse = math.sqrt(g.bin_m / (math.sqrt(2.0 * math.pi) * sigma_p)) * np.exp(
+            -0.25 * ((bins[None, :] - r[:, None]) / sigma_p) ** 2)
+        beam = np.exp(-0.25 * ((beam_sin[:, None] - s[None, :]) / sigma_b) ** 2)
+        return beam, pulse
+
+    def _glint_echo(self, out: np.ndarray, g: _FanGeometry, config: SonarRenderConfig, world_to_sonar: Transform,
+                    top: np.ndarray, rad: float, glint_power: float, steady_power: float, cov_face: np.ndarray,
+                    sigma_b: float, sigma_p: float) -> None:
+        """One ping of a top: the steady face plus the rim's glint, summed coherently (see ``_disk_echoes``).
+
+        The face is the closed-form image as a field with one common random phase. The
+        rim is ``GLINT_RIM_HIGHLIGHTS`` point scatterers at random angles on the rim with
+        complex Gaussian amplitudes, re-drawn every ping: at a 1-2 mm wavelength a
+        sub-millimetre move (or a few tenths of a degree of turn across the 9 cm top)
+        changes their two-way phases relative to each other and to the face by more than
+        pi, so consecutive pings see independent interference. Each highlight carries its
+        share of the top's energy (spreading and vertical pattern at the top centre) and is
+        imaged through the amplitude pulse (sigma sqrt(2) sigma_p in range) and the
+        amplitude beam pattern (sigma sqrt(2) sigma_b in sin azimuth). The beam's power is |face + rim|^2 (Rician: a steady
+        and a random part); its mean is the face's image plus the rim's.
+        """
+        rng = self._rng
+        n = GLINT_RIM_HIGHLIGHTS
+        phi = rng.uniform(0.0, 2.0 * math.pi, n)
+        r, s = self._top_points_in_sonar(world_to_sonar, top, rad * np.column_stack([np.cos(phi), np.sin(phi)]))
+        q_c = world_to_sonar.apply(top)
+        r_c = float(np.linalg.norm(q_c))
+        s_c = float(q_c[0] / math.hypot(q_c[0], q_c[1]))
+        # spreading and the vertical pattern at the top centre, as for the face: the mean stays
+        # symmetric about it (the 1 / r^4 gradient across the rim would move the mark ~0.5 mm nearer)
+        power = GLINT_FRACTION / n * glint_power
+        amp = np.sqrt(power * 0.5) * (rng.standard_normal(n) + 1j * rng.standard_normal(n))
+        sa_p, sa_b = math.sqrt(2.0) * sigma_p, math.sqrt(2.0) * sigma_b  # amplitude envelopes
+        sr, ss = 4.5 * math.sqrt(cov_face[0, 0]), 4.5 * math.sqrt(cov_face[1, 1])  # the face's window
+        i0, i1, k0, k1 = self._window(g, min(r.min() - 4.0 * sa_p, r_c - sr), max(r.max() + 4.0 * sa_p, r_c + sr),
+                                      min(s.min() - 4.0 * sa_b, s_c - ss), max(s.max() + 4.0 * sa_b, s_c + ss))
+        if i0 > i1:
+            return
+        bins = (np.arange(i0, i1 + 1) + 0.5) * g.bin_m
+        beam_sin = g.beam_sin[k0:k1 + 1]
+        beam, pulse = self._point_fields(g, r, s, bins, beam_sin, sigma_b, sigma_p)
+        field = (beam * amp[None, :]) @ pulse
+        face = np.sqrt(steady_power * self._gaussian_density(r_c, s_c, cov_face, bins, beam_sin))
+        field += face * np.exp(1j * rng.uniform(0.0, 2.0 * math.pi))
+        out[k0:k1 + 1, i0:i1 + 1] += (field.real ** 2 + field.imag ** 2).astype(np.float32)
+
+    def _surface_ghost(self, out: np.ndarray, g: _FanGeometry, config: SonarRenderConfig, world_to_sonar: Transform,
+                       top: np.ndarray, r_direct: float, delta_direct: float, direct_power: float,
+                       cov: np.ndarray) -> None:
+        """A weak multipath ghost of a top: out via the water surface, back direct (and the reverse).
+
+        Both mixed paths are (r_direct + r_mirror) / 2 long (r_mirror: to the top's
+        mirror image above the surface) and arrive once from the top's and once from
+        the mirror's direction. Each leg is weighted by the one-way vertical pattern at
+        its elevation; the leg towards the surface is far outside the main lobe and sees
+        the sidelobe floor (``VERTICAL_SIDELOBE_ONE_WAY``). The calm surface reflects
+        with |R|^2 = ``SURFACE_REFLECTION``, spreading is 1 / (r_d^2 r_m^2) instead of
+        1 / r_d^4. The ghost is the top's closed-form blob (same extent) at the ghost's
+        range; with speckle its power fluctuates (exponential: many paths, no steady one).
+        The surface-surface path (at r_mirror) sees two sidelobe legs and is left out.
+        """
+        mirror = np.array([top[0], top[1], 2.0 * self.world.water_surface_z_m - top[2]])
+        qm = world_to_sonar.apply(mirror)
+        r_m = float(np.linalg.norm(qm))
+        r_g = 0.5 * (r_direct + r_m)
+        if r_g >= config.range_m + 0.1:
+            return
+        aperture = config.mode.vertical_aperture_deg
+        b_direct = float(vertical_pattern(delta_direct, aperture))
+        if b_direct <= 0.0:
+            return
+        delta_m = math.atan2(qm[2], math.hypot(qm[0], qm[1]))
+        one_way_mirror = max(math.sqrt(float(vertical_pattern(delta_m, aperture))), VERTICAL_SIDELOBE_ONE_WAY)
+        # direct_power carries the two-way pattern at delta_direct: keep one way of it
+        power = (direct_power / math.sqrt(b_direct) * one_way_mirror * SURFACE_REFLECTION * (r_direct / r_m) ** 2
+                 * math.exp(-g.absorption_np_per_m * (r_g - r_direct)))
+        step = g.beam_sin[1] - g.beam_sin[0]
+        for q in (world_to_sonar.apply(top), qm):  # received from the top's, then the mirror's direction
+            if q[1] <= 0:
+                continue
+            f = float(self._rng.standard_exponential()) if config.speckle else 1.0
+            self._gaussian_echo(out, g, r_g, q[0] / math.hypot(q[0], q[1]), cov, power * f, step)
 
     @staticmethod
     def _accumulate(g: _FanGeometry, strips: list[tuple]) -> np.ndarray:
