@@ -74,6 +74,7 @@ class PingResult:
     grazing_deg: float          # median grazing angle of the edge ray at the onset
     seconds: float
     on_plate: bool = True       # the central beam's onset falls on the plate (not the floor beyond)
+    hint_gain: float = float("nan")  # onset shift per degree of expected-plane pitch error / the truth's own
 
 
 def run_pings(n_pings: int, seeds: int, modes: tuple[SonarMode, ...] = (M750D_LF, M750D_HF),
@@ -105,6 +106,17 @@ def run_pings(n_pings: int, seeds: int, modes: tuple[SonarMode, ...] = (M750D_LF
                                        mode.vertical_aperture_deg, min_range_m=0.1,
                                        expected_plane=hint)
             sec = time.process_time() - t0
+            gain = float("nan")
+            if k % 4 == 0:  # how much a tilt error of the expected plane leaks into the onsets
+                tilted = (normal_from_tilt(*np.add(pitch_roll_deg(hint[0]), (1.0, 0.0))), hint[1])
+                ons2 = extract_plate_onsets(img.samples(bits), img.bearings_deg, img.range_resolution_m,
+                                            mode.vertical_aperture_deg, min_range_m=0.1, expected_plane=tilted)
+                own = (onset_ranges(img.bearings_deg, normal_from_tilt(*np.add(pitch_roll_deg(n_true), (1.0, 0.0))),
+                                    dist, -mode.vertical_aperture_deg / 2)
+                       - onset_ranges(img.bearings_deg, n_true, dist, -mode.vertical_aperture_deg / 2))
+                both = ons.valid & ons2.valid
+                if np.count_nonzero(both) > 10:
+                    gain = float(np.median((ons2.range_m - ons.range_m)[both]) / np.median(own[both]))
             truth = onset_ranges(img.bearings_deg, n_true, dist, -mode.vertical_aperture_deg / 2)
             g = dist / truth
             centre = int(np.argmin(np.abs(img.bearings_deg)))
@@ -112,7 +124,8 @@ def run_pings(n_pings: int, seeds: int, modes: tuple[SonarMode, ...] = (M750D_LF
                                             math.radians(-mode.vertical_aperture_deg / 2)))
             on_plate = bool(0.05 < hit[0] < world.plate_size_m[0] - 0.05 and 0.05 < hit[1] < world.plate_size_m[1] - 0.05)
             out.append(PingResult(mode.name, h, tilt, roll, ons, truth, n_true,
-                                  float(np.degrees(np.arcsin(np.nanmedian(np.clip(g, 0, 1))))), sec, on_plate))
+                                  float(np.degrees(np.arcsin(np.nanmedian(np.clip(g, 0, 1))))), sec, on_plate,
+                                  gain))
     return out
 
 
@@ -130,6 +143,18 @@ def fit_edge_elevation(p: PingResult) -> float:
         den = f0 - 2 * f1 + f2
         return float(grid[j] + (0.5 * (f0 - f2) / den * (grid[1] - grid[0]) if den > 0 else 0.0))
     return float(grid[j])
+
+
+def beam_edge_elevations(p: PingResult) -> np.ndarray:
+    """Per valid beam, the elevation (deg) of the ray that meets the true plane at the measured onset."""
+    v = p.onsets.valid
+    theta = np.radians(p.onsets.bearing_deg[v])
+    n = p.normal_true
+    c = -(n[0] * np.sin(theta) + n[1] * np.cos(theta))
+    s = -n[2] * np.ones_like(theta)
+    rho, phi = np.hypot(c, s), np.arctan2(s, c)
+    g = p.height_m / p.onsets.range_m[v]
+    return np.degrees(phi + np.arccos(np.clip(g / rho, -1.0, 1.0)))
 
 
 def tilt_from_onsets(p: PingResult, edge_deg: float) -> tuple[float, float, float, float]:
@@ -150,14 +175,14 @@ def tilt_from_onsets(p: PingResult, edge_deg: float) -> tuple[float, float, floa
     return pf - pt, rf - rt, math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1])
 
 
-def tilt_with_distance(p: PingResult, edge_deg: float) -> tuple[float, float, float, float]:
+def tilt_with_distance(p: PingResult, edge_deg: float, every: int = 1) -> tuple[float, float, float, float]:
     """(pitch error, roll error, pitch std, roll std) in degrees from the onsets with the distance known.
 
     The camera's survey gives the plate's distance; then the onsets fix the tilt alone.
     """
     from scipy.optimize import least_squares
 
-    v = p.onsets.valid
+    v = p.onsets.valid & (np.arange(p.onsets.valid.size) % every == 0)
     b, r, s = p.onsets.bearing_deg[v], p.onsets.range_m[v], p.onsets.sigma_m[v]
     pt, rt = pitch_roll_deg(p.normal_true)
 
@@ -230,15 +255,18 @@ def report(pings: list[PingResult]) -> None:
         nominal = ps[0].onsets.edge_elevation_deg
         dd = de - nominal
         ok2 = np.isfinite(dd)
-        print(f"edge elevation per ping (true plane): delta_e - (-ap/2) mean {np.nanmean(dd):+.3f} deg, "
+        print(f"edge elevation per ping (true plane, weighted LS): delta_e - (-ap/2) mean {np.nanmean(dd):+.3f} deg, "
               f"std {np.nanstd(dd):.3f} deg, median {np.nanmedian(dd):+.3f} deg ({np.count_nonzero(ok2)} pings)")
+        dm = np.array([np.median(beam_edge_elevations(p)) - nominal for p in ps])
+        print(f"edge elevation per ping (true plane, median of the beams'): mean {np.mean(dm):+.3f} deg, "
+              f"std {np.std(dm):.3f} deg, median {np.median(dm):+.3f} deg")
         for name, x in (("grazing at edge", np.array([p.grazing_deg for p in ps])),
                         ("height", np.array([p.height_m for p in ps])),
                         ("tilt", np.array([p.tilt_deg for p in ps])),
                         ("|roll|", np.abs([p.roll_deg for p in ps]))):
-            sl, ss = trend(x, dd)
+            sl, ss = trend(x, dm)
             span = float(np.nanmax(x) - np.nanmin(x))
-            print(f"  trend of delta_e on {name}: {sl:+.4f} +- {ss:.4f} per unit, over the span {span:.2f}: "
+            print(f"  trend of delta_e (beams' median) on {name}: {sl:+.4f} +- {ss:.4f} per unit, over the span {span:.2f}: "
                   f"{sl * span:+.3f} deg")
         edge = nominal + float(np.nanmedian(dd))
         tl = [tilt_from_onsets(p, edge) for p in ps if p.onsets.n_valid >= 6]
@@ -254,6 +282,18 @@ def report(pings: list[PingResult]) -> None:
               f"roll err mean {np.mean(tk[:, 1]):+.3f} std {np.std(tk[:, 1]):.3f} deg (predicted {np.median(tk[:, 3]):.3f}); "
               f"|z| < 3: pitch {100 * np.mean(np.abs(tk[:, 0] / tk[:, 2]) < 3):.0f} %, "
               f"roll {100 * np.mean(np.abs(tk[:, 1] / tk[:, 3]) < 3):.0f} %")
+        for every in (16, 32):
+            td = np.array([tilt_with_distance(p, edge, every) for p in ps if p.onsets.n_valid >= 6 * every])
+            zp, zr = td[:, 0] / td[:, 2], td[:, 1] / td[:, 3]
+            print(f"  every {every}th beam: pitch std {np.std(td[:, 0]):.3f} (predicted {np.median(td[:, 2]):.3f}), "
+                  f"roll std {np.std(td[:, 1]):.3f} (predicted {np.median(td[:, 3]):.3f}) deg; z spread pitch "
+                  f"{1.4826 * np.median(np.abs(zp)):.1f}, roll {1.4826 * np.median(np.abs(zr)):.1f} "
+                  f"(the sigma inflation this decimation needs)")
+        gains = np.array([p.hint_gain for p in ps])
+        if np.any(np.isfinite(gains)):
+            print(f"expected-plane pitch error leaking into the onsets: {np.nanmedian(gains):+.3f} of the truth's own "
+                  f"change per degree (median over {np.count_nonzero(np.isfinite(gains))} pings, "
+                  f"range {np.nanmin(gains):+.2f}..{np.nanmax(gains):+.2f})")
         reasons: dict[str, int] = {}
         for p in ps:
             for rsn in p.onsets.reason:

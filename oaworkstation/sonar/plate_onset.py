@@ -46,7 +46,8 @@ import scipy.ndimage as ndi
 
 # --- the physics' constants -----------------------------------------------------------
 NOMINAL_EXPONENT = 3.0          # m = Lambert exponent + 1 (plate: cos^2 -> 3); refined per ping
-WINDOW_LOW = -1.5               # fit window: elevations from -1.5 x the half aperture (B = 3 %) ...
+WINDOW_LOW = -1.35              # fit window: elevations from -1.35 x the half aperture (B = 7 %: the toe, where
+                                # sidelobes or a truncated pattern would bias the fit, stays out) ...
 WINDOW_HIGH = 0.3               # ... to +0.3 x (the rising edge and a stretch of the plateau)
 WINDOW_CAP = 1.3                # ... and at most 1.3 x the onset range (the plate ends, the floor is darker)
 MIN_WINDOW_BINS = 8
@@ -56,6 +57,7 @@ OUTLIER_SIGMAS = 3.0
 MISFIT_SPREADS = 6.0
 BRIGHT_RATIO = 6.0              # smoothed data / model above this where the plane is lit: a target's echo
 DARK_RATIO = 0.08               # ... below this: a shadow
+STEP_RATIO = 2.0                # near / far half of the lit window beyond this: the plate's edge
 MIN_SNR = 4.0                   # plateau power over the noise floor
 
 POOL_BEAMS = 5                  # beams averaged in power around each (about one beam width at 512 beams)
@@ -282,7 +284,7 @@ def extract_plate_onsets(image: np.ndarray, bearings_deg: np.ndarray, range_reso
     g = 0.1 * ranges[-1] if gate is None else gate
     reason[(reason == 0) & ~(np.abs(r_on - predicted) <= g)] = REASONS.index("off plane")
     valid = reason == 0
-    scale = math.sqrt(max(fit.variance_factor, 1.0))
+    scale = math.sqrt(fit.variance_factor)
     return PlateOnsets(theta_deg.copy(), np.where(valid, r_on, np.nan), np.where(valid, sig * scale, np.nan),
                        valid, np.array([REASONS[i] for i in reason]), edge_deg, fit.normal_sonar,
                        float(fit.distance_m), float(exponent), float(ctx.noise))
@@ -342,7 +344,7 @@ def _windows(ctx: _Context, normal: np.ndarray, dist: float) -> tuple[np.ndarray
     far = float(ctx.ranges[-1])
     bin_m = float(ctx.ranges[1] - ctx.ranges[0])
     onset = _ray_ranges(ctx.theta, normal, dist, -ctx.half, np.inf)
-    lo = 0.97 * _ray_ranges(ctx.theta, normal, dist, WINDOW_LOW * ctx.half, np.inf)
+    lo = _ray_ranges(ctx.theta, normal, dist, WINDOW_LOW * ctx.half, np.inf)
     hi = np.minimum(1.03 * _ray_ranges(ctx.theta, normal, dist, WINDOW_HIGH * ctx.half, np.inf), WINDOW_CAP * onset)
     i0 = np.clip(np.floor(np.maximum(np.where(np.isfinite(lo), lo, far), ctx.min_r) / bin_m), 0, ctx.ranges.size)
     i1 = np.clip(np.ceil(np.where(np.isfinite(hi), hi, far) / bin_m), 0, ctx.ranges.size)
@@ -407,7 +409,11 @@ def _fit_beams(ctx: _Context, normal: np.ndarray, dist: float, m: float, scales:
         r_hat = np.exp(u[jc] + shift) * onset[kb]
         ok = interior & pos
         r_on[kb] = np.where(ok, r_hat, np.nan)
-        sig[kb] = np.where(ok, r_hat / np.sqrt(safe), np.nan)
+        # the expected (Fisher) information of the log scale under the model, not the observed
+        # curvature: weights that do not depend on this ping's speckle do not bias a weighted fit
+        dm = (mean[rows, jc + 1] - mean[rows, jc - 1]) / (2.0 * du)
+        info = np.sum(mask * (dm / mean[rows, jc]) ** 2, axis=1)
+        sig[kb] = np.where(ok & (info > 0), r_hat / np.sqrt(np.where(info > 0, info, 1.0)), np.nan)
         reason[kb] = np.where(ok, 0, REASONS.index("no edge"))
         nb = np.count_nonzero(mask, axis=1)
         best = mean[rows, jc]
@@ -421,11 +427,18 @@ def _fit_beams(ctx: _Context, normal: np.ndarray, dist: float, m: float, scales:
         lit = mask & (t_best >= 0.3 * np.max(t_best, axis=1, keepdims=True))
         ratio = np.where(mask, y / best, 1.0)
         smooth = ndi.uniform_filter1d(ratio, max(3, int(round(0.02 / ctx.bin_m))), axis=1, mode="nearest")
-        hi_ = np.max(np.where(lit, smooth, 0.0), axis=1)
-        lo_ = np.min(np.where(lit, smooth, np.inf), axis=1)
-        bright = hi_ > BRIGHT_RATIO
-        dark = lo_ < DARK_RATIO
-        reason[kb[ok & (bright | dark)]] = REASONS.index("misfit")
+        bright = np.max(np.where(lit, smooth, 0.0), axis=1) > BRIGHT_RATIO
+        dark = np.min(np.where(lit, smooth, np.inf), axis=1) < DARK_RATIO
+        # a step in reflectivity inside the window (the plate's edge onto the darker floor):
+        # the data / model ratio of the lit bins' near half against their far half
+        order = np.cumsum(lit, axis=1)
+        n_lit = order[:, -1:]
+        near = lit & (order <= n_lit / 2)
+        far_ = lit & (order > n_lit / 2)
+        m_near = np.sum(ratio * near, axis=1) / np.maximum(np.sum(near, axis=1), 1)
+        m_far = np.sum(ratio * far_, axis=1) / np.maximum(np.sum(far_, axis=1), 1)
+        step = np.maximum(m_near, m_far) > STEP_RATIO * np.maximum(np.minimum(m_near, m_far), 1e-12)
+        reason[kb[ok & (bright | dark | step)]] = REASONS.index("misfit")
     return r_on, sig, reason, nll_bin, snr
 
 
