@@ -978,6 +978,15 @@ def _variance_components(pb: _Problem, fit: _Fit, options: CalibrationOptions,
         cur_fit = _fit(cur_pb, options, warm=cur_fit)
         st = _statistics(cur_pb, cur_fit, options)
         sums = _group_sums(cur_pb, st)
+        if any(estimable[g] and sums[g][1] < options.vce_min_redundancy for g in factors):
+            # a group losing its redundancy is being absorbed by the others: not separable here
+            collapsed = [g for g in factors if estimable[g] and sums[g][1] < options.vce_min_redundancy]
+            separable = False
+            break
+    else:
+        collapsed, separable = [], True
+    if converged:
+        collapsed, separable = [], True
     comps = []
     for g, f in factors.items():
         prior = _group_prior(pb, g)
@@ -990,6 +999,9 @@ def _variance_components(pb: _Problem, fit: _Fit, options: CalibrationOptions,
     used = converged and all(estimable.values()) and not bounded
     if used:
         note = "estimate and covariance from the variance components (every group estimable, converged)"
+    elif not separable:
+        note = ("variance components not separable in this design (the redundancy of " + ", ".join(collapsed)
+                + " vanished while iterating): the a-priori sigmas were kept")
     elif not converged:
         note = "variance components did not converge: the a-priori sigmas were kept"
     else:
