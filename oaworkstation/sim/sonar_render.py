@@ -34,7 +34,12 @@ How a ping is formed (all vectorised, no Python loop over pixels):
    splat and a cumulative sum. So no bin is skipped however steep the
    incidence: nothing aliases in range whatever the elevation step.
 5. Cylinder tops: a strong scatterer distributed symmetrically over the top disk,
-   integrated in closed form (see ``SonarRenderer._disk_echoes`` for why).
+   integrated in closed form (see ``SonarRenderer._disk_echoes`` for why). With
+   speckle on, a third of that energy is rim highlights summed coherently with the
+   face and re-drawn every ping (glint, ``_glint_echo``): the automatic marks then
+   err against the top centre by about 4 mm in range and 0.19 deg in azimuth (LF),
+   as a real sensor's do (docs/sonar-echo-model.md). A weak ghost of each top via
+   the water surface (``_surface_ghost``) is the multipath.
 6. Beams: the column image is blurred along range by the pulse (Gaussian of
    FWHM = the datasheet range resolution) and summed across columns with the
    horizontal beam pattern (a sparse matrix). With speckle on, that sum is
@@ -42,8 +47,10 @@ How a ping is formed (all vectorised, no Python loop over pixels):
    additive noise power, then TVG (20 log r + 2 alpha r, up to 5 m),
    the gain and a soft compression to [0, 1).
 
-Limits: no multipath, no water-surface echo, no sidelobes; a cylinder's top echo is
-not occluded by another cylinder standing in front of it.
+Limits: multipath only as the tops' surface ghosts (none for the plate or walls), no
+water-surface echo, no horizontal sidelobes; a cylinder's top echo is not occluded by
+another cylinder standing in front of it; the beams measure the azimuth of eq. 1, not
+a line array's cone angle (sin = cos(elevation) sin(azimuth)).
 
 Eyeballing: ``python -m oaworkstation.sim.sonar_render OUT.png [--station N]
 [--mode HF] [--clean]`` renders one ping of the pool-calibration preset.
@@ -699,14 +706,16 @@ class SonarRenderer:
           vehicle: glint. With speckle on they are discrete scatterers summed
           coherently with the face (``_glint_echo``), so the blob's shape and the marked
           centre wander from ping to ping around the top centre, as on a real sensor.
-          Without speckle the rim's expected power is imaged from ``RIM_MEAN_POINTS``
-          points evenly spaced on the rim, summed in power.
+          Its mean over pings is a blurred ring of the rim's energy: as symmetric, and
+          within ~R^2 / (4 r) = 0.3 mm of the centre in range (the distance is convex).
+        - without speckle (the reference image the geometry tests check) the glint is
+          left out and the face carries the top's whole energy: one Gaussian blob
+          peaking and centred exactly on the top centre, with the same total energy.
 
         A weak surface-bounce ghost of each top (``_surface_ghost``) is added in both cases.
         """
         out = np.zeros((config.n_beams, g.n_ranges), dtype=np.float32)
         rot_ws = world_to_sonar.rotation
-        step = g.beam_sin[1] - g.beam_sin[0]
         sigma_b = g.beam_bw_sin / (2.0 * math.sqrt(2.0 * math.log(2.0)))
         sigma_p = g.blur_sigma_bins * g.bin_m  # the pulse's power envelope, in metres
         aperture = config.mode.vertical_aperture_deg
@@ -742,20 +751,27 @@ class SonarRenderer:
                 self._glint_echo(out, g, config, world_to_sonar, top, rad, mean_power / scale,
                                  (1.0 - GLINT_FRACTION) * mean_power, cov_face, sigma_b, sigma_p)
             else:
-                self._gaussian_echo(out, g, r_c, s_c, cov_face, mean_power, step)
+                self._gaussian_echo(out, g, r_c, s_c, cov_face, mean_power)
         return out
 
     @staticmethod
-    def _gaussian_density(r_c: float, s_c: float, cov: np.ndarray, bins: np.ndarray,
-                          beam_sin: np.ndarray) -> np.ndarray:
-        """The 2-D Gaussian density N((r_c, s_c), cov) on (beams, bins): the closed-form echo's shape."""
-        inv = np.linalg.inv(cov)
-        norm = 1.0 / (2.0 * math.pi * math.sqrt(np.linalg.det(cov)))
+    def _gaussian_density(r_c: float, s_c: float, cov: np.ndarray, bins: np.ndarray, beam_sin: np.ndarray,
+                          power: float = 1.0) -> np.ndarray:
+        """The 2-D Gaussian density N((r_c, s_c), cov) on (beams, bins), raised to ``power``.
+
+        ``power`` 0.5 gives the amplitude of the closed-form echo without a square root pass.
+        """
+        c00, c01, c11 = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+        det = c00 * c11 - c01 * c01
+        k = -0.5 * power / det  # exponent: k (c11 dr^2 - 2 c01 dr ds + c00 ds^2)
         dr_ = bins - r_c
         ds_ = beam_sin - s_c
-        quad = (inv[0, 0] * dr_[None, :] ** 2 + 2.0 * inv[0, 1] * ds_[:, None] * dr_[None, :]
-                + inv[1, 1] * ds_[:, None] ** 2)
-        return norm * np.exp(-0.5 * quad)
+        quad = np.multiply.outer(ds_ * (-2.0 * k * c01), dr_)
+        quad += (k * c11) * dr_ * dr_
+        quad += ((k * c00) * ds_ * ds_)[:, None]
+        np.exp(quad, out=quad)
+        quad *= (2.0 * math.pi * math.sqrt(det)) ** -power
+        return quad
 
     @staticmethod
     def _window(g: _FanGeometry, r_lo: float, r_hi: float, s_lo: float, s_hi: float) -> tuple[int, int, int, int]:
@@ -768,9 +784,9 @@ class SonarRenderer:
         return (i0, i1, k0, k1) if k0 <= k1 else (1, 0, 0, 0)
 
     def _gaussian_echo(self, out: np.ndarray, g: _FanGeometry, r_c: float, s_c: float, cov: np.ndarray,
-                       power: float, step: float) -> None:
-        """Add ``power`` x the 2-D Gaussian density N((r_c, s_c), cov), over +-4.5 sigma."""
-        sr, ss = 4.5 * math.sqrt(cov[0, 0]), 4.5 * math.sqrt(cov[1, 1])
+                       power: float, reach: float = 4.5) -> None:
+        """Add ``power`` x the 2-D Gaussian density N((r_c, s_c), cov), over +-``reach`` sigma."""
+        sr, ss = reach * math.sqrt(cov[0, 0]), reach * math.sqrt(cov[1, 1])
         i0, i1, k0, k1 = self._window(g, r_c - sr, r_c + sr, s_c - ss, s_c + ss)
         if i0 > i1:
             return
@@ -812,8 +828,9 @@ class SonarRenderer:
         pi, so consecutive pings see independent interference. Each highlight carries its
         share of the top's energy (spreading and vertical pattern at the top centre) and is
         imaged through the amplitude pulse (sigma sqrt(2) sigma_p in range) and the
-        amplitude beam pattern (sigma sqrt(2) sigma_b in sin azimuth). The beam's power is |face + rim|^2 (Rician: a steady
-        and a random part); its mean is the face's image plus the rim's.
+        amplitude beam pattern (sigma sqrt(2) sigma_b in sin azimuth). The beam's power
+        is |face + rim|^2 (Rician: a steady and a random part); its mean is the face's
+        image plus the rim's.
         """
         rng = self._rng
         n = GLINT_RIM_HIGHLIGHTS
@@ -836,7 +853,7 @@ class SonarRenderer:
         beam_sin = g.beam_sin[k0:k1 + 1]
         beam, pulse = self._point_fields(g, r, s, bins, beam_sin, sigma_b, sigma_p)
         field = (beam * amp[None, :]) @ pulse
-        face = np.sqrt(steady_power * self._gaussian_density(r_c, s_c, cov_face, bins, beam_sin))
+        face = math.sqrt(steady_power) * self._gaussian_density(r_c, s_c, cov_face, bins, beam_sin, 0.5)
         field += face * np.exp(1j * rng.uniform(0.0, 2.0 * math.pi))
         out[k0:k1 + 1, i0:i1 + 1] += (field.real ** 2 + field.imag ** 2).astype(np.float32)
 
@@ -870,12 +887,12 @@ class SonarRenderer:
         # direct_power carries the two-way pattern at delta_direct: keep one way of it
         power = (direct_power / math.sqrt(b_direct) * one_way_mirror * SURFACE_REFLECTION * (r_direct / r_m) ** 2
                  * math.exp(-g.absorption_np_per_m * (r_g - r_direct)))
-        step = g.beam_sin[1] - g.beam_sin[0]
         for q in (world_to_sonar.apply(top), qm):  # received from the top's, then the mirror's direction
             if q[1] <= 0:
                 continue
             f = float(self._rng.standard_exponential()) if config.speckle else 1.0
-            self._gaussian_echo(out, g, r_g, q[0] / math.hypot(q[0], q[1]), cov, power * f, step)
+            # weak: +-3.5 sigma holds all of it that shows above the bottom
+            self._gaussian_echo(out, g, r_g, q[0] / math.hypot(q[0], q[1]), cov, power * f, reach=3.5)
 
     @staticmethod
     def _accumulate(g: _FanGeometry, strips: list[tuple]) -> np.ndarray:
