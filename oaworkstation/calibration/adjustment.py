@@ -996,18 +996,21 @@ def _variance_components(pb: _Problem, fit: _Fit, options: CalibrationOptions,
                                        est / math.sqrt(2 * red) if red > 0 else float("nan"), f, red, sums[g][2],
                                        bool(estimable[g])))
     bounded = any(f in (1e-6, 1e6) for f in factors.values())
-    used = converged and all(estimable.values()) and not bounded
+    # groups without enough redundancy keep their a-priori sigma (factor 1); the others are estimated
+    used = converged and separable and not bounded and any(estimable.values())
+    kept = [g for g, e in estimable.items() if not e]
     if used:
-        note = "estimate and covariance from the variance components (every group estimable, converged)"
+        note = ("estimate and covariance from the variance components (converged"
+                + (f"; {', '.join(kept)} kept at the a-priori sigma: too little redundancy)" if kept else ")"))
     elif not separable:
         note = ("variance components not separable in this design (the redundancy of " + ", ".join(collapsed)
                 + " vanished while iterating): the a-priori sigmas were kept")
     elif not converged:
         note = "variance components did not converge: the a-priori sigmas were kept"
+    elif not any(estimable.values()):
+        note = "variance components reported only: too little redundancy in every group"
     else:
-        weak = [g for g, e in estimable.items() if not e]
-        note = ("variance components reported only: too little redundancy in " + ", ".join(weak)
-                if weak else "variance components at their bounds: the a-priori sigmas were kept")
+        note = "variance components at their bounds: the a-priori sigmas were kept"
     return _VceOutcome(comps, used, note, cur_fit, st, cur_pb)
 
 
