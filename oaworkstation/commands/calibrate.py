@@ -100,7 +100,6 @@ def print_summary(result, out=None) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from oaworkstation.calibration.adjustment import solve
     from oaworkstation.calibration.calibration_file import CalibrationFileError, install_calibration
     from oaworkstation.calibration.observations import ObservationError, ObservationSet
     from oaworkstation.errors import UsageError
@@ -108,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
         PipelineError,
         SessionCalibrationOptions,
         session_observations,
+        solve_observations,
         write_calibration_outputs,
     )
 
@@ -145,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--session {args.session}: {exc}") from None
         source = str(root.resolve())
     try:
-        result = solve(obs, options.calibration_options(obs))
+        result = solve_observations(obs, options)  # with --clock-offset, re-solved at the midpoint velocities
     except (ObservationError, ValueError) as exc:
         raise UsageError(str(exc)) from None
     plan = None
