@@ -86,3 +86,43 @@ def test_calibration_on_the_workstations_own_slam_poses(pool_session, tmp_path, 
     assert np.all(np.abs(v_slam - truth) <= 3 * s_slam), (v_slam - truth) / s_slam
     assert np.all(s_slam <= 1.5 * s_gt), s_slam / s_gt
     assert "poses: visual SLAM" in (tmp_path / "R-slam" / "report.html").read_text()
+
+
+def _true_mark_errors(session: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Range (m) and azimuth (deg) errors of the session's sonar marks against the simulator's truth."""
+    from oaworkstation.geometry.sonar import sonar_to_polar
+    from oaworkstation.geometry.transforms import Transform
+    from oaworkstation.sim.world import make_pool_world
+    from oaworkstation.workflows.calibrate_session import SessionCalibrationOptions, session_observations
+
+    obs = session_observations(session, SessionCalibrationOptions())
+    camera_to_sonar = Rig().sonar_to_camera.inverse()
+    _, tops = make_pool_world(0).cylinder_array()
+    d_range, d_az = [], []
+    for o in obs.observations:
+        tops_c = Transform.from_matrix(np.array(obs.frames[o.frame]["camera_to_world"])).inverse().apply(tops)
+        j = int(np.argmin(np.linalg.norm(tops_c - np.array(o.xyz_m), axis=1)))
+        rng, az, _ = sonar_to_polar(camera_to_sonar.apply(tops_c[j]))
+        d_range.append(o.range_m - rng)
+        d_az.append(o.azimuth_deg - np.degrees(az))
+    return np.array(d_range), np.array(d_az)
+
+
+def test_demo_chi_square_passes_and_variance_components_match_the_true_noise(pool_session, tmp_path):
+    """The README's two commands: the global test passes with the a-priori sigmas, and the estimated
+    range and azimuth sigmas lie within 30 % of the marks' true errors (std against the truth)."""
+    session, out = tmp_path / "sess", tmp_path / "R"
+    shutil.copytree(pool_session[0], session)
+    assert main(["calibrate", "--session", str(session), "--out", str(out)]) == 0
+    js = json.loads((out / "calibration.json").read_text())
+    assert js["chi2_test_passed"] is True
+    vc = js["variance_components"]
+    assert js["variance_components_used"] is True
+    d_range, d_az = _true_mark_errors(session)
+    true_range, true_az = float(np.std(d_range, ddof=1)), float(np.std(d_az, ddof=1))
+    assert abs(vc["range"]["estimated"] / true_range - 1) <= 0.3, (vc["range"], true_range)
+    assert abs(vc["azimuth"]["estimated"] / true_az - 1) <= 0.3, (vc["azimuth"], true_az)
+    # the marks err like a real sensor's (a test of its own measures this over more sessions)
+    assert 0.002 <= true_range <= 0.005 and 0.15 <= true_az <= 0.3
+    report = (out / "report.html").read_text()
+    assert "Variance components" in report and "estimated sigma" in report
