@@ -15,7 +15,11 @@ simulator's rig (sonar_to_camera = the paper's Table 4 in OpenCV). Prints:
   benchmarks/bench_plate_onset.py measured on rendered pings), beside the figures
   without the plate: median omega and phi stds (target <= 0.3 deg) and the share of
   trials with the truth inside +-3 sigma (target >= 98 % per parameter).
-Run: .venv/bin/python benchmarks/bench_calibration.py [--seeds 200] [--plate-only]
+  `--rendered`: the onsets are not synthetic but extracted (sonar/plate_onset.py,
+  through workflows/plate_echo.solve_with_plate_echo, two passes) from a ping the
+  simulator renders at every station (oaworkstation.sim.sonar_render, speckle, texture,
+  glint; a new seed per trial): the honest figure, about 1 s per trial.
+Run: .venv/bin/python benchmarks/bench_calibration.py [--seeds 200] [--plate-only [--rendered]]
 """
 
 from __future__ import annotations
@@ -74,11 +78,12 @@ def main() -> int:
     ap.add_argument("--onset-beams", type=int, default=ONSET_BEAMS, help="plate-onset rows per view")
     ap.add_argument("--sigma-onset", type=float, default=SIGMA_ONSET_M, help="sigma of one onset (m)")
     ap.add_argument("--plate-only", action="store_true", help="only the 10 spread views with and without the plate")
+    ap.add_argument("--rendered", action="store_true", help="onsets extracted from rendered pings")
     args = ap.parse_args()
     n = args.seeds
     t0 = time.perf_counter()
     if args.plate_only:
-        plate_comparison(n, args.onset_beams, args.sigma_onset)
+        plate_comparison(n, args.onset_beams, args.sigma_onset, rendered=args.rendered)
         print(f"({time.perf_counter() - t0:.0f} s)")
         return 0
     paper = monte_carlo(n, 4, "paper")
@@ -105,12 +110,51 @@ def main() -> int:
     return 0
 
 
-def plate_comparison(n: int, beams: int, sigma_onset_m: float, without: dict | None = None) -> None:
+def rendered_plate_monte_carlo(seeds: int, n_views: int = 10, base: int = 20_000) -> dict:
+    """Replica marks plus onsets extracted from a rendered ping at every station (the real workflow)."""
+    from dataclasses import replace
+
+    from oaworkstation.calibration.adjustment import CalibrationOptions
+    from oaworkstation.calibration.observations import SonarView
+    from oaworkstation.sim.rig import Rig
+    from oaworkstation.sim.sonar_render import SonarRenderConfig, SonarRenderer
+    from oaworkstation.sim.world import make_pool_world
+    from oaworkstation.workflows.plate_echo import solve_with_plate_echo
+
+    rig, world, config = Rig(), make_pool_world(0), SonarRenderConfig()
+    errs, stds, used, edge = [], [], [], []
+    for s in range(seeds):
+        rep = make_replica(base + s, n_views, "spread")
+        renderer = SonarRenderer(world, seed=base + s)
+        views, frames = [], {}
+        for j, camera_to_world in enumerate(rep.camera_to_world):
+            ping = renderer.render(camera_to_world @ rig.sonar_to_camera, config)
+            views.append(SonarView(j + 1, ping.intensity, ping.bearings_deg, ping.range_resolution_m))
+            frames[j + 1] = {"camera_to_world": camera_to_world.matrix.tolist()}
+        obs = replace(rep.observations, sonar_views=views, frames=frames)
+        res = solve_with_plate_echo(obs, CalibrationOptions(vertical_aperture_deg=config.mode.vertical_aperture_deg))
+        errs.append(res.parameters - rep.truth)
+        stds.append(res.stds)
+        used.append(res.plate.used if res.plate is not None else 0)
+        edge.append(res.plate.onset_elevation_deg if res.plate is not None else np.nan)
+    errs_a, stds_a = np.array(errs), np.array(stds)
+    return {"errs": errs_a, "stds": stds_a, "inside": (np.abs(errs_a) <= 3 * stds_a).mean(axis=0),
+            "used": np.array(used), "edge": np.array(edge)}
+
+
+def plate_comparison(n: int, beams: int, sigma_onset_m: float, without: dict | None = None,
+                     rendered: bool = False) -> None:
     """10 spread views with and without the plate-onset rows, side by side."""
     without = without or monte_carlo(n, 10, "spread", base=20_000)
-    plate = monte_carlo(n, 10, "spread", base=20_000, onset_beams=beams, sigma_onset_m=sigma_onset_m)
-    print(f"10 spread views with the plate's echo onset ({beams} beams per view, sigma {sigma_onset_m * 1000:.1f} mm "
-          f"each), {n} seeds, beside the same views without it:")
+    if rendered:
+        plate = rendered_plate_monte_carlo(n)
+        print(f"10 spread views with the plate's echo onset extracted from rendered pings (median "
+              f"{np.median(plate['used']):.0f} onsets per trial, edge elevation median "
+              f"{np.nanmedian(plate['edge']):+.2f} deg), {n} seeds, beside the same views without it:")
+    else:
+        plate = monte_carlo(n, 10, "spread", base=20_000, onset_beams=beams, sigma_onset_m=sigma_onset_m)
+        print(f"10 spread views with synthetic plate-onset rows ({beams} beams per view, sigma "
+              f"{sigma_onset_m * 1000:.1f} mm each), {n} seeds, beside the same views without it:")
     print(f"  {'param':>7} {'unit':>4} {'std, plate':>11} {'std, none':>10} {'in 3 sigma, plate':>18} "
           f"{'in 3 sigma, none':>17}")
     for k, (name, unit, f) in enumerate(UNITS):
