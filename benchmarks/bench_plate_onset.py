@@ -56,6 +56,28 @@ def plane_in_sonar(sonar_to_world: Transform) -> tuple[np.ndarray, float]:
     return sonar_to_world.rotation.T @ np.array([0.0, 0.0, 1.0]), float(sonar_to_world.translation[2])
 
 
+def plate_end_ranges(sonar_to_world: Transform, bearings_deg: np.ndarray, plate_size_m: tuple[float, float],
+                     vertical_aperture_deg: float) -> np.ndarray:
+    """Per beam, the range of the first ray (lowest elevation first) that meets z = 0 off the plate.
+
+    What the plate's surveyed outline gives the extraction (``plate_end_m``); inf where the
+    beam stays on the plate.
+    """
+    half = vertical_aperture_deg / 2.0
+    deltas = np.radians(np.linspace(-1.6 * half, 1.6 * half, 161))
+    theta = np.radians(np.asarray(bearings_deg, dtype=float))
+    d_s = polar_to_sonar(1.0, theta[:, None], deltas[None, :])            # (n_beams, n_delta, 3)
+    d_w = d_s @ sonar_to_world.rotation.T
+    origin = sonar_to_world.translation
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d_w[..., 2] < -1e-9, -origin[2] / d_w[..., 2], np.inf)
+    x = origin[0] + t * d_w[..., 0]
+    y = origin[1] + t * d_w[..., 1]
+    off = np.isfinite(t) & ~((x >= 0) & (x <= plate_size_m[0]) & (y >= 0) & (y <= plate_size_m[1]))
+    first = np.argmax(off, axis=1)
+    return np.where(np.any(off, axis=1), t[np.arange(theta.size), first], np.inf)
+
+
 def pitch_roll_deg(normal_sonar: np.ndarray) -> tuple[float, float]:
     """The sonar's tilt down (about X) and roll (about Y) over the plane, from its normal in S."""
     n = np.asarray(normal_sonar, dtype=float)
@@ -102,15 +124,17 @@ def run_pings(n_pings: int, seeds: int, modes: tuple[SonarMode, ...] = (M750D_LF
             cfg = SonarRenderConfig(mode=mode, range_m=range_m)
             img = renderers[seed].render(pose, cfg)
             t0 = time.process_time()
+            ends = plate_end_ranges(pose, img.bearings_deg, world.plate_size_m, mode.vertical_aperture_deg)
             ons = extract_plate_onsets(img.samples(bits), img.bearings_deg, img.range_resolution_m,
                                        mode.vertical_aperture_deg, min_range_m=0.1,
-                                       expected_plane=hint)
+                                       expected_plane=hint, plate_end_m=ends)
             sec = time.process_time() - t0
             gain = float("nan")
             if k % 4 == 0:  # how much a tilt error of the expected plane leaks into the onsets
                 tilted = (normal_from_tilt(*np.add(pitch_roll_deg(hint[0]), (1.0, 0.0))), hint[1])
                 ons2 = extract_plate_onsets(img.samples(bits), img.bearings_deg, img.range_resolution_m,
-                                            mode.vertical_aperture_deg, min_range_m=0.1, expected_plane=tilted)
+                                            mode.vertical_aperture_deg, min_range_m=0.1, expected_plane=tilted,
+                                            plate_end_m=ends)
                 own = (onset_ranges(img.bearings_deg, normal_from_tilt(*np.add(pitch_roll_deg(n_true), (1.0, 0.0))),
                                     dist, -mode.vertical_aperture_deg / 2)
                        - onset_ranges(img.bearings_deg, n_true, dist, -mode.vertical_aperture_deg / 2))
@@ -268,7 +292,24 @@ def report(pings: list[PingResult]) -> None:
             span = float(np.nanmax(x) - np.nanmin(x))
             print(f"  trend of delta_e (beams' median) on {name}: {sl:+.4f} +- {ss:.4f} per unit, over the span {span:.2f}: "
                   f"{sl * span:+.3f} deg")
-        edge = nominal + float(np.nanmedian(dd))
+        # per beam: the edge elevation against bearing and range (pooled over the pings)
+        dk = np.concatenate([beam_edge_elevations(p) - nominal for p in ps])
+        bk = np.abs(np.concatenate([p.onsets.bearing_deg[p.onsets.valid] for p in ps]))
+        rk = np.concatenate([p.truth_m[p.onsets.valid] for p in ps])
+        half_ap = float(np.max(bk))
+        cells = []
+        for lo, hi in ((0.0, 0.2), (0.2, 0.4), (0.4, 0.6), (0.6, 0.8), (0.8, 1.01)):
+            m = (bk >= lo * half_ap) & (bk < hi * half_ap)
+            if np.count_nonzero(m) > 20:
+                cells.append(f"|bearing| {lo * half_ap:.0f}-{hi * half_ap:.0f}: {np.median(dk[m]):+.2f}")
+        print("  per-beam edge elevation (median, deg) by " + "; ".join(cells))
+        cells = []
+        for lo, hi in ((0.0, 0.7), (0.7, 1.0), (1.0, 1.5), (1.5, 2.2), (2.2, 4.0)):
+            m = (rk >= lo) & (rk < hi)
+            if np.count_nonzero(m) > 20:
+                cells.append(f"range {lo:.1f}-{hi:.1f} m: {np.median(dk[m]):+.2f}")
+        print("  per-beam edge elevation (median, deg) by " + "; ".join(cells))
+        edge = nominal + float(np.median(dm))
         tl = [tilt_from_onsets(p, edge) for p in ps if p.onsets.n_valid >= 6]
         t = np.array(tl)
         print(f"per-ping tilt from onsets alone (delta_e = {edge:.3f} deg global): "

@@ -21,19 +21,41 @@ bottom element at elevation delta then returns, per range bin,
 grazing angle, r = h / g), B the two-way vertical pattern (super-Gaussian, -3 dB at
 +-aperture/2, as the simulator's ``vertical_pattern``), m = n_Lambert + 1 and
 |dg/d delta| from dr/d delta: the echo's rising edge is B's lower flank stretched by
-the range geometry, 5 to 50 cm long. The per-ping plane gives each beam the template's
-shape; each beam fits only its own distance scale (and amplitude) by maximum
-likelihood under fully developed speckle (exponential power, plus TVG'd noise), so
-the returned range is that of the delta = -aperture/2 ray under the fitted template,
-whatever the grazing angle. The sigma is the profile likelihood's curvature, scaled
-by the ping's own plane-fit residuals (texture and correlated speckle are not in
-the exponential model). Beams are flagged invalid when the plane's edge falls
-outside the image or under ``min_range_m``, the echo is too weak, the template fits
-far worse than the ping's other beams (a cylinder's echo or shadow at the edge, the
-wall), or the onset is off the ping's robust plane fit.
+the range geometry, 5 to 50 cm long (on a speckle- and texture-free render this template
+matches the beam's profile within 2 % across the edge). The expected plane (camera
+survey + current calibration) gives each beam the template's shape; each beam, its power
+averaged over ``pool_beams`` neighbours, fits only its own distance scale (its amplitude
+profiled out) by maximum likelihood under fully developed speckle (exponential power
+plus TVG'd noise), on a window from B = 3 % up the flank to +0.4 x the half aperture
+(at most 1.5 x the onset, never past ``plate_end_m``). So the returned range is that of
+the delta = -aperture/2 ray under the fitted template, whatever the grazing angle. The
+sigma is the expected (Fisher) information of that fit, scaled by the ping's plane-fit
+residuals. Beams are invalid when the edge falls outside the image, under
+``min_range_m`` or beyond the plate's end, the echo is weak (SNR < 4), the beam's
+likelihood is far worse than the ping's others, the data / model ratio shows a target's
+bright echo, a shadow or a reflectivity step (plate edge), or the onset is off the
+ping's robust (RANSAC + Tukey, 3 sigma) 1/r plane fit.
 
-Figures (benchmarks/bench_plate_onset.py; see its docstring for the full table):
-see ``MEASURED`` below, filled from the benchmark on the renderer of 2026-12-17.
+Figures (benchmarks/bench_plate_onset.py, 40 poses x LF/HF, heights 0.3-1.15 m, tilt
+10-45 deg, roll +-10 deg, expected plane off by 1.5 deg rms, 8-bit samples; renderer of
+2026-12-17 with the cylinder glint):
+- onset error: median +1 (HF) / +3 (LF) mm, robust std 14 / 18 mm (1.2 / 1.7 % of the
+  range), 5-7 % of valid beams beyond 5 cm; valid beams 54 % (HF) / 39 % (LF: its
+  wide beams run off the plate); about 0.25-0.4 s CPU per 512-beam ping.
+- errors are correlated along the fan (0.98 at the next beam, 0.6 at 8, 0.4 at 16):
+  speckle through the beam overlap and the plate's texture. Most of a ping's error is
+  common to its beams and stable from ping to ping at one pose (texture, targets): the
+  per-ping effective edge elevation (true plane) scatters by 0.33 (HF) / 0.47 (LF) deg,
+  its mean +0.15 / +0.23 deg is absorbed by the adjustment's delta_e.
+- no significant dependence of delta_e on grazing angle, height, tilt or roll: trends
+  over the benchmark's spans -0.27..+0.22 deg with stds 0.2-0.3 deg (not resolved to
+  the 0.1 deg level by 40 poses); per range bin the beams' median runs -0.1 deg under
+  0.7 m, +0.1..+0.25 deg at 0.7-1.5 m.
+- per-ping tilt from the onsets with the distance known: pitch std 0.41 / 0.58 deg,
+  roll 1.0 / 0.8 deg, against a predicted 0.03-0.1 deg if every beam were independent;
+  with every 16th beam the sigmas need x2.2-3.4, with every 32nd x1.6-2.1.
+- a pitch error of the expected plane moves the onsets by 0.08 of the truth's own
+  change per degree: iterating the extraction with the adjusted calibration converges.
 """
 
 from __future__ import annotations
@@ -45,11 +67,11 @@ import numpy as np
 import scipy.ndimage as ndi
 
 # --- the physics' constants -----------------------------------------------------------
-NOMINAL_EXPONENT = 3.0          # m = Lambert exponent + 1 (plate: cos^2 -> 3); refined per ping
-WINDOW_LOW = -1.35              # fit window: elevations from -1.35 x the half aperture (B = 7 %: the toe, where
-                                # sidelobes or a truncated pattern would bias the fit, stays out) ...
-WINDOW_HIGH = 0.3               # ... to +0.3 x (the rising edge and a stretch of the plateau)
-WINDOW_CAP = 1.3                # ... and at most 1.3 x the onset range (the plate ends, the floor is darker)
+NOMINAL_EXPONENT = 3.0          # m = Lambert exponent + 1 (plate: cos^2 -> 3; the floor's cos^3 is near enough)
+WINDOW_LOW = -1.5               # fit window: elevations from -1.5 x the half aperture (B = 3 %; the toe below,
+                                # where sidelobes or a truncated pattern differ from B, stays out) ...
+WINDOW_HIGH = 0.4               # ... to +0.4 x (the rising edge and a stretch of the plateau)
+WINDOW_CAP = 1.5                # ... and at most 1.5 x the onset range (the plate ends, the floor is darker)
 MIN_WINDOW_BINS = 8
 BEAM_CHUNK = 48
 RANSAC_TRIALS = 300
@@ -211,7 +233,7 @@ def tilt_from_normal(normal_sonar: np.ndarray) -> tuple[float, float]:
 def extract_plate_onsets(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: float,
                          vertical_aperture_deg: float, expected_plane: tuple[np.ndarray, float], *,
                          min_range_m: float = 0.0, gate_m: float | None = None,
-                         pool_beams: int = POOL_BEAMS) -> PlateOnsets:
+                         pool_beams: int = POOL_BEAMS, plate_end_m: np.ndarray | None = None) -> PlateOnsets:
     """Per-beam onset range of the plane z = 0 (plate / floor) in one ping.
 
     ``image`` (n_ranges, n_beams): bin i centred at (i + 0.5) * range_resolution_m;
@@ -226,6 +248,9 @@ def extract_plate_onsets(image: np.ndarray, bearings_deg: np.ndarray, range_reso
     poses). A tilt error of the expected plane biases the onsets by about 3.5 mm per
     degree at 1.5 m, a tenth of the onset's own change with tilt, so re-extracting
     with the updated calibration converges. ``min_range_m``: ignore the near field.
+    ``plate_end_m`` (n_beams,): the range along each beam beyond which the ground is no
+    longer the plate (from the plate's surveyed outline; inf where it does not end): the
+    fit window stops there, since the floor beyond is darker and would pull the template.
     ``pool_beams``: beams averaged (in power) around each beam before its fit, about one
     horizontal beam width (neighbouring beams overlap, so this costs little resolution
     and halves the speckle's spread).
@@ -246,6 +271,13 @@ def extract_plate_onsets(image: np.ndarray, bearings_deg: np.ndarray, range_reso
     if n_r < 4 * MIN_WINDOW_BINS:
         raise ValueError(f"image has {n_r} range bins; the onset needs at least {4 * MIN_WINDOW_BINS}")
     gate = None if gate_m is None else _positive(gate_m, "gate_m")
+    if plate_end_m is None:
+        plate_end = np.full(n_b, np.inf)
+    else:
+        plate_end = np.asarray(plate_end_m, dtype=float)
+        if plate_end.shape != (n_b,) or np.any(np.isnan(plate_end)) or np.any(plate_end <= 0):
+            raise ValueError(f"plate_end_m must be {n_b} ranges > 0 (one per beam, inf for none), "
+                             f"got shape {plate_end.shape}")
     if not (isinstance(pool_beams, (int, np.integer)) and 1 <= int(pool_beams) <= max(1, n_b // 4)):
         raise ValueError(f"pool_beams must be an integer in 1..{max(1, n_b // 4)}, got {pool_beams!r}")
     if pool_beams > 1:
@@ -259,7 +291,7 @@ def extract_plate_onsets(image: np.ndarray, bearings_deg: np.ndarray, range_reso
     edge_deg = -ap / 2.0
     ranges = (np.arange(n_r) + 0.5) * bin_m
     theta = np.radians(theta_deg)
-    ctx = _Context(power, ranges, theta, half, min_r, quant)
+    ctx = _Context(power, ranges, theta, half, min_r, quant, plate_end)
 
     exponent = NOMINAL_EXPONENT
     normal, dist = hint
@@ -300,6 +332,7 @@ class _Context:
     half: float
     min_r: float
     quant: float
+    plate_end: np.ndarray
     noise: float = 1e-12
 
     @property
@@ -345,10 +378,12 @@ def _windows(ctx: _Context, normal: np.ndarray, dist: float) -> tuple[np.ndarray
     bin_m = float(ctx.ranges[1] - ctx.ranges[0])
     onset = _ray_ranges(ctx.theta, normal, dist, -ctx.half, np.inf)
     lo = _ray_ranges(ctx.theta, normal, dist, WINDOW_LOW * ctx.half, np.inf)
-    hi = np.minimum(1.03 * _ray_ranges(ctx.theta, normal, dist, WINDOW_HIGH * ctx.half, np.inf), WINDOW_CAP * onset)
+    hi = np.minimum(np.minimum(1.03 * _ray_ranges(ctx.theta, normal, dist, WINDOW_HIGH * ctx.half, np.inf),
+                               WINDOW_CAP * onset), ctx.plate_end)
     i0 = np.clip(np.floor(np.maximum(np.where(np.isfinite(lo), lo, far), ctx.min_r) / bin_m), 0, ctx.ranges.size)
     i1 = np.clip(np.ceil(np.where(np.isfinite(hi), hi, far) / bin_m), 0, ctx.ranges.size)
-    inside = np.isfinite(onset) & (onset < 0.97 * far) & (onset > ctx.min_r + 2 * bin_m)
+    inside = (np.isfinite(onset) & (onset < 0.97 * far) & (onset > ctx.min_r + 2 * bin_m)
+              & (onset * 1.15 < ctx.plate_end))  # some of the plateau must be on the plate
     i1 = np.where(inside, i1, i0)
     return i0.astype(np.int64), i1.astype(np.int64), onset
 

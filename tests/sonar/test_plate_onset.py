@@ -38,6 +38,21 @@ def _truth(pose: Transform) -> tuple[np.ndarray, float]:
     return pose.rotation.T @ np.array([0.0, 0.0, 1.0]), float(pose.translation[2])
 
 
+def _plate_end(pose: Transform, bearings_deg: np.ndarray, plate_size_m, aperture_deg: float) -> np.ndarray:
+    """Per beam, the range of the first ray (lowest elevation first) meeting z = 0 off the plate."""
+    deltas = np.radians(np.linspace(-0.8 * aperture_deg, 0.8 * aperture_deg, 161))
+    theta = np.radians(bearings_deg)
+    d = np.stack(np.broadcast_arrays(np.cos(deltas)[None, :] * np.sin(theta)[:, None],
+                                     np.cos(deltas)[None, :] * np.cos(theta)[:, None],
+                                     np.sin(deltas)[None, :] + 0 * theta[:, None]), axis=-1) @ pose.rotation.T
+    o = pose.translation
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d[..., 2] < -1e-9, -o[2] / d[..., 2], np.inf)
+    x, y = o[0] + t * d[..., 0], o[1] + t * d[..., 1]
+    off = np.isfinite(t) & ~((x >= 0) & (x <= plate_size_m[0]) & (y >= 0) & (y <= plate_size_m[1]))
+    return np.where(off.any(axis=1), t[np.arange(theta.size), np.argmax(off, axis=1)], np.inf)
+
+
 @pytest.mark.parametrize("mode,height,tilt,roll", [(M750D_LF, 0.5, 30.0, 4.0), (M750D_LF, 0.8, 22.0, -6.0),
                                                    (M750D_HF, 0.4, 40.0, -5.0), (M750D_HF, 0.7, 25.0, 3.0)])
 def test_onsets_of_rendered_pings_match_the_truth(renderer, mode, height, tilt, roll):
@@ -46,8 +61,9 @@ def test_onsets_of_rendered_pings_match_the_truth(renderer, mode, height, tilt, 
     img = renderer.render(pose, SonarRenderConfig(mode=mode, range_m=2.5))
     edge = -mode.vertical_aperture_deg / 2
     hint = (normal_from_tilt(tilt + 0.5, roll - 0.5), dist + 0.01)  # as the camera and a-priori calibration give it
+    ends = _plate_end(pose, img.bearings_deg, renderer.world.plate_size_m, mode.vertical_aperture_deg)
     ons = extract_plate_onsets(img.samples(8), img.bearings_deg, img.range_resolution_m,
-                               mode.vertical_aperture_deg, min_range_m=0.1, expected_plane=hint)
+                               mode.vertical_aperture_deg, min_range_m=0.1, expected_plane=hint, plate_end_m=ends)
     truth = onset_ranges(img.bearings_deg, normal, dist, edge)
     err = (ons.range_m - truth)[ons.valid]
     assert ons.valid.mean() > 0.3, dict(zip(*np.unique(ons.reason, return_counts=True)))
@@ -108,6 +124,7 @@ def test_bad_input_names_the_argument():
         (dict(pool_beams=0), "pool_beams"),
         (dict(expected_plane=None), "expected_plane"),
         (dict(gate_m=0.0), "gate_m"),
+        (dict(plate_end_m=np.ones(3)), "plate_end_m"),
     ]
     for change, name in cases:
         kw = dict(image=img, bearings_deg=bearings, range_resolution_m=0.004, vertical_aperture_deg=20.0,
