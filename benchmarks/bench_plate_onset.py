@@ -199,7 +199,8 @@ def tilt_from_onsets(p: PingResult, edge_deg: float) -> tuple[float, float, floa
     return pf - pt, rf - rt, math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1])
 
 
-def tilt_with_distance(p: PingResult, edge_deg: float, every: int = 1) -> tuple[float, float, float, float]:
+def tilt_with_distance(p: PingResult, edge_deg: float, every: int = 1,
+                       free_edge: bool = False) -> tuple[float, float, float, float]:
     """(pitch error, roll error, pitch std, roll std) in degrees from the onsets with the distance known.
 
     The camera's survey gives the plate's distance; then the onsets fix the tilt alone.
@@ -211,11 +212,13 @@ def tilt_with_distance(p: PingResult, edge_deg: float, every: int = 1) -> tuple[
     pt, rt = pitch_roll_deg(p.normal_true)
 
     def res(x: np.ndarray) -> np.ndarray:
-        pred = onset_ranges(b, normal_from_tilt(x[0], x[1]), p.height_m, edge_deg)
+        pred = onset_ranges(b, normal_from_tilt(x[0], x[1]), p.height_m, edge_deg + (x[2] if free_edge else 0.0))
         return np.where(np.isfinite(pred), (r - pred) / s, 100.0)
 
-    sol = least_squares(res, np.array([pt + 2.0, rt - 2.0]), x_scale=np.array([1.0, 1.0]))
-    dof = max(b.size - 2, 1)
+    sol = least_squares(res, np.array([pt + 2.0, rt - 2.0, 0.0]))
+    if not free_edge:
+        sol.jac = sol.jac[:, :2]
+    dof = max(b.size - sol.jac.shape[1], 1)
     vf = max(float(np.sum(sol.fun ** 2) / dof), 1.0)
     cov = np.linalg.inv(sol.jac.T @ sol.jac) * vf
     return float(sol.x[0] - pt), float(sol.x[1] - rt), math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1])
@@ -323,6 +326,9 @@ def report(pings: list[PingResult]) -> None:
               f"roll err mean {np.mean(tk[:, 1]):+.3f} std {np.std(tk[:, 1]):.3f} deg (predicted {np.median(tk[:, 3]):.3f}); "
               f"|z| < 3: pitch {100 * np.mean(np.abs(tk[:, 0] / tk[:, 2]) < 3):.0f} %, "
               f"roll {100 * np.mean(np.abs(tk[:, 1] / tk[:, 3]) < 3):.0f} %")
+        tf = np.array([tilt_with_distance(p, edge, 16, free_edge=True) for p in ps if p.onsets.n_valid >= 96])
+        print(f"  every 16th beam, a per-ping edge elevation free: pitch std {np.std(tf[:, 0]):.3f} "
+              f"(predicted {np.median(tf[:, 2]):.3f}), roll std {np.std(tf[:, 1]):.3f} (predicted {np.median(tf[:, 3]):.3f}) deg")
         for every in (16, 32):
             td = np.array([tilt_with_distance(p, edge, every) for p in ps if p.onsets.n_valid >= 6 * every])
             zp, zr = td[:, 0] / td[:, 2], td[:, 1] / td[:, 3]
