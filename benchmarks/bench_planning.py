@@ -3,7 +3,8 @@ random feasible stations of the same grid.
 
 Per seed: the paper-like replica (5 cylinders x 4 views at one height, the weak start: omega std
 about 10 deg), solved; the planner (oaworkstation.calibration.planning) picks three stations from
-its grid at that weak estimate; three random feasible stations are drawn from the same grid; each
+its grid at that weak estimate; three random feasible stations (predicted to see the whole group,
+the planner's own feasibility) are drawn from the same grid; each
 set is flown by the true rig (noisy rows: range 4 mm, azimuth 0.3 deg, target 3 mm, only the
 targets the true rig sees) and re-solved. The figure is the weakest std, each parameter's std over
 its goal (1 cm, 0.3 deg, 0.01), after re-solving. Prints per criterion (minimax, E, D): the share of
