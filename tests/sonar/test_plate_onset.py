@@ -67,7 +67,7 @@ def test_onsets_of_rendered_pings_match_the_truth(renderer, mode, height, tilt, 
     truth = onset_ranges(img.bearings_deg, normal, dist, edge)
     err = (ons.range_m - truth)[ons.valid]
     assert ons.valid.mean() > 0.3, dict(zip(*np.unique(ons.reason, return_counts=True)))
-    # measured on these pings: |median| <= 11 mm, robust spread 5-25 mm (texture and speckle)
+    # measured on these pings: |median| <= 8 mm, robust spread 5-25 mm (texture and speckle)
     assert abs(np.median(err)) < 0.015
     assert 1.4826 * np.median(np.abs(err - np.median(err))) < 0.035
     assert np.mean(np.abs(err) > 0.10) < 0.05
@@ -77,6 +77,24 @@ def test_onsets_of_rendered_pings_match_the_truth(renderer, mode, height, tilt, 
     b, r, s = ons.bearing_deg[ons.valid], ons.range_m[ons.valid], ons.sigma_m[ons.valid]
     cost = [np.sum(((r - onset_ranges(b, normal, dist, d)) / s) ** 2) for d in grid]
     assert abs(grid[int(np.argmin(cost))] - edge) < 1.2
+
+
+def test_a_cylinder_at_the_edge_does_not_pass_as_an_onset(renderer):
+    cylinder = renderer.world.cylinders[0].top_center_world
+    height, tilt = 0.5, 25.0
+    along = height / math.tan(math.radians(tilt + 10.0))  # the LF edge ray meets the plate at the cylinder
+    rot = LEVEL_ALONG_X @ rot_x(-math.radians(tilt))
+    pose = Transform(rot, np.array([cylinder[0] - along, cylinder[1], height]))
+    normal, dist = _truth(pose)
+    img = renderer.render(pose, SonarRenderConfig(mode=M750D_LF, range_m=2.0))
+    ends = _plate_end(pose, img.bearings_deg, renderer.world.plate_size_m, 20.0)
+    ons = extract_plate_onsets(img.samples(8), img.bearings_deg, img.range_resolution_m, 20.0,
+                               (normal, dist), min_range_m=0.1, plate_end_m=ends)
+    near = np.abs(img.bearings_deg) < 3.0  # the cylinder (90 mm at 0.87 m) spans +-3 deg
+    err = (ons.range_m - onset_ranges(img.bearings_deg, normal, dist, -10.0))
+    assert np.count_nonzero(ons.valid & near) < 0.5 * np.count_nonzero(near)
+    assert np.all(np.abs(err[ons.valid & near]) < 0.03)
+    assert np.count_nonzero(ons.valid & ~near) > 100
 
 
 def test_a_ping_without_the_plate_has_no_valid_onsets():
