@@ -326,6 +326,10 @@ def report(pings: list[PingResult]) -> None:
               f"roll err mean {np.mean(tk[:, 1]):+.3f} std {np.std(tk[:, 1]):.3f} deg (predicted {np.median(tk[:, 3]):.3f}); "
               f"|z| < 3: pitch {100 * np.mean(np.abs(tk[:, 0] / tk[:, 2]) < 3):.0f} %, "
               f"roll {100 * np.mean(np.abs(tk[:, 1] / tk[:, 3]) < 3):.0f} %")
+        kept = [p for p in ps if p.onsets.n_valid >= 6]
+        sp, ssp = trend(np.array([p.tilt_deg for p in kept]), tk[:, 0])
+        sr, ssr = trend(np.array([p.roll_deg for p in kept]), tk[:, 1])
+        print(f"  pitch error on pitch: {sp:+.4f} +- {ssp:.4f} per deg; roll error on roll: {sr:+.4f} +- {ssr:.4f} per deg")
         tf = np.array([tilt_with_distance(p, edge, 16, free_edge=True) for p in ps if p.onsets.n_valid >= 96])
         print(f"  every 16th beam, a per-ping edge elevation free: pitch std {np.std(tf[:, 0]):.3f} "
               f"(predicted {np.median(tf[:, 2]):.3f}), roll std {np.std(tf[:, 1]):.3f} (predicted {np.median(tf[:, 3]):.3f}) deg")
