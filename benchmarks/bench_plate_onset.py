@@ -100,12 +100,16 @@ class PingResult:
 
 
 def run_pings(n_pings: int, seeds: int, modes: tuple[SonarMode, ...] = (M750D_LF, M750D_HF),
-              rng_seed: int = 7, bits: int = 8, hint_deg: float = 1.5) -> list[PingResult]:
+              rng_seed: int = 7, bits: int = 8, hint_deg: float = 1.5, texture: bool = True) -> list[PingResult]:
     """Random poses over the plate, per mode and renderer seed; the extraction on each ping."""
     world = make_pool_world(0)
     rng = np.random.default_rng(rng_seed)
     out: list[PingResult] = []
     renderers = {s: SonarRenderer(world, seed=s) for s in range(seeds)}
+    if not texture:  # diagnostic: a uniform plate and floor (the renderer has no switch for it)
+        for r in renderers.values():
+            r._plate_tex.values[:] = 1.0
+            r._floor_tex.values[:] = 1.0
     for k in range(n_pings):
         h = rng.uniform(0.3, 1.15)
         tilt = rng.uniform(10.0, 45.0)
@@ -361,9 +365,11 @@ def main() -> int:
     ap.add_argument("--bits", type=int, default=8, choices=(8, 16))
     ap.add_argument("--hint-deg", type=float, default=1.5,
                     help="std of the expected plane's tilt error (deg), as the a-priori calibration gives it")
+    ap.add_argument("--no-texture", action="store_true",
+                    help="diagnostic: uniform plate and floor backscatter (how much of the error is the texture's)")
     a = ap.parse_args()
     t0 = time.perf_counter()
-    pings = run_pings(a.pings, a.seeds, bits=a.bits, hint_deg=a.hint_deg)
+    pings = run_pings(a.pings, a.seeds, bits=a.bits, hint_deg=a.hint_deg, texture=not a.no_texture)
     report(pings)
     print(f"({len(pings)} pings in {time.perf_counter() - t0:.0f} s)")
     return 0
