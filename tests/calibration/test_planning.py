@@ -170,6 +170,18 @@ def test_plan_is_the_same_in_either_camera_convention_and_with_a_fixed_scale():
     assert plan.suggestions[-1].criterion_after < plan.criterion_now
 
 
+def test_plan_starts_from_everything_the_set_holds():
+    """Plate-onset rows (omega pinned) enter through predicted_covariance: "now" is the result's stds,
+    and the plan still lowers the weakest one (the new stations' own onset rows are not predicted)."""
+    rep = make_replica(0, 4, "paper", onset_beams=16)
+    res = solve(rep.observations)
+    plan = pl.plan_next_stations(rep.observations, res, TARGETS, M750D_LF, 2.0, CAMERA, grid=GRID)
+    np.testing.assert_allclose(plan.stds_now, res.stds, rtol=0.05)
+    weak_without = _weak_start(0)[1].stds[3]
+    assert plan.stds_now[3] < weak_without / 5  # the onsets' omega, far better than the targets alone give
+    assert plan.suggestions[-1].criterion_after < plan.criterion_now
+
+
 # --------------------------------------------------------------------------- the done-when line
 def _weakest(result) -> float:
     return float(np.max(result.stds / pl.GOAL_STDS))
