@@ -36,6 +36,7 @@ from oaworkstation.sonar.plate_onset import (
     normal_from_tilt,
     onset_ranges,
     plane_from_coefficients,
+    plate_end_ranges,
 )
 from oaworkstation.specs import M750D_HF, M750D_LF, SonarMode
 
@@ -54,28 +55,6 @@ def sonar_pose(x: float, y: float, height_m: float, tilt_down_deg: float, roll_d
 def plane_in_sonar(sonar_to_world: Transform) -> tuple[np.ndarray, float]:
     """The plane z = 0 in the sonar frame: (unit normal towards the sonar, distance)."""
     return sonar_to_world.rotation.T @ np.array([0.0, 0.0, 1.0]), float(sonar_to_world.translation[2])
-
-
-def plate_end_ranges(sonar_to_world: Transform, bearings_deg: np.ndarray, plate_size_m: tuple[float, float],
-                     vertical_aperture_deg: float) -> np.ndarray:
-    """Per beam, the range of the first ray (lowest elevation first) that meets z = 0 off the plate.
-
-    What the plate's surveyed outline gives the extraction (``plate_end_m``); inf where the
-    beam stays on the plate.
-    """
-    half = vertical_aperture_deg / 2.0
-    deltas = np.radians(np.linspace(-1.6 * half, 1.6 * half, 161))
-    theta = np.radians(np.asarray(bearings_deg, dtype=float))
-    d_s = polar_to_sonar(1.0, theta[:, None], deltas[None, :])            # (n_beams, n_delta, 3)
-    d_w = d_s @ sonar_to_world.rotation.T
-    origin = sonar_to_world.translation
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(d_w[..., 2] < -1e-9, -origin[2] / d_w[..., 2], np.inf)
-    x = origin[0] + t * d_w[..., 0]
-    y = origin[1] + t * d_w[..., 1]
-    off = np.isfinite(t) & ~((x >= 0) & (x <= plate_size_m[0]) & (y >= 0) & (y <= plate_size_m[1]))
-    first = np.argmax(off, axis=1)
-    return np.where(np.any(off, axis=1), t[np.arange(theta.size), first], np.inf)
 
 
 def pitch_roll_deg(normal_sonar: np.ndarray) -> tuple[float, float]:

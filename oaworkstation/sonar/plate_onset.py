@@ -66,6 +66,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.ndimage as ndi
 
+from oaworkstation.geometry.sonar import polar_to_sonar
+from oaworkstation.geometry.transforms import Transform
+
 # --- the physics' constants -----------------------------------------------------------
 NOMINAL_EXPONENT = 3.0          # m = Lambert exponent + 1 (plate: cos^2 -> 3; the floor's cos^3 is near enough)
 WINDOW_LOW = -1.5               # fit window: elevations from -1.5 x the half aperture (B = 3 %; the toe below,
@@ -215,6 +218,28 @@ def fit_onset_plane(bearing_deg: np.ndarray, range_m: np.ndarray, sigma_m: np.nd
     cov = np.linalg.inv(n_mat) * vf
     normal, dist = plane_from_coefficients(coef, elevation_deg)
     return OnsetPlane(coef, cov, normal, dist, inl, vf)
+
+
+def plate_end_ranges(sonar_to_plate: Transform, bearings_deg: np.ndarray, plate_size_m: tuple[float, float],
+                     vertical_aperture_deg: float) -> np.ndarray:
+    """Per beam, the range of the first ray (lowest elevation first) that meets z = 0 off the plate.
+
+    The plate frame: its top is z = 0, the plate covers [0, w] x [0, h]. This is the
+    ``plate_end_m`` hint of ``extract_plate_onsets``: the fit window stops where the darker
+    floor begins. inf where the beam stays on the plate.
+    """
+    half = float(vertical_aperture_deg) / 2.0
+    deltas = np.radians(np.linspace(-1.6 * half, 1.6 * half, 161))
+    theta = np.radians(np.asarray(bearings_deg, dtype=float))
+    d_plate = polar_to_sonar(1.0, theta[:, None], deltas[None, :]) @ sonar_to_plate.rotation.T
+    origin = np.asarray(sonar_to_plate.translation, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d_plate[..., 2] < -1e-9, -origin[2] / d_plate[..., 2], np.inf)
+        x = origin[0] + t * d_plate[..., 0]
+        y = origin[1] + t * d_plate[..., 1]
+    off = np.isfinite(t) & ~((x >= 0) & (x <= plate_size_m[0]) & (y >= 0) & (y <= plate_size_m[1]))
+    first = np.argmax(off, axis=1)
+    return np.where(np.any(off, axis=1), t[np.arange(theta.size), first], np.inf)
 
 
 # --- the extraction ------------------------------------------------------------------
@@ -555,4 +580,4 @@ def _empty(theta_deg: np.ndarray, edge_deg: float, why: str) -> PlateOnsets:
 
 
 __all__ = ["PlateOnsets", "OnsetPlane", "extract_plate_onsets", "fit_onset_plane", "onset_ranges",
-           "plane_from_coefficients", "normal_from_tilt", "tilt_from_normal"]
+           "plane_from_coefficients", "normal_from_tilt", "tilt_from_normal", "plate_end_ranges"]

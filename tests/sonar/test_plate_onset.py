@@ -17,6 +17,7 @@ from oaworkstation.sonar.plate_onset import (
     normal_from_tilt,
     onset_ranges,
     plane_from_coefficients,
+    plate_end_ranges,
     tilt_from_normal,
 )
 from oaworkstation.specs import M750D_HF, M750D_LF
@@ -38,21 +39,6 @@ def _truth(pose: Transform) -> tuple[np.ndarray, float]:
     return pose.rotation.T @ np.array([0.0, 0.0, 1.0]), float(pose.translation[2])
 
 
-def _plate_end(pose: Transform, bearings_deg: np.ndarray, plate_size_m, aperture_deg: float) -> np.ndarray:
-    """Per beam, the range of the first ray (lowest elevation first) meeting z = 0 off the plate."""
-    deltas = np.radians(np.linspace(-0.8 * aperture_deg, 0.8 * aperture_deg, 161))
-    theta = np.radians(bearings_deg)
-    d = np.stack(np.broadcast_arrays(np.cos(deltas)[None, :] * np.sin(theta)[:, None],
-                                     np.cos(deltas)[None, :] * np.cos(theta)[:, None],
-                                     np.sin(deltas)[None, :] + 0 * theta[:, None]), axis=-1) @ pose.rotation.T
-    o = pose.translation
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(d[..., 2] < -1e-9, -o[2] / d[..., 2], np.inf)
-    x, y = o[0] + t * d[..., 0], o[1] + t * d[..., 1]
-    off = np.isfinite(t) & ~((x >= 0) & (x <= plate_size_m[0]) & (y >= 0) & (y <= plate_size_m[1]))
-    return np.where(off.any(axis=1), t[np.arange(theta.size), np.argmax(off, axis=1)], np.inf)
-
-
 @pytest.mark.parametrize("mode,height,tilt,roll", [(M750D_LF, 0.5, 30.0, 4.0), (M750D_LF, 0.8, 22.0, -6.0),
                                                    (M750D_HF, 0.4, 40.0, -5.0), (M750D_HF, 0.7, 25.0, 3.0)])
 def test_onsets_of_rendered_pings_match_the_truth(renderer, mode, height, tilt, roll):
@@ -61,7 +47,7 @@ def test_onsets_of_rendered_pings_match_the_truth(renderer, mode, height, tilt, 
     img = renderer.render(pose, SonarRenderConfig(mode=mode, range_m=2.5))
     edge = -mode.vertical_aperture_deg / 2
     hint = (normal_from_tilt(tilt + 0.5, roll - 0.5), dist + 0.01)  # as the camera and a-priori calibration give it
-    ends = _plate_end(pose, img.bearings_deg, renderer.world.plate_size_m, mode.vertical_aperture_deg)
+    ends = plate_end_ranges(pose, img.bearings_deg, renderer.world.plate_size_m, mode.vertical_aperture_deg)
     ons = extract_plate_onsets(img.samples(8), img.bearings_deg, img.range_resolution_m,
                                mode.vertical_aperture_deg, min_range_m=0.1, expected_plane=hint, plate_end_m=ends)
     truth = onset_ranges(img.bearings_deg, normal, dist, edge)
@@ -87,7 +73,7 @@ def test_a_cylinder_at_the_edge_does_not_pass_as_an_onset(renderer):
     pose = Transform(rot, np.array([cylinder[0] - along, cylinder[1], height]))
     normal, dist = _truth(pose)
     img = renderer.render(pose, SonarRenderConfig(mode=M750D_LF, range_m=2.0))
-    ends = _plate_end(pose, img.bearings_deg, renderer.world.plate_size_m, 20.0)
+    ends = plate_end_ranges(pose, img.bearings_deg, renderer.world.plate_size_m, 20.0)
     ons = extract_plate_onsets(img.samples(8), img.bearings_deg, img.range_resolution_m, 20.0,
                                (normal, dist), min_range_m=0.1, plate_end_m=ends)
     near = np.abs(img.bearings_deg) < 3.0  # the cylinder (90 mm at 0.87 m) spans +-3 deg
@@ -122,6 +108,16 @@ def test_plane_model_round_trip_and_outliers():
     assert not fit.inliers[[10, 50, 51, 120]].any() and fit.inliers.sum() >= 190
     assert np.allclose(tilt_from_normal(fit.normal_sonar), (27.0, -4.0), atol=0.5)
     assert abs(fit.distance_m - 0.6) < 0.01
+
+
+def test_plate_end_ranges_follow_the_outline():
+    pose = Transform(LEVEL_ALONG_X @ rot_x(-math.radians(30.0)), np.array([1.0, 0.75, 0.5]))
+    ends = plate_end_ranges(pose, np.array([-40.0, 0.0, 40.0]), (2.2, 1.5), 20.0)
+    assert abs(ends[1] - math.hypot(1.2, 0.5)) < 0.03  # straight ahead: the plate's far edge at x = 2.2
+    # 40 deg to either side the beams leave over the long edges (y = 0 or 1.5) first, symmetrically
+    assert ends[0] < ends[1] and abs(ends[0] - ends[2]) < 0.01
+    up = Transform(LEVEL_ALONG_X @ rot_x(math.radians(30.0)), np.array([1.0, 0.75, 0.5]))
+    assert np.all(np.isinf(plate_end_ranges(up, np.array([0.0]), (2.2, 1.5), 20.0)))  # never meets z = 0
 
 
 def test_bad_input_names_the_argument():
