@@ -68,13 +68,17 @@ COMPONENTS = ("range", "azimuth", "x", "y", "z")
 _TO_REPORTED = np.array([1.0, 1.0, 1.0, 180.0 / math.pi, 180.0 / math.pi, 180.0 / math.pi, 1.0])
 ROTATION_IDX = (3, 4, 5)
 SCALE_IDX = 6
-# Two more global unknowns after the seven: the sonar-camera clock offset (s) and the effective
-# elevation of the vertical beam's lower edge at which the plate's echo starts (rad). Each is free
-# only when the data can see it (moving rows with velocities; plate-onset rows).
+# More global unknowns after the seven: the sonar-camera clock offset (s), then the effective
+# elevation of the vertical beam's lower edge at which the plate's echo starts (rad), one per view
+# with plate-onset rows (or one for all). Each is free only when the data can see it (moving rows
+# with velocities; plate-onset rows of that view).
 CLOCK_IDX = 7
-ONSET_IDX = 8
-N_GLOBAL = 9
-_TO_REPORTED_ALL = np.append(_TO_REPORTED, [1.0, 180.0 / math.pi])
+ONSET_IDX = 8  # the first onset elevation
+N_GLOBAL = 9  # with a single onset elevation
+
+
+def _to_reported_all(n_global: int) -> np.ndarray:
+    return np.concatenate([_TO_REPORTED, [1.0], np.full(n_global - 8, 180.0 / math.pi)])
 VARIANCE_GROUPS = ("range", "azimuth", "target", "plate")
 
 
@@ -106,6 +110,9 @@ class CalibrationOptions:
     # the plate's echo onset per beam (ObservationSet.plate_onsets): a-priori range sigma of one onset
     use_plate_onsets: bool = True
     sigma_onset_m: float = 0.01
+    # one edge elevation per view: the onset's effective elevation follows each view's grazing angles
+    # and the plate's texture under it; one shared value turns that spread into a tilt bias
+    onset_elevation_per_view: bool = True
     # Helmert/Foerstner variance component estimation per group (range, azimuth, target, plate)
     variance_components: bool = True
     vce_min_redundancy: float = 5.0  # a group with less redundancy keeps its a-priori sigma
@@ -234,10 +241,12 @@ class PlateOnsetSummary:
     residuals_m: np.ndarray  # (used,)
     bearings_deg: np.ndarray  # (used,)
     frame_ids: list
+    per_view_elevation_deg: dict = field(default_factory=dict)  # view -> its edge elevation (or "all")
 
     def to_json(self) -> dict[str, Any]:
         return {"used": self.used, "rejected": self.rejected, "frames": self.frames,
                 "onset_elevation_deg": {"value": self.onset_elevation_deg, "std": self.onset_elevation_std_deg},
+                "per_view_elevation_deg": dict(self.per_view_elevation_deg),
                 "rms_residual_m": self.rms_residual_m}
 
 
@@ -353,9 +362,12 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _onset_arrays(observations: ObservationSet, sigma_onset_m: float) -> dict[str, np.ndarray]:
+def _onset_arrays(observations: ObservationSet, sigma_onset_m: float,
+                  per_view: bool = True) -> dict[str, np.ndarray]:
     rows = observations.plate_onsets
     m = len(rows)
+    frames = sorted({str(p.frame) for p in rows}) if per_view else ["all"]
+    column = {f: k for k, f in enumerate(frames)}
     normal = np.array([p.plane_normal for p in rows], dtype=float).reshape(m, 3)
     norm = np.linalg.norm(normal, axis=1) if m else np.zeros(0)
     return {"on_bearing_rad": np.radians([p.bearing_deg for p in rows]).astype(float).reshape(m),
@@ -364,7 +376,10 @@ def _onset_arrays(observations: ObservationSet, sigma_onset_m: float) -> dict[st
             "on_offset_m": np.array([p.plane_offset_m for p in rows], dtype=float).reshape(m)
             / np.where(norm > 0, norm, 1.0),
             "on_sigma_m": np.array([sigma_onset_m if p.sigma_range_m is None else p.sigma_range_m for p in rows],
-                                   dtype=float).reshape(m)}
+                                   dtype=float).reshape(m),
+            "on_view": np.array([column[str(p.frame)] if per_view else 0 for p in rows], dtype=int).reshape(m),
+            "on_n_views": np.array([max(len(frames), 1)]),
+            "on_view_frames": np.array(frames, dtype=object)}
 
 
 class _Problem:
@@ -390,16 +405,23 @@ class _Problem:
         self.on_s = arrays.get("on_sigma_m", np.zeros(0))
         self.p_on = 1.0 / self.on_s ** 2 if self.on_s.size else np.zeros(0)
         self.m = self.on_r.size
+        self.on_view = arrays.get("on_view", np.zeros(0, int))
+        self.n_views = int(arrays.get("on_n_views", np.array([1]))[0])
+        self.n_global = 8 + self.n_views
 
     _ROW_KEYS = ("range_m", "azimuth_rad", "xyz_m", "sigma_range_m", "sigma_azimuth_rad", "cov_xyz_m2",
                  "velocity_m_s")
-    _ONSET_KEYS = ("on_bearing_rad", "on_range_m", "on_normal", "on_offset_m", "on_sigma_m")
+    _ONSET_KEYS = ("on_bearing_rad", "on_range_m", "on_normal", "on_offset_m", "on_sigma_m", "on_view")
+    _ONSET_CONSTANTS = ("on_n_views", "on_view_frames")
 
     def subset(self, keep: np.ndarray, keep_onsets: np.ndarray | None = None) -> "_Problem":
         a = {k: v[keep] for k, v in self.arrays.items() if k in self._ROW_KEYS}
         for k in self._ONSET_KEYS:
             if k in self.arrays:
                 a[k] = self.arrays[k] if keep_onsets is None else self.arrays[k][keep_onsets]
+        for k in self._ONSET_CONSTANTS:
+            if k in self.arrays:
+                a[k] = self.arrays[k]
         return _Problem(a)
 
     def reweighted(self, factors: dict[str, float]) -> "_Problem":
@@ -426,40 +448,42 @@ class _Problem:
                      + np.einsum("ni,nij,nj->", e3, self.w_xyz, e3) + np.sum(self.p_on * eo ** 2))
 
     def onset_model(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Predicted onset ranges (m,) and their Jacobian (m, N_GLOBAL).
+        """Predicted onset ranges (m,) and their Jacobian (m, n_global).
 
         The ray at bearing theta and the edge elevation delta_e, u = (cos d sin t, cos d cos t, sin d)
         in the sonar frame, meets the plane n . X = d (camera frame) where n . (lambda R r u + T) = d:
         r = (d - n . T) / (lambda n . R u).
         """
         r_mat, dr = _rotation_with_derivatives(g)
-        lam, de = g[6], g[ONSET_IDX]
+        lam = g[6]
+        col = ONSET_IDX + self.on_view
+        de = g[col]
         th = self.on_theta
-        cd, sd = math.cos(de), math.sin(de)
-        u = np.stack([cd * np.sin(th), cd * np.cos(th), np.full(th.shape, sd)], axis=1)
-        du = np.stack([-sd * np.sin(th), -sd * np.cos(th), np.full(th.shape, cd)], axis=1)
+        cd, sd = np.cos(de), np.sin(de)
+        u = np.stack([cd * np.sin(th), cd * np.cos(th), sd], axis=1)
+        du = np.stack([-sd * np.sin(th), -sd * np.cos(th), cd], axis=1)
         q = np.einsum("mi,mi->m", self.on_n, u @ r_mat.T)
         q = np.where(np.abs(q) > 1e-9, q, 1e-9)
         num = self.on_d - self.on_n @ g[:3]
         pred = num / (lam * q)
-        jac = np.zeros((self.m, N_GLOBAL))
+        jac = np.zeros((self.m, self.n_global))
         jac[:, :3] = -self.on_n / (lam * q)[:, None]
         fac = -num / (lam * q ** 2)
         for k in range(3):
             jac[:, 3 + k] = fac * np.einsum("mi,mi->m", self.on_n, u @ dr[k].T)
         jac[:, 6] = -pred / lam
-        jac[:, ONSET_IDX] = fac * np.einsum("mi,mi->m", self.on_n, du @ r_mat.T)
+        jac[np.arange(self.m), col] = fac * np.einsum("mi,mi->m", self.on_n, du @ r_mat.T)
         return pred, jac
 
     def jacobians(self, g: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Of the xyz rows: by the global unknowns A (n, 3, N_GLOBAL) and by u_i B (n, 3, 3)."""
+        """Of the xyz rows: by the global unknowns A (n, 3, n_global) and by u_i B (n, 3, 3)."""
         r, dr = _rotation_with_derivatives(g)
         lam = g[6]
         rho, al, de = u[:, 0], u[:, 1], u[:, 2]
         ca, sa, cd, sd = np.cos(al), np.sin(al), np.cos(de), np.sin(de)
         p = np.stack([rho * cd * sa, rho * cd * ca, rho * sd], axis=1)
         n = p.shape[0]
-        a = np.zeros((n, 3, N_GLOBAL))
+        a = np.zeros((n, 3, self.n_global))
         a[:, :, :3] = np.eye(3)
         for k in range(3):
             a[:, :, 3 + k] = lam * p @ dr[k].T
@@ -482,7 +506,7 @@ class _Normals:
     b_l: np.ndarray
     a: np.ndarray
     b: np.ndarray
-    a_on: np.ndarray  # (m, N_GLOBAL) of the plate-onset rows
+    a_on: np.ndarray  # (m, n_global) of the plate-onset rows
 
 
 def _normals(pb: _Problem, g: np.ndarray, u: np.ndarray, e, free_g: np.ndarray,
@@ -508,7 +532,7 @@ def _normals(pb: _Problem, g: np.ndarray, u: np.ndarray, e, free_g: np.ndarray,
         n_gg += a_on.T @ (pb.p_on[:, None] * a_on)
         b_g += a_on.T @ (pb.p_on * eo)
     else:
-        a_on = np.zeros((0, N_GLOBAL))
+        a_on = np.zeros((0, pb.n_global))
     # fixed parameters and fixed elevations: identity rows, zero right-hand side
     for k in np.flatnonzero(~free_g):
         n_gg[k, :] = 0.0
@@ -628,11 +652,11 @@ def _similarity(src: np.ndarray, dst: np.ndarray, fix_scale: bool) -> tuple[np.n
     return r, lam, cd - lam * r @ cs
 
 
-def _full_vector(g7: np.ndarray, onset_elevation0: float) -> np.ndarray:
-    """The seven transform parameters followed by clock offset 0 and the onset elevation's start."""
-    g = np.zeros(N_GLOBAL)
+def _full_vector(g7: np.ndarray, onset_elevation0: float, n_global: int = N_GLOBAL) -> np.ndarray:
+    """The seven transform parameters followed by clock offset 0 and the onset elevations' start."""
+    g = np.zeros(n_global)
     g[:7] = g7[:7]
-    g[ONSET_IDX] = onset_elevation0
+    g[ONSET_IDX:] = onset_elevation0
     return g
 
 
@@ -640,10 +664,10 @@ def _closed_form_start(pb: _Problem, delta0: float, half_ap: float | None, fix_s
                        onset_elevation0: float, iterations: int = 8) -> np.ndarray:
     """Similarity of the sonar points at assumed elevations, alternating with the elevations it implies."""
     delta = np.full(pb.n, delta0)
-    g = _full_vector(np.array([0, 0, 0, 0, 0, 0, 1.0]), onset_elevation0)
+    g = _full_vector(np.array([0, 0, 0, 0, 0, 0, 1.0]), onset_elevation0, pb.n_global)
     for _ in range(iterations):
         r, lam, t = _similarity(polar_to_sonar(pb.rho, pb.alpha, delta), pb.xyz, fix_scale)
-        g = _full_vector(np.concatenate([t, matrix_to_opk(r), [lam]]), onset_elevation0)
+        g = _full_vector(np.concatenate([t, matrix_to_opk(r), [lam]]), onset_elevation0, pb.n_global)
         new = _elevations_from(pb, g)
         if half_ap is not None:
             new = np.clip(new, -half_ap, half_ap)
@@ -660,10 +684,12 @@ def _normalise_angles(g: np.ndarray) -> np.ndarray:
 
 
 def _free_globals(pb: _Problem, options: CalibrationOptions) -> np.ndarray:
-    free_g = np.ones(N_GLOBAL, bool)
+    free_g = np.ones(pb.n_global, bool)
     free_g[SCALE_IDX] = not options.fix_scale
     free_g[CLOCK_IDX] = bool(options.estimate_clock_offset and np.any(np.abs(pb.vel) > 0))
-    free_g[ONSET_IDX] = pb.m > 0
+    seen = np.zeros(pb.n_views, bool)
+    seen[pb.on_view] = True
+    free_g[ONSET_IDX:] = seen
     return free_g
 
 
@@ -678,7 +704,7 @@ def _fit(pb: _Problem, options: CalibrationOptions, warm: _Fit | None = None) ->
     elif user is not None:
         if options.fix_scale:
             user[SCALE_IDX] = 1.0
-        starts.append((_full_vector(user, onset0), None))
+        starts.append((_full_vector(user, onset0, pb.n_global), None))
     best: _Fit | None = None
 
     def run(g0: np.ndarray, u0: np.ndarray | None) -> None:
@@ -713,7 +739,7 @@ def _fit(pb: _Problem, options: CalibrationOptions, warm: _Fit | None = None) ->
 # ---------------------------------------------------------------------------
 @dataclass
 class _Stats:
-    q_gg: np.ndarray  # cofactor (N_GLOBAL, N_GLOBAL), internal units
+    q_gg: np.ndarray  # cofactor (n_global, n_global), internal units
     cost: float
     dof: int
     v_r: np.ndarray
@@ -741,13 +767,13 @@ def _statistics(pb: _Problem, fit: _Fit, options: CalibrationOptions) -> _Stats:
     q_gg = np.linalg.inv(s)
     q_gg[~free_g, :] = 0.0
     q_gg[:, ~free_g] = 0.0
-    q_gl = -np.einsum("ij,njk->nik", q_gg, k)  # (n, N_GLOBAL, 3)
-    kt = np.swapaxes(k, 1, 2)  # (n, 3, N_GLOBAL)
+    q_gl = -np.einsum("ij,njk->nik", q_gg, k)  # (n, n_global, 3)
+    kt = np.swapaxes(k, 1, 2)  # (n, 3, n_global)
     q_ll = inv_ll + kt @ q_gg @ k  # (n, 3, 3)
     n = pb.n
-    # full 5 x (N_GLOBAL + 3) Jacobian rows of each observation: [A | B]; J Q J' = C Q_gg C' + B N_ll^-1 B'
+    # full 5 x (n_global + 3) Jacobian rows of each observation: [A | B]; J Q J' = C Q_gg C' + B N_ll^-1 B'
     # with C = A - B N_ll^-1 N_lg (the parameters' influence after the local unknowns adapt)
-    a5 = np.zeros((n, 5, N_GLOBAL))
+    a5 = np.zeros((n, 5, pb.n_global))
     a5[:, 2:, :] = nm.a
     b5 = np.zeros((n, 5, 3))
     b5[:, 0, 0] = 1.0
@@ -813,10 +839,10 @@ def predicted_covariance(observations: ObservationSet, options: CalibrationOptio
     """
     arrays = observations.arrays(options.sigma_range_m, options.sigma_azimuth_deg, options.sigma_xyz_m)
     if options.use_plate_onsets and observations.plate_onsets:
-        arrays.update(_onset_arrays(observations, options.sigma_onset_m))
+        arrays.update(_onset_arrays(observations, options.sigma_onset_m, options.onset_elevation_per_view))
     pb = _Problem(arrays)
     g = _full_vector(np.asarray(parameters, dtype=float).reshape(7) / _TO_REPORTED,
-                     -math.radians(options.vertical_aperture_deg) / 2)
+                     -math.radians(options.vertical_aperture_deg) / 2, pb.n_global)
     u = np.stack([pb.rho, pb.alpha, _elevations_from(pb, g)], axis=1)
     st = _statistics(pb, _Fit(g, u, np.zeros(pb.n, bool), 0.0, 0, True), options)
     return st.q_gg[:7, :7] * np.outer(_TO_REPORTED, _TO_REPORTED)
@@ -835,7 +861,7 @@ def solve(observations: ObservationSet, options: CalibrationOptions | None = Non
     arrays = observations.arrays(options.sigma_range_m, options.sigma_azimuth_deg, options.sigma_xyz_m)
     with_onsets = bool(options.use_plate_onsets and observations.plate_onsets)
     if with_onsets:
-        arrays.update(_onset_arrays(observations, options.sigma_onset_m))
+        arrays.update(_onset_arrays(observations, options.sigma_onset_m, options.onset_elevation_per_view))
     full = _Problem(arrays)
     n_all = full.n
     rows = observations.observations
@@ -1030,7 +1056,8 @@ def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _
     else:
         s02_final = s02
     factor = max(s02_final, 1.0) if options.covariance_factor == "conservative" else s02_final
-    cov_all = factor * st.q_gg * np.outer(_TO_REPORTED_ALL, _TO_REPORTED_ALL)
+    to_reported = _to_reported_all(pb.n_global)
+    cov_all = factor * st.q_gg * np.outer(to_reported, to_reported)
     cov = cov_all[:7, :7]
     stds = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -1045,11 +1072,16 @@ def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _
     plate = None
     if full.m:
         on_idx = np.flatnonzero(keep_on)
+        cols = ONSET_IDX + np.flatnonzero(free_g[ONSET_IDX:])
+        mean_w = np.zeros(pb.n_global)
+        mean_w[cols] = 1.0 / max(cols.size, 1)
+        names = list(pb.arrays.get("on_view_frames", ["all"]))
         plate = PlateOnsetSummary(
             used=int(keep_on.sum()), rejected=int((~keep_on).sum()),
             frames=len({observations.plate_onsets[i].frame for i in on_idx}),
-            onset_elevation_deg=float(math.degrees(fit.g[ONSET_IDX])),
-            onset_elevation_std_deg=float(math.sqrt(max(cov_all[ONSET_IDX, ONSET_IDX], 0.0))),
+            onset_elevation_deg=float(math.degrees(np.mean(fit.g[cols]))) if cols.size else float("nan"),
+            onset_elevation_std_deg=float(math.sqrt(max(float(mean_w @ cov_all @ mean_w), 0.0))),
+            per_view_elevation_deg={str(names[c - ONSET_IDX]): float(math.degrees(fit.g[c])) for c in cols},
             rms_residual_m=float(np.sqrt(np.mean(st.v_on ** 2))) if st.v_on.size else float("nan"),
             residuals_m=st.v_on.copy(),
             bearings_deg=np.array([observations.plate_onsets[i].bearing_deg for i in on_idx]),

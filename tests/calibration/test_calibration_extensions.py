@@ -99,3 +99,29 @@ def test_predicted_covariance_is_the_solve_covariance_of_exact_data() -> None:
     res = solve(rep.observations, CalibrationOptions(variance_components=False))  # factor max(s0^2, 1) = 1
     cov = predicted_covariance(rep.observations, opts, rep.truth)
     assert np.allclose(np.sqrt(np.diag(cov)), res.stds, rtol=1e-3)
+
+
+def _jittered_edge_replica(seed: int, jitter_deg: float):
+    """10 spread views whose onsets each refer to their own edge elevation, -10 + N(0, jitter) deg."""
+    from dataclasses import replace
+
+    base = make_replica(seed, 10, "spread")
+    rng = np.random.default_rng(seed)
+    rows = []
+    for j in range(10):
+        r = make_replica(seed, 10, "spread", onset_beams=60, onset_elevation_deg=-10 + rng.normal(0, jitter_deg))
+        rows += [o for o in r.observations.plate_onsets if o.frame == j + 1]
+    return base, replace(base.observations, plate_onsets=rows)
+
+
+def test_one_edge_elevation_per_view_absorbs_its_spread() -> None:
+    shared_inside = []
+    for seed in (20_000, 20_001, 20_002):
+        base, obs = _jittered_edge_replica(seed, 0.5)
+        res = solve(obs)  # per view (the default)
+        assert res.plate is not None and len(res.plate.per_view_elevation_deg) == 10
+        assert np.all(np.abs(res.parameters - base.truth) <= 3 * res.stds), (res.parameters - base.truth) / res.stds
+        assert res.stds[3] <= 0.3 and res.stds[4] <= 0.3
+        shared = solve(obs, CalibrationOptions(onset_elevation_per_view=False))
+        shared_inside.append(bool(np.all(np.abs(shared.parameters - base.truth) <= 3 * shared.stds)))
+    assert not all(shared_inside)  # one shared elevation turns the spread into a bias
