@@ -12,7 +12,10 @@ Forward model: at the current estimate of ``sonar_to_camera`` a target is predic
 observed when it lies in the fan (range within the sonar range, azimuth within the
 horizontal and elevation within the vertical aperture, with margins) and in the left
 image (it must be surveyed in that frame). Each predicted observation is a row of the
-adjustment at the noise-free design: range, azimuth and elevation from the estimate.
+adjustment at the noise-free design: range, azimuth and elevation from the estimate. A
+station is feasible when it is predicted to see the whole surveyed group (see
+:func:`candidate_stations`). Only target rows are predicted: the plate-echo rows a new
+station would add, and what moving between stations tells about the clock offset, are not.
 
 Information. Every row has its own nuisance unknowns (true range, azimuth and the
 elevation), so after eliminating them (the adjustment's Schur complement) each row adds
@@ -535,8 +538,11 @@ def plan_next_stations(observations: ObservationSet, result: CalibrationResult,
     """The next stations that most reduce the weakest std (see the module's docstring).
 
     ``expected_information``: weight each predicted target's information by its chance of
-    falling inside the fan given the estimate's covariance (measured on the replica: no better
-    than the point prediction, 29/30 wins against random either way; off by default).
+    falling inside the fan given the estimate's covariance, per target (measured on the replica,
+    100 seeds, 3 targets required: 89 % wins against random, the point prediction 87 %; the
+    whole-group feasibility does better, 97 %; off by default). The stds are the result's:
+    a-priori weights (scaled by the variance components when the result used them) times the
+    result's covariance factor.
     """
     from oaworkstation.calibration.adjustment import predicted_covariance
 
