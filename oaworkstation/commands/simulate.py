@@ -70,12 +70,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "sees black frames (SLAM is LOST, then relocalises)")
     p.add_argument("--blackout-duration", type=number_in(0.0, low_open=True, unit="s"), default=2.0,
                    metavar="SECONDS", help="length of the --blackout (default 2 s)")
-    p.add_argument("--clock-offset", type=number_in(-MAX_CLOCK_OFFSET_S, MAX_CLOCK_OFFSET_S, unit="s"), default=0.0,
-                   metavar="SECONDS",
+    offset_kind = number_in(-MAX_CLOCK_OFFSET_S, MAX_CLOCK_OFFSET_S, unit="s")
+    latency_gap = SIM_SETTINGS.param("sonar_latency_s").default - SIM_SETTINGS.param("stereo_latency_s").default
+    p.add_argument("--clock-offset", type=offset_kind, default=0.0, metavar="SECONDS",
                    help="the sonar's host stamps are SECONDS later than true (negative: earlier), as with an "
                         "unknown sonar-camera clock offset; ground_truth/clock.json records it and the offset "
                         "`oaw calibrate --clock-offset` should find (it adds the sonar's latency minus the "
-                        "camera's, -0.033 s by default) (default 0)")
+                        f"camera's, {latency_gap:+.3f} s by default) ({offset_kind.describe}; default 0)")
     add_progress_arguments(p)
     p.set_defaults(func=run)
 
