@@ -842,7 +842,7 @@ class SonarRenderer:
         # spreading and the vertical pattern at the top centre, as for the face: the mean stays
         # symmetric about it (the 1 / r^4 gradient across the rim would move the mark ~0.5 mm nearer)
         power = GLINT_FRACTION / n * glint_power
-        amp = np.sqrt(power * 0.5) * (rng.standard_normal(n) + 1j * rng.standard_normal(n))
+        amp = math.sqrt(power * 0.5) * rng.standard_normal((2, n))  # real and imaginary parts
         sa_p, sa_b = math.sqrt(2.0) * sigma_p, math.sqrt(2.0) * sigma_b  # amplitude envelopes
         sr, ss = 4.5 * math.sqrt(cov_face[0, 0]), 4.5 * math.sqrt(cov_face[1, 1])  # the face's window
         i0, i1, k0, k1 = self._window(g, min(r.min() - 4.0 * sa_p, r_c - sr), max(r.max() + 4.0 * sa_p, r_c + sr),
@@ -852,10 +852,15 @@ class SonarRenderer:
         bins = (np.arange(i0, i1 + 1) + 0.5) * g.bin_m
         beam_sin = g.beam_sin[k0:k1 + 1]
         beam, pulse = self._point_fields(g, r, s, bins, beam_sin, sigma_b, sigma_p)
-        field = (beam * amp[None, :]) @ pulse
-        face = math.sqrt(steady_power) * self._gaussian_density(r_c, s_c, cov_face, bins, beam_sin, 0.5)
-        field += face * np.exp(1j * rng.uniform(0.0, 2.0 * math.pi))
-        out[k0:k1 + 1, i0:i1 + 1] += (field.real ** 2 + field.imag ** 2).astype(np.float32)
+        pulse = pulse.astype(np.float32)
+        face = self._gaussian_density(r_c, s_c, cov_face, bins, beam_sin, 0.5).astype(np.float32)
+        phase = rng.uniform(0.0, 2.0 * math.pi)
+        block = out[k0:k1 + 1, i0:i1 + 1]
+        for part, turn in zip(amp, (math.cos(phase), math.sin(phase))):  # real, then imaginary
+            f = (beam * part[None, :]).astype(np.float32) @ pulse
+            f += np.float32(math.sqrt(steady_power) * turn) * face
+            f *= f
+            block += f
 
     def _surface_ghost(self, out: np.ndarray, g: _FanGeometry, config: SonarRenderConfig, world_to_sonar: Transform,
                        top: np.ndarray, r_direct: float, delta_direct: float, direct_power: float,
