@@ -36,26 +36,32 @@ likelihood is far worse than the ping's others, the data / model ratio shows a t
 bright echo, a shadow or a reflectivity step (plate edge), or the onset is off the
 ping's robust (RANSAC + Tukey, 3 sigma) 1/r plane fit.
 
-Figures (benchmarks/bench_plate_onset.py, 40 poses x LF/HF, heights 0.3-1.15 m, tilt
-10-45 deg, roll +-10 deg, expected plane off by 1.5 deg rms, 8-bit samples; renderer of
-2026-12-17 with the cylinder glint):
-- onset error: median +1 (HF) / +3 (LF) mm, robust std 14 / 18 mm (1.2 / 1.7 % of the
-  range), 5-7 % of valid beams beyond 5 cm; valid beams 54 % (HF) / 39 % (LF: its
-  wide beams run off the plate); about 0.25-0.4 s CPU per 512-beam ping.
-- errors are correlated along the fan (0.98 at the next beam, 0.6 at 8, 0.4 at 16):
-  speckle through the beam overlap and the plate's texture. Most of a ping's error is
-  common to its beams and stable from ping to ping at one pose (texture, targets): the
-  per-ping effective edge elevation (true plane) scatters by 0.33 (HF) / 0.47 (LF) deg,
-  its mean +0.15 / +0.23 deg is absorbed by the adjustment's delta_e.
-- no significant dependence of delta_e on grazing angle, height, tilt or roll: trends
-  over the benchmark's spans -0.27..+0.22 deg with stds 0.2-0.3 deg (not resolved to
-  the 0.1 deg level by 40 poses); per range bin the beams' median runs -0.1 deg under
-  0.7 m, +0.1..+0.25 deg at 0.7-1.5 m.
-- per-ping tilt from the onsets with the distance known: pitch std 0.41 / 0.58 deg,
-  roll 1.0 / 0.8 deg, against a predicted 0.03-0.1 deg if every beam were independent;
-  with every 16th beam the sigmas need x2.2-3.4, with every 32nd x1.6-2.1.
-- a pitch error of the expected plane moves the onsets by 0.08 of the truth's own
-  change per degree: iterating the extraction with the adjusted calibration converges.
+Figures (benchmarks/bench_plate_onset.py --pings 60: poses over the plate, heights
+0.3-1.15 m, tilt 10-45 deg, roll +-10 deg, LF and HF, 4 speckle seeds, expected plane
+off by 1.5 deg rms, plate_end_m from the outline, 8-bit samples; renderer of 2026-12-17
+with the cylinder glint). HF / LF:
+- onset error: median +1.4 / +3.3 mm, robust std 14 / 18 mm (1.2 / 1.6 % of the range),
+  4 / 6 % of the valid beams beyond 5 cm; valid beams 56 / 39 % (LF's wide beams leave
+  the plate); 0.2-0.3 s CPU per 512-beam ping.
+- errors are correlated along the fan (0.98 next beam, 0.6 at 8, 0.4 at 16): the beam
+  overlap and the plate's texture. Most of a ping's error is common to its beams and the
+  same from ping to ping at one pose, so averaging pings at a station does not remove it.
+- the effective edge elevation per ping (true plane, median over the beams) is
+  -aperture/2 + 0.14 / +0.20 deg, scattering 0.30 / 0.45 deg from ping to ping; with a
+  uniform plate (--no-texture) -0.02 / +0.03 deg scattering 0.12 / 0.20 deg: the
+  simulated plate's texture (log-normal, sigma 0.45, 1-15 cm) is most of the error.
+- no resolved dependence of delta_e on grazing angle, height, tilt or roll: trends over
+  the spans -0.20..+0.10 deg with stds 0.15-0.2 deg (uniform plate: <= 0.1 deg except
+  height, -0.10 +- 0.09 / -0.19 +- 0.15 deg over 0.3-1.1 m); per range bin the beams'
+  median runs -0.1 deg under 0.7 m and +0.1..+0.3 deg at 0.7-1.5 m (texture; uniform
+  plate within +-0.12 deg). No correction model is needed beyond the global delta_e.
+- per-ping tilt from the onsets with the distance known (the camera's plate), every 16th
+  valid beam: pitch std 0.36 / 0.49 deg, roll 1.0 / 0.77 deg; the returned sigmas then
+  need x3.3 / x2.1 (pitch) and x2.4 / x1.8 (roll); every 32nd beam x2.0 / x1.7 and
+  x1.7 / x1.2. With a per-ping edge elevation free, pitch is lost (std 9-14 deg): delta_e
+  must be one global unknown. Roll errors grow with roll by +0.06 +- 0.02 (HF) per deg.
+- a pitch error of the expected plane moves the onsets by 0.07-0.10 of the truth's own
+  change per degree: re-extracting with the adjusted calibration converges in 2 passes.
 """
 
 from __future__ import annotations
