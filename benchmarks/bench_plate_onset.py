@@ -1,18 +1,24 @@
 """Benchmark: the plate's echo onset per beam (sonar/plate_onset.py) against the simulator's truth.
 
-Run: nice -n 19 .venv/bin/python benchmarks/bench_plate_onset.py [--pings N] [--seeds S]
+Run: nice -n 19 .venv/bin/python benchmarks/bench_plate_onset.py [--pings N] [--seeds S] [--no-texture]
 
 Renders pings with sim/sonar_render.SonarRenderer at random sonar poses over the plate
 (height 0.3-1.15 m, tilt down 10-45 deg, roll -10..10 deg, heading along the tank with
-+-15 deg, LF and HF, several renderer seeds), extracts the onsets and prints, per mode:
++-15 deg, LF and HF, several renderer seeds); the expected plane is the truth off by
+--hint-deg (1.5) rms in pitch and roll and 1 cm in distance, the plate's end per beam
+comes from its outline. Prints, per mode (all pings, then those whose edge is on the plate):
 - the onset range error against the truth (the delta = -aperture/2 ray meeting z = 0 at
-  the known pose): bias, std, robust std, the spread of error / sigma, the fraction
-  of valid beams and the correlation of errors between neighbouring beams;
-- the effective edge elevation per ping (delta_e fitted with the true plane) and its
-  trend with the grazing angle at the edge, the height, the tilt, the roll;
-- the per-ping tilt (pitch, roll of the sonar w.r.t. the plane) from the onsets alone
-  with delta_e fixed to the global fit: error mean, std, and error / predicted std.
-Exits 0 (figures, not a pass/fail test).
+  the known pose): bias, std, robust std, error / sigma, the correlation of errors
+  between beams k apart, why beams were refused;
+- the effective edge elevation per ping (the true plane; weighted LS and the beams'
+  median) and its trend with the grazing angle at the edge, height, tilt, roll; the
+  beams' edge elevation by bearing and by range;
+- the per-ping tilt (pitch, roll of the sonar over the plane) from the onsets alone
+  (delta_e global: degenerate), with the distance known (as from the camera), with every
+  16th / 32nd beam and the sigma inflation each needs, with a per-ping delta_e free;
+- how much a pitch error of the expected plane leaks into the onsets.
+--no-texture renders a uniform plate and floor: how much of the error is the texture's.
+Figures of the last run are in sonar/plate_onset.py's docstring. Exits 0.
 """
 
 from __future__ import annotations
