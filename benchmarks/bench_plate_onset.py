@@ -301,7 +301,7 @@ def report(pings: list[PingResult]) -> None:
             if np.count_nonzero(m) > 20:
                 cells.append(f"range {lo:.1f}-{hi:.1f} m: {np.median(dk[m]):+.2f}")
         print("  per-beam edge elevation (median, deg) by " + "; ".join(cells))
-        edge = nominal + float(np.median(dm))
+        edge = nominal + float(np.nanmedian(dd))  # the weighted fit's, as the adjustment would find it
         tl = [tilt_from_onsets(p, edge) for p in ps if p.onsets.n_valid >= 6]
         t = np.array(tl)
         print(f"per-ping tilt from onsets alone (delta_e = {edge:.3f} deg global): "
