@@ -15,4 +15,6 @@ SECTION = declare("calibration", "Opto-acoustic calibration", [
     Param("bound_elevations", bool, True, "hold the estimated elevations inside the vertical aperture"),
     Param("estimate_clock_offset", bool, False,
           "estimate the sonar-camera clock offset from the pings while the vehicle moves (they join the calibration)"),
+    Param("plate_echo", bool, False,
+          "add the plate's echo onset per beam (the sonar's tilt over the known plate) to the adjustment"),
 ])

@@ -64,6 +64,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "slam always runs SLAM; the report names the source")
     p.add_argument("--quiet", action="store_true",
                    help="no progress on stderr (by default a bar on a terminal, plain lines otherwise)")
+    p.add_argument("--plate-echo", action="store_true", default=None,
+                   help="with --session: add the plate's echo onset, beam by beam, as observations of the sonar's "
+                        "tilt over the plate (setting calibration.plate_echo)")
     p.add_argument("--plan", action="store_true",
                    help="with --session: after the solve, print the next three stations (camera position over the "
                         "plate, heading, tilt) that most reduce the weakest std and write DIR/plan.json")
@@ -122,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
     options = SessionCalibrationOptions.from_settings(
         settings, convention=args.camera_frame, pose_source=args.poses,
         vertical_aperture_deg=args.vertical_aperture_deg, clock_offset=args.clock_offset,
+        plate_echo=getattr(args, "plate_echo", None),
         adjustment={"sigma_range_m": args.sigma_range,
                     "sigma_azimuth_deg": args.sigma_azimuth_deg,
                     "sigma_xyz_m": args.sigma_xyz,

@@ -766,18 +766,35 @@ def velocities_at_midpoint(observations: Any, clock_offset_s: float) -> Any:
     return replace(observations, observations=rows) if changed else observations
 
 
-def solve_observations(observations: Any, options: "SessionCalibrationOptions") -> Any:
-    """The adjustment of a session's observations; with the clock offset, solved a second time with
-    the moving rows' velocities at the midpoint of the first estimate (:func:`velocities_at_midpoint`)."""
-    from oaworkstation.calibration.adjustment import solve
+MIDPOINT_ITERATIONS = 3  # re-solves at most; they stop once the offset moves by less than 0.1 ms
 
+
+def solve_observations(observations: Any, options: "SessionCalibrationOptions") -> Any:
+    """The adjustment of a session's observations; with the clock offset, re-solved with the moving
+    rows' velocities at the midpoint that the previous estimate gives (:func:`velocities_at_midpoint`)
+    until the offset settles. Each round shrinks the velocity's second-order error by about the
+    previous round's error over the offset: on an 80 ms offset, -5.0 ms with the velocities at the
+    stamp, -1.6 ms after one round (30 s pool-calibration session)."""
+    from oaworkstation.calibration.adjustment import solve as solve_marks
+    from oaworkstation.workflows.plate_echo import solve_with_plate_echo
+
+    # with plate_echo the plate's echo onsets join (re-extracted with each estimate)
+    solve: Any = solve_with_plate_echo if options.plate_echo else solve_marks
     calibration_options = options.calibration_options(observations)
     result = solve(observations, calibration_options)
-    offset = getattr(result, "clock_offset_s", None)
-    if not options.clock_offset or offset is None:
+    if not options.clock_offset:
         return result
-    refined = velocities_at_midpoint(observations, float(offset))
-    return result if refined is observations else solve(refined, calibration_options)
+    for _ in range(MIDPOINT_ITERATIONS):
+        offset = getattr(result, "clock_offset_s", None)
+        if offset is None:
+            return result
+        refined = velocities_at_midpoint(observations, float(offset))
+        if refined is observations:
+            return result
+        result = solve(refined, calibration_options)
+        if abs(float(result.clock_offset_s) - float(offset)) < 1e-4:
+            break
+    return result
 
 
 # ------------------------------------------------------------------ survey
@@ -1008,6 +1025,8 @@ class SessionCalibrationOptions:
     pose_source: str = "auto"  # auto (ground truth, else ZED SDK, else SLAM), ground-truth, sdk, slam
     # estimate the sonar-camera clock offset: the pings while the vehicle moves join the calibration
     clock_offset: bool = False
+    # the plate's echo onset per beam as observations of the sonar's tilt (workflows/plate_echo.py)
+    plate_echo: bool = False
     adjustment: dict = field(default_factory=dict)  # CalibrationOptions fields, aperture excepted
 
     @classmethod
@@ -1024,7 +1043,8 @@ class SessionCalibrationOptions:
                    "stations_only": bool(settings["calibration.stations_only"]),
                    "convention": settings["calibration.camera_frame"],
                    "default_vertical_aperture_deg": settings["calibration.vertical_aperture_deg"],
-                   "clock_offset": bool(settings["calibration.estimate_clock_offset"])}
+                   "clock_offset": bool(settings["calibration.estimate_clock_offset"]),
+                   "plate_echo": bool(settings["calibration.plate_echo"])}
         fields_.update({k: v for k, v in overrides.items() if v is not None})
         return cls(adjustment=adjustment, **fields_)
 

@@ -126,3 +126,18 @@ def test_demo_chi_square_passes_and_variance_components_match_the_true_noise(poo
     assert 0.002 <= true_range <= 0.005 and 0.15 <= true_az <= 0.3
     report = (out / "report.html").read_text()
     assert "Variance components" in report and "estimated sigma" in report
+
+
+def test_plate_echo_on_the_demo_session(pool_session, tmp_path):
+    """--plate-echo: the onsets of every station's ping join; omega and phi tighten, the truth stays inside."""
+    session = tmp_path / "sess"
+    shutil.copytree(pool_session[0], session)
+    assert main(["calibrate", "--session", str(session), "--out", str(tmp_path / "marks")]) == 0
+    assert main(["calibrate", "--session", str(session), "--out", str(tmp_path / "plate"), "--plate-echo"]) == 0
+    js = json.loads((tmp_path / "plate" / "calibration.json").read_text())
+    assert js["plate_onsets"]["used"] >= 100 and js["plate_onsets"]["frames"] >= 5
+    values, stds = _estimates(tmp_path / "plate")
+    _, stds_marks = _estimates(tmp_path / "marks")
+    assert np.all(np.abs(values - _truth()) <= 3 * stds), (values - _truth()) / stds
+    assert stds[3] < stds_marks[3] / 2 and stds[4] < stds_marks[4]  # omega, phi
+    assert "plate echo onsets" in (tmp_path / "plate" / "report.html").read_text()
