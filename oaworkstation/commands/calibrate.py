@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--session {args.session}: {exc}") from None
         source = str(root.resolve())
     try:
-        result = solve_observations(obs, options)  # with --clock-offset, re-solved at the midpoint velocities
+        result = solve_observations(obs, options)  # with --clock-offset, re-solved with the chord velocities
     except (ObservationError, ValueError) as exc:
         raise UsageError(str(exc)) from None
     plan = None

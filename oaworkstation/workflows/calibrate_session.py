@@ -599,6 +599,19 @@ class CameraPoseInterpolator:
                 + self.camera_coordinates(points_world, ts - step_s)) / step_s ** 2
 
 
+    def target_jerk(self, points_world: npt.ArrayLike, ts: npt.ArrayLike, step_s: float) -> np.ndarray:
+        """(n, k, 3) third derivative of the camera coordinates (m/s^3): the central third
+        difference of the interpolated pose over +-2 step_s."""
+        if not step_s > 0:
+            raise ValueError(f"step_s must be positive, got {step_s}")
+        ts = np.asarray(ts, float).reshape(-1)
+
+        def at(k: int) -> np.ndarray:
+            return self.camera_coordinates(points_world, ts + k * step_s)
+
+        return (at(2) - 2.0 * at(1) + 2.0 * at(-1) - at(-2)) / (2.0 * step_s ** 3)
+
+
 def stereo_pose_interpolator(streams: SessionStreams,
                              method: str = "cubic") -> tuple[CameraPoseInterpolator, float]:
     """The interpolator over the session's posed stereo frames (at their host stamps) and the step
@@ -677,6 +690,7 @@ def moving_observations(streams: SessionStreams, targets: dict[int, TargetEstima
     times = streams.sonar_times_s[positions]
     xyz_all, vel_all = interp.target_motion(world, times, step)
     acc_all = interp.target_acceleration(world, times, step)
+    jerk_all = interp.target_jerk(world, times, step)
     poses = interp.matrices(times)
     camera_to_sonar = prior_sonar_to_camera.inverse()
     flip = OPENCV_FROM_PHOTOGRAMMETRIC if convention == "photogrammetric" else np.eye(3)
@@ -701,14 +715,15 @@ def moving_observations(streams: SessionStreams, targets: dict[int, TargetEstima
                 continue
             frame_id = f"ping{k}"
             pose = Transform.from_matrix(poses[i])
-            accelerations = {}
+            derivatives = {}
             for mark in echo_marks(cands, frame=k, stamp_ns=int(rp.stamp.monotonic_ns), targets=matched):
                 j = ids.index(mark.target)
                 _, cov_c = targets[mark.target].in_camera(pose)
                 xyz_c = flip @ xyz_all[i, j]
                 cov_c = flip @ cov_c @ flip.T + np.eye(3) * xyz_sigma_floor_m ** 2
                 v_c = flip @ vel_all[i, j]
-                accelerations[str(mark.target)] = (flip @ acc_all[i, j]).tolist()
+                derivatives[str(mark.target)] = {"acceleration_m_s2": (flip @ acc_all[i, j]).tolist(),
+                                                 "jerk_m_s3": (flip @ jerk_all[i, j]).tolist()}
                 speeds.append(float(np.linalg.norm(v_c)))
                 mark_sigma = mark.sigma if sonar_sigmas == "marks" else None
                 rows.append(Observation(
@@ -721,8 +736,8 @@ def moving_observations(streams: SessionStreams, targets: dict[int, TargetEstima
                     source=f"detected echo of target {mark.target} in moving ping {k} (t = {times[i]:.3f} s)"))
             frames[frame_id] = {"sonar_ping": k, "time_s": float(times[i]), "station": -1, "moving": True,
                                 "camera_to_world": poses[i].tolist(),
-                                # per target, in the rows' convention: for velocities_at_midpoint
-                                ACCELERATION_KEY: accelerations, "acceleration_convention": convention,
+                                # per target, in the rows' convention: for chord_velocities
+                                DERIVATIVES_KEY: derivatives, "derivatives_convention": convention,
                                 "pose": f"interpolated between the stereo frames ({interpolation})"}
     notes = [f"moving segments: {len(frames)} of {len(positions)} pings while moving give {len(rows)} rows "
              f"(the others matched fewer than {MIN_MOVING_MATCHES} targets); target apparent speed median "
@@ -732,49 +747,48 @@ def moving_observations(streams: SessionStreams, targets: dict[int, TargetEstima
     return rows, frames, notes
 
 
-ACCELERATION_KEY = "target_acceleration_m_s2"
+DERIVATIVES_KEY = "target_derivatives"  # frame provenance of a moving row: acceleration and jerk per target
 
 
-def velocities_at_midpoint(observations: Any, clock_offset_s: float) -> Any:
-    """The set with each moving row's velocity taken half an offset before the ping's stamp.
+def chord_velocities(observations: Any, clock_offset_s: float) -> Any:
+    """The set with each moving row's velocity replaced by the mean velocity over the chord from
+    the ping's instant to its stamp, for an offset of ``clock_offset_s``.
 
-    The adjustment's model xyz_obs = lambda R P_S + T + offset * velocity is exact to first order;
-    with the velocity at the stamp it errs by offset^2 / 2 * acceleration, which biases the offset
-    where the rows do not sample accelerating and braking evenly. The chord from the ping's instant
-    to its stamp equals offset times the velocity at their midpoint (to second order), i.e.
-    v(stamp) - offset / 2 * a(stamp) with the acceleration the moving rows carry in their frame's
-    provenance. Measured on the 30 s pool-calibration session with a 47 ms offset (truth against
-    the rows the session matched): the offset regressed with the velocity at the stamp errs by
-    -0.8 ms, at the midpoint by -0.2 ms; the error grows with the offset squared. Rows without an
-    acceleration are left as they are.
+    The adjustment's model xyz_obs = lambda R P_S + T + offset * velocity holds exactly when the
+    velocity is the chord's, (x(stamp) - x(stamp - offset)) / offset = v - offset/2 a + offset^2/6 j
+    + ... (v, a, j at the stamp: the moving rows carry a and j in their frame's provenance). With
+    the velocity at the stamp it errs by -offset^2/2 a, which biases the offset where the rows do
+    not sample accelerating and braking evenly. Measured on the 30 s pool-calibration session with
+    an 80 ms offset, regressing the truth's chords over the rows the session matched: velocity at
+    the stamp -2.6 ms, at the midpoint (no jerk) -0.9 ms, the chord to third order +0.1 ms.
+    Rows without derivatives are left as they are.
     """
     frames = getattr(observations, "frames", None) or {}
-    flip_to = np.diag([1.0, -1.0, -1.0])
+    flip = np.diag([1.0, -1.0, -1.0])
     rows, changed = [], False
     for o in observations.observations:
         prov = frames.get(o.frame) or {}
-        acc = (prov.get(ACCELERATION_KEY) or {}).get(str(o.target))
-        if o.velocity_xyz_m_s is None or acc is None:
+        der = (prov.get(DERIVATIVES_KEY) or {}).get(str(o.target))
+        if o.velocity_xyz_m_s is None or der is None:
             rows.append(o)
             continue
-        a = np.asarray(acc, float)
-        if prov.get("acceleration_convention", observations.convention) != observations.convention:
-            a = flip_to @ a
-        v = np.asarray(o.velocity_xyz_m_s, float) - 0.5 * clock_offset_s * a
+        a, j = np.asarray(der["acceleration_m_s2"], float), np.asarray(der["jerk_m_s3"], float)
+        if prov.get("derivatives_convention", observations.convention) != observations.convention:
+            a, j = flip @ a, flip @ j
+        v = np.asarray(o.velocity_xyz_m_s, float) - clock_offset_s / 2.0 * a + clock_offset_s ** 2 / 6.0 * j
         rows.append(replace(o, velocity_xyz_m_s=(float(v[0]), float(v[1]), float(v[2]))))
         changed = True
     return replace(observations, observations=rows) if changed else observations
 
 
-MIDPOINT_ITERATIONS = 3  # re-solves at most; they stop once the offset moves by less than 0.1 ms
+CHORD_ITERATIONS = 3  # re-solves at most; they stop once the offset moves by less than 0.1 ms
 
 
 def solve_observations(observations: Any, options: "SessionCalibrationOptions") -> Any:
     """The adjustment of a session's observations; with the clock offset, re-solved with the moving
-    rows' velocities at the midpoint that the previous estimate gives (:func:`velocities_at_midpoint`)
-    until the offset settles. Each round shrinks the velocity's second-order error by about the
-    previous round's error over the offset: on an 80 ms offset, -5.0 ms with the velocities at the
-    stamp, -1.6 ms after one round (30 s pool-calibration session)."""
+    rows' chord velocities for the previous estimate (:func:`chord_velocities`) until the offset
+    settles (each round leaves about the previous round's error over the offset of the velocity's
+    error)."""
     from oaworkstation.calibration.adjustment import solve as solve_marks
     from oaworkstation.workflows.plate_echo import solve_with_plate_echo
 
@@ -784,11 +798,11 @@ def solve_observations(observations: Any, options: "SessionCalibrationOptions") 
     result = solve(observations, calibration_options)
     if not options.clock_offset:
         return result
-    for _ in range(MIDPOINT_ITERATIONS):
+    for _ in range(CHORD_ITERATIONS):
         offset = getattr(result, "clock_offset_s", None)
         if offset is None:
             return result
-        refined = velocities_at_midpoint(observations, float(offset))
+        refined = chord_velocities(observations, float(offset))
         if refined is observations:
             return result
         result = solve(refined, calibration_options)

@@ -20,12 +20,12 @@ from oaworkstation.recording.session import Session
 from oaworkstation.settings import Settings
 from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.workflows.calibrate_session import (
-    ACCELERATION_KEY,
+    DERIVATIVES_KEY,
     CameraPoseInterpolator,
     SessionCalibrationOptions,
+    chord_velocities,
     session_observations,
     solve_observations,
-    velocities_at_midpoint,
 )
 from oaworkstation.workflows.simulate_session import simulate_session
 
@@ -166,23 +166,42 @@ def test_simulate_clock_offset_refused(tmp_path, capsys, args, message):
     assert not out.exists()
 
 
-# ------------------------------------------------------------------ the velocity at the midpoint
-def test_velocities_at_midpoint_subtract_half_the_offset_times_the_acceleration():
+# ------------------------------------------------------------------ the chord velocity
+def test_chord_velocities_from_the_rows_acceleration_and_jerk():
     from oaworkstation.calibration.observations import Observation
 
     rows = [Observation("ping7", 1, 1.2, 3.0, (0.1, 0.2, 1.1), velocity_xyz_m_s=(0.3, -0.1, 0.05)),
             Observation("ping7", 2, 1.3, -4.0, (0.2, 0.2, 1.2), velocity_xyz_m_s=(0.2, 0.0, 0.0)),
             Observation(12, 1, 1.1, 2.0, (0.1, 0.1, 1.0))]
-    frames = {"ping7": {"moving": True, ACCELERATION_KEY: {"1": [1.0, 2.0, -4.0]}, "acceleration_convention": "opencv"},
+    derivatives = {"1": {"acceleration_m_s2": [1.0, 2.0, -4.0], "jerk_m_s3": [6.0, 0.0, 60.0]}}
+    frames = {"ping7": {"moving": True, DERIVATIVES_KEY: derivatives, "derivatives_convention": "opencv"},
               12: {"station": 0}}
     obs = ObservationSet(rows, frames=frames)
-    out = velocities_at_midpoint(obs, 0.1)
-    np.testing.assert_allclose(out.observations[0].velocity_xyz_m_s, (0.3 - 0.05, -0.1 - 0.1, 0.05 + 0.2))
-    assert out.observations[1:] == rows[1:]  # no acceleration recorded; a still row
-    # in the photogrammetric convention the recorded (OpenCV) acceleration is turned too
-    ph = velocities_at_midpoint(obs.to_convention("photogrammetric"), 0.1)
-    np.testing.assert_allclose(ph.observations[0].velocity_xyz_m_s, (0.3 - 0.05, 0.1 + 0.1, -0.05 - 0.2))
-    assert velocities_at_midpoint(ObservationSet(rows[2:]), 0.1).observations == rows[2:]
+    out = chord_velocities(obs, 0.1)  # v - 0.05 a + 0.01 / 6 j
+    np.testing.assert_allclose(out.observations[0].velocity_xyz_m_s, (0.3 - 0.05 + 0.01, -0.1 - 0.1, 0.05 + 0.2 + 0.1))
+    assert out.observations[1:] == rows[1:]  # no derivatives recorded; a still row
+    # in the photogrammetric convention the recorded (OpenCV) derivatives are turned too
+    ph = chord_velocities(obs.to_convention("photogrammetric"), 0.1)
+    np.testing.assert_allclose(ph.observations[0].velocity_xyz_m_s, (0.3 - 0.05 + 0.01, 0.1 + 0.1, -0.05 - 0.2 - 0.1))
+    assert chord_velocities(ObservationSet(rows[2:]), 0.1).observations == rows[2:]
+
+
+def test_chord_velocity_from_the_interpolated_derivatives_matches_the_chord():
+    """v - d/2 a + d^2/6 j from the interpolator equals the chord (x(t) - x(t - d)) / d it stands for."""
+    scenario = PoolScenario.from_preset("pool-calibration", seed=0, duration_s=30.0)
+    _, tops = scenario.world.cylinder_array()
+    t = np.arange(0.0, scenario.duration, 0.2)
+    interp = CameraPoseInterpolator(t, scenario.camera_to_world_matrices(t), max_gap_s=0.3)
+    ts = np.arange(3.1, 4.9, 0.05)  # the first transit (stations hold 3 s of every 5 s)
+    step, offset = 0.005, 0.08
+    _, v = interp.target_motion(tops, ts, step)
+    chord = (interp.camera_coordinates(tops, ts) - interp.camera_coordinates(tops, ts - offset)) / offset
+    taylor = v - offset / 2 * interp.target_acceleration(tops, ts, step) \
+        + offset ** 2 / 6 * interp.target_jerk(tops, ts, step)
+    speed = np.abs(chord).max()
+    assert speed > 0.1
+    assert np.abs(taylor - chord).max() < 0.01 * speed
+    assert np.abs(v - chord).max() > 5 * np.abs(taylor - chord).max()
 
 
 # ------------------------------------------------------------------ recovery on simulated sessions
@@ -204,9 +223,10 @@ OPTIONS = SessionCalibrationOptions.from_settings(Settings(), clock_offset=True)
 
 @pytest.fixture(scope="module")
 def offset_session(tmp_path_factory):
-    """A 30 s pool-calibration session simulated with --clock-offset 0.08 and its observations
-    (about 60 s on two idle cores: the simulation, then the station pipeline and ~200 moving pings)."""
-    session, effective = _simulated(tmp_path_factory.mktemp("clock") / "s", 0.08)
+    """A 30 s pool-calibration session simulated with --clock-offset 0.08 and the camera's latency for
+    the sonar's (so the offset to find is 80 ms), and its observations (about 60 s on two idle cores:
+    the simulation, then the station pipeline and ~200 moving pings)."""
+    session, effective = _simulated(tmp_path_factory.mktemp("clock") / "s", 0.08, equal_latencies=True)
     return session, effective, session_observations(session, OPTIONS)
 
 
@@ -219,25 +239,28 @@ def test_moving_rows_carry_velocities_and_interpolated_poses(offset_session):
     speeds = np.linalg.norm([o.velocity_xyz_m_s for o in moving], axis=1)
     assert np.percentile(speeds, 90) > 0.1
     assert all(o.time_s is not None for o in obs.observations)
-    assert all(str(o.target) in obs.frames[o.frame][ACCELERATION_KEY] for o in moving)
+    assert all(str(o.target) in obs.frames[o.frame][DERIVATIVES_KEY] for o in moving)
 
 
 def test_simulated_80_ms_offset_is_recovered_within_5_ms(offset_session):
     session, effective, obs = offset_session
     result = solve_observations(obs, OPTIONS)
     offset, std = result.clock_offset_s, result.clock_offset_std_s
-    assert effective == pytest.approx(0.08 + Settings()["sim.sonar_latency_s"] - Settings()["sim.stereo_latency_s"])
+    assert effective == pytest.approx(0.08, abs=1e-12)
     assert abs(offset - effective) < 0.005, (offset, effective, std)
     assert abs(offset - effective) < 3 * std, (offset, effective, std)
     assert result.to_json()["clock_offset"]["moving_observations"] > 0
 
 
 @pytest.mark.slow
-def test_no_offset_is_found_near_zero(tmp_path):
-    """Sonar and camera with the same latency and no --clock-offset: the estimate is 0 within 3 sigma
-    (another 30 s session, about a minute; the regression twin above runs in the default suite)."""
-    session, effective = _simulated(tmp_path / "s", 0.0, equal_latencies=True)
-    assert effective == 0.0
+@pytest.mark.parametrize("clock_offset_s, equal_latencies", [(0.0, True), (-0.08, False)])
+def test_other_offsets_are_found_within_3_sigma(tmp_path, clock_offset_s, equal_latencies):
+    """No offset and the same latency for both (the estimate is 0 within 3 sigma), and -80 ms with
+    the default latencies (-113 ms to find); another 30 s session each, about a minute (the
+    regression twins above run in the default suite)."""
+    session, effective = _simulated(tmp_path / "s", clock_offset_s, equal_latencies=equal_latencies)
+    if equal_latencies:
+        assert effective == clock_offset_s
     result = solve_observations(session_observations(session, OPTIONS), OPTIONS)
-    assert abs(result.clock_offset_s) < 3 * result.clock_offset_std_s, (result.clock_offset_s,
-                                                                         result.clock_offset_std_s)
+    error = result.clock_offset_s - effective
+    assert abs(error) < 3 * result.clock_offset_std_s and abs(error) < 0.005, (error, result.clock_offset_std_s)
