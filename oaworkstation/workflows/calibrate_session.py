@@ -634,10 +634,11 @@ def stereo_pose_interpolator(streams: SessionStreams,
 
 def moving_ping_positions(streams: SessionStreams, interp: CameraPoseInterpolator, step_s: float,
                           exclude: Iterable[int] = ()) -> np.ndarray:
-    """Log positions of the pings taken while the vehicle moves whose stamp (and +-step_s around it)
-    the stereo poses cover: not between two still frames, not among ``exclude`` (the station pairs)."""
+    """Log positions of the pings taken while the vehicle moves whose stamp (and +-2 step_s around it,
+    the jerk's stencil) the stereo poses cover: not between two still frames, not among ``exclude``
+    (the station pairs)."""
     t = streams.sonar_times_s
-    ok = interp.covers(t) & interp.covers(t - step_s) & interp.covers(t + step_s)
+    ok = interp.covers(t) & interp.covers(t - 2 * step_s) & interp.covers(t + 2 * step_s)
     if streams.still is not None:
         order = np.argsort(streams.stereo_times_s, kind="stable")
         ts, still = streams.stereo_times_s[order], np.asarray(streams.still, bool)[order]
