@@ -187,6 +187,37 @@ def _draw_fan(ax, view: SonarView | None, obs_idx: list[int], result: Calibratio
     ax.set_title(title + "\no mark (measured), + re-projected target", fontsize=9)
 
 
+MAX_VIEW_FRAMES = 24
+
+
+def _moving_frames(result: CalibrationResult) -> set:
+    """Frames whose rows all carry a velocity (pings while the vehicle moved, for the clock offset)."""
+    obs = result.observation_set
+    if obs is None:
+        return set()
+    still = {o.frame for o in obs.observations
+             if o.velocity_xyz_m_s is None or not np.any(np.abs(o.velocity_xyz_m_s) > 0)}
+    return {o.frame for o in obs.observations} - still
+
+
+def _drawn_frames(result: CalibrationResult, frames: list) -> list:
+    """The frames drawn as sonar views: the still ones, at most MAX_VIEW_FRAMES (a moving segment
+    gives hundreds of pings; their residuals are in the tables and the residual plots)."""
+    moving = _moving_frames(result)
+    return [f for f in frames if f not in moving][:MAX_VIEW_FRAMES]
+
+
+def views_note(result: CalibrationResult) -> str:
+    frames = list(dict.fromkeys(o.frame for o in result.observations))
+    drawn = _drawn_frames(result, frames)
+    moving = len(_moving_frames(result))
+    if len(drawn) == len(frames):
+        return ""
+    return (f"{len(drawn)} of {len(frames)} frames drawn"
+            + (f" ({moving} moving frames of the clock-offset estimate are not drawn)" if moving else "")
+            + (f"; at most {MAX_VIEW_FRAMES} still frames" if len(frames) - moving > MAX_VIEW_FRAMES else ""))
+
+
 def _fig_views(result: CalibrationResult, sonar_views: list[SonarView] | None) -> list:
     """One figure per up to four frames."""
     rng_hat, az_hat = _reprojected(result)
@@ -194,7 +225,7 @@ def _fig_views(result: CalibrationResult, sonar_views: list[SonarView] | None) -
     for i, o in enumerate(result.observations):
         by_frame.setdefault(o.frame, []).append(i)
     views = {v.frame: v for v in (sonar_views or [])}
-    frames = list(by_frame)
+    frames = _drawn_frames(result, list(by_frame))
     figs = []
     for start in range(0, len(frames), 4):
         chunk = frames[start:start + 4]
@@ -340,7 +371,7 @@ elevations is not used to shrink the stds.</small></p>
 <table><tr><th></th>{''.join(f'<th>{x}</th>' for x in LABELS)}</tr>{corr_rows}</table>
 <h2>Residuals</h2>
 <img alt="residual plots" src="data:image/png;base64,{images['residuals']}">
-<h2>Sonar views</h2>{views_html}
+<h2>Sonar views</h2>{f'<p><small>{e(views_note(result))}</small></p>' if views_note(result) else ''}{views_html}
 <h2>Observations</h2>
 <table><tr><th>frame</th><th>target</th><th>range m</th><th>azimuth deg</th><th>elevation deg</th><th>std deg</th>
 <th>inside aperture</th><th>v range mm</th><th>v azimuth deg</th><th>v xyz mm</th>

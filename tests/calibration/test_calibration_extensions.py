@@ -125,3 +125,15 @@ def test_one_edge_elevation_per_view_absorbs_its_spread() -> None:
         shared = solve(obs, CalibrationOptions(onset_elevation_per_view=False))
         shared_inside.append(bool(np.all(np.abs(shared.parameters - base.truth) <= 3 * shared.stds)))
     assert not all(shared_inside)  # one shared elevation turns the spread into a bias
+
+
+def test_report_shows_the_new_keys_and_skips_moving_views(tmp_path) -> None:
+    from oaworkstation.calibration.report import write_report
+
+    rep = make_replica(5, 6, "spread", moving=True, clock_offset_s=0.08, onset_beams=20)
+    res = solve(rep.observations, CalibrationOptions(estimate_clock_offset=True))
+    write_report(res, tmp_path)
+    html = (tmp_path / "report.html").read_text()
+    assert "Variance components" in html and "sonar-camera clock offset" in html
+    assert "plate echo onsets" in html
+    assert "0 of 6 frames drawn (6 moving frames of the clock-offset estimate are not drawn)" in html
