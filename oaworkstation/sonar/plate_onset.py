@@ -55,11 +55,13 @@ with the cylinder glint). HF / LF:
   height, -0.10 +- 0.09 / -0.19 +- 0.15 deg over 0.3-1.1 m); per range bin the beams'
   median runs -0.1 deg under 0.7 m and +0.1..+0.3 deg at 0.7-1.5 m (texture; uniform
   plate within +-0.12 deg). No correction model is needed beyond the global delta_e.
-- per-ping tilt from the onsets with the distance known (the camera's plate), every 16th
-  valid beam: pitch std 0.36 / 0.49 deg, roll 1.0 / 0.77 deg; the returned sigmas then
-  need x3.3 / x2.1 (pitch) and x2.4 / x1.8 (roll); every 32nd beam x2.0 / x1.7 and
-  x1.7 / x1.2. With a per-ping edge elevation free, pitch is lost (std 9-14 deg): delta_e
-  must be one global unknown. Roll errors grow with roll by +0.06 +- 0.02 (HF) per deg.
+- per-ping tilt from the onsets with the distance known (the camera's plate), delta_e
+  global, every 16th valid beam: pitch std 0.36 / 0.49 deg, roll 1.0 / 0.78 deg (uniform
+  plate 0.20 / 0.30 and 0.44 / 0.42); the returned sigmas then need x3.5 / x1.9 (pitch)
+  and x2.2 / x1.8 (roll); every 32nd beam x2.2 / x1.2 and x1.7 / x1.2. Mean errors: pitch
+  -0.04 / +0.06 deg, roll -0.20 / -0.56 deg (all beams; roll error grows with roll by
+  +0.06 +- 0.02 per deg in HF, +0.02-0.03 on the uniform plate). With a per-ping edge
+  elevation free, pitch is lost (std 9-14 deg): delta_e must be one global unknown.
 - a pitch error of the expected plane moves the onsets by 0.07-0.10 of the truth's own
   change per degree: re-extracting with the adjusted calibration converges in 2 passes.
 """
