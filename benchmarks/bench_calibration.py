@@ -79,11 +79,12 @@ def main() -> int:
     ap.add_argument("--sigma-onset", type=float, default=SIGMA_ONSET_M, help="sigma of one onset (m)")
     ap.add_argument("--plate-only", action="store_true", help="only the 10 spread views with and without the plate")
     ap.add_argument("--rendered", action="store_true", help="onsets extracted from rendered pings")
+    ap.add_argument("--edge-per-view", action="store_true", help="one beam-edge elevation per view (else one)")
     args = ap.parse_args()
     n = args.seeds
     t0 = time.perf_counter()
     if args.plate_only:
-        plate_comparison(n, args.onset_beams, args.sigma_onset, rendered=args.rendered)
+        plate_comparison(n, args.onset_beams, args.sigma_onset, rendered=args.rendered, per_view=args.edge_per_view)
         print(f"({time.perf_counter() - t0:.0f} s)")
         return 0
     paper = monte_carlo(n, 4, "paper")
@@ -110,7 +111,7 @@ def main() -> int:
     return 0
 
 
-def rendered_plate_monte_carlo(seeds: int, n_views: int = 10, base: int = 20_000) -> dict:
+def rendered_plate_monte_carlo(seeds: int, n_views: int = 10, base: int = 20_000, per_view: bool = False) -> dict:
     """Replica marks plus onsets extracted from a rendered ping at every station (the real workflow)."""
     from dataclasses import replace
 
@@ -132,7 +133,9 @@ def rendered_plate_monte_carlo(seeds: int, n_views: int = 10, base: int = 20_000
             views.append(SonarView(j + 1, ping.intensity, ping.bearings_deg, ping.range_resolution_m))
             frames[j + 1] = {"camera_to_world": camera_to_world.matrix.tolist()}
         obs = replace(rep.observations, sonar_views=views, frames=frames)
-        res = solve_with_plate_echo(obs, CalibrationOptions(vertical_aperture_deg=config.mode.vertical_aperture_deg))
+        options = CalibrationOptions(vertical_aperture_deg=config.mode.vertical_aperture_deg,
+                                     onset_elevation_per_view=per_view)
+        res = solve_with_plate_echo(obs, options, plate_size_m=world.plate_size_m)
         errs.append(res.parameters - rep.truth)
         stds.append(res.stds)
         used.append(res.plate.used if res.plate is not None else 0)
@@ -143,11 +146,11 @@ def rendered_plate_monte_carlo(seeds: int, n_views: int = 10, base: int = 20_000
 
 
 def plate_comparison(n: int, beams: int, sigma_onset_m: float, without: dict | None = None,
-                     rendered: bool = False) -> None:
+                     rendered: bool = False, per_view: bool = False) -> None:
     """10 spread views with and without the plate-onset rows, side by side."""
     without = without or monte_carlo(n, 10, "spread", base=20_000)
     if rendered:
-        plate = rendered_plate_monte_carlo(n)
+        plate = rendered_plate_monte_carlo(n, per_view=per_view)
         print(f"10 spread views with the plate's echo onset extracted from rendered pings (median "
               f"{np.median(plate['used']):.0f} onsets per trial, edge elevation median "
               f"{np.nanmedian(plate['edge']):+.2f} deg), {n} seeds, beside the same views without it:")

@@ -23,7 +23,11 @@ from oaworkstation.geometry.rotations import OPENCV_FROM_PHOTOGRAMMETRIC
 from oaworkstation.geometry.transforms import Transform
 
 DEFAULT_PASSES = 2
-MIN_ONSETS_PER_VIEW = 12
+# One row every 16th valid beam: the onsets' errors come mostly from the plate's texture under the
+# edge and are correlated 0.98 at the next beam, 0.6 at 8 and 0.4 at 16 beams apart
+# (benchmarks/bench_plate_onset.py); the plate group's variance component sets their level.
+ONSET_STRIDE = 16
+MIN_ONSETS_PER_VIEW = 6
 
 
 def _still_frames(observations: Any) -> set:
@@ -34,17 +38,18 @@ def _still_frames(observations: Any) -> set:
 
 
 def plate_onset_rows(observations: Any, sonar_to_camera_opencv: Transform, vertical_aperture_deg: float, *,
-                     min_range_m: float = 0.3, stride: int | None = None) -> tuple[list, list[str]]:
+                     min_range_m: float = 0.3, stride: int = ONSET_STRIDE,
+                     plate_size_m: tuple[float, float] | None = None) -> tuple[list, list[str]]:
     """Onset rows of every still sonar view of an ObservationSet (its frames carry camera_to_world).
 
-    Returns the rows (in the set's camera convention) and notes for the report.
+    ``plate_size_m``: the plate covers [0, w] x [0, h] of the plate frame; onsets past its end
+    (on the darker floor) are refused. Returns the rows (in the set's camera convention) and
+    notes for the report.
     """
     from oaworkstation.calibration.observations import PlateOnset
-    from oaworkstation.sonar.plate_onset import POOL_BEAMS, extract_plate_onsets
+    from oaworkstation.sonar.plate_onset import extract_plate_onsets, plate_end_ranges
 
-    # every POOL_BEAMS-th beam: the extraction averages that many neighbours, so adjacent rows would
-    # share their speckle; one row per pooled group keeps the rows roughly independent
-    step = stride or POOL_BEAMS
+    step = stride
     frames = observations.frames or {}
     still = _still_frames(observations)
     flip = OPENCV_FROM_PHOTOGRAMMETRIC if observations.convention == "photogrammetric" else np.eye(3)
@@ -65,10 +70,15 @@ def plate_onset_rows(observations: Any, sonar_to_camera_opencv: Transform, verti
         if dist <= 0:
             notes.append(f"plate echo, frame {view.frame}: the sonar is not above the plate's plane; skipped")
             continue
+        plate_end = None
+        if plate_size_m is not None:
+            sonar_to_plate = world_to_camera.inverse() @ s2c
+            plate_end = plate_end_ranges(sonar_to_plate, np.asarray(view.bearings_deg, float), plate_size_m,
+                                         vertical_aperture_deg)
         try:
             found = extract_plate_onsets(np.asarray(view.intensity), np.asarray(view.bearings_deg, float),
                                          float(view.range_resolution_m), vertical_aperture_deg, (n_s, dist),
-                                         min_range_m=min_range_m)
+                                         min_range_m=min_range_m, plate_end_m=plate_end)
         except ValueError as exc:
             notes.append(f"plate echo, frame {view.frame}: {exc}")
             continue
@@ -86,7 +96,8 @@ def plate_onset_rows(observations: Any, sonar_to_camera_opencv: Transform, verti
     return rows, notes
 
 
-def solve_with_plate_echo(observations: Any, calibration_options: Any, *, passes: int = DEFAULT_PASSES) -> Any:
+def solve_with_plate_echo(observations: Any, calibration_options: Any, *, passes: int = DEFAULT_PASSES,
+                          plate_size_m: tuple[float, float] | None = None) -> Any:
     """The Helmert solve; with use_plate_onsets, re-solved with the plate's onset rows ``passes`` times."""
     from oaworkstation.calibration.adjustment import solve
 
@@ -95,7 +106,8 @@ def solve_with_plate_echo(observations: Any, calibration_options: Any, *, passes
         return result
     aperture = float(calibration_options.vertical_aperture_deg)
     for _ in range(passes):
-        rows, notes = plate_onset_rows(observations, result.sonar_to_camera_opencv(), aperture)
+        rows, notes = plate_onset_rows(observations, result.sonar_to_camera_opencv(), aperture,
+                                       plate_size_m=plate_size_m)
         if not rows:
             result.notes += notes + ["plate echo: no usable onsets; the marks alone were used"]
             return result

@@ -1,4 +1,8 @@
-"""Cylinder echo candidates and sonar mark refinement on rendered M750d pings."""
+"""Cylinder echo candidates and sonar mark refinement on rendered M750d pings.
+
+The renderer's echoes err like a real sensor's (glint on the tops, speckle: about 4 mm in range
+and 0.19 deg in azimuth per mark, tests/sim/test_sonar_mark_errors.py), so the bounds here are
+about 4 sigma of that, and a glinting echo may be missed now and then (7 % of them at 750 kHz)."""
 
 import numpy as np
 import pytest
@@ -24,30 +28,34 @@ def pings():
     return out
 
 
-def test_all_five_echoes_found_where_the_cylinders_are(pings):
-    errs_r, errs_a = [], []
+def test_the_echoes_are_found_where_the_cylinders_are(pings):
+    errs_r, errs_a, found = [], [], 0
     for img, rng, az in pings:
         cands = detect_cylinder_echoes(img.samples(8), img.bearings_deg, img.range_resolution_m)
-        assert 5 <= len(cands) <= 7
+        assert 4 <= len(cands) <= 7
         for r, a in zip(rng, az):
             d = [np.hypot(c.range_m - r, np.radians(c.azimuth_deg - a) * r) for c in cands]
             j = int(np.argmin(d))
-            assert d[j] < 0.02
+            if d[j] >= 0.03:
+                continue
+            found += 1
             errs_r.append(cands[j].range_m - r)
             errs_a.append(cands[j].azimuth_deg - a)
         assert all(0 < c.score <= 1 and c.sigma_range_m > 0 for c in cands)
-    assert abs(np.mean(errs_r)) < 0.002 and np.std(errs_r) < 0.004
-    assert abs(np.mean(errs_a)) < 0.05 and np.std(errs_a) < 0.2
+    assert found >= 13  # of 15
+    assert abs(np.mean(errs_r)) < 0.003 and np.std(errs_r) < 0.007
+    assert abs(np.mean(errs_a)) < 0.12 and np.std(errs_a) < 0.35
 
 
 def test_refinement_moves_a_rough_click_onto_the_echo(pings):
     img, rng, az = pings[0]
     for r, a in zip(rng, az):
         ref = refine_echo(img.intensity, img.bearings_deg, img.range_resolution_m, r + 0.02, a - 1.0)
-        assert abs(ref.range_m - r) < 0.006 and abs(ref.azimuth_deg - a) < 0.3
+        assert abs(ref.range_m - r) < 0.016 and abs(ref.azimuth_deg - a) < 0.8
         peak = refine_echo(img.intensity, img.bearings_deg, img.range_resolution_m, r - 0.015, a + 0.8,
                            method="peak")
-        assert abs(peak.range_m - r) < 0.03 and abs(peak.azimuth_deg - a) < 1.0
+        # the brightest pixel may be a rim highlight: within the 9 cm top (1.7 deg at 1.5 m) of its centre
+        assert abs(peak.range_m - r) < 0.05 and abs(peak.azimuth_deg - a) < 2.0
     with pytest.raises(ValueError, match="outside"):
         refine_echo(img.intensity, img.bearings_deg, img.range_resolution_m, 1.0, 80.0)
     with pytest.raises(ValueError, match="no echo"):  # the dark water column near the sonar
@@ -67,6 +75,6 @@ def test_fan_pixel_click_becomes_a_refined_sonar_mark(pings):
     assert mark.fan_pixel == (float(u), float(v)) and mark.source == "clicked" and mark.confirmed
     assert mark.position[0] == pytest.approx(rng[2] + 0.01, abs=1e-9)
     assert mark.position[1] == pytest.approx(az[2] + 0.5, abs=1e-9)
-    assert abs(mark.range_m - rng[2]) < 0.006 and abs(mark.azimuth_deg - az[2]) < 0.3
+    assert abs(mark.range_m - rng[2]) < 0.016 and abs(mark.azimuth_deg - az[2]) < 0.8
     with pytest.raises(MarksError, match="outside"):
         sonar_mark_from_fan_pixel(mapper, 0.0, 0.0, img.samples(8), target=3, frame=7)
