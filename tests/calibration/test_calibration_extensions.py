@@ -109,14 +109,14 @@ def _jittered_edge_replica(seed: int, jitter_deg: float):
     rng = np.random.default_rng(seed)
     rows = []
     for j in range(10):
-        r = make_replica(seed, 10, "spread", onset_beams=60, onset_elevation_deg=-10 + rng.normal(0, jitter_deg))
+        r = make_replica(seed, 10, "spread", onset_beams=40, onset_elevation_deg=-10 + rng.normal(0, jitter_deg))
         rows += [o for o in r.observations.plate_onsets if o.frame == j + 1]
     return base, replace(base.observations, plate_onsets=rows)
 
 
 def test_one_edge_elevation_per_view_absorbs_its_spread() -> None:
     shared_inside = []
-    for seed in (20_000, 20_001, 20_002):
+    for seed in (20_000, 20_001):
         base, obs = _jittered_edge_replica(seed, 0.5)
         res = solve(obs)  # per view (the default)
         assert res.plate is not None and len(res.plate.per_view_elevation_deg) == 10

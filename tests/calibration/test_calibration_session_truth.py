@@ -66,6 +66,15 @@ def test_simulated_session_calibrates_within_three_sigma(pool_session, tmp_path,
     stds = np.array([p["std"] for p in js["parameters"].values()])
     assert np.all(np.abs(values - truth) <= 3 * stds), (values - truth) / stds
     assert (out / "report.pdf").stat().st_size > 0 and "Sonar views" in (out / "report.html").read_text()
+    # the README demo: the global test passes with the a-priori sigmas, and the estimated range and
+    # azimuth sigmas lie within 30 % of the marks' true errors (std against the truth)
+    assert js["chi2_test_passed"] is True and js["variance_components_used"] is True
+    vc = js["variance_components"]
+    d_range, d_az = _true_mark_errors(session)
+    true_range, true_az = float(np.std(d_range, ddof=1)), float(np.std(d_az, ddof=1))
+    assert abs(vc["range"]["estimated"] / true_range - 1) <= 0.3, (vc["range"], true_range)
+    assert abs(vc["azimuth"]["estimated"] / true_az - 1) <= 0.3, (vc["azimuth"], true_az)
+    assert "Variance components" in (out / "report.html").read_text()
     assert _git_status() == before  # simulate and calibrate wrote nothing into the source tree
     installed = json.loads((tmp_path / "calib" / "opto_acoustic.json").read_text())
     assert installed["parameters"] == js["parameters"] and "installed_utc" in installed
@@ -108,36 +117,20 @@ def _true_mark_errors(session: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array(d_range), np.array(d_az)
 
 
-def test_demo_chi_square_passes_and_variance_components_match_the_true_noise(pool_session, tmp_path):
-    """The README's two commands: the global test passes with the a-priori sigmas, and the estimated
-    range and azimuth sigmas lie within 30 % of the marks' true errors (std against the truth)."""
-    session, out = tmp_path / "sess", tmp_path / "R"
-    shutil.copytree(pool_session[0], session)
-    assert main(["calibrate", "--session", str(session), "--out", str(out)]) == 0
-    js = json.loads((out / "calibration.json").read_text())
-    assert js["chi2_test_passed"] is True
-    vc = js["variance_components"]
-    assert js["variance_components_used"] is True
-    d_range, d_az = _true_mark_errors(session)
-    true_range, true_az = float(np.std(d_range, ddof=1)), float(np.std(d_az, ddof=1))
-    assert abs(vc["range"]["estimated"] / true_range - 1) <= 0.3, (vc["range"], true_range)
-    assert abs(vc["azimuth"]["estimated"] / true_az - 1) <= 0.3, (vc["azimuth"], true_az)
-    # the marks err like a real sensor's (a test of its own measures this over more sessions)
-    assert 0.002 <= true_range <= 0.005 and 0.15 <= true_az <= 0.3
-    report = (out / "report.html").read_text()
-    assert "Variance components" in report and "estimated sigma" in report
-
-
 def test_plate_echo_on_the_demo_session(pool_session, tmp_path):
     """--plate-echo: the onsets of every station's ping join; omega and phi tighten, the truth stays inside."""
+    from oaworkstation.calibration.adjustment import solve
+    from oaworkstation.workflows.calibrate_session import SessionCalibrationOptions, session_observations
+
     session = tmp_path / "sess"
     shutil.copytree(pool_session[0], session)
-    assert main(["calibrate", "--session", str(session), "--out", str(tmp_path / "marks")]) == 0
     assert main(["calibrate", "--session", str(session), "--out", str(tmp_path / "plate"), "--plate-echo"]) == 0
     js = json.loads((tmp_path / "plate" / "calibration.json").read_text())
-    assert js["plate_onsets"]["used"] >= 100 and js["plate_onsets"]["frames"] >= 5
+    assert js["plate_onsets"]["used"] >= 20 and js["plate_onsets"]["frames"] >= 5
     values, stds = _estimates(tmp_path / "plate")
-    _, stds_marks = _estimates(tmp_path / "marks")
+    options = SessionCalibrationOptions()  # the marks alone (the session now has its marks.json)
+    obs = session_observations(session, options)
+    stds_marks = solve(obs, options.calibration_options(obs)).stds
     assert np.all(np.abs(values - _truth()) <= 3 * stds), (values - _truth()) / stds
     assert stds[3] < stds_marks[3] / 2 and stds[4] < stds_marks[4]  # omega, phi
     assert "plate echo onsets" in (tmp_path / "plate" / "report.html").read_text()

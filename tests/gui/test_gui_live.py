@@ -87,9 +87,10 @@ def test_click_a_cylinder_in_the_sonar_pane(live, qtbot):
     mark = live.marks.marks("sonar")[-1]
     r_ref, a_ref = mark.refined
     # the same accuracy the refinement has without the GUI (tests/vision/test_vision_sonar_detect.py):
-    # a click that only stayed where it landed (2.5 cm, 1.5 deg off) fails this
-    assert r_ref == pytest.approx(rng, abs=0.006), (mark, rng, az)
-    assert a_ref == pytest.approx(az, abs=0.3), (mark, rng, az)
+    # 4 sigma of the simulated echoes' glint (~4 mm, 0.19 deg); a click that only stayed where it
+    # landed (2.5 cm, 1.5 deg off) fails this
+    assert r_ref == pytest.approx(rng, abs=0.016), (mark, rng, az)
+    assert a_ref == pytest.approx(az, abs=0.8), (mark, rng, az)
     # the cursor read-out is exact at the clicked point
     pane._on_mouse_moved(scene_pt)
     assert f"{rng + 0.025:.2f}"[:-1] in pane.cursor_label.text()
