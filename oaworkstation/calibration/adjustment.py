@@ -829,6 +829,35 @@ def _group_sums(pb: _Problem, st: _Stats) -> dict[str, tuple[float, float, int]]
     return out
 
 
+def row_information(parameters: Sequence[float] | np.ndarray, xyz_camera: np.ndarray, cov_xyz_m2: np.ndarray,
+                    sigma_range_m: np.ndarray | float, sigma_azimuth_deg: np.ndarray | float) -> np.ndarray:
+    """Each row's block (n, 7, 7) of the parameters' normal matrix after its own unknowns are eliminated.
+
+    Reported units (m, deg, scale), a-priori weights, the noise-free design: range, azimuth
+    and elevation of each row follow from ``parameters`` (the model's Jacobian, as in the solve).
+    What a planned station adds to the information of a calibration.
+    """
+    g = _full_vector(np.asarray(parameters, float).reshape(7) / _TO_REPORTED, 0.0)
+    xyz = np.asarray(xyz_camera, float).reshape(-1, 3)
+    n = len(xyz)
+    r = opk_to_matrix(g[3], g[4], g[5])
+    rho, al, de = sonar_to_polar((xyz - g[:3]) @ r / g[6])  # the sonar point the estimate predicts
+    pb = _Problem({"range_m": rho, "azimuth_rad": al, "xyz_m": xyz,
+                   "sigma_range_m": np.broadcast_to(np.asarray(sigma_range_m, float), (n,)).copy(),
+                   "sigma_azimuth_rad": np.radians(np.broadcast_to(np.asarray(sigma_azimuth_deg, float), (n,))),
+                   "cov_xyz_m2": np.broadcast_to(np.asarray(cov_xyz_m2, float), (n, 3, 3)).copy()})
+    a, b = pb.jacobians(g, np.stack([rho, al, de], axis=1))
+    a = a[:, :, :7]
+    wa, wb = pb.w_xyz @ a, pb.w_xyz @ b
+    n_gg = np.swapaxes(a, 1, 2) @ wa
+    n_gl = np.swapaxes(a, 1, 2) @ wb
+    n_ll = np.swapaxes(b, 1, 2) @ wb
+    n_ll[:, 0, 0] += pb.p_r  # the range and azimuth are observed directly
+    n_ll[:, 1, 1] += pb.p_a
+    reduced = n_gg - n_gl @ np.linalg.solve(n_ll, np.swapaxes(n_gl, 1, 2))
+    return reduced / np.outer(_TO_REPORTED, _TO_REPORTED)[None]  # internal -> reported units
+
+
 def predicted_covariance(observations: ObservationSet, options: CalibrationOptions,
                          parameters: Sequence[float]) -> np.ndarray:
     """The 7 parameters' covariance (reported units, a-priori weights, factor 1) of a design.

@@ -45,7 +45,12 @@ from typing import Any, Sequence
 import numpy as np
 from scipy.special import ndtr
 
-from oaworkstation.calibration.adjustment import PARAMETER_NAMES, CalibrationOptions, CalibrationResult
+from oaworkstation.calibration.adjustment import (
+    PARAMETER_NAMES,
+    CalibrationOptions,
+    CalibrationResult,
+    row_information,
+)
 from oaworkstation.calibration.observations import Id, Observation, ObservationSet
 from oaworkstation.geometry.camera import CameraIntrinsics, project
 from oaworkstation.geometry.outlines import fan_footprint_sonar
@@ -57,7 +62,6 @@ from oaworkstation.specs import SonarMode
 CRITERIA = ("minimax", "E", "D")
 # what "good" means per parameter kind: the std each parameter is judged against
 GOAL_STDS = np.array([0.01, 0.01, 0.01, 0.3, 0.3, 0.3, 0.01])  # m, m, m, deg, deg, deg, scale
-_TO_REPORTED = np.array([1.0, 1.0, 1.0, 180.0 / math.pi, 180.0 / math.pi, 180.0 / math.pi, 1.0])
 UNITS = ("m", "m", "m", "deg", "deg", "deg", "")
 
 
@@ -251,53 +255,6 @@ def transform_of(parameters: Sequence[float] | np.ndarray) -> Transform:
     """sonar_to_camera of 7 reported parameters (m, deg, scale)."""
     p = np.asarray(parameters, float)
     return Transform(opk_to_matrix(p[3], p[4], p[5], degrees=True), p[:3], p[6])
-
-
-def row_information(parameters: Sequence[float] | np.ndarray, xyz_camera: np.ndarray, cov_xyz_m2: np.ndarray,
-                    sigma_range_m: np.ndarray | float, sigma_azimuth_deg: np.ndarray | float) -> np.ndarray:
-    """Each row's block (n, 7, 7) of the parameters' normal matrix after its own unknowns are eliminated.
-
-    Reported units (m, deg, scale), a-priori weights, the noise-free design: range, azimuth
-    and elevation of each row follow from ``parameters`` (the adjustment's model, eq. 2).
-    """
-    g = np.asarray(parameters, float) / _TO_REPORTED
-    xyz = np.asarray(xyz_camera, float).reshape(-1, 3)
-    n = len(xyz)
-    cov = np.broadcast_to(np.asarray(cov_xyz_m2, float), (n, 3, 3))
-    p_r = 1.0 / np.broadcast_to(np.asarray(sigma_range_m, float), (n,)) ** 2
-    p_a = 1.0 / np.radians(np.broadcast_to(np.asarray(sigma_azimuth_deg, float), (n,))) ** 2
-    om, ph, ka, lam = g[3], g[4], g[5], g[6]
-    rx, ry, rz = opk_to_matrix(om, 0, 0), opk_to_matrix(0, ph, 0), opk_to_matrix(0, 0, ka)
-    r = rx @ ry @ rz
-    c, s = math.cos(om), math.sin(om)
-    drx = np.array([[0.0, 0.0, 0.0], [0.0, -s, -c], [0.0, c, -s]])
-    c, s = math.cos(ph), math.sin(ph)
-    dry = np.array([[-s, 0.0, c], [0.0, 0.0, 0.0], [-c, 0.0, -s]])
-    c, s = math.cos(ka), math.sin(ka)
-    drz = np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]])
-    dr = (drx @ ry @ rz, rx @ dry @ rz, rx @ ry @ drz)
-    p_s = (xyz - g[:3]) @ r / lam  # the sonar point the estimate predicts
-    rho, al, de = sonar_to_polar(p_s)
-    ca, sa, cd, sd = np.cos(al), np.sin(al), np.cos(de), np.sin(de)
-    a = np.empty((n, 3, 7))  # d xyz / d parameters
-    a[:, :, :3] = np.eye(3)
-    for k in range(3):
-        a[:, :, 3 + k] = lam * p_s @ dr[k].T
-    a[:, :, 6] = p_s @ r.T
-    dp = np.empty((n, 3, 3))  # d P_S / d (rho, alpha, delta)
-    dp[:, :, 0] = np.stack([cd * sa, cd * ca, sd], axis=1)
-    dp[:, :, 1] = np.stack([rho * cd * ca, -rho * cd * sa, np.zeros(n)], axis=1)
-    dp[:, :, 2] = np.stack([-rho * sd * sa, -rho * sd * ca, rho * cd], axis=1)
-    b = lam * np.einsum("ij,njk->nik", r, dp)
-    w = np.linalg.inv(cov)
-    wa, wb = w @ a, w @ b
-    n_gg = np.swapaxes(a, 1, 2) @ wa
-    n_gl = np.swapaxes(a, 1, 2) @ wb
-    n_ll = np.swapaxes(b, 1, 2) @ wb
-    n_ll[:, 0, 0] += p_r  # the range and azimuth are observed directly
-    n_ll[:, 1, 1] += p_a
-    reduced = n_gg - n_gl @ np.linalg.solve(n_ll, np.swapaxes(n_gl, 1, 2))
-    return reduced / np.outer(_TO_REPORTED, _TO_REPORTED)[None]  # internal -> reported units
 
 
 # ---------------------------------------------------------------------------
