@@ -154,6 +154,13 @@ class ObservationSet:
         return sorted({o.target for o in self.observations}, key=str)
 
     @property
+    def moving_frames(self) -> set:
+        """Frames whose rows all carry a velocity (pings while the vehicle moved, for the clock offset)."""
+        still = {o.frame for o in self.observations
+                 if o.velocity_xyz_m_s is None or not np.any(np.abs(o.velocity_xyz_m_s) > 0)}
+        return {o.frame for o in self.observations} - still
+
+    @property
     def frame_ids(self) -> list[Id]:
         return sorted({o.frame for o in self.observations}, key=str)
 

@@ -191,13 +191,7 @@ MAX_VIEW_FRAMES = 24
 
 
 def _moving_frames(result: CalibrationResult) -> set:
-    """Frames whose rows all carry a velocity (pings while the vehicle moved, for the clock offset)."""
-    obs = result.observation_set
-    if obs is None:
-        return set()
-    still = {o.frame for o in obs.observations
-             if o.velocity_xyz_m_s is None or not np.any(np.abs(o.velocity_xyz_m_s) > 0)}
-    return {o.frame for o in obs.observations} - still
+    return result.observation_set.moving_frames if result.observation_set is not None else set()
 
 
 def _drawn_frames(result: CalibrationResult, frames: list) -> list:

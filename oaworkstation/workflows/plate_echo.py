@@ -30,13 +30,6 @@ ONSET_STRIDE = 16
 MIN_ONSETS_PER_VIEW = 6
 
 
-def _still_frames(observations: Any) -> set:
-    """Frames whose rows have no velocity (fixed stations): the plane is known at the ping's instant."""
-    moving = {o.frame for o in observations.observations
-              if o.velocity_xyz_m_s is not None and np.any(np.abs(o.velocity_xyz_m_s) > 0)}
-    return {o.frame for o in observations.observations} - moving
-
-
 def plate_onset_rows(observations: Any, sonar_to_camera_opencv: Transform, vertical_aperture_deg: float, *,
                      min_range_m: float = 0.3, stride: int = ONSET_STRIDE,
                      plate_size_m: tuple[float, float] | None = None) -> tuple[list, list[str]]:
@@ -51,13 +44,13 @@ def plate_onset_rows(observations: Any, sonar_to_camera_opencv: Transform, verti
 
     step = stride
     frames = observations.frames or {}
-    still = _still_frames(observations)
+    moving = observations.moving_frames  # the plane is known at the ping's instant only when still
     flip = OPENCV_FROM_PHOTOGRAMMETRIC if observations.convention == "photogrammetric" else np.eye(3)
     rows: list = []
     notes: list[str] = []
     for view in observations.sonar_views or []:
         info = frames.get(view.frame)
-        if info is None or "camera_to_world" not in info or view.frame not in still:
+        if info is None or "camera_to_world" not in info or view.frame in moving:
             continue
         world_to_camera = Transform.from_matrix(np.asarray(info["camera_to_world"], float)).inverse()
         # plane z = 0 of the plate frame in this camera (OpenCV): n_c . X_c = d_c, n_c pointing up
