@@ -28,6 +28,7 @@ from oaworkstation.commands.arguments import (
     positive_int,
     seed_int,
 )
+from oaworkstation.stopflag import StopFlag
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -249,10 +250,10 @@ def _serve(args: argparse.Namespace) -> int:
         sonar.start()
     except (OSError, ValueError) as exc:
         raise UsageError(str(exc)) from None
-    stop = threading.Event()
+    stop = StopFlag(0.2)
 
     def on_signal(signum, frame) -> None:
-        stop.set()
+        stop.set_from_signal()
 
     old = signal.signal(signal.SIGTERM, on_signal)
     print(json.dumps({"serving": sonar.info()}), file=sys.stderr, flush=True)

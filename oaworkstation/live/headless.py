@@ -29,6 +29,7 @@ from typing import Any, Callable, TextIO
 
 from oaworkstation.live.devices import DeviceAdapter, SimulatedPool, VehicleAdapter, build_devices
 from oaworkstation.live.recorder import Recorder
+from oaworkstation.stopflag import StopFlag
 
 # session stream -> the device that feeds it
 STREAM_DEVICES: dict[str, str] = {"stereo": "stereo", "sonar": "sonar", "telemetry": "vehicle"}
@@ -278,14 +279,18 @@ class HeadlessRecording:
         self.recorder = Recorder(settings)
         self.pool: SimulatedPool | None = None
         self.devices: dict[str, DeviceRunner] = {}
-        self._stop = threading.Event()
+        self._stop = StopFlag()  # a signal handler sets it too (see SignalStop)
         self.stop_reason: str | None = None
         self.started_at: float | None = None  # monotonic time the recorder started
 
-    def request_stop(self, reason: str) -> None:
+    def request_stop(self, reason: str, *, from_signal: bool = False) -> None:
+        """End the recording; ``from_signal`` inside a signal handler (takes no lock)."""
         if self.stop_reason is None:
             self.stop_reason = reason
-        self._stop.set()
+        if from_signal:
+            self._stop.set_from_signal()
+        else:
+            self._stop.set()
 
     def _say(self, text: str) -> None:
         if self.progress is not None:
@@ -468,7 +473,7 @@ class SignalStop:
         name = signal.Signals(signum).name
         self.received.append(name)
         if len(self.received) == 1:
-            self.recording.request_stop(name)
+            self.recording.request_stop(name, from_signal=True)
         else:
             try:
                 self.recording._say(f"{name}: already finishing the session")
