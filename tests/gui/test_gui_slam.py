@@ -24,10 +24,12 @@ def slam_window(qapp, tmp_path_factory):
     before = {t.ident for t in threading.enumerate()}
     # the plate survey (the plate in view throughout). The live twins replay the scenario in a loop
     # on the wall clock (live_time = wall time mod its duration): a wrap teleports the camera back to
-    # the start. Choose the duration that puts the start of the loop at about now, so the minute this
-    # test needs is one continuous survey
+    # the start. Choose the duration whose loop began about 5 s ago, so the minute this test needs is
+    # one continuous survey. (Minimising (now + 5) mod d, as this once did, put the wrap up to 5 s in
+    # the future about half the time: SLAM mapped the loop's end, was teleported, and stayed LOST.)
     now = time.time()
-    duration = min(range(600, 701), key=lambda d: (now + 5.0) % d)  # slow: SLAM keeps up under load
+    duration = min(range(600, 701), key=lambda d: abs(now % d - 5.0))  # slow: SLAM keeps up under load
+    assert now % duration < 300.0, (duration, now % duration)  # the next wrap is >= 300 s away
     win = make_window(tmp_path_factory.mktemp("slam"), devices=("stereo",),
                       settings_overrides=("slam.live=true", "model.live=false", "tracking.live=false",
                                           "sim.preset=plate-survey", f"sim.duration_s={duration}"))
