@@ -69,6 +69,8 @@ class _SlamSession:
         self.slam = StereoSLAM(self.rectifier.intrinsics)
         self.slam.set_initial_world_to_camera(self.rectifier.left_to_rectified())
         self.finder = PlateDatumFinder(self.plate) if self.plate else None
+        if self.finder is not None:
+            self.finder.attach(self.slam)  # once the plate is the datum, a loss can end where it is seen
         self.frames = 0
 
     def process(self, left: np.ndarray, right: np.ndarray, time_s: float, index: int) -> SlamUpdate:

@@ -9,13 +9,19 @@ older than the window held fixed (the gauge). Each frame's pose is stored relati
 its keyframe, so the trajectory follows the keyframes when the adjustment moves them.
 
 Poses are ``camera_to_world`` 4x4 of the left rectified camera; the world is the first
-keyframe's camera frame unless a datum is set (see :meth:`StereoSLAM.set_datum`).
+keyframe's camera frame unless a datum is set (see :meth:`StereoSLAM.transform_world`).
+
+When neither the tracks nor the keyframe map can place a frame, an outside pose fix in
+the map's own world (``StereoSLAM.pose_fix``: the coded plate's targets, once the plate is
+the datum) may: tracking restarts there on a new keyframe that the window adjustment holds
+fixed, like the datum's, because it shares no points with the map it lost.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -68,6 +74,7 @@ class Keyframe:
     right_x: np.ndarray  # (n,) NaN if unmatched
     descriptors: np.ndarray | None = None  # (m, 32) ORB at the sightings that ORB could describe
     descriptor_point_ids: np.ndarray | None = None  # (m,)
+    anchored: bool = False  # placed by an outside pose fix: a gauge of the window adjustment
 
 
 @dataclass
@@ -130,6 +137,10 @@ class StereoSLAM:
         self._last_loop_kf = -10**9
         self.loop_events: list[dict] = []
         self.loop_checks: list[tuple[int, int, int]] = []  # (keyframe, best old keyframe, votes): diagnostics
+        # (rectified left image, frame index) -> world_to_camera in this map's world, or None: asked only
+        # when the map cannot place a frame (see the module docstring)
+        self.pose_fix: Callable[[np.ndarray, int], np.ndarray | None] | None = None
+        self.pose_fixes = 0  # relocalisations that came from pose_fix
 
     def set_initial_world_to_camera(self, world_to_camera: np.ndarray) -> None:
         """The first keyframe's pose (e.g. R1 so that the world is the left camera, not the rectified one)."""
@@ -229,7 +240,7 @@ class StereoSLAM:
             # the last tracks are stale: only the keyframe map can place this frame (no silent jump)
             found = self._relocalise(gray_l)
             if found is None:
-                return self._lost(index, time_s, 0, gray_l)
+                return self._fix_or_lost(gray_l, gray_r, time_s, index, colour, 0)
             pose, px, ids = found
             self.relocalisations += 1
             inliers = np.ones(len(ids), bool)
@@ -252,7 +263,7 @@ class StereoSLAM:
             if pose is None:
                 found = self._relocalise(gray_l)
                 if found is None:
-                    return self._lost(index, time_s, tracked, gray_l)
+                    return self._fix_or_lost(gray_l, gray_r, time_s, index, colour, tracked)
                 pose, px, ids = found
                 inliers = np.ones(len(ids), bool)
         px, ids = px[inliers], ids[inliers]
@@ -294,6 +305,42 @@ class StereoSLAM:
         if np.count_nonzero(inliers) < self.p.min_inliers:
             return None, None
         return pose, inliers
+
+    def _fix_or_lost(self, gray_l, gray_r, time_s, index, colour, tracked) -> FrameResult:
+        """The map could not place this frame: restart at an outside pose fix if there is one, else LOST."""
+        pose = self.pose_fix(colour, index) if self.pose_fix is not None else None
+        if pose is None:
+            return self._lost(index, time_s, tracked, gray_l)
+        result = self._restart_at(np.asarray(pose, float), gray_l, gray_r, time_s, index, colour)
+        return result if result is not None else self._lost(index, time_s, tracked, gray_l)
+
+    def _restart_at(self, world_to_camera, gray_l, gray_r, time_s, index, colour) -> FrameResult | None:
+        """Tracking restarts at a known pose: fresh stereo points on a new, anchored keyframe."""
+        px = detect_corners(gray_l, np.empty((0, 2)), self.p.features)
+        right_x, ok = match_stereo(gray_l, gray_r, px, self.p.features, disparity_guess=0.0)
+        ok &= self._depth_ok(px, right_x)
+        if np.count_nonzero(ok) < self.p.min_inliers:
+            return None
+        px, right_x = px[ok], right_x[ok]
+        ids = self._new_point_ids(len(px))
+        for i, X, c in zip(ids, self._triangulate(px, right_x, _invert(world_to_camera)), self._colours(colour, px)):
+            self.points[int(i)] = X
+            self.point_colour[int(i)] = c
+        kf = Keyframe(len(self.keyframes), index, time_s, world_to_camera.copy(), ids, px.astype(np.float64),
+                      right_x, anchored=True)
+        self._describe_keyframe(kf, gray_l)
+        self.keyframes.append(kf)
+        self._px, self._ids = px.astype(np.float32), ids
+        self._world_to_camera = world_to_camera.copy()
+        self._velocity = np.eye(4)
+        self._kf_tracked = len(ids)
+        if self.state != LOST:  # lost and found in one frame: still a loss, reported as one
+            self.lost_events += 1
+        self.relocalisations += 1
+        self.pose_fixes += 1
+        self.state = TRACKING
+        self.frames.append((index, time_s, kf.id, np.eye(4), RELOCALISED))
+        return FrameResult(index, time_s, RELOCALISED, _invert(world_to_camera), len(ids), len(ids), True, 0.0)
 
     def _lost(self, index, time_s, tracked, gray_l) -> FrameResult:
         if self.state != LOST:
@@ -511,6 +558,7 @@ class StereoSLAM:
             if np.intersect1d(kf.point_ids, pts, assume_unique=False).size:
                 use.append(kf)
                 fixed.add(kf.id)
+        fixed |= {kf.id for kf in window if kf.anchored}  # a pose fix holds its keyframe as the datum does
         if not fixed:
             fixed.add(window[0].id)
         kf_col, pt_col, left_col, right_col = [], [], [], []
@@ -560,6 +608,7 @@ class StereoSLAM:
         self._adjust(self.keyframes, {self.keyframes[0].id}, self.p.global_iterations)
 
     def _adjust(self, use: list[Keyframe], fixed: set[int], iterations: int) -> None:
+        fixed = fixed | {kf.id for kf in use if kf.anchored}  # each pose fix is a gauge of its own part
         pts = np.unique(np.concatenate([kf.point_ids for kf in use]))
         kf_col, pt_col, left_col, right_col = [], [], [], []
         for kf in use:

@@ -79,14 +79,39 @@ class PlateDatumFinder:
     is tried, up to ``max_tries``.
     """
 
-    def __init__(self, layout: dict[int, np.ndarray], every: int = 5, max_tries: int = 6) -> None:
+    def __init__(self, layout: dict[int, np.ndarray], every: int = 5, max_tries: int = 6, fix_every: int = 3) -> None:
         self.layout_ids = np.array(sorted(layout), dtype=np.int64)
         self.layout_xyz = np.array([layout[i] for i in self.layout_ids], float)
         self.layout = layout
-        self.every, self.max_tries = every, max_tries
+        self.every, self.max_tries, self.fix_every = every, max_tries, fix_every
         self.tries = 0
         self.datum: PlateDatum | None = None  # found on the first keyframe that sees the plate
         self.description = "first keyframe's left camera"
+        self._camera_matrix: np.ndarray | None = None
+        self._fix_calls = 0
+
+    def attach(self, slam: StereoSLAM) -> None:
+        """Offer the plate as the map's pose fix when the map alone cannot place a frame."""
+        slam.pose_fix = self.pose_fix
+
+    def pose_fix(self, left_rectified: np.ndarray, index: int) -> np.ndarray | None:
+        """world_to_camera from the coded targets, once the plate is the datum (the map's world is then
+        the plate's frame). A decode takes about half a second, so a long loss tries every
+        ``fix_every``-th frame."""
+        from oaworkstation.slam.datum import plate_pose_from_targets
+        from oaworkstation.vision.coded_plate import detect_coded_targets
+
+        if self.datum is None or self._camera_matrix is None:
+            return None
+        self._fix_calls += 1
+        if (self._fix_calls - 1) % self.fix_every:
+            return None
+        found = detect_coded_targets(left_rectified, plate=self.layout)
+        if not found:
+            return None
+        fix = plate_pose_from_targets(np.array([d.id for d in found]), np.array([d.center for d in found], float),
+                                      self.layout_ids, self.layout_xyz, self._camera_matrix)
+        return None if fix is None else fix.plate_to_camera
 
     def offer(self, slam: StereoSLAM, left_rectified: np.ndarray, left_to_rect: np.ndarray) -> None:
         from oaworkstation.slam.datum import plate_from_slam_world, plate_pose_from_targets
@@ -108,6 +133,7 @@ class PlateDatumFinder:
             return
         slam.transform_world(plate_from_slam_world(datum, kf.world_to_camera))
         self.datum = datum
+        self._camera_matrix = np.asarray(slam.K, float).copy()
         self.description = (f"coded plate (keyframe {kf.id}: {datum.targets} targets, PnP rms "
                             f"{datum.rms_px:.2f} px)")
 
@@ -119,6 +145,8 @@ def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: 
     else the first keyframe's left camera frame. ``frame_filter`` may alter frames (tests: a blackout)."""
     slam = StereoSLAM(rectifier.intrinsics, params)
     finder = PlateDatumFinder(plate) if plate else None
+    if finder is not None:
+        finder.attach(slam)
     slam.set_initial_world_to_camera(rectifier.left_to_rectified())
     names, times, indices = {}, [], []
     checked = False
@@ -247,6 +275,7 @@ def slam_summary(run: SlamRun, truth: tuple[np.ndarray, np.ndarray] | None) -> d
         "tracked_fraction": (n - lost_frames) / n if n else 0.0,
         "lost_events": slam.lost_events,
         "relocalisations": slam.relocalisations,
+        "relocalisations_on_plate": slam.pose_fixes,  # of those, placed by the coded targets
         "loop_closures": slam.loop_closures,
         "ms_per_frame_median": float(np.median(ms)),
         "ms_per_frame_p95": float(np.percentile(ms, 95)),

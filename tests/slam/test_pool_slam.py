@@ -74,6 +74,51 @@ def test_blackout_lost_then_relocalised_within_a_second(survey):
     assert errors.ate_rmse_m <= 0.02
 
 
+def test_blackout_while_moving_relocalised_by_the_coded_plate():
+    """A 2 s blackout at 40 s, during which the camera moves 0.19 m and drops 5 cm: the keyframe map's
+    ORB matches cannot place the first frame back (measured: 30-40 matches, under 30 PnP inliers), the
+    coded targets can, in the plate's frame the map already uses."""
+    from oaworkstation.sensors.zed.calibration import calibration_from_rig
+    from oaworkstation.sim.scenario import plate_survey_scenario
+    from oaworkstation.sim.stereo_render import StereoRenderer
+    from oaworkstation.slam.calibration import rectifier_from_calibration
+
+    scenario = plate_survey_scenario(seed=0, duration_s=120.0)
+    rectifier = rectifier_from_calibration(calibration_from_rig(scenario.rig, "VGA"), "the rig's calibration")
+    renderer = StereoRenderer(scenario.world, scenario.rig, "VGA", seed=0)
+    times = 38.5 + np.arange(84) / FPS  # 38.5-44 s
+    black = (times >= 40.0) & (times < 42.0)
+    frames = [renderer.render(scenario.camera_to_world(float(t)), frame_index=k) for k, t in enumerate(times)]
+    truth = scenario.camera_to_world_matrices(times)
+    _, layout_xyz = scenario.world.coded_target_array()
+    plate = {int(t.id): np.asarray(x, float) for t, x in zip(scenario.world.coded_targets, layout_xyz)}
+
+    def inputs():
+        for k, (t, (left, right)) in enumerate(zip(times, frames)):
+            if black[k]:
+                left, right = np.zeros_like(left), np.zeros_like(right)
+            yield StereoInput(k, float(t), left, right, f"frame {k}")
+
+    run = run_slam(inputs(), rectifier, plate=plate)
+    assert run.datum.startswith("coded plate")
+    states = [f[4] for f in run.slam.frames]
+    first_back = int(np.flatnonzero(black)[-1]) + 1
+    assert all(states[k] == LOST for k in np.flatnonzero(black))
+    back = next(k for k in range(first_back, len(times)) if states[k] != LOST)
+    assert states[back] == RELOCALISED and (back - first_back) / FPS <= 1.0
+    assert all(s == TRACKING for s in states[back + 1:])
+    assert run.slam.lost_events == 1 and run.slam.relocalisations == 1 and run.slam.pose_fixes == 1
+    t, poses, _ = run.camera_to_world()
+    assert trajectory_errors(times, truth, t, poses).ate_rmse_m <= 0.02
+    ri, ei = associate(times, t)
+    after = times[ri] >= 42.0
+    unaligned = np.linalg.norm(poses[ei, :3, 3] - truth[ri, :3, 3], axis=1)
+    assert unaligned[after].max() < 0.02, unaligned[after].max()  # back in the plate's frame, no jump
+
+    plain = run_slam(inputs(), rectifier)  # the map alone: lost for good
+    assert [f[4] for f in plain.slam.frames][first_back:].count(LOST) == len(times) - first_back
+
+
 @pytest.mark.slow
 def test_two_minute_simulated_session(tmp_path):
     """`oaw slam SESSION` on a whole simulated plate survey at 15 fps (renders 1800 VGA pairs)."""
