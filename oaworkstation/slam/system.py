@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from oaworkstation.slam.features import FeatureParams, detect_corners, match_stereo, to_gray, track_klt
+from oaworkstation.slam.heap import release_freed_memory
 from oaworkstation.slam.window_ba import BAObservations, StereoIntrinsics, adjust_stereo_keyframes
 
 TRACKING = "TRACKING"
@@ -627,6 +628,8 @@ class StereoSLAM:
                 kf.world_to_camera = result.world_to_camera[kf.id]
         for pid, X in result.points_world.items():
             self.points[pid] = X
+        del result, obs
+        release_freed_memory()  # the whole-map problem is freed, but glibc would keep its pages
 
     # ---------------------------------------------------------------- outputs
     def trajectory(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
