@@ -46,6 +46,7 @@ import cv2
 import numpy as np
 
 SHADOW_EPS = 1e-6
+SHADOW_DIRECT_MAX = 24    # blobs up to this many sum their shadow boxes directly (see _shadow_scores)
 COARSE_GUARD = 2          # guard and training half-widths of the pooled scales (cells)
 COARSE_TRAIN = 4
 QUANTISATION_FLOOR = 3.0  # training means are held above this many quantisation steps
@@ -282,12 +283,17 @@ def detect(image: np.ndarray, bearings_deg: np.ndarray, range_resolution_m: floa
     mask = (ratio > np.float32(t)) & (z > snr_min)
     # coarser scales: echoes larger than the guard cells (near targets, long hulls) fill their own
     # training ring at full resolution; pooled 4x and 16x in range and beams they fit again
+    z_prev, f_prev = z, 1
     for level in range(1, cfg.scales):
         f = 4 ** level
         if n_rows // f < 2 * (COARSE_GUARD + COARSE_TRAIN) + 1 or n_beams // f < 2 * (COARSE_GUARD + COARSE_TRAIN) + 1:
             break
         nr_c, nb_c = n_rows // f, n_beams // f
-        zc = cv2.resize(z[:nr_c * f, :nb_c * f], (nb_c, nr_c), interpolation=cv2.INTER_AREA)
+        # the mean over f x f cells is the mean over 4 x 4 cells of the previous scale's means
+        # (n // f = (n // f_prev) // 4): pooled from that, a sixteenth of the pixels are read
+        step = f // f_prev
+        zc = cv2.resize(z_prev[:nr_c * step, :nb_c * step], (nb_c, nr_c), interpolation=cv2.INTER_AREA)
+        z_prev, f_prev = zc, f
         fc = floor_z[:nr_c * f:f] / np.float32(math.sqrt(f * f))
         rc = _cfar_ratio(zc, fc, (COARSE_GUARD, COARSE_GUARD), (COARSE_TRAIN, COARSE_TRAIN))
         first_c = int(math.ceil(first / f))
@@ -378,15 +384,22 @@ def _shadow_scores(z: np.ndarray, r_max: np.ndarray, c_min: np.ndarray, c_max: n
                    res: float, cfg: DetectorConfig) -> np.ndarray:
     """1 - (mean behind the echo) / (mean at the same ranges in the beams beside it), clipped to [0, 1].
 
-    Uses one cumulative-sum table so that each blob costs four look-ups per box.
+    A few blobs (the usual ping) sum their three boxes directly; many use one
+    cumulative-sum table (four look-ups per box), whose float64 build over the whole
+    image costs more than the boxes themselves below ``SHADOW_DIRECT_MAX`` blobs.
     """
     n_rows, n_beams = z.shape
-    ii = cv2.integral(z, sdepth=cv2.CV_64F)  # (n_rows + 1, n_beams + 1), sums in float64
+    direct = r_max.size <= SHADOW_DIRECT_MAX
+    ii = None if direct else cv2.integral(z, sdepth=cv2.CV_64F)  # (n_rows + 1, n_beams + 1), float64 sums
 
     def box(r0, r1, c0, c1):  # sums of z[r0:r1, c0:c1] (vectorised; empty boxes -> 0)
         r0, r1 = np.clip(r0, 0, n_rows), np.clip(r1, 0, n_rows)
         c0, c1 = np.clip(c0, 0, n_beams), np.clip(c1, 0, n_beams)
-        s = ii[r1, c1] - ii[r0, c1] - ii[r1, c0] + ii[r0, c0]
+        if ii is None:
+            s = np.array([z[a:b, c:d].sum(dtype=np.float64)
+                          for a, b, c, d in zip(r0.tolist(), r1.tolist(), c0.tolist(), c1.tolist())])
+        else:
+            s = ii[r1, c1] - ii[r0, c1] - ii[r1, c0] + ii[r0, c0]
         return s, np.maximum(r1 - r0, 0) * np.maximum(c1 - c0, 0)
 
     length = (np.full(r_max.shape, cfg.shadow_length_m / res) if cfg.shadow_length_m > 0

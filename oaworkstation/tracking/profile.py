@@ -68,14 +68,16 @@ def obstacle_profile(det: PingDetections, range_resolution_m: float, min_range_m
     # behind[i] = ahead[i - win - 1]. One 2-D box: replicated borders make it equal to the two 1-D ones
     k_b = max(int(cfg.beams_smooth), 1)
     ahead = cv2.blur(x, (k_b, win), anchor=(k_b // 2, 0), borderType=cv2.BORDER_REPLICATE)
-    behind = np.empty_like(ahead)
-    behind[win + 1:] = ahead[:n_rows - win - 1]
-    behind[:win + 1] = ahead[:1]
     # quietest nearer water: cumulative minimum of the row background from the minimum range on
     quiet = np.minimum.accumulate(det.background[first:]) if first < n_rows else det.background[-1:]
     quiet = np.concatenate([np.full(first, quiet[0] if quiet.size else 1.0), quiet])[:n_rows].astype(np.float32)
-    edge = ((ahead > behind * np.float32(10 ** (cfg.edge_ratio_db / 20.0)))
-            & (ahead > quiet[:, None] * np.float32(10 ** (cfg.edge_level_db / 20.0))))
+    # an edge stands above both the bins behind it and the quiet water: one comparison with the larger
+    ratio = np.float32(10 ** (cfg.edge_ratio_db / 20.0))
+    needed = np.empty_like(ahead)
+    np.multiply(ahead[:n_rows - win - 1], ratio, out=needed[win + 1:])
+    needed[:win + 1] = ahead[:1] * ratio
+    np.maximum(needed, (quiet * np.float32(10 ** (cfg.edge_level_db / 20.0)))[:, None], out=needed)
+    edge = ahead > needed
     edge[:first + win + 1] = False
     hit = edge
     if len(det) and cfg.blob_snr_db is not None and det.mask.any():
@@ -150,17 +152,20 @@ class CollisionMonitor:
         nearest = statistics.median(recent) if sum(map(math.isfinite, recent)) * 2 > len(recent) else math.nan
         if not math.isfinite(nearest):
             bearing = math.nan
-        measured, surely = self._measured_closing()
         closing = math.nan
-        if math.isfinite(nearest):
+        if math.isfinite(nearest):  # the closing is measured only where it is used (a Theil-Sen fit)
             if velocity_sonar_xy is not None:
                 vx, vy = velocity_sonar_xy
                 a = math.radians(bearing)
                 along = vx * math.sin(a) + vy * math.cos(a)
-                if along > 0 and math.isfinite(surely) and surely >= 0.5 * along:
-                    closing = min(along, measured)
-            elif math.isfinite(surely) and surely > 0.05:
-                closing = measured
+                if along > 0:
+                    measured, surely = self._measured_closing()
+                    if math.isfinite(surely) and surely >= 0.5 * along:
+                        closing = min(along, measured)
+            else:
+                measured, surely = self._measured_closing()
+                if math.isfinite(surely) and surely > 0.05:
+                    closing = measured
         ttc = nearest / closing if math.isfinite(closing) and closing > 0 else math.nan
         reason = ""
         if math.isfinite(nearest) and nearest < cfg.distance_m:

@@ -28,3 +28,39 @@ def test_row_median_and_pooling_match_numpy() -> None:
         top = np.iinfo(dtype).max if np.issubdtype(dtype, np.integer) else 1.0
         img = (rng.random((101, 40)) * top).astype(dtype)
         assert np.allclose(pooled_float(img, factor), pool_rows(to_float(img), factor), rtol=1e-6, atol=1e-7)
+
+
+def test_shadow_boxes_summed_directly_equal_the_cumulative_table(monkeypatch) -> None:
+    """A ping with a few blobs sums its shadow boxes directly; many blobs use the integral image."""
+    from oaworkstation.tracking import detection
+
+    rng = np.random.default_rng(5)
+    z = rng.exponential(1.0, (400, 256)).astype(np.float32)
+    n = 20
+    r_max = rng.integers(0, 400, n)
+    c_min = rng.integers(-3, 250, n)
+    c_max = c_min + rng.integers(0, 12, n)
+    depth = rng.uniform(0.02, 0.3, n)
+    cfg = detection.DetectorConfig()
+    direct = detection._shadow_scores(z, r_max, c_min, c_max, depth, 0.01, cfg)
+    monkeypatch.setattr(detection, "SHADOW_DIRECT_MAX", 0)
+    table = detection._shadow_scores(z, r_max, c_min, c_max, depth, 0.01, cfg)
+    assert np.allclose(direct, table, rtol=1e-9, atol=1e-9)
+
+
+def test_an_echo_with_a_shadow_scores_high_and_one_without_scores_low() -> None:
+    """The shadow score (1 - behind / beside) of a solid target against a speckle-filled one."""
+    from oaworkstation.geometry.sonar import oculus_like_bearings
+    from oaworkstation.tracking.detection import detect
+
+    rng = np.random.default_rng(6)
+    img = rng.rayleigh(0.12, (800, 256))
+    rows, cols = np.arange(800)[:, None], np.arange(256)[None, :]
+    for col in (60, 190):
+        img += 0.7 * np.exp(-0.5 * ((rows - 300) / 3.0) ** 2 - 0.5 * ((cols - col) / 2.0) ** 2)
+    img[310:420, 55:66] *= 0.05  # behind the first echo the target blocks the sound
+    det = detect((np.clip(img, 0, 1) * 255).round().astype(np.uint8), oculus_like_bearings(256, 130.0), 0.01)
+    centre = np.interp([60, 190], np.arange(256), oculus_like_bearings(256, 130.0))
+    shadowed = int(np.argmin(np.abs(det.bearing_deg - centre[0])))
+    clear = int(np.argmin(np.abs(det.bearing_deg - centre[1])))
+    assert det.shadow[shadowed] > 0.7 and det.shadow[clear] < 0.3, det.records()
