@@ -220,6 +220,28 @@ def _cfar_ratio(z: np.ndarray, floor_z: np.ndarray, guard: tuple[int, int], trai
     return z / mean
 
 
+def upper_order_statistics(a: np.ndarray, ranks: tuple[int, ...]) -> np.ndarray:
+    """``np.partition(a, ranks)[ranks]`` (exactly) for ranks in the upper tail of a flat array.
+
+    Only the values above a bound are partitioned: the bound is a quantile of a 1/8
+    subsample taken at three times the wanted tail's share, checked to leave every
+    wanted rank above it (else the whole array is partitioned). Everything left out
+    is smaller than everything kept, so the ranks just shift by the count left out.
+    """
+    n = a.size
+    need = n - min(ranks)  # values from the lowest wanted rank up
+    if n < 4096 or need * 10 > n:
+        return np.partition(a, ranks)[list(ranks)]
+    sub = a[::8]
+    j = min(max(int((1.0 - 3.0 * need / n) * (sub.size - 1)), 0), sub.size - 1)
+    bound = np.partition(sub, j)[j]
+    top = a[a >= bound]
+    if top.size < need:
+        return np.partition(a, ranks)[list(ranks)]
+    shifted = [k - (n - top.size) for k in ranks]
+    return np.partition(top, shifted)[shifted]
+
+
 def tail_threshold(ratio: np.ndarray, valid_from_row: int, pfa: float, rng_step: int = 3) -> float:
     """The CFAR ratio exceeded with probability ``pfa``, extrapolated from the ping's own tail.
 
@@ -239,8 +261,7 @@ def tail_threshold(ratio: np.ndarray, valid_from_row: int, pfa: float, rng_step:
     else:                    # a small (coarse-scale) image, where one large echo can fill a few % of
         lo, hi, p_hi = 0.50, 0.90, 0.1   # the cells: the median and the 90th percentile
     k_lo, k_hi = int(lo * (sample.size - 1)), int(hi * (sample.size - 1))
-    part = np.partition(sample, (k_lo, k_hi))
-    q_lo, q_hi = float(part[k_lo]), float(part[k_hi])
+    q_lo, q_hi = (float(v) for v in upper_order_statistics(sample, (k_lo, k_hi)))
     decades = math.log10((1.0 - lo) / (1.0 - hi))
     slope = max(q_hi - q_lo, 0.05 * max(q_lo, 1e-3)) / decades  # ratio per decade of survival
     t = q_hi + slope * math.log10(p_hi / pfa)

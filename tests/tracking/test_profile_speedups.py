@@ -64,3 +64,14 @@ def test_an_echo_with_a_shadow_scores_high_and_one_without_scores_low() -> None:
     shadowed = int(np.argmin(np.abs(det.bearing_deg - centre[0])))
     clear = int(np.argmin(np.abs(det.bearing_deg - centre[1])))
     assert det.shadow[shadowed] > 0.7 and det.shadow[clear] < 0.3, det.records()
+
+
+def test_upper_order_statistics_equal_a_full_partition() -> None:
+    from oaworkstation.tracking.detection import upper_order_statistics
+
+    rng = np.random.default_rng(7)
+    for n in (100, 5000, 28044, 100000):
+        for a in (rng.exponential(1.0, n).astype(np.float32), np.round(rng.normal(0, 1, n), 1),
+                  np.r_[np.zeros(n - n // 50), rng.random(n // 50)]):  # ties, and a tail of a few values
+            ranks = (int(0.99 * (n - 1)), int(0.999 * (n - 1)))
+            assert np.array_equal(upper_order_statistics(a, ranks), np.sort(a)[list(ranks)])
