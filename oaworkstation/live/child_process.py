@@ -63,16 +63,25 @@ class IdleChildWorker:
     text), then one (kind, payload) reply per message. ``send_if_idle`` drops a message
     while one is in flight, so the child keeps its own rate and never queues behind a
     sensor. Subclasses keep their results in ``_on_reply`` (called under ``_lock``).
+
+    The pipe is written by a sender thread of its own, never by the caller: a stereo pair
+    is 1.5 MB through a 64 KB pipe, so the write lasts until the (lower-priority) child has
+    read it all, and the UI thread that offers frames measured 30 ms stalls there on a busy
+    machine. The caller's arrays are pickled later, so it must not change them afterwards
+    (the live frames are never changed once delivered).
     """
 
     name = "child"
 
     def __init__(self) -> None:
+        import queue
         import threading
 
         self.proc: Any = None
         self.conn: Any = None
         self._reader: Any = None
+        self._sender: Any = None
+        self._outbox: queue.Queue = queue.Queue()
         self._lock = threading.Lock()
         self._busy = self._ready = self._stopping = False
         self.version = 0          # bumps with every result the child published
@@ -96,7 +105,22 @@ class IdleChildWorker:
             return
         self._reader = threading.Thread(target=self._read, name=self.name, daemon=True)
         self._reader.start()
+        self._sender = threading.Thread(target=self._send_loop, name=f"{self.name}-sender", daemon=True)
+        self._sender.start()
         self._ready = True
+
+    def _send_loop(self) -> None:
+        """Write the queued messages in order; a broken pipe releases the claim and ends the loop."""
+        while True:
+            message = self._outbox.get()
+            if message is _STOP_SENDING:
+                return
+            try:
+                self.conn.send(message)
+            except (OSError, ValueError, AttributeError):  # the child is gone (or the pipe closed)
+                with self._lock:
+                    self._busy = False
+                return
 
     def _read(self) -> None:
         while True:
@@ -122,13 +146,12 @@ class IdleChildWorker:
         return True
 
     def _send_claimed(self, message: Any) -> bool:
-        """Send a message after ``_claim``; on a broken pipe the claim is released."""
-        try:
-            self.conn.send(message)
-        except (OSError, ValueError):
+        """Queue a message after ``_claim`` for the sender thread (a broken pipe releases the claim)."""
+        if self._sender is None:
             with self._lock:
                 self._busy = False
             return False
+        self._outbox.put(message)
         self.offered += 1
         return True
 
@@ -140,5 +163,11 @@ class IdleChildWorker:
 
     def stop(self) -> None:
         self._ready, self._stopping = False, True
+        if self._sender is not None:  # what was queued goes first, then the sender ends
+            self._outbox.put(_STOP_SENDING)
+            self._sender.join(10)
         end_child_process(self.conn, self.proc, self._reader)
-        self.conn = self.proc = self._reader = None
+        self.conn = self.proc = self._reader = self._sender = None
+
+
+_STOP_SENDING = object()  # the sender thread's end-of-queue mark

@@ -172,7 +172,7 @@ class LiveSlamWorker(IdleChildWorker):
             return
         with self._lock:
             self._busy = True
-        self.conn.send("reset")
+        self._send_claimed("reset")  # after the frame in flight, through the same sender thread
 
     def latest(self) -> tuple[SlamUpdate | None, SlamUpdate | None]:
         """(the newest update, the newest one carrying keyframes and the sparse cloud)."""
