@@ -60,6 +60,51 @@ def cpu_seconds() -> float:
     return total
 
 
+def watch_stalls(state: dict, clock, threshold_ms: float = 30.0) -> list:
+    """A watchdog thread: when the UI probe has not ticked for ``threshold_ms``, the UI thread's
+    Python stack (its last frames) and every other thread's innermost frame are noted.
+
+    The sample is taken when the watchdog next holds the interpreter lock, so a stall
+    spent waiting for that lock shows the UI thread where it waits."""
+    import threading
+    import traceback
+
+    ui = threading.main_thread().ident
+    stalls: list = []
+
+    def where(frame) -> list[str]:
+        return [f"{Path(f.filename).name}:{f.lineno}:{f.name}" for f in traceback.extract_stack(frame)[-3:]]
+
+    def run() -> None:
+        noted = None
+        while state["phase"] != "done":
+            time.sleep(0.002)
+            if state["phase"] != "measure" or state["last"] is None:
+                continue
+            last = state["last"]
+            late = clock.nsecsElapsed() * 1e-6 - last - 5.0  # as the probe counts a stall
+            if late > threshold_ms and noted != last:
+                noted = last
+                frames = sys._current_frames()
+                others = {t.name: where(frames[t.ident])[-1] for t in threading.enumerate()
+                          if t.ident in frames and t.ident != ui and t is not threading.current_thread()}
+                stalls.append((late, where(frames[ui]), others))
+
+    threading.Thread(target=run, name="stall-watchdog", daemon=True).start()
+    return stalls
+
+
+def print_stalls(stalls: list, top: int = 8) -> None:
+    from collections import Counter
+
+    counts = Counter(s[1][-1] for s in stalls)
+    print(f"  stalls > 30 ms    : {len(stalls)}; the UI thread's innermost frame: {counts.most_common(6)}")
+    idle = ("wait", "select", "sleep", "recv", "accept", "_run", "_drain", "_stream", "readinto")
+    for gap, ui, others in sorted(stalls, key=lambda s: -s[0])[:top]:
+        busy = {k: v for k, v in others.items() if not any(w in v for w in idle)}
+        print(f"    >= {gap:5.1f} ms  UI {' > '.join(ui)}" + (f"; busy: {busy}" if busy else ""))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="measured run after warm-up")
@@ -68,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--without", action="append", default=[], choices=("sonar", "stereo", "vehicle"),
                     help="leave a device out (to see what each costs)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra setting")
+    ap.add_argument("--stall-stacks", action="store_true",
+                    help="name where the UI thread was during each stall over 30 ms (a watchdog thread)")
     args = ap.parse_args(argv)
 
     from PyQt5.QtCore import QElapsedTimer, QSettings, QTimer
@@ -107,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
 
     probe.timeout.connect(tick)
     probe.start()
+    stalls = watch_stalls(state, clock) if args.stall_stacks else None
     marks: dict = {}
 
     import threading
@@ -168,6 +216,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  machine load      : {la[0]:.1f} {la[1]:.1f} {la[2]:.1f} (1/5/15 min; > 2 means other work competes)")
     print(f"  process CPU       : {marks['cpu_pct']:7.1f} %    (target < 150 %, ratio {marks['cpu_pct'] / 150:.2f}; "
           f"simulators and the sonar server process included)")
+    if stalls is not None:
+        print_stalls(stalls)
     ok = worst <= 50 and marks["sonar_hz"] >= 15 * 0.97 and marks["cpu_pct"] < 150
     print(f"  verdict           : {'PASS' if ok else 'MISS'} (stall, sonar rate, CPU)")
     return 0
