@@ -7,6 +7,15 @@ test and its speckle filter (small disconnected disparity blobs are dropped).
 Depth z = f B / d; first-order propagation gives sigma_z = z^2 / (f B) * sigma_d,
 with sigma_d per pixel from the confidence: a textured pixel whose disparity
 agrees with its neighbours has sigma_d near ``base_sigma_disparity_px``.
+
+The disparity search window comes from the scene (``DepthParams.scene_window``):
+a quarter-resolution match over a wide range (a few per cent of the full match's
+cost) gives each band of image rows the 1st-99th percentile of its disparities,
+widened by a margin; each band is then matched over its own window only. A camera
+tilted toward the floor sees far floor at the top of the image and near floor at
+the bottom: one window for both would cost the sum of the two ranges on every row.
+A pixel whose true disparity lies outside the searched window is not merely lost:
+SGBM gives it a wrong disparity inside the window, which the fusion takes for surface.
 """
 
 from __future__ import annotations
@@ -19,11 +28,12 @@ import numpy as np
 
 @dataclass(frozen=True)
 class DepthParams:
-    """Matcher settings (VGA defaults: depth 0.35 m and beyond at f = 353 px, B = 12 cm)."""
+    """Matcher settings (VGA defaults; the disparity window from the scene, see the module docstring)."""
 
-    num_disparities: int = 64  # multiple of 16: disparities min .. min + 64 (0.53 m at VGA) are searched
-    min_disparity: int = 16  # farthest depth f B / 16: 2.65 m at VGA, past max_depth_m (1.6 m); the
-    # search costs in proportion to the range, and 0-16 px is beyond the usable depth anyway
+    # the fixed window: searched when ``scene_window`` is off, and where the scene gives no window
+    # (the quarter-resolution probe found too few disparities: blank water, a black frame)
+    num_disparities: int = 64  # multiple of 16: disparities min .. min + 64 are searched
+    min_disparity: int = 16
     block_size: int = 5
     uniqueness_ratio: int = 10
     speckle_window: int = 100  # pixels: blobs smaller than this are dropped
@@ -40,6 +50,24 @@ class DepthParams:
     base_sigma_disparity_px: float = 0.15
     min_confidence: float = 0.25
     max_sigma_depth_m: float = 0.008  # pixels whose depth is worse than this are not fused
+    # --- the window from the scene
+    scene_window: bool = True
+    window_bands: int = 4  # bands of image rows, each matched over its own window
+    probe_scale: float = 0.25  # the probe match's image scale
+    probe_max_disparity_fraction: float = 1 / 3  # the probe searches 0 .. this x the image width
+    window_percentiles: tuple[float, float] = (1.0, 99.0)  # of a band's probe disparities
+    # px each side: the probe's resolution (4 px a probe pixel at quarter scale) and the
+    # surfaces its left border hides (it cannot match the first 1/3 of the width)
+    window_margin_px: float = 8.0
+    band_overlap_px: int = 16  # rows matched above and below a band (SGBM's aggregation context)
+    min_probe_fraction: float = 0.02  # of a band's probe pixels with a disparity, for its own window
+
+    def __post_init__(self) -> None:
+        if self.num_disparities <= 0 or self.num_disparities % 16:
+            raise ValueError(f"num_disparities must be a positive multiple of 16, got {self.num_disparities}")
+        if self.window_bands < 1 or not 0 < self.probe_scale <= 1:
+            raise ValueError(f"window_bands {self.window_bands} must be >= 1 and probe_scale "
+                             f"{self.probe_scale} in (0, 1]")
 
     def matcher(self) -> cv2.StereoSGBM:
         channels = 1
@@ -56,6 +84,119 @@ class DepthParams:
         return float(np.sqrt(self.max_sigma_depth_m * focal_px * baseline_m / self.base_sigma_disparity_px))
 
 
+@dataclass(frozen=True)
+class BandWindow:
+    """Rows ``row0 .. row1 - 1`` matched over disparities ``min_disparity .. min_disparity + num_disparities``
+    (num 0: the band is not matched, everything in it is beyond the usable range)."""
+
+    row0: int
+    row1: int
+    min_disparity: int
+    num_disparities: int
+
+    @property
+    def max_disparity(self) -> int:
+        return self.min_disparity + self.num_disparities
+
+
+def window_for_disparities(disparities_px: np.ndarray, image_width: int, *, floor_px: float = 0.0,
+                           percentiles: tuple[float, float] = (1.0, 99.0), margin_px: float = 8.0
+                           ) -> tuple[int, int]:
+    """(min_disparity, num_disparities) covering the given disparities' percentiles plus a margin.
+
+    ``floor_px``: the least disparity worth a match (f B / the farthest depth that is fused);
+    the window starts no lower than ``floor_px - margin_px``, and is (0, 0) when even the
+    upper percentile is below that (nothing in view is near enough). num_disparities is the
+    next multiple of 16 (SGBM's unit), the slack shared on both sides; the window ends
+    before the image's width (a window as wide as the image leaves no column to match).
+    """
+    d = np.asarray(disparities_px, float)
+    d = d[np.isfinite(d)]
+    if not d.size:
+        raise ValueError("no disparities to choose a window from")
+    lo_p, hi_p = np.percentile(d, percentiles)
+    hi = float(hi_p) + margin_px
+    bottom = max(float(floor_px) - margin_px, 0.0)
+    if hi < bottom:
+        return 0, 0
+    lo = max(float(lo_p) - margin_px, bottom)
+    num = int(np.ceil(max(hi - lo, 1.0) / 16.0)) * 16
+    low = int(np.floor(max(lo - (num - (hi - lo)) / 2.0, bottom)))  # the slack both sides, none below the floor
+    max_window = (int(image_width) - 1) // 16 * 16  # at least one column left to match
+    if max_window < 16:
+        raise ValueError(f"image width {image_width} px is too narrow for a 16 px disparity window")
+    num = min(num, max_window)
+    low = min(low, int(image_width) - 1 - num)
+    return low, num
+
+
+def probe_disparities(left_gray: np.ndarray, right_gray: np.ndarray, params: DepthParams) -> np.ndarray:
+    """A coarse disparity map (full-resolution pixels, NaN where none) of the pair at ``params.probe_scale``,
+    searched from 0 to ``probe_max_disparity_fraction`` of the width; shape of the probe image.
+
+    Cost: the scale squared times the search range; at quarter scale over a third of the
+    VGA width (56 probe px) about a twentieth of a 64 px full match.
+    """
+    s = params.probe_scale
+    h, w = left_gray.shape[:2]
+    size = (max(int(round(w * s)), 32), max(int(round(h * s)), 8))
+    small_l = cv2.resize(left_gray, size, interpolation=cv2.INTER_AREA)
+    small_r = cv2.resize(right_gray, size, interpolation=cv2.INTER_AREA)
+    num = int(np.ceil(params.probe_max_disparity_fraction * size[0] / 16.0)) * 16
+    num = max(16, min(num, (size[0] - 1) // 16 * 16))
+    bs = params.block_size
+    probe = cv2.StereoSGBM.create(
+        minDisparity=0, numDisparities=num, blockSize=bs, P1=params.p1_per_pixel * bs * bs,
+        P2=params.p2_per_pixel * bs * bs, disp12MaxDiff=params.lr_max_diff, uniquenessRatio=params.uniqueness_ratio,
+        speckleWindowSize=max(int(params.speckle_window * s * s), 4), speckleRange=params.speckle_range,
+        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    raw = probe.compute(small_l, small_r)
+    found = raw > 0
+    found[:, :num] = False  # the probe's own left border
+    disparity = raw.astype(np.float32) / 16.0
+    # the full match's confidence test: plain surfaces (a blank floor) give the probe wrong
+    # disparities, which would widen the window for nothing
+    found &= DenseStereo._confidence(small_l, disparity, found) >= params.min_confidence
+    return np.where(found, disparity * (w / size[0]), np.nan).astype(np.float32)
+
+
+def scene_windows(probe: np.ndarray, image_size: tuple[int, int], params: DepthParams,
+                  floor_px: float) -> list[BandWindow]:
+    """The bands of rows and their windows from a probe map (:func:`probe_disparities`).
+
+    A band whose probe found fewer than ``min_probe_fraction`` of its pixels takes the whole
+    image's window, and the image with too few takes the fixed window of ``params``. Adjacent
+    bands with one window are merged (one match).
+    """
+    w, h = image_size
+    ph = probe.shape[0]
+    edges = np.linspace(0, h, params.window_bands + 1).round().astype(int)
+    found = np.isfinite(probe)
+    need = max(params.min_probe_fraction * probe.size, 8)
+    if found.sum() >= need:
+        whole = window_for_disparities(probe[found], w, floor_px=floor_px, percentiles=params.window_percentiles,
+                                       margin_px=params.window_margin_px)
+    else:
+        whole = (params.min_disparity, params.num_disparities)
+    bands: list[BandWindow] = []
+    for r0, r1 in zip(edges[:-1], edges[1:]):
+        if r1 <= r0:
+            continue
+        p0, p1 = int(np.floor(r0 * ph / h)), max(int(np.ceil(r1 * ph / h)), int(np.floor(r0 * ph / h)) + 1)
+        part = probe[p0:p1]
+        ok = np.isfinite(part)
+        if ok.sum() >= max(params.min_probe_fraction * part.size, 8):
+            window = window_for_disparities(part[ok], w, floor_px=floor_px, percentiles=params.window_percentiles,
+                                            margin_px=params.window_margin_px)
+        else:
+            window = whole
+        if bands and (bands[-1].min_disparity, bands[-1].num_disparities) == window:
+            bands[-1] = BandWindow(bands[-1].row0, int(r1), *window)
+        else:
+            bands.append(BandWindow(int(r0), int(r1), *window))
+    return bands
+
+
 @dataclass
 class DepthMap:
     """Depth (m, 0 where invalid) in the rectified left camera, its sigma and confidence."""
@@ -64,10 +205,22 @@ class DepthMap:
     sigma_m: np.ndarray  # float32 (H, W), inf where invalid
     confidence: np.ndarray  # float32 (H, W) in [0, 1]
     disparity_px: np.ndarray  # float32 (H, W), NaN where invalid
+    windows: tuple[BandWindow, ...] = ()  # the rows' disparity windows searched
 
     @property
     def valid(self) -> np.ndarray:
         return self.depth_m > 0
+
+    @property
+    def border_px(self) -> int:
+        """The widest left border without disparity (SGBM matches no column before its window's end)."""
+        return max((b.max_disparity for b in self.windows), default=0)
+
+    @property
+    def searched_disparities_per_row(self) -> float:
+        """The windows' width averaged over the rows: the match's cost is in proportion to it."""
+        rows = sum(b.row1 - b.row0 for b in self.windows)
+        return sum((b.row1 - b.row0) * b.num_disparities for b in self.windows) / rows if rows else 0.0
 
 
 class DenseStereo:
@@ -79,16 +232,41 @@ class DenseStereo:
         self.focal_px, self.baseline_m = float(focal_px), float(baseline_m)
         self.params = params or DepthParams()
         self._sgbm = self.params.matcher()
+        fb = self.focal_px * self.baseline_m
+        # the least disparity a fused pixel can have: f B over the farthest depth whose sigma passes
+        self.floor_px = fb / self.params.max_depth_m(self.focal_px, self.baseline_m)
 
-    def compute(self, left_rectified: np.ndarray, right_rectified: np.ndarray) -> DepthMap:
+    def windows(self, left_gray: np.ndarray, right_gray: np.ndarray) -> list[BandWindow]:
+        """The bands' windows for this pair: from the scene, or the fixed window on every row."""
+        h, w = left_gray.shape[:2]
+        p = self.params
+        if not p.scene_window:
+            return [BandWindow(0, h, p.min_disparity, p.num_disparities)]
+        return scene_windows(probe_disparities(left_gray, right_gray, p), (w, h), p, self.floor_px)
+
+    def compute(self, left_rectified: np.ndarray, right_rectified: np.ndarray,
+                windows: list[BandWindow] | None = None) -> DepthMap:
+        """Depth of the pair; ``windows`` (from :meth:`windows`) to match over given windows."""
         p = self.params
         gl = left_rectified if left_rectified.ndim == 2 else cv2.cvtColor(left_rectified, cv2.COLOR_BGR2GRAY)
         gr = right_rectified if right_rectified.ndim == 2 else cv2.cvtColor(right_rectified, cv2.COLOR_BGR2GRAY)
-        raw = self._sgbm.compute(gl, gr)  # int16, disparity x 16, < min_disparity*16 where invalid
+        h, w = gl.shape
+        bands = self.windows(gl, gr) if windows is None else list(windows)
+        raw = np.full((h, w), -16, np.int16)  # disparity x 16; below the band's window where invalid
+        valid = np.zeros((h, w), bool)
+        for band in bands:
+            if band.num_disparities <= 0:
+                continue
+            a0, a1 = max(band.row0 - p.band_overlap_px, 0), min(band.row1 + p.band_overlap_px, h)
+            self._sgbm.setMinDisparity(band.min_disparity)
+            self._sgbm.setNumDisparities(band.num_disparities)
+            part = self._sgbm.compute(gl[a0:a1], gr[a0:a1])[band.row0 - a0: band.row1 - a0]
+            raw[band.row0:band.row1] = part
+            # invalid pixels come back below min_disparity; the matcher's left border (up to the
+            # window's end) cannot be matched
+            valid[band.row0:band.row1] = part > band.min_disparity * 16
+            valid[band.row0:band.row1, : band.max_disparity] = False
         disparity = raw.astype(np.float32) / 16.0
-        valid = raw > (p.min_disparity * 16)
-        # the matcher's left border (num_disparities columns) cannot be matched
-        valid[:, : p.min_disparity + p.num_disparities] = False
         confidence = self._confidence(gl, disparity, valid)
         valid &= confidence >= p.min_confidence
         fb = self.focal_px * self.baseline_m
@@ -101,7 +279,7 @@ class DenseStereo:
         depth[~keep] = 0.0
         sigma[~keep] = np.inf
         disparity[~valid] = np.nan
-        return DepthMap(depth, sigma.astype(np.float32), confidence, disparity)
+        return DepthMap(depth, sigma.astype(np.float32), confidence, disparity, tuple(bands))
 
     @staticmethod
     def _confidence(gray: np.ndarray, disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:

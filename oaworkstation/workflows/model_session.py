@@ -205,7 +205,7 @@ class ModelResult:
     keyframe_poses: np.ndarray  # rectified left camera_to_world of every fused keyframe
     image_size: tuple[int, int]
     max_depth_m: float
-    border_px: int
+    border_px: int  # the keyframes' median left border without disparity (their windows' widest end)
 
 
 def open_stereo(session_root: str | Path):
@@ -266,6 +266,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
     cyl_obs: list[tuple[float, float, float, float, float, np.ndarray, int]] = []  # (u, v, sigma_px, depth, sigma, world point, slot)
     kf_poses: list[np.ndarray] = []
     depth_ms, fuse_ms, detect_ms, fill_ms, coded_ms, valid_fraction = [], [], [], [], [], []
+    window_low, window_high, window_width, borders = [], [], [], []  # per keyframe: the disparities searched
 
     # Three stages overlap on the machine's cores (OpenCV and open3d release the GIL):
     # frames are read and rectified one ahead, each keyframe's TSDF integration runs
@@ -323,6 +324,11 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
             dm = stereo.compute(left, right)
             depth_ms.append((time.perf_counter() - t0) * 1e3)
             valid_fraction.append(float(dm.valid.mean()))
+            matched = [b for b in dm.windows if b.num_disparities > 0]
+            window_low.append(min((b.min_disparity for b in matched), default=0))
+            window_high.append(max((b.max_disparity for b in matched), default=0))
+            window_width.append(dm.searched_disparities_per_row)
+            borders.append(dm.border_px)
             rect_to_world = poses.by_frame[frame_index] @ rect_to_left
             kf_poses.append(rect_to_world)
             tops: list = []
@@ -415,6 +421,15 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
         "coded_targets": sum(t.kind == "coded" for t in targets),
         "cylinder_tops": sum(t.kind == "cylinder" for t in targets),
         "valid_depth_fraction_median": float(np.median(valid_fraction)),
+        # the disparity windows searched (model/depth.py: from the scene unless depth.scene_window is off)
+        "disparity_window": {
+            "from_scene": bool(opt.depth.scene_window),
+            "row_bands": int(opt.depth.window_bands if opt.depth.scene_window else 1),
+            "min_disparity_px_p5_median": [float(np.percentile(window_low, 5)), float(np.median(window_low))],
+            "max_disparity_px_median_p95": [float(np.median(window_high)), float(np.percentile(window_high, 95))],
+            "searched_per_row_px_median": float(np.median(window_width)),
+            "border_px_median": float(np.median(borders)),
+        },
         "dense_depth_ms_median": float(np.median(depth_ms)),
         "integration_ms_median": float(np.median(fuse_ms)),
         "detection_ms_median": float(np.median(detect_ms)) if detect_ms else 0.0,
@@ -424,8 +439,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
         "elapsed_s": elapsed,
         "session_duration_s": duration,
     }
-    return ModelResult(mesh, cloud, targets, summary, K, poses_arr, (w, h), max_depth,
-                       opt.depth.min_disparity + opt.depth.num_disparities)
+    return ModelResult(mesh, cloud, targets, summary, K, poses_arr, (w, h), max_depth, int(np.median(borders)))
 
 
 def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_m: float,
