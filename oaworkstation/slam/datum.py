@@ -18,6 +18,7 @@ class PlateDatum:
     plate_to_camera: np.ndarray  # 4x4: plate (world) points -> this keyframe's camera
     targets: int
     rms_px: float
+    inliers: np.ndarray | None = None  # rows of the given ids / pixels that the pose explains (< 3 px)
 
 
 def plate_pose_from_targets(ids: np.ndarray, pixels: np.ndarray, layout_ids: np.ndarray, layout_xyz: np.ndarray,
@@ -26,6 +27,7 @@ def plate_pose_from_targets(ids: np.ndarray, pixels: np.ndarray, layout_ids: np.
     """PnP of the decoded targets against the layout (RANSAC, then LM); None if too few or a poor fit."""
     lookup = {int(i): k for k, i in enumerate(np.asarray(layout_ids).reshape(-1))}
     rows = [(lookup[int(i)], k) for k, i in enumerate(np.asarray(ids).reshape(-1)) if int(i) in lookup]
+    given_row = np.array([r[1] for r in rows], dtype=np.int64)
     if len(rows) < min_targets:
         return None
     obj = np.asarray(layout_xyz, float)[[r[0] for r in rows]]
@@ -49,7 +51,7 @@ def plate_pose_from_targets(ids: np.ndarray, pixels: np.ndarray, layout_ids: np.
     pose = np.eye(4)
     pose[:3, :3] = cv2.Rodrigues(rvec)[0]
     pose[:3, 3] = tvec.reshape(3)
-    return PlateDatum(pose, int(len(inl)), rms)
+    return PlateDatum(pose, int(len(inl)), rms, given_row[inl])
 
 
 def plate_from_slam_world(datum: PlateDatum, keyframe_world_to_camera: np.ndarray) -> np.ndarray:

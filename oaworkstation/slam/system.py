@@ -28,7 +28,12 @@ import numpy as np
 
 from oaworkstation.slam.features import FeatureParams, detect_corners, match_stereo, to_gray, track_klt
 from oaworkstation.slam.heap import release_freed_memory
-from oaworkstation.slam.window_ba import BAObservations, StereoIntrinsics, adjust_stereo_keyframes
+from oaworkstation.slam.window_ba import (
+    BAObservations,
+    ControlObservations,
+    StereoIntrinsics,
+    adjust_stereo_keyframes,
+)
 
 TRACKING = "TRACKING"
 LOST = "LOST"
@@ -61,6 +66,7 @@ class SlamParams:
     loop_min_correction_m: float = 0.02
     global_adjustment: bool = False  # finish() adjusts all keyframes at once (the offline pass)
     global_iterations: int = 30
+    global_track_keyframes: int = 12  # a whole-map adjustment uses each KLT track over this many keyframes
     features: FeatureParams = field(default_factory=FeatureParams)
 
 
@@ -76,6 +82,8 @@ class Keyframe:
     descriptors: np.ndarray | None = None  # (m, 32) ORB at the sightings that ORB could describe
     descriptor_point_ids: np.ndarray | None = None  # (m,)
     anchored: bool = False  # placed by an outside pose fix: a gauge of the window adjustment
+    revisit_of: int = -1  # a loop closure's old keyframe: the sightings from revisit_from on are its points
+    revisit_from: int = -1
 
 
 @dataclass
@@ -142,6 +150,7 @@ class StereoSLAM:
         # when the map cannot place a frame (see the module docstring)
         self.pose_fix: Callable[[np.ndarray, int], np.ndarray | None] | None = None
         self.pose_fixes = 0  # relocalisations that came from pose_fix
+        self.global_control = 0  # control sightings in finish()'s global adjustment
 
     def set_initial_world_to_camera(self, world_to_camera: np.ndarray) -> None:
         """The first keyframe's pose (e.g. R1 so that the world is the left camera, not the rectified one)."""
@@ -472,6 +481,7 @@ class StereoSLAM:
         if not event["corrected"]:
             return
         new = ~np.isin(ids, kf.point_ids)
+        kf.revisit_of, kf.revisit_from = best.id, int(kf.point_ids.size)
         kf.point_ids = np.concatenate([kf.point_ids, ids[new]])
         kf.left_px = np.vstack([kf.left_px, px[new].astype(np.float64)])
         kf.right_x = np.concatenate([kf.right_x, np.full(np.count_nonzero(new), np.nan)])
@@ -597,32 +607,109 @@ class StereoSLAM:
                 keep_track = ~bad
                 self._px, self._ids = self._px[keep_track], self._ids[keep_track]
             if np.any(bad):
+                if kf.revisit_of >= 0:
+                    kf.revisit_from = int(np.count_nonzero(~bad[:kf.revisit_from]))
                 kf.point_ids, kf.left_px, kf.right_x = kf.point_ids[~bad], kf.left_px[~bad], kf.right_x[~bad]
 
-    def finish(self) -> None:
+    def finish(self, control: ControlObservations | None = None) -> None:
         """End of the sequence: with ``global_adjustment``, one bundle adjustment over every keyframe.
 
-        Seeded by the live solution; the first keyframe holds the gauge (its pose is the datum).
+        Seeded by the live solution. Without ``control`` the first keyframe holds the gauge (its
+        pose is the datum) and each anchored keyframe that of its part. ``control``: keyframe
+        sightings of points whose position in this map's world is known (the coded plate's
+        targets, once the plate is the datum): they tie each part of the map they reach to the
+        world, and such a part has no fixed keyframe.
         """
         if not self.p.global_adjustment or len(self.keyframes) < 3:
             return
-        self._adjust(self.keyframes, {self.keyframes[0].id}, self.p.global_iterations)
+        self.global_control = 0 if control is None else len(control)
+        self._adjust(self.keyframes, {self.keyframes[0].id}, self.p.global_iterations, control)
 
-    def _adjust(self, use: list[Keyframe], fixed: set[int], iterations: int) -> None:
-        fixed = fixed | {kf.id for kf in use if kf.anchored}  # each pose fix is a gauge of its own part
-        pts = np.unique(np.concatenate([kf.point_ids for kf in use]))
+    def _observations(self, use: list[Keyframe]) -> BAObservations:
         kf_col, pt_col, left_col, right_col = [], [], [], []
         for kf in use:
             kf_col.append(np.full(kf.point_ids.size, kf.id))
             pt_col.append(kf.point_ids)
             left_col.append(kf.left_px)
             right_col.append(kf.right_x)
-        obs = BAObservations(np.concatenate(kf_col), np.concatenate(pt_col), np.vstack(left_col),
-                             np.concatenate(right_col))
-        result = adjust_stereo_keyframes(self.intr, {kf.id: kf.world_to_camera for kf in use},
-                                         {int(i): self.points[int(i)] for i in pts}, obs, fixed,
+        return BAObservations(np.concatenate(kf_col), np.concatenate(pt_col), np.vstack(left_col),
+                              np.concatenate(right_col))
+
+    def _split_tracks(self, use: list[Keyframe], obs: BAObservations, span: int) -> tuple[BAObservations, np.ndarray]:
+        """Each map point's sightings cut into pieces of ``span`` keyframes, a separate point each.
+
+        Why: a KLT track is consistent over the few keyframes a window adjustment sees, not over
+        the dozens a slow survey keeps a point in view. On the simulated plate survey, with the
+        true poses held, sightings on tracks of 1-3 keyframes fit to 0.18 px rms, on tracks of 25
+        and more to 1.6 px: a whole-map adjustment that trusts the long tracks lowers its cost by
+        bending the trajectory (keyframe rms error 6 -> 29 mm). The long-range ties of a global
+        adjustment are the loop closures' and the control points'; a revisit's sightings count
+        as sightings in the old keyframe it matched, so they join that keyframe's piece.
+        Returns the observations on piece ids and, per piece id, the original point id.
+        """
+        where = obs.keyframe.copy()  # the keyframe whose piece a sighting belongs to
+        offset = 0
+        for kf in use:
+            n = kf.point_ids.size
+            if kf.revisit_of >= 0 and 0 <= kf.revisit_from < n:
+                where[offset + kf.revisit_from: offset + n] = kf.revisit_of
+            offset += n
+        order = np.argsort(obs.point, kind="stable")
+        sorted_pts = obs.point[order]
+        starts = np.flatnonzero(np.r_[True, sorted_pts[1:] != sorted_pts[:-1]])
+        first = np.minimum.reduceat(where[order], starts)
+        first_of = np.empty(order.size, np.int64)
+        first_of[order] = np.repeat(first, np.diff(np.r_[starts, order.size]))
+        piece = (where - first_of) // max(1, span)
+        keys, piece_id = np.unique(np.column_stack([obs.point, piece]), axis=0, return_inverse=True)
+        return (BAObservations(obs.keyframe, piece_id.reshape(-1).astype(np.int64), obs.left_px, obs.right_x),
+                keys[:, 0].astype(np.int64))
+
+    def _gauge(self, use: list[Keyframe], obs: BAObservations, fixed: set[int],
+               control: ControlObservations | None, min_control: int = 6) -> set[int]:
+        """The keyframes to hold: ``fixed`` and the anchored ones, except in a part of the map (keyframes
+        linked through shared points) with at least ``min_control`` control sightings: those tie it."""
+        fixed = fixed | {kf.id for kf in use if kf.anchored}  # each pose fix is a gauge of its own part
+        if control is None or not len(control):
+            return fixed
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        kf_ids = np.array([kf.id for kf in use])
+        kf_row = np.searchsorted(kf_ids, obs.keyframe)  # use is in id order
+        _, pt_col = np.unique(obs.point, return_inverse=True)
+        n_kf = len(kf_ids)
+        graph = coo_matrix((np.ones(kf_row.size), (kf_row, n_kf + pt_col)), shape=(n_kf + pt_col.max() + 1,) * 2)
+        _, label = connected_components(graph, directed=False)
+        part = label[:n_kf]
+        ctl_kf = np.asarray(control.keyframe).reshape(-1)
+        ctl_kf = ctl_kf[np.isin(ctl_kf, kf_ids)]
+        sightings = np.bincount(part[np.searchsorted(kf_ids, ctl_kf)], minlength=part.max() + 1)
+        tied = {int(k) for k, p in zip(kf_ids, part) if sightings[p] >= min_control}
+        held = fixed - tied
+        for p in np.unique(part):  # a part with no hold and no control would float: hold its first keyframe
+            members = kf_ids[part == p]
+            if sightings[p] < min_control and not held.intersection(members.tolist()):
+                held.add(int(members[0]))
+        return held
+
+    def _adjust(self, use: list[Keyframe], fixed: set[int], iterations: int,
+                control: ControlObservations | None = None) -> None:
+        """A whole-map adjustment (loop closure, the offline pass) on tracks cut to
+        ``global_track_keyframes`` (see :meth:`_split_tracks`)."""
+        obs = self._observations(use)
+        fixed = self._gauge(use, obs, fixed, control)
+        pieces, original = self._split_tracks(use, obs, self.p.global_track_keyframes)
+        seeds = {k: self.points[int(pid)] for k, pid in enumerate(original)}
+        result = adjust_stereo_keyframes(self.intr, {kf.id: kf.world_to_camera for kf in use}, seeds, pieces, fixed,
                                          robust_loss=self.p.ba_loss, loss_scale_px=self.p.ba_loss_px,
-                                         max_iterations=iterations)
+                                         max_iterations=iterations, control=control)
+        solved = np.array(sorted(result.points_world), dtype=np.int64)
+        # a point cut into pieces keeps its newest piece's position (the one its latest sightings fit);
+        # the pieces of one point are consecutive in ``original`` and in increasing age order
+        if solved.size:
+            newest = np.r_[original[solved][1:] != original[solved][:-1], True]
+            result.points_world = {int(original[k]): result.points_world[int(k)] for k in solved[newest]}
         for kf in use:
             if kf.id not in fixed:
                 kf.world_to_camera = result.world_to_camera[kf.id]

@@ -7,6 +7,12 @@ Intrinsics are held (the images are rectified with a known calibration). Keyfram
 named in ``fixed`` keep their pose: the gauge of a sliding window (the keyframes just
 older than it), or the first keyframe of a global adjustment.
 Everything inside the solve is compiled (COLMAP's cost functions, Ceres' Schur solver).
+
+Control points (:class:`ControlObservations`: sightings of points whose world position is
+known, e.g. the coded plate's targets once the plate is the map's datum) enter as left-eye
+reprojection terms with a constant 3D point and their own pixel sigma, whitened, so that
+they tie the keyframes to the world without moving. They are the gauge of every part of
+the map they reach; ``fixed`` still holds the keyframes named in it.
 """
 
 from __future__ import annotations
@@ -45,6 +51,20 @@ class BAObservations:
 
 
 @dataclass
+class ControlObservations:
+    """Left-eye sightings of points with a known world position (held constant in the adjustment)."""
+
+    keyframe: np.ndarray  # (n,) keyframe id
+    world_xyz: np.ndarray  # (n, 3) the point's known position in the map's world
+    left_px: np.ndarray  # (n, 2)
+    sigma_px: float = 0.3  # the detector's pixel noise; the map's own sightings count as 1 px
+    loss_sigmas: float = 3.0  # Huber threshold, in sigmas
+
+    def __len__(self) -> int:
+        return int(np.asarray(self.keyframe).size)
+
+
+@dataclass
 class BAResult:
     world_to_camera: dict[int, np.ndarray]  # keyframe id -> 4x4 (left rectified camera)
     points_world: dict[int, np.ndarray]  # point id -> (3,)
@@ -64,11 +84,13 @@ def _pycolmap():
 def adjust_stereo_keyframes(intrinsics: StereoIntrinsics, world_to_camera: dict[int, np.ndarray],
                             points_world: dict[int, np.ndarray], observations: BAObservations,
                             fixed: set[int], *, robust_loss: str = "HUBER", loss_scale_px: float = 1.5,
-                            max_iterations: int = 10, threads: int = 1) -> BAResult:
+                            max_iterations: int = 10, threads: int = 1,
+                            control: ControlObservations | None = None) -> BAResult:
     """Refine the poses of the keyframes not in ``fixed`` and all the points.
 
     ``world_to_camera`` maps keyframe ids to 4x4 left-camera poses (world -> camera);
-    points with fewer than two sightings (counting each eye) are left out.
+    points with fewer than two sightings (counting each eye) are left out. ``control``:
+    sightings of known world points (constant), on keyframes of ``world_to_camera``.
     """
     pycolmap = _pycolmap()
     start = time.perf_counter()
@@ -170,8 +192,11 @@ def adjust_stereo_keyframes(intrinsics: StereoIntrinsics, world_to_camera: dict[
             config.set_constant_rig_from_world_pose(frame_id)
     config.set_constant_cam_intrinsics(1)
     config.set_constant_cam_intrinsics(2)
-    built = time.perf_counter()
     adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, rec)
+    control_terms: list = []  # the cost and loss objects must outlive the solve (Ceres holds raw pointers)
+    if control is not None and len(control):
+        control_terms = _add_control_terms(pycolmap, adjuster.problem, rec, image_of, control)
+    built = time.perf_counter()
     summary = adjuster.solve()
     solved = time.perf_counter()
     ceres_summary = summary.ceres_summary
@@ -186,4 +211,28 @@ def adjust_stereo_keyframes(intrinsics: StereoIntrinsics, world_to_camera: dict[
                     int(ceres_summary.num_successful_steps + ceres_summary.num_unsuccessful_steps),
                     time.perf_counter() - start, int(summary.num_residuals),
                     {"build_s": built - start, "solve_s": solved - built, "points": len(colmap_point),
-                     "ceres_total_s": float(ceres_summary.total_time_in_seconds)})
+                     "ceres_total_s": float(ceres_summary.total_time_in_seconds), "control": len(control_terms)})
+
+
+def _add_control_terms(pycolmap, problem, rec, image_of: dict, control: ControlObservations) -> list:
+    """One whitened reprojection term per control sighting, on the left camera (the rig's reference
+    sensor: its cam_from_world is the frame's rig_from_world). Returns the (cost, loss) pairs added."""
+    import pyceres
+    import pycolmap.cost_functions  # noqa: F401  (registers the submodule)
+
+    cov = np.eye(2) * float(control.sigma_px) ** 2
+    camera_params = rec.camera(1).params
+    added = []
+    loss = pyceres.HuberLoss(float(control.loss_sigmas))
+    for kf, xyz, px in zip(np.asarray(control.keyframe).reshape(-1), np.asarray(control.world_xyz, float).reshape(-1, 3),
+                           np.asarray(control.left_px, float).reshape(-1, 2)):
+        if int(kf) not in image_of:
+            continue
+        frame = rec.frame(image_of[int(kf)][2])
+        if not problem.has_parameter_block(frame.rig_from_world.params):
+            continue  # a keyframe with no sighting of its own in the problem: nothing to tie
+        cost = pycolmap.cost_functions.ReprojErrorCost(pycolmap.CameraModelId.PINHOLE, cov, px.reshape(2, 1),
+                                                       xyz.reshape(3, 1))
+        problem.add_residual_block(cost, loss, [frame.rig_from_world.params, camera_params])
+        added.append((cost, loss))
+    return added

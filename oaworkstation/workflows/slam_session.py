@@ -36,11 +36,16 @@ from oaworkstation.slam.trajectory_io import (
     write_ply,
     write_tum,
 )
+from oaworkstation.slam.window_ba import ControlObservations
 
 if TYPE_CHECKING:
     from oaworkstation.slam.datum import PlateDatum
 
 OUTPUT_FILES = ("trajectory.tum", "keyframes.csv", "sparse.ply", "colmap", "slam.json")
+
+# the coded targets' centre error on the simulated plate survey (rectified VGA, 198 decoded targets
+# on 20 frames against the true poses): 0.20 px rms across, 0.13 px along the rows
+CODED_TARGET_SIGMA_PX = 0.2
 
 
 @dataclass
@@ -73,22 +78,40 @@ class SlamRun:
 
 # ------------------------------------------------------------------------- running
 class PlateDatumFinder:
-    """Looks for the coded plate in keyframes (vision's detector) until it fixes the map's datum.
+    """Looks for the coded plate in keyframes (vision's detector): the map's datum, pose fixes when the
+    map is lost, and the targets as tie points of the offline global adjustment.
 
-    The decoding is slow (about a second per image), so only every ``every``-th keyframe
-    is tried, up to ``max_tries``.
+    The decoding is slow (about half a second per image, more on a busy machine), so the datum
+    is tried on every ``every``-th keyframe, up to ``max_tries``, and the tie points are decoded
+    on every ``control_every``-th keyframe (:meth:`collect`, only for the offline pass).
     """
 
-    def __init__(self, layout: dict[int, np.ndarray], every: int = 5, max_tries: int = 6, fix_every: int = 3) -> None:
+    def __init__(self, layout: dict[int, np.ndarray], every: int = 5, max_tries: int = 6, fix_every: int = 3,
+                 control_every: int = 3) -> None:
         self.layout_ids = np.array(sorted(layout), dtype=np.int64)
         self.layout_xyz = np.array([layout[i] for i in self.layout_ids], float)
         self.layout = layout
         self.every, self.max_tries, self.fix_every = every, max_tries, fix_every
+        self.control_every = control_every
         self.tries = 0
         self.datum: PlateDatum | None = None  # found on the first keyframe that sees the plate
         self.description = "first keyframe's left camera"
         self._camera_matrix: np.ndarray | None = None
         self._fix_calls = 0
+        self.decoded: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # keyframe id -> (target ids, px)
+        self._last_fix: tuple[int, np.ndarray, np.ndarray] | None = None  # (frame index, ids, px)
+        self.decode_s = 0.0
+
+    def _decode(self, left_rectified: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import time
+
+        from oaworkstation.vision.coded_plate import detect_coded_targets
+
+        start = time.perf_counter()
+        found = detect_coded_targets(left_rectified, plate=self.layout)
+        self.decode_s += time.perf_counter() - start
+        return (np.array([d.id for d in found], dtype=np.int64),
+                np.array([d.center for d in found], float).reshape(-1, 2))
 
     def attach(self, slam: StereoSLAM) -> None:
         """Offer the plate as the map's pose fix when the map alone cannot place a frame."""
@@ -99,23 +122,21 @@ class PlateDatumFinder:
         the plate's frame). A decode takes about half a second, so a long loss tries every
         ``fix_every``-th frame."""
         from oaworkstation.slam.datum import plate_pose_from_targets
-        from oaworkstation.vision.coded_plate import detect_coded_targets
 
         if self.datum is None or self._camera_matrix is None:
             return None
         self._fix_calls += 1
         if (self._fix_calls - 1) % self.fix_every:
             return None
-        found = detect_coded_targets(left_rectified, plate=self.layout)
-        if not found:
+        ids, px = self._decode(left_rectified)
+        if not ids.size:
             return None
-        fix = plate_pose_from_targets(np.array([d.id for d in found]), np.array([d.center for d in found], float),
-                                      self.layout_ids, self.layout_xyz, self._camera_matrix)
+        self._last_fix = (index, ids, px)  # the restart keyframe's tie points, if tracking restarts here
+        fix = plate_pose_from_targets(ids, px, self.layout_ids, self.layout_xyz, self._camera_matrix)
         return None if fix is None else fix.plate_to_camera
 
     def offer(self, slam: StereoSLAM, left_rectified: np.ndarray, left_to_rect: np.ndarray) -> None:
         from oaworkstation.slam.datum import plate_from_slam_world, plate_pose_from_targets
-        from oaworkstation.vision.coded_plate import detect_coded_targets
 
         if self.datum is not None or self.tries >= self.max_tries or not slam.keyframes:
             return
@@ -123,11 +144,9 @@ class PlateDatumFinder:
         if kf.id % self.every or slam.frames[-1][0] != kf.frame_index:
             return
         self.tries += 1
-        found = detect_coded_targets(left_rectified, plate=self.layout)
-        if not found:
+        ids, px = self.decoded[kf.id] = self._decode(left_rectified)
+        if not ids.size:
             return
-        ids = np.array([d.id for d in found])
-        px = np.array([d.center for d in found], float)
         datum = plate_pose_from_targets(ids, px, self.layout_ids, self.layout_xyz, slam.K)
         if datum is None:
             return
@@ -137,12 +156,53 @@ class PlateDatumFinder:
         self.description = (f"coded plate (keyframe {kf.id}: {datum.targets} targets, PnP rms "
                             f"{datum.rms_px:.2f} px)")
 
+    def collect(self, slam: StereoSLAM, left_rectified: np.ndarray) -> None:
+        """Decode the newest keyframe's targets (every ``control_every``-th, and every restart at a pose
+        fix, whose decode is already there) for the global adjustment's tie points."""
+        if not slam.keyframes or slam.frames[-1][0] != slam.keyframes[-1].frame_index:
+            return
+        kf = slam.keyframes[-1]
+        if kf.id in self.decoded:
+            return
+        if self._last_fix is not None and self._last_fix[0] == kf.frame_index:
+            self.decoded[kf.id] = self._last_fix[1:]
+        elif kf.id % self.control_every == 0:
+            self.decoded[kf.id] = self._decode(left_rectified)
+
+    def control(self, slam: StereoSLAM, sigma_px: float = CODED_TARGET_SIGMA_PX,
+                min_targets: int = 6) -> ControlObservations | None:
+        """The decoded targets as control points in the plate frame, or None while the plate is not the
+        map's datum (the layout's coordinates would not be the map's world).
+
+        A keyframe's targets count only if a PnP against the layout explains at least ``min_targets``
+        of them (within 3 px, rms <= 1.5 px), and only those: the detector's homography check keeps
+        four misread targets as readily as four good ones (seen: 4 targets 400-14000 px off)."""
+        from oaworkstation.slam.datum import plate_pose_from_targets
+
+        if self.datum is None:
+            return None
+        lookup = {int(i): k for k, i in enumerate(self.layout_ids)}
+        kf_col, xyz, px = [], [], []
+        for kf_id, (ids, pixels) in sorted(self.decoded.items()):
+            fit = plate_pose_from_targets(ids, pixels, self.layout_ids, self.layout_xyz, slam.K,
+                                          min_targets=min_targets)
+            if fit is None or fit.inliers is None:
+                continue
+            kf_col.append(np.full(fit.inliers.size, kf_id))
+            xyz.append(self.layout_xyz[[lookup[int(i)] for i in ids[fit.inliers]]])
+            px.append(pixels[fit.inliers])
+        if not kf_col:
+            return None
+        return ControlObservations(np.concatenate(kf_col), np.vstack(xyz), np.vstack(px), sigma_px=sigma_px)
+
 
 def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: SlamParams | None = None,
              progress: Callable[[int], None] | None = None, plate: dict[int, np.ndarray] | None = None,
              frame_filter: Callable[[StereoInput], StereoInput] | None = None) -> SlamRun:
     """Rectify and feed every pair; the world is the plate's once it is seen (``plate``: id -> xyz),
-    else the first keyframe's left camera frame. ``frame_filter`` may alter frames (tests: a blackout)."""
+    else the first keyframe's left camera frame. With ``params.global_adjustment`` the plate's decoded
+    targets are also tie points of the final global adjustment. ``frame_filter`` may alter frames
+    (tests: a blackout)."""
     slam = StereoSLAM(rectifier.intrinsics, params)
     finder = PlateDatumFinder(plate) if plate else None
     if finder is not None:
@@ -150,6 +210,7 @@ def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: 
     slam.set_initial_world_to_camera(rectifier.left_to_rectified())
     names, times, indices = {}, [], []
     checked = False
+    ties = finder is not None and slam.p.global_adjustment  # the targets as tie points of the offline pass
     for frame in frames:
         if frame.left.shape[:2] != frame.right.shape[:2]:
             raise UsageError(f"{frame.name}: left image {frame.left.shape[1]} x {frame.left.shape[0]} and right "
@@ -169,6 +230,8 @@ def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: 
         result = slam.process(left, right, frame.time_s, frame.index)
         if finder is not None and result.is_keyframe:
             finder.offer(slam, left, rectifier.left_to_rectified())
+            if ties:
+                finder.collect(slam, left)
         names[frame.index] = frame.name
         times.append(frame.time_s)
         indices.append(frame.index)
@@ -176,7 +239,7 @@ def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: 
             progress(len(times))
     if not times:
         raise UsageError("no stereo frames to run on")
-    slam.finish()
+    slam.finish(finder.control(slam) if finder is not None else None)
     return SlamRun(slam, rectifier, names, np.array(times), np.array(indices),
                    finder.description if finder is not None else "first keyframe's left camera")
 
