@@ -12,7 +12,13 @@ from scipy.spatial.transform import Rotation
 from oaworkstation.slam.calibration import CalibrationInputError, load_stereo_calibration
 from oaworkstation.slam.datum import plate_from_slam_world, plate_pose_from_targets
 from oaworkstation.slam.trajectory_io import read_ground_truth, read_tum, write_kitti_poses, write_tum
-from oaworkstation.slam.window_ba import BAObservations, StereoIntrinsics, adjust_stereo_keyframes
+from oaworkstation.slam.system import Keyframe, SlamParams, StereoSLAM
+from oaworkstation.slam.window_ba import (
+    BAObservations,
+    ControlObservations,
+    StereoIntrinsics,
+    adjust_stereo_keyframes,
+)
 
 
 def _poses(n, seed=0):
@@ -103,6 +109,89 @@ def test_window_ba_recovers_poses_with_older_keyframes_fixed():
     worst = max(np.linalg.norm(result.world_to_camera[k][:3, 3] - truth[k][:3, 3]) for k in truth)
     assert worst < 0.005
     assert result.final_cost < 0.01 * result.initial_cost
+
+
+def _stereo_scene(rng, n_keyframes=8, n_points=250, noise_px=0.3):
+    intr = StereoIntrinsics(500, 500, 320, 240, 0.12, 640, 480)
+    points = {i: np.array([rng.uniform(-2, 2), rng.uniform(-1.5, 1.5), rng.uniform(3, 6)]) for i in range(n_points)}
+    truth = {}
+    for k in range(n_keyframes):
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_rotvec([0.01 * k, 0.03 * k, 0]).as_matrix()
+        pose[:3, 3] = [-0.15 * k, 0.02 * k, 0.05 * k]
+        truth[k] = pose
+    rows = []
+    for k, pose in truth.items():
+        for i, x in points.items():
+            c = pose[:3, :3] @ x + pose[:3, 3]
+            u, v, ur = 500 * c[0] / c[2] + 320, 500 * c[1] / c[2] + 240, 500 * (c[0] - 0.12) / c[2] + 320
+            if 0 < u < 640 and 0 < v < 480:
+                rows.append((k, i, u + rng.normal(0, noise_px), v + rng.normal(0, noise_px),
+                             ur + rng.normal(0, noise_px)))
+    rows = np.array(rows)
+    obs = BAObservations(rows[:, 0].astype(int), rows[:, 1].astype(int), rows[:, 2:4], rows[:, 4])
+    return intr, points, truth, obs
+
+
+def _project(pose, xyz):
+    c = xyz @ pose[:3, :3].T + pose[:3, 3]
+    return c[:, :2] / c[:, 2:] * 500 + [320, 240]
+
+
+def test_control_points_tie_the_window_to_the_world():
+    """Known points (held constant, their own sigma) fix every keyframe's absolute pose with none held;
+    with only the first keyframe held the start's error stays where it was."""
+    rng = np.random.default_rng(1)
+    intr, points, truth, obs = _stereo_scene(rng)
+    targets = np.column_stack([rng.uniform(-1.5, 1.5, 30), rng.uniform(-1, 1, 30), np.full(30, 4.0)])
+    rows = [(k, *x, *(_project(truth[k], x[None])[0] + rng.normal(0, 0.1, 2))) for k in (0, 3, 6) for x in targets]
+    crow = np.array(rows)
+    control = ControlObservations(crow[:, 0].astype(int), crow[:, 1:4], crow[:, 4:6], sigma_px=0.1)
+    start = {k: p.copy() for k, p in truth.items()}
+    for k in start:
+        start[k][:3, 3] += rng.normal(0, 0.03, 3)
+    noisy = {i: x + rng.normal(0, 0.05, 3) for i, x in points.items()}
+    tied = adjust_stereo_keyframes(intr, start, noisy, obs, fixed=set(), max_iterations=30, control=control)
+    held = adjust_stereo_keyframes(intr, start, noisy, obs, fixed={0}, max_iterations=30)
+    assert tied.extra["control"] == 90
+    tied_err = [np.linalg.norm(tied.world_to_camera[k][:3, 3] - truth[k][:3, 3]) for k in truth]
+    held_err = [np.linalg.norm(held.world_to_camera[k][:3, 3] - truth[k][:3, 3]) for k in truth]
+    assert max(tied_err) < 0.008, tied_err  # 30 targets on a plane 4 m away: ~5 mm along the view
+    assert min(held_err) > 0.02  # the first keyframe's offset carried along: no tie to the world
+
+
+def _keyframe(kf_id, point_ids):
+    n = len(point_ids)
+    return Keyframe(kf_id, kf_id, float(kf_id), np.eye(4), np.asarray(point_ids, np.int64), np.zeros((n, 2)),
+                    np.full(n, np.nan))
+
+
+def test_whole_map_adjustment_cuts_long_tracks_and_revisits_join_the_old_piece():
+    slam = StereoSLAM(StereoIntrinsics(500, 500, 320, 240, 0.12, 640, 480), SlamParams(global_track_keyframes=4))
+    use = [_keyframe(k, [7, 8] if k < 10 else [8]) for k in range(12)]
+    use[11].point_ids = np.array([8, 7])  # kf 11 sees point 7 again: a revisit of kf 1
+    use[11].left_px, use[11].right_x = np.zeros((2, 2)), np.full(2, np.nan)
+    use[11].revisit_of, use[11].revisit_from = 1, 1
+    obs = slam._observations(use)
+    pieces, original = slam._split_tracks(use, obs, 4)
+    piece_of = {(int(k), int(p)): int(q) for k, p, q in zip(obs.keyframe, obs.point, pieces.point)}
+    assert [piece_of[(k, 7)] for k in (0, 3)] == [piece_of[(0, 7)]] * 2  # keyframes 0-3: one piece
+    assert piece_of[(4, 7)] != piece_of[(3, 7)] and piece_of[(8, 8)] != piece_of[(4, 8)]
+    assert piece_of[(11, 7)] == piece_of[(1, 7)]  # the revisit joins the piece of the keyframe it matched
+    assert original[piece_of[(11, 7)]] == 7 and original[piece_of[(9, 8)]] == 8
+    assert len(set(piece_of.values())) == 3 + 3  # point 7: kf 0-3, 4-7, 8-9; point 8: kf 0-3, 4-7, 8-11
+
+
+def test_gauge_frees_the_parts_that_control_points_reach():
+    slam = StereoSLAM(StereoIntrinsics(500, 500, 320, 240, 0.12, 640, 480))
+    use = [_keyframe(0, [1, 2]), _keyframe(1, [2, 3]), _keyframe(2, [10, 11]), _keyframe(3, [11, 12])]
+    use[2].anchored = True  # a restart after a loss: its own part of the map
+    obs = slam._observations(use)
+    control = ControlObservations(np.full(6, 1), np.zeros((6, 3)), np.zeros((6, 2)))
+    assert slam._gauge(use, obs, {0}, None) == {0, 2}
+    assert slam._gauge(use, obs, {0}, control) == {2}  # kf 0-1 are tied by kf 1's targets
+    control.keyframe[:] = 3
+    assert slam._gauge(use, obs, {0}, control) == {0}  # the restart's part is tied, the first part held
 
 
 def test_plate_datum_from_decoded_targets():
