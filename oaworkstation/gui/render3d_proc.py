@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from oaworkstation.geometry.outlines import frustum_lines
-from oaworkstation.live.child_process import PipeConnection
+from oaworkstation.live.child_process import PipeConnection, run_below_the_ui
 
 TRACK_RGB = (0.3, 1.0, 0.45)  # confirmed sonar tracks
 TARGET_RGB = (1.0, 0.3, 1.0)  # the guidance target (as on the fan)
@@ -226,4 +226,5 @@ def main() -> None:
     width, height = (int(v) for v in sys.argv[1:3]) if len(sys.argv) >= 3 else (640, 480)
     proto_out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
+    run_below_the_ui()  # a CPU render takes ~100 ms: it must not take the core the UI thread waits for
     serve(PipeConnection(sys.stdin.buffer, proto_out), width, height)

@@ -4,6 +4,22 @@ from __future__ import annotations
 
 from typing import Any
 
+# Helper processes that work back to back (SLAM, the coarse model, the candidate finder, the 3D
+# renderer) run this much below the UI. On two saturated cores bench_gui's worst UI stalls were
+# mostly time the UI thread spent runnable but waiting for a core (its schedstat: 20-49 ms of a
+# 30-60 ms stall), not work of its own.
+BACKGROUND_NICENESS = 5
+
+
+def run_below_the_ui(increment: int = BACKGROUND_NICENESS) -> None:
+    """Lower this (child) process's scheduling priority; a no-op where that is refused."""
+    import os
+
+    try:
+        os.nice(increment)
+    except (OSError, AttributeError):
+        pass
+
 
 def end_child_process(conn: Any, proc: Any, reader: Any = None, timeout_s: float = 10.0) -> None:
     """Ask a child to exit (None over its pipe), wait, kill it if it hangs, close the pipe.

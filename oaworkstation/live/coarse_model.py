@@ -113,14 +113,11 @@ class CoarseModel:
 def child_main() -> None:
     """Child entry: the first message is (calibration dict, voxel, scale), then (left, right, pose) frames."""
     from oaworkstation.geometry.stereo import StereoCalibration
-    from oaworkstation.live.child_process import PipeConnection
+    from oaworkstation.live.child_process import PipeConnection, run_below_the_ui
 
     proto_out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)  # open3d and OpenCV must not write into the protocol stream
-    try:
-        os.nice(5)  # a background sketch: it yields to the UI and the sensors' processing
-    except OSError:
-        pass
+    run_below_the_ui()  # it runs back to back: it takes what the UI and the sensors leave
     conn = PipeConnection(sys.stdin.buffer, proto_out)
     cal_dict, voxel_m, scale, max_points = conn.recv()
     try:

@@ -201,10 +201,11 @@ def detection_process_main() -> None:
     import os
     import sys
 
-    from oaworkstation.live.child_process import PipeConnection
+    from oaworkstation.live.child_process import PipeConnection, run_below_the_ui
 
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
+    run_below_the_ui()  # about half a second of decoding per frame: below the UI thread
     conn = PipeConnection(sys.stdin.buffer, out)
     conn.send(("ready", None))
     while True:

@@ -102,14 +102,11 @@ class _SlamSession:
 def child_main() -> None:
     """Child entry: (calibration dict, plate layout, max points), then (left, right, time, index) or "reset"."""
     from oaworkstation.geometry.stereo import StereoCalibration
-    from oaworkstation.live.child_process import PipeConnection
+    from oaworkstation.live.child_process import PipeConnection, run_below_the_ui
 
     proto_out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)  # nothing else may write into the protocol stream
-    try:
-        os.nice(5)  # it runs back to back: below the UI thread, it takes what the machine has left
-    except OSError:
-        pass
+    run_below_the_ui()  # it runs back to back: it takes what the UI and the sensors leave
     conn = PipeConnection(sys.stdin.buffer, proto_out)
     cal_dict, plate, max_points = conn.recv()
     try:
