@@ -3,7 +3,8 @@
 Every simulated sensor runs (sonar 15 Hz over loopback TCP, stereo 15 fps at VGA,
 telemetry 10 Hz over loopback MAVLink) with the 3D viewer on, and we measure:
 - the worst UI event-loop stall (a 5 ms timer on the UI thread; stall = gap - 5 ms),
-  target <= 50 ms;
+  target <= 50 ms, and for the three worst how the UI thread spent them (on a core,
+  waiting for a core, asleep: its /proc schedstat);
 - the sonar pane's update rate, target >= 15 Hz;
 - the process CPU (all threads, simulators included) over the run, target < 150 %
   of one core on this 2-core machine.
@@ -138,26 +139,38 @@ def main(argv: list[str] | None = None) -> int:
     win.resize(1600, 1000)
     win.show()
 
-    state = {"phase": "warmup", "worst_ms": 0.0, "gaps": [], "last": None}
+    import threading
+
+    state: dict = {"phase": "warmup", "worst_ms": 0.0, "gaps": [], "last": None}
     clock = QElapsedTimer()
     clock.start()
     probe = QTimer()
     probe.setInterval(5)
 
+    # the UI thread's scheduler statistics (Linux): time on a core and time runnable but waiting
+    # for one, so that each stall can be told apart as work, waiting for a core, or sleeping
+    sched_path = Path(f"/proc/self/task/{threading.get_native_id()}/schedstat")
+    state["sched"], state["splits"] = None, []
+
     def tick() -> None:
         now = clock.nsecsElapsed() * 1e-6
+        try:
+            on_cpu, waiting = (int(v) for v in sched_path.read_text().split()[:2])
+        except (OSError, ValueError):
+            on_cpu = waiting = 0
         if state["last"] is not None and state["phase"] == "measure":
             gap = now - state["last"] - 5.0
             state["gaps"].append(gap)
             state["worst_ms"] = max(state["worst_ms"], gap)
+            if gap > 25.0 and state["sched"] is not None:
+                state["splits"].append((gap, (on_cpu - state["sched"][0]) * 1e-6, (waiting - state["sched"][1]) * 1e-6))
+        state["sched"] = (on_cpu, waiting)
         state["last"] = now
 
     probe.timeout.connect(tick)
     probe.start()
     stalls = watch_stalls(state, clock) if args.stall_stacks else None
     marks: dict = {}
-
-    import threading
 
     ui_tid = threading.get_native_id()
 
@@ -216,6 +229,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  machine load      : {la[0]:.1f} {la[1]:.1f} {la[2]:.1f} (1/5/15 min; > 2 means other work competes)")
     print(f"  process CPU       : {marks['cpu_pct']:7.1f} %    (target < 150 %, ratio {marks['cpu_pct'] / 150:.2f}; "
           f"simulators and the sonar server process included)")
+    for gap, work, queued in sorted(state["splits"], key=lambda x: -x[0])[:3]:
+        print(f"  a {gap:5.1f} ms stall: UI thread on a core {work:5.1f} ms, waiting for a core {queued:5.1f} ms, "
+              f"asleep (the interpreter lock, I/O) {max(gap + 5.0 - work - queued, 0.0):5.1f} ms")
     if stalls is not None:
         print_stalls(stalls)
     ok = worst <= 50 and marks["sonar_hz"] >= 15 * 0.97 and marks["cpu_pct"] < 150
