@@ -57,13 +57,18 @@ class SlamParams:
     relocalise_min_inliers: int = 30
     loop_min_gap_keyframes: int = 40  # a revisit is a keyframe at least this much older
     loop_check_every: int = 3  # keyframes
-    loop_cooldown_keyframes: int = 30
+    # the return-to-start survey (120 s) revisits its start at keyframes 219 and 225, six apart: a long
+    # cooldown after an earlier revisit kept both out
+    loop_cooldown_keyframes: int = 6
     loop_min_matches: int = 60
-    loop_min_inliers: int = 40
-    # a revisit whose pose disagrees with the live estimate by less than this is only recorded: on the
-    # simulated plate survey a 5.5 mm loop correction through the global BA raised the end-point error
-    # from 7.8 to 18 mm (not understood yet), so small discrepancies are left to the window BA
-    loop_min_correction_m: float = 0.02
+    # a revisit's PnP needs this many inliers: on that survey a 42-inlier match to the middle of the
+    # survey (keyframe 213 <-> 92) moved the end 16 mm from the truth; the start's had 123 and 201
+    loop_min_inliers: int = 80
+    # a revisit that disagrees with the live pose by less than this is only recorded. It was 2 cm while a
+    # closure made the end-point error worse (7.8 -> 18 mm): that was the whole-map adjustment trusting
+    # long KLT tracks (see _split_tracks), not the closure; with cut tracks the start's two closures
+    # (4 and 6 mm) bring the end from 8.7 to 5.0 mm of the truth, so every revisit is closed
+    loop_min_correction_m: float = 0.0
     global_adjustment: bool = False  # finish() adjusts all keyframes at once (the offline pass)
     global_iterations: int = 30
     global_track_keyframes: int = 12  # a whole-map adjustment uses each KLT track over this many keyframes

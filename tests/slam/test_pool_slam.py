@@ -58,6 +58,26 @@ def test_survey_tracked_to_a_centimetre_in_the_plate_frame(survey):
     assert unaligned.max() < 0.02  # the map is in the plate's frame, not merely alignable to it
 
 
+def test_offline_pass_ties_the_map_to_the_plate_targets(survey):
+    """--global: the coded targets decoded on every 3rd keyframe are control points of the global BA;
+    the trajectory moves closer to the truth in the plate frame (no alignment) than the live pass's."""
+    from oaworkstation.slam.system import SlamParams
+
+    live = run_slam(_inputs(survey), survey["load"](), plate=survey["plate"])
+    offline = run_slam(_inputs(survey), survey["load"](), SlamParams(global_adjustment=True), plate=survey["plate"])
+    assert offline.slam.global_control >= 30  # sightings of targets on at least a few keyframes
+
+    def unaligned_rms(run):
+        times, poses, _ = run.camera_to_world()
+        ri, ei = associate(survey["times"], times)
+        return float(np.sqrt(np.mean(np.sum((poses[ei, :3, 3] - survey["truth"][ri, :3, 3]) ** 2, axis=1))))
+
+    before, after = unaligned_rms(live), unaligned_rms(offline)
+    assert after < 0.8 * before, (before, after)
+    times, poses, _ = offline.camera_to_world()
+    assert trajectory_errors(survey["times"], survey["truth"], times, poses).ate_rmse_m <= 0.01
+
+
 def test_blackout_lost_then_relocalised_within_a_second(survey):
     black = (30, 60)  # 2 s of black frames
     run = run_slam(_inputs(survey, black), survey["load"]())
@@ -136,10 +156,49 @@ def test_two_minute_simulated_session(tmp_path):
                    sensors=["stereo"], settings=settings)
     from oaworkstation.slam.system import SlamParams
 
-    # with the offline global BA (--global): measured ATE 6.7 mm, scale error 0.27 %; the live pass
-    # alone measured ATE 6.3 mm and scale error 0.31 % on this survey (seed 0), just over 0.3 %
+    # with the offline global BA (--global), before the coded targets were its tie points and its
+    # tracks were cut: measured ATE 6.7 mm, scale error 0.27 %; the live pass alone ATE 6.3 mm and scale
+    # error 0.31 % on this survey (seed 0), just over 0.3 %
     summary = slam_on_session(tmp_path / "session", tmp_path / "out", params=SlamParams(global_adjustment=True))
     assert summary == json.loads((tmp_path / "out" / "slam.json").read_text())
     assert summary["lost_events"] == 0 and summary["tracked_fraction"] == 1.0
     assert summary["ate_rmse_m"] <= 0.01
     assert summary["scale_error"] <= 0.003
+
+
+@pytest.mark.slow
+def test_return_to_start_the_loop_closure_lowers_the_end_point_error():
+    """The 2-minute plate survey back to its start (1800 VGA pairs): the revisits of the start are
+    closed and the end lands nearer the truth than with loop detection off. Measured (seed 0): end
+    8.7 -> 5.0 mm from the truth in the plate frame (8.3 -> 6.4 mm after alignment), ATE 4.9 -> 3.5 mm;
+    the small twin is tests/slam/test_slam_parts.py::test_a_revisit_closes_the_loop_through_the_whole_map_adjustment."""
+    from oaworkstation.sensors.zed.calibration import calibration_from_rig
+    from oaworkstation.sim.scenario import plate_survey_scenario
+    from oaworkstation.sim.stereo_render import StereoRenderer
+    from oaworkstation.slam.calibration import rectifier_from_calibration
+    from oaworkstation.slam.system import SlamParams
+
+    scenario = plate_survey_scenario(seed=0, duration_s=120.0, return_to_start=True)
+    rectifier = rectifier_from_calibration(calibration_from_rig(scenario.rig, "VGA"), "the rig's calibration")
+    renderer = StereoRenderer(scenario.world, scenario.rig, "VGA", seed=0)
+    times = np.arange(int(120.0 * FPS) + 1) / FPS
+    frames = [renderer.render(scenario.camera_to_world(float(t)), frame_index=k) for k, t in enumerate(times)]
+    truth = scenario.camera_to_world_matrices(times)
+    _, layout_xyz = scenario.world.coded_target_array()
+    plate = {int(t.id): np.asarray(x, float) for t, x in zip(scenario.world.coded_targets, layout_xyz)}
+
+    def end_errors(params):
+        run = run_slam((StereoInput(k, float(t), left, right, f"frame {k}")
+                        for k, (t, (left, right)) in enumerate(zip(times, frames))), rectifier, params, plate=plate)
+        t, poses, _ = run.camera_to_world()
+        ri, ei = associate(times, t)
+        errors = trajectory_errors(times, truth, t, poses)
+        return run, float(np.linalg.norm(poses[ei[-1], :3, 3] - truth[ri[-1], :3, 3])), errors
+
+    _, open_end, open_errors = end_errors(SlamParams(loop_min_gap_keyframes=10**6))
+    closed, closed_end, closed_errors = end_errors(SlamParams())
+    starts = [e for e in closed.slam.loop_events if e["matched_keyframe"] <= 10 and e["corrected"]]
+    assert starts, closed.slam.loop_events
+    assert closed_end < 0.8 * open_end, (open_end, closed_end)
+    assert closed_errors.end_point_error_m < open_errors.end_point_error_m
+    assert closed_errors.ate_rmse_m <= open_errors.ate_rmse_m

@@ -11,8 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from oaworkstation.slam.calibration import CalibrationInputError, load_stereo_calibration
 from oaworkstation.slam.datum import plate_from_slam_world, plate_pose_from_targets
-from oaworkstation.slam.trajectory_io import read_ground_truth, read_tum, write_kitti_poses, write_tum
 from oaworkstation.slam.system import Keyframe, SlamParams, StereoSLAM
+from oaworkstation.slam.trajectory_io import read_ground_truth, read_tum, write_kitti_poses, write_tum
 from oaworkstation.slam.window_ba import (
     BAObservations,
     ControlObservations,
@@ -180,6 +180,70 @@ def test_whole_map_adjustment_cuts_long_tracks_and_revisits_join_the_old_piece()
     assert piece_of[(11, 7)] == piece_of[(1, 7)]  # the revisit joins the piece of the keyframe it matched
     assert original[piece_of[(11, 7)]] == 7 and original[piece_of[(9, 8)]] == 8
     assert len(set(piece_of.values())) == 3 + 3  # point 7: kf 0-3, 4-7, 8-9; point 8: kf 0-3, 4-7, 8-11
+
+
+def _drifted_there_and_back(seed, n_kf=24, per_kf=15, noise_px=1.0):
+    """A camera 1.1 m along a wall and back, each point tracked over 4 keyframes (1 px noise, a weak
+    chain), the starting poses a random walk off the truth; the last keyframe sees the first one's
+    points again (0.3 px, left eye only: what a revisit adds)."""
+    rng = np.random.default_rng(seed)
+    xs = np.r_[np.linspace(0, 1.1, n_kf // 2), np.linspace(1.1, 0, n_kf // 2)]
+    truth = [np.eye(4) for _ in xs]
+    for pose, x in zip(truth, xs):
+        pose[0, 3] = -x
+    slam = StereoSLAM(StereoIntrinsics(500, 500, 320, 240, 0.12, 640, 480))
+
+    def see(k, xyz, noise):
+        c = xyz + truth[k][:3, 3]
+        u, v, ur = 500 * c[0] / c[2] + 320, 500 * c[1] / c[2] + 240, 500 * (c[0] - 0.12) / c[2] + 320
+        return (u + rng.normal(0, noise), v + rng.normal(0, noise), ur + rng.normal(0, noise)) \
+            if 0 < u < 640 and 0 < v < 480 else None
+
+    sightings: dict[int, list] = {k: [] for k in range(n_kf)}
+    first_points, pid = [], 0
+    for k in range(n_kf):
+        for _ in range(60 if k == 0 else per_kf):
+            xyz = np.array([xs[k] + rng.uniform(-1.2, 1.2), rng.uniform(-0.9, 0.9), rng.uniform(2.5, 3.5)])
+            slam.points[pid] = xyz + rng.normal(0, 0.01, 3)
+            if k == 0:
+                first_points.append((pid, xyz))
+            for j in range(k, min(k + 4, n_kf)):
+                seen = see(j, xyz, noise_px)
+                if seen is not None:
+                    sightings[j].append((pid, *seen))
+            pid += 1
+    walk = np.cumsum(rng.normal(0, 0.004, (n_kf, 3)), axis=0)
+    walk[0] = 0.0
+    for k in range(n_kf):
+        rows = np.array(sightings[k])
+        start = truth[k].copy()
+        start[:3, 3] -= walk[k]
+        slam.keyframes.append(Keyframe(k, k, float(k), start, rows[:, 0].astype(np.int64), rows[:, 1:3], rows[:, 3]))
+    again = [(p, *see(n_kf - 1, xyz, 0.3)[:2]) for p, xyz in first_points if see(n_kf - 1, xyz, 0.0) is not None]
+    return slam, truth, np.array(again)
+
+
+def test_a_revisit_closes_the_loop_through_the_whole_map_adjustment():
+    """The loop closure's mechanism: the revisit's sightings join the first keyframe's pieces of track,
+    so the adjustment pulls the end back (unmarked, they would be a piece of their own, left out)."""
+    base, truth, again = _drifted_there_and_back(seed=1)
+    end = {}
+    for mode in ("no revisit", "revisit", "unmarked"):
+        slam = StereoSLAM(base.intr)
+        slam.keyframes = [Keyframe(kf.id, kf.frame_index, kf.time_s, kf.world_to_camera.copy(), kf.point_ids.copy(),
+                                   kf.left_px.copy(), kf.right_x.copy()) for kf in base.keyframes]
+        slam.points = dict(base.points)
+        last = slam.keyframes[-1]
+        if mode != "no revisit":
+            if mode == "revisit":
+                last.revisit_of, last.revisit_from = 0, last.point_ids.size
+            last.point_ids = np.r_[last.point_ids, again[:, 0].astype(np.int64)]
+            last.left_px = np.vstack([last.left_px, again[:, 1:3]])
+            last.right_x = np.r_[last.right_x, np.full(len(again), np.nan)]
+        slam._adjust(slam.keyframes, {0}, 30)
+        end[mode] = float(np.linalg.norm(np.linalg.inv(last.world_to_camera)[:3, 3] - np.linalg.inv(truth[-1])[:3, 3]))
+    assert end["revisit"] < 0.3 * end["no revisit"], end  # measured 2.9 mm against 44 mm
+    assert end["unmarked"] == pytest.approx(end["no revisit"], abs=1e-6)
 
 
 def test_gauge_frees_the_parts_that_control_points_reach():
