@@ -7,7 +7,7 @@ Poses, first found wins (model.json says which):
 2. a simulated session's ground truth (ground_truth/trajectory.csv, the pool world);
 3. the ZED SDK pose in each frame's EXIF metadata (``sdk_pose.camera_to_world``).
 
-Per keyframe: rectify, dense depth (model/depth.py), the cylinder tops found and
+Per keyframe: rectify, dense depth (model/depth.py; its disparity window from the scene), the cylinder tops found and
 their plain faces filled as planes (fill_cylinder_tops: SGBM has no disparity
 inside them), TSDF integration (model/fusion.py; overlapping the next keyframe's
 matching in a worker thread); on every ``detect_every``-th keyframe the coded targets
