@@ -73,6 +73,24 @@ def voxel_for_depth_sigmas(sigma_m: np.ndarray) -> float:
     return _whole_mm(float(np.median(s)))
 
 
+def sigma_limit_for_depth_sigmas(sigma_m: np.ndarray, ceiling_m: float, times_median: float = 2.0) -> float:
+    """The largest depth sigma a fused pixel may have: ``times_median`` x the median of the given
+    (first keyframes') pixel sigmas, at most ``ceiling_m``; the ceiling where none is finite.
+
+    The voxel follows the median sigma (voxel_for_depth_sigmas), the truncation band the voxel
+    (4 voxels); a near survey's far rows (sigma up to the depth maps' 8 mm) then fall outside
+    the band and leave false surface. Measured on the 2-minute plate-survey (ground-truth
+    poses, 3 mm voxels, limit 4.5 mm): plate RMS 3.20 -> 1.99 mm, p95 3.85 -> 3.02 mm, vertices
+    off by over 1 cm 1.2 -> 0.19 %, coverage 99.5 % both. The pool survey (median 4.3 mm)
+    keeps its 8 mm.
+    """
+    s = np.asarray(sigma_m, float)
+    s = s[np.isfinite(s)]
+    if not s.size or not times_median > 0:
+        return float(ceiling_m)
+    return float(min(float(ceiling_m), times_median * float(np.median(s))))
+
+
 def blocks_for_keyframes(keyframes: int, voxel_m: float) -> int:
     """The hash map's initial capacity for a survey: about 200 blocks per keyframe at 5 mm on the
     pool survey (112 000 for its 577 keyframes), scaling with the surface area in voxels."""

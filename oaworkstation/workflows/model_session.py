@@ -32,7 +32,13 @@ import numpy as np
 from oaworkstation.errors import UsageError
 from oaworkstation.fileio import write_json_atomic, write_text_atomic
 from oaworkstation.model.depth import DenseStereo, DepthMap, DepthParams, fill_parallel_plane, fit_disparity_plane
-from oaworkstation.model.fusion import FusionParams, TsdfModel, blocks_for_keyframes, voxel_for_depth_sigmas
+from oaworkstation.model.fusion import (
+    FusionParams,
+    TsdfModel,
+    blocks_for_keyframes,
+    sigma_limit_for_depth_sigmas,
+    voxel_for_depth_sigmas,
+)
 from oaworkstation.model.targets import PlacedTarget, cluster_points, place_targets
 from oaworkstation.progress import Progress
 from oaworkstation.workflows.staging import staged_output
@@ -55,6 +61,9 @@ class ModelOptions:
     depth: DepthParams = field(default_factory=DepthParams)
     render: bool = True
     quiet: bool = False
+    # pixels are fused only up to this many times the first keyframes' median depth sigma (and
+    # depth.max_sigma_depth_m): model/fusion.sigma_limit_for_depth_sigmas (0 = no such limit)
+    max_sigma_x_median: float = 2.0
 
 
 @dataclass
@@ -260,6 +269,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
 
     model: TsdfModel | None = None
     median_range = median_sigma = float("nan")
+    sigma_cap = float(opt.depth.max_sigma_depth_m)  # the fused pixels' largest depth sigma
     voxel = opt.voxel_m
     pending: list[tuple[np.ndarray, DepthMap, np.ndarray]] = []  # frames held until the voxel is known
     coded_obs: list[tuple[int, float, float, float, float, int]] = []  # (id, u, v, depth, sigma, slot)
@@ -345,11 +355,12 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
                     median_range = float(np.median(depths)) if depths.size else float("nan")
                     median_sigma = float(np.median(sigmas)) if sigmas.size else float("nan")
                     voxel = voxel_for_depth_sigmas(sigmas) if sigmas.size else FusionParams().voxel_m
+                    sigma_cap = sigma_limit_for_depth_sigmas(sigmas, sigma_cap, opt.max_sigma_x_median)
                     for color, held, pose in pending:
-                        fuse(color, held.depth_m, pose)
+                        fuse(color, np.where(held.sigma_m <= sigma_cap, held.depth_m, 0.0), pose)
                     pending.clear()
             else:
-                fuse(left, dm.depth_m, rect_to_world)
+                fuse(left, np.where(dm.sigma_m <= sigma_cap, dm.depth_m, 0.0), rect_to_world)
             if slot in detect_at:
                 t0 = time.perf_counter()
                 for det in coded or ():
@@ -407,6 +418,7 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
         "voxel_m": float(voxel),
         "voxel_rule_median_range_m": median_range,
         "voxel_rule_median_depth_sigma_m": median_sigma,
+        "fused_max_depth_sigma_m": sigma_cap,
         "max_depth_m": max_depth,
         "frames": len(reader),
         "keyframes": len(keyframes),

@@ -117,17 +117,19 @@ def low_pass():
 
 
 def _model(low_pass, params: DepthParams):
-    from oaworkstation.model.fusion import FusionParams, TsdfModel, voxel_for_depth_sigmas
+    from oaworkstation.model.fusion import FusionParams, TsdfModel, sigma_limit_for_depth_sigmas, voxel_for_depth_sigmas
     from oaworkstation.model.metrics import seen_plate_cells, surface_errors
 
     K, (w, h) = low_pass["K"], low_pass["size"]
     stereo = DenseStereo(float(K[0, 0]), low_pass["baseline"], params)
     maps = [stereo.compute(left, right) for left, right in low_pass["pairs"]]
-    voxel = voxel_for_depth_sigmas(np.concatenate([m.sigma_m[m.valid] for m in maps[:5]]))
+    first = np.concatenate([m.sigma_m[m.valid] for m in maps[:5]])  # as oaw model sizes its voxels
+    voxel = voxel_for_depth_sigmas(first)
+    limit = sigma_limit_for_depth_sigmas(first, params.max_sigma_depth_m)
     max_depth = params.max_depth_m(float(K[0, 0]), low_pass["baseline"])
     tsdf = TsdfModel(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2], FusionParams(voxel_m=voxel, max_depth_m=max_depth))
     for (left, _), dm, pose in zip(low_pass["pairs"], maps, low_pass["rect_to_world"]):
-        tsdf.integrate(left, dm.depth_m, pose)
+        tsdf.integrate(left, np.where(dm.sigma_m <= limit, dm.depth_m, 0.0), pose)
     seen = seen_plate_cells(low_pass["plate"], low_pass["rect_to_world"], K, (w, h), max_depth,
                             border_px=int(np.median([m.border_px for m in maps])))
     errors = surface_errors(np.asarray(tsdf.mesh().vertices), low_pass["plate"], low_pass["tops"],

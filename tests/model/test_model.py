@@ -109,6 +109,15 @@ def test_voxel_from_the_fused_pixels_depth_sigmas():
     assert blocks_for_keyframes(10, 0.005) == 10_000 and blocks_for_keyframes(10_000, 0.002) == 400_000
 
 
+def test_fused_sigma_limit_from_the_first_keyframes_sigmas():
+    from oaworkstation.model.fusion import sigma_limit_for_depth_sigmas
+
+    assert sigma_limit_for_depth_sigmas(np.array([0.002, 0.0022, 0.0025, np.inf]), 0.008) == pytest.approx(0.0044)
+    assert sigma_limit_for_depth_sigmas(np.array([0.004, 0.0045, 0.005]), 0.008) == pytest.approx(0.008)  # the ceiling
+    assert sigma_limit_for_depth_sigmas(np.array([np.inf]), 0.008) == pytest.approx(0.008)
+    assert sigma_limit_for_depth_sigmas(np.array([0.002]), 0.008, times_median=0.0) == pytest.approx(0.008)
+
+
 def test_cloud_from_the_mesh_vertices_with_normals():
     from oaworkstation.model.fusion import FusionParams, TsdfModel
 
