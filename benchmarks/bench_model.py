@@ -25,7 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def stage_times(session: Path, voxel_m: float, samples: int = 20) -> dict:
+def stage_times(session: Path, voxel_m: float, max_sigma_m: float, samples: int = 20) -> dict:
     """Dense depth and integration one at a time on ``samples`` frames (in the model they overlap
     on the two cores, so their own clocks there include waiting for each other), wall and CPU."""
     import cv2
@@ -56,7 +56,7 @@ def stage_times(session: Path, voxel_m: float, samples: int = 20) -> dict:
         t0, c0 = time.perf_counter(), time.process_time()
         dm = stereo.compute(left, right)  # the scene's window (its probe) included
         t1, c1 = time.perf_counter(), time.process_time()
-        tsdf.integrate(left, dm.depth_m, pose @ np.linalg.inv(left_to_rect))
+        tsdf.integrate(left, np.where(dm.sigma_m <= max_sigma_m, dm.depth_m, 0.0), pose @ np.linalg.inv(left_to_rect))
         t2, c2 = time.perf_counter(), time.process_time()
         gray = [cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (left, right)]
         t3, c3 = time.perf_counter(), time.process_time()
@@ -92,7 +92,7 @@ def main() -> None:
         result = build_model(session, ModelOptions(render=False, quiet=True))
         wall, cpu = time.monotonic() - t0, time.process_time() - cpu0
         load_after = os.getloadavg()
-        stages = stage_times(session, result.summary["voxel_m"])
+        stages = stage_times(session, result.summary["voxel_m"], result.summary["fused_max_depth_sigma_m"])
         g = Session(session).ground_truth()
         assert g is not None, "a simulated session has its ground truth"
         plate = tuple(g["plate_size_m"])
@@ -125,6 +125,7 @@ def main() -> None:
         "model_time_ratio_to_duration": wall / args.duration,
         "model_cpu_ratio_to_duration": cpu / args.duration,
         "voxel_m": s["voxel_m"],
+        "fused_max_depth_sigma_mm": s["fused_max_depth_sigma_m"] * 1e3,
         "plate_rms_mm": errors.plate_rms_m * 1e3,
         "plate_p95_mm": errors.plate_p95_m * 1e3,
         "plate_coverage": errors.coverage,
