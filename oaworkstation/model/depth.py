@@ -134,8 +134,8 @@ def probe_disparities(left_gray: np.ndarray, right_gray: np.ndarray, params: Dep
     """A coarse disparity map (full-resolution pixels, NaN where none) of the pair at ``params.probe_scale``,
     searched from 0 to ``probe_max_disparity_fraction`` of the width; shape of the probe image.
 
-    Cost: the scale squared times the search range; at quarter scale over a third of the
-    VGA width (56 probe px) about a twentieth of a 64 px full match.
+    Cost: the scale squared times the search range, plus the per-pixel work; at quarter scale
+    over a third of the VGA width (64 probe px) 3-4 ms CPU, a tenth of a 64 px full match.
     """
     s = params.probe_scale
     h, w = left_gray.shape[:2]
