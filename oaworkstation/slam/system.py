@@ -67,8 +67,10 @@ class SlamParams:
     # a revisit that disagrees with the live pose by less than this is only recorded. It was 2 cm while a
     # closure made the end-point error worse (7.8 -> 18 mm): that was the whole-map adjustment trusting
     # long KLT tracks (see _split_tracks), not the closure; with cut tracks the start's two closures
-    # (4 and 6 mm) bring the end from 8.7 to 5.0 mm of the truth, so every revisit is closed
-    loop_min_correction_m: float = 0.0
+    # (4.3 and 5.9 mm) bring the end from 8.7 to 5.0 mm of the truth. 2 mm keeps a map that is already
+    # consistent (a survey going back and forth revisits every few keyframes) from a whole-map
+    # adjustment at each revisit
+    loop_min_correction_m: float = 0.002
     global_adjustment: bool = False  # finish() adjusts all keyframes at once (the offline pass)
     global_iterations: int = 30
     global_track_keyframes: int = 12  # a whole-map adjustment uses each KLT track over this many keyframes
