@@ -1,10 +1,11 @@
-"""`oaw model --poses` on an `oaw slam` output: the model in SLAM's plate frame, its plate error bounded.
+"""`oaw model --poses` on an `oaw slam --global` output: the model in SLAM's plate frame, within the
+issue's plate bounds (RMS <= 3 mm, p95 <= 8 mm) on SLAM's poses alone.
 
 A 20 s pool survey at 15 Hz (the lawnmower's speed scales with 1/duration: 5 cm between
 frames, what the visual odometry tracks); SLAM keeps the plate until the survey turns off it
-onto blank floor (about the first 40 frames here), so the model covers that part. The bound
-is the SLAM poses' own (their end-point error is about 2 cm over 2 m of path), not the
-ground-truth poses' 3 mm of the issue: measured 6.6 mm RMS and 10.9 mm p95 here.
+onto blank floor (about the first 40 frames here), so the model covers that part. The offline
+pass holds the coded targets as control points: measured plate RMS 1.84 mm and p95 3.63 mm
+(ground-truth poses: 2.31 / 3.97 mm; the live pass alone: 5.77 / 10.0 mm).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def test_model_from_slam_poses_in_the_plate_frame(tmp_path):
     r = oaw("simulate", str(session), "--preset", "pool-survey", "--duration", "20", "--stereo-rate", "15",
             "--sensors", "stereo", "--quiet")
     assert r.returncode == 0, r.stderr
-    r = oaw("slam", str(session), "--out", str(slam), "--quiet")
+    r = oaw("slam", str(session), "--out", str(slam), "--global", "--quiet")
     assert r.returncode == 0, r.stderr
     slam_summary = json.loads((slam / "slam.json").read_text())
     assert slam_summary["datum"].startswith("coded plate")
@@ -56,5 +57,5 @@ def test_model_from_slam_poses_in_the_plate_frame(tmp_path):
                             result.max_depth_m, border_px=result.border_px)
     errors = surface_errors(np.asarray(mesh.vertices), plate, np.array([c["xyz"] for c in g["cylinders"]]), 0.09,
                             seen)
-    assert errors.plate_rms_m <= 0.009 and errors.plate_p95_m <= 0.016, errors.as_dict()
+    assert errors.plate_rms_m <= 0.003 and errors.plate_p95_m <= 0.008, errors.as_dict()
     assert errors.coverage >= 0.9, errors.as_dict()
