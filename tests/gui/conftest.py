@@ -76,3 +76,48 @@ def close_window(win, qapp, before: set[int]) -> None:
     assert not hung, f"workers did not stop: {hung}"
     left = _leftover_threads(before)
     assert not left, f"threads left running after close: {left}"
+
+
+# ---------------------------------------------------------------- the 3D renderer process
+@pytest.fixture(scope="module")
+def renderer():
+    """The viewer's renderer process itself (480 x 360), driven over its pipe as RenderWorker does."""
+    import subprocess
+    import sys
+
+    from oaworkstation.live.child_process import PipeConnection, end_child_process
+
+    proc = subprocess.Popen([sys.executable, "-c", "from oaworkstation.gui.render3d_proc import main; main()",
+                             "480", "360"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL)
+    conn = PipeConnection(proc.stdout, proc.stdin)
+    kind, msg = conn.recv()
+    if kind != "ready":
+        end_child_process(conn, proc)
+        pytest.fail(f"renderer not available: {msg}")
+    yield conn
+    end_child_process(conn, proc)
+
+
+def render_scene(conn, snap: dict, cam: dict):
+    """One image of a scene snapshot seen by an orbit camera, from the renderer process."""
+    conn.send((snap, cam))
+    kind, img = conn.recv()
+    assert kind == "image", img
+    return img
+
+
+def look_at_pixels(points, cam: dict, width: int, height: int):
+    """Pinhole projection with a vertical field of view (independent of open3d's matrices)."""
+    import numpy as np
+
+    eye, center, up = (np.asarray(cam[k], float) for k in ("eye", "center", "up"))
+    f = center - eye
+    f /= np.linalg.norm(f)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    d = points - eye
+    x, y, z = d @ r, d @ u, d @ f
+    k = (height / 2) / np.tan(np.radians(cam["fov"]) / 2)
+    return np.c_[width / 2 + k * x / z, height / 2 - k * y / z]

@@ -3,14 +3,12 @@ view draws the next three as ghost vehicles (the scene carries them, the rendere
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 from PyQt5.QtCore import QSettings
 
 from oaworkstation.live.models import OrbitCamera, SceneModel
+from tests.gui.conftest import look_at_pixels, render_scene
 
 
 def _replica_plan():
@@ -94,42 +92,6 @@ def test_wizard_shows_the_next_station_and_puts_ghosts_in_the_scene(qtbot, tmp_p
     win.shutdown()
 
 
-@pytest.fixture(scope="module")
-def renderer():
-    from oaworkstation.live.child_process import PipeConnection, end_child_process
-
-    proc = subprocess.Popen([sys.executable, "-c", "from oaworkstation.gui.render3d_proc import main; main()",
-                             "480", "360"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL)
-    conn = PipeConnection(proc.stdout, proc.stdin)
-    kind, msg = conn.recv()
-    if kind != "ready":
-        end_child_process(conn, proc)
-        pytest.fail(f"renderer not available: {msg}")
-    yield conn
-    end_child_process(conn, proc)
-
-
-def _render(conn, snap: dict, cam: dict) -> np.ndarray:
-    conn.send((snap, cam))
-    kind, img = conn.recv()
-    assert kind == "image", img
-    return img
-
-
-def _look_at_pixels(points: np.ndarray, cam: dict, width: int, height: int) -> np.ndarray:
-    eye, center, up = (np.asarray(cam[k], float) for k in ("eye", "center", "up"))
-    f = center - eye
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    u = np.cross(r, f)
-    d = points - eye
-    x, y, z = d @ r, d @ u, d @ f
-    k = (height / 2) / np.tan(np.radians(cam["fov"]) / 2)
-    return np.c_[width / 2 + k * x / z, height / 2 - k * y / z]
-
-
 def test_the_renderer_draws_the_ghost_vehicle(renderer):
     from oaworkstation.gui.render3d_proc import ghost_vehicle_lines
     from oaworkstation.gui.viewer3d import pool_plate_outline
@@ -139,26 +101,26 @@ def test_the_renderer_draws_the_ghost_vehicle(renderer):
     scene.set_static(plate=pool_plate_outline(make_pool_world(0)))
     orbit = OrbitCamera()
     cam = {"fov": orbit.fov_deg, "center": orbit.center, "eye": orbit.eye(), "up": orbit.up()}
-    empty = _render(renderer, scene.snapshot(), cam)
+    empty = render_scene(renderer, scene.snapshot(), cam)
     h, w = empty.shape[:2]
     from oaworkstation.calibration.planning import station_pose
 
     pose = station_pose([1.1, 0.2, 0.6], 20.0, 30.0).matrix
     scene.set_ghost_stations([pose])
-    img = _render(renderer, scene.snapshot(), cam)
+    img = render_scene(renderer, scene.snapshot(), cam)
     diff = np.abs(img.astype(int) - empty.astype(int)).max(axis=2) > 40
     pts, lines = ghost_vehicle_lines(pose)
     assert len(lines) == 8 + 12  # the frustum and the box
-    px = _look_at_pixels(pts, cam, w, h)
+    px = look_at_pixels(pts, cam, w, h)
     assert ((px > 0) & (px < [w, h])).all(), px
     lo, hi = np.floor(px.min(axis=0)).astype(int) - 3, np.ceil(px.max(axis=0)).astype(int) + 3
     inside = diff[lo[1]:hi[1], lo[0]:hi[0]].sum()
     assert inside >= 40, f"only {inside} changed pixels where the ghost projects"
     # its label "next 1" is written beside it
-    u, v = _look_at_pixels(pose[:3, 3][None], cam, w, h)[0]
+    u, v = look_at_pixels(pose[:3, 3][None], cam, w, h)[0]
     box = diff[max(int(v) - 24, 0):int(v) - 6, int(u) + 8:int(u) + 70]
     assert box.sum() >= 10
     # cleared: the view is as before (antialiasing varies a few pixels)
     scene.set_ghost_stations([])
-    again = _render(renderer, scene.snapshot(), cam)
+    again = render_scene(renderer, scene.snapshot(), cam)
     assert np.mean(np.abs(again.astype(int) - empty.astype(int)).max(axis=2) > 30) < 0.002

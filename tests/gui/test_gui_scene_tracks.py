@@ -4,13 +4,11 @@ with its id beside it, the guidance target in its own colour."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 
 from oaworkstation.live.models import OrbitCamera, SceneModel
+from tests.gui.conftest import look_at_pixels, render_scene
 
 
 def test_sonar_plane_tracks_are_placed_in_world_through_pose_and_mount():
@@ -42,44 +40,6 @@ def test_sonar_plane_tracks_are_placed_in_world_through_pose_and_mount():
         scene.set_tracks(np.zeros((1, 3)), [1, 2])
 
 
-def _look_at_pixels(points: np.ndarray, cam: dict, width: int, height: int) -> np.ndarray:
-    """Pinhole projection with a vertical field of view (independent of open3d's matrices)."""
-    eye, center, up = (np.asarray(cam[k], float) for k in ("eye", "center", "up"))
-    f = center - eye
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    u = np.cross(r, f)
-    d = points - eye
-    x, y, z = d @ r, d @ u, d @ f
-    k = (height / 2) / np.tan(np.radians(cam["fov"]) / 2)
-    return np.c_[width / 2 + k * x / z, height / 2 - k * y / z]
-
-
-@pytest.fixture(scope="module")
-def renderer():
-    """The viewer's renderer process itself, driven over its pipe as RenderWorker does."""
-    from oaworkstation.live.child_process import PipeConnection, end_child_process
-
-    proc = subprocess.Popen([sys.executable, "-c", "from oaworkstation.gui.render3d_proc import main; main()",
-                             "480", "360"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL)
-    conn = PipeConnection(proc.stdout, proc.stdin)
-    kind, msg = conn.recv()
-    if kind != "ready":
-        end_child_process(conn, proc)
-        pytest.fail(f"renderer not available: {msg}")
-    yield conn
-    end_child_process(conn, proc)
-
-
-def _render(conn, snap: dict, cam: dict) -> np.ndarray:
-    conn.send((snap, cam))
-    kind, img = conn.recv()
-    assert kind == "image", img
-    return img
-
-
 def test_the_renderer_draws_tracks_with_ids_and_the_target_highlighted(renderer):
     from oaworkstation.gui.viewer3d import pool_plate_outline
     from oaworkstation.sim.world import make_pool_world
@@ -89,14 +49,14 @@ def test_the_renderer_draws_tracks_with_ids_and_the_target_highlighted(renderer)
     scene.set_static(plate=pool_plate_outline(world))
     orbit = OrbitCamera()
     cam = {"fov": orbit.fov_deg, "center": orbit.center, "eye": orbit.eye(), "up": orbit.up()}
-    empty = _render(renderer, scene.snapshot(), cam)
+    empty = render_scene(renderer, scene.snapshot(), cam)
     h, w = empty.shape[:2]
     pts = np.array([[0.6, 0.5, 0.1], [1.5, 1.0, 0.1]])
     scene.set_tracks(pts, [3, 12], selected=12)
     snap = scene.snapshot()
-    img = _render(renderer, snap, cam)
+    img = render_scene(renderer, snap, cam)
     assert img.shape == empty.shape
-    px = _look_at_pixels(pts, cam, w, h)
+    px = look_at_pixels(pts, cam, w, h)
     assert ((px > 20) & (px < [w - 40, h - 20])).all(), px  # both in the image, room for the ids
 
     def colour_near(u: float, v: float, kind: str, radius: int = 3, image: np.ndarray = img) -> bool:
@@ -116,7 +76,7 @@ def test_the_renderer_draws_tracks_with_ids_and_the_target_highlighted(renderer)
         assert (diff > 60).sum() >= 10, f"no id drawn beside the track at {u:.0f}, {v:.0f}"
     # with no tracks in the snapshot they are gone again (open3d's antialiasing varies a few pixels)
     scene.set_tracks(np.zeros((0, 3)), [])
-    again = _render(renderer, scene.snapshot(), cam)
+    again = render_scene(renderer, scene.snapshot(), cam)
     assert not colour_near(*px[0], "green", image=again) and not colour_near(*px[1], "magenta", image=again)
     assert np.mean(np.abs(again.astype(int) - empty.astype(int)).max(axis=2) > 30) < 0.002
 

@@ -80,26 +80,8 @@ def test_opencv_folder_and_our_json_rectify_alike(tmp_path):
 
 def test_window_ba_recovers_poses_with_older_keyframes_fixed():
     rng = np.random.default_rng(1)
-    intr = StereoIntrinsics(500, 500, 320, 240, 0.12, 640, 480)
-    points = {i: np.array([rng.uniform(-2, 2), rng.uniform(-1.5, 1.5), rng.uniform(3, 6)]) for i in range(250)}
-    truth = {}
-    for k in range(8):
-        pose = np.eye(4)
-        pose[:3, :3] = Rotation.from_rotvec([0.01 * k, 0.03 * k, 0]).as_matrix()
-        pose[:3, 3] = [-0.15 * k, 0.02 * k, 0.05 * k]
-        truth[k] = pose
-    rows = []
-    for k, pose in truth.items():
-        for i, x in points.items():
-            c = pose[:3, :3] @ x + pose[:3, 3]
-            u, v = 500 * c[0] / c[2] + 320, 500 * c[1] / c[2] + 240
-            if 0 < u < 640 and 0 < v < 480:
-                ur = 500 * (c[0] - 0.12) / c[2] + 320
-                rows.append((k, i, u + rng.normal(0, 0.3), v + rng.normal(0, 0.3),
-                             ur + rng.normal(0, 0.3) if i % 3 else np.nan))
-    rows = np.array(rows)
-    rows[5, 2] += 40.0  # one gross outlier: the robust loss must shrug it off
-    obs = BAObservations(rows[:, 0].astype(int), rows[:, 1].astype(int), rows[:, 2:4], rows[:, 4])
+    intr, points, truth, obs = _stereo_scene(rng, mono_every=3)
+    obs.left_px[5, 0] += 40.0  # one gross outlier: the robust loss must shrug it off
     start = {k: p.copy() for k, p in truth.items()}
     for k in range(2, 8):
         start[k][:3, 3] += rng.normal(0, 0.03, 3)
@@ -111,7 +93,9 @@ def test_window_ba_recovers_poses_with_older_keyframes_fixed():
     assert result.final_cost < 0.01 * result.initial_cost
 
 
-def _stereo_scene(rng, n_keyframes=8, n_points=250, noise_px=0.3):
+def _stereo_scene(rng, n_keyframes=8, n_points=250, noise_px=0.3, mono_every=0):
+    """Points seen by keyframes moving along a gentle arc; every ``mono_every``-th point has no
+    right-image match (NaN), as unmatched sightings do."""
     intr = StereoIntrinsics(500, 500, 320, 240, 0.12, 640, 480)
     points = {i: np.array([rng.uniform(-2, 2), rng.uniform(-1.5, 1.5), rng.uniform(3, 6)]) for i in range(n_points)}
     truth = {}
@@ -126,10 +110,11 @@ def _stereo_scene(rng, n_keyframes=8, n_points=250, noise_px=0.3):
             c = pose[:3, :3] @ x + pose[:3, 3]
             u, v, ur = 500 * c[0] / c[2] + 320, 500 * c[1] / c[2] + 240, 500 * (c[0] - 0.12) / c[2] + 320
             if 0 < u < 640 and 0 < v < 480:
-                rows.append((k, i, u + rng.normal(0, noise_px), v + rng.normal(0, noise_px),
-                             ur + rng.normal(0, noise_px)))
+                left = (u + rng.normal(0, noise_px), v + rng.normal(0, noise_px))
+                right = np.nan if mono_every and i % mono_every == 0 else ur + rng.normal(0, noise_px)
+                rows.append((k, i, *left, right))
     rows = np.array(rows)
-    obs = BAObservations(rows[:, 0].astype(int), rows[:, 1].astype(int), rows[:, 2:4], rows[:, 4])
+    obs = BAObservations(rows[:, 0].astype(int), rows[:, 1].astype(int), rows[:, 2:4].copy(), rows[:, 4].copy())
     return intr, points, truth, obs
 
 
