@@ -212,29 +212,39 @@ class StereoSLAM:
 
     def _initialise(self, gray_l, gray_r, time_s, index, colour) -> FrameResult:
         world_to_camera = np.eye(4) if self._world_to_camera is None else self._world_to_camera
+        kf, matched = self._start_at(world_to_camera, gray_l, gray_r, time_s, index, colour)
+        if kf is None:
+            self.frames.append((index, time_s, -1, None, LOST))
+            self.state = LOST
+            return FrameResult(index, time_s, LOST, None, matched, 0, False, 0.0)
+        self._initialised = True
+        self.frames.append((index, time_s, kf.id, np.eye(4), TRACKING))
+        return FrameResult(index, time_s, TRACKING, _invert(world_to_camera), matched, matched, True, 0.0)
+
+    def _start_at(self, world_to_camera, gray_l, gray_r, time_s, index, colour,
+                  anchored: bool = False) -> tuple[Keyframe | None, int]:
+        """Tracking (re)starts at a known pose: fresh stereo points on a new keyframe, which becomes the
+        one tracked against. (None, matches) when too few corners match in the right image."""
         px = detect_corners(gray_l, np.empty((0, 2)), self.p.features)
         right_x, ok = match_stereo(gray_l, gray_r, px, self.p.features, disparity_guess=0.0)
         ok &= self._depth_ok(px, right_x)
-        if np.count_nonzero(ok) < self.p.min_inliers:
-            self.frames.append((index, time_s, -1, None, LOST))
-            self.state = LOST
-            return FrameResult(index, time_s, LOST, None, int(np.count_nonzero(ok)), 0, False, 0.0)
+        matched = int(np.count_nonzero(ok))
+        if matched < self.p.min_inliers:
+            return None, matched
         px, right_x = px[ok], right_x[ok]
         ids = self._new_point_ids(len(px))
-        world = self._triangulate(px, right_x, _invert(world_to_camera))
-        for i, X, c in zip(ids, world, self._colours(colour, px)):
+        for i, X, c in zip(ids, self._triangulate(px, right_x, _invert(world_to_camera)), self._colours(colour, px)):
             self.points[int(i)] = X
             self.point_colour[int(i)] = c
-        kf = Keyframe(len(self.keyframes), index, time_s, world_to_camera.copy(), ids, px.astype(np.float64), right_x)
+        kf = Keyframe(len(self.keyframes), index, time_s, world_to_camera.copy(), ids, px.astype(np.float64),
+                      right_x, anchored=anchored)
         self._describe_keyframe(kf, gray_l)
         self.keyframes.append(kf)
         self._px, self._ids = px, ids
-        self._world_to_camera = world_to_camera
+        self._world_to_camera = world_to_camera.copy()
         self._kf_tracked = len(ids)
-        self._initialised = True
         self.state = TRACKING
-        self.frames.append((index, time_s, kf.id, np.eye(4), TRACKING))
-        return FrameResult(index, time_s, TRACKING, _invert(world_to_camera), len(ids), len(ids), True, 0.0)
+        return kf, matched
 
     def _depth_ok(self, px: np.ndarray, right_x: np.ndarray) -> np.ndarray:
         disparity = px[:, 0] - right_x
@@ -332,32 +342,18 @@ class StereoSLAM:
         return result if result is not None else self._lost(index, time_s, tracked, gray_l)
 
     def _restart_at(self, world_to_camera, gray_l, gray_r, time_s, index, colour) -> FrameResult | None:
-        """Tracking restarts at a known pose: fresh stereo points on a new, anchored keyframe."""
-        px = detect_corners(gray_l, np.empty((0, 2)), self.p.features)
-        right_x, ok = match_stereo(gray_l, gray_r, px, self.p.features, disparity_guess=0.0)
-        ok &= self._depth_ok(px, right_x)
-        if np.count_nonzero(ok) < self.p.min_inliers:
+        """Tracking restarts at an outside pose fix, on an anchored keyframe (a gauge of its own part)."""
+        was_lost = self.state == LOST
+        kf, matched = self._start_at(world_to_camera, gray_l, gray_r, time_s, index, colour, anchored=True)
+        if kf is None:
             return None
-        px, right_x = px[ok], right_x[ok]
-        ids = self._new_point_ids(len(px))
-        for i, X, c in zip(ids, self._triangulate(px, right_x, _invert(world_to_camera)), self._colours(colour, px)):
-            self.points[int(i)] = X
-            self.point_colour[int(i)] = c
-        kf = Keyframe(len(self.keyframes), index, time_s, world_to_camera.copy(), ids, px.astype(np.float64),
-                      right_x, anchored=True)
-        self._describe_keyframe(kf, gray_l)
-        self.keyframes.append(kf)
-        self._px, self._ids = px.astype(np.float32), ids
-        self._world_to_camera = world_to_camera.copy()
         self._velocity = np.eye(4)
-        self._kf_tracked = len(ids)
-        if self.state != LOST:  # lost and found in one frame: still a loss, reported as one
+        if not was_lost:  # lost and found in one frame: still a loss, reported as one
             self.lost_events += 1
         self.relocalisations += 1
         self.pose_fixes += 1
-        self.state = TRACKING
         self.frames.append((index, time_s, kf.id, np.eye(4), RELOCALISED))
-        return FrameResult(index, time_s, RELOCALISED, _invert(world_to_camera), len(ids), len(ids), True, 0.0)
+        return FrameResult(index, time_s, RELOCALISED, _invert(world_to_camera), matched, matched, True, 0.0)
 
     def _lost(self, index, time_s, tracked, gray_l) -> FrameResult:
         if self.state != LOST:
