@@ -69,15 +69,19 @@ class DepthParams:
             raise ValueError(f"window_bands {self.window_bands} must be >= 1 and probe_scale "
                              f"{self.probe_scale} in (0, 1]")
 
-    def matcher(self) -> cv2.StereoSGBM:
+    def matcher(self, min_disparity: int | None = None, num_disparities: int | None = None,
+                speckle_window: int | None = None) -> cv2.StereoSGBM:
+        """The SGBM matcher of these settings; the window and speckle size may be overridden (the probe)."""
         channels = 1
         return cv2.StereoSGBM.create(
-            minDisparity=self.min_disparity, numDisparities=self.num_disparities, blockSize=self.block_size,
+            minDisparity=self.min_disparity if min_disparity is None else min_disparity,
+            numDisparities=self.num_disparities if num_disparities is None else num_disparities,
+            blockSize=self.block_size,
             P1=self.p1_per_pixel * channels * self.block_size ** 2,
             P2=self.p2_per_pixel * channels * self.block_size ** 2,
             disp12MaxDiff=self.lr_max_diff, uniquenessRatio=self.uniqueness_ratio,
-            speckleWindowSize=self.speckle_window, speckleRange=self.speckle_range,
-            mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+            speckleWindowSize=self.speckle_window if speckle_window is None else speckle_window,
+            speckleRange=self.speckle_range, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
 
     def max_depth_m(self, focal_px: float, baseline_m: float) -> float:
         """Range at which a fully confident pixel's sigma reaches ``max_sigma_depth_m``."""
@@ -144,12 +148,7 @@ def probe_disparities(left_gray: np.ndarray, right_gray: np.ndarray, params: Dep
     small_r = cv2.resize(right_gray, size, interpolation=cv2.INTER_AREA)
     num = int(np.ceil(params.probe_max_disparity_fraction * size[0] / 16.0)) * 16
     num = max(16, min(num, (size[0] - 1) // 16 * 16))
-    bs = params.block_size
-    probe = cv2.StereoSGBM.create(
-        minDisparity=0, numDisparities=num, blockSize=bs, P1=params.p1_per_pixel * bs * bs,
-        P2=params.p2_per_pixel * bs * bs, disp12MaxDiff=params.lr_max_diff, uniquenessRatio=params.uniqueness_ratio,
-        speckleWindowSize=max(int(params.speckle_window * s * s), 4), speckleRange=params.speckle_range,
-        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    probe = params.matcher(0, num, max(int(params.speckle_window * s * s), 4))
     raw = probe.compute(small_l, small_r)
     found = raw > 0
     found[:, :num] = False  # the probe's own left border
