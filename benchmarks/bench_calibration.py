@@ -18,7 +18,7 @@ simulator's rig (sonar_to_camera = the paper's Table 4 in OpenCV). Prints:
   `--rendered`: the onsets are not synthetic but extracted (sonar/plate_onset.py,
   through workflows/plate_echo.solve_with_plate_echo, two passes) from a ping the
   simulator renders at every station (oaworkstation.sim.sonar_render, speckle, texture,
-  glint; a new seed per trial): the honest figure, about 1 s per trial.
+  glint; a new seed and a new plate texture per trial): the honest figure, about 5 s per trial.
 Run: .venv/bin/python benchmarks/bench_calibration.py [--seeds 200] [--plate-only [--rendered]]
 """
 
@@ -122,10 +122,13 @@ def rendered_plate_monte_carlo(seeds: int, n_views: int = 10, base: int = 20_000
     from oaworkstation.sim.world import make_pool_world
     from oaworkstation.workflows.plate_echo import solve_with_plate_echo
 
-    rig, world, config = Rig(), make_pool_world(0), SonarRenderConfig()
-    errs, stds, used, edge = [], [], [], []
+    rig, config = Rig(), SonarRenderConfig()
+    errs, stds, used, edge, infl = [], [], [], [], []
     for s in range(seeds):
         rep = make_replica(base + s, n_views, "spread")
+        # a new plate texture per trial: the onsets' errors follow the texture under the beam edge,
+        # so trials on one texture from similar stations would repeat one error, not sample it
+        world = make_pool_world(base + s)
         renderer = SonarRenderer(world, seed=base + s)
         views, frames = [], {}
         for j, camera_to_world in enumerate(rep.camera_to_world):
@@ -140,9 +143,10 @@ def rendered_plate_monte_carlo(seeds: int, n_views: int = 10, base: int = 20_000
         stds.append(res.stds)
         used.append(res.plate.used if res.plate is not None else 0)
         edge.append(res.plate.onset_elevation_deg if res.plate is not None else np.nan)
+        infl.append(res.plate.std_inflation if res.plate is not None else np.nan)
     errs_a, stds_a = np.array(errs), np.array(stds)
     return {"errs": errs_a, "stds": stds_a, "inside": (np.abs(errs_a) <= 3 * stds_a).mean(axis=0),
-            "used": np.array(used), "edge": np.array(edge)}
+            "used": np.array(used), "edge": np.array(edge), "inflation": np.array(infl)}
 
 
 def plate_comparison(n: int, beams: int, sigma_onset_m: float, without: dict | None = None,
@@ -153,7 +157,9 @@ def plate_comparison(n: int, beams: int, sigma_onset_m: float, without: dict | N
         plate = rendered_plate_monte_carlo(n, per_view=per_view)
         print(f"10 spread views with the plate's echo onset extracted from rendered pings (median "
               f"{np.median(plate['used']):.0f} onsets per trial, edge elevation median "
-              f"{np.nanmedian(plate['edge']):+.2f} deg), {n} seeds, beside the same views without it:")
+              f"{np.nanmedian(plate['edge']):+.2f} deg, stds widened x {np.nanmedian(plate['inflation']):.2f} "
+              f"for the onsets' correlation), {n} seeds, a new plate texture each, beside the same views "
+              f"without it:")
     else:
         plate = monte_carlo(n, 10, "spread", base=20_000, onset_beams=beams, sigma_onset_m=sigma_onset_m)
         print(f"10 spread views with synthetic plate-onset rows ({beams} beams per view, sigma "
@@ -166,6 +172,10 @@ def plate_comparison(n: int, beams: int, sigma_onset_m: float, without: dict | N
               f"{without['inside'][k] * 100:16.1f}%")
     med = np.median(plate["stds"], axis=0)
     worst = plate["inside"].min()
+    spread = plate["errs"].std(axis=0)
+    print(f"  actual spread of the errors: omega {spread[3]:.3f}, phi {spread[4]:.3f} deg; error / std spread "
+          f"omega {np.std(plate['errs'][:, 3] / plate['stds'][:, 3]):.2f}, phi "
+          f"{np.std(plate['errs'][:, 4] / plate['stds'][:, 4]):.2f} (1 when the stds are honest)")
     print(f"  with the plate: median omega {med[3]:.3f}, phi {med[4]:.3f} deg (target <= 0.3: ratios "
           f"{med[3] / 0.3:.2f}, {med[4] / 0.3:.2f}); truth inside +-3 sigma: worst parameter {worst * 100:.1f}% "
           f"(target >= 98%, ratio {worst / 0.98:.3f})")

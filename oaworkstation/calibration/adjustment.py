@@ -242,12 +242,17 @@ class PlateOnsetSummary:
     bearings_deg: np.ndarray  # (used,)
     frame_ids: list
     per_view_elevation_deg: dict = field(default_factory=dict)  # view -> its edge elevation (or "all")
+    # lag-one correlation of neighbouring onset residuals within a view (the plate's texture under the
+    # beam edge), and the factor it put on the parameters' stds (1: none found)
+    residual_correlation: float = 0.0
+    std_inflation: float = 1.0
 
     def to_json(self) -> dict[str, Any]:
         return {"used": self.used, "rejected": self.rejected, "frames": self.frames,
                 "onset_elevation_deg": {"value": self.onset_elevation_deg, "std": self.onset_elevation_std_deg},
                 "per_view_elevation_deg": dict(self.per_view_elevation_deg),
-                "rms_residual_m": self.rms_residual_m}
+                "rms_residual_m": self.rms_residual_m,
+                "residual_correlation": self.residual_correlation, "std_inflation": self.std_inflation}
 
 
 @dataclass
@@ -1069,6 +1074,51 @@ def _variance_components(pb: _Problem, fit: _Fit, options: CalibrationOptions,
     return _VceOutcome(comps, used, note, cur_fit, st, cur_pb)
 
 
+MAX_ONSET_CORRELATION = 0.9
+
+
+def _correlated_onset_cofactor(pb: _Problem, fit: _Fit, st: _Stats, frames: list[str],
+                               free_g: np.ndarray) -> tuple[np.ndarray, float]:
+    """The parameters' cofactor matrix when neighbouring onsets of a view err together; and that correlation.
+
+    Why: an onset's error comes mostly from the plate's texture under the beam edge, which
+    neighbouring beams share (bench_plate_onset.py: 0.6 at 8 beams, 0.4 at 16), so the rows of
+    one view are not independent and the plain cofactor matrix is too small (rendered Monte
+    Carlo: omega and phi errors 1.1-1.8 x their stds). The estimate keeps its diagonal weights;
+    its covariance is the sandwich Q A' P S P A Q with S the rows' covariance: within a view,
+    in bearing order, the pooled autocorrelation of the standardised residuals at each lag, up to
+    the first lag where it is no longer positive (slightly low: the fit absorbs part of it).
+    """
+    z = st.v_on / pb.on_s
+    order_by_view: list[np.ndarray] = []
+    for f in sorted(set(frames)):
+        idx = np.flatnonzero(np.array(frames) == f)
+        order_by_view.append(idx[np.argsort(pb.on_theta[idx])])
+    longest = max((o.size for o in order_by_view), default=0)
+    den = sum(float(z[o] @ z[o]) for o in order_by_view)
+    corr = np.zeros(max(longest, 1))
+    corr[0] = 1.0
+    for lag in range(1, longest):
+        num = sum(float(z[o[:-lag]] @ z[o[lag:]]) for o in order_by_view if o.size > lag)
+        r = num / den if den > 0 else 0.0
+        if r <= 0.0:  # the correlation has died out: the rest is noise of the estimate
+            break
+        corr[lag] = min(r, MAX_ONSET_CORRELATION)
+    rho = float(corr[1]) if longest > 1 else 0.0
+    if rho <= 0.0:
+        return st.q_gg, 0.0
+    a_on = pb.onset_model(fit.g)[1] / pb.on_s[:, None]  # whitened rows
+    a_on[:, ~free_g] = 0.0
+    extra = np.zeros_like(st.q_gg)
+    for o in order_by_view:
+        k = np.arange(o.size)
+        c = corr[np.abs(k[:, None] - k[None, :])]
+        w, vecs = np.linalg.eigh(c)  # an estimated correlation need not be positive definite
+        c = (vecs * np.maximum(w, 0.0)) @ vecs.T
+        extra += a_on[o].T @ (c - np.eye(o.size)) @ a_on[o]
+    return st.q_gg + st.q_gg @ extra @ st.q_gg, rho
+
+
 def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _Problem, pb: _Problem,
               keep: np.ndarray, keep_on: np.ndarray, fit: _Fit, st: _Stats, rejections: list[Rejection],
               rejected_w: dict[int, np.ndarray], warnings: list[str], iterations: int,
@@ -1086,7 +1136,11 @@ def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _
         s02_final = s02
     factor = max(s02_final, 1.0) if options.covariance_factor == "conservative" else s02_final
     to_reported = _to_reported_all(pb.n_global)
-    cov_all = factor * st.q_gg * np.outer(to_reported, to_reported)
+    q_gg, rho_on = st.q_gg, 0.0
+    if pb.m:
+        on_frames = [str(observations.plate_onsets[i].frame) for i in np.flatnonzero(keep_on)]
+        q_gg, rho_on = _correlated_onset_cofactor(pb, fit, st, on_frames, _free_globals(pb, options))
+    cov_all = factor * q_gg * np.outer(to_reported, to_reported)
     cov = cov_all[:7, :7]
     stds = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -1114,7 +1168,9 @@ def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _
             rms_residual_m=float(np.sqrt(np.mean(st.v_on ** 2))) if st.v_on.size else float("nan"),
             residuals_m=st.v_on.copy(),
             bearings_deg=np.array([observations.plate_onsets[i].bearing_deg for i in on_idx]),
-            frame_ids=[observations.plate_onsets[i].frame for i in on_idx])
+            frame_ids=[observations.plate_onsets[i].frame for i in on_idx],
+            residual_correlation=rho_on,
+            std_inflation=float(np.sqrt(np.max(np.diag(q_gg)[3:5] / np.maximum(np.diag(st.q_gg)[3:5], 1e-30)))))
     half_ap_deg = options.vertical_aperture_deg / 2
     # rejected rows: their elevation and residuals against the final transform
     el_all = np.degrees(_elevations_from(full, fit.g))

@@ -137,3 +137,42 @@ def test_report_shows_the_new_keys_and_skips_moving_views(tmp_path) -> None:
     assert "Variance components" in html and "sonar-camera clock offset" in html
     assert "plate echo onsets" in html
     assert "0 of 6 frames drawn (6 moving frames of the clock-offset estimate are not drawn)" in html
+
+
+def _onsets_with_correlated_errors(rep, rho: float, sigma_m: float, rng: np.random.Generator):
+    """The replica's exact onset rows plus errors that neighbouring beams of a view share
+    (first order autoregressive in bearing order, like the plate's texture under the beam edge)."""
+    from dataclasses import replace
+
+    rows = list(rep.observations.plate_onsets)
+    out = []
+    for frame in sorted({r.frame for r in rows}):
+        view = sorted((r for r in rows if r.frame == frame), key=lambda r: r.bearing_deg)
+        err = np.empty(len(view))
+        err[0] = rng.normal(0.0, sigma_m)
+        for k in range(1, len(view)):
+            err[k] = rho * err[k - 1] + np.sqrt(1.0 - rho ** 2) * rng.normal(0.0, sigma_m)
+        out += [replace(r, range_m=r.range_m + float(e)) for r, e in zip(view, err)]
+    return replace(rep.observations, plate_onsets=out)
+
+
+def test_correlated_onset_errors_widen_the_stds_to_the_true_spread() -> None:
+    # 40 onsets per view whose errors are correlated 0.7 beam to beam: taken as independent, the
+    # stds of omega and phi would be about 1.6 x too small (truth outside 3 sigma far too often)
+    z, inflation = [], []
+    for seed in range(20):
+        rep = make_replica(500 + seed, 10, "spread", onset_beams=40, sigma_onset_m=1e-9)
+        res = solve(_onsets_with_correlated_errors(rep, 0.7, 0.01, np.random.default_rng(seed)))
+        assert res.plate is not None
+        z.append((res.parameters - rep.truth) / res.stds)
+        inflation.append(res.plate.std_inflation)
+        assert 0.45 <= res.plate.residual_correlation <= 0.8
+    z_sd = np.array(z).std(axis=0)
+    assert np.median(inflation) >= 1.3
+    assert z_sd[3] <= 1.4 and z_sd[4] <= 1.4, z_sd  # omega, phi: the spread the stds claim
+    # independent onset errors: nothing to correct
+    for seed in range(3):
+        rep = make_replica(600 + seed, 10, "spread", onset_beams=40, sigma_onset_m=1e-9)
+        res = solve(_onsets_with_correlated_errors(rep, 0.0, 0.01, np.random.default_rng(seed)))
+        assert res.plate is not None and res.plate.std_inflation <= 1.1
+    assert res.to_json()["plate_onsets"]["std_inflation"] == pytest.approx(res.plate.std_inflation)
