@@ -24,7 +24,6 @@ from oaworkstation.sim.world import PoolWorld
 
 # texture density per ZED2 mode: about the ground sample distance at 0.5 m range
 PLATE_PX_PER_M = {"VGA": 1000.0, "HD": 1500.0, "FHD": 2000.0, "2K": 2000.0}
-FLOOR_PX_PER_M = 100.0
 PLATE_RIM_M = 0.004
 
 
@@ -89,21 +88,278 @@ def make_plate_texture(world: PoolWorld, px_per_m: float = 1000.0) -> PlanarText
     return PlanarTexture(tex, float(px_per_m), (0.0, 0.0))
 
 
-def make_floor_texture(world: PoolWorld, px_per_m: float = FLOOR_PX_PER_M) -> PlanarTexture:
-    """The tank floor around the plate: a pale liner with soft dirt (smooth: no aliasing far away)."""
-    w = int(round(world.tank_size_m[0] * px_per_m))
-    h = int(round(world.tank_size_m[1] * px_per_m))
-    rng = np.random.default_rng([int(world.seed), 9133])
-    field = _multiscale_noise(rng, (h, w), px_per_m, (0.06, 0.25, 0.8), (0.3, 0.5, 0.6))
+# ---------------------------------------------------------------------------------------------
+# the tank: a used test tank's floor and walls
+#
+# A real test tank is not a uniform surface: its liner shows welded panel seams, fixings along
+# them, stains and grime in patches with soft but definite edges, algae towards the corners and
+# the waterline, sediment specks, scuffs, a drain and an inlet. The detail spans millimetres to
+# decimetres (what a camera at 0.3-2 m resolves) with a moderate contrast (tens of per cent of
+# the liner's brightness, never the printed black and white of the plate), so visual odometry
+# finds corners on it while the coded-target and cylinder detectors find nothing: no black disks,
+# no bright uniform blobs. Values below are albedo gains around 1 on the liner's colour.
+
+TANK_PX_PER_M = {"VGA": 500.0, "HD": 750.0, "FHD": 750.0, "2K": 750.0}  # 2 mm texels at VGA; half the plate's up to HD
+LINER_BGR = (190.0, 186.0, 172.0)  # pale blue-grey PVC liner
+_GRIME_BGR = np.array([0.78, 0.84, 0.90], np.float32)  # brown-grey dirt (a gain per channel)
+_ALGAE_BGR = np.array([0.74, 0.90, 0.70], np.float32)  # green film
+
+
+def _soft_patches(field: np.ndarray, cover: float, edge: float) -> np.ndarray:
+    """Patches of a unit-variance field covering about ``cover`` of the area, edges ``edge`` sigma wide."""
+    thr = float(np.quantile(field[::7, ::7], 1.0 - cover))
+    return (0.5 + 0.5 * np.tanh((field - thr) / edge)).astype(np.float32)
+
+
+def _unit(field: np.ndarray) -> np.ndarray:
+    field -= float(field.mean())
     field /= float(field.std()) + 1e-6
-    base = np.array([190.0, 186.0, 172.0], np.float32)  # pale blue-grey PVC liner (BGR)
-    tex: np.ndarray = base * (1.0 + 0.07 * field[..., None])  # float, then the uint8 texture
-    tex = cv2.GaussianBlur(np.clip(tex, 0, 255).astype(np.uint8), (0, 0), 1.2)
+    return field
+
+
+def _marks(rng: np.random.Generator, shape: tuple[int, int], px_per_m: float, area_m2: float) -> np.ndarray:
+    """Specks and scuffs as a signed gain offset (H, W) float32: mostly darker, some lighter."""
+    h, w = shape
+    dark = np.zeros(shape, np.uint8)
+    light = np.zeros(shape, np.uint8)
+    # sediment specks and pits: 0.6-3 mm radius, up to 40 % darker (the plate's disks are 22 mm and black)
+    n = int(180 * area_m2)
+    xy = rng.uniform((0, 0), (w, h), (n, 2))
+    radius = np.clip(rng.lognormal(np.log(1.3e-3 * px_per_m), 0.45, n), 1.0, 3e-3 * px_per_m)
+    value = rng.uniform(40, 100, n)
+    is_light = rng.random(n) < 0.25
+    for (x, y), r, v, lt in zip(xy, radius, value, is_light):
+        cv2.circle(light if lt else dark, (int(x * 16), int(y * 16)), int(r * 16), int(v * (0.6 if lt else 1.0)),
+                   -1, cv2.LINE_AA, 4)
+    # scuffs: short curved strokes 3-20 cm long, 1-3 mm wide
+    n = int(14 * area_m2)
+    for _ in range(n):
+        k = int(rng.integers(3, 7))
+        length = rng.uniform(0.03, 0.2) * px_per_m
+        heading = rng.uniform(0, 2 * np.pi) + np.cumsum(rng.normal(0, 0.35, k))
+        steps = np.stack([np.cos(heading), np.sin(heading)], 1) * (length / k)
+        pts = rng.uniform((0, 0), (w, h)) + np.cumsum(steps, 0)
+        width = max(1, int(round(rng.uniform(1e-3, 3e-3) * px_per_m)))
+        target = light if rng.random() < 0.4 else dark
+        cv2.polylines(target, [np.round(pts * 16).astype(np.int32).reshape(-1, 1, 2)], False,
+                      int(rng.uniform(30, 70)), width, cv2.LINE_AA, 4)
+    return (light.astype(np.float32) - dark.astype(np.float32)) * np.float32(1.0 / 255.0)
+
+
+def _seam(gain: np.ndarray, axis: int, pos_px: float, px_per_m: float) -> None:
+    """A welded liner seam across the texture at ``pos_px`` along ``axis`` (0: a row, 1: a column).
+
+    The overlap is a 12 mm band a little lighter than the liner, with the dark line of its edge's
+    shadow (2 mm) on one side and a faint weld line on the other.
+    """
+    n = gain.shape[axis]
+    centre = np.arange(n, dtype=np.float32) + 0.5
+    d = (centre - pos_px) / np.float32(px_per_m)  # metres across the seam
+    profile = (0.06 * ((d > -0.006) & (d < 0.006)) - 0.28 * np.exp(-(((d - 0.007) / 0.0012) ** 2))
+               - 0.10 * np.exp(-(((d + 0.006) / 0.0008) ** 2))).astype(np.float32)
+    if axis == 0:
+        gain *= 1.0 + profile[:, None]
+    else:
+        gain *= 1.0 + profile[None, :]
+
+
+def _fixings(gain: np.ndarray, centres_px: np.ndarray, px_per_m: float) -> None:
+    """Stainless bolt heads (5 mm radius): a dull grey face with a darker rim and a small highlight."""
+    r = 0.005 * px_per_m
+    reach = int(np.ceil(2.2 * r))
+    h, w = gain.shape
+    offs = np.arange(-reach, reach + 1, dtype=np.float32)
+    for cx, cy in centres_px:
+        c0, r0 = int(cx) - reach, int(cy) - reach
+        if c0 < 0 or r0 < 0 or c0 + 2 * reach + 1 > w or r0 + 2 * reach + 1 > h:
+            continue
+        dx = offs[None, :] + (c0 + reach + 0.5 - cx)
+        dy = offs[:, None] + (r0 + reach + 0.5 - cy)
+        rho = np.hypot(dx, dy) / r
+        face = np.clip(1.5 * (1.0 - rho) + 0.5, 0, 1)  # 1 inside, 0 outside, a soft edge
+        rim = np.exp(-((rho - 1.0) / 0.18) ** 2)
+        shine = np.exp(-(((dx + 0.3 * r) ** 2 + (dy + 0.3 * r) ** 2) / (0.3 * r) ** 2))
+        patch = face * 0.82 + (1 - face) * 1.0 - 0.25 * rim + 0.12 * shine
+        gain[r0:r0 + 2 * reach + 1, c0:c0 + 2 * reach + 1] *= patch.astype(np.float32)
+
+
+def _grille(gain: np.ndarray, x0: float, y0: float, size_px: tuple[float, float], px_per_m: float,
+            slots_along: int) -> None:
+    """A flush grate (drain or inlet): a grey frame with dark slots ``slots_along`` axis (0: rows, 1: cols)."""
+    w, h = size_px
+    c0, r0 = int(round(x0)), int(round(y0))
+    c1, r1 = min(gain.shape[1], int(round(x0 + w))), min(gain.shape[0], int(round(y0 + h)))
+    if c1 <= c0 or r1 <= r0:
+        return
+    region = gain[r0:r1, c0:c1]
+    region *= 0.78  # the grate's metal, duller than the liner
+    frame = max(2, int(round(0.012 * px_per_m)))
+    pitch = 0.022 * px_per_m
+    slot = 0.009 * px_per_m
+    hh, ww = region.shape
+    inner_r = slice(frame, hh - frame)
+    inner_c = slice(frame, ww - frame)
+    along = np.arange(ww if slots_along == 1 else hh, dtype=np.float32) - frame
+    in_slot = (np.mod(along, pitch) < slot) & (along > 0) & (along < (ww if slots_along == 1 else hh) - 2 * frame)
+    shade = np.where(in_slot, np.float32(0.45), np.float32(1.0))
+    if slots_along == 1:
+        region[inner_r, :] *= shade[None, :]
+    else:
+        region[:, inner_c] *= shade[:, None]
+    region[:frame] *= 0.9  # the frame's edge catches less light on one side
+    region[:, :frame] *= 0.9
+
+
+def _liner(rng: np.random.Generator, shape: tuple[int, int], px_per_m: float,
+           stretch: tuple[float, float] = (1.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """(gain (H, W), grime cover (H, W)) of a used liner: mottle, stains, patchy grime, marks.
+
+    ``stretch`` (x, y) lengthens the noise's features along an axis (walls: runs of grime down
+    the wall).
+    """
+    h, w = shape
+    sx, sy = stretch
+
+    def field(scales, weights):
+        acc = np.zeros(shape, np.float32)
+        for scale, weight in zip(scales, weights):
+            gh = max(2, int(np.ceil(h / (scale * sy * px_per_m))) + 2)
+            gw = max(2, int(np.ceil(w / (scale * sx * px_per_m))) + 2)
+            grid = rng.standard_normal((gh, gw)).astype(np.float32)
+            acc += weight * cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
+        return _unit(acc)
+
+    mottle = field((0.004, 0.012), (0.6, 0.8))  # the liner's own fine texture and dust
+    tone = field((0.25, 0.9), (0.6, 0.8))  # broad uneven cleaning
+    stains = _soft_patches(field((0.01, 0.03, 0.09, 0.3), (0.35, 0.6, 0.8, 0.6)), 0.30, 0.35)
+    grime = _soft_patches(field((0.015, 0.05, 0.2), (0.35, 0.8, 0.7)), 0.15, 0.3)
+    gain = (1.0 + 0.035 * mottle + 0.06 * tone - 0.16 * stains).astype(np.float32)
+    gain += _marks(rng, shape, px_per_m, h * w / px_per_m ** 2)
+    return gain, grime
+
+
+def _compose(gain: np.ndarray, grime: np.ndarray, algae: np.ndarray) -> np.ndarray:
+    """BGR uint8 from the liner gain, the grime cover (brown, darker) and the algae cover (green)."""
+    g = cv2.GaussianBlur(gain, (0, 0), 0.6)  # a real surface has no texel-sharp steps
+    tint = 1.0 - grime[..., None] * (1.0 - _GRIME_BGR * 0.85)
+    tint *= 1.0 - algae[..., None] * (1.0 - _ALGAE_BGR * 0.9)
+    bgr = np.asarray(LINER_BGR, np.float32) * g[..., None] * tint
+    return np.clip(bgr + 0.5, 0, 255).astype(np.uint8)
+
+
+def make_floor_texture(world: PoolWorld, px_per_m: float = TANK_PX_PER_M["VGA"]) -> PlanarTexture:
+    """The tank floor (the plate lies on it): a used liner seeded by ``world.seed``.
+
+    Seams every 1.2-1.6 m across the tank's length, algae towards the walls, one drain
+    outside the plate. The texture's frame starts at the tank's min corner.
+    """
+    if not px_per_m > 0:
+        raise ValueError(f"px_per_m must be positive, got {px_per_m}")
+    sx, sy = world.tank_size_m[0], world.tank_size_m[1]
+    w, h = int(round(sx * px_per_m)), int(round(sy * px_per_m))
+    rng = np.random.default_rng([int(world.seed), 9133])
+    gain, grime = _liner(rng, (h, w), px_per_m)
+    x = float(rng.uniform(0.3, 0.9))
+    while x < sx - 0.2:
+        _seam(gain, 1, x * px_per_m, px_per_m)
+        x += float(rng.uniform(1.2, 1.6))
+    _seam(gain, 0, float(rng.uniform(0.35, 0.65)) * sy * px_per_m, px_per_m)
+    # algae: thicker within a few decimetres of the walls, in patches
+    xs = (np.arange(w, dtype=np.float32) + 0.5) / px_per_m
+    ys = (np.arange(h, dtype=np.float32) + 0.5) / px_per_m
+    to_wall = np.minimum(np.minimum(xs, sx - xs)[None, :], np.minimum(ys, sy - ys)[:, None])
+    near = np.exp(-to_wall / 0.25).astype(np.float32)
+    algae_field = _unit(_multiscale_noise(rng, (h, w), px_per_m, (0.015, 0.05, 0.15), (0.4, 0.7, 0.7)))
+    algae = _soft_patches(algae_field + 2.5 * near, 0.10, 0.4)
+    # a drain in the floor outside the plate, on the wider side of it along x
     mx, my = world.tank_min_xy
+    px0, px1 = -float(mx), world.plate_size_m[0] - float(mx)  # the plate's x extent in texture metres
+    left_room, right_room = px0, sx - px1
+    size = 0.2
+    if max(left_room, right_room) > size + 0.15:
+        cx = px0 * 0.5 if left_room > right_room else px1 + right_room * 0.5
+        cy = float(rng.uniform(0.25, sy - 0.25 - size))
+        _grille(gain, (cx - size / 2) * px_per_m, cy * px_per_m, (size * px_per_m, size * px_per_m), px_per_m, 1)
+    tex = _compose(gain, grime, algae)
     return PlanarTexture(tex, float(px_per_m), (float(mx), float(my)))
 
 
-_CACHE: dict[tuple, PlanarTexture] = {}
+@dataclass(frozen=True)
+class WallStrip:
+    """The four walls unrolled into one texture, ``bgr`` rows along height (row 0 at the floor).
+
+    The strip runs along the perimeter from the tank's min corner: the wall y = min (+x), the
+    wall x = max (+y), y = max (-x), x = min (-y); ``starts_m`` holds each wall's start along the
+    strip, so that the texture is continuous round the corners.
+    """
+
+    bgr: np.ndarray
+    px_per_m: float
+    starts_m: tuple[float, float, float, float]
+    lengths_m: tuple[float, float, float, float]
+    height_m: float
+
+
+def wall_frames(world: PoolWorld) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each wall's (start corner xyz, unit direction along the strip) in the world, strip order."""
+    (x0, y0), (x1, y1) = world.tank_min_xy, world.tank_max_xy
+    corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+    out = []
+    for i, (cx, cy) in enumerate(corners):
+        nx, ny = corners[(i + 1) % 4]
+        d = np.array([nx - cx, ny - cy, 0.0])
+        out.append((np.array([cx, cy, 0.0]), d / np.linalg.norm(d)))
+    return out
+
+
+def make_wall_texture(world: PoolWorld, px_per_m: float = TANK_PX_PER_M["VGA"]) -> WallStrip:
+    """The tank's walls: a used liner with vertical panel seams and their fixings, grime runs, sediment
+    at the foot, a biofilm band under the waterline, algae patches low down and one inlet grille."""
+    if not px_per_m > 0:
+        raise ValueError(f"px_per_m must be positive, got {px_per_m}")
+    lengths = [float(world.tank_size_m[0]), float(world.tank_size_m[1])] * 2
+    starts = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
+    height = float(world.water_surface_z_m)
+    w, h = int(round(sum(lengths) * px_per_m)), int(round(height * px_per_m))
+    rng = np.random.default_rng([int(world.seed), 4421])
+    gain, grime = _liner(rng, (h, w), px_per_m, stretch=(0.7, 1.8))
+    z = (np.arange(h, dtype=np.float32) + 0.5) / px_per_m
+    edge = _unit(_multiscale_noise(rng, (1, w), px_per_m, (0.03, 0.12), (0.5, 0.8)))[0]
+    # sediment at the foot (up to ~12 cm, a ragged top) and the biofilm band under the waterline
+    foot = 0.5 - 0.5 * np.tanh((z[:, None] - (0.08 + 0.03 * edge[None, :])) / 0.024)
+    band_low = height - 0.09 + 0.025 * np.roll(edge, w // 3)[None, :]
+    band = 0.5 + 0.5 * np.tanh((z[:, None] - band_low) / 0.016)
+    grime = np.clip(grime + 0.8 * foot + 0.6 * band, 0, 1).astype(np.float32)
+    # panel seams: vertical every 0.9-1.2 m plus one at every corner, fixings down each
+    seams = []
+    for s0, length in zip(starts, lengths):
+        seams.append(s0 + 0.004)
+        x = s0 + float(rng.uniform(0.4, 0.8))
+        while x < s0 + length - 0.3:
+            seams.append(x)
+            x += float(rng.uniform(0.9, 1.2))
+    bolts = []
+    for x in seams:
+        _seam(gain, 1, x * px_per_m, px_per_m)
+        zb = float(rng.uniform(0.08, 0.2))
+        while zb < height - 0.05:
+            bolts.append((x * px_per_m + 0.016 * px_per_m, zb * px_per_m))
+            zb += float(rng.uniform(0.18, 0.26))
+    _seam(gain, 0, float(rng.uniform(0.45, 0.75)) * px_per_m, px_per_m)
+    _fixings(gain, np.asarray(bolts, float).reshape(-1, 2), px_per_m)
+    algae_field = _unit(_multiscale_noise(rng, (h, w), px_per_m, (0.02, 0.06, 0.2), (0.4, 0.7, 0.7)))
+    algae = _soft_patches(algae_field - 2.0 * z[:, None] / height, 0.10, 0.35)
+    # an inlet grille on one of the long walls, half-way up
+    wall = int(rng.choice([0, 2]))
+    gx = starts[wall] + float(rng.uniform(0.5, lengths[wall] - 0.7))
+    _grille(gain, gx * px_per_m, float(rng.uniform(0.4, 0.7)) * px_per_m,
+            (0.24 * px_per_m, 0.12 * px_per_m), px_per_m, 0)
+    tex = _compose(gain, grime, algae)
+    return WallStrip(tex, float(px_per_m), tuple(float(v) for v in starts),  # type: ignore[arg-type]
+                     tuple(lengths), height)  # type: ignore[arg-type]
+
+
+_CACHE: dict[tuple, PlanarTexture | WallStrip] = {}
 
 
 def _world_key(world: PoolWorld) -> tuple:
@@ -117,16 +373,33 @@ def plate_texture_for(world: PoolWorld, px_per_m: float) -> PlanarTexture:
     """Cached :func:`make_plate_texture` (renderers of one world share it)."""
     key = ("plate", float(px_per_m)) + _world_key(world)
     if key not in _CACHE:
-        if len(_CACHE) > 6:
+        if len(_CACHE) > 8:
             _CACHE.clear()
         _CACHE[key] = make_plate_texture(world, px_per_m)
-    return _CACHE[key]
+    hit = _CACHE[key]
+    assert isinstance(hit, PlanarTexture)
+    return hit
 
 
-def floor_texture_for(world: PoolWorld, px_per_m: float = FLOOR_PX_PER_M) -> PlanarTexture:
+def floor_texture_for(world: PoolWorld, px_per_m: float = TANK_PX_PER_M["VGA"]) -> PlanarTexture:
+    """Cached :func:`make_floor_texture`."""
     key = ("floor", float(px_per_m)) + _world_key(world)
     if key not in _CACHE:
-        if len(_CACHE) > 6:
+        if len(_CACHE) > 8:
             _CACHE.clear()
         _CACHE[key] = make_floor_texture(world, px_per_m)
-    return _CACHE[key]
+    hit = _CACHE[key]
+    assert isinstance(hit, PlanarTexture)
+    return hit
+
+
+def wall_texture_for(world: PoolWorld, px_per_m: float = TANK_PX_PER_M["VGA"]) -> WallStrip:
+    """Cached :func:`make_wall_texture`."""
+    key = ("walls", float(px_per_m)) + _world_key(world)
+    if key not in _CACHE:
+        if len(_CACHE) > 8:
+            _CACHE.clear()
+        _CACHE[key] = make_wall_texture(world, px_per_m)
+    hit = _CACHE[key]
+    assert isinstance(hit, WallStrip)
+    return hit

@@ -51,11 +51,14 @@ import numpy as np
 from oaworkstation.geometry.camera import CameraIntrinsics, project
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.plate_texture import (
-    FLOOR_PX_PER_M,
     PLATE_PX_PER_M,
+    TANK_PX_PER_M,
     PlanarTexture,
+    WallStrip,
     floor_texture_for,
     plate_texture_for,
+    wall_frames,
+    wall_texture_for,
 )
 from oaworkstation.sim.render_rays import undistorted_pixel_grid
 from oaworkstation.sim.rig import Rig
@@ -204,21 +207,23 @@ def build_pyramid(bgr: np.ndarray, min_size: int = 8, max_levels: int = 12) -> l
 
 @dataclass
 class MipAtlas:
-    """All pyramid levels of a texture packed in one image, so one cv2.remap samples any level.
+    """All pyramid levels of one or more textures packed in one image, so one cv2.remap samples any
+    level of any of them.
 
-    The levels are stacked so that level l's texel (0, 0) sits at atlas pixel
-    ``2**-l * origin``: a level-0 texel coordinate u maps to ``2**-l * (u + origin)``
+    The levels are stacked so that level l's texel (0, 0) of texture i sits at atlas pixel
+    ``2**-l * origins[i]``: a level-0 texel coordinate u maps to ``2**-l * (u + origins[i])``
     (cv2.pyrDown centres level-l texel i on level-0 texel i * 2**l). Callers work in
-    *shifted* texel coordinates u + origin (folded into their homography for free), so
+    *shifted* texel coordinates u + origins[i] (folded into their homography for free), so
     the atlas coordinate of any level is a single per-pixel scale, with no per-level
-    offset to look up and add. Each level has a replicated border of ``PAD`` texels so
-    bilinear samples never bleed between levels. The price is unused space: about 2.3x
-    the level-0 texels of address space (35 MB for the VGA plate, whose pages np.zeros
-    commits only where levels are written).
+    offset to look up and add; pixels of different textures can then share one remap (the
+    scene's bottom, floor and walls do). Each level has a replicated border of ``PAD``
+    texels so bilinear samples never bleed between levels or textures. The price is unused
+    space: about 2.3x the level-0 texels of address space (np.zeros commits pages only where
+    levels are written).
     """
 
     image: np.ndarray  # (H, W, 4) uint8 BGRA (alpha unused)
-    origin: np.ndarray  # (2,) float32: level l's texel (0, 0) is at 2**-l * origin
+    origins: np.ndarray  # (n, 2) float32: texture i's level l texel (0, 0) is at 2**-l * origins[i]
     scales: np.ndarray  # (L,) float32 2**-l
 
     PAD = 2
@@ -226,34 +231,56 @@ class MipAtlas:
 
     @classmethod
     def build(cls, bgr: np.ndarray) -> "MipAtlas":
+        return cls.build_many([bgr])
+
+    @classmethod
+    def build_many(cls, textures: list[np.ndarray]) -> "MipAtlas":
+        """One atlas of several textures side by side (each with the same number of levels)."""
         # stored as BGRA: cv2.remap has a vectorised 4-channel path that samples faster than
         # 3 channels, and this fetch dominates a plane's cost
-        levels = [cv2.cvtColor(lv, cv2.COLOR_BGR2BGRA if lv.ndim == 3 else cv2.COLOR_GRAY2BGRA)
-                  for lv in build_pyramid(bgr, max_levels=cls.MAX_LEVELS)]
-        pad, top = cls.PAD, len(levels) - 1
-        h0, w0 = levels[0].shape[:2]
+        pyramids = [[cv2.cvtColor(lv, cv2.COLOR_BGR2BGRA if lv.ndim == 3 else cv2.COLOR_GRAY2BGRA)
+                     for lv in build_pyramid(bgr, max_levels=cls.MAX_LEVELS)] for bgr in textures]
+        n_levels = min(len(p) for p in pyramids)
+        pyramids = [p[:n_levels] for p in pyramids]
+        pad, top = cls.PAD, n_levels - 1
+        step = 2 ** top
         # level l occupies rows [2**-l by - pad, 2**-l by + h_l + pad): level l + 1 ends above level
-        # l when by / 2**(l + 1) >= h_(l+1) + 2 pad; by and bx are multiples of 2**top so every
-        # level starts on a whole pixel
-        by = max([2 ** (i + 1) * (levels[i + 1].shape[0] + 2 * pad) for i in range(top)] + [h0 + 2 * pad])
-        by = -(-by // 2 ** top) * 2 ** top
-        bx = pad * 2 ** top
-        atlas = np.zeros((by + h0 + pad, bx + w0 + pad, 4), np.uint8)
-        for i, lv in enumerate(levels):
-            x0, y0 = (bx >> i) - pad, (by >> i) - pad
-            padded = cv2.copyMakeBorder(lv, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
-            atlas[y0:y0 + padded.shape[0], x0:x0 + padded.shape[1]] = padded
-        if atlas.shape[1] >= 32767 or atlas.shape[0] >= 32767:
-            raise ValueError(f"texture {bgr.shape[1]} x {bgr.shape[0]} is too large for cv2.remap")
-        return cls(atlas, np.array([bx, by], np.float32), (0.5 ** np.arange(len(levels))).astype(np.float32))
+        # l when by / 2**(l + 1) >= h_(l+1) + 2 pad; by and each bx are multiples of 2**top so every
+        # level starts on a whole pixel. Along x, texture i + 1 starts 2**(top + 1) pad texels after
+        # texture i ends: at level l that leaves 2**(top + 1 - l) pad >= 2 pad pixels between them
+        by = max([2 ** (i + 1) * (p[i + 1].shape[0] + 2 * pad) for p in pyramids for i in range(top)]
+                 + [p[0].shape[0] + 2 * pad for p in pyramids])
+        by = -(-by // step) * step
+        bxs, bx = [], pad * step
+        for p in pyramids:
+            bxs.append(bx)
+            bx = -(-(bx + p[0].shape[1] + 2 * pad * step) // step) * step
+        height = by + max(p[0].shape[0] for p in pyramids) + pad
+        width = bxs[-1] + pyramids[-1][0].shape[1] + pad
+        if width >= 32767 or height >= 32767:
+            raise ValueError(f"textures of {width} x {height} atlas texels are too large for cv2.remap")
+        atlas = np.zeros((height, width, 4), np.uint8)
+        for p, x_origin in zip(pyramids, bxs):
+            for i, lv in enumerate(p):
+                x0, y0 = (x_origin >> i) - pad, (by >> i) - pad
+                padded = cv2.copyMakeBorder(lv, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+                atlas[y0:y0 + padded.shape[0], x0:x0 + padded.shape[1]] = padded
+        origins = np.array([[x, by] for x in bxs], np.float32)
+        return cls(atlas, origins, (0.5 ** np.arange(n_levels)).astype(np.float32))
+
+    @property
+    def origin(self) -> np.ndarray:
+        """The first texture's origin (an atlas of one texture)."""
+        return self.origins[0]
 
     @property
     def n_levels(self) -> int:
         return len(self.scales)
 
-    def shift(self) -> np.ndarray:
-        """3 x 3 matrix taking level-0 texel coordinates to the shifted ones callers pass in."""
-        return np.array([[1.0, 0.0, self.origin[0]], [0.0, 1.0, self.origin[1]], [0.0, 0.0, 1.0]])
+    def shift(self, texture: int = 0) -> np.ndarray:
+        """3 x 3 matrix taking level-0 texel coordinates of a texture to the shifted ones callers pass in."""
+        ox, oy = (float(v) for v in self.origins[texture])
+        return np.array([[1.0, 0.0, ox], [0.0, 1.0, oy], [0.0, 0.0, 1.0]])
 
     LEVEL_BIAS = 128  # index i of the biased tables means level clip(i - 128, 0, top)
 
@@ -279,12 +306,12 @@ class MipAtlas:
     def _fetch(self, coords: np.ndarray) -> np.ndarray:
         """Bilinear samples (H, W, 3) BGR at atlas coordinates.
 
-        The float map is first turned into OpenCV's fixed-point form (1/32 texel, as remap
-        uses internally anyway): the fetch from a large, cache-cold atlas is then ~30 % faster.
+        The float map goes to cv2.remap as it is: with OpenCV 5 that path is vectorised and
+        about 4 x faster than first turning the map into the fixed-point form (measured on a
+        VGA frame of the tank: 1.0 against 3.8 ms on one thread), and exact rather than
+        rounded to 1/32 texel.
         """
-        # cv2's stubs omit that map2 may be None (one 2-channel float map in, as OpenCV documents)
-        m1, m2 = cv2.convertMaps(coords, None, cv2.CV_16SC2)  # type: ignore[call-overload]
-        return cv2.cvtColor(cv2.remap(self.image, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE),
+        return cv2.cvtColor(cv2.remap(self.image, coords, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE),
                             cv2.COLOR_BGRA2BGR)
 
     def sample_level_index(self, uvs: np.ndarray, index8: np.ndarray) -> np.ndarray:
@@ -312,20 +339,46 @@ class MipAtlas:
         return cv2.blendLinear(a, b, 1.0 - frac, frac)
 
 
-_ATLASES: dict[int, tuple[np.ndarray, MipAtlas]] = {}
+_ATLASES: dict[tuple[int, ...], tuple[tuple[np.ndarray, ...], MipAtlas]] = {}
 
 
-def atlas_of(bgr: np.ndarray) -> MipAtlas:
-    """Cached MipAtlas of a texture array (keyed by identity; the array is kept alive)."""
-    key = id(bgr)
+def atlas_of(*textures: np.ndarray) -> MipAtlas:
+    """Cached MipAtlas of one or more texture arrays (keyed by identity; the arrays are kept alive)."""
+    key = tuple(id(t) for t in textures)
     hit = _ATLASES.get(key)
-    if hit is not None and hit[0] is bgr:
+    if hit is not None and all(a is b for a, b in zip(hit[0], textures)):
         return hit[1]
     if len(_ATLASES) > 16:
         _ATLASES.clear()
-    atlas = MipAtlas.build(bgr)
-    _ATLASES[key] = (bgr, atlas)
+    atlas = MipAtlas.build_many(list(textures))
+    _ATLASES[key] = (textures, atlas)
     return atlas
+
+
+_LIT_WALLS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _lit_walls(strip: WallStrip, water: "WaterModel") -> np.ndarray:
+    """The wall strip's albedo times its light, cached per texture and water.
+
+    Downwelling light falls on a vertical wall at about 0.6 of its level on the floor and is
+    exp(k z) brighter at height z than at the bottom (the water's look-up tables apply the
+    bottom's level); the foot is darker (the corner's ambient occlusion). The light depends
+    on the height alone, so it is baked into the texture's rows once, not applied per frame.
+    """
+    key = (id(strip.bgr), tuple(water.downwelling_per_m))
+    hit = _LIT_WALLS.get(key)
+    if hit is not None and hit[0] is strip.bgr:
+        return hit[1]
+    z = (np.arange(strip.bgr.shape[0], dtype=np.float32) + 0.5) / np.float32(strip.px_per_m)
+    k_down = np.asarray(water.downwelling_per_m, np.float32)
+    light = np.float32(0.6) * np.exp(k_down[None, :] * z[:, None])
+    light *= (1.0 - 0.3 * np.exp(-z / np.float32(0.05)))[:, None]
+    lit = np.clip(strip.bgr * light[:, None, :] + 0.5, 0, 255).astype(np.uint8)
+    if len(_LIT_WALLS) > 8:
+        _LIT_WALLS.clear()
+    _LIT_WALLS[key] = (strip.bgr, lit)
+    return lit
 
 
 def _row_band(mask: np.ndarray, full: bool) -> tuple[int, int]:
@@ -371,6 +424,21 @@ class _EyeCache:
         hh, hw = a.shape[:2]
         h, w = self.xn.shape
         return cv2.resize(a, (2 * hw, 2 * hh), interpolation=cv2.INTER_LINEAR)[2:2 + h, 2:2 + w]
+
+    def half_rect(self, rect: tuple[int, int, int, int]) -> tuple[slice, slice]:
+        """The half-grid samples behind full-resolution rows r0:r1, columns c0:c1 (all even)."""
+        r0, r1, c0, c1 = rect
+        return slice(r0 // 2, r1 // 2 + 2), slice(c0 // 2, c1 // 2 + 2)
+
+    def upsample_half_rect(self, a: np.ndarray, rect: tuple[int, int, int, int]) -> np.ndarray:
+        """:meth:`upsample_half` of the samples ``half_rect(rect)`` picked: the rectangle's pixels.
+
+        Sample k of the cut-out sits at the rectangle's coordinate 2 (k - 1) + 0.5, as on the
+        whole grid, because the rectangle starts on an even pixel.
+        """
+        r0, r1, c0, c1 = rect
+        hh, hw = a.shape[:2]
+        return cv2.resize(a, (2 * hw, 2 * hh), interpolation=cv2.INTER_LINEAR)[2:2 + r1 - r0, 2:2 + c1 - c0]
 
 
 @lru_cache(maxsize=8)
@@ -418,6 +486,7 @@ class _CoarseCast:
     n_ray: np.ndarray  # (h, w) |ray|
     on_wall: np.ndarray  # (h, w) bool
     range_m: np.ndarray  # (h, w) range of the hit, clipped to MAX_RANGE_M
+    wall: np.ndarray  # (h, w) int8: the wall hit (its index in the strip, plate_texture.wall_frames), else -1
 
 
 def _plane_texels(pts: np.ndarray, hp: np.ndarray, inv_w: np.ndarray) -> np.ndarray:
@@ -463,17 +532,45 @@ class StereoRenderer:
                       _eye_cache(self.right_intrinsics, self.water.vignetting))
         ppm = float(plate_px_per_m or PLATE_PX_PER_M[resolution])
         self._plate: PlanarTexture = plate_texture_for(world, ppm)
-        self._plate_atlas = atlas_of(self._plate.bgr)
-        self._floor: PlanarTexture = floor_texture_for(world, FLOOR_PX_PER_M)
-        # plate metres -> the plate atlas's shifted texel coordinates (see MipAtlas)
-        self._k_plate = self._plate_atlas.shift() @ _texel_matrix((self._plate.px_per_m,) * 2)
+        tank_ppm = TANK_PX_PER_M[resolution]
+        self._floor: PlanarTexture = floor_texture_for(world, tank_ppm)
+        self._walls: WallStrip = wall_texture_for(world, tank_ppm)
+        # the plate (texture 0), the floor (1) and the lit walls (2) share one atlas, so that every
+        # pixel of the tank is fetched by a single remap whatever face it sees
+        self._scene_atlas = atlas_of(self._plate.bgr, self._floor.bgr, _lit_walls(self._walls, self.water))
+        # plate metres -> the atlas's shifted texel coordinates (see MipAtlas)
+        self._k_plate = self._scene_atlas.shift(0) @ _texel_matrix((self._plate.px_per_m,) * 2)
         ph, pw = self._plate.bgr.shape[:2]
-        ox, oy = (float(v) for v in self._plate_atlas.origin)
+        ox, oy = (float(v) for v in self._scene_atlas.origins[0])
         self._plate_in_texels = ((ox - 0.5, oy - 0.5), (ox + pw - 0.5, oy + ph - 0.5))
         # the tank floor's extent in the same coordinates (both lie in the plane z = 0)
-        lo = self._k_plate @ np.array([*world.tank_min_xy, 1.0])
-        hi = self._k_plate @ np.array([*world.tank_max_xy, 1.0])
+        # the tank floor's extent in the same coordinates (both lie in the plane z = 0), and the walls'
+        # rectangles below, grown by a texel: the half grid's interpolation could otherwise leave a
+        # pixel on the seam between two faces in neither (the strip is continuous round the corners,
+        # and a wall drawn a texel past the floor's edge is a 2 mm error)
+        lo = self._k_plate @ np.array([*world.tank_min_xy, 1.0]) - 2.0
+        hi = self._k_plate @ np.array([*world.tank_max_xy, 1.0]) + 2.0
         self._tank_in_plate_texels = (tuple(lo[:2]), tuple(hi[:2]))
+        # the floor atlas's shifted texels are an affine map of the plate's (one plane, z = 0)
+        self._k_floor = self._scene_atlas.shift(1) @ _texel_matrix((self._floor.px_per_m,) * 2,
+                                                                  self._floor.origin_world_xy)
+        self._plate_to_floor = (self._k_floor @ np.linalg.inv(self._k_plate))[:2].astype(np.float32)
+        # a floor pixel's pyramid level is the plate's there plus log2 of the density ratio: when that
+        # is a whole number (the default densities are in a ratio of 2) it is one integer subtraction
+        ratio = float(np.log2(self._plate.px_per_m / self._floor.px_per_m))
+        self._floor_level_step = int(round(ratio)) if abs(ratio - round(ratio)) < 1e-9 and ratio >= 0 else None
+        # each wall: plane_to_world (x along the strip, y up, origin at its start corner), its plane
+        # metres -> the strip atlas's shifted texels, and its rectangle there
+        wp = self._walls.px_per_m
+        wox, woy = (float(v) for v in self._scene_atlas.origins[2])
+        self._wall_planes = []
+        for (corner, along), start, length in zip(wall_frames(world), self._walls.starts_m, self._walls.lengths_m):
+            up = np.array([0.0, 0.0, 1.0])
+            rot = np.column_stack([along, up, np.cross(along, up)])
+            k = self._scene_atlas.shift(2) @ _texel_matrix((wp, wp), (-start, 0.0))
+            rect = ((wox + start * wp - 1.5, woy - 1.5),
+                    (wox + (start + length) * wp + 0.5, woy + self._walls.height_m * wp + 0.5))
+            self._wall_planes.append((Transform(rot, corner), k, rect))
         self._cyl_params = np.array([[*c.base_center_world, c.radius_m, c.height_m] for c in world.cylinders],
                                     float).reshape(-1, 5)
         self._cyl_corner_unit = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (0, 1)], float)
@@ -585,29 +682,50 @@ class StereoRenderer:
 
     # -- one eye ------------------------------------------------------------------------------
     def _sample_plane(self, atlas: MipAtlas, cache: _EyeCache, uv: np.ndarray, r0: int, r1: int,
-                      log_wz: np.ndarray, hp: np.ndarray, plane_distance: float) -> np.ndarray:
-        """Texture samples for rows r0:r1 at the pixels' pyramid levels.
+                      log_wz: np.ndarray, hp: np.ndarray, plane_distance: float,
+                      cols: slice = slice(None)) -> np.ndarray:
+        """Texture samples for rows r0:r1 (and ``cols``) at the pixels' pyramid levels.
 
         ``uv`` are the atlas's shifted texel coordinates and ``hp`` the homography giving
-        them (the shift does not change its determinant). The level follows the texel
-        footprint: its area is |det hp| / wz**3 times the pixel's area in normalised
-        units, and _ANISO x log2(1 / cos(incidence)) leans towards the major axis.
-        ``log_wz`` is the natural log of wz over rows r0:r1. Real-time path: level =
-        floor(lod + dither), computed as a biased uint8 index in one pass (the clamp of
-        magnified pixels to level 0 lives in the atlas tables).
+        them; see :meth:`_plane_level` for the level.
+        """
+        return self._fetch_level(atlas, uv, self._plane_level(cache, (slice(r0, r1), cols), log_wz, hp,
+                                                              plane_distance))
+
+    def _plane_level(self, cache: _EyeCache, region: tuple[slice, slice], log_wz: np.ndarray, hp: np.ndarray,
+                     plane_distance: float) -> np.ndarray:
+        """Each pixel's pyramid level in ``region`` (rows, columns) for a plane's homography ``hp``.
+
+        The level follows the texel footprint: its area is |det hp| / wz**3 times the pixel's
+        area in normalised units (the atlas's shift does not change the determinant), and
+        _ANISO x log2(1 / cos(incidence)) leans towards the major axis. ``log_wz`` is the natural
+        log of wz over the region. Real-time path: level = floor(lod + dither) as a biased uint8
+        index computed in one pass (the clamp of magnified pixels to level 0 lives in the atlas
+        tables); with ``trilinear`` the float level. Levels of several planes may be merged
+        pixel by pixel and fetched at once (:meth:`_fetch_level`), as the walls are.
         """
         c1 = (0.5 * np.log2(abs(np.linalg.det(hp))) - _ANISO * np.log2(max(plane_distance, 1e-3))
               + _LOD_BIAS)
         k = -(1.5 + _ANISO) / np.log(2.0)
         if self.trilinear:
-            lod: np.ndarray = cv2.scaleAdd(log_wz, k, cache.lod_base[r0:r1])  # float32, as lod_base
+            lod: np.ndarray = cv2.scaleAdd(log_wz, k, cache.lod_base[region])  # float32, as lod_base
             lod += np.float32(c1)
-            return atlas.sample(uv, lod, None)
-        x = cv2.scaleAdd(log_wz, k, cache.lod_base_dither[r0:r1])
-        index8 = cv2.convertScaleAbs(x, alpha=1.0, beta=c1 + MipAtlas.LEVEL_BIAS - 0.5)  # floor + bias
-        return atlas.sample_level_index(uv, index8)
+            return lod
+        x = cv2.scaleAdd(log_wz, k, cache.lod_base_dither[region])
+        return cv2.convertScaleAbs(x, alpha=1.0, beta=c1 + MipAtlas.LEVEL_BIAS - 0.5)  # floor + bias
+
+    def _fetch_level(self, atlas: MipAtlas, uv: np.ndarray, level: np.ndarray) -> np.ndarray:
+        """Samples of shifted texel coordinates at :meth:`_plane_level`'s levels."""
+        if self.trilinear:
+            return atlas.sample(uv, level, None)
+        return atlas.sample_level_index(uv, level)
 
     def _render_eye(self, eye: int, camera_to_world: Transform, planes) -> np.ndarray:
+        """One eye's image: the tank's faces in one fetch, then cylinders, boards, water (_finish_eye).
+
+        Every pixel's shifted texel coordinate and pyramid level are found for the face it sees
+        (the bottom plane's plate or floor, or a wall) and the scene atlas is sampled once.
+        """
         cache = self._eyes[eye]
         h, w = cache.xn.shape
         n_px = h * w
@@ -615,20 +733,42 @@ class StereoRenderer:
         # a full-resolution range image is needed only for boards (occlusion tests and the exact
         # water path at their edges); otherwise the water uses the coarse ray cast's range
         exact = bool(planes)
-        img: np.ndarray | None  # the eye's colour image, once something has been drawn
-        depth: np.ndarray | None  # full-resolution range, only when exact
         coarse = self._coarse_cast(cache, camera_to_world)
+        depth = cv2.resize(coarse.range_m, (w, h), interpolation=cv2.INTER_LINEAR) if exact else None
+        uv = np.zeros((h, w, 2), np.float32)  # (the faces set every pixel they see; the rest stay cheap to fetch)
+        level = np.zeros((h, w), np.float32 if self.trilinear else np.uint8)
+        covered = np.zeros((h, w), np.uint8)  # pixels whose face has been found
+        n_bottom = self._bottom_texels(cache, world_to_camera, uv, level, covered, depth)
+        if n_bottom < n_px:
+            self._wall_texels(cache, world_to_camera, coarse, uv, level, covered, depth)
+        n_covered = n_px if n_bottom == n_px else cv2.countNonZero(covered)
+        if n_covered == 0:  # nothing but the surface (cannot happen inside the closed tank)
+            img = self._background(coarse, (w, h))
+        else:
+            r0, r1 = _row_band(covered, n_covered == n_px)
+            faces = self._fetch_level(self._scene_atlas, uv[r0:r1], level[r0:r1])
+            if n_covered == n_px:
+                img = faces
+            else:
+                # the water surface seen from below (and any sliver that no coarse ray hit)
+                img = self._background(coarse, (w, h))
+                cv2.copyTo(faces, covered[r0:r1], img[r0:r1])
+        return self._finish_eye(cache, camera_to_world, world_to_camera, planes, img, depth, coarse)
+
+    def _bottom_texels(self, cache: _EyeCache, world_to_camera: Transform, uv: np.ndarray, level: np.ndarray, covered: np.ndarray, depth: np.ndarray | None) -> int:
+        """Texels and levels of the pixels that see the bottom (the plate, else the floor); their count.
+
+        The plane z = 0 is one homography from the normalised image coordinates, computed on the
+        half grid and upsampled; the floor's texels are an affine map of the plate's.
+        """
+        h, w = cache.xn.shape
         wr, wt = world_to_camera.rotation, world_to_camera.translation
         # bottom plane z = 0: normalised (xn, yn, 1) -> (x, y, 1) / depth
         g = np.column_stack([wr[:, 0], wr[:, 1], wt])
         if abs(np.linalg.det(g)) < 1e-12:
-            # the camera centre lies in the bottom plane: the plane is seen edge-on (invisible)
-            img = self._background(cache, coarse, (w, h))
-            depth = cv2.resize(coarse.range_m, (w, h), interpolation=cv2.INTER_LINEAR) if exact else None
-            return self._finish_eye(cache, camera_to_world, world_to_camera, planes, img, depth, coarse)
+            return 0  # the camera centre lies in the bottom plane: the plane is seen edge-on (invisible)
         ginv = np.linalg.inv(g)
         hp = self._k_plate @ ginv
-        # texel coordinates and the log of the camera depth on the half grid, upsampled
         g0, g1, g2 = float(ginv[2, 0]), float(ginv[2, 1]), float(ginv[2, 2])
         wz_half = cv2.addWeighted(cache.half_xn, g0, cache.half_yn, g1, g2)
         safe_half = cv2.max(wz_half, 1e-6)
@@ -638,37 +778,90 @@ class StereoRenderer:
         # separate 'ahead' test and no pixel mixes both sides of the horizon
         uv_half[wz_half <= 1e-6] = -1e7
         uv_plate = cache.upsample_half(uv_half)
-        if exact:
-            inv_wz = cv2.divide(1.0, cv2.max(cv2.addWeighted(cache.xn, g0, cache.yn, g1, g2), 1e-6))
         on_plate = cv2.inRange(uv_plate, *self._plate_in_texels)
+        floor_ok = cv2.inRange(uv_plate, *self._tank_in_plate_texels)  # plate included: it lies on the floor
+        n_bottom = cv2.countNonZero(floor_ok)
+        if not n_bottom:
+            return 0
         n_plate = cv2.countNonZero(on_plate)
-        img = depth = None
-        if n_plate < n_px:
-            lo, hi = self._tank_in_plate_texels
-            floor_ok = cv2.inRange(uv_plate, lo, hi)
-            # walls, surface and the smooth tank floor at low resolution; exact range on the floor
-            n_floor = cv2.countNonZero(floor_ok)  # the plate lies on the tank floor: n_floor >= n_plate
-            img = self._background(cache, coarse, (w, h), floor_ok if n_floor > n_plate else None,
-                                   walls=n_floor < n_px)
-            if exact:
-                depth = cv2.copyTo(cv2.multiply(cache.nrm, inv_wz), floor_ok,
-                                   cv2.resize(coarse.range_m, (w, h), interpolation=cv2.INTER_LINEAR))
-        elif exact:
-            depth = cv2.multiply(cache.nrm, inv_wz)
-        if n_plate:
-            r0, r1 = _row_band(on_plate, n_plate == n_px)
-            log_wz = cache.upsample_half(cv2.log(safe_half))
-            plate_img = self._sample_plane(self._plate_atlas, cache, uv_plate[r0:r1], r0, r1,
-                                           log_wz[r0:r1], hp, abs(float(camera_to_world.translation[2])))
-            if img is None and r0 == 0 and r1 == h:
-                img = plate_img
+        full = n_bottom == h * w
+        r0, r1 = _row_band(floor_ok, full)
+        rows = slice(r0, r1)
+        log_wz = cache.upsample_half(cv2.log(safe_half))[rows]
+        distance = abs(float(world_to_camera.inverse().translation[2]))  # camera height over the bottom
+        if n_plate == n_bottom:  # all plate
+            uv[rows] = uv_plate[rows]
+            level[rows] = self._plane_level(cache, (rows, slice(None)), log_wz, hp, distance)
+        else:
+            # the floor everywhere in the band, then the plate over it
+            cv2.transform(uv_plate[rows], self._plate_to_floor, dst=uv[rows])
+            if n_plate:
+                cv2.copyTo(uv_plate[rows], on_plate[rows], uv[rows])
+            if n_plate and self._floor_level_step is not None and not self.trilinear:
+                level[rows] = self._plane_level(cache, (rows, slice(None)), log_wz, hp, distance)
+                cv2.subtract(level[rows], self._floor_level_step, dst=level[rows],
+                             mask=cv2.subtract(floor_ok[rows], on_plate[rows]))
             else:
-                if img is None:
-                    img = np.zeros((h, w, 3), np.uint8)
-                cv2.copyTo(plate_img, on_plate[r0:r1], img[r0:r1])
-        if img is None:  # nothing visible at all (cannot happen inside the closed tank)
-            img = np.zeros((h, w, 3), np.uint8)
-        return self._finish_eye(cache, camera_to_world, world_to_camera, planes, img, depth, coarse)
+                level[rows] = self._plane_level(cache, (rows, slice(None)), log_wz, self._k_floor @ ginv, distance)
+                if n_plate:
+                    cv2.copyTo(self._plane_level(cache, (rows, slice(None)), log_wz, hp, distance), on_plate[rows],
+                               level[rows])
+        if full:
+            covered[:] = 255
+        else:
+            covered[rows] = floor_ok[rows]
+        if depth is not None:
+            inv_wz = cv2.divide(1.0, cv2.max(cv2.addWeighted(cache.xn, g0, cache.yn, g1, g2), 1e-6))
+            cv2.copyTo(cv2.multiply(cache.nrm, inv_wz), floor_ok, depth)
+        return n_bottom
+
+    def _wall_texels(self, cache: _EyeCache, world_to_camera: Transform, coarse: "_CoarseCast",
+                     uv: np.ndarray, level: np.ndarray, covered: np.ndarray, depth: np.ndarray | None) -> None:
+        """Texels and levels of the pixels that see a wall (each wall a plane of the strip texture).
+
+        A wall is cast where the coarse rays hit it (their box grown by one coarse step), on
+        the half grid like the bottom; its pixels are those whose texel falls in its rectangle
+        (the tank is convex: a ray meets one face).
+        """
+        h, w = cache.xn.shape
+        ch, cw = coarse.wall.shape
+        for i, (plane_to_world, k, rect) in enumerate(self._wall_planes):
+            hit = coarse.wall == i
+            rows, cols = np.flatnonzero(hit.any(axis=1)), np.flatnonzero(hit.any(axis=0))
+            if not rows.size:
+                continue
+            # coarse sample j covers pixels [j, j + 1) * _BG_STEP; one more step on each side, even bounds
+            r0 = max(0, (int(rows[0]) - 1) * _BG_STEP) & ~1
+            c0 = max(0, (int(cols[0]) - 1) * _BG_STEP) & ~1
+            r1 = h if int(rows[-1]) >= ch - 2 else min(h, (int(rows[-1]) + 2) * _BG_STEP)
+            c1 = w if int(cols[-1]) >= cw - 2 else min(w, (int(cols[-1]) + 2) * _BG_STEP)
+            r1, c1 = min(h, r1 + (r1 & 1)), min(w, c1 + (c1 & 1))
+            box = (r0, r1, c0, c1)
+            plane_to_camera = world_to_camera @ plane_to_world
+            pr, pt = plane_to_camera.rotation, plane_to_camera.translation
+            gw = np.column_stack([pr[:, 0], pr[:, 1], pt])
+            if abs(np.linalg.det(gw)) < 1e-12:
+                continue  # the camera is in this wall's plane: seen edge-on
+            ginv = np.linalg.inv(gw)
+            hp = k @ ginv
+            hr, hc = cache.half_rect(box)
+            g0, g1, g2 = float(ginv[2, 0]), float(ginv[2, 1]), float(ginv[2, 2])
+            wz_half = cv2.addWeighted(cache.half_xn[hr, hc], g0, cache.half_yn[hr, hc], g1, g2)
+            safe_half = cv2.max(wz_half, 1e-6)
+            uv_half = _plane_texels(np.ascontiguousarray(cache.half_pts[hr, hc]), hp, cv2.divide(1.0, safe_half))
+            uv_half[wz_half <= 1e-6] = -1e7  # behind the camera: outside (see _bottom_texels)
+            uv_wall = cache.upsample_half_rect(uv_half, box)
+            mask = cv2.inRange(uv_wall, *rect)
+            if not cv2.countNonZero(mask):
+                continue
+            log_wz = cache.upsample_half_rect(cv2.log(safe_half), box)
+            region = (slice(r0, r1), slice(c0, c1))
+            cv2.copyTo(uv_wall, mask, uv[region])
+            cv2.copyTo(self._plane_level(cache, region, log_wz, hp, abs(float(pr[:, 2] @ pt))), mask, level[region])
+            cv2.copyTo(mask, mask, covered[region])
+            if depth is not None:
+                wz = cv2.addWeighted(cache.xn[region], g0, cache.yn[region], g1, g2)
+                cv2.copyTo(cv2.multiply(cache.nrm[region], cv2.divide(1.0, cv2.max(wz, 1e-6))), mask, depth[region])
 
     def _finish_eye(self, cache: _EyeCache, camera_to_world: Transform, world_to_camera: Transform,
                     planes, img: np.ndarray, depth: np.ndarray | None, coarse: "_CoarseCast") -> np.ndarray:
@@ -727,38 +920,19 @@ class StereoRenderer:
         t = np.minimum(t_wall, tz)
         n_ray = np.sqrt(dx * dx + dy * dy + dz * dz)
         range_m = np.minimum(t * n_ray, np.float32(MAX_RANGE_M)).astype(np.float32)
-        return _CoarseCast(rays, o, t, n_ray, on_wall, range_m)
+        # strip order (plate_texture.wall_frames): y = min, x = max, y = max, x = min
+        wall = np.where(tx < ty, np.where(dx > 0, 1, 3), np.where(dy > 0, 2, 0)).astype(np.int8)
+        wall[~on_wall] = -1
+        return _CoarseCast(rays, o, t, n_ray, on_wall, range_m, wall)
 
-    def _background(self, cache: _EyeCache, coarse: "_CoarseCast", size: tuple[int, int],
-                    floor_mask: np.ndarray | None = None, walls: bool = True) -> np.ndarray:
-        """Tank floor, walls and water surface from the coarse ray cast, upsampled.
+    def _background(self, coarse: "_CoarseCast", size: tuple[int, int]) -> np.ndarray:
+        """The water surface seen from below and the walls' mean look along the coarse rays, upsampled.
 
-        All three are smooth (the floor texture is pre-blurred), so a coarse grid
-        suffices; the plate, cylinders and boards are drawn over it at full resolution.
-        ``walls=False`` (every pixel sees the floor or the plate) skips the walls and surface.
+        The walls and the floor are drawn over it at full resolution; it shows only where
+        the surface is seen (smooth: Snell's window, a coarse grid suffices) and in slivers
+        of a face that no coarse ray hits.
         """
-        if not walls and floor_mask is not None:
-            return self._floor_layer(coarse, size)
-        img = self._walls_layer(coarse, size)
-        if floor_mask is not None:
-            # the floor as a separate layer, cut by the exact full-resolution mask (a crisp corner)
-            cv2.copyTo(self._floor_layer(coarse, size), floor_mask, img)
-        return img
-
-    def _floor_layer(self, coarse: "_CoarseCast", size: tuple[int, int]) -> np.ndarray:
-        """The tank floor texture seen along the coarse rays (beyond its edges: clamped), upsampled."""
-        rays, o = coarse.rays, coarse.origin
-        dz = rays[..., 2]
-        big = np.float32(1e9)
-        fl = self._floor
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            tf = np.where(dz < 0, -o[2] / dz, big)
-        pf = o[:2] + rays[..., :2] * np.minimum(tf, big)[..., None]
-        fuv = ((pf - np.asarray(fl.origin_world_xy, np.float32)) * np.float32(fl.px_per_m)
-               - np.float32(0.5)).astype(np.float32)
-        np.clip(fuv, -4.0, max(fl.bgr.shape[:2]) + 4.0, out=fuv)
-        floor = cv2.remap(fl.bgr, fuv, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return cv2.resize(floor, size, interpolation=cv2.INTER_LINEAR)
+        return self._walls_layer(coarse, size)
 
     def _walls_layer(self, coarse: "_CoarseCast", size: tuple[int, int]) -> np.ndarray:
         """Walls and the water surface along the coarse rays (the floor as plain liner), upsampled."""
