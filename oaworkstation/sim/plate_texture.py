@@ -1,4 +1,4 @@
-"""Textures of the pool bottom: the printed plate (random pattern + coded targets) and the tank floor.
+"""Textures of the pool: the printed plate (random pattern + coded targets), the tank floor and walls.
 
 The plate carries a seeded multi-scale random pattern, as in the paper's pool
 ("a random pattern to support automatic approaches of image orientation"): blobs
@@ -6,10 +6,15 @@ from a few millimetres to a decimetre, so that feature matchers find texture at
 every viewing distance. The 360 coded targets (sim/coded_targets.py) are drawn on
 it at their world positions, and a faint contact shadow surrounds each cylinder.
 
+The tank around it looks like a used test tank, not a uniform surface (see the section
+"the tank" below): a survey's heading turns face a wall or the far floor for seconds, and
+visual SLAM needs there what a real tank shows, detail from millimetres to decimetres.
+
 Texel convention (shared with the renderer): texel (col, row) of a texture at
 ``px_per_m`` has its centre at ((col + 0.5), (row + 0.5)) / px_per_m metres in the
 plane's own frame; rows run along +y. The plate's frame is the world frame (origin
-at the plate corner); the floor texture's frame starts at the tank's min corner.
+at the plate corner); the floor texture's frame starts at the tank's min corner; the
+walls' strip runs along the perimeter with its rows up the walls (:class:`WallStrip`).
 """
 
 from __future__ import annotations
@@ -99,7 +104,10 @@ def make_plate_texture(world: PoolWorld, px_per_m: float = 1000.0) -> PlanarText
 # finds corners on it while the coded-target and cylinder detectors find nothing: no black disks,
 # no bright uniform blobs. Values below are albedo gains around 1 on the liner's colour.
 
-TANK_PX_PER_M = {"VGA": 500.0, "HD": 750.0, "FHD": 750.0, "2K": 750.0}  # 2 mm texels at VGA; half the plate's up to HD
+# floor: 2 mm texels at VGA (half the plate's density up to HD: see the renderer's level step); the
+# walls come as close as 0.3 m at the survey's turns, where a VGA pixel spans 0.9 mm: 1 mm texels
+FLOOR_PX_PER_M = {"VGA": 500.0, "HD": 750.0, "FHD": 750.0, "2K": 750.0}
+WALL_PX_PER_M = {"VGA": 1000.0, "HD": 1000.0, "FHD": 1000.0, "2K": 1000.0}
 LINER_BGR = (190.0, 186.0, 172.0)  # pale blue-grey PVC liner
 _GRIME_BGR = np.array([0.78, 0.84, 0.90], np.float32)  # brown-grey dirt (a gain per channel)
 _ALGAE_BGR = np.array([0.74, 0.90, 0.70], np.float32)  # green film
@@ -143,7 +151,7 @@ def _marks(rng: np.random.Generator, shape: tuple[int, int], px_per_m: float, ar
         target = light if rng.random() < 0.4 else dark
         cv2.polylines(target, [np.round(pts * 16).astype(np.int32).reshape(-1, 1, 2)], False,
                       int(rng.uniform(30, 70)), width, cv2.LINE_AA, 4)
-    return (light.astype(np.float32) - dark.astype(np.float32)) * np.float32(1.0 / 255.0)
+    return cv2.subtract(light, dark, dtype=cv2.CV_32F) * np.float32(1.0 / 255.0)
 
 
 def _seam(gain: np.ndarray, axis: int, pos_px: float, px_per_m: float) -> None:
@@ -210,44 +218,67 @@ def _grille(gain: np.ndarray, x0: float, y0: float, size_px: tuple[float, float]
     region[:, :frame] *= 0.9
 
 
+COARSE_PX_PER_M = 200.0  # features of 1 cm and more are made at 5 mm texels and upsampled (set-up time)
+
+
+def _coarse_shape(shape: tuple[int, int], px_per_m: float) -> tuple[tuple[int, int], float]:
+    """The texel grid (and its density) on which a texture's broad features are made."""
+    k = max(1, int(px_per_m // COARSE_PX_PER_M))
+    return (-(-shape[0] // k), -(-shape[1] // k)), px_per_m / k
+
+
+def _upsample(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """A coarse-grid field at the texture's full size (texel centres aligned, edges clamped)."""
+    h, w = shape
+    k = -(-h // a.shape[0])
+    big = cv2.resize(a, (a.shape[1] * k, a.shape[0] * k), interpolation=cv2.INTER_LINEAR)
+    return np.ascontiguousarray(big[:h, :w])
+
+
 def _liner(rng: np.random.Generator, shape: tuple[int, int], px_per_m: float,
            stretch: tuple[float, float] = (1.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
     """(gain (H, W), grime cover (H, W)) of a used liner: mottle, stains, patchy grime, marks.
 
     ``stretch`` (x, y) lengthens the noise's features along an axis (walls: runs of grime down
-    the wall).
+    the wall). The fine grain and the marks are made at full density, the broader fields on a
+    coarse grid (:data:`COARSE_PX_PER_M`).
     """
-    h, w = shape
     sx, sy = stretch
+    cshape, cppm = _coarse_shape(shape, px_per_m)
 
-    def field(scales, weights):
-        acc = np.zeros(shape, np.float32)
+    def field(grid_shape, ppm, scales, weights):
+        h, w = grid_shape
+        acc = np.zeros(grid_shape, np.float32)
         for scale, weight in zip(scales, weights):
-            gh = max(2, int(np.ceil(h / (scale * sy * px_per_m))) + 2)
-            gw = max(2, int(np.ceil(w / (scale * sx * px_per_m))) + 2)
+            gh = max(2, int(np.ceil(h / (scale * sy * ppm))) + 2)
+            gw = max(2, int(np.ceil(w / (scale * sx * ppm))) + 2)
             grid = rng.standard_normal((gh, gw)).astype(np.float32)
             acc += weight * cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
         return _unit(acc)
 
-    mottle = field((0.004, 0.012), (0.6, 0.8))  # the liner's own fine texture and dust
-    tone = field((0.25, 0.9), (0.6, 0.8))  # broad uneven cleaning
-    stains = _soft_patches(field((0.01, 0.03, 0.09, 0.3), (0.35, 0.6, 0.8, 0.6)), 0.30, 0.35)
-    grime = _soft_patches(field((0.015, 0.05, 0.2), (0.35, 0.8, 0.7)), 0.15, 0.3)
-    gain = (1.0 + 0.035 * mottle + 0.06 * tone - 0.16 * stains).astype(np.float32)
-    gain += _marks(rng, shape, px_per_m, h * w / px_per_m ** 2)
-    return gain, grime
+    mottle = field(shape, px_per_m, (0.002, 0.005), (0.5, 0.7))  # the liner's own fine grain and dust
+    broad = (0.06 * field(cshape, cppm, (0.25, 0.9), (0.6, 0.8))  # broad uneven cleaning
+             - 0.16 * _soft_patches(field(cshape, cppm, (0.012, 0.03, 0.09, 0.3), (0.35, 0.6, 0.8, 0.6)), 0.30, 0.35)
+             + 0.02 * field(cshape, cppm, (0.012,), (1.0,)))
+    grime = _soft_patches(field(cshape, cppm, (0.015, 0.05, 0.2), (0.35, 0.8, 0.7)), 0.15, 0.3)
+    gain = cv2.addWeighted(_upsample(broad.astype(np.float32), shape), 1.0, mottle, 0.035, 1.0)
+    gain += _marks(rng, shape, px_per_m, shape[0] * shape[1] / px_per_m ** 2)
+    return gain, _upsample(grime, shape)
 
 
 def _compose(gain: np.ndarray, grime: np.ndarray, algae: np.ndarray) -> np.ndarray:
     """BGR uint8 from the liner gain, the grime cover (brown, darker) and the algae cover (green)."""
     g = cv2.GaussianBlur(gain, (0, 0), 0.6)  # a real surface has no texel-sharp steps
-    tint = 1.0 - grime[..., None] * (1.0 - _GRIME_BGR * 0.85)
-    tint *= 1.0 - algae[..., None] * (1.0 - _ALGAE_BGR * 0.9)
-    bgr = np.asarray(LINER_BGR, np.float32) * g[..., None] * tint
-    return np.clip(bgr + 0.5, 0, 255).astype(np.uint8)
+    channels = []
+    for c in range(3):
+        # liner x gain x (1 - grime (1 - grime colour)) x (1 - algae (1 - algae colour)), per channel
+        tint = cv2.multiply(cv2.addWeighted(grime, -float(1.0 - _GRIME_BGR[c] * 0.85), grime, 0.0, 1.0),
+                            cv2.addWeighted(algae, -float(1.0 - _ALGAE_BGR[c] * 0.9), algae, 0.0, 1.0))
+        channels.append(cv2.multiply(g, tint, scale=float(LINER_BGR[c])))
+    return cv2.convertScaleAbs(cv2.merge(channels))  # rounds and saturates to 0..255
 
 
-def make_floor_texture(world: PoolWorld, px_per_m: float = TANK_PX_PER_M["VGA"]) -> PlanarTexture:
+def make_floor_texture(world: PoolWorld, px_per_m: float = FLOOR_PX_PER_M["VGA"]) -> PlanarTexture:
     """The tank floor (the plate lies on it): a used liner seeded by ``world.seed``.
 
     Seams every 1.2-1.6 m across the tank's length, algae towards the walls, one drain
@@ -269,8 +300,9 @@ def make_floor_texture(world: PoolWorld, px_per_m: float = TANK_PX_PER_M["VGA"])
     ys = (np.arange(h, dtype=np.float32) + 0.5) / px_per_m
     to_wall = np.minimum(np.minimum(xs, sx - xs)[None, :], np.minimum(ys, sy - ys)[:, None])
     near = np.exp(-to_wall / 0.25).astype(np.float32)
-    algae_field = _unit(_multiscale_noise(rng, (h, w), px_per_m, (0.015, 0.05, 0.15), (0.4, 0.7, 0.7)))
-    algae = _soft_patches(algae_field + 2.5 * near, 0.10, 0.4)
+    cshape, cppm = _coarse_shape((h, w), px_per_m)
+    algae_field = _unit(_multiscale_noise(rng, cshape, cppm, (0.015, 0.05, 0.15), (0.4, 0.7, 0.7)))
+    algae = _upsample(_soft_patches(algae_field + 2.5 * cv2.resize(near, cshape[::-1]), 0.10, 0.4), (h, w))
     # a drain in the floor outside the plate, on the wider side of it along x
     mx, my = world.tank_min_xy
     px0, px1 = -float(mx), world.plate_size_m[0] - float(mx)  # the plate's x extent in texture metres
@@ -312,7 +344,7 @@ def wall_frames(world: PoolWorld) -> list[tuple[np.ndarray, np.ndarray]]:
     return out
 
 
-def make_wall_texture(world: PoolWorld, px_per_m: float = TANK_PX_PER_M["VGA"]) -> WallStrip:
+def make_wall_texture(world: PoolWorld, px_per_m: float = WALL_PX_PER_M["VGA"]) -> WallStrip:
     """The tank's walls: a used liner with vertical panel seams and their fixings, grime runs, sediment
     at the foot, a biofilm band under the waterline, algae patches low down and one inlet grille."""
     if not px_per_m > 0:
@@ -326,10 +358,14 @@ def make_wall_texture(world: PoolWorld, px_per_m: float = TANK_PX_PER_M["VGA"]) 
     z = (np.arange(h, dtype=np.float32) + 0.5) / px_per_m
     edge = _unit(_multiscale_noise(rng, (1, w), px_per_m, (0.03, 0.12), (0.5, 0.8)))[0]
     # sediment at the foot (up to ~12 cm, a ragged top) and the biofilm band under the waterline
-    foot = 0.5 - 0.5 * np.tanh((z[:, None] - (0.08 + 0.03 * edge[None, :])) / 0.024)
-    band_low = height - 0.09 + 0.025 * np.roll(edge, w // 3)[None, :]
-    band = 0.5 + 0.5 * np.tanh((z[:, None] - band_low) / 0.016)
-    grime = np.clip(grime + 0.8 * foot + 0.6 * band, 0, 1).astype(np.float32)
+    foot_rows = slice(0, min(h, int(0.3 * px_per_m)))  # the rows they reach (float32: set-up time)
+    foot = 0.5 - 0.5 * np.tanh((z[foot_rows, None] - (np.float32(0.08) + np.float32(0.03) * edge[None, :]))
+                               / np.float32(0.024))
+    grime[foot_rows] = np.minimum(grime[foot_rows] + np.float32(0.8) * foot, np.float32(1.0))
+    band_rows = slice(max(0, h - int(0.3 * px_per_m)), h)
+    band_low = np.float32(height - 0.09) + np.float32(0.025) * np.roll(edge, w // 3)[None, :]
+    band = 0.5 + 0.5 * np.tanh((z[band_rows, None] - band_low) / np.float32(0.016))
+    grime[band_rows] = np.minimum(grime[band_rows] + np.float32(0.6) * band, np.float32(1.0))
     # panel seams: vertical every 0.9-1.2 m plus one at every corner, fixings down each
     seams = []
     for s0, length in zip(starts, lengths):
@@ -347,8 +383,10 @@ def make_wall_texture(world: PoolWorld, px_per_m: float = TANK_PX_PER_M["VGA"]) 
             zb += float(rng.uniform(0.18, 0.26))
     _seam(gain, 0, float(rng.uniform(0.45, 0.75)) * px_per_m, px_per_m)
     _fixings(gain, np.asarray(bolts, float).reshape(-1, 2), px_per_m)
-    algae_field = _unit(_multiscale_noise(rng, (h, w), px_per_m, (0.02, 0.06, 0.2), (0.4, 0.7, 0.7)))
-    algae = _soft_patches(algae_field - 2.0 * z[:, None] / height, 0.10, 0.35)
+    cshape, cppm = _coarse_shape((h, w), px_per_m)
+    algae_field = _unit(_multiscale_noise(rng, cshape, cppm, (0.02, 0.06, 0.2), (0.4, 0.7, 0.7)))
+    zc = (np.arange(cshape[0], dtype=np.float32) + 0.5) / np.float32(cppm)
+    algae = _upsample(_soft_patches(algae_field - 2.0 * zc[:, None] / height, 0.10, 0.35), (h, w))
     # an inlet grille on one of the long walls, half-way up
     wall = int(rng.choice([0, 2]))
     gx = starts[wall] + float(rng.uniform(0.5, lengths[wall] - 0.7))
@@ -381,7 +419,7 @@ def plate_texture_for(world: PoolWorld, px_per_m: float) -> PlanarTexture:
     return hit
 
 
-def floor_texture_for(world: PoolWorld, px_per_m: float = TANK_PX_PER_M["VGA"]) -> PlanarTexture:
+def floor_texture_for(world: PoolWorld, px_per_m: float = FLOOR_PX_PER_M["VGA"]) -> PlanarTexture:
     """Cached :func:`make_floor_texture`."""
     key = ("floor", float(px_per_m)) + _world_key(world)
     if key not in _CACHE:
@@ -393,7 +431,7 @@ def floor_texture_for(world: PoolWorld, px_per_m: float = TANK_PX_PER_M["VGA"]) 
     return hit
 
 
-def wall_texture_for(world: PoolWorld, px_per_m: float = TANK_PX_PER_M["VGA"]) -> WallStrip:
+def wall_texture_for(world: PoolWorld, px_per_m: float = WALL_PX_PER_M["VGA"]) -> WallStrip:
     """Cached :func:`make_wall_texture`."""
     key = ("walls", float(px_per_m)) + _world_key(world)
     if key not in _CACHE:

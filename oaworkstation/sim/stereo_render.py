@@ -22,9 +22,12 @@ texel footprint (no aliasing far away, exact geometry close by); the level is
 chosen stochastically between the two nearest with a fixed dither (seamless, one
 texture fetch), or blended exactly with ``trilinear=True``. The cylinders are
 intersected analytically (ray-cylinder side and top disk) only in their projected
-bounding boxes, with 2 x 2 supersampled outlines. The tank floor, walls and water
-surface are smooth, so they are ray cast on a coarse grid and upsampled (the floor
-cut by an exact full-resolution mask).
+bounding boxes, with 2 x 2 supersampled outlines. The tank's floor and walls carry a
+used tank's detail (sim/plate_texture.py: what SLAM tracks when a survey's turn faces a
+wall), so they are drawn like the plate: each wall is a plane with its own homography,
+and the plate, floor and walls share one atlas, so each pixel's texel and level are found
+for the face it sees and the whole tank is fetched with one remap. Only the water surface
+seen from below (smooth: Snell's window) is ray cast on a coarse grid and upsampled.
 The water (attenuation per colour channel, backscatter veil), vignetting and
 signal-dependent noise are applied with look-up tables on quantised range and
 intensity; without boards the range comes from the coarse ray cast (a
@@ -51,8 +54,9 @@ import numpy as np
 from oaworkstation.geometry.camera import CameraIntrinsics, project
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.plate_texture import (
+    FLOOR_PX_PER_M,
     PLATE_PX_PER_M,
-    TANK_PX_PER_M,
+    WALL_PX_PER_M,
     PlanarTexture,
     WallStrip,
     floor_texture_for,
@@ -532,9 +536,8 @@ class StereoRenderer:
                       _eye_cache(self.right_intrinsics, self.water.vignetting))
         ppm = float(plate_px_per_m or PLATE_PX_PER_M[resolution])
         self._plate: PlanarTexture = plate_texture_for(world, ppm)
-        tank_ppm = TANK_PX_PER_M[resolution]
-        self._floor: PlanarTexture = floor_texture_for(world, tank_ppm)
-        self._walls: WallStrip = wall_texture_for(world, tank_ppm)
+        self._floor: PlanarTexture = floor_texture_for(world, FLOOR_PX_PER_M[resolution])
+        self._walls: WallStrip = wall_texture_for(world, WALL_PX_PER_M[resolution])
         # the plate (texture 0), the floor (1) and the lit walls (2) share one atlas, so that every
         # pixel of the tank is fetched by a single remap whatever face it sees
         self._scene_atlas = atlas_of(self._plate.bgr, self._floor.bgr, _lit_walls(self._walls, self.water))
@@ -799,7 +802,8 @@ class StereoRenderer:
                 cv2.copyTo(uv_plate[rows], on_plate[rows], uv[rows])
             if n_plate and self._floor_level_step is not None and not self.trilinear:
                 level[rows] = self._plane_level(cache, (rows, slice(None)), log_wz, hp, distance)
-                cv2.subtract(level[rows], self._floor_level_step, dst=level[rows],
+                # (cv2's stubs omit the scalar operand OpenCV accepts)
+                cv2.subtract(level[rows], self._floor_level_step, dst=level[rows],  # type: ignore[call-overload]
                              mask=cv2.subtract(floor_ok[rows], on_plate[rows]))
             else:
                 level[rows] = self._plane_level(cache, (rows, slice(None)), log_wz, self._k_floor @ ginv, distance)

@@ -355,3 +355,79 @@ def test_visibility_ground_truth_knows_cylinder_occlusion(scenario, clean):
     left0, _ = bare.render(pose)
     u, v = np.round(px[0]).astype(int)
     assert np.abs(left[v, u].astype(int) - left0[v, u].astype(int)).max() > 3
+
+
+def _rectification(renderer, rig):
+    kl, kr = renderer.left_intrinsics, renderer.right_intrinsics
+    r1, r2, p1, p2, *_ = cv2.stereoRectify(kl.matrix, kl.dist_coeffs, kr.matrix, kr.dist_coeffs, kl.size,
+                                           np.asarray(rig.stereo_rotation, float),
+                                           np.asarray(rig.stereo_translation_m, float).reshape(3, 1), alpha=0)
+    maps = [cv2.initUndistortRectifyMap(k.matrix, k.dist_coeffs, r, p, k.size, cv2.CV_32FC1)
+            for k, r, p in ((kl, r1, p1), (kr, r2, p2))]
+    return r1, p1, p2, maps
+
+
+def _stereo_points(renderer, rig, pose, max_corners=400):
+    """Corners of the rectified left image matched along rows in the right (KLT both ways), in the world."""
+    r1, p1, p2, maps = _rectification(renderer, rig)
+    left, right = renderer.render(pose)
+    gl, gr = (cv2.cvtColor(cv2.remap(img, mx, my, cv2.INTER_LINEAR), cv2.COLOR_BGR2GRAY)
+              for img, (mx, my) in zip((left, right), maps))
+    pts = cv2.goodFeaturesToTrack(gl, max_corners, 0.01, 10, blockSize=7).reshape(-1, 1, 2)
+    guess = pts.copy()
+    guess[:, 0, 0] -= 30.0
+    pr, st, _ = cv2.calcOpticalFlowPyrLK(gl, gr, pts, guess, winSize=(21, 21), maxLevel=3,
+                                         flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(gr, gl, pr, pts.copy(), winSize=(21, 21), maxLevel=3,
+                                            flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    ok = ((st[:, 0] == 1) & (st2[:, 0] == 1) & (np.linalg.norm(back - pts, axis=2)[:, 0] < 0.5)
+          & (np.abs(pr[:, 0, 1] - pts[:, 0, 1]) < 0.5) & (pts[:, 0, 0] - pr[:, 0, 0] > 1.0))
+    xh = cv2.triangulatePoints(p1, p2, pts[ok, 0].T.astype(float), pr[ok, 0].T.astype(float))
+    rect = (xh[:3] / xh[3]).T  # rectified left camera
+    return pts[ok, 0], pose.apply(rect @ r1)  # r1 takes the left camera to the rectified one
+
+
+def test_walls_and_floor_are_textured_planes_at_their_true_depth(scenario, clean):
+    """Facing a tank corner from 0.7-1 m: corners all over the image, triangulated onto the wall and floor
+    planes (the walls are planes in 3-D, both eyes drawn alike), none of them on a blank surface."""
+    world = scenario.world
+    (_, _), (x1, y1) = world.tank_min_xy, world.tank_max_xy
+    origin = np.array([x1 - 0.85, y1 - 0.8, 0.7])
+    # camera looking along +x (the wall x = max), 15 degrees down, yawed 40 degrees towards +y
+    forward = np.array([np.cos(np.radians(40)), np.sin(np.radians(40)), 0.0])
+    forward = forward * np.cos(np.radians(15)) + np.array([0.0, 0.0, -np.sin(np.radians(15))])
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    pose = Transform(np.column_stack([right, down, forward]), origin)
+    px, xyz = _stereo_points(clean, scenario.rig, pose)
+    assert len(px) >= 150, len(px)
+    # every face's distance; each point belongs to the nearest
+    signed = np.column_stack([xyz[:, 0] - x1, xyz[:, 1] - y1, xyz[:, 2]])  # off the wall x, wall y, floor
+    face = np.abs(signed).argmin(axis=1)
+    err = signed[np.arange(len(face)), face]
+    # KLT's 0.1 px at 35 px of disparity is 3 mm of depth at 1 m: no bias (measured: medians within
+    # 1.3 mm, 90 % within 7 mm)
+    assert np.percentile(np.abs(err), 90) < 0.012, np.percentile(np.abs(err), 90)
+    for f in (0, 1, 2):  # both walls and the floor
+        assert np.count_nonzero(face == f) >= 20, np.bincount(face)
+        assert abs(np.median(err[face == f])) < 0.003, (f, np.median(err[face == f]))
+    cells = {(int(x * 4 // clean.image_size[0]), int(y * 4 // clean.image_size[1])) for x, y in px}
+    assert len(cells) >= 14  # spread over a 4 x 4 grid of the image
+
+
+def test_tank_texture_has_no_coded_target_or_cylinder_lookalikes(scenario):
+    """The tank's detail is moderate: the plate's detectors find nothing on the walls and floor."""
+    from oaworkstation.vision.coded_plate import detect_coded_targets
+    from oaworkstation.vision.cylinders import detect_cylinder_tops
+
+    sc = PoolScenario.from_preset("pool-survey", seed=0, duration_s=120.0)
+    r = StereoRenderer(sc.world, sc.rig, "VGA", seed=0)
+    plate_ids, plate_xyz = sc.world.coded_target_array()
+    for t in (18.0, 22.0, 26.0, 52.0, 86.0):  # facing the walls and the floor beyond the plate
+        pose = sc.camera_to_world(t)
+        _, seen = r.visible(plate_xyz, pose, margin_px=-50.0)
+        assert not seen.any()  # the plate is out of view
+        left, _ = r.render(pose, frame_index=int(t * 15))
+        assert detect_coded_targets(left) == []
+        assert detect_cylinder_tops(left) == []
