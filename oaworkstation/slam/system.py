@@ -15,6 +15,12 @@ When neither the tracks nor the keyframe map can place a frame, an outside pose 
 the map's own world (``StereoSLAM.pose_fix``: the coded plate's targets, once the plate is
 the datum) may: tracking restarts there on a new keyframe that the window adjustment holds
 fixed, like the datum's, because it shares no points with the map it lost.
+
+Sightings of points of known world position on a keyframe (``control_revisit``: the coded
+plate's targets) are revisits of the datum: when the keyframe's pose from them disagrees with
+the map's, the whole map is adjusted on every such sighting so far, so the drift of a stretch
+without the datum in view (a survey's turn facing the tank's walls) is taken out as soon as it
+comes back.
 """
 
 from __future__ import annotations
@@ -71,6 +77,10 @@ class SlamParams:
     # consistent (a survey going back and forth revisits every few keyframes) from a whole-map
     # adjustment at each revisit
     loop_min_correction_m: float = 0.002
+    # a keyframe's control sightings (control_revisit: the coded plate's targets) whose own pose lies this far
+    # from the keyframe's are a revisit of the datum: the whole map is adjusted on every control so far
+    control_min_correction_m: float = 0.004
+    control_min_sightings: int = 6
     global_adjustment: bool = False  # finish() adjusts all keyframes at once (the offline pass)
     global_iterations: int = 30
     global_track_keyframes: int = 12  # a whole-map adjustment uses each KLT track over this many keyframes
@@ -158,6 +168,8 @@ class StereoSLAM:
         self.pose_fix: Callable[[np.ndarray, int], np.ndarray | None] | None = None
         self.pose_fixes = 0  # relocalisations that came from pose_fix
         self.global_control = 0  # control sightings in finish()'s global adjustment
+        self._control: list[ControlObservations] = []  # every keyframe's control sightings (control_revisit)
+        self.control_events: list[dict] = []
 
     def set_initial_world_to_camera(self, world_to_camera: np.ndarray) -> None:
         """The first keyframe's pose (e.g. R1 so that the world is the left camera, not the rectified one)."""
@@ -490,6 +502,55 @@ class StereoSLAM:
         kf.right_x = np.concatenate([kf.right_x, np.full(np.count_nonzero(new), np.nan)])
         self._adjust(self.keyframes, {self.keyframes[0].id}, self.p.global_iterations)
         self._world_to_camera = kf.world_to_camera.copy()
+
+    def control_revisit(self, control: ControlObservations) -> dict | None:
+        """Sightings, on the newest keyframe, of points whose world position is known (the coded plate's
+        targets once the plate is the datum): a revisit of the datum, found by their ids.
+
+        The keyframe's pose from these sightings alone (PnP) is compared with the map's; when they
+        disagree by ``control_min_correction_m`` or more, the drift since the datum was last seen is
+        corrected at once: a whole-map adjustment with every keyframe's control so far (as the
+        offline pass does at the end), so the live trajectory stays in the datum's frame through
+        the stretches where the datum is out of view. Returns the event (or None: too few sightings,
+        or not the newest keyframe's).
+        """
+        if not self.keyframes or len(control) < self.p.control_min_sightings:
+            return None
+        kf = self.keyframes[-1]
+        mine = np.asarray(control.keyframe).reshape(-1) == kf.id
+        if np.count_nonzero(mine) < self.p.control_min_sightings:
+            return None
+        start = time.perf_counter()
+        try:
+            self._control.append(control)
+            xyz = np.asarray(control.world_xyz, np.float64)[mine]
+            px = np.asarray(control.left_px, np.float64)[mine]
+            rvec0 = cv2.Rodrigues(kf.world_to_camera[:3, :3])[0]
+            ok, rvec, tvec = cv2.solvePnP(xyz, px, self.K, None, rvec0, kf.world_to_camera[:3, 3].reshape(3, 1).copy(),
+                                          useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+            if not ok:
+                return None
+            seen = _invert(_pose_from_rt(rvec, tvec))[:3, 3]
+            correction = float(np.linalg.norm(seen - _invert(kf.world_to_camera)[:3, 3]))
+            event = {"keyframe": kf.id, "sightings": int(np.count_nonzero(mine)), "correction_m": correction,
+                     "corrected": correction >= self.p.control_min_correction_m}
+            self.control_events.append(event)
+            if event["corrected"]:
+                self._adjust(self.keyframes, {self.keyframes[0].id}, self.p.global_iterations, self.all_control())
+                self._world_to_camera = kf.world_to_camera.copy()
+            return event
+        finally:
+            self._backend_s += time.perf_counter() - start
+
+    def all_control(self) -> ControlObservations | None:
+        """Every control sighting given to :meth:`control_revisit` so far, as one set (None: none)."""
+        if not self._control:
+            return None
+        c0 = self._control[0]
+        return ControlObservations(np.concatenate([np.asarray(c.keyframe).reshape(-1) for c in self._control]),
+                                   np.vstack([c.world_xyz for c in self._control]),
+                                   np.vstack([c.left_px for c in self._control]), sigma_px=c0.sigma_px,
+                                   loss_sigmas=c0.loss_sigmas)
 
     # ---------------------------------------------------------------- datum
     def transform_world(self, new_from_old: np.ndarray) -> None:

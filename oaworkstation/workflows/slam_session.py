@@ -177,13 +177,23 @@ class PlateDatumFinder:
         A keyframe's targets count only if a PnP against the layout explains at least ``min_targets``
         of them (within 3 px, rms <= 1.5 px), and only those: the detector's homography check keeps
         four misread targets as readily as four good ones (seen: 4 targets 400-14000 px off)."""
+        return self._control_of(slam, sorted(self.decoded), sigma_px, min_targets)
+
+    def keyframe_control(self, slam: StereoSLAM, kf_id: int, sigma_px: float = CODED_TARGET_SIGMA_PX,
+                         min_targets: int = 6) -> ControlObservations | None:
+        """:meth:`control` of one keyframe (None when it was not decoded or too few targets fit)."""
+        return self._control_of(slam, [kf_id] if kf_id in self.decoded else [], sigma_px, min_targets)
+
+    def _control_of(self, slam: StereoSLAM, kf_ids: list[int], sigma_px: float,
+                    min_targets: int) -> ControlObservations | None:
         from oaworkstation.slam.datum import plate_pose_from_targets
 
         if self.datum is None:
             return None
         lookup = {int(i): k for k, i in enumerate(self.layout_ids)}
         kf_col, xyz, px = [], [], []
-        for kf_id, (ids, pixels) in sorted(self.decoded.items()):
+        for kf_id in kf_ids:
+            ids, pixels = self.decoded[kf_id]
             fit = plate_pose_from_targets(ids, pixels, self.layout_ids, self.layout_xyz, slam.K,
                                           min_targets=min_targets)
             if fit is None or fit.inliers is None:
@@ -210,7 +220,9 @@ def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: 
     slam.set_initial_world_to_camera(rectifier.left_to_rectified())
     names, times, indices = {}, [], []
     checked = False
-    ties = finder is not None and slam.p.global_adjustment  # the targets as tie points of the offline pass
+    # the decoded targets: revisits of the datum that correct the map's drift as they come (both passes), and
+    # the offline pass's tie points
+    ties = finder is not None
     for frame in frames:
         if frame.left.shape[:2] != frame.right.shape[:2]:
             raise UsageError(f"{frame.name}: left image {frame.left.shape[1]} x {frame.left.shape[0]} and right "
@@ -232,6 +244,9 @@ def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: 
             finder.offer(slam, left, rectifier.left_to_rectified())
             if ties:
                 finder.collect(slam, left)
+                control = finder.keyframe_control(slam, slam.keyframes[-1].id)
+                if control is not None:
+                    slam.control_revisit(control)
         names[frame.index] = frame.name
         times.append(frame.time_s)
         indices.append(frame.index)

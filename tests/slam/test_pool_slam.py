@@ -139,6 +139,61 @@ def test_blackout_while_moving_relocalised_by_the_coded_plate():
     assert [f[4] for f in plain.slam.frames][first_back:].count(LOST) == len(times) - first_back
 
 
+def _lawnmower_segment(t0: float, n: int, seed: int = 0):
+    """Frames of the 2-minute pool survey (the lawnmower, whose heading turns face the tank's walls)."""
+    from oaworkstation.sensors.zed.calibration import calibration_from_rig
+    from oaworkstation.sim.scenario import PoolScenario
+    from oaworkstation.sim.stereo_render import StereoRenderer
+    from oaworkstation.slam.calibration import rectifier_from_calibration
+
+    scenario = PoolScenario.from_preset("pool-survey", seed=seed, duration_s=120.0)
+    rectifier = rectifier_from_calibration(calibration_from_rig(scenario.rig, "VGA"), "the rig's calibration")
+    renderer = StereoRenderer(scenario.world, scenario.rig, "VGA", seed=seed)
+    first = int(round(t0 * FPS))
+    times = (first + np.arange(n)) / FPS
+    frames = [renderer.render(scenario.camera_to_world(float(t)), frame_index=first + k) for k, t in enumerate(times)]
+    _, layout_xyz = scenario.world.coded_target_array()
+    plate = {int(t.id): np.asarray(x, float) for t, x in zip(scenario.world.coded_targets, layout_xyz)}
+    inputs = [StereoInput(k, float(t), left, right, f"frame {k}") for k, (t, (left, right)) in enumerate(zip(times, frames))]
+    return inputs, rectifier, scenario.camera_to_world_matrices(times), plate
+
+
+def test_survey_tracked_on_the_tank_while_facing_the_wall():
+    """15-21 s of the pool survey: the plate's far edge slides out of view and the camera closes on the east
+    wall and the floor before it. Tracking carries on on the tank's own detail; the blank tank of before
+    (1 cm floor texels, plain walls) was lost at the second frame. The twin of test_two_minute_pool_survey."""
+    inputs, rectifier, truth, _ = _lawnmower_segment(15.0, 90)
+    run = run_slam(iter(inputs), rectifier)
+    states = [f[4] for f in run.slam.frames]
+    assert states.count(LOST) == 0, [k for k, s in enumerate(states) if s == LOST][:5]
+    times, poses, _ = run.camera_to_world()
+    errors = trajectory_errors(np.array([f.time_s for f in inputs]), truth, times, poses)
+    assert errors.ate_rmse_m <= 0.01, errors.ate_rmse_m
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1])
+def test_two_minute_pool_survey(tmp_path, seed):
+    """`oaw slam SESSION` (live, and with --global) on the 2-minute lawnmower pool survey at 15 fps, whose
+    heading turns face the tank's walls for seconds at a time: never lost, ATE <= 1 cm, scale error <= 0.3 %."""
+    from oaworkstation.settings import Settings
+    from oaworkstation.sim.scenario import PoolScenario
+    from oaworkstation.slam.system import SlamParams
+    from oaworkstation.workflows.simulate_session import _write_session
+    from oaworkstation.workflows.slam_session import slam_on_session
+
+    scenario = PoolScenario.from_preset("pool-survey", seed=seed, duration_s=120.0)
+    settings = Settings()
+    settings.set("sim.stereo_rate_hz", FPS)
+    _write_session(tmp_path / "session", scenario, preset=scenario.preset, seed=seed, resolution="VGA",
+                   sensors=["stereo"], settings=settings)
+    for name, params in (("live", SlamParams()), ("global", SlamParams(global_adjustment=True))):
+        summary = slam_on_session(tmp_path / "session", tmp_path / name, params=params)
+        assert summary["lost_events"] == 0 and summary["tracked_fraction"] == 1.0, (name, summary)
+        assert summary["ate_rmse_m"] <= 0.01, (name, summary["ate_rmse_m"])
+        assert summary["scale_error"] <= 0.003, (name, summary["scale_error"])
+
+
 @pytest.mark.slow
 def test_two_minute_simulated_session(tmp_path):
     """`oaw slam SESSION` on a whole simulated plate survey at 15 fps (renders 1800 VGA pairs)."""
