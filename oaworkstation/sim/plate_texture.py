@@ -104,10 +104,11 @@ def make_plate_texture(world: PoolWorld, px_per_m: float = 1000.0) -> PlanarText
 # finds corners on it while the coded-target and cylinder detectors find nothing: no black disks,
 # no bright uniform blobs. Values below are albedo gains around 1 on the liner's colour.
 
-# floor: 2 mm texels at VGA (half the plate's density up to HD: see the renderer's level step); the
-# walls come as close as 0.3 m at the survey's turns, where a VGA pixel spans 0.9 mm: 1 mm texels
+# 2 mm texels at VGA (the floor: half the plate's density up to HD, see the renderer's level step). The
+# walls come within 0.3 m (a VGA pixel: 0.9 mm) only at a turn's end; 1 mm texels there measured no better
+# for SLAM on the pool-survey and cost 4 x the memory (a renderer's peak RSS 850 MB against 280 MB before)
 FLOOR_PX_PER_M = {"VGA": 500.0, "HD": 750.0, "FHD": 750.0, "2K": 750.0}
-WALL_PX_PER_M = {"VGA": 1000.0, "HD": 1000.0, "FHD": 1000.0, "2K": 1000.0}
+WALL_PX_PER_M = {"VGA": 500.0, "HD": 750.0, "FHD": 750.0, "2K": 750.0}
 LINER_BGR = (190.0, 186.0, 172.0)  # pale blue-grey PVC liner
 _GRIME_BGR = np.array([0.78, 0.84, 0.90], np.float32)  # brown-grey dirt (a gain per channel)
 _ALGAE_BGR = np.array([0.74, 0.90, 0.70], np.float32)  # green film
