@@ -193,8 +193,9 @@ def _pool_survey_summaries(tmp_path, seed: int) -> dict[str, dict]:
 def test_two_minute_pool_survey(tmp_path, seed):
     """The issue's line on the lawnmower pool survey, whose heading turns face the tank's walls for seconds:
     ATE <= 1 cm and scale error <= 0.3 %, live and with --global. Measured with `oaw simulate` + `oaw slam`
-    (the same code): seed 0 live 4.3 mm / 0.16 %, global (before control_revisit) 5.1 mm / 0.20 %; seed 1
-    live 5.8 mm / 0.23 %, global 5.9 mm / 0.25 %. Never LOST is the next test."""
+    (the same code): seed 0 live 5.8 mm / 0.24 %, global 5.4 mm / 0.22 % (without control_revisit: live 47 mm
+    / 0.61 %); seed 1 (with 1 mm wall texels) live 5.8 mm / 0.23 %, global 5.9 mm / 0.25 %. Never LOST is
+    the next test."""
     for name, summary in _pool_survey_summaries(tmp_path, seed).items():
         assert summary["ate_rmse_m"] <= 0.01, (name, summary["ate_rmse_m"])
         assert summary["scale_error"] <= 0.003, (name, summary["scale_error"])
