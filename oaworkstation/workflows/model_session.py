@@ -10,8 +10,9 @@ Poses, first found wins (model.json says which):
 Per keyframe: rectify, dense depth (model/depth.py; its disparity window from the scene), the cylinder tops found and
 their plain faces filled as planes (fill_cylinder_tops: SGBM has no disparity
 inside them), TSDF integration (model/fusion.py; overlapping the next keyframe's
-matching in a worker thread); on every ``detect_every``-th keyframe the coded targets
-(vision/coded_plate.py) and cylinder tops (vision/cylinders.py) are detected and
+matching in a worker thread) ``face_delay_keyframes`` keyframes late, without the pixels
+on the tops the fills found (model/plain_faces.py) that the keyframe did not fill itself;
+on every ``detect_every``-th keyframe the coded targets (vision/coded_plate.py) and cylinder tops (vision/cylinders.py) are detected and
 placed in the model by ray intersection (model/targets.py). The voxel is the median depth
 sigma of the first keyframes' pixels (model/fusion.voxel_for_depth_sigmas). Outputs: mesh.ply,
 cloud.ply, targets.csv, model.json, overview.png, staged beside ``out`` and
@@ -23,9 +24,11 @@ from __future__ import annotations
 import csv
 import io
 import time
+from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -39,9 +42,13 @@ from oaworkstation.model.fusion import (
     sigma_limit_for_depth_sigmas,
     voxel_for_depth_sigmas,
 )
+from oaworkstation.model.plain_faces import PlainFace, PlainFaces, clear_unfilled_faces
 from oaworkstation.model.targets import PlacedTarget, cluster_points, place_targets
 from oaworkstation.progress import Progress
 from oaworkstation.workflows.staging import staged_output
+
+if TYPE_CHECKING:
+    from oaworkstation.vision.cylinders import Ellipse
 
 OUTPUT_FILES = ("mesh.ply", "cloud.ply", "targets.csv", "model.json", "overview.png")
 CYLINDER_TOP_DIAMETER_RANGE_M = (0.06, 0.125)  # the pool's tops are 90 mm across
@@ -64,6 +71,11 @@ class ModelOptions:
     # pixels are fused only up to this many times the first keyframes' median depth sigma (and
     # depth.max_sigma_depth_m): model/fusion.sigma_limit_for_depth_sigmas (0 = no such limit)
     max_sigma_x_median: float = 2.0
+    # keyframes are fused this many keyframes late, so that a top found later is kept out of the
+    # keyframes that saw it first, cut by the image's edge (model/plain_faces.py) ...
+    face_delay_keyframes: int = 24
+    # ... once filled this often (0: known faces are not cleared from keyframes that did not fill them)
+    face_min_fills: int = 3
 
 
 @dataclass
@@ -271,7 +283,11 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
     median_range = median_sigma = float("nan")
     sigma_cap = float(opt.depth.max_sigma_depth_m)  # the fused pixels' largest depth sigma
     voxel = opt.voxel_m
-    pending: list[tuple[np.ndarray, DepthMap, np.ndarray]] = []  # frames held until the voxel is known
+    pending: list[tuple[np.ndarray, DepthMap, np.ndarray, list]] = []  # frames held until the voxel is known
+    faces = PlainFaces(min_fills=max(opt.face_min_fills, 1))
+    # keyframes waiting to be fused: (colour, depth, rectified camera_to_world, their own fills)
+    held: deque[tuple[np.ndarray, np.ndarray, np.ndarray, list]] = deque()
+    face_pixels_cleared = [0]
     coded_obs: list[tuple[int, float, float, float, float, int]] = []  # (id, u, v, depth, sigma, slot)
     cyl_obs: list[tuple[float, float, float, float, float, np.ndarray, int]] = []  # (u, v, sigma_px, depth, sigma, world point, slot)
     kf_poses: list[np.ndarray] = []
@@ -301,6 +317,18 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
         if last_fuse:
             last_fuse.pop().result()  # at most one frame waiting: bounded memory, errors surface here
         last_fuse.append(integrator.submit(integrate, color, depth, pose))
+
+    def hold(color, depth, pose, own_fills) -> None:
+        """Fuse a keyframe ``face_delay_keyframes`` keyframes later, without the known faces' pixels it did not fill."""
+        held.append((color, depth, pose, own_fills))
+        while len(held) > max(opt.face_delay_keyframes, 0):
+            release()
+
+    def release() -> None:
+        color, depth, pose, own_fills = held.popleft()
+        if opt.face_min_fills > 0:
+            face_pixels_cleared[0] += clear_unfilled_faces(depth, pose, K, faces.known(), own_fills)
+        fuse(color, depth, pose)
 
     def load_rectified(frame_index: int, slot: int) -> tuple[np.ndarray, np.ndarray, list | None, list | None]:
         """The rectified pair, where tops are to be filled the left image's cylinder-top candidates,
@@ -341,14 +369,19 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
             borders.append(dm.border_px)
             rect_to_world = poses.by_frame[frame_index] @ rect_to_left
             kf_poses.append(rect_to_world)
-            tops: list = []
+            tops: list[FilledTop] = []
+            own_fills: list[tuple[PlainFace, tuple[slice, slice], np.ndarray]] = []
             if candidates is not None:
                 t0 = time.perf_counter()
                 fill = slot % opt.top_fill_every == 0 or slot in detect_at
-                tops = fill_cylinder_tops(dm, left, right, fx, baseline, candidates=candidates, fill=fill)
+                tops = fill_cylinder_tops(dm, left, right, K, baseline, candidates=candidates, fill=fill)
+                for top in tops:
+                    face = faces.add(rect_to_world[:3, :3] @ top.centre_camera + rect_to_world[:3, 3],
+                                     rect_to_world[:3, :3] @ top.normal_camera, top.radius_m)
+                    own_fills.append((face, top.window, top.mask))
                 fill_ms.append((time.perf_counter() - t0) * 1e3)
             if voxel is None:
-                pending.append((left, dm, rect_to_world))
+                pending.append((left, dm, rect_to_world, own_fills))
                 if len(pending) >= 5 or slot == len(keyframes) - 1:
                     depths = np.concatenate([p[1].depth_m[p[1].valid] for p in pending])
                     sigmas = np.concatenate([p[1].sigma_m[p[1].valid] for p in pending])
@@ -356,18 +389,18 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
                     median_sigma = float(np.median(sigmas)) if sigmas.size else float("nan")
                     voxel = voxel_for_depth_sigmas(sigmas) if sigmas.size else FusionParams().voxel_m
                     sigma_cap = sigma_limit_for_depth_sigmas(sigmas, sigma_cap, opt.max_sigma_x_median)
-                    for color, held, pose in pending:
-                        fuse(color, np.where(held.sigma_m <= sigma_cap, held.depth_m, 0.0), pose)
+                    for color, waiting, pose, fills in pending:
+                        hold(color, np.where(waiting.sigma_m <= sigma_cap, waiting.depth_m, 0.0), pose, fills)
                     pending.clear()
             else:
-                fuse(left, np.where(dm.sigma_m <= sigma_cap, dm.depth_m, 0.0), rect_to_world)
+                hold(left, np.where(dm.sigma_m <= sigma_cap, dm.depth_m, 0.0), rect_to_world, own_fills)
             if slot in detect_at:
                 t0 = time.perf_counter()
                 for det in coded or ():
                     z, sz = _depth_at(dm, *det.center)
                     if z > 0:
                         coded_obs.append((int(det.id), float(det.center[0]), float(det.center[1]), z, sz, slot))
-                for ell in (tops if opt.top_fill_every > 0 else detect_cylinder_tops(left)):
+                for ell in ([t.ellipse for t in tops] if opt.top_fill_every > 0 else detect_cylinder_tops(left)):
                     u, v = ell.center
                     z, sz = _depth_at(dm, u, v)
                     if not z > 0:
@@ -380,6 +413,8 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
                     cyl_obs.append((u, v, max(float(ell.sigma_px), 0.3), z, sz, p_world, slot))
                 detect_ms.append((time.perf_counter() - t0) * 1e3)
             progress.update()
+        while held:
+            release()
         if last_fuse:
             last_fuse.pop().result()
     assert model is not None and voxel is not None
@@ -447,6 +482,9 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
         "detection_ms_median": float(np.median(detect_ms)) if detect_ms else 0.0,
         "coded_detection_ms_median": float(np.median(coded_ms)) if coded_ms else 0.0,
         "top_fill_ms_median": float(np.median(fill_ms)) if fill_ms else 0.0,
+        # the plain faces the fills found, and the pixels on them not fused from keyframes that did not fill them
+        "plain_faces": len(faces.known()),
+        "plain_face_pixels_not_fused": face_pixels_cleared[0],
         "extraction_ms": extract_ms,
         "elapsed_s": elapsed,
         "session_duration_s": duration,
@@ -454,11 +492,24 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
     return ModelResult(mesh, cloud, targets, summary, K, poses_arr, (w, h), max_depth, int(np.median(borders)))
 
 
-def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_m: float,
+@dataclass
+class FilledTop:
+    """A cylinder top filled in one keyframe: its left-image ellipse, the disk in the rectified camera
+    (model/plain_faces.disk_in_camera) and the pixels filled (``window`` of the image, ``mask`` in it)."""
+
+    ellipse: Ellipse
+    centre_camera: np.ndarray
+    normal_camera: np.ndarray
+    radius_m: float
+    window: tuple[slice, slice]
+    mask: np.ndarray
+
+
+def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, K: np.ndarray, baseline_m: float,
                        sigma_disparity_px: float = 0.15, candidates: list | None = None,
-                       fill: bool = True) -> list:
-    """Cylinder tops in the rectified left image, each filled in ``dm`` as a plane parallel to the
-    plate around it (model/depth.py fill_parallel_plane); returns the tops filled.
+                       fill: bool = True) -> list[FilledTop]:
+    """Cylinder tops in the rectified left image (camera matrix ``K``), each filled in ``dm`` as a plane
+    parallel to the plate around it (model/depth.py fill_parallel_plane); returns the tops filled.
 
     The top's own disparity is that of its rim: the same sub-pixel ellipse fit
     (vision/cylinders.py refine_ellipse) in the right image, started where the
@@ -471,9 +522,11 @@ def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_
     """
     import cv2
 
+    from oaworkstation.model.plain_faces import disk_in_camera
     from oaworkstation.vision.cylinders import detect_cylinder_tops, refine_ellipse
 
-    filled = []
+    focal_px = float(K[0, 0])
+    filled: list[FilledTop] = []
     h, w = dm.depth_m.shape
     for ell in (detect_cylinder_tops(left) if candidates is None else candidates):
         (u, v), axes, ang = ell.center, (ell.major_px, ell.minor_px), ell.angle_deg
@@ -516,7 +569,10 @@ def fill_cylinder_tops(dm: DepthMap, left: np.ndarray, right: np.ndarray, focal_
         if not d_plate <= d_top <= 1.1 * d_plate:
             continue
         if fill_parallel_plane(local, inside, plane, (lu, lv), d_top, focal_px, baseline_m, sigma_disparity_px):
-            filled.append(ell)
+            # the surroundings' plane in the whole image's pixels: d = a u + b v + (c - a x0 - b y0)
+            whole = np.array([plane[0], plane[1], plane[2] - plane[0] * x0 - plane[1] * y0])
+            centre, normal, radius = disk_in_camera((u, v), d_top, whole, ell.major_px, K, baseline_m)
+            filled.append(FilledTop(ell, centre, normal, radius, win, inside))
     return filled
 
 
