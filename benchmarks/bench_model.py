@@ -75,6 +75,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--preset", choices=("pool-survey", "plate-survey"), default="pool-survey")
+    ap.add_argument("--integrate-while-matching", action="store_true",
+                    help="let the TSDF integration overlap the next keyframe's SGBM (ModelOptions)")
     args = ap.parse_args()
     import numpy as np
 
@@ -89,7 +91,8 @@ def main() -> None:
                        capture_output=True)
         load_before = os.getloadavg()
         t0, cpu0 = time.monotonic(), time.process_time()
-        result = build_model(session, ModelOptions(render=False, quiet=True))
+        result = build_model(session, ModelOptions(render=False, quiet=True,
+                                                   integrate_while_matching=args.integrate_while_matching))
         wall, cpu = time.monotonic() - t0, time.process_time() - cpu0
         load_after = os.getloadavg()
         stages = stage_times(session, result.summary["voxel_m"], result.summary["fused_max_depth_sigma_m"])
@@ -103,6 +106,7 @@ def main() -> None:
     s = result.summary
     figures = {
         "preset": args.preset,
+        "integrate_while_matching": args.integrate_while_matching,
         "keyframes": s["keyframes"],
         "disparity_window": s["disparity_window"],
         "dense_depth_ms_median": s["dense_depth_ms_median"],
@@ -130,6 +134,7 @@ def main() -> None:
         "plate_p95_mm": errors.plate_p95_m * 1e3,
         "plate_coverage": errors.coverage,
         "cylinder_heights_mm": [round(h * 1e3, 2) for h in errors.cylinder_heights_m],
+        "plain_faces": s["plain_faces"],
     }
     print(json.dumps(figures, indent=1))
 

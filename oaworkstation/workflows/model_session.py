@@ -76,6 +76,10 @@ class ModelOptions:
     face_delay_keyframes: int = 24
     # ... once filled this often (0: known faces are not cleared from keyframes that did not fill them)
     face_min_fills: int = 3
+    # the TSDF integration runs in its own thread; False: it overlaps the frame loading and the
+    # top fills but never the next keyframe's SGBM, which (multithreaded like the integration)
+    # otherwise waits for the cores it shares with it
+    integrate_while_matching: bool = False
 
 
 @dataclass
@@ -358,6 +362,8 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
             left, right, candidates, coded = next_frame.result()
             if slot + 1 < len(keyframes):
                 next_frame = loader.submit(load_rectified, keyframes[slot + 1], slot + 1)
+            if last_fuse and not opt.integrate_while_matching:
+                last_fuse.pop().result()  # the matching has both cores to itself
             t0 = time.perf_counter()
             dm = stereo.compute(left, right)
             depth_ms.append((time.perf_counter() - t0) * 1e3)
