@@ -257,3 +257,30 @@ def test_full_pool_survey_meets_the_issue(tmp_path):
     assert cpu <= 120.0, figures
     if load <= (os.cpu_count() or 1):
         assert wall <= 120.0, figures
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+@pytest.mark.parametrize("preset, seed", [("plate-survey", 0), ("pool-survey", 1)])
+def test_full_survey_cylinder_heights(tmp_path, preset, seed):
+    """The 2 cm cylinder heights within 2 mm on the other 2-minute surveys (ground-truth poses): the
+    plate-survey's 3 mm voxels put the tops beyond the TSDF band (12 mm), where the smear of an
+    unfilled face once made a false surface under them (model/plain_faces.py)."""
+    from oaworkstation.model.metrics import seen_plate_cells, surface_errors
+    from oaworkstation.recording.session import Session
+    from oaworkstation.workflows.model_session import ModelOptions, build_model
+
+    session = tmp_path / "s"
+    r = oaw("simulate", str(session), "--preset", preset, "--duration", "120", "--seed", str(seed),
+            "--sensors", "stereo", "--quiet", timeout=1200)
+    assert r.returncode == 0, r.stderr
+    result = build_model(session, ModelOptions(render=False, quiet=True))
+    g = Session(session).ground_truth()
+    plate = tuple(g["plate_size_m"])
+    seen = seen_plate_cells(plate, result.keyframe_poses, result.rectified_K, result.image_size,
+                            result.max_depth_m, border_px=result.border_px)
+    tops = np.array([c["xyz"] for c in g["cylinders"]])
+    e = surface_errors(np.asarray(result.mesh.vertices), plate, tops, 0.09, seen)
+    figures = {**e.as_dict(), "plain_faces": result.summary["plain_faces"]}
+    assert np.all(np.abs(np.array(e.cylinder_heights_m) - tops[:, 2]) <= 0.002), figures
+    assert e.plate_rms_m <= 0.003 and e.plate_p95_m <= 0.008 and e.coverage >= 0.95, figures

@@ -6,6 +6,12 @@ frames, what the visual odometry tracks); SLAM keeps the plate until the survey 
 onto blank floor (about the first 40 frames here), so the model covers that part. The offline
 pass holds the coded targets as control points: measured plate RMS 1.84 mm and p95 3.63 mm
 (ground-truth poses: 2.31 / 3.97 mm; the live pass alone: 5.77 / 10.0 mm).
+
+The 2 cm cylinder heights: measured 18.8 / 19.5 / 20.3 / 20.4 / 17.7 mm (before the tops were kept
+out of the keyframes that did not fill them, model/plain_faces.py: 18.1 / 19.2 / 19.8 / 20.1 /
+17.5 mm). The issue's 2 mm is the 2-minute survey's (slow tests in test_model.py); here each top
+is filled on 15-25 keyframes, each fill's disparity good to ~0.25 px (~5 mm at 1 m), so the bound
+is 3 mm: it catches a top fused on the smear (the 2-minute plate-survey's were 7-8 mm low).
 """
 
 from __future__ import annotations
@@ -59,3 +65,5 @@ def test_model_from_slam_poses_in_the_plate_frame(tmp_path):
                             seen)
     assert errors.plate_rms_m <= 0.003 and errors.plate_p95_m <= 0.008, errors.as_dict()
     assert errors.coverage >= 0.9, errors.as_dict()
+    tops = np.array([c["xyz"] for c in g["cylinders"]])
+    assert np.all(np.abs(np.array(errors.cylinder_heights_m) - tops[:, 2]) <= 0.003), errors.as_dict()
