@@ -7,13 +7,13 @@ Poses, first found wins (model.json says which):
 2. a simulated session's ground truth (ground_truth/trajectory.csv, the pool world);
 3. the ZED SDK pose in each frame's EXIF metadata (``sdk_pose.camera_to_world``).
 
-Per keyframe: rectify, dense depth (model/depth.py; its disparity window from the scene), the cylinder tops found and
-their plain faces filled as planes (fill_cylinder_tops: SGBM has no disparity
-inside them), TSDF integration (model/fusion.py; overlapping the next keyframe's
-matching in a worker thread) ``face_delay_keyframes`` keyframes late, without the pixels
-on the tops the fills found (model/plain_faces.py) that the keyframe did not fill itself;
-on every ``detect_every``-th keyframe the coded targets (vision/coded_plate.py) and cylinder tops (vision/cylinders.py) are detected and
-placed in the model by ray intersection (model/targets.py). The voxel is the median depth
+Per keyframe: rectify, dense depth (model/depth.py; its disparity window from the scene),
+the cylinder tops found and their plain faces filled as planes (fill_cylinder_tops: SGBM
+has no disparity inside them), TSDF integration (model/fusion.py, in a worker thread)
+``face_delay_keyframes`` keyframes late, without the pixels on the tops the fills found
+(model/plain_faces.py) that the keyframe did not fill itself; on every ``detect_every``-th
+keyframe the coded targets (vision/coded_plate.py) and cylinder tops (vision/cylinders.py)
+are detected and placed in the model by ray intersection (model/targets.py). The voxel is the median depth
 sigma of the first keyframes' pixels (model/fusion.voxel_for_depth_sigmas). Outputs: mesh.ply,
 cloud.ply, targets.csv, model.json, overview.png, staged beside ``out`` and
 renamed at the end (nothing half-written).
@@ -298,9 +298,10 @@ def build_model(session_root: str | Path, options: ModelOptions | None = None) -
     depth_ms, fuse_ms, detect_ms, fill_ms, coded_ms, valid_fraction = [], [], [], [], [], []
     window_low, window_high, window_width, borders = [], [], [], []  # per keyframe: the disparities searched
 
-    # Three stages overlap on the machine's cores (OpenCV and open3d release the GIL):
-    # frames are read and rectified one ahead, each keyframe's TSDF integration runs
-    # while the next one's depth is matched; integrations stay in order, one at a time.
+    # Three stages share the machine's cores (OpenCV and open3d release the GIL): frames
+    # are read and rectified one ahead; a keyframe's TSDF integration runs beside the next
+    # keyframe's loading and top fills, and beside its matching only with
+    # ``integrate_while_matching``; integrations stay in order, one at a time.
     loader = ThreadPoolExecutor(1, thread_name_prefix="model-frames")
     integrator = ThreadPoolExecutor(1, thread_name_prefix="model-tsdf")
     last_fuse: list[Future] = []
