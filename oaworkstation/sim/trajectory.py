@@ -284,12 +284,22 @@ def fixed_stations(world: PoolWorld, rig: Rig, duration_s: float = 60.0, n_stati
     return _sample(segments, "pool-calibration")
 
 
+CAMERA_WALL_CLEARANCE_M = 0.4
+
+
 def lawnmower(world: PoolWorld, rig: Rig, duration_s: float = 60.0, seed: int = 0, height_m: float = 0.85,
               n_lines: int = 4) -> Trajectory:
-    """A lawnmower survey over the plate with gentle pitch and roll (view diversity for calibration)."""
+    """A lawnmower survey over the plate with gentle pitch and roll (view diversity for calibration).
+
+    The legs and the steps between them keep the camera (``rig.camera_position_body_m`` ahead of the
+    body's centre, whatever the heading in a turn) ``CAMERA_WALL_CLEARANCE_M`` from the tank's walls:
+    nearer, stereo has no depth (the ZED2's minimum is 0.3 m) and a pilot would not fly there.
+    """
     rng = np.random.default_rng(seed)
-    x0, x1 = -0.55, world.plate_size_m[0] + 0.3
-    ys = np.linspace(-0.1, world.plate_size_m[1] - 0.1, n_lines)
+    reach = CAMERA_WALL_CLEARANCE_M + float(np.hypot(*rig.camera_position_body_m[:2]))
+    lo, hi = world.tank_min_xy + reach, world.tank_max_xy - reach
+    x0, x1 = max(-0.55, float(lo[0])), min(world.plate_size_m[0] + 0.3, float(hi[0]))
+    ys = np.linspace(max(-0.1, float(lo[1])), min(world.plate_size_m[1] - 0.1, float(hi[1])), n_lines)
     corners: list[tuple[float, float]] = []
     for i, y in enumerate(ys):
         a, b = (x0, x1) if i % 2 == 0 else (x1, x0)
