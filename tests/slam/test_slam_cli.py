@@ -142,14 +142,16 @@ def test_existing_output_is_replaced_whole(kitti12, oaw, capsys):
 
 
 def test_too_short_to_score_writes_outputs_and_says_why(tmp_path):
-    """A session whose tracked poses are too few to compare with its truth: outputs, a note, no traceback."""
+    """A session whose tracked poses are too few to compare with its truth: outputs, a note, no traceback.
+    The camera goes dark after its first two frames (a blackout to the end), so SLAM is lost from then on."""
     import subprocess
     import sys
 
     session, out = tmp_path / "s", tmp_path / "o"
     run = [sys.executable, "-m", "oaworkstation"]
     subprocess.run([*run, "simulate", str(session), "--preset", "pool-survey", "--duration", "3", "--sensors",
-                    "stereo", "--quiet"], check=True, capture_output=True, timeout=300)
+                    "stereo", "--stereo-rate", "15", "--blackout", "0.1", "--blackout-duration", "2.9", "--quiet"],
+                   check=True, capture_output=True, timeout=300)
     r = subprocess.run([*run, "slam", str(session), "--out", str(out), "--quiet"], capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stderr
