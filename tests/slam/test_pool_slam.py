@@ -193,8 +193,9 @@ def _pool_survey_summaries(tmp_path, seed: int) -> dict[str, dict]:
 def test_two_minute_pool_survey(tmp_path, seed):
     """The issue's line on the lawnmower pool survey, whose heading turns face the tank's walls for seconds:
     ATE <= 1 cm and scale error <= 0.3 %, live and with --global. Measured with `oaw simulate` + `oaw slam`
-    (the same code): seed 0 live 5.8 mm / 0.24 %, global 5.4 mm / 0.22 % (without control_revisit: live 47 mm
-    / 0.61 %); seed 1 (with 1 mm wall texels) live 5.8 mm / 0.23 %, global 5.9 mm / 0.25 %. Never LOST is
+    (the same code), the camera kept 0.4 m from the walls: seed 0 live 3.5 mm / 0.09 %; seed 1 live
+    3.6 mm / 0.16 %, global 3.5 mm / 0.15 % (before that margin, 0.13-0.17 m from two walls: seed 0 live
+    5.8 mm / 0.24 %, global 5.4 mm / 0.22 %; without control_revisit: live 47 mm / 0.61 %). Never LOST is
     the next test."""
     for name, summary in _pool_survey_summaries(tmp_path, seed).items():
         assert summary["ate_rmse_m"] <= 0.01, (name, summary["ate_rmse_m"])
@@ -202,10 +203,10 @@ def test_two_minute_pool_survey(tmp_path, seed):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="the survey brings the camera 0.13-0.17 m from a wall (92.8 s: the north "
-                   "wall at the east end's step; 118 s: the west wall at the last leg's end), nearer than stereo "
-                   "gives depth (the ZED2's minimum is 0.3 m): lost there until trajectory.lawnmower keeps a margin")
 def test_two_minute_pool_survey_never_lost(tmp_path):
+    """Tracked on every frame, live and with --global (seeds 0 and 1 measured: tracked_fraction 1.0, no lost
+    event). It failed while the lawnmower took the camera 0.13-0.17 m from the north and west walls, nearer than
+    stereo gives depth (the ZED2's minimum is 0.3 m): trajectory.lawnmower now keeps it 0.4 m away."""
     for name, summary in _pool_survey_summaries(tmp_path, 0).items():
         assert summary["lost_events"] == 0 and summary["tracked_fraction"] == 1.0, (name, summary)
 
