@@ -1,17 +1,14 @@
 """`oaw model --poses` on an `oaw slam --global` output: the model in SLAM's plate frame, within the
-issue's plate bounds (RMS <= 3 mm, p95 <= 8 mm) on SLAM's poses alone.
+issue's plate bounds (RMS <= 3 mm, p95 <= 8 mm) and the 2 cm cylinder heights within 2 mm, on SLAM's
+poses alone.
 
-A 20 s pool survey at 15 Hz (the lawnmower's speed scales with 1/duration: 5 cm between
-frames, what the visual odometry tracks); SLAM keeps the plate until the survey turns off it
-onto blank floor (about the first 40 frames here), so the model covers that part. The offline
-pass holds the coded targets as control points: measured plate RMS 1.84 mm and p95 3.63 mm
-(ground-truth poses: 2.31 / 3.97 mm; the live pass alone: 5.77 / 10.0 mm).
-
-The 2 cm cylinder heights: measured 18.8 / 19.5 / 20.3 / 20.4 / 17.7 mm (before the tops were kept
-out of the keyframes that did not fill them, model/plain_faces.py: 18.1 / 19.2 / 19.8 / 20.1 /
-17.5 mm). The issue's 2 mm is the 2-minute survey's (slow tests in test_model.py); here each top
-is filled on 15-25 keyframes, each fill's disparity good to ~0.25 px (~5 mm at 1 m), so the bound
-is 3 mm: it catches a top fused on the smear (the 2-minute plate-survey's were 7-8 mm low).
+A 20 s plate-survey at 15 Hz (constant heading, the plate always in view). Until this stop it was a
+20 s pool-survey, which only measured what SLAM tracked before the lawnmower's first turn onto the then
+blank tank (about 40 frames): on the textured tank SLAM tracks that whole survey, but at its speed (the
+lawnmower's speed scales with 1/duration: 0.7 m/s, a 180 deg turn in 2 s, 5 cm between frames) its
+--global ATE is 20 mm and the model's plate RMS 21 mm. That is not a survey anyone flies; the 2-minute
+pool-survey (slow tests in test_model.py) is the issue's case. Measured here: plate RMS 1.90 mm, p95
+3.17 mm, coverage 99.0 %, heights 19.6 / 20.0 / 20.5 / 20.8 / 19.7 mm; SLAM --global ATE 1.5 mm.
 """
 
 from __future__ import annotations
@@ -41,7 +38,7 @@ def test_model_from_slam_poses_in_the_plate_frame(tmp_path):
     from oaworkstation.workflows.model_session import ModelOptions, build_model
 
     session, slam, model = tmp_path / "s", tmp_path / "slam", tmp_path / "model"
-    r = oaw("simulate", str(session), "--preset", "pool-survey", "--duration", "20", "--stereo-rate", "15",
+    r = oaw("simulate", str(session), "--preset", "plate-survey", "--duration", "20", "--stereo-rate", "15",
             "--sensors", "stereo", "--quiet")
     assert r.returncode == 0, r.stderr
     r = oaw("slam", str(session), "--out", str(slam), "--global", "--quiet")
@@ -66,4 +63,4 @@ def test_model_from_slam_poses_in_the_plate_frame(tmp_path):
     assert errors.plate_rms_m <= 0.003 and errors.plate_p95_m <= 0.008, errors.as_dict()
     assert errors.coverage >= 0.9, errors.as_dict()
     tops = np.array([c["xyz"] for c in g["cylinders"]])
-    assert np.all(np.abs(np.array(errors.cylinder_heights_m) - tops[:, 2]) <= 0.003), errors.as_dict()
+    assert np.all(np.abs(np.array(errors.cylinder_heights_m) - tops[:, 2]) <= 0.002), errors.as_dict()
