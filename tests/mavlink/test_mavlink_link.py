@@ -73,7 +73,12 @@ def test_state_follows_the_pool_trajectory(pair, scenario):
             scenario.live_time(st.time_unix - 0.5), scenario.live_time(st.time_unix), 50))
         assert depth_err < 0.05
         assert 0.0 <= st.heading_deg < 360.0
-        assert _angle_err_deg(st.heading_deg, st.yaw_deg % 360) < 10.0
+        # VFR_HUD's heading (4 Hz) can be older than ATTITUDE's yaw (10 Hz) in the same state: during
+        # a fast turn compare it with the trajectory's yaw at some time of its own, not with st.yaw_deg
+        heading_err = min(_angle_err_deg(st.heading_deg, math.degrees(scenario.attitude_rpy(t)[2]) % 360)
+                          for t in np.linspace(scenario.live_time(st.time_unix - 0.6),
+                                               scenario.live_time(st.time_unix), 61))
+        assert heading_err < 1.0, heading_err
         assert st.battery_v == pytest.approx(16.2, abs=0.05)
         assert st.pressure2_hpa == pytest.approx(1013.25 + 98.0665 * st.depth_m, abs=5.0)
         assert {"CamTilt", "Lights1", "PilotGain"} <= set(st.named_values)
