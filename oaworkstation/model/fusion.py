@@ -25,10 +25,14 @@ class FusionParams:
     truncation_voxels: float = 4.0  # the SDF truncation band, in voxels (covers the depth noise)
     max_depth_m: float = 3.0
     min_weight: float = 3.0
-    block_resolution: int = 8
+    # voxels per block edge. open3d integrates every voxel of every block the truncation band
+    # touches; blocks of 5 voxels fit the band (8 voxels thick) closer than 8: on the textured
+    # pool survey at 5 mm, 0.70 M voxels per VGA keyframe instead of 1.16 M, integration
+    # 22 ms instead of 44 ms (4 voxels: 0.60 M but 28 ms, the blocks' own cost shows)
+    block_resolution: int = 5
     # initial hash-map capacity; it grows (rehashes) when a survey needs more. Every block is
-    # allocated and zeroed up front (8^3 voxels x 5 floats: 10 kB), so 200 000 cost 2 GB and
-    # 4-9 s before the first frame; see blocks_for_keyframes for a survey's estimate
+    # allocated and zeroed up front (5^3 voxels x 5 floats: 2.5 kB), so 400 000 cost 1 GB and
+    # a few seconds before the first frame; see blocks_for_keyframes for a survey's estimate
     block_count: int = 40_000
 
     def __post_init__(self) -> None:
@@ -91,10 +95,15 @@ def sigma_limit_for_depth_sigmas(sigma_m: np.ndarray, ceiling_m: float, times_me
     return float(min(float(ceiling_m), times_median * float(np.median(s))))
 
 
-def blocks_for_keyframes(keyframes: int, voxel_m: float) -> int:
-    """The hash map's initial capacity for a survey: about 200 blocks per keyframe at 5 mm on the
-    pool survey (112 000 for its 577 keyframes), scaling with the surface area in voxels."""
-    return int(np.clip(200 * keyframes * (0.005 / voxel_m) ** 2, 10_000, 400_000))
+def blocks_for_keyframes(keyframes: int, voxel_m: float, block_resolution: int = 5) -> int:
+    """The hash map's initial capacity for a survey: about 0.32 m^2 of new surface per keyframe
+    (200 blocks of 8 x 5 mm per keyframe on the pool survey's 577), in blocks of
+    ``block_resolution`` voxels; at least 10 000 of 8 x 5 mm's area, at most 4 GB of voxels."""
+    block_m = float(block_resolution) * float(voxel_m)
+    area_m2 = 0.32 * keyframes
+    voxel_bytes = 5 * 4  # tsdf, weight and three colour floats
+    ceiling = int(4.1e9 / (block_resolution ** 3 * voxel_bytes))
+    return int(round(float(np.clip(area_m2 / block_m ** 2, 10_000 * (0.04 / block_m) ** 2, ceiling))))
 
 
 class TsdfModel:

@@ -105,8 +105,10 @@ def test_voxel_from_the_fused_pixels_depth_sigmas():
     assert voxel_for_depth_sigmas(np.array([1e-4])) == pytest.approx(0.002)  # the floor
     with pytest.raises(ValueError, match="no finite"):
         voxel_for_depth_sigmas(np.array([np.inf]))
-    assert blocks_for_keyframes(577, 0.005) == 115_400
-    assert blocks_for_keyframes(10, 0.005) == 10_000 and blocks_for_keyframes(10_000, 0.002) == 400_000
+    assert blocks_for_keyframes(577, 0.005, block_resolution=8) == 115_400
+    assert blocks_for_keyframes(577, 0.005) == round(115_400 * (8 / 5) ** 2)  # 5^3 blocks
+    assert blocks_for_keyframes(10, 0.005, block_resolution=8) == 10_000
+    assert blocks_for_keyframes(100_000, 0.002, block_resolution=8) == int(4.1e9 / (8 ** 3 * 20))  # 4 GB
 
 
 def test_fused_sigma_limit_from_the_first_keyframes_sigmas():
