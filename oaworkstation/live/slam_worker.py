@@ -79,12 +79,17 @@ class _SlamSession:
         rl, rr = self.rectifier.rectify(left, right)
         t0 = time.perf_counter()
         r = self.slam.process(rl, rr, time_s, index)
+        revisit = None
         if self.finder is not None and r.is_keyframe:
-            self.finder.offer(self.slam, rl, self.rectifier.left_to_rectified())
+            # the datum, then its revisits by the coded targets' ids, as `oaw slam` does: the live pose
+            # stays in the plate's frame where the map alone drifts
+            revisit = self.finder.after_keyframe(self.slam, rl, self.rectifier.left_to_rectified())
         ms = 1e3 * (time.perf_counter() - t0)
         self.frames += 1
         left_to_rect = self.rectifier.left_to_rectified()
         pose = None if r.camera_to_world is None else np.asarray(r.camera_to_world) @ left_to_rect
+        if revisit is not None and revisit["corrected"] and pose is not None:
+            pose = np.linalg.inv(self.slam.keyframes[-1].world_to_camera) @ left_to_rect  # the corrected map's
         s = self.slam
         datum = self.finder.description if self.finder is not None else "first keyframe's left camera"
         kf_times = kf_poses = pts = None
@@ -95,8 +100,10 @@ class _SlamSession:
             if len(xyz) > self.max_points:
                 xyz = xyz[np.linspace(0, len(xyz) - 1, self.max_points).astype(np.intp)]
             pts = xyz.astype(np.float32)
+        extra = {"datum_revisits": len(s.control_events),  # keyframes whose decoded targets were compared with the map
+                 "datum_corrections": sum(e["corrected"] for e in s.control_events)}  # ... and re-adjusted it
         return SlamUpdate(index, time_s, r.state, pose, r.tracked, len(s.keyframes), ms, self.frames,
-                          s.lost_events, s.relocalisations, datum, kf_times, kf_poses, pts)
+                          s.lost_events, s.relocalisations, datum, kf_times, kf_poses, pts, extra)
 
 
 def child_main() -> None:

@@ -156,6 +156,15 @@ class PlateDatumFinder:
         self.description = (f"coded plate (keyframe {kf.id}: {datum.targets} targets, PnP rms "
                             f"{datum.rms_px:.2f} px)")
 
+    def after_keyframe(self, slam: StereoSLAM, left_rectified: np.ndarray, left_to_rect: np.ndarray) -> dict | None:
+        """What a new keyframe brings: the datum while the plate has not been seen, and then its decoded
+        targets (every ``control_every``-th keyframe) as a revisit of the datum that corrects the map's
+        drift at once (StereoSLAM.control_revisit), live and offline alike. Returns the revisit's event."""
+        self.offer(slam, left_rectified, left_to_rect)
+        self.collect(slam, left_rectified)
+        control = self.keyframe_control(slam, slam.keyframes[-1].id) if slam.keyframes else None
+        return slam.control_revisit(control) if control is not None else None
+
     def collect(self, slam: StereoSLAM, left_rectified: np.ndarray) -> None:
         """Decode the newest keyframe's targets (every ``control_every``-th, and every restart at a pose
         fix, whose decode is already there) for the global adjustment's tie points."""
@@ -221,8 +230,7 @@ def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: 
     names, times, indices = {}, [], []
     checked = False
     # the decoded targets: revisits of the datum that correct the map's drift as they come (both passes), and
-    # the offline pass's tie points
-    ties = finder is not None
+    # the offline pass's tie points (PlateDatumFinder.after_keyframe)
     for frame in frames:
         if frame.left.shape[:2] != frame.right.shape[:2]:
             raise UsageError(f"{frame.name}: left image {frame.left.shape[1]} x {frame.left.shape[0]} and right "
@@ -241,12 +249,7 @@ def run_slam(frames: Iterable[StereoInput], rectifier: StereoRectifier, params: 
         left, right = rectifier.rectify(frame.left, frame.right)
         result = slam.process(left, right, frame.time_s, frame.index)
         if finder is not None and result.is_keyframe:
-            finder.offer(slam, left, rectifier.left_to_rectified())
-            if ties:
-                finder.collect(slam, left)
-                control = finder.keyframe_control(slam, slam.keyframes[-1].id)
-                if control is not None:
-                    slam.control_revisit(control)
+            finder.after_keyframe(slam, left, rectifier.left_to_rectified())
         names[frame.index] = frame.name
         times.append(frame.time_s)
         indices.append(frame.index)

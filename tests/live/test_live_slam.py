@@ -55,6 +55,9 @@ def test_live_slam_tracks_sets_the_plate_datum_and_follows_the_truth(survey) -> 
         assert len(err) >= 4 and float(np.max(err[after])) < 0.02, err
         assert np.linalg.norm(latest.camera_to_world[:3, 3] - sc.camera_to_world(float(times[-1])).matrix[:3, 3]) < 0.02
         assert len(with_keyframes.points_world) > 100
+        # the plate's targets were compared with the map on its keyframes, as `oaw slam` does
+        assert latest.extra["datum_revisits"] >= 1, latest.extra
+        assert 0 <= latest.extra["datum_corrections"] <= latest.extra["datum_revisits"]
         worker.reset()
         _wait(lambda: worker.latest()[0] is None, 30.0, "the reset")
         version = worker.version
