@@ -19,7 +19,9 @@ walls' strip runs along the perimeter with its rows up the walls (:class:`WallSt
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar, cast
 
 import cv2
 import numpy as np
@@ -399,6 +401,7 @@ def make_wall_texture(world: PoolWorld, px_per_m: float = WALL_PX_PER_M["VGA"]) 
 
 
 _CACHE: dict[tuple, PlanarTexture | WallStrip] = {}
+_T = TypeVar("_T", PlanarTexture, WallStrip)
 
 
 def _world_key(world: PoolWorld) -> tuple:
@@ -408,37 +411,27 @@ def _world_key(world: PoolWorld) -> tuple:
             hash(ids.tobytes()), hash(np.round(xyz, 6).tobytes()))
 
 
-def plate_texture_for(world: PoolWorld, px_per_m: float) -> PlanarTexture:
-    """Cached :func:`make_plate_texture` (renderers of one world share it)."""
-    key = ("plate", float(px_per_m)) + _world_key(world)
+def _cached(kind: str, world: PoolWorld, px_per_m: float,
+            make: Callable[[PoolWorld, float], _T]) -> _T:
+    """``make(world, px_per_m)``, kept in the one shared cache under ``kind`` (bounded: cleared past 8)."""
+    key = (kind, float(px_per_m)) + _world_key(world)
     if key not in _CACHE:
         if len(_CACHE) > 8:
             _CACHE.clear()
-        _CACHE[key] = make_plate_texture(world, px_per_m)
-    hit = _CACHE[key]
-    assert isinstance(hit, PlanarTexture)
-    return hit
+        _CACHE[key] = make(world, px_per_m)
+    return cast(_T, _CACHE[key])
+
+
+def plate_texture_for(world: PoolWorld, px_per_m: float) -> PlanarTexture:
+    """Cached :func:`make_plate_texture` (renderers of one world share it)."""
+    return _cached("plate", world, px_per_m, make_plate_texture)
 
 
 def floor_texture_for(world: PoolWorld, px_per_m: float = FLOOR_PX_PER_M["VGA"]) -> PlanarTexture:
     """Cached :func:`make_floor_texture`."""
-    key = ("floor", float(px_per_m)) + _world_key(world)
-    if key not in _CACHE:
-        if len(_CACHE) > 8:
-            _CACHE.clear()
-        _CACHE[key] = make_floor_texture(world, px_per_m)
-    hit = _CACHE[key]
-    assert isinstance(hit, PlanarTexture)
-    return hit
+    return _cached("floor", world, px_per_m, make_floor_texture)
 
 
 def wall_texture_for(world: PoolWorld, px_per_m: float = WALL_PX_PER_M["VGA"]) -> WallStrip:
     """Cached :func:`make_wall_texture`."""
-    key = ("walls", float(px_per_m)) + _world_key(world)
-    if key not in _CACHE:
-        if len(_CACHE) > 8:
-            _CACHE.clear()
-        _CACHE[key] = make_wall_texture(world, px_per_m)
-    hit = _CACHE[key]
-    assert isinstance(hit, WallStrip)
-    return hit
+    return _cached("walls", world, px_per_m, make_wall_texture)
