@@ -21,6 +21,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from oaworkstation.geometry.circles import circle_points
+
 
 @dataclass(eq=False)  # faces are compared by identity (numpy fields)
 class PlainFace:
@@ -116,15 +118,8 @@ def face_mask(face: PlainFace, world_to_camera: np.ndarray, K: np.ndarray, image
     """The pixels that see ``face`` (its disk grown by ``scale``) in a camera: (window, bool mask in it),
     None where the disk is behind the camera or outside the image."""
     w, h = image_size
-    n = face.normal_world
-    a = np.cross(n, [1.0, 0.0, 0.0])
-    if np.linalg.norm(a) < 1e-6:
-        a = np.cross(n, [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(n, a)
-    t = np.linspace(0, 2 * np.pi, points, endpoint=False)
-    rim = face.centre_world + scale * face.radius_m * (np.cos(t)[:, None] * a + np.sin(t)[:, None] * b)
-    pc = rim @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
+    rim_world = circle_points(face.centre_world, face.normal_world, scale * face.radius_m, points)
+    pc = rim_world @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
     if np.any(pc[:, 2] <= 1e-3):
         return None
     uv = pc[:, :2] / pc[:, 2:3] * [K[0, 0], K[1, 1]] + K[:2, 2]

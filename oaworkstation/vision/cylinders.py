@@ -21,6 +21,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from oaworkstation.geometry.camera import CameraIntrinsics
+from oaworkstation.geometry.circles import circle_points
 from oaworkstation.measures.subpixel import parabola_peak_offset, peak_offset_2d
 
 CYLINDER_DIAMETER_M = 0.090
@@ -349,15 +350,8 @@ def projected_disk_center(center_world: np.ndarray, normal_world: np.ndarray, ra
     from oaworkstation.geometry.camera import project
 
     nrm = np.asarray(normal_world, float)
-    nrm = nrm / np.linalg.norm(nrm)
-    a = np.cross(nrm, [1.0, 0.0, 0.0])
-    if np.linalg.norm(a) < 1e-6:
-        a = np.cross(nrm, [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(nrm, a)
-    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    pts = np.asarray(center_world, float) + radius_m * (np.cos(t)[:, None] * a + np.sin(t)[:, None] * b)
-    px = project(world_to_camera.apply(pts), intrinsics)
+    rim_world = circle_points(np.asarray(center_world, float), nrm / np.linalg.norm(nrm), radius_m, n)
+    px = project(world_to_camera.apply(rim_world), intrinsics)
     if not np.all(np.isfinite(px)):
         return np.full(2, np.nan)
     (ex, ey), _, _ = cv2.fitEllipse(px.astype(np.float32))
