@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -13,6 +15,10 @@ import pytest
 from oaworkstation.model.depth import DenseStereo, DepthMap, DepthParams, fill_parallel_plane, fit_disparity_plane
 from oaworkstation.model.fusion import voxel_for_range
 from oaworkstation.model.targets import fuse_point_observations
+
+if TYPE_CHECKING:  # the slow tests' types; their modules load only when those tests run
+    from oaworkstation.model.metrics import SurfaceErrors
+    from oaworkstation.workflows.model_session import ModelResult
 
 # 3 sigma two-sided in 3-D: the chi-square (3 dof) quantile at 0.9973 (scipy.stats.chi2.ppf(0.9973, 3))
 CHI2_3DOF_3SIGMA = 14.1563
@@ -216,20 +222,32 @@ def test_unwritable_output_and_session_without_stereo(survey, tmp_path):
     assert r.returncode == 2 and not (tmp_path / "v.mp4").exists()
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(1800)  # a 2-minute simulation and its model on a shared 2-core machine
-def test_full_pool_survey_meets_the_issue(tmp_path):
-    """The issue's done-when figures on the 2-minute pool-survey, ground-truth poses."""
+@dataclass
+class SurveyModel:
+    """A 2-minute survey's model (ground-truth poses) and its figures against the session's truth."""
+
+    result: ModelResult
+    truth: dict  # the session's ground truth
+    tops: np.ndarray  # cylinder top centres, world frame (m)
+    errors: SurfaceErrors  # on the plate cells the keyframes saw
+    wall_s: float  # build_model alone: wall clock and this process's CPU time
+    cpu_s: float
+    load_before: float  # 1-minute load average just before build_model
+
+
+def model_a_2_minute_survey(tmp_path: Path, preset: str, seed: int) -> SurveyModel:
+    """Simulate ``preset`` for 120 s (stereo only) and build its model in this process (timed), the slow
+    tests' shared setup: the simulation runs as ``oaw simulate``, the model through the workflow."""
     import os
     import time
 
     from oaworkstation.model.metrics import seen_plate_cells, surface_errors
     from oaworkstation.recording.session import Session
-    from oaworkstation.workflows.model_session import ModelOptions, build_model, targets_csv
+    from oaworkstation.workflows.model_session import ModelOptions, build_model
 
     session = tmp_path / "s"
-    r = oaw("simulate", str(session), "--preset", "pool-survey", "--duration", "120", "--sensors", "stereo",
-            timeout=1200)
+    r = oaw("simulate", str(session), "--preset", preset, "--duration", "120", "--seed", str(seed),
+            "--sensors", "stereo", "--quiet", timeout=1200)
     assert r.returncode == 0, r.stderr
     load = os.getloadavg()[0]
     t0, cpu0 = time.monotonic(), time.process_time()
@@ -241,12 +259,23 @@ def test_full_pool_survey_meets_the_issue(tmp_path):
                             result.max_depth_m, border_px=result.border_px)
     tops = np.array([c["xyz"] for c in g["cylinders"]])
     e = surface_errors(np.asarray(result.mesh.vertices), plate, tops, 0.09, seen)
-    (tmp_path / "targets.csv").write_text(targets_csv(result.targets))
-    from oaworkstation.workflows.model_session import read_targets_csv
+    return SurveyModel(result, g, tops, e, wall, cpu, load)
 
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)  # a 2-minute simulation and its model on a shared 2-core machine
+def test_full_pool_survey_meets_the_issue(tmp_path):
+    """The issue's done-when figures on the 2-minute pool-survey, ground-truth poses."""
+    import os
+
+    from oaworkstation.workflows.model_session import read_targets_csv, targets_csv
+
+    m = model_a_2_minute_survey(tmp_path, "pool-survey", 0)
+    e, tops, wall, cpu = m.errors, m.tops, m.wall_s, m.cpu_s
+    (tmp_path / "targets.csv").write_text(targets_csv(m.result.targets))
     rows = [t for t in read_targets_csv(tmp_path / "targets.csv") if t["kind"] == "coded"]
-    truth = {f"T{t['id']}": np.array(t["xyz"]) for t in g["coded_targets"]}
-    figures = {**e.as_dict(), "coded": len(rows), "wall_s": wall, "cpu_s": cpu, "load_before": load}
+    truth = {f"T{t['id']}": np.array(t["xyz"]) for t in m.truth["coded_targets"]}
+    figures = {**e.as_dict(), "coded": len(rows), "wall_s": wall, "cpu_s": cpu, "load_before": m.load_before}
     assert e.plate_rms_m <= 0.003 and e.plate_p95_m <= 0.008, figures
     heights = np.array(e.cylinder_heights_m)
     assert np.all(np.abs(heights - tops[:, 2]) <= 0.002), figures
@@ -255,7 +284,7 @@ def test_full_pool_survey_meets_the_issue(tmp_path):
     # the survey's full model within its own duration: in CPU time always; in wall time when the
     # machine was not already busier than its cores (then the wall clock measures others' work too)
     assert cpu <= 120.0, figures
-    if load <= (os.cpu_count() or 1):
+    if m.load_before <= (os.cpu_count() or 1):
         assert wall <= 120.0, figures
 
 
@@ -266,21 +295,8 @@ def test_full_survey_cylinder_heights(tmp_path, preset, seed):
     """The 2 cm cylinder heights within 2 mm on the other 2-minute surveys (ground-truth poses): the
     plate-survey's 3 mm voxels put the tops beyond the TSDF band (12 mm), where the smear of an
     unfilled face once made a false surface under them (model/plain_faces.py)."""
-    from oaworkstation.model.metrics import seen_plate_cells, surface_errors
-    from oaworkstation.recording.session import Session
-    from oaworkstation.workflows.model_session import ModelOptions, build_model
-
-    session = tmp_path / "s"
-    r = oaw("simulate", str(session), "--preset", preset, "--duration", "120", "--seed", str(seed),
-            "--sensors", "stereo", "--quiet", timeout=1200)
-    assert r.returncode == 0, r.stderr
-    result = build_model(session, ModelOptions(render=False, quiet=True))
-    g = Session(session).ground_truth()
-    plate = tuple(g["plate_size_m"])
-    seen = seen_plate_cells(plate, result.keyframe_poses, result.rectified_K, result.image_size,
-                            result.max_depth_m, border_px=result.border_px)
-    tops = np.array([c["xyz"] for c in g["cylinders"]])
-    e = surface_errors(np.asarray(result.mesh.vertices), plate, tops, 0.09, seen)
-    figures = {**e.as_dict(), "plain_faces": result.summary["plain_faces"]}
+    m = model_a_2_minute_survey(tmp_path, preset, seed)
+    e, tops = m.errors, m.tops
+    figures = {**e.as_dict(), "plain_faces": m.result.summary["plain_faces"]}
     assert np.all(np.abs(np.array(e.cylinder_heights_m) - tops[:, 2]) <= 0.002), figures
     assert e.plate_rms_m <= 0.003 and e.plate_p95_m <= 0.008 and e.coverage >= 0.95, figures
