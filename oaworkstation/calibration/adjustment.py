@@ -246,13 +246,17 @@ class PlateOnsetSummary:
     # beam edge), and the factor it put on the parameters' stds (1: none found)
     residual_correlation: float = 0.0
     std_inflation: float = 1.0
+    # the scatter of the views' apparent plate tilt (a random small rotation per view: the texture
+    # under a fan-wide stretch of the beam edge), estimated from the residuals (0: none found)
+    view_tilt_deg: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         return {"used": self.used, "rejected": self.rejected, "frames": self.frames,
                 "onset_elevation_deg": {"value": self.onset_elevation_deg, "std": self.onset_elevation_std_deg},
                 "per_view_elevation_deg": dict(self.per_view_elevation_deg),
                 "rms_residual_m": self.rms_residual_m,
-                "residual_correlation": self.residual_correlation, "std_inflation": self.std_inflation}
+                "residual_correlation": self.residual_correlation, "std_inflation": self.std_inflation,
+                "view_tilt_deg": self.view_tilt_deg}
 
 
 @dataclass
@@ -1078,45 +1082,72 @@ MAX_ONSET_CORRELATION = 0.9
 
 
 def _correlated_onset_cofactor(pb: _Problem, fit: _Fit, st: _Stats, frames: list[str],
-                               free_g: np.ndarray) -> tuple[np.ndarray, float]:
-    """The parameters' cofactor matrix when neighbouring onsets of a view err together; and that correlation.
+                               free_g: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """The parameters' cofactor matrix when the onsets of a view err together; that correlation at one
+    beam's lag; and the views' apparent plate tilt scatter (radians).
 
-    Why: an onset's error comes mostly from the plate's texture under the beam edge, which
-    neighbouring beams share (bench_plate_onset.py: 0.6 at 8 beams, 0.4 at 16), so the rows of
-    one view are not independent and the plain cofactor matrix is too small (rendered Monte
-    Carlo: omega and phi errors 1.1-1.8 x their stds). The estimate keeps its diagonal weights;
-    its covariance is the sandwich Q A' P S P A Q with S the rows' covariance: within a view,
-    in bearing order, the pooled autocorrelation of the standardised residuals at each lag, up to
-    the first lag where it is no longer positive (slightly low: the fit absorbs part of it).
+    Why: an onset's error comes mostly from the plate's texture under the beam edge. Neighbouring
+    beams share it (bench_plate_onset.py: 0.6 at 8 beams, 0.4 at 16), and a patch as wide as the
+    fan (one side of it over a brighter part of the plate) tilts the whole view's onsets as a
+    rotation would; so the rows of one view are not independent and the plain cofactor matrix is
+    too small (rendered Monte Carlo: omega and phi errors 1.1-2 x their stds). The estimate keeps
+    its diagonal weights; its covariance is the sandwich Q A' P S P A Q with S the onset rows'
+    covariance, C + s_t^2 G:
+    - C, within a view in bearing order, the pooled autocorrelation of the standardised residuals at
+      each lag, up to the first lag where it is no longer positive (slightly low: the fit absorbs
+      part of it);
+    - G = J_v J_v', J_v the view's rows' derivatives by the three rotation angles: each view's plane
+      appears tilted by its own random small rotation of variance s_t^2 (its mean over the views is
+      absorbed by the rotation itself, so the residuals show only the scatter about it). s_t^2 is
+      the moment estimate from the residuals' projection on each view's J_v, with their exact
+      expectation E[v v'] = (I - H) S (I - H) + H - H^2 (H = A Q A', whitened), clipped at 0.
     """
     z = st.v_on / pb.on_s
+    m = z.size
     order_by_view: list[np.ndarray] = []
     for f in sorted(set(frames)):
         idx = np.flatnonzero(np.array(frames) == f)
         order_by_view.append(idx[np.argsort(pb.on_theta[idx])])
+    a_on = pb.onset_model(fit.g)[1] / pb.on_s[:, None]  # whitened rows
+    a_on[:, ~free_g] = 0.0
+    g_rows = np.zeros((m, m))
+    project = np.zeros((m, m))  # onto each view's tilt patterns
+    for o in order_by_view:
+        j = a_on[o][:, 3:6]
+        g_rows[np.ix_(o, o)] = j @ j.T
+        u, sv, _ = np.linalg.svd(j, full_matrices=False)
+        basis = u[:, sv > 1e-6 * sv.max()] if sv.size and sv.max() > 0 else u[:, :0]
+        project[np.ix_(o, o)] = basis @ basis.T
+    # the neighbours' correlation from what the views' tilts leave: a fan-wide tilt would otherwise
+    # pass for a long correlation and hide itself from its own estimate
+    short = z - project @ z
     longest = max((o.size for o in order_by_view), default=0)
-    den = sum(float(z[o] @ z[o]) for o in order_by_view)
+    den = sum(float(short[o] @ short[o]) for o in order_by_view)
     corr = np.zeros(max(longest, 1))
     corr[0] = 1.0
     for lag in range(1, longest):
-        num = sum(float(z[o[:-lag]] @ z[o[lag:]]) for o in order_by_view if o.size > lag)
+        num = sum(float(short[o[:-lag]] @ short[o[lag:]]) for o in order_by_view if o.size > lag)
         r = num / den if den > 0 else 0.0
         if r <= 0.0:  # the correlation has died out: the rest is noise of the estimate
             break
         corr[lag] = min(r, MAX_ONSET_CORRELATION)
     rho = float(corr[1]) if longest > 1 else 0.0
-    if rho <= 0.0:
-        return st.q_gg, 0.0
-    a_on = pb.onset_model(fit.g)[1] / pb.on_s[:, None]  # whitened rows
-    a_on[:, ~free_g] = 0.0
-    extra = np.zeros_like(st.q_gg)
+    c_rows = np.zeros((m, m))
     for o in order_by_view:
         k = np.arange(o.size)
         c = corr[np.abs(k[:, None] - k[None, :])]
         w, vecs = np.linalg.eigh(c)  # an estimated correlation need not be positive definite
-        c = (vecs * np.maximum(w, 0.0)) @ vecs.T
-        extra += a_on[o].T @ (c - np.eye(o.size)) @ a_on[o]
-    return st.q_gg + st.q_gg @ extra @ st.q_gg, rho
+        c_rows[np.ix_(o, o)] = (vecs * np.maximum(w, 0.0)) @ vecs.T
+    hat = a_on @ st.q_gg @ a_on.T
+    resid = np.eye(m) - hat
+    expected_noise = float(np.trace(project @ (resid @ c_rows @ resid + hat - hat @ hat)))
+    gain = float(np.trace(project @ resid @ g_rows @ resid))
+    tilt_var = max((float(z @ project @ z) - expected_noise) / gain, 0.0) if gain > 0 else 0.0
+    rows_cov = c_rows + tilt_var * g_rows
+    if rho <= 0.0 and tilt_var == 0.0:
+        return st.q_gg, 0.0, 0.0
+    extra = a_on.T @ (rows_cov - np.eye(m)) @ a_on
+    return st.q_gg + st.q_gg @ extra @ st.q_gg, rho, math.sqrt(tilt_var)
 
 
 def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _Problem, pb: _Problem,
@@ -1136,10 +1167,10 @@ def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _
         s02_final = s02
     factor = max(s02_final, 1.0) if options.covariance_factor == "conservative" else s02_final
     to_reported = _to_reported_all(pb.n_global)
-    q_gg, rho_on = st.q_gg, 0.0
+    q_gg, rho_on, tilt_on = st.q_gg, 0.0, 0.0
     if pb.m:
         on_frames = [str(observations.plate_onsets[i].frame) for i in np.flatnonzero(keep_on)]
-        q_gg, rho_on = _correlated_onset_cofactor(pb, fit, st, on_frames, _free_globals(pb, options))
+        q_gg, rho_on, tilt_on = _correlated_onset_cofactor(pb, fit, st, on_frames, _free_globals(pb, options))
     cov_all = factor * q_gg * np.outer(to_reported, to_reported)
     cov = cov_all[:7, :7]
     stds = np.sqrt(np.maximum(np.diag(cov), 0.0))
@@ -1169,7 +1200,7 @@ def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _
             residuals_m=st.v_on.copy(),
             bearings_deg=np.array([observations.plate_onsets[i].bearing_deg for i in on_idx]),
             frame_ids=[observations.plate_onsets[i].frame for i in on_idx],
-            residual_correlation=rho_on,
+            residual_correlation=rho_on, view_tilt_deg=math.degrees(tilt_on),
             std_inflation=float(np.sqrt(np.max(np.diag(q_gg)[3:5] / np.maximum(np.diag(st.q_gg)[3:5], 1e-30)))))
     half_ap_deg = options.vertical_aperture_deg / 2
     # rejected rows: their elevation and residuals against the final transform

@@ -7,6 +7,7 @@ import pytest
 
 from oaworkstation.calibration.adjustment import CalibrationOptions, predicted_covariance, solve
 from oaworkstation.calibration.replica import make_replica
+from oaworkstation.sim.rig import Rig
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -156,6 +157,48 @@ def _onsets_with_correlated_errors(rep, rho: float, sigma_m: float, rng: np.rand
     return replace(rep.observations, plate_onsets=out)
 
 
+def _onsets_on_tilted_planes(rep, tilt_deg: float, rng: np.random.Generator):
+    """The replica's onset rows, each view's plate plane given tilted by its own random small rotation
+    (about the plate point under the sonar): the whole view's onsets err as one, the way a fan-wide
+    patch of the plate's texture makes them."""
+    from dataclasses import replace
+
+    from oaworkstation.geometry.rotations import opk_to_matrix
+
+    sonar_in_camera = np.asarray(Rig().sonar_to_camera.translation, float)
+    out = []
+    for frame in sorted({r.frame for r in rep.observations.plate_onsets}):
+        tilt = opk_to_matrix(*np.radians(rng.normal(0.0, tilt_deg, 3)))
+        for r in (r for r in rep.observations.plate_onsets if r.frame == frame):
+            n = np.asarray(r.plane_normal, float)
+            foot = sonar_in_camera - (n @ sonar_in_camera - r.plane_offset_m) * n  # on the plane
+            n_t = tilt @ n
+            out.append(replace(r, plane_normal=tuple(float(x) for x in n_t), plane_offset_m=float(n_t @ foot)))
+    return replace(rep.observations, plate_onsets=out)
+
+
+def test_views_tilted_plates_widen_the_rotation_stds_to_the_true_spread() -> None:
+    # each view's plane 0.2 deg off about each axis, onsets with 10 mm noise: taken as independent
+    # rows, the omega and phi errors are 2.4 and 3.3 x their stds (measured on these 20 seeds)
+    z, tilt = [], []
+    for seed in range(20):
+        rep = make_replica(700 + seed, 10, "spread", onset_beams=40, sigma_onset_m=0.01)
+        res = solve(_onsets_on_tilted_planes(rep, 0.2, np.random.default_rng(seed)),
+                    CalibrationOptions(sigma_onset_m=0.01, onset_elevation_per_view=True))
+        assert res.plate is not None
+        z.append((res.parameters - rep.truth) / res.stds)
+        tilt.append(res.plate.view_tilt_deg)
+    z_sd = np.array(z).std(axis=0)
+    assert 0.12 <= np.median(tilt) <= 0.28, tilt
+    assert z_sd[3] <= 1.4 and z_sd[4] <= 1.4, z_sd  # omega, phi: the spread the stds claim
+    assert res.to_json()["plate_onsets"]["view_tilt_deg"] == pytest.approx(res.plate.view_tilt_deg)
+    # untilted planes: no tilt found worth the name
+    rep = make_replica(800, 10, "spread", onset_beams=40, sigma_onset_m=0.01)
+    res = solve(_onsets_on_tilted_planes(rep, 0.0, np.random.default_rng(0)),
+                CalibrationOptions(sigma_onset_m=0.01, onset_elevation_per_view=True))
+    assert res.plate is not None and res.plate.view_tilt_deg <= 0.05
+
+
 def test_correlated_onset_errors_widen_the_stds_to_the_true_spread() -> None:
     # 40 onsets per view whose errors are correlated 0.7 beam to beam: taken as independent, the
     # stds of omega and phi would be about 1.6 x too small (truth outside 3 sigma far too often)
@@ -166,7 +209,9 @@ def test_correlated_onset_errors_widen_the_stds_to_the_true_spread() -> None:
         assert res.plate is not None
         z.append((res.parameters - rep.truth) / res.stds)
         inflation.append(res.plate.std_inflation)
-        assert 0.45 <= res.plate.residual_correlation <= 0.8
+        # measured after each view's tilt patterns are taken out of the residuals, which removes the
+        # smoothest part of an autoregressive error (and that part is counted as the views' tilts)
+        assert 0.35 <= res.plate.residual_correlation <= 0.8
     z_sd = np.array(z).std(axis=0)
     assert np.median(inflation) >= 1.3
     assert z_sd[3] <= 1.4 and z_sd[4] <= 1.4, z_sd  # omega, phi: the spread the stds claim
