@@ -37,7 +37,7 @@ def plate_pose_from_targets(ids: np.ndarray, pixels: np.ndarray, layout_ids: np.
                                                  if np.allclose(obj[:, 2], obj[0, 2]) else cv2.SOLVEPNP_EPNP)
     if not ok or inliers is None or len(inliers) < min_targets:
         return None
-    inl = inliers.reshape(-1)
+    inl = np.asarray(inliers, np.intp).reshape(-1)
     for _ in range(2):  # refine, then take back every target the refined pose explains
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], camera_matrix, None, rvec, tvec)
         proj_all, _ = cv2.projectPoints(obj, rvec, tvec, camera_matrix, None)

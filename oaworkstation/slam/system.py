@@ -335,7 +335,7 @@ class StereoSLAM:
                 reprojectionError=self.p.pnp_reprojection_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
             if not ok or inl is None or len(inl) < self.p.min_inliers:
                 return None, None
-        inl = inl.reshape(-1)
+        inl = np.asarray(inl, np.intp).reshape(-1)
         rvec, tvec = cv2.solvePnPRefineLM(world[inl], px[inl].astype(np.float64), self.K, None, rvec, tvec)
         pose = _pose_from_rt(rvec, tvec)
         proj, z = self._project(world, pose)
@@ -434,7 +434,7 @@ class StereoSLAM:
                                                  flags=cv2.SOLVEPNP_EPNP)
         if not ok or inl is None or len(inl) < min_inliers:
             return None
-        inl = inl.reshape(-1)
+        inl = np.asarray(inl, np.intp).reshape(-1)
         rvec, tvec = cv2.solvePnPRefineLM(world[inl], px[inl].astype(np.float64), self.K, None, rvec, tvec)
         pose = _pose_from_rt(rvec, tvec)
         proj, z = self._project(world, pose)

@@ -83,7 +83,7 @@ def obstacle_profile(det: PingDetections, range_resolution_m: float, min_range_m
     if len(det) and cfg.blob_snr_db is not None and det.mask.any():
         # strong compact echoes (a hull's highlight, a reflector) count too; weak CFAR blobs
         # (speckle, fish) do not make an obstacle. The mask is sparse: test its cells only
-        cells = cv2.findNonZero(det.mask.view(np.uint8)).reshape(-1, 2)
+        cells = np.asarray(cv2.findNonZero(det.mask.view(np.uint8)), np.intp).reshape(-1, 2)
         m_rows, m_cols = cells[:, 1], cells[:, 0]
         strong = det.normalised[m_rows, m_cols] > np.float32(10.0 ** (cfg.blob_snr_db / 20.0))
         hit[m_rows[strong], m_cols[strong]] = True
@@ -92,7 +92,7 @@ def obstacle_profile(det: PingDetections, range_resolution_m: float, min_range_m
     if not hit.any():
         return out
     # nearest hit per beam: OpenCV lists the hits in row-major order, so a beam's first is its nearest
-    points = cv2.findNonZero(hit.view(np.uint8)).reshape(-1, 2)
+    points = np.asarray(cv2.findNonZero(hit.view(np.uint8)), np.intp).reshape(-1, 2)
     beams, first_index = np.unique(points[:, 0], return_index=True)
     out[beams] = det.first_range_m + points[first_index, 1] * res
     return out
