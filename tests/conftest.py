@@ -31,7 +31,8 @@ def shared_data() -> Path:
 
 def pytest_collection_modifyitems(config, items):
     """Slow Monte Carlo / soak tests run only with OAW_SLOW=1 or -m slow."""
-    if os.environ.get("OAW_SLOW") == "1" or "slow" in (config.getoption("-m") or ""):
+    marks = config.getoption("-m") or ""
+    if os.environ.get("OAW_SLOW") == "1" or "slow" in marks.replace("not slow", ""):
         return
     skip = pytest.mark.skip(reason="slow: run with OAW_SLOW=1 (make test-slow)")
     for item in items:
