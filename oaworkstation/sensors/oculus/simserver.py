@@ -181,8 +181,11 @@ class SimulatedSonar:
                 c.sock.shutdown(socket.SHUT_RDWR)
             except OSError:
                 pass
+        # one deadline for all the threads: a stop takes at most 5 s however many are stuck (5 s each
+        # made a stop with several busy threads outlast a caller's 30 s wait)
+        deadline = time.monotonic() + 5.0
         for t in self._threads:
-            t.join(timeout=5.0)
+            t.join(timeout=max(deadline - time.monotonic(), 0.0))
         self._threads.clear()
         for s in (self._listen, self._status_sock):
             if s is not None:
