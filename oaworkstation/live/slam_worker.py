@@ -79,14 +79,14 @@ class _SlamSession:
         rl, rr = self.rectifier.rectify(left, right)
         t0 = time.perf_counter()
         r = self.slam.process(rl, rr, time_s, index)
+        left_to_rect = self.rectifier.left_to_rectified()
         revisit = None
         if self.finder is not None and r.is_keyframe:
             # the datum, then its revisits by the coded targets' ids, as `oaw slam` does: the live pose
             # stays in the plate's frame where the map alone drifts
-            revisit = self.finder.after_keyframe(self.slam, rl, self.rectifier.left_to_rectified())
+            revisit = self.finder.after_keyframe(self.slam, rl, left_to_rect)
         ms = 1e3 * (time.perf_counter() - t0)
         self.frames += 1
-        left_to_rect = self.rectifier.left_to_rectified()
         pose = None if r.camera_to_world is None else np.asarray(r.camera_to_world) @ left_to_rect
         if revisit is not None and revisit["corrected"] and pose is not None:
             pose = np.linalg.inv(self.slam.keyframes[-1].world_to_camera) @ left_to_rect  # the corrected map's

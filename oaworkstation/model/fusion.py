@@ -27,8 +27,9 @@ class FusionParams:
     min_weight: float = 3.0
     # voxels per block edge. open3d integrates every voxel of every block the truncation band
     # touches; blocks of 5 voxels fit the band (8 voxels thick) closer than 8: on the textured
-    # pool survey at 5 mm, 0.70 M voxels per VGA keyframe instead of 1.16 M, integration
-    # 22 ms instead of 44 ms (4 voxels: 0.60 M but 28 ms, the blocks' own cost shows)
+    # pool survey at 5 mm, 0.70 M voxels per VGA keyframe instead of 1.16 M. Integration with
+    # block allocation, 8 and 5 interleaved: 0.79 x at 5 mm, 0.82 x at 4 mm (blocks of 4: 0.81 x,
+    # the blocks' own hash cost shows; 6: 0.85 x)
     block_resolution: int = 5
     # initial hash-map capacity; it grows (rehashes) when a survey needs more. Every block is
     # allocated and zeroed up front (5^3 voxels x 5 floats: 2.5 kB), so 400 000 cost 1 GB and
@@ -95,7 +96,8 @@ def sigma_limit_for_depth_sigmas(sigma_m: np.ndarray, ceiling_m: float, times_me
     return float(min(float(ceiling_m), times_median * float(np.median(s))))
 
 
-def blocks_for_keyframes(keyframes: int, voxel_m: float, block_resolution: int = 5) -> int:
+def blocks_for_keyframes(keyframes: int, voxel_m: float,
+                         block_resolution: int = FusionParams.block_resolution) -> int:
     """The hash map's initial capacity for a survey: about 0.32 m^2 of new surface per keyframe
     (200 blocks of 8 x 5 mm per keyframe on the pool survey's 577), in blocks of
     ``block_resolution`` voxels; at least 10 000 of 8 x 5 mm's area, at most 4 GB of voxels."""
