@@ -38,3 +38,12 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def texture_cache(tmp_path_factory) -> Path:
+    """The simulated pool's texture cache (sim/texture_store.py) of this test run, shared by every
+    test and subprocess of it, never the user's ~/.cache. OAW_CACHE_DIR set by the caller wins."""
+    if "OAW_CACHE_DIR" not in os.environ:
+        os.environ["OAW_CACHE_DIR"] = str(tmp_path_factory.getbasetemp() / "oaw-cache")
+    return Path(os.environ["OAW_CACHE_DIR"])

@@ -70,10 +70,34 @@ def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
 
 
 def quaternion_from_matrix(rotation: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix (scipy's order)."""
-    from scipy.spatial.transform import Rotation
+    """Unit quaternion (x, y, z, w) of a rotation matrix (3, 3) or a stack (N, 3, 3).
 
-    return Rotation.from_matrix(rotation).as_quat()
+    The same quaternion as scipy's ``Rotation.from_matrix(...).as_quat()``, sign included
+    (the branch of the largest of trace and diagonal, that component positive), in numpy:
+    the simulated camera's process calls this on its first frame, and importing
+    scipy.spatial there costs 0.6-1 s of the first frame's latency."""
+    r = np.asarray(rotation, dtype=float)
+    m = r.reshape(-1, 3, 3)
+    diag = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
+    trace = diag.sum(axis=1)
+    choice = np.argmax(np.concatenate([diag, trace[:, None]], axis=1), axis=1)
+    q = np.empty((len(m), 4))
+    for i in range(3):  # a diagonal element is the largest: that vector component first
+        sel = choice == i
+        j, k = (i + 1) % 3, (i + 2) % 3
+        mi = m[sel]
+        q[sel, i] = 1.0 - trace[sel] + 2.0 * mi[:, i, i]
+        q[sel, j] = mi[:, j, i] + mi[:, i, j]
+        q[sel, k] = mi[:, k, i] + mi[:, i, k]
+        q[sel, 3] = mi[:, k, j] - mi[:, j, k]
+    sel = choice == 3
+    mi = m[sel]
+    q[sel, 0] = mi[:, 2, 1] - mi[:, 1, 2]
+    q[sel, 1] = mi[:, 0, 2] - mi[:, 2, 0]
+    q[sel, 2] = mi[:, 1, 0] - mi[:, 0, 1]
+    q[sel, 3] = 1.0 + trace[sel]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q.reshape(r.shape[:-2] + (4,))
 
 
 def matrix_from_quaternion(quat_xyzw: np.ndarray) -> np.ndarray:

@@ -353,9 +353,12 @@ class ProcessCameraAdapter(_CameraSettings):
     name = "stereo"
     section = "camera"
 
-    def __init__(self, settings) -> None:
+    def __init__(self, settings, launched: tuple[list[str], subprocess.Popen[bytes]] | None = None) -> None:
+        """``launched``: (command, process) of a camera process started ahead (``launch_camera_process``);
+        used by ``start`` if its command is still the one the settings ask for, ended otherwise."""
         self.settings = settings
         self.options = {"resolution": settings["camera.resolution"], "fps": settings["camera.fps"]}
+        self._launched = launched
         self.proc: subprocess.Popen[bytes] | None = None  # the camera process, between start() and stop()
         self.conn: PipeConnection | None = None
         self._reader: threading.Thread | None = None
@@ -370,18 +373,17 @@ class ProcessCameraAdapter(_CameraSettings):
         self._arrivals: list[float] = []
 
     def start(self, on_data: Callable[[Any], None]) -> None:
-        import subprocess
-        import sys
-
         from oaworkstation.live.child_process import PipeConnection
 
         self._on_data = on_data
-        s = self.settings
-        cmd = [sys.executable, "-c", "from oaworkstation.live.sim_camera_proc import main; main()",
-               s["sim.preset"], str(s["sim.seed"]), str(s["sim.duration_s"]), str(self.options["resolution"]),
-               str(self.options["fps"])]
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                                     preexec_fn=_die_with_parent)
+        cmd = camera_process_command(self.settings, self.options["resolution"], self.options["fps"])
+        launched, self._launched = self._launched, None
+        if launched is not None and launched[0] == cmd and launched[1].poll() is None:
+            self.proc = launched[1]
+        else:
+            if launched is not None:  # started for other settings (or it died): end it
+                _discard_process(launched[1])
+            self.proc = launch_camera_process(cmd)
         self.conn = PipeConnection(self.proc.stdout, self.proc.stdin)
         try:
             kind, payload = self.conn.recv()
@@ -436,6 +438,10 @@ class ProcessCameraAdapter(_CameraSettings):
         conn, proc, reader = self.conn, self.proc, self._reader
         self.conn = self.proc = self._reader = None
         end_child_process(conn, proc, reader)
+        launched, self._launched = self._launched, None
+        if launched is not None:
+            _discard_process(launched[1])
+
 
     def health(self) -> dict:
         with self._lock:
@@ -475,6 +481,33 @@ class ProcessCameraAdapter(_CameraSettings):
         _, ok, msg, _applied = self._request(("set", {name: value}))
         if not ok:
             raise ValueError(msg)
+
+
+def camera_process_command(settings, resolution: str, fps: float) -> list[str]:
+    """The command line of the simulated camera's process (live/sim_camera_proc.py)."""
+    import sys
+
+    return [sys.executable, "-c", "from oaworkstation.live.sim_camera_proc import main; main()",
+            settings["sim.preset"], str(settings["sim.seed"]), str(settings["sim.duration_s"]), str(resolution),
+            str(fps)]
+
+
+def _discard_process(proc: subprocess.Popen[bytes]) -> None:
+    """End a camera process started ahead that no adapter uses (it may still be building textures)."""
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait(5.0)
+    for pipe in (proc.stdin, proc.stdout):
+        if pipe is not None:
+            pipe.close()
+
+
+def launch_camera_process(cmd: list[str]) -> subprocess.Popen[bytes]:
+    """Start the simulated camera's process; it renders its first frame once its textures are built."""
+    import subprocess
+
+    return subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            preexec_fn=_die_with_parent)
 
 
 # ---------------------------------------------------------------------------
@@ -544,6 +577,7 @@ class SimulatedPool:
     processes: bool = False  # run the sonar twin as its own process (`oaw sonar serve --sim`)
     scenario: Any = None
     sonar_process: Any = None
+    camera_launched: Any = None  # (command, process) of the camera process prestart_camera started
     process_log: list = field(default_factory=list)
     sonar_server: Any = None
     vehicle_sim: Any = None
@@ -648,6 +682,10 @@ class SimulatedPool:
         return self.vehicle_connection
 
     def stop(self) -> None:
+        with self._lock:
+            launched, self.camera_launched = self.camera_launched, None
+        if launched is not None:  # prestarted, never taken over by an adapter
+            _discard_process(launched[1])
         proc, self.sonar_process = self.sonar_process, None
         if proc is not None and proc.poll() is None:
             proc.terminate()  # the server stops cleanly on SIGTERM
@@ -671,9 +709,19 @@ class SimulatedPool:
         host, port, status_port = self.sonar_endpoint or self.start_sonar()
         return SonarAdapter(self.settings, host=host, port=port, status_port=status_port)
 
+    def prestart_camera(self) -> None:
+        """Launch the camera's process now, before the window is built (building its textures takes
+        seconds on two cores); the first camera adapter takes it over."""
+        if self.processes and self.camera_launched is None:
+            s = self.settings
+            cmd = camera_process_command(s, s["camera.resolution"], s["camera.fps"])
+            self.camera_launched = (cmd, launch_camera_process(cmd))
+
     def camera_adapter(self) -> DeviceAdapter:
         if self.processes:
-            return ProcessCameraAdapter(self.settings)
+            with self._lock:
+                launched, self.camera_launched = self.camera_launched, None
+            return ProcessCameraAdapter(self.settings, launched)
         return CameraAdapter(self.settings, backend="sim", scenario=self.make_scenario())
 
     def vehicle_adapter(self) -> VehicleAdapter:
@@ -691,6 +739,8 @@ def build_devices(settings, *, free_ports: bool = False, sonar: bool = True, ste
         pool = SimulatedPool(settings, free_ports=free_ports, processes=processes)
         if sonar:
             pool.prestart()
+        if stereo:
+            pool.prestart_camera()
         if sonar:
             factories["sonar"] = pool.sonar_adapter
         if stereo:

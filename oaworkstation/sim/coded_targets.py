@@ -59,19 +59,22 @@ def canonical_rotation(bits) -> tuple[int, ...]:
 
 @lru_cache(maxsize=1)
 def _code_table() -> tuple[tuple[tuple[int, ...], ...], dict[tuple[int, ...], int]]:
-    codes: set[tuple[int, ...]] = set()
-    for value in range(1 << N_SECTORS):
-        bits = tuple((value >> (N_SECTORS - 1 - j)) & 1 for j in range(N_SECTORS))
-        if sum(bits) not in CODE_WEIGHTS:
-            continue
-        rots = _rotations(bits)
-        if len(set(rots)) < N_SECTORS:
-            continue  # periodic: the start sector would be ambiguous
-        codes.add(min(rots))
-    ordered = tuple(sorted(codes))
-    if len(ordered) < N_TARGET_IDS:
+    # every 14-bit value at once, sector 0 as the most significant bit: a rotation of the bit
+    # string is a rotation of the integer, and the lexicographically smallest string is the
+    # smallest integer
+    mask = (1 << N_SECTORS) - 1
+    values = np.arange(1 << N_SECTORS, dtype=np.int64)
+    weight = np.zeros_like(values)
+    for j in range(N_SECTORS):
+        weight += (values >> j) & 1
+    rotations = np.stack([((values << k) & mask) | (values >> (N_SECTORS - k)) for k in range(N_SECTORS)])
+    periodic = (rotations[1:] == values).any(axis=0)  # the start sector would be ambiguous
+    keep = np.isin(weight, CODE_WEIGHTS) & ~periodic
+    canonical = np.unique(rotations[:, keep].min(axis=0))  # sorted ascending
+    if len(canonical) < N_TARGET_IDS:
         raise RuntimeError("the code design yields fewer codes than targets")
-    ordered = ordered[:N_TARGET_IDS]
+    ordered = tuple(tuple(int(v >> (N_SECTORS - 1 - j)) & 1 for j in range(N_SECTORS))
+                    for v in canonical[:N_TARGET_IDS])
     return ordered, {c: i + 1 for i, c in enumerate(ordered)}
 
 
@@ -127,8 +130,13 @@ def target_pattern(dx: np.ndarray, dy: np.ndarray, texel_m: float, bits: np.ndar
     neighbour = np.where(near_lo, (j - 1) % N_SECTORS, (j + 1) % N_SECTORS)
     dist = np.where(near_lo, f, 1.0 - f) * arc
     w = np.clip(0.5 + dist, 0.0, 1.0)
-    bits = np.asarray(bits, dtype=float).reshape(N_SECTORS)
-    here, there = bits[j], bits[neighbour]
+    bits = np.asarray(bits, dtype=float)
+    if bits.ndim == 1:
+        bits = bits.reshape(N_SECTORS)
+        here, there = bits[j], bits[neighbour]
+    else:
+        target = np.arange(bits.shape[0]).reshape((-1,) + (1,) * (j.ndim - 1))
+        here, there = bits[target, j], bits[target, neighbour]
     code = w * here + (1.0 - w) * there
     white = np.clip(dot + annulus * code, 0.0, 1.0)
     return disk, white
@@ -161,16 +169,18 @@ def draw_targets(texture: np.ndarray, px_per_m: float, centers_m: np.ndarray, id
     rows = c_row[:, None] + offs[None, :]
     dx = (cols + 0.5) * texel - centers[:, 0:1]  # (N, P)
     dy = (rows + 0.5) * texel - centers[:, 1:2]
-    for n in range(len(ids)):
-        bits = encode_target_id(int(ids[n])).astype(float)
-        ddx, ddy = np.meshgrid(dx[n], dy[n])
-        disk, wht = target_pattern(ddx, ddy, texel, bits, dot_radius_m, ring_inner_radius_m,
-                                   ring_outer_radius_m, disk_radius_m)
-        r0, r1 = rows[n, 0], rows[n, -1] + 1
-        c0, c1 = cols[n, 0], cols[n, -1] + 1
-        if r0 < 0 or c0 < 0 or r1 > h or c1 > w:
-            raise ValueError(f"target {ids[n]} does not fit on the texture")
-        patch = texture[r0:r1, c0:c1].astype(np.float32)
-        ink = black_a + (white_a - black_a) * wht[..., None]
-        patch = patch * (1.0 - disk[..., None]) + ink * disk[..., None]
-        texture[r0:r1, c0:c1] = np.clip(patch + 0.5, 0, 255).astype(np.uint8)
+    inside = (rows[:, 0] >= 0) & (cols[:, 0] >= 0) & (rows[:, -1] < h) & (cols[:, -1] < w)
+    if not inside.all():
+        raise ValueError(f"target {ids[np.flatnonzero(~inside)[0]]} does not fit on the texture")
+    bits = np.stack([encode_target_id(int(i)) for i in ids]).astype(float) if len(ids) else np.zeros((0, N_SECTORS))
+    for start in range(0, len(ids), 64):  # batches: bounded temporaries at the larger texel densities
+        sl = slice(start, start + 64)
+        disk, wht = target_pattern(dx[sl, None, :], dy[sl, :, None], texel, bits[sl], dot_radius_m,
+                                   ring_inner_radius_m, ring_outer_radius_m, disk_radius_m)
+        for k, n in enumerate(range(sl.start, min(sl.stop, len(ids)))):
+            r0, r1 = rows[n, 0], rows[n, -1] + 1
+            c0, c1 = cols[n, 0], cols[n, -1] + 1
+            patch = texture[r0:r1, c0:c1].astype(np.float32)
+            ink = black_a + (white_a - black_a) * wht[k, ..., None]
+            patch = patch * (1.0 - disk[k, ..., None]) + ink * disk[k, ..., None]
+            texture[r0:r1, c0:c1] = np.clip(patch + 0.5, 0, 255).astype(np.uint8)

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oaworkstation.geometry.rotations import quaternion_from_matrix
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim.trajectory import GRAVITY_WORLD, Trajectory
 
@@ -46,8 +47,6 @@ class ImuModel:
         return np.arange(t0, t1, 1.0 / self.rate_hz)
 
     def sample(self, ts, sensor_to_body: Transform | None = None) -> ImuSample:
-        from scipy.spatial.transform import Rotation
-
         ts = np.atleast_1d(np.asarray(ts, dtype=float))
         s2b = sensor_to_body or Transform.identity()
         b2w = self.trajectory.body_to_world_matrices(ts)[:, :3, :3]
@@ -61,4 +60,4 @@ class ImuModel:
         f = f + self.accel_bias + self._rng.normal(0, self.accel_noise_std, (n, 3))
         w = w + self.gyro_bias + self._rng.normal(0, self.gyro_noise_std, (n, 3))
         temp = self.temperature_c + 0.3 * np.sin(ts / 120.0) + self._rng.normal(0, 0.02, n)
-        return ImuSample(ts, f, w, Rotation.from_matrix(s2w).as_quat(), temp)
+        return ImuSample(ts, f, w, quaternion_from_matrix(s2w), temp)

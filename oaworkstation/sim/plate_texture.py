@@ -19,6 +19,7 @@ walls' strip runs along the perimeter with its rows up the walls (:class:`WallSt
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TypeVar, cast
@@ -26,6 +27,7 @@ from typing import TypeVar, cast
 import cv2
 import numpy as np
 
+from oaworkstation.sim import texture_store
 from oaworkstation.sim.coded_targets import draw_targets
 from oaworkstation.sim.world import PoolWorld
 
@@ -405,33 +407,41 @@ _T = TypeVar("_T", PlanarTexture, WallStrip)
 
 
 def _world_key(world: PoolWorld) -> tuple:
+    """What a world's textures depend on, stable across processes (the disk cache's key too)."""
     ids, xyz = world.coded_target_array()
-    cyl = tuple((c.id, *np.round(c.top_center_world, 6), c.diameter_m) for c in world.cylinders)
-    return (int(world.seed), tuple(world.plate_size_m), tuple(world.tank_size_m), cyl,
-            hash(ids.tobytes()), hash(np.round(xyz, 6).tobytes()))
+    cyl = tuple((c.id, *(float(v) for v in np.round(c.top_center_world, 6)), float(c.diameter_m))
+                for c in world.cylinders)
+    targets = hashlib.sha1(np.ascontiguousarray(ids).tobytes() + np.round(xyz, 6).tobytes()).hexdigest()
+    return (int(world.seed), tuple(float(v) for v in world.plate_size_m),
+            tuple(float(v) for v in world.tank_size_m), cyl, targets)
 
 
-def _cached(kind: str, world: PoolWorld, px_per_m: float,
-            make: Callable[[PoolWorld, float], _T]) -> _T:
-    """``make(world, px_per_m)``, kept in the one shared cache under ``kind`` (bounded: cleared past 8)."""
+def _cached(kind: str, world: PoolWorld, px_per_m: float, make: Callable[[PoolWorld, float], _T],
+            cls: type[_T]) -> _T:
+    """``make(world, px_per_m)``, kept in the one shared cache under ``kind`` (bounded: cleared past 8)
+    and on disk between runs (sim/texture_store.py)."""
     key = (kind, float(px_per_m)) + _world_key(world)
     if key not in _CACHE:
         if len(_CACHE) > 8:
             _CACHE.clear()
-        _CACHE[key] = make(world, px_per_m)
+        texture = texture_store.load(kind, key, cls)
+        if texture is None:
+            texture = make(world, px_per_m)
+            texture_store.store(kind, key, texture)
+        _CACHE[key] = texture
     return cast(_T, _CACHE[key])
 
 
 def plate_texture_for(world: PoolWorld, px_per_m: float) -> PlanarTexture:
     """Cached :func:`make_plate_texture` (renderers of one world share it)."""
-    return _cached("plate", world, px_per_m, make_plate_texture)
+    return _cached("plate", world, px_per_m, make_plate_texture, PlanarTexture)
 
 
 def floor_texture_for(world: PoolWorld, px_per_m: float = FLOOR_PX_PER_M["VGA"]) -> PlanarTexture:
     """Cached :func:`make_floor_texture`."""
-    return _cached("floor", world, px_per_m, make_floor_texture)
+    return _cached("floor", world, px_per_m, make_floor_texture, PlanarTexture)
 
 
 def wall_texture_for(world: PoolWorld, px_per_m: float = WALL_PX_PER_M["VGA"]) -> WallStrip:
     """Cached :func:`make_wall_texture`."""
-    return _cached("walls", world, px_per_m, make_wall_texture)
+    return _cached("walls", world, px_per_m, make_wall_texture, WallStrip)

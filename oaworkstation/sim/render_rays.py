@@ -2,20 +2,22 @@
 
 geometry.camera.image_rays inverts the OpenCV distortion point by point (iteratively);
 at 2208 x 1242 that takes seconds per camera. Here the exact inverse is computed on
-a coarse grid with geometry.camera.undistort_normalized, interpolated with a bicubic
-spline, then polished with a vectorised Newton step on the forward model
-(geometry.camera.distort_normalized), so the result matches the exact inverse to
-~1e-11 pixel (the spline alone is good to ~5e-5 pixel).
+a coarse grid with geometry.camera.undistort_normalized, interpolated bilinearly (two
+small matrix products), then polished with a Newton step on the forward model
+(geometry.camera.distort_normalized): Newton converges quadratically, so one step takes
+the interpolation's ~1e-2 pixel (8-pixel grid, the pool rig at VGA) to ~2e-7 pixel of the
+exact inverse (2e-9 at 2K); VGA in 35 ms, 2K in 0.5 s. Plain numpy on
+purpose: scipy's spline would cost the simulated camera's process 0.8 s of imports at
+start-up, a sixth of the workstation's 5 s budget for the first frame on screen.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.interpolate import RectBivariateSpline
 
 from oaworkstation.geometry.camera import CameraIntrinsics, undistort_normalized
 
-_STEP = 16  # coarse grid spacing in pixels
+_STEP = 8  # coarse grid spacing in pixels
 
 
 def _distort_with_jacobian(x: np.ndarray, y: np.ndarray, dist) -> tuple[np.ndarray, ...]:
@@ -33,6 +35,11 @@ def _distort_with_jacobian(x: np.ndarray, y: np.ndarray, dist) -> tuple[np.ndarr
     return xd, yd, jxx, jxy, jyx, jyy
 
 
+def _linear_weights(fine: np.ndarray, coarse: np.ndarray) -> np.ndarray:
+    """(len(fine), len(coarse)) weights of piecewise-linear interpolation from ``coarse`` nodes."""
+    return np.stack([np.interp(fine, coarse, basis) for basis in np.eye(len(coarse))], axis=1)
+
+
 def undistorted_pixel_grid(intr: CameraIntrinsics, newton_steps: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """(xn, yn) float64 (H, W): undistorted normalised coordinates of every pixel centre."""
     w, h = intr.width, intr.height
@@ -42,10 +49,10 @@ def undistorted_pixel_grid(intr: CameraIntrinsics, newton_steps: int = 1) -> tup
         gx, gy = np.arange(w, dtype=float), np.arange(h, dtype=float)
     u, v = np.meshgrid(gx, gy)
     coarse = undistort_normalized(np.stack([u, v], axis=-1).reshape(-1, 2), intr).reshape(len(gy), len(gx), 2)
-    kx, ky = min(3, len(gx) - 1), min(3, len(gy) - 1)
     fu, fv = np.arange(w, dtype=float), np.arange(h, dtype=float)
-    xn = RectBivariateSpline(gy, gx, coarse[..., 0], kx=kx, ky=ky)(fv, fu)
-    yn = RectBivariateSpline(gy, gx, coarse[..., 1], kx=kx, ky=ky)(fv, fu)
+    wy, wx = _linear_weights(fv, gy), _linear_weights(fu, gx)
+    xn = wy @ coarse[..., 0] @ wx.T
+    yn = wy @ coarse[..., 1] @ wx.T
     if any(intr.distortion):
         # targets: distorted normalised coordinates of the pixel centres
         tx = ((fu - intr.cx) / intr.fx)[None, :]
