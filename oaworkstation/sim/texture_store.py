@@ -89,7 +89,7 @@ def store(kind: str, key: tuple, texture: Any) -> None:
     tmp = None
     try:
         directory.mkdir(parents=True, exist_ok=True)
-        arrays = {f.name: np.asarray(getattr(texture, f.name)) for f in fields(texture)}
+        arrays: dict[str, Any] = {f.name: np.asarray(getattr(texture, f.name)) for f in fields(texture)}
         fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{kind}-", suffix=".npz")
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, **arrays)
