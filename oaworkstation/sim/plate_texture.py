@@ -27,7 +27,7 @@ from typing import TypeVar, cast
 import cv2
 import numpy as np
 
-from oaworkstation.sim import texture_store
+from oaworkstation.sim import coded_targets, texture_store
 from oaworkstation.sim.coded_targets import draw_targets
 from oaworkstation.sim.world import PoolWorld
 
@@ -403,6 +403,7 @@ def make_wall_texture(world: PoolWorld, px_per_m: float = WALL_PX_PER_M["VGA"]) 
 
 
 _CACHE: dict[tuple, PlanarTexture | WallStrip] = {}
+_DRAWING_SOURCES = (__file__, coded_targets.__file__ or "")  # what the stored textures' keys hash
 _T = TypeVar("_T", PlanarTexture, WallStrip)
 
 
@@ -424,10 +425,11 @@ def _cached(kind: str, world: PoolWorld, px_per_m: float, make: Callable[[PoolWo
     if key not in _CACHE:
         if len(_CACHE) > 8:
             _CACHE.clear()
-        texture = texture_store.load(kind, key, cls)
+        stored_key = key + (texture_store.fingerprint(_DRAWING_SOURCES),)
+        texture = texture_store.load(kind, stored_key, cls)
         if texture is None:
             texture = make(world, px_per_m)
-            texture_store.store(kind, key, texture)
+            texture_store.store(kind, stored_key, texture)
         _CACHE[key] = texture
     return cast(_T, _CACHE[key])
 

@@ -5,7 +5,8 @@ process that renders the pool paid again: the workstation's camera process at st
 third of its first frame's latency on two busy cores), `oaw simulate`, the tests' many
 subprocesses. The textures are a pure function of the world, the texel density and the
 code that draws them, so they are stored as plain ``.npz`` arrays (no pickle) under a key
-hashed from all three plus numpy's and OpenCV's versions; a change to the drawing code
+hashed from all three (the caller adds :func:`fingerprint` of its source files) plus numpy's
+and OpenCV's versions; a change to the drawing code
 therefore makes new files instead of reading stale ones.
 
 Where: ``$OAW_CACHE_DIR`` if set (empty: no disk cache), else ``$XDG_CACHE_HOME`` or
@@ -40,22 +41,21 @@ def texture_dir() -> Path | None:
     return Path(base) / "oaworkstation" / "textures"
 
 
-@lru_cache(maxsize=1)
-def _code_fingerprint() -> str:
-    """Hash of the source that draws the textures and of the libraries whose output they hold."""
+@lru_cache(maxsize=8)
+def fingerprint(sources: tuple[str, ...]) -> str:
+    """Hash of the source files that draw a texture and of the libraries whose output it holds:
+    part of every key, so that changed drawing code never reads an old file."""
     import cv2
 
-    from oaworkstation.sim import coded_targets, plate_texture
-
     h = hashlib.sha1()
-    for module in (plate_texture, coded_targets):
-        h.update(Path(module.__file__ or "").read_bytes())
+    for source in sources:
+        h.update(Path(source).read_bytes())
     h.update(f"{np.__version__} {cv2.__version__}".encode())
     return h.hexdigest()
 
 
 def _digest(key: tuple) -> str:
-    h = hashlib.sha1(_code_fingerprint().encode())
+    h = hashlib.sha1()
     for part in key:
         h.update(part.tobytes() if isinstance(part, np.ndarray) else repr(part).encode())
         h.update(b"|")

@@ -70,7 +70,7 @@ def test_a_cut_file_is_rebuilt_and_replaced(store_dir, world):
 
 def test_changed_drawing_code_makes_new_files(store_dir, world, monkeypatch):
     plate_texture._cached("floor", world, 200.0, plate_texture.make_floor_texture, plate_texture.PlanarTexture)
-    monkeypatch.setattr(texture_store, "_code_fingerprint", lambda: "another version of the drawing code")
+    monkeypatch.setattr(texture_store, "fingerprint", lambda sources: "another version of the drawing code")
     plate_texture._CACHE.clear()
     counted, calls = _counting(plate_texture.make_floor_texture)
     plate_texture._cached("floor", world, 200.0, counted, plate_texture.PlanarTexture)
