@@ -28,7 +28,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-MAX_FILES = 48  # a world's three textures at two resolutions take ~6 files, 20-60 MB at VGA
+MAX_FILES = 24  # a world at one resolution: 3 files, 27 MB at VGA, ~90 MB at FHD
 _T = TypeVar("_T")
 
 

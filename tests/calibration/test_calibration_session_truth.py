@@ -53,12 +53,22 @@ def _truth() -> np.ndarray:
     return np.array([*s2c.translation, *s2c.opk(degrees=True), s2c.scale])
 
 
-def test_simulated_session_calibrates_within_three_sigma(pool_session, tmp_path, monkeypatch):
-    monkeypatch.setenv("OAW_CALIB_DIR", str(tmp_path / "calib"))
-    session, out = tmp_path / "sess", tmp_path / "R"
+@pytest.fixture(scope="module")
+def gt_calibration(pool_session, tmp_path_factory):
+    """`oaw calibrate --install` on a copy of the session with its ground-truth poses, run once for the
+    tests of this module: (session copy, report folder, install folder)."""
+    root = tmp_path_factory.mktemp("gt-calibration")
+    session, out = root / "sess", root / "R"
     shutil.copytree(pool_session[0], session)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("OAW_CALIB_DIR", str(root / "calib"))
+        assert main(["calibrate", "--session", str(session), "--out", str(out), "--install"]) == 0
+    return session, out, root / "calib"
+
+
+def test_simulated_session_calibrates_within_three_sigma(pool_session, gt_calibration):
+    session, out, calib_dir = gt_calibration
     before = pool_session[1]  # the checkout's state before `oaw simulate`
-    assert main(["calibrate", "--session", str(session), "--out", str(out), "--install"]) == 0
     js = json.loads((out / "calibration.json").read_text())
     s2c = Rig().sonar_to_camera
     truth = np.array([*s2c.translation, *s2c.opk(degrees=True), s2c.scale])
@@ -76,22 +86,20 @@ def test_simulated_session_calibrates_within_three_sigma(pool_session, tmp_path,
     assert abs(vc["azimuth"]["estimated"] / true_az - 1) <= 0.3, (vc["azimuth"], true_az)
     assert "Variance components" in (out / "report.html").read_text()
     assert _git_status() == before  # simulate and calibrate wrote nothing into the source tree
-    installed = json.loads((tmp_path / "calib" / "opto_acoustic.json").read_text())
+    installed = json.loads((calib_dir / "opto_acoustic.json").read_text())
     assert installed["parameters"] == js["parameters"] and "installed_utc" in installed
 
 
-def test_calibration_on_the_workstations_own_slam_poses(pool_session, tmp_path, monkeypatch):
+def test_calibration_on_the_workstations_own_slam_poses(pool_session, gt_calibration, tmp_path, monkeypatch):
     """--poses slam (no ground truth, no ZED SDK): every parameter within 3 sigma of the truth,
     stds within 1.5 x those from the ground-truth poses."""
     monkeypatch.setenv("OAW_CALIB_DIR", str(tmp_path / "calib"))
-    for name in ("gt", "slam"):
-        shutil.copytree(pool_session[0], tmp_path / name)
-    assert main(["calibrate", "--session", str(tmp_path / "gt"), "--out", str(tmp_path / "R-gt")]) == 0
+    shutil.copytree(pool_session[0], tmp_path / "slam")
     assert main(["calibrate", "--session", str(tmp_path / "slam"), "--out", str(tmp_path / "R-slam"),
                  "--poses", "slam"]) == 0
     truth = _truth()
     v_slam, s_slam = _estimates(tmp_path / "R-slam")
-    _, s_gt = _estimates(tmp_path / "R-gt")
+    _, s_gt = _estimates(gt_calibration[1])
     assert np.all(np.abs(v_slam - truth) <= 3 * s_slam), (v_slam - truth) / s_slam
     assert np.all(s_slam <= 1.5 * s_gt), s_slam / s_gt
     assert "poses: visual SLAM" in (tmp_path / "R-slam" / "report.html").read_text()

@@ -52,7 +52,9 @@ def test_plain_lines_every_interval_and_quiet_silent(monkeypatch):
 @pytest.fixture(scope="module")
 def survey(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("progress") / "s"
-    r = oaw("simulate", str(out), "--preset", "pool-survey", "--duration", "20", "--sensors", "stereo", "--quiet")
+    # 2 Hz: 40 frames, a third of the SLAM time of 5 Hz (which cost two minutes on CI for two runs)
+    r = oaw("simulate", str(out), "--preset", "pool-survey", "--duration", "20", "--stereo-rate", "2",
+            "--sensors", "stereo", "--quiet")
     assert r.returncode == 0, r.stderr
     return out
 
@@ -62,7 +64,7 @@ def test_slam_progress_lines_and_quiet(survey, tmp_path):
     assert r.returncode == 0, r.stderr
     lines = progress_lines(r.stderr, "slam")
     assert lines and all(m.group(2) == "SLAM frames" for m in lines)
-    assert lines[-1].group(3) == lines[-1].group(4) == "100"  # 20 s at 5 Hz, every frame counted
+    assert lines[-1].group(3) == lines[-1].group(4) == "40"  # 20 s at 2 Hz, every frame counted
     r = oaw("slam", str(survey), "--out", str(tmp_path / "b"), "--quiet")
     assert r.returncode == 0 and r.stderr == ""
 
