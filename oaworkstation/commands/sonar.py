@@ -211,6 +211,9 @@ def _listen(args: argparse.Namespace) -> int:
     print(f"oaw sonar listen: {'discovering on UDP ' + str(args.status_port) if args.host is None else args.host}"
           f", TCP port {args.port}", file=sys.stderr, flush=True)
     t0 = time.monotonic()
+    # Ctrl-C / SIGINT ends the listening even where the caller started us with SIGINT ignored (a
+    # background job of a non-interactive shell: Python then installs no KeyboardInterrupt handler)
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         while not done.wait(0.1):
             if args.timeout is not None and time.monotonic() - t0 > args.timeout:
@@ -221,6 +224,7 @@ def _listen(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        signal.signal(signal.SIGINT, old_int)
         client.stop()
     h = client.health()
     print(f"oaw sonar listen: {count[0]} pings, {h['bytes']} bytes, {h['malformed']} malformed, "
@@ -255,7 +259,9 @@ def _serve(args: argparse.Namespace) -> int:
     def on_signal(signum, frame) -> None:
         stop.set_from_signal()
 
-    old = signal.signal(signal.SIGTERM, on_signal)
+    # SIGINT too, explicitly: a server started as a background job of a non-interactive shell (CI, a
+    # script's `&`) inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     print(json.dumps({"serving": sonar.info()}), file=sys.stderr, flush=True)
     try:
         while not stop.wait(0.2):
@@ -263,7 +269,8 @@ def _serve(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for s, handler in old.items():
+            signal.signal(s, handler)
         sonar.stop()
     print(json.dumps({"stopped": sonar.info()}), file=sys.stderr, flush=True)
     return 0

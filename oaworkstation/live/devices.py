@@ -442,7 +442,6 @@ class ProcessCameraAdapter(_CameraSettings):
         if launched is not None:
             _discard_process(launched[1])
 
-
     def health(self) -> dict:
         with self._lock:
             arr = list(self._arrivals)

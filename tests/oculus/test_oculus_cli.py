@@ -74,9 +74,14 @@ def test_serve_sim_with_a_trajectory_length(tcp_port, udp_port):
     assert stopped["duration_s"] == 37.5 and stopped["preset"] == "pool-calibration"
 
 
-def _serve(args, env=None):
+def _ignore_sigint() -> None:
+    """preexec_fn: start as a background job of a non-interactive shell does (CI), SIGINT ignored."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _serve(args, env=None, preexec_fn=None):
     p = subprocess.Popen([sys.executable, "-m", "oaworkstation", "sonar", "serve", *args], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, env=env)
+                         stderr=subprocess.PIPE, text=True, env=env, preexec_fn=preexec_fn)
     line = p.stderr.readline()  # {"serving": ...} once listening
     assert "serving" in line, line + p.stderr.read()
     return p
@@ -102,6 +107,34 @@ def test_serve_sim_and_listen_in_two_processes(tcp_port, udp_port, tmp_path):
         rc = server.wait(timeout=30)
     assert rc == 0
     assert "stopped" in server.stderr.read()
+
+
+def test_sigint_stops_serve_and_listen_started_with_sigint_ignored(tcp_port, udp_port, shared_data):
+    """CI starts the suite as a background job: its children inherit SIGINT ignored, and Python then has
+    no KeyboardInterrupt handler. Both commands install theirs, so Ctrl-C / SIGINT still ends them."""
+    server = _serve(["--replay", str(shared_data / "oculus" / "three_pings_8bit.raw"), "--port", str(tcp_port),
+                     "--status-port", str(udp_port)], preexec_fn=_ignore_sigint)
+    listener = None
+    try:
+        listener = subprocess.Popen([sys.executable, "-m", "oaworkstation", "sonar", "listen", "--host", "127.0.0.1",
+                                     "--port", str(tcp_port), "--status-port", str(udp_port)],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                    preexec_fn=_ignore_sigint)
+        assert listener.stdout is not None
+        assert json.loads(listener.stdout.readline())["n_ranges"] == 703  # listening: a ping arrived
+        listener.send_signal(signal.SIGINT)
+        assert listener.wait(timeout=20) == 0
+        assert "pings" in listener.stderr.read()
+    finally:
+        if listener is not None and listener.poll() is None:
+            listener.kill()
+        server.send_signal(signal.SIGINT)
+        try:
+            rc = server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            raise
+    assert rc == 0 and "stopped" in server.stderr.read()
 
 
 def test_serve_replay_listen_with_times(tcp_port, udp_port, shared_data):
