@@ -5,9 +5,8 @@ process that renders the pool paid again: the workstation's camera process at st
 third of its first frame's latency on two busy cores), `oaw simulate`, the tests' many
 subprocesses. The textures are a pure function of the world, the texel density and the
 code that draws them, so they are stored as plain ``.npz`` arrays (no pickle) under a key
-hashed from all three (the caller adds :func:`fingerprint` of its source files) plus numpy's
-and OpenCV's versions; a change to the drawing code
-therefore makes new files instead of reading stale ones.
+hashed from all three (the caller adds :func:`fingerprint` of its source files and of numpy's
+and OpenCV's versions): a change to the drawing code makes new files, never reads stale ones.
 
 Where: ``$OAW_CACHE_DIR`` if set (empty: no disk cache), else ``$XDG_CACHE_HOME`` or
 ``~/.cache``, then ``oaworkstation/textures``. At most ``MAX_FILES`` files are kept (the
