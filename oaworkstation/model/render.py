@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from oaworkstation.signal_hold import interrupts_held
+
 MARKER_COLOURS = {"coded": (0.9, 0.15, 0.1), "cylinder": (1.0, 0.85, 0.0)}
 
 
@@ -64,7 +66,8 @@ def render_overview(mesh_path: str | Path, markers_xyz: np.ndarray, kinds: list[
     ctx = multiprocessing.get_context("spawn")
     proc = ctx.Process(target=_render, args=(str(mesh_path), np.asarray(markers_xyz, float).reshape(-1, 3),
                                              list(kinds), str(out_path), size), daemon=True)
-    proc.start()
+    with interrupts_held():  # Ctrl-C mid-start would orphan a half-started child
+        proc.start()
     proc.join(timeout_s)
     if proc.is_alive():
         proc.kill()

@@ -35,6 +35,7 @@ from oaworkstation.sensors.zed.simulated import (
     worker_render,
 )
 from oaworkstation.sensors.zed.types import StereoFrame
+from oaworkstation.signal_hold import interrupts_held
 from oaworkstation.sim.imu import ImuModel
 from oaworkstation.specs import resolution_size
 
@@ -126,7 +127,8 @@ def record_simulated(scenario, session, *, rate_hz: float, clock, seed: int = 0,
                                             initargs=(scenario, resolution, seed)) as pool:
                     pending: deque = deque()
                     for k in range(first, n):
-                        with _sigint_blocked():  # a worker spawned now inherits the mask
+                        # a worker spawned now inherits the mask; an interrupt waits until its start is whole
+                        with _sigint_blocked(), interrupts_held():
                             pending.append(pool.submit(worker_render, k, poses[k]))
                         if len(pending) >= 2 * n_workers:
                             submit(*pending.popleft().result())
