@@ -8,7 +8,15 @@ import sys
 
 from oaworkstation.commands.arguments import SEED, add_command, number_in, output_folder, seed_int
 from oaworkstation.sim.params import SECTION as SIM_SETTINGS
-from oaworkstation.sim.scenario import DEFAULT_DURATION_S, PRESETS
+from oaworkstation.sim.presets import (
+    DEFAULT_DURATION_S,
+    MAX_CLOCK_OFFSET_S,
+    MAX_DURATION_S,
+    OPEN_WATER_PING_RATE_HZ,
+    SESSION_PRESETS,
+)
+from oaworkstation.sim.presets import OPEN_WATER_PRESET as OPEN_WATER
+from oaworkstation.sim.presets import POOL_PRESETS as PRESETS
 
 SENSORS = ("stereo", "sonar", "telemetry")
 
@@ -20,10 +28,6 @@ def _rate_type(key: str):
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from oaworkstation.sim.open_water import PRESET as OPEN_WATER
-    from oaworkstation.sim.open_water import OpenWaterScenario
-    from oaworkstation.workflows.simulate_session import MAX_CLOCK_OFFSET_S, MAX_DURATION_S, SESSION_PRESETS
-
     p = add_command(sub, "simulate", help="write a simulated pool or open-water session with ground truth",
                     description="Simulate the paper's pool (section 6) and write a session: ground truth, "
                                 "stereo JPEG+EXIF, sonar log and telemetry tlog, all from one trajectory. "
@@ -51,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         kind, par = _rate_type(f"{sensor}_rate_hz")
         default = f"default {par.default:g}"
         if sensor == "sonar":  # a 40 m ping is 1000 x 512 bytes: the whole approach at 10 Hz is ~0.5 GB
-            default += (f"; {OPEN_WATER}: the approach's {OpenWaterScenario.ping_rate_hz:g} Hz, ~0.5 MB per ping "
+            default += (f"; {OPEN_WATER}: the approach's {OPEN_WATER_PING_RATE_HZ:g} Hz, ~0.5 MB per ping "
                         "(1000 range bins x 512 beams)")
         p.add_argument(f"--{sensor}-rate", type=kind, default=None, metavar="HZ",
                        help=f"{par.description} ({kind.describe}; {default})")

@@ -47,12 +47,13 @@ import scipy.ndimage as ndi
 from oaworkstation.fileio import write_json_atomic, write_text_atomic
 from oaworkstation.geometry.sonar import oculus_like_bearings
 from oaworkstation.geometry.transforms import Transform
+from oaworkstation.sim.presets import OPEN_WATER_PING_RATE_HZ, OPEN_WATER_PRESET
 from oaworkstation.sim.rig import Rig
 from oaworkstation.sim.sonar_render import SonarImage, absorption_db_per_m, vertical_pattern
 from oaworkstation.sim.trajectory import SAMPLE_RATE_HZ, Trajectory
 from oaworkstation.specs import M750D_LF, SonarMode
 
-PRESET = "open-water-approach"
+PRESET = OPEN_WATER_PRESET
 
 # --- acoustic levels (m^2; TS = 10 log10) -----------------------------------------------
 SEABED_MU_DB = -27.0          # Lambert parameter of sand/mud
@@ -243,7 +244,7 @@ class OpenWaterScenario:
     search_s: float
     seed: int = 0
     preset: str = PRESET
-    ping_rate_hz: float = 10.0
+    ping_rate_hz: float = OPEN_WATER_PING_RATE_HZ
     mode: SonarMode = M750D_LF
 
     @classmethod
@@ -437,7 +438,7 @@ class OpenWaterScenario:
                           station=np.full(rows.shape[0], -1), name=PRESET)
         mode = M750D_LF
         return cls(world, rig, traj, times, values, float(d.get("speed_m_s", 0.0)), float(d.get("search_s", 0.0)),
-                   seed=int(d.get("seed", 0)), ping_rate_hz=float(d.get("ping_rate_hz", 10.0)), mode=mode)
+                   seed=int(d.get("seed", 0)), ping_rate_hz=float(d.get("ping_rate_hz", OPEN_WATER_PING_RATE_HZ)), mode=mode)
 
 
 def _approach_trajectory(start_xy: np.ndarray, target: np.ndarray, speed: float, search_s: float,

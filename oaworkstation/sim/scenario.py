@@ -17,11 +17,10 @@ import numpy as np
 from oaworkstation.fileio import write_json_atomic
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim import trajectory as traj
+from oaworkstation.sim.presets import DEFAULT_DURATION_S  # noqa: F401  (re-exported)
+from oaworkstation.sim.presets import POOL_PRESETS as PRESETS
 from oaworkstation.sim.rig import Rig
 from oaworkstation.sim.world import PoolWorld, make_pool_world
-
-PRESETS = ("pool-calibration", "pool-survey", "approach", "plate-survey")
-DEFAULT_DURATION_S = {"pool-calibration": 60.0, "pool-survey": 60.0, "approach": 30.0, "plate-survey": 120.0}
 
 
 @dataclass

@@ -18,9 +18,15 @@ from oaworkstation.progress import Progress
 from oaworkstation.recording.session import SessionError, SessionWriter
 from oaworkstation.settings import Settings, SettingsError
 from oaworkstation.sim.clock import SensorClock
-from oaworkstation.sim.open_water import PRESET as OPEN_WATER_PRESET
 from oaworkstation.sim.open_water import OpenWaterScenario
-from oaworkstation.sim.scenario import PRESETS as POOL_PRESETS
+from oaworkstation.sim.presets import (  # noqa: F401  (re-exported: the limits belong to the session's simulation)
+    MAX_CLOCK_OFFSET_S,
+    MAX_DURATION_S,
+    OPEN_WATER_PRESET,
+    POOL_PRESETS,
+    PRESET_SENSORS,
+    SESSION_PRESETS,
+)
 from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.timebase import SessionEpoch
 from oaworkstation.workflows import simulate_sonar, simulate_stereo, simulate_telemetry
@@ -33,28 +39,10 @@ SIM_RECORDERS: dict[str, tuple[Callable[..., Any], str, str]] = {
     "telemetry": (simulate_telemetry.record_simulated, "sim.telemetry_rate_hz", "sim.telemetry_latency_s"),
 }
 
-# Longest trajectory each preset supports. pool-calibration places max(6, duration / 10)
-# distinct stations that see all five cylinders: 20 fit for every seed tried (0-7),
-# 30 fail for most seeds (a 20000-try search, ~25 s, then "could not find N stations").
-# The others are bounded by the sim.duration_s setting's one hour.
-# The open-water approach (search, then 30 m -> 1.5 m) lasts 80-120 s depending on the seeded
-# speed; a shorter --duration cuts the approach short, a longer one changes nothing (the
-# vehicle holds its station 3 s and the session ends), so its limit is only a sanity bound.
-MAX_DURATION_S: dict[str, float] = {"pool-calibration": 200.0, "pool-survey": 3600.0, "approach": 3600.0,
-                                    "plate-survey": 3600.0, OPEN_WATER_PRESET: 600.0}
-
-# every preset `oaw simulate` writes; sonar serve and vehicle sim keep to the pool's
-SESSION_PRESETS: tuple[str, ...] = tuple(POOL_PRESETS) + (OPEN_WATER_PRESET,)
-
-# sensors each preset can render (the pool's stereo renderer draws the pool, not open water)
-PRESET_SENSORS: dict[str, tuple[str, ...]] = {OPEN_WATER_PRESET: ("sonar", "telemetry")}
-
 Scenario = Union[PoolScenario, OpenWaterScenario]
 
 # ground_truth/clock.json (clock_truth): the receive-time models and the sonar-camera offset
 CLOCK_TRUTH_PATH = "ground_truth/clock.json"
-# --clock-offset bound: a sonar whose stamps are seconds off is a broken setup, not an offset to estimate
-MAX_CLOCK_OFFSET_S = 2.0
 
 
 def scenario_for(preset: str, seed: int, duration_s: float | None, *, return_to_start: bool = False,
