@@ -425,11 +425,13 @@ def _cached(kind: str, world: PoolWorld, px_per_m: float, make: Callable[[PoolWo
     if key not in _CACHE:
         if len(_CACHE) > 8:
             _CACHE.clear()
-        stored_key = key + (texture_store.fingerprint(_DRAWING_SOURCES),)
-        texture = texture_store.load(kind, stored_key, cls)
+        drawing = texture_store.fingerprint(_DRAWING_SOURCES)
+        stored_key = key + (drawing,)
+        texture = texture_store.load(kind, stored_key, cls) if drawing else None
         if texture is None:
             texture = make(world, px_per_m)
-            texture_store.store(kind, stored_key, texture)
+            if drawing:
+                texture_store.store(kind, stored_key, texture)
         _CACHE[key] = texture
     return cast(_T, _CACHE[key])
 

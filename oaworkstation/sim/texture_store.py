@@ -41,14 +41,19 @@ def texture_dir() -> Path | None:
 
 
 @lru_cache(maxsize=8)
-def fingerprint(sources: tuple[str, ...]) -> str:
+def fingerprint(sources: tuple[str, ...]) -> str | None:
     """Hash of the source files that draw a texture and of the libraries whose output it holds:
-    part of every key, so that changed drawing code never reads an old file."""
+    part of every key, so that changed drawing code never reads an old file. None when a source
+    cannot be read (a frozen or zipped install): then nothing can tell old files from new, and
+    the caller keeps off the disk cache."""
     import cv2
 
     h = hashlib.sha1()
     for source in sources:
-        h.update(Path(source).read_bytes())
+        try:
+            h.update(Path(source).read_bytes())
+        except OSError:
+            return None
     h.update(f"{np.__version__} {cv2.__version__}".encode())
     return h.hexdigest()
 

@@ -104,7 +104,12 @@ def test_serve_sim_and_listen_in_two_processes(tcp_port, udp_port, tmp_path):
         assert [x.ping.ping_id for x in logged][:30] == ids
     finally:
         server.send_signal(signal.SIGINT)
-        rc = server.wait(timeout=30)
+        try:
+            rc = server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()  # never left running beside the next test
+            server.wait()
+            raise
     assert rc == 0
     assert "stopped" in server.stderr.read()
 

@@ -88,3 +88,14 @@ def test_empty_cache_dir_turns_the_disk_cache_off_and_old_files_go(tmp_path, mon
     for ppm in (100.0, 110.0, 120.0, 130.0):
         plate_texture._cached("floor", world, ppm, plate_texture.make_floor_texture, plate_texture.PlanarTexture)
     assert len(list((tmp_path / "textures").glob("floor-*.npz"))) == 2
+
+
+def test_unreadable_drawing_code_keeps_off_the_disk(store_dir, world, monkeypatch, tmp_path):
+    """A frozen install has no .py files to hash: the texture is built, never stored or read."""
+    texture_store.fingerprint.cache_clear()
+    assert texture_store.fingerprint((str(tmp_path / "absent.py"),)) is None
+    monkeypatch.setattr(plate_texture, "_DRAWING_SOURCES", (str(tmp_path / "absent.py"),))
+    counted, calls = _counting(plate_texture.make_floor_texture)
+    made = plate_texture._cached("floor", world, 200.0, counted, plate_texture.PlanarTexture)
+    assert calls == [200.0] and made.bgr.dtype == np.uint8
+    assert not store_dir.exists() or not list(store_dir.iterdir())
