@@ -21,9 +21,14 @@ run: install
 	@bash scripts/sysdeps.sh
 	$(VENV)/bin/oaw
 
+# Two passes: everything not measured against the wall clock on TEST_WORKERS processes (a module
+# stays on one worker, so its module fixtures are built once), then the realtime tests alone.
+TEST_WORKERS ?= 2
+
 test: install lint
 	@bash scripts/sysdeps.sh
-	QT_QPA_PLATFORM=offscreen $(PY) -m pytest -q -p no:cacheprovider
+	QT_QPA_PLATFORM=offscreen $(PY) -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadfile -m "not realtime"
+	QT_QPA_PLATFORM=offscreen $(PY) -m pytest -q -p no:cacheprovider -m realtime
 
 # The layering contract (import-linter), style and imports (ruff), types of the Qt-free packages (mypy).
 lint: install

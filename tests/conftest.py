@@ -29,6 +29,19 @@ def shared_data() -> Path:
     return d
 
 
+# Tests that run devices, links or the GUI against the wall clock (rates, start-up times, live
+# tracking). `make test` runs them in a pass of their own, one at a time, after the rest has run on
+# two workers (pytest-xdist): beside another worker they would measure the machine, not the code.
+REALTIME_PATHS = ("tests/gui/", "tests/live/", "tests/oculus/", "tests/mavlink/", "tests/zed/", "tests/recording/",
+                  "tests/hostile/test_hostile_interrupt.py")
+
+
+def pytest_itemcollected(item) -> None:
+    rel = Path(str(item.path)).resolve().relative_to(REPO_ROOT).as_posix()
+    if rel.startswith(REALTIME_PATHS):
+        item.add_marker(pytest.mark.realtime)
+
+
 def pytest_collection_modifyitems(config, items):
     """Slow Monte Carlo / soak tests run only with OAW_SLOW=1 or -m slow."""
     marks = config.getoption("-m") or ""

@@ -27,14 +27,20 @@ def _child_sum(data: bytes) -> None:
 
 
 def test_sigint_inside_the_block_raises_after_it() -> None:
+    # Python's own Ctrl-C handler, whatever this process inherited (CI and pytest-xdist workers
+    # start with SIGINT ignored)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
     reached = False
-    with pytest.raises(KeyboardInterrupt):
-        with interrupts_held():
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.05)  # the handler would run here without the hold
-            reached = True
-    assert reached
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with interrupts_held():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)  # the handler would run here without the hold
+                reached = True
+        assert reached
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def test_held_sigterm_goes_to_the_commands_own_handler_once() -> None:

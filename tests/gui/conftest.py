@@ -56,6 +56,30 @@ def make_window(tmp_dir, *, render3d: bool = False, devices: tuple = ("sonar", "
     return win
 
 
+@pytest.fixture(scope="session", autouse=True)
+def stored_textures(tmp_path_factory) -> None:
+    """The simulated pool's textures on disk (sim/texture_store.py), as every start of the workstation
+    but the very first finds them: the start-up bounds measure the workstation, not a first-ever run
+    (cold, the camera's process alone needs ~3.4 s to its first frame here instead of ~1.5 s). One
+    run of the camera's process to "ready" stores them, whichever tests ran before."""
+    from oaworkstation.live.child_process import PipeConnection
+    from oaworkstation.live.devices import camera_process_command, launch_camera_process
+
+    settings = make_settings(tmp_path_factory.mktemp("textures"))
+    proc = launch_camera_process(camera_process_command(settings, settings["camera.resolution"],
+                                                        settings["camera.fps"]))
+    try:
+        assert proc.stdout is not None and proc.stdin is not None
+        first = PipeConnection(proc.stdout, proc.stdin).recv()
+        assert first[0] == "ready", f"the simulated camera's process did not start: {first}"
+    finally:
+        proc.kill()
+        proc.wait(10)
+        for pipe in (proc.stdin, proc.stdout):
+            if pipe is not None:
+                pipe.close()
+
+
 @pytest.fixture(scope="module")
 def live(qapp, tmp_path_factory):
     """The main window live on the simulated pool (sonar, stereo, vehicle), shared by a module."""
