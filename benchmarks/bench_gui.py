@@ -9,7 +9,16 @@ telemetry 10 Hz over loopback MAVLink) with the 3D viewer on, and we measure:
 - the process CPU (all threads, simulators included) over the run, target < 150 %
   of one core on this 2-core machine.
 
+With --replay the sensors are replayed from a recorded simulated session instead of
+rendered on this machine, as real devices are external to the laptop: the sonar log
+through `oaw sonar serve --replay` (the real protocol over loopback TCP, paced by the
+fire's ping rate), the stereo frames through the camera's playback backend (JPEG
+decoding in the workstation's process, as a UVC capture decodes), the telemetry from
+the session's tlog at its recorded pace. The same figures are printed; the difference
+to the live run is what rendering the pool costs.
+
 Usage: QT_QPA_PLATFORM=offscreen .venv/bin/python benchmarks/bench_gui.py [--seconds 20]
+       [--replay [--session DIR]] [--set slam.live=true]
 """
 
 from __future__ import annotations
@@ -52,6 +61,29 @@ def thread_cpu(tid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _process_name(pid: int) -> str:
+    """A short name for a child process from its command line (which module it runs)."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return f"pid {pid}"
+    text = " ".join(a.decode(errors="replace") for a in argv if a)
+    for needle, name in (("sonar serve --sim", "simulated sonar"), ("sonar serve --replay", "sonar replay server"),
+                         ("sim_camera_proc", "simulated camera"), ("render3d_proc", "3D renderer"),
+                         ("multiprocessing", "worker child")):
+        if needle in text:
+            return name
+    for word in text.split():
+        if word.startswith("oaworkstation.") or word.startswith("from oaworkstation."):
+            return word
+    return text[-60:]
+
+
+def child_cpu() -> dict[int, tuple[str, float]]:
+    """CPU seconds of each live child process, with its name."""
+    return {pid: (_process_name(pid), _proc_cpu(pid)) for pid in _children(os.getpid())}
+
+
 def cpu_seconds() -> float:
     """CPU of this process and its live child processes (the simulated sonar server)."""
     r = resource.getrusage(resource.RUSAGE_SELF)
@@ -59,6 +91,54 @@ def cpu_seconds() -> float:
     for child in _children(os.getpid()):
         total += _proc_cpu(child)
     return total
+
+
+REPLAY_DURATION_S = 40.0  # longer than warm-up + measured run: the tlog replay does not loop
+
+
+def _free_port(kind: int) -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, kind) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def replayed_sensors(session: Path | None, tmp: Path) -> tuple[list[str], list]:
+    """Settings that point the workstation at replayed sensors, and the replay server's process.
+
+    Without ``session`` a pool survey at the live rates (stereo 15 fps VGA, sonar 15 Hz,
+    telemetry 10 Hz) is simulated first (about a minute)."""
+    import json
+    import socket
+    import subprocess
+
+    oaw = [sys.executable, "-m", "oaworkstation"]
+    if session is None:
+        session = tmp / "replayed-session"
+        print(f"bench_gui: simulating {REPLAY_DURATION_S:g} s of pool survey to replay ...", flush=True)
+        subprocess.run([*oaw, "simulate", str(session), "--preset", "pool-survey", "--duration",
+                        str(REPLAY_DURATION_S), "--stereo-rate", "15", "--sonar-rate", "15", "--telemetry-rate", "10",
+                        "--quiet"], check=True)
+    files = {name: info["files"] for name, info in json.loads((session / "session.json").read_text())["sensors"].items()}
+    port, status_port = _free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_DGRAM)
+    server = subprocess.Popen([*oaw, "sonar", "serve", "--replay", str(session / files["sonar"]["log"]),
+                               "--port", str(port), "--status-port", str(status_port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 30.0
+    while True:  # the replay server has loaded its pings and listens
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
+            break
+        except OSError:
+            if server.poll() is not None or time.monotonic() > deadline:
+                server.kill()
+                raise SystemExit(f"bench_gui: the replay server did not start (exit status {server.poll()})")
+            time.sleep(0.1)
+    settings = ["sim.enabled=false", "sonar.host=127.0.0.1", f"sonar.port={port}", f"sonar.status_port={status_port}",
+                "camera.backend=playback", f"camera.playback_session={session}", "camera.playback_loop=true",
+                f"vehicle.connection={session / files['telemetry']['tlog']}"]
+    return settings, [server]
 
 
 def watch_stalls(state: dict, clock, threshold_ms: float = 30.0) -> list:
@@ -114,6 +194,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--without", action="append", default=[], choices=("sonar", "stereo", "vehicle"),
                     help="leave a device out (to see what each costs)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra setting")
+    ap.add_argument("--replay", action="store_true",
+                    help="replay the sensors from a recorded simulated session instead of rendering them")
+    ap.add_argument("--session", type=Path, default=None,
+                    help="with --replay: the session (stereo, sonar, telemetry) to replay; default: simulate one")
     ap.add_argument("--stall-stacks", action="store_true",
                     help="name where the UI thread was during each stall over 30 ms (a watchdog thread)")
     args = ap.parse_args(argv)
@@ -129,8 +213,9 @@ def main(argv: list[str] | None = None) -> int:
     from oaworkstation.settings import Settings
 
     tmp = Path(tempfile.mkdtemp(prefix="oaw-bench-gui-"))
+    replay, servers = replayed_sensors(args.session, tmp) if args.replay else ([], [])
     settings = Settings.load(None, [f"recording.directory={tmp}", "camera.fps=15", "camera.resolution=VGA",
-                                    "sonar.ping_rate=high", "vehicle.telemetry_rate_hz=10", *args.set])
+                                    "sonar.ping_rate=high", "vehicle.telemetry_rate_hz=10", *replay, *args.set])
     apply_dark_palette(app)
     pool, factories = build_devices(settings, free_ports=True, sonar="sonar" not in args.without,
                                     stereo="stereo" not in args.without, vehicle="vehicle" not in args.without)
@@ -184,11 +269,14 @@ def main(argv: list[str] | None = None) -> int:
             t.draw_s_total, t.draw_s_max = 0.0, 0.0
         marks.update(t=time.monotonic(), cpu=cpu_seconds(), ui_cpu=thread_cpu(ui_tid), sonar=win.sonar_pane.draws,
                      stereo=win.stereo_pane.draws, stereo_rx=rx("stereo"), sonar_rx=rx("sonar"), tele=rx("vehicle"),
-                     renders=win.render_worker.frames if win.render_worker else 0)
+                     renders=win.render_worker.frames if win.render_worker else 0, children=child_cpu())
 
     def stop_measure() -> None:
         state["phase"] = "done"
         dt = time.monotonic() - marks["t"]
+        after = child_cpu()
+        marks["child_pct"] = sorted(((name, 100.0 * (cpu - marks["children"].get(pid, (name, 0.0))[1]) / dt)
+                                     for pid, (name, cpu) in after.items()), key=lambda x: -x[1])
         marks.update(dt=dt, cpu_pct=100.0 * (cpu_seconds() - marks["cpu"]) / dt,
                      ui_pct=100.0 * (thread_cpu(ui_tid) - marks["ui_cpu"]) / dt,
                      draws={n: (t.draw_s_total / max(t.draws, 1) * 1000, t.draw_s_max * 1000)
@@ -206,13 +294,17 @@ def main(argv: list[str] | None = None) -> int:
     QTimer.singleShot(int((args.warmup + args.seconds) * 1000), stop_measure)
     app.exec_()
     win.shutdown()
+    for server in servers:
+        server.terminate()
+        server.wait(10)
 
     import numpy as np
 
     gaps = np.array(state["gaps"]) if state["gaps"] else np.zeros(1)
     worst = state["worst_ms"]
     print(f"bench_gui: {marks['dt']:.1f} s measured after {args.warmup:.0f} s warm-up, 2-core machine, "
-          f"3D viewer {'off' if args.no_3d else 'on'}")
+          f"3D viewer {'off' if args.no_3d else 'on'}, sensors {'replayed' if args.replay else 'simulated live'}, "
+          f"live SLAM {'on' if settings['slam.live'] else 'off'}")
     print(f"  devices           : {', '.join(f'{n} {h.state}' for n, h in sorted(win.health.devices.items()))}")
     print(f"  UI stall worst    : {worst:7.1f} ms   (target <= 50 ms, ratio {worst / 50.0:.2f}); "
           f"p99 {np.percentile(gaps, 99):.1f} ms, median {np.median(gaps):.2f} ms")
@@ -228,7 +320,9 @@ def main(argv: list[str] | None = None) -> int:
     la = os.getloadavg()
     print(f"  machine load      : {la[0]:.1f} {la[1]:.1f} {la[2]:.1f} (1/5/15 min; > 2 means other work competes)")
     print(f"  process CPU       : {marks['cpu_pct']:7.1f} %    (target < 150 %, ratio {marks['cpu_pct'] / 150:.2f}; "
-          f"simulators and the sonar server process included)")
+          f"simulators or the replay server process included)")
+    print("  child processes   : " + (", ".join(f"{n} {c:.0f} %" for n, c in marks["child_pct"]) or "none")
+          + f"; the workstation's own process {marks['cpu_pct'] - sum(c for _, c in marks['child_pct']):.0f} %")
     for gap, work, queued in sorted(state["splits"], key=lambda x: -x[0])[:3]:
         print(f"  a {gap:5.1f} ms stall: UI thread on a core {work:5.1f} ms, waiting for a core {queued:5.1f} ms, "
               f"asleep (the interpreter lock, I/O) {max(gap + 5.0 - work - queued, 0.0):5.1f} ms")
