@@ -11,10 +11,23 @@ from typing import Any
 BACKGROUND_NICENESS = 5
 
 
-def run_below_the_ui(increment: int = BACKGROUND_NICENESS) -> None:
-    """Lower this (child) process's scheduling priority; a no-op where that is refused."""
+def run_below_the_ui(increment: int = BACKGROUND_NICENESS, *, idle: bool = False) -> None:
+    """Lower this (child) process's scheduling priority; a no-op where that is refused.
+
+    ``idle``: Linux's SCHED_IDLE, for work that may wait for a spare core (the 3D render, the
+    coarse model, the candidate finder). Niceness +5 still leaves such a child about a quarter
+    of a core against the UI thread; measured with bench_gui --replay (sensors at full rate,
+    SLAM on): worst UI stall 134 ms at nice +5, 35 ms with these three idle. SLAM stays at
+    nice +5: starved to the leftovers it would fall behind the vehicle and lose track.
+    """
     import os
 
+    if idle and hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_IDLE"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            return
+        except OSError:
+            pass
     try:
         os.nice(increment)
     except (OSError, AttributeError):

@@ -205,7 +205,7 @@ def detection_process_main() -> None:
 
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
-    run_below_the_ui()  # about half a second of decoding per frame: below the UI thread
+    run_below_the_ui(idle=True)  # about half a second of decoding per frame: below the UI thread
     conn = PipeConnection(sys.stdin.buffer, out)
     conn.send(("ready", None))
     while True:
