@@ -96,14 +96,6 @@ def cpu_seconds() -> float:
 REPLAY_DURATION_S = 40.0  # longer than warm-up + measured run: the tlog replay does not loop
 
 
-def _free_port(kind: int) -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, kind) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def replayed_sensors(session: Path | None, tmp: Path) -> tuple[list[str], list]:
     """Settings that point the workstation at replayed sensors, and the replay server's process.
 
@@ -121,7 +113,9 @@ def replayed_sensors(session: Path | None, tmp: Path) -> tuple[list[str], list]:
                         str(REPLAY_DURATION_S), "--stereo-rate", "15", "--sonar-rate", "15", "--telemetry-rate", "10",
                         "--quiet"], check=True)
     files = {name: info["files"] for name, info in json.loads((session / "session.json").read_text())["sensors"].items()}
-    port, status_port = _free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_DGRAM)
+    from oaworkstation.live.devices import free_port
+
+    port, status_port = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_DGRAM)
     server = subprocess.Popen([*oaw, "sonar", "serve", "--replay", str(session / files["sonar"]["log"]),
                                "--port", str(port), "--status-port", str(status_port)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

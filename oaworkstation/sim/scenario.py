@@ -17,7 +17,7 @@ import numpy as np
 from oaworkstation.fileio import write_json_atomic
 from oaworkstation.geometry.transforms import Transform
 from oaworkstation.sim import trajectory as traj
-from oaworkstation.sim.presets import DEFAULT_DURATION_S  # noqa: F401  (re-exported)
+from oaworkstation.sim.presets import DEFAULT_DURATION_S
 from oaworkstation.sim.presets import POOL_PRESETS as PRESETS
 from oaworkstation.sim.rig import Rig
 from oaworkstation.sim.world import PoolWorld, make_pool_world

@@ -19,14 +19,7 @@ from oaworkstation.recording.session import SessionError, SessionWriter
 from oaworkstation.settings import Settings, SettingsError
 from oaworkstation.sim.clock import SensorClock
 from oaworkstation.sim.open_water import OpenWaterScenario
-from oaworkstation.sim.presets import (  # noqa: F401  (re-exported: the limits belong to the session's simulation)
-    MAX_CLOCK_OFFSET_S,
-    MAX_DURATION_S,
-    OPEN_WATER_PRESET,
-    POOL_PRESETS,
-    PRESET_SENSORS,
-    SESSION_PRESETS,
-)
+from oaworkstation.sim.presets import MAX_CLOCK_OFFSET_S, MAX_DURATION_S, OPEN_WATER_PRESET, PRESET_SENSORS
 from oaworkstation.sim.scenario import PoolScenario
 from oaworkstation.timebase import SessionEpoch
 from oaworkstation.workflows import simulate_sonar, simulate_stereo, simulate_telemetry

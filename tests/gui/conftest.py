@@ -63,7 +63,7 @@ def stored_textures(tmp_path_factory) -> None:
     (cold, the camera's process alone needs ~3.4 s to its first frame here instead of ~1.5 s). One
     run of the camera's process to "ready" stores them, whichever tests ran before."""
     from oaworkstation.live.child_process import PipeConnection
-    from oaworkstation.live.devices import camera_process_command, launch_camera_process
+    from oaworkstation.live.devices import _discard_process, camera_process_command, launch_camera_process
 
     settings = make_settings(tmp_path_factory.mktemp("textures"))
     proc = launch_camera_process(camera_process_command(settings, settings["camera.resolution"],
@@ -73,11 +73,7 @@ def stored_textures(tmp_path_factory) -> None:
         first = PipeConnection(proc.stdout, proc.stdin).recv()
         assert first[0] == "ready", f"the simulated camera's process did not start: {first}"
     finally:
-        proc.kill()
-        proc.wait(10)
-        for pipe in (proc.stdin, proc.stdout):
-            if pipe is not None:
-                pipe.close()
+        _discard_process(proc)  # as the pool ends a camera process no adapter took
 
 
 @pytest.fixture(scope="module")

@@ -417,6 +417,6 @@ def test_help_for_every_option_and_positional(path: tuple[str, ...]) -> None:
 
 def test_simulate_duration_help_names_default_and_limit() -> None:
     action = next(a for a in LEAVES[("simulate",)]._actions if "--duration" in a.option_strings)
-    from oaworkstation.workflows.simulate_session import MAX_DURATION_S
+    from oaworkstation.sim.presets import MAX_DURATION_S
 
     assert "default" in action.help and f"{MAX_DURATION_S['pool-calibration']:g} s" in action.help
