@@ -15,11 +15,11 @@ def run_below_the_ui(increment: int = BACKGROUND_NICENESS, *, idle: bool = False
     """Lower this (child) process's scheduling priority; a no-op where that is refused.
 
     ``idle``: Linux's SCHED_IDLE, for work that may wait for a spare core (the 3D render, the
-    coarse model, the candidate finder). Niceness +5 still leaves such a child about a quarter
-    of a core against the UI thread; measured with bench_gui --replay (sensors at full rate,
-    SLAM on), worst UI stall: 134-258 ms at nice +5, 35-125 ms (once 908) with these three
-    idle (docs/internals.md has every run). SLAM stays at
-    nice +5: starved to the leftovers it would fall behind the vehicle and lose track.
+    coarse model). Niceness +5 still leaves such a child about a quarter of a core against the
+    UI thread; docs/internals.md has bench_gui's stall figures for each choice. SLAM and the
+    candidate finder stay at nice +5: starved to the leftovers SLAM falls behind the vehicle and
+    loses track, and on the simulated pool (sensor twins at +5 filling both cores) an idle
+    candidate finder never ran at all.
     """
     import os
 

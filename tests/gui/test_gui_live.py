@@ -167,24 +167,34 @@ def test_record_10_s_and_read_the_session_back(live, qtbot):
     from oaworkstation.recording.session import Session
 
     wait_until(qtbot, lambda: live.stereo_pane.draws > 0 and live.sonar_pane.draws > 0, 5.0, "live data")
-    received0 = live.workers["sonar"].latest.received
-    live.session_bar.record_button.setChecked(True)
-    assert live.recorder.active
-    wait_until(qtbot, lambda: live.recorder.status().elapsed_s >= 10.0, 12.0, "10 s of recording")
-    st = live.recorder.status()
-    assert st.recording and st.frames["sonar"] > 0 and st.frames["telemetry"] > 0 and st.frames["stereo"] > 0
-    live.session_bar.record_button.setChecked(False)
-    received = live.workers["sonar"].latest.received - received0
+    # every ping the client delivers, and whether the recorder was recording when its own sink
+    # (the one before this) had just run: the two can differ only for a ping that crossed the
+    # start or the stop, so at most one at each end
+    seen: list[tuple[int, bool]] = []
+    sinks = live.workers["sonar"].sinks
+    watcher = lambda received: seen.append((received.ping.ping_id, live.recorder.active))  # noqa: E731
+    sinks.append(watcher)
+    try:
+        live.session_bar.record_button.setChecked(True)
+        assert live.recorder.active
+        wait_until(qtbot, lambda: live.recorder.status().elapsed_s >= 10.0, 12.0, "10 s of recording")
+        st = live.recorder.status()
+        assert st.recording and st.frames["sonar"] > 0 and st.frames["telemetry"] > 0 and st.frames["stereo"] > 0
+        live.session_bar.record_button.setChecked(False)
+    finally:
+        sinks.remove(watcher)
+    while_recording = {i for i, active in seen if active}
     root = live.recorder.root
     assert not live.recorder.active
     s = Session(root)
     assert set(s.sensors) == {"stereo", "sonar", "telemetry"}
     pings = list(s.sonar_pings())
-    # the recorder gets every ping the client received while recording (the display only the latest)
+    # the recorder gets every ping the client received while recording (the display only the latest);
     # every ping of the interval is in the log: the server numbers its pings, none is missing
     ids = np.array([p.ping.ping_id for p in pings])
     assert np.all(np.diff(ids) == 1), np.nonzero(np.diff(ids) != 1)
-    assert abs(len(pings) - received) <= 5, (len(pings), received)  # pings in flight at start/stop
+    recorded = set(int(i) for i in ids)
+    assert len(recorded ^ while_recording) <= 2, (sorted(recorded ^ while_recording), len(recorded))
     assert len(pings) > 10 * 3
     stereo = s.stereo()
     assert len(stereo) >= 20 and stereo.load(0).left.shape[:2] == (376, 672)

@@ -20,7 +20,7 @@ def test_simulator_processes_run_at_lower_priority() -> None:
 
 
 def test_background_children_wait_for_a_spare_core() -> None:
-    """The 3D renderer, coarse model and candidate finder run SCHED_IDLE; SLAM at niceness + 5."""
+    """The 3D renderer and coarse model run SCHED_IDLE; SLAM and the candidate finder at niceness + 5."""
     code = ("import os\n"
             "from oaworkstation.live.child_process import run_below_the_ui\n"
             "import sys\n"
@@ -31,7 +31,7 @@ def test_background_children_wait_for_a_spare_core() -> None:
     assert idle.split()[0] == "True", idle
     niced = subprocess.run([sys.executable, "-c", code, "nice"], capture_output=True, text=True, check=True).stdout
     assert niced.split() == ["False", str(min(mine + 5, 19))], niced
-    for module in ("oaworkstation/gui/render3d_proc.py", "oaworkstation/live/coarse_model.py",
-                   "oaworkstation/live/marks.py"):
+    for module in ("oaworkstation/gui/render3d_proc.py", "oaworkstation/live/coarse_model.py"):
         assert "run_below_the_ui(idle=True)" in (REPO / module).read_text(), module
-    assert "run_below_the_ui()" in (REPO / "oaworkstation/live/slam_worker.py").read_text()
+    for module in ("oaworkstation/live/slam_worker.py", "oaworkstation/live/marks.py"):
+        assert "run_below_the_ui()" in (REPO / module).read_text(), module
