@@ -137,8 +137,6 @@ def replayed_sensors(session: Path | None, tmp: Path) -> tuple[list[str], list]:
             time.sleep(0.1)
     settings = ["sim.enabled=false", "sonar.host=127.0.0.1", f"sonar.port={port}", f"sonar.status_port={status_port}",
                 "camera.backend=playback", f"camera.playback_session={session}", "camera.playback_loop=true",
-                # the GUI reads no calibration from a played-back session: the recorded one, given
-                f"camera.calibration_file={session / files['stereo']['calibration']}",
                 f"vehicle.connection={session / files['telemetry']['tlog']}"]
     return settings, [server]
 

@@ -480,8 +480,8 @@ class MainWindow(QMainWindow):
         self.health.update(name, **fields)
 
     def _load_stereo_calibration(self) -> None:
-        """The stereo calibration for marks and rectification: the configured file, else the
-        simulated rig's true underwater calibration."""
+        """The stereo calibration for marks and rectification: the configured file, else a played-back
+        session's own, else the simulated rig's true underwater calibration."""
         cal = None
         try:
             path = self.settings["camera.calibration_file"]
@@ -489,6 +489,11 @@ class MainWindow(QMainWindow):
                 from oaworkstation.sensors.zed.calibration import load_calibration
 
                 cal = load_calibration(path, self.settings["camera.resolution"])
+            elif self.settings["camera.backend"] == "playback" and self.settings["camera.playback_session"]:
+                # a played-back session carries the calibration it was recorded with
+                from oaworkstation.recording.playback_camera import PlaybackStereoCamera
+
+                cal = PlaybackStereoCamera(self.settings["camera.playback_session"]).calibration()
             elif self.pool is not None:
                 from oaworkstation.sensors.zed.calibration import calibration_from_rig
 
