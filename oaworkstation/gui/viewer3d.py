@@ -45,6 +45,8 @@ class RenderWorker(QObject):
         self._request: tuple | None = None
         self._proc = None
         self._conn = None
+        self._starting = None  # the renderer process until it says it is ready
+        self._aborted = False
         self.frames = 0
         self.last_ms = 0.0
 
@@ -62,23 +64,32 @@ class RenderWorker(QObject):
 
         proc = None
         try:
-            proc = subprocess.Popen(
-                [self.python or sys.executable, "-c", "from oaworkstation.gui.render3d_proc import main; main()",
-                 str(self.size[0]), str(self.size[1])],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+            with self._lock:
+                if self._aborted:
+                    return
+                proc = self._starting = subprocess.Popen(
+                    [self.python or sys.executable, "-c", "from oaworkstation.gui.render3d_proc import main; main()",
+                     str(self.size[0]), str(self.size[1])],
+                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
             conn = PipeConnection(proc.stdout, proc.stdin)
             kind, msg = conn.recv()
             if kind != "ready":
                 raise RuntimeError(msg)
         except Exception as exc:
+            with self._lock:
+                self._starting = None
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
+            if self._aborted:
+                return
             if isinstance(exc, EOFError) and proc is not None:
                 exc = RuntimeError(f"the renderer process exited (status {proc.wait(5)})")
             self.error = f"3D view not available: {exc}"
             self.unavailable.emit(self.error)
-            if proc is not None and proc.poll() is None:
-                proc.kill()
-                proc.wait(5)
             return
+        with self._lock:
+            self._starting = None
         self._proc, self._conn, self.renderer = proc, conn, proc
         self.render_pending()  # a request that arrived while the renderer was starting
 
@@ -108,6 +119,19 @@ class RenderWorker(QObject):
         self.last_ms = (time.perf_counter() - t0) * 1000
         self.frames += 1
         self.imageReady.emit(payload, request_id)
+
+    def abort_start(self) -> None:
+        """From any thread: end a renderer process that has not said it is ready yet.
+
+        Its start-up (importing open3d) runs below the UI and may wait minutes for a core
+        while the simulated sensors fill both; meanwhile this worker's thread waits for it
+        and could not take the stop. It holds nothing yet, so it is killed.
+        """
+        with self._lock:
+            self._aborted = True
+            proc = self._starting
+        if proc is not None and proc.poll() is None:
+            proc.kill()
 
     @pyqtSlot()
     def stop(self) -> None:

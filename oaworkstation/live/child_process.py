@@ -139,6 +139,11 @@ class IdleChildWorker:
         self._sender.start()
         self._ready = True
 
+    @property
+    def ready(self) -> bool:
+        """The child has started and said it is ready (and is not being stopped)."""
+        return self._ready
+
     def _send_loop(self) -> None:
         """Write the queued messages in order; a broken pipe releases the claim and ends the loop."""
         while True:
@@ -192,7 +197,14 @@ class IdleChildWorker:
         return self._send_claimed(message)
 
     def stop(self) -> None:
+        was_ready = self._ready
         self._ready, self._stopping = False, True
+        proc = self.proc
+        if not was_ready and proc is not None and proc.poll() is None:
+            # still starting (it has not said ready): it holds nothing, and below the UI it may
+            # wait minutes for a core before it could read the stop; its starter thread then
+            # sees the pipe close
+            proc.kill()
         if self._sender is not None:  # what was queued goes first, then the sender ends
             self._outbox.put(_STOP_SENDING)
             self._sender.join(10)

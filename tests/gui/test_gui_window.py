@@ -8,6 +8,7 @@ import json
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -296,10 +297,24 @@ def test_oaw_screenshot_quit_after_exits_cleanly(tmp_path):
            "--set", f"sonar.port={free_port()}", "--set", f"sonar.status_port={free_port(socket.SOCK_DGRAM)}",
            "--set", f"vehicle.connection=udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}",
            "--set", f"recording.directory={tmp_path / 's'}"]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=env)
-    assert out.returncode == 0, out.stderr[-2000:]
+    # quit 6 s in, while the children below the UI (3D renderer, coarse model) may still be
+    # starting: they wait for a core the simulated twins fill, and the window must not wait for
+    # them (it did: 60-110 s from the quit to the exit, killed by CI's 180 s timeout once)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = proc.stdout.readline()  # printed when the quit timer fires, just before the window closes
+        quit_at = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        exit_s = time.monotonic() - quit_at
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err[-2000:]
+    assert line.startswith("screenshot saved"), line
+    assert exit_s < 20.0, exit_s
     assert shot.read_bytes()[:4] == b"\x89PNG"
-    assert "Destroyed while thread" not in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert "Destroyed while thread" not in err and "Traceback" not in err, err[-2000:]
 
 
 def test_3d_view_says_why_when_rendering_is_unavailable(qtbot, tmp_path):
