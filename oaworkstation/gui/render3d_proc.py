@@ -226,5 +226,5 @@ def main() -> None:
     width, height = (int(v) for v in sys.argv[1:3]) if len(sys.argv) >= 3 else (640, 480)
     proto_out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
-    run_below_the_ui(idle=True)  # a CPU render takes ~100 ms: it must not take the core the UI thread waits for
+    run_below_the_ui()  # a CPU render takes ~100 ms: it must not take the core the UI thread waits for
     serve(PipeConnection(sys.stdin.buffer, proto_out), width, height)

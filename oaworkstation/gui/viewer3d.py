@@ -123,8 +123,8 @@ class RenderWorker(QObject):
     def abort_start(self) -> None:
         """From any thread: end a renderer process that has not said it is ready yet.
 
-        Its start-up (importing open3d) runs below the UI and may wait minutes for a core
-        while the simulated sensors fill both; meanwhile this worker's thread waits for it
+        Its start-up (importing open3d) runs below the UI and may wait long for a core
+        while the simulated sensors fill both (minutes when it ran SCHED_IDLE); meanwhile this worker's thread waits for it
         and could not take the stop. It holds nothing yet, so it is killed.
         """
         with self._lock:

@@ -11,24 +11,16 @@ from typing import Any
 BACKGROUND_NICENESS = 5
 
 
-def run_below_the_ui(increment: int = BACKGROUND_NICENESS, *, idle: bool = False) -> None:
+def run_below_the_ui(increment: int = BACKGROUND_NICENESS) -> None:
     """Lower this (child) process's scheduling priority; a no-op where that is refused.
 
-    ``idle``: Linux's SCHED_IDLE, for work that may wait for a spare core (the 3D render, the
-    coarse model). Niceness +5 still leaves such a child about a quarter of a core against the
-    UI thread; docs/internals.md has bench_gui's stall figures for each choice. SLAM and the
-    candidate finder stay at nice +5: starved to the leftovers SLAM falls behind the vehicle and
-    loses track, and on the simulated pool (sensor twins at +5 filling both cores) an idle
-    candidate finder never ran at all.
+    Not SCHED_IDLE, though it gave bench_gui --replay shorter stalls (docs/internals.md): on the
+    simulated pool the sensor twins (niceness +5) fill both cores, and idle children did not run
+    at all there: no candidate in 30 s, no second coarse cloud in 60 s (both CI failures), no 3D
+    render, and a quit waiting minutes for a child's start.
     """
     import os
 
-    if idle and hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_IDLE"):
-        try:
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-            return
-        except OSError:
-            pass
     try:
         os.nice(increment)
     except (OSError, AttributeError):
@@ -202,7 +194,7 @@ class IdleChildWorker:
         proc = self.proc
         if not was_ready and proc is not None and proc.poll() is None:
             # still starting (it has not said ready): it holds nothing, and below the UI it may
-            # wait minutes for a core before it could read the stop; its starter thread then
+            # wait long for a core before it could read the stop; its starter thread then
             # sees the pipe close
             proc.kill()
         if self._sender is not None:  # what was queued goes first, then the sender ends

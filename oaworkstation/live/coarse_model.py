@@ -117,7 +117,7 @@ def child_main() -> None:
 
     proto_out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)  # open3d and OpenCV must not write into the protocol stream
-    run_below_the_ui(idle=True)  # it runs back to back: it takes what the UI and the sensors leave
+    run_below_the_ui()  # it runs back to back: it takes what the UI and the sensors leave
     conn = PipeConnection(sys.stdin.buffer, proto_out)
     cal_dict, voxel_m, scale, max_points = conn.recv()
     try:

@@ -205,10 +205,7 @@ def detection_process_main() -> None:
 
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
-    # about half a second of decoding per frame, below the UI thread; not SCHED_IDLE: on the
-    # simulated pool the sensor twins (niceness +5) fill both cores and an idle finder never ran
-    # (CI: no candidate in 30 s at a still station)
-    run_below_the_ui()
+    run_below_the_ui()  # about half a second of decoding per frame: below the UI thread
     conn = PipeConnection(sys.stdin.buffer, out)
     conn.send(("ready", None))
     while True:
