@@ -709,16 +709,13 @@ class MainWindow(QMainWindow):
             except Exception as exc:
                 self.log.error(f"recording not closed cleanly: {exc}")
         self.viewer.close_view()
-        # children below the UI that are still starting are killed (they hold nothing); the
-        # render worker's thread waits for its child's start and could not take the stop
+        # a renderer still starting is killed (it holds nothing): the render worker's thread waits
+        # for its child's start and could not take the blocking stop
         if self.render_worker is not None:
             self.render_worker.abort_start()
-        for child in (self.coarse_model, self.live_slam):
-            if child is not None and not child.ready:
-                child.stop()
         hung = self.host.stop_all()
-        # the simulated twins next: while they fill both cores the children below them
-        # could not even run their exit
+        # the simulated twins next: while they fill both cores the children below them could
+        # hardly run their exit (a coarse model or SLAM still starting is killed by its stop)
         if self.pool is not None:
             self.pool.stop()
         if self.coarse_model is not None:

@@ -76,8 +76,6 @@ class RenderWorker(QObject):
             if kind != "ready":
                 raise RuntimeError(msg)
         except Exception as exc:
-            with self._lock:
-                self._starting = None
             if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.wait(5)
@@ -88,8 +86,9 @@ class RenderWorker(QObject):
             self.error = f"3D view not available: {exc}"
             self.unavailable.emit(self.error)
             return
-        with self._lock:
-            self._starting = None
+        finally:
+            with self._lock:
+                self._starting = None
         self._proc, self._conn, self.renderer = proc, conn, proc
         self.render_pending()  # a request that arrived while the renderer was starting
 
@@ -123,9 +122,9 @@ class RenderWorker(QObject):
     def abort_start(self) -> None:
         """From any thread: end a renderer process that has not said it is ready yet.
 
-        Its start-up (importing open3d) runs below the UI and may wait long for a core
-        while the simulated sensors fill both (minutes when it ran SCHED_IDLE); meanwhile this worker's thread waits for it
-        and could not take the stop. It holds nothing yet, so it is killed.
+        Its start-up (importing open3d) runs below the UI and may wait long for a core while
+        the simulated sensors fill both; meanwhile this worker's thread waits for it and could
+        not take the stop. It holds nothing yet, so it is killed.
         """
         with self._lock:
             self._aborted = True

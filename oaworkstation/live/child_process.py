@@ -131,11 +131,6 @@ class IdleChildWorker:
         self._sender.start()
         self._ready = True
 
-    @property
-    def ready(self) -> bool:
-        """The child has started and said it is ready (and is not being stopped)."""
-        return self._ready
-
     def _send_loop(self) -> None:
         """Write the queued messages in order; a broken pipe releases the claim and ends the loop."""
         while True:
