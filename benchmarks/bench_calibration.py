@@ -18,7 +18,8 @@ simulator's rig (sonar_to_camera = the paper's Table 4 in OpenCV). Prints:
   `--rendered`: the onsets are not synthetic but extracted (sonar/plate_onset.py,
   through workflows/plate_echo.solve_with_plate_echo, two passes) from a ping the
   simulator renders at every station (oaworkstation.sim.sonar_render, speckle, texture,
-  glint; a new seed and a new plate texture per trial): the honest figure, about 5 s per trial.
+  glint; a new seed and a new plate texture per trial): the honest figure, about 10 s per trial
+  on one core, the trials spread over the cores.
 Run: .venv/bin/python benchmarks/bench_calibration.py [--seeds 200] [--plate-only [--rendered]]
 """
 
@@ -111,8 +112,8 @@ def main() -> int:
     return 0
 
 
-def rendered_plate_monte_carlo(seeds: int, n_views: int = 10, base: int = 20_000, per_view: bool = False) -> dict:
-    """Replica marks plus onsets extracted from a rendered ping at every station (the real workflow)."""
+def _rendered_trial(args: tuple[int, int, int, bool]) -> tuple:
+    """One rendered trial (a process of its own): (errors, stds, onsets used, edge elevation, inflation)."""
     from dataclasses import replace
 
     from oaworkstation.calibration.adjustment import CalibrationOptions
@@ -122,31 +123,40 @@ def rendered_plate_monte_carlo(seeds: int, n_views: int = 10, base: int = 20_000
     from oaworkstation.sim.world import make_pool_world
     from oaworkstation.workflows.plate_echo import solve_with_plate_echo
 
+    seed, n_views, base, per_view = args
     rig, config = Rig(), SonarRenderConfig()
-    errs, stds, used, edge, infl = [], [], [], [], []
-    for s in range(seeds):
-        rep = make_replica(base + s, n_views, "spread")
-        # a new plate texture per trial: the onsets' errors follow the texture under the beam edge,
-        # so trials on one texture from similar stations would repeat one error, not sample it
-        world = make_pool_world(base + s)
-        renderer = SonarRenderer(world, seed=base + s)
-        views, frames = [], {}
-        for j, camera_to_world in enumerate(rep.camera_to_world):
-            ping = renderer.render(camera_to_world @ rig.sonar_to_camera, config)
-            views.append(SonarView(j + 1, ping.intensity, ping.bearings_deg, ping.range_resolution_m))
-            frames[j + 1] = {"camera_to_world": camera_to_world.matrix.tolist()}
-        obs = replace(rep.observations, sonar_views=views, frames=frames)
-        options = CalibrationOptions(vertical_aperture_deg=config.mode.vertical_aperture_deg,
-                                     onset_elevation_per_view=per_view)
-        res = solve_with_plate_echo(obs, options, plate_size_m=world.plate_size_m)
-        errs.append(res.parameters - rep.truth)
-        stds.append(res.stds)
-        used.append(res.plate.used if res.plate is not None else 0)
-        edge.append(res.plate.onset_elevation_deg if res.plate is not None else np.nan)
-        infl.append(res.plate.std_inflation if res.plate is not None else np.nan)
-    errs_a, stds_a = np.array(errs), np.array(stds)
+    rep = make_replica(base + seed, n_views, "spread")
+    # a new plate texture per trial: the onsets' errors follow the texture under the beam edge,
+    # so trials on one texture from similar stations would repeat one error, not sample it
+    world = make_pool_world(base + seed)
+    renderer = SonarRenderer(world, seed=base + seed)
+    views, frames = [], {}
+    for j, camera_to_world in enumerate(rep.camera_to_world):
+        ping = renderer.render(camera_to_world @ rig.sonar_to_camera, config)
+        views.append(SonarView(j + 1, ping.intensity, ping.bearings_deg, ping.range_resolution_m))
+        frames[j + 1] = {"camera_to_world": camera_to_world.matrix.tolist()}
+    obs = replace(rep.observations, sonar_views=views, frames=frames)
+    options = CalibrationOptions(vertical_aperture_deg=config.mode.vertical_aperture_deg,
+                                 onset_elevation_per_view=per_view)
+    res = solve_with_plate_echo(obs, options, plate_size_m=world.plate_size_m)
+    pl = res.plate
+    return (res.parameters - rep.truth, res.stds, pl.used if pl is not None else 0,
+            pl.onset_elevation_deg if pl is not None else np.nan, pl.std_inflation if pl is not None else np.nan)
+
+
+def rendered_plate_monte_carlo(seeds: int, n_views: int = 10, base: int = 20_000, per_view: bool = False) -> dict:
+    """Replica marks plus onsets extracted from a rendered ping at every station (the real workflow),
+    the trials spread over the machine's cores (each about 10 s on one core here)."""
+    import os
+    from multiprocessing import get_context
+
+    jobs = [(s, n_views, base, per_view) for s in range(seeds)]
+    with get_context("spawn").Pool(max(1, min(os.cpu_count() or 1, seeds))) as pool:
+        out = pool.map(_rendered_trial, jobs)
+    errs_a, stds_a = np.array([o[0] for o in out]), np.array([o[1] for o in out])
     return {"errs": errs_a, "stds": stds_a, "inside": (np.abs(errs_a) <= 3 * stds_a).mean(axis=0),
-            "used": np.array(used), "edge": np.array(edge), "inflation": np.array(infl)}
+            "used": np.array([o[2] for o in out]), "edge": np.array([o[3] for o in out]),
+            "inflation": np.array([o[4] for o in out])}
 
 
 def plate_comparison(n: int, beams: int, sigma_onset_m: float, without: dict | None = None,

@@ -249,6 +249,9 @@ class PlateOnsetSummary:
     # the scatter of the views' apparent plate tilt (a random small rotation per view: the texture
     # under a fan-wide stretch of the beam edge), estimated from the residuals (0: none found)
     view_tilt_deg: float = 0.0
+    # the sd of the tilt taken as shared by every view (SHARED_TILT_SHARE of the scatter's variance):
+    # it cannot be seen in the residuals, so it is assumed, and it widens the rotation stds
+    shared_tilt_deg: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         return {"used": self.used, "rejected": self.rejected, "frames": self.frames,
@@ -256,7 +259,7 @@ class PlateOnsetSummary:
                 "per_view_elevation_deg": dict(self.per_view_elevation_deg),
                 "rms_residual_m": self.rms_residual_m,
                 "residual_correlation": self.residual_correlation, "std_inflation": self.std_inflation,
-                "view_tilt_deg": self.view_tilt_deg}
+                "view_tilt_deg": self.view_tilt_deg, "shared_tilt_deg": self.shared_tilt_deg}
 
 
 @dataclass
@@ -1079,12 +1082,21 @@ def _variance_components(pb: _Problem, fit: _Fit, options: CalibrationOptions,
 
 
 MAX_ONSET_CORRELATION = 0.9
+# The part of the views' apparent plate tilt that all views share, as a variance relative to the
+# scatter between them. Why: every view's onsets run across the same plate (the beam edge crosses it
+# from end to end), so the texture that tilts one view's onsets tilts the others' too; that shared
+# tilt is absorbed by the rotation itself and leaves no trace in the residuals, so it cannot be
+# estimated within one calibration. It is taken as large as the scatter that can be seen. Rendered
+# Monte Carlo, a new plate texture per trial, 200 trials (bench_calibration.py --plate-only
+# --rendered --edge-per-view): phi inside 3 sigma 97.0 % -> 98.5 % (error / std spread 1.24 -> 1.07)
+# against the share weighted by the scatter estimate's reliability; 91.7 % without it (60 trials).
+SHARED_TILT_SHARE = 1.0
 
 
 def _correlated_onset_cofactor(pb: _Problem, fit: _Fit, st: _Stats, frames: list[str],
-                               free_g: np.ndarray) -> tuple[np.ndarray, float, float]:
+                               free_g: np.ndarray) -> tuple[np.ndarray, float, float, float]:
     """The parameters' cofactor matrix when the onsets of a view err together; that correlation at one
-    beam's lag; and the views' apparent plate tilt scatter (radians).
+    beam's lag; the views' apparent plate tilt scatter (radians); and the share of it taken as common.
 
     Why: an onset's error comes mostly from the plate's texture under the beam edge. Neighbouring
     beams share it (bench_plate_onset.py: 0.6 at 8 beams, 0.4 at 16), and a patch as wide as the
@@ -1092,7 +1104,7 @@ def _correlated_onset_cofactor(pb: _Problem, fit: _Fit, st: _Stats, frames: list
     rotation would; so the rows of one view are not independent and the plain cofactor matrix is
     too small (rendered Monte Carlo: omega and phi errors 1.1-2 x their stds). The estimate keeps
     its diagonal weights; its covariance is the sandwich Q A' P S P A Q with S the onset rows'
-    covariance, C + s_t^2 G:
+    covariance, C + s_t^2 (G + c J J'):
     - C, within a view in bearing order, the pooled autocorrelation of the standardised residuals at
       each lag, up to the first lag where it is no longer positive (slightly low: the fit absorbs
       part of it);
@@ -1100,7 +1112,9 @@ def _correlated_onset_cofactor(pb: _Problem, fit: _Fit, st: _Stats, frames: list
       appears tilted by its own random small rotation of variance s_t^2 (its mean over the views is
       absorbed by the rotation itself, so the residuals show only the scatter about it). s_t^2 is
       the moment estimate from the residuals' projection on each view's J_v, with their exact
-      expectation E[v v'] = (I - H) S (I - H) + H - H^2 (H = A Q A', whitened), clipped at 0.
+      expectation E[v v'] = (I - H) S (I - H) + H - H^2 (H = A Q A', whitened), clipped at 0;
+    - c J J', J all views' rows by the three angles: a tilt that every view shares, of variance
+      c s_t^2 (c = SHARED_TILT_SHARE), which the residuals cannot show.
     """
     z = st.v_on / pb.on_s
     m = z.size
@@ -1143,11 +1157,14 @@ def _correlated_onset_cofactor(pb: _Problem, fit: _Fit, st: _Stats, frames: list
     expected_noise = float(np.trace(project @ (resid @ c_rows @ resid + hat - hat @ hat)))
     gain = float(np.trace(project @ resid @ g_rows @ resid))
     tilt_var = max((float(z @ project @ z) - expected_noise) / gain, 0.0) if gain > 0 else 0.0
-    rows_cov = c_rows + tilt_var * g_rows
+    # the views' shared tilt (see SHARED_TILT_SHARE): one rotation pattern over every view's rows
+    share = SHARED_TILT_SHARE if tilt_var > 0 else 0.0
+    j_all = a_on[:, 3:6]
+    rows_cov = c_rows + tilt_var * (g_rows + share * (j_all @ j_all.T))
     if rho <= 0.0 and tilt_var == 0.0:
-        return st.q_gg, 0.0, 0.0
+        return st.q_gg, 0.0, 0.0, 0.0
     extra = a_on.T @ (rows_cov - np.eye(m)) @ a_on
-    return st.q_gg + st.q_gg @ extra @ st.q_gg, rho, math.sqrt(tilt_var)
+    return st.q_gg + st.q_gg @ extra @ st.q_gg, rho, math.sqrt(tilt_var), share
 
 
 def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _Problem, pb: _Problem,
@@ -1167,10 +1184,11 @@ def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _
         s02_final = s02
     factor = max(s02_final, 1.0) if options.covariance_factor == "conservative" else s02_final
     to_reported = _to_reported_all(pb.n_global)
-    q_gg, rho_on, tilt_on = st.q_gg, 0.0, 0.0
+    q_gg, rho_on, tilt_on, share_on = st.q_gg, 0.0, 0.0, 0.0
     if pb.m:
         on_frames = [str(observations.plate_onsets[i].frame) for i in np.flatnonzero(keep_on)]
-        q_gg, rho_on, tilt_on = _correlated_onset_cofactor(pb, fit, st, on_frames, _free_globals(pb, options))
+        q_gg, rho_on, tilt_on, share_on = _correlated_onset_cofactor(pb, fit, st, on_frames,
+                                                                     _free_globals(pb, options))
     cov_all = factor * q_gg * np.outer(to_reported, to_reported)
     cov = cov_all[:7, :7]
     stds = np.sqrt(np.maximum(np.diag(cov), 0.0))
@@ -1201,6 +1219,7 @@ def _assemble(observations: ObservationSet, options: CalibrationOptions, full: _
             bearings_deg=np.array([observations.plate_onsets[i].bearing_deg for i in on_idx]),
             frame_ids=[observations.plate_onsets[i].frame for i in on_idx],
             residual_correlation=rho_on, view_tilt_deg=math.degrees(tilt_on),
+            shared_tilt_deg=math.degrees(tilt_on) * math.sqrt(share_on),
             std_inflation=float(np.sqrt(np.max(np.diag(q_gg)[3:5] / np.maximum(np.diag(st.q_gg)[3:5], 1e-30)))))
     half_ap_deg = options.vertical_aperture_deg / 2
     # rejected rows: their elevation and residuals against the final transform

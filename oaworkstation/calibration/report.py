@@ -299,8 +299,9 @@ def extension_lines(result: CalibrationResult) -> list[str]:
         out.append(f"plate echo onsets: {pl.used} used ({pl.rejected} rejected) in {pl.frames} views; beam-edge "
                    f"elevation {pl.onset_elevation_deg:+.2f} +- {pl.onset_elevation_std_deg:.2f} deg; "
                    f"rms residual {pl.rms_residual_m * 1000:.1f} mm; neighbouring onsets correlated "
-                   f"{pl.residual_correlation:.2f} and views' apparent plate tilt scattered {pl.view_tilt_deg:.2f} deg, "
-                   f"which widen the rotation stds x {pl.std_inflation:.2f}")
+                   f"{pl.residual_correlation:.2f} and views' apparent plate tilt scattered {pl.view_tilt_deg:.2f} deg "
+                   f"(a tilt of {pl.shared_tilt_deg:.2f} deg that all views share is assumed: the residuals "
+                   f"cannot show it), which widen the rotation stds x {pl.std_inflation:.2f}")
     return out
 
 

@@ -157,18 +157,20 @@ def _onsets_with_correlated_errors(rep, rho: float, sigma_m: float, rng: np.rand
     return replace(rep.observations, plate_onsets=out)
 
 
-def _onsets_on_tilted_planes(rep, tilt_deg: float, rng: np.random.Generator):
+def _onsets_on_tilted_planes(rep, tilt_deg: float, rng: np.random.Generator, shared_deg: float = 0.0):
     """The replica's onset rows, each view's plate plane given tilted by its own random small rotation
     (about the plate point under the sonar): the whole view's onsets err as one, the way a fan-wide
-    patch of the plate's texture makes them."""
+    patch of the plate's texture makes them. ``shared_deg``: a tilt every view shares on top (the
+    same plate under every view's beam edge)."""
     from dataclasses import replace
 
     from oaworkstation.geometry.rotations import opk_to_matrix
 
     sonar_in_camera = np.asarray(Rig().sonar_to_camera.translation, float)
+    shared = opk_to_matrix(*np.radians(rng.normal(0.0, shared_deg, 3)))
     out = []
     for frame in sorted({r.frame for r in rep.observations.plate_onsets}):
-        tilt = opk_to_matrix(*np.radians(rng.normal(0.0, tilt_deg, 3)))
+        tilt = shared @ opk_to_matrix(*np.radians(rng.normal(0.0, tilt_deg, 3)))
         for r in (r for r in rep.observations.plate_onsets if r.frame == frame):
             n = np.asarray(r.plane_normal, float)
             foot = sonar_in_camera - (n @ sonar_in_camera - r.plane_offset_m) * n  # on the plane
@@ -199,6 +201,36 @@ def test_views_tilted_plates_widen_the_rotation_stds_to_the_true_spread() -> Non
     assert res.plate is not None and res.plate.view_tilt_deg <= 0.05
 
 
+def test_a_tilt_all_views_share_is_in_the_rotation_stds(monkeypatch) -> None:
+    # every view's plane off by its own 0.2 deg and by 0.2 deg more that all views share: the shared
+    # part leaves no trace in the residuals, so only the assumed share keeps phi's std honest
+    # (20 seeds, phi error / std spread: 0.93 with it, 1.48 without it)
+    import oaworkstation.calibration.adjustment as adjustment
+
+    def z_spread() -> np.ndarray:
+        z = []
+        for seed in range(20):
+            rep = make_replica(700 + seed, 10, "spread", onset_beams=40, sigma_onset_m=0.01)
+            obs = _onsets_on_tilted_planes(rep, 0.2, np.random.default_rng(seed), shared_deg=0.2)
+            res = solve(obs, CalibrationOptions(sigma_onset_m=0.01, onset_elevation_per_view=True))
+            z.append((res.parameters - rep.truth) / res.stds)
+        return np.array(z).std(axis=0)
+
+    with_share = z_spread()
+    assert with_share[3] <= 1.25 and with_share[4] <= 1.25, with_share
+    assert res_json_has_shared_tilt()
+    monkeypatch.setattr(adjustment, "SHARED_TILT_SHARE", 0.0)
+    assert z_spread()[4] >= 1.3  # without the shared tilt phi's std claims too much
+
+
+def res_json_has_shared_tilt() -> bool:
+    rep = make_replica(700, 10, "spread", onset_beams=40, sigma_onset_m=0.01)
+    res = solve(_onsets_on_tilted_planes(rep, 0.2, np.random.default_rng(0), shared_deg=0.2),
+                CalibrationOptions(sigma_onset_m=0.01, onset_elevation_per_view=True))
+    summary = res.to_json()["plate_onsets"]
+    return summary["shared_tilt_deg"] == pytest.approx(summary["view_tilt_deg"]) and summary["shared_tilt_deg"] > 0
+
+
 def test_correlated_onset_errors_widen_the_stds_to_the_true_spread() -> None:
     # 40 onsets per view whose errors are correlated 0.7 beam to beam: taken as independent, the
     # stds of omega and phi would be about 1.6 x too small (truth outside 3 sigma far too often)
@@ -215,9 +247,12 @@ def test_correlated_onset_errors_widen_the_stds_to_the_true_spread() -> None:
     z_sd = np.array(z).std(axis=0)
     assert np.median(inflation) >= 1.3
     assert z_sd[3] <= 1.4 and z_sd[4] <= 1.4, z_sd  # omega, phi: the spread the stds claim
-    # independent onset errors: nothing to correct
+    # independent onset errors: no correlation to correct, and where no tilt is found nothing widens;
+    # a tilt at the noise's level (seed 2: 0.023 deg) is taken as shared too and widens the rotation
+    # stds a little (x 1.22 measured; it was x 1.07 before the shared tilt)
     for seed in range(3):
         rep = make_replica(600 + seed, 10, "spread", onset_beams=40, sigma_onset_m=1e-9)
         res = solve(_onsets_with_correlated_errors(rep, 0.0, 0.01, np.random.default_rng(seed)))
-        assert res.plate is not None and res.plate.std_inflation <= 1.1
+        assert res.plate is not None and res.plate.residual_correlation <= 0.1 and res.plate.view_tilt_deg <= 0.05
+        assert res.plate.std_inflation <= (1.0 + 1e-6 if res.plate.view_tilt_deg == 0 else 1.3)
     assert res.to_json()["plate_onsets"]["std_inflation"] == pytest.approx(res.plate.std_inflation)
