@@ -39,8 +39,10 @@ def test_installed_package_runs_outside_the_checkout(tmp_path):
     assert (site / "oaworkstation" / "resources" / "ui" / "session_bar.ui").is_file()
     assert (site / "oaworkstation" / "resources" / "calib" / "SN28145137.conf").is_file()
     elsewhere.mkdir()
+    # PYTHONFAULTHANDLER: a crash in native code (CI once saw the screenshot run end by SIGSEGV with
+    # nothing on stderr) prints every thread's Python stack
     env = dict(os.environ, PYTHONPATH=str(site), QT_QPA_PLATFORM="offscreen",
-               XDG_CONFIG_HOME=str(tmp_path / "config"))
+               XDG_CONFIG_HOME=str(tmp_path / "config"), PYTHONFAULTHANDLER="1")
 
     def oaw(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", "oaworkstation", *args], cwd=elsewhere, env=env,
