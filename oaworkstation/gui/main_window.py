@@ -33,6 +33,7 @@ from oaworkstation.live.marks import LiveMarks
 from oaworkstation.live.models import HealthModel, LogModel, ParameterModel, RecordingModel, SceneModel, TelemetryModel
 from oaworkstation.live.recorder import Recorder
 from oaworkstation.live.slam_worker import LiveSlamWorker
+from oaworkstation.live.thread_priority import lower_other_threads
 
 LAYOUT_VERSION = 2  # bump when the dock set changes (old saved states are then ignored)
 DEVICE_OF_SECTION = {"sonar": "sonar", "camera": "stereo", "ardusub": "vehicle"}
@@ -144,6 +145,7 @@ class MainWindow(QMainWindow):
         self.live_slam: LiveSlamWorker | None = None  # live SLAM (slam.live)
         self._slam_version = 0
         self._slam_keyframes_version = -1
+        self._ui_tid = threading.get_native_id()  # the one thread not lowered (live/thread_priority.py)
         self._timer = QTimer(self)
         self._timer.setInterval(500)
         self._timer.timeout.connect(self._slow_tick)
@@ -682,6 +684,7 @@ class MainWindow(QMainWindow):
                                     self.sonar_mount().matrix)
 
     def _slow_tick(self) -> None:
+        lower_other_threads(self._ui_tid)
         with self.scene.batch():  # the tick's scene changes make one re-render, not one each
             self._update_pose()
             self._update_scene_tracks()

@@ -60,8 +60,19 @@ class SceneRenderer:
         self.o3d, self.rendering = o3d, rendering
         self.renderer = rendering.OffscreenRenderer(int(width), int(height))
         self.renderer.scene.set_background([0.08, 0.10, 0.14, 1.0])
+        self._plain_view(rendering)
         self.version = -1
         self.labels: list[tuple[str, np.ndarray, tuple[float, float, float]]] = []
+
+    def _plain_view(self, rendering: Any) -> None:
+        """Filament's lit-scene passes off: every material here is unlit, and on the CPU
+        (llvmpipe) shadows, ambient occlusion, FXAA and the post-processing chain cost
+        most of a frame (measured 640 x 480, 20k points: 514 ms CPU with them, 101 ms without)."""
+        view = self.renderer.scene.view
+        view.set_post_processing(False)
+        view.set_shadowing(False, rendering.View.ShadowType.PCF)
+        view.set_antialiasing(False)
+        view.set_ambient_occlusion(False)
 
     def _material(self, shader: str = "unlitLine", color=(1, 1, 1), width: float = 2.0, size: float = 4.0):
         m = self.rendering.MaterialRecord()

@@ -8,23 +8,21 @@ from typing import Any
 # renderer) run this much below the UI. On two saturated cores bench_gui's worst UI stalls were
 # mostly time the UI thread spent runnable but waiting for a core (its schedstat: 20-49 ms of a
 # 30-60 ms stall), not work of its own.
-BACKGROUND_NICENESS = 5
+BACKGROUND_NICENESS = 12
 
 
 def run_below_the_ui(increment: int = BACKGROUND_NICENESS) -> None:
-    """Lower this (child) process's scheduling priority; a no-op where that is refused.
+    """Lower this (child) process's scheduling priority to the UI's plus ``increment``; a no-op
+    where that is refused.
 
     Not SCHED_IDLE, though it gave bench_gui --replay shorter stalls (docs/internals.md): on the
-    simulated pool the sensor twins (niceness +5) fill both cores, and idle children did not run
+    simulated pool the sensor twins fill both cores, and idle children did not run
     at all there: no candidate in 30 s, no second coarse cloud in 60 s (both CI failures), no 3D
     render, and a quit waiting minutes for a child's start.
     """
-    import os
+    from oaworkstation.live.thread_priority import nice_below_parent
 
-    try:
-        os.nice(increment)
-    except (OSError, AttributeError):
-        pass
+    nice_below_parent(increment)
 
 
 def end_child_process(conn: Any, proc: Any, reader: Any = None, timeout_s: float = 10.0) -> None:

@@ -12,7 +12,6 @@ ArduSub over loopback UDP) for the default start-up and the tests.
 
 from __future__ import annotations
 
-import os
 import socket
 import threading
 import time
@@ -21,6 +20,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 from oaworkstation.live.cameras import open_camera
 from oaworkstation.live.child_process import end_child_process
+from oaworkstation.live.thread_priority import nice_below_parent
 from oaworkstation.sensors.mavlink.link import VehicleLink
 from oaworkstation.sensors.mavlink.sim_vehicle import SimulatedArduSub
 from oaworkstation.sensors.oculus.client import SonarClient
@@ -39,7 +39,10 @@ class DeviceUnavailable(RuntimeError):
     """A device (or the package that drives it) is not available: the message says why."""
 
 
-SIMULATOR_NICENESS = 5  # the simulated sensors' processes run below the workstation's priority
+# the simulated sensors' processes: below the UI thread, level with the workstation's own worker
+# threads (live/thread_priority.py) and above the background children (BACKGROUND_NICENESS), as
+# the real sensors, on their own hardware, are never slowed by the laptop's background work
+SIMULATOR_NICENESS = 4
 
 
 def _die_with_parent() -> None:
@@ -59,10 +62,7 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
     except Exception:
         pass
-    try:
-        os.nice(SIMULATOR_NICENESS)
-    except OSError:
-        pass
+    nice_below_parent(SIMULATOR_NICENESS)
 
 
 def _udp_port(connection: str, default: int = 14550) -> int:

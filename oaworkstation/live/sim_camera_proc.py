@@ -34,11 +34,19 @@ def main() -> None:
             conn.send(obj)
 
     try:
+        import cv2
+
         from oaworkstation.sensors.zed.backends import open_camera
+        from oaworkstation.sensors.zed.simulated import make_renderer
         from oaworkstation.sim.scenario import PoolScenario
 
+        # one thread: beside the workstation on a laptop the cores are the limit, not this
+        # frame's latency, and the second eye's thread and OpenCV's pool cost more CPU than
+        # they save in time (a VGA pair: 44 ms CPU on one thread, 69 ms with both)
+        cv2.setNumThreads(1)
         scenario = PoolScenario.from_preset(preset, seed=seed, duration_s=duration)
-        camera = open_camera("sim", scenario=scenario, resolution=resolution, fps=fps)
+        renderer = make_renderer(scenario, resolution, 0, threads=False)
+        camera = open_camera("sim", scenario=scenario, resolution=resolution, fps=fps, renderer=renderer)
         camera.open()
     except Exception as exc:
         send(("error", f"{type(exc).__name__}: {exc}"))

@@ -20,6 +20,15 @@ def parabola_peak_offset(a: float, b: float, c: float) -> float:
     return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < 0 else 0.0
 
 
+def parabola_peak_offsets(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``parabola_peak_offset`` over arrays (element-wise, the same rule)."""
+    a, b, c = (np.asarray(v, dtype=float) for v in (a, b, c))
+    den = a - 2.0 * b + c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = np.clip(0.5 * (a - c) / den, -0.5, 0.5)
+    return np.where(den < 0, off, 0.0)
+
+
 def peak_offset_2d(values: np.ndarray, x: int, y: int) -> tuple[float, float]:
     """(dx, dy) sub-sample offsets of the maximum at column x, row y of a 2D array.
 

@@ -63,6 +63,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import scipy.ndimage as ndi
 import scipy.sparse as sp
@@ -649,8 +650,13 @@ class SonarRenderer:
         np.maximum(beams, 0.0, out=beams)
         beams *= (g.tvg * (gain / REFERENCE_POWER)).astype(np.float32)[None, :]
         np.sqrt(beams, out=beams)  # amplitude
-        np.expm1(-beams, out=beams)
-        np.negative(beams, out=beams)  # soft knee 1 - exp(-a): monotonic, so peaks stay where they are
+        # soft knee 1 - exp(-a): monotonic, so peaks stay where they are. OpenCV's exp, as numpy's
+        # float32 expm1 took 6.7 ms of a 43 ms ping (cv2.exp 0.3 ms; 1 - exp(-a) differs from
+        # -expm1(-a) by < 2e-7, a hundredth of a 16-bit step)
+        beams = np.ascontiguousarray(beams)
+        np.negative(beams, out=beams)
+        cv2.exp(beams, beams)
+        np.subtract(np.float32(1.0), beams, out=beams)
         return SonarImage(np.ascontiguousarray(beams.T), g.bearings_deg.copy(), g.bin_m, config.mode)
 
     def _coherent_beams(self, g: _FanGeometry, column_power: np.ndarray) -> np.ndarray:
@@ -941,8 +947,6 @@ def save_png(image: SonarImage, path: str | Path) -> Path:
     The fan drawing is the workstation's (sonar/fan.FanMapper, as the GUI and
     scripts/make_sonar_image.py draw it), so the simulator has no mapper of its own.
     """
-    import cv2
-
     path = Path(path)
     pixels = np.rint(np.clip(image.intensity[::-1], 0, 1) * 255).astype(np.uint8)
     ok, buf = cv2.imencode(".png", pixels)

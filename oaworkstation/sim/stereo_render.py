@@ -991,7 +991,10 @@ class StereoRenderer:
             if not any_ahead[i]:
                 continue
             if not all_ahead[i]:
-                c0, r0, c1, r1 = 0, 0, w, h
+                box = _straddling_box(pc.reshape(-1, 8, 3)[i], cache)
+                if box is None:
+                    continue
+                c0, r0, c1, r1 = box
             else:
                 c0, r0 = max(0, int(lo[i, 0])), max(0, int(lo[i, 1]))
                 c1, r1 = min(w, int(hi[i, 0])), min(h, int(hi[i, 1]))
@@ -1121,6 +1124,33 @@ class StereoRenderer:
         # round(unit x 16 sigma / 256) with the sign split: equal to the signed product
         return cv2.subtract(cv2.add(img, cv2.multiply(pos, sigma, scale=1.0 / 256.0)),
                             cv2.multiply(neg, sigma, scale=1.0 / 256.0))
+
+
+_NEAR_Z = 0.01
+
+
+def _straddling_box(corners_camera: np.ndarray, cache: _EyeCache) -> tuple[int, int, int, int] | None:
+    """Pixel box (c0, r0, c1, r1) of a bounding box that crosses the camera plane, or None.
+
+    The part in front of z = _NEAR_Z is the hull of the corners in front and of the points
+    where corner-to-corner segments cross that plane; its normalised-coordinate rectangle is
+    looked up in the eye's undistorted grid (projecting through the lens model is not safe
+    far off axis). Before, such a cylinder took the whole image (250k rays, 17 ms).
+    """
+    z = corners_camera[:, 2]
+    front, back = corners_camera[z > _NEAR_Z], corners_camera[z <= _NEAR_Z]
+    s = (_NEAR_Z - back[None, :, 2]) / (front[:, None, 2] - back[None, :, 2])  # (F, B)
+    cut = back[None] + s[..., None] * (front[:, None] - back[None])
+    pts = np.vstack([front, cut.reshape(-1, 3)])
+    xy = pts[:, :2] / pts[:, 2:3]
+    (x0, y0), (x1, y1) = xy.min(axis=0), xy.max(axis=0)
+    inside = (cache.xn >= x0) & (cache.xn <= x1) & (cache.yn >= y0) & (cache.yn <= y1)
+    rows, cols = np.flatnonzero(inside.any(axis=1)), np.flatnonzero(inside.any(axis=0))
+    if not rows.size:
+        return None
+    h, w = cache.xn.shape
+    return (max(0, int(cols[0]) - 2), max(0, int(rows[0]) - 2),
+            min(w, int(cols[-1]) + 3), min(h, int(rows[-1]) + 3))
 
 
 def _cylinder_hit(o: np.ndarray, d: np.ndarray, base: np.ndarray, radius, height):

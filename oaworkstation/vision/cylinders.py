@@ -22,7 +22,7 @@ import numpy as np
 
 from oaworkstation.geometry.camera import CameraIntrinsics
 from oaworkstation.geometry.circles import circle_points
-from oaworkstation.measures.subpixel import parabola_peak_offset, peak_offset_2d
+from oaworkstation.measures.subpixel import parabola_peak_offsets, peak_offset_2d
 
 CYLINDER_DIAMETER_M = 0.090
 MATCH_MASK_SCALE = 1.25  # the correlation window of a top: its ellipse grown to take the rim in
@@ -114,19 +114,25 @@ def refine_ellipse(image: np.ndarray, center: tuple[float, float], size_px: floa
     grad = -np.gradient(prof, axis=1)
     lo_s, hi_s = (0.7, 1.3) if initial is not None else (0.2, 1.6)
     n_t = len(t)
-    for k in range(n_rays):
-        # the rim is the steepest fall in the search band that crosses the half level
-        band = np.flatnonzero((frac[k] >= lo_s) & (frac[k] <= hi_s))
-        if band.size == 0:
-            continue
-        g = grad[k, band]
-        for j in np.argsort(-g)[:6]:
-            i = int(band[j])
-            if g[j] <= 0 or not (prof[k, max(i - 8, 0)] > level > prof[k, min(i + 8, n_t - 1)]):
-                continue
-            off = parabola_peak_offset(grad[k, i - 1], grad[k, i], grad[k, i + 1]) if 0 < i < n_t - 1 else 0.0
-            edge_r[k] = t[i] + off * 0.1
-            break
+    # the rim is the steepest fall in the search band that crosses the half level: of each
+    # ray's six steepest samples in its band, the steepest that falls through the level
+    in_band = (frac >= lo_s) & (frac <= hi_s)  # one run of samples per ray (frac grows along it)
+    steepest = np.zeros((n_rays, 6), np.intp)
+    listed = np.zeros((n_rays, 6), bool)
+    for k in range(n_rays):  # only the sort per ray (the bilinear profile has ties: keep their order)
+        band = np.flatnonzero(in_band[k])
+        order = band[np.argsort(-grad[k, band])[:6]]
+        steepest[k, :order.size], listed[k, :order.size] = order, True
+    rows = np.arange(n_rays)[:, None]
+    falls = (listed & (grad[rows, steepest] > 0)
+             & (prof[rows, np.maximum(steepest - 8, 0)] > level) & (prof[rows, np.minimum(steepest + 8, n_t - 1)] < level))
+    found = falls.any(axis=1)
+    i_rim = steepest[np.arange(n_rays), np.argmax(falls, axis=1)]
+    inner_i = (i_rim > 0) & (i_rim < n_t - 1)
+    ip, im = np.minimum(i_rim + 1, n_t - 1), np.maximum(i_rim - 1, 0)
+    ray = np.arange(n_rays)
+    off = np.where(inner_i, parabola_peak_offsets(grad[ray, im], grad[ray, i_rim], grad[ray, ip]), 0.0)
+    edge_r[found] = (t[i_rim] + off * 0.1)[found]
     usable = np.isfinite(edge_r)
     if exclude_lower_deg > 0:
         # rays towards +v meet the cylinder's side wall below the top's rim: optional to leave out
@@ -157,8 +163,10 @@ def refine_ellipse(image: np.ndarray, center: tuple[float, float], size_px: floa
             continue
         r = np.abs(residuals(fit))
         n_in = int((r < tol).sum())
+        if n_in < best_n:
+            continue  # the median only breaks ties: not needed for a smaller consensus
         med = float(np.median(r[r < tol])) if n_in else np.inf
-        if n_in > best_n or (n_in == best_n and med < best_med):
+        if n_in > best_n or med < best_med:
             best_fit, best_n, best_med = fit, n_in, med
     if best_fit is None or best_n < 0.5 * n_rays:
         return None
@@ -216,25 +224,35 @@ def detect_cylinder_tops(image: np.ndarray, *, min_major_px: float = 8.0, max_ma
     keep = ((sizes >= min_area) & (boxes[:, 0] > 1) & (boxes[:, 1] > 1) & (boxes[:, 0] + boxes[:, 2] < w - 2)
             & (boxes[:, 1] + boxes[:, 3] < h - 2) & (ext <= max_major_px) & (ext >= 0.7 * min_major_px))
     scored = []
-    for k in np.flatnonzero(keep):
-        reg = np.asarray(regions[int(k)])
-        n = len(reg)
-        vals = g32[reg[:, 1], reg[:, 0]]
-        if float(vals.std()) > max_interior_std:  # the plate's bright blotches are textured
-            continue
-        xy = reg.astype(np.float64)
-        centre = xy.mean(axis=0)
-        d = xy - centre
-        cov = (d.T @ d) / n + np.eye(2) / 12.0
-        ev, evec = np.linalg.eigh(cov)
-        major, minor = 4 * np.sqrt(ev[1]), 4 * np.sqrt(ev[0])
-        if minor / major < min_axis_ratio or not (min_major_px <= major <= max_major_px):
-            continue
-        fill = n / (np.pi * major * minor / 4)  # a ring's moments make it look bigger than it is
-        if not 0.8 < fill < 1.2:
-            continue
-        ang = float(np.degrees(np.arctan2(evec[1, 1], evec[0, 1])))
-        scored.append((n, centre, major, minor, ang))
+    kept_idx = np.flatnonzero(keep)
+    if kept_idx.size:
+        # every region's grey-level spread and pixel moments at once (per-region numpy calls
+        # cost ~100 ms per image over the thousands of regions)
+        n_px = sizes[kept_idx]
+        xy = np.concatenate([np.asarray(regions[int(k)]) for k in kept_idx]).astype(np.float64)
+        owner = np.repeat(np.arange(kept_idx.size), n_px)
+        vals = g32[xy[:, 1].astype(np.intp), xy[:, 0].astype(np.intp)].astype(np.float64)
+
+        def region_mean(v: np.ndarray) -> np.ndarray:
+            return np.bincount(owner, weights=v, minlength=kept_idx.size) / n_px
+
+        mean_v = region_mean(vals)
+        std_v = np.sqrt(np.maximum(region_mean((vals - mean_v[owner]) ** 2), 0.0))
+        cx, cy = region_mean(xy[:, 0]), region_mean(xy[:, 1])
+        dx, dy = xy[:, 0] - cx[owner], xy[:, 1] - cy[owner]
+        sxx, syy, sxy = region_mean(dx * dx) + 1 / 12.0, region_mean(dy * dy) + 1 / 12.0, region_mean(dx * dy)
+        half_gap = np.sqrt((0.5 * (sxx - syy)) ** 2 + sxy ** 2)
+        ev_hi, ev_lo = 0.5 * (sxx + syy) + half_gap, np.maximum(0.5 * (sxx + syy) - half_gap, 0.0)
+        major_all, minor_all = 4 * np.sqrt(ev_hi), 4 * np.sqrt(ev_lo)
+        ang_all = np.degrees(0.5 * np.arctan2(2 * sxy, sxx - syy))  # the major axis (mod 180)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            fill_all = n_px / (np.pi * major_all * minor_all / 4)  # a ring's moments make it look bigger
+            good = ((std_v <= max_interior_std)  # the plate's bright blotches are textured
+                    & (minor_all / major_all >= min_axis_ratio) & (major_all >= min_major_px)
+                    & (major_all <= max_major_px) & (fill_all > 0.8) & (fill_all < 1.2))
+        for j in np.flatnonzero(good):
+            scored.append((int(n_px[j]), np.array([cx[j], cy[j]]), float(major_all[j]), float(minor_all[j]),
+                           float(ang_all[j])))
     # nested MSERs of one top: keep the largest (the whole face)
     scored.sort(key=lambda t: -t[0])
     kept: list[tuple] = []

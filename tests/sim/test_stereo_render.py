@@ -431,3 +431,36 @@ def test_tank_texture_has_no_coded_target_or_cylinder_lookalikes(scenario):
         left, _ = r.render(pose, frame_index=int(t * 15))
         assert detect_coded_targets(left) == []
         assert detect_cylinder_tops(left) == []
+
+
+def test_a_cylinder_across_the_camera_plane_is_cast_over_a_box_not_the_whole_image(scenario, clean):
+    """A cylinder whose bounding box crosses the camera plane (beside and behind the lens) is
+    cast only over the box of its part in front: the box holds every pixel whose ray hits it,
+    and it is far smaller than the image (before, such a cylinder cost 250k rays)."""
+    from oaworkstation.sim import stereo_render as sr
+
+    cache = clean._eyes[0]
+    h, w = cache.xn.shape
+    base, radius, height = clean._cyl_params[0, :3], clean._cyl_params[0, 3], clean._cyl_params[0, 4]
+    # the camera a few cm beside the cylinder's top, looking obliquely down past it: part of
+    # the bounding box is behind the camera plane
+    eye = base + np.array([radius + 0.03, 0.0, height + 0.05])
+    forward = np.array([-0.3, 1.0, -0.6])
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    camera_to_world = Transform(np.column_stack([right, down, forward]), eye)
+    corners = base + clean._cyl_corner_unit * np.array([radius, radius, height])
+    corners_camera = (corners - eye) @ camera_to_world.rotation
+    assert (corners_camera[:, 2] > 0.01).any() and not (corners_camera[:, 2] > 0.01).all()
+    box = sr._straddling_box(corners_camera, cache)
+    dirs = np.stack([cache.xn, cache.yn, np.ones_like(cache.xn)], axis=-1).reshape(-1, 3) @ \
+        camera_to_world.rotation.T.astype(np.float32)
+    hit = sr._cylinder_hit(eye.astype(np.float32), dirs, base, radius, height)[0].reshape(h, w)
+    assert hit.any()
+    rows, cols = np.nonzero(hit)
+    assert box is not None
+    c0, r0, c1, r1 = box
+    assert c0 <= cols.min() and cols.max() < c1 and r0 <= rows.min() and rows.max() < r1
+    assert (c1 - c0) * (r1 - r0) < 0.6 * w * h

@@ -25,10 +25,10 @@ if TYPE_CHECKING:
 TEMPERATURE_OFFSETS_C = {"left": 3.1, "right": 3.4}  # onboard sensors run warmer than the IMU
 
 
-def make_renderer(scenario, resolution: str, seed: int, noise: bool = True):
+def make_renderer(scenario, resolution: str, seed: int, noise: bool = True, threads: bool = True):
     from oaworkstation.sim.stereo_render import StereoRenderer
 
-    return StereoRenderer(scenario.world, scenario.rig, resolution, seed=seed, noise=noise)
+    return StereoRenderer(scenario.world, scenario.rig, resolution, seed=seed, noise=noise, threads=threads)
 
 
 def render_pair(renderer, camera_to_world, frame: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -163,7 +163,7 @@ def worker_init(scenario, resolution: str, seed: int) -> None:
     except Exception:
         pass
     _WORKER["scenario"] = scenario
-    _WORKER["renderer"] = make_renderer(scenario, resolution, seed)
+    _WORKER["renderer"] = make_renderer(scenario, resolution, seed, threads=False)  # one core each
 
 
 def worker_render(k: int, camera_to_world) -> tuple[int, np.ndarray, np.ndarray]:
