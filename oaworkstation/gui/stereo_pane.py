@@ -121,8 +121,10 @@ class StereoPane(QWidget):
     def show_frame(self, frame: Any) -> None:
         self.frame = frame
         left, right = self._images(frame)
-        self.img_l.setImage(left, autoLevels=False, levels=(0, 255))
-        self.img_r.setImage(right, autoLevels=False, levels=(0, 255))
+        # uint8 as it is (levels None): with levels (0, 255) pyqtgraph rescales every pixel to the
+        # same values, ~2.8 ms a VGA image on the UI thread
+        self.img_l.setImage(left, autoLevels=False, levels=None)
+        self.img_r.setImage(right, autoLevels=False, levels=None)
         size = left.shape[:2]
         if size != self._rect_size:
             self._rect_size = size

@@ -8,7 +8,7 @@ from typing import Any
 # renderer) run this much below the UI. On two saturated cores bench_gui's worst UI stalls were
 # mostly time the UI thread spent runnable but waiting for a core (its schedstat: 20-49 ms of a
 # 30-60 ms stall), not work of its own.
-BACKGROUND_NICENESS = 12
+BACKGROUND_NICENESS = 8
 
 
 def run_below_the_ui(increment: int = BACKGROUND_NICENESS) -> None:

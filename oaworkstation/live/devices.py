@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Callable
 
+from oaworkstation.live.allocator import keep_freed_memory
 from oaworkstation.live.cameras import open_camera
 from oaworkstation.live.child_process import end_child_process
 from oaworkstation.live.thread_priority import nice_below_parent
@@ -732,7 +733,10 @@ def build_devices(settings, *, free_ports: bool = False, sonar: bool = True, ste
     """The device factories for the workers (called in each worker's thread).
 
     ``processes``: the simulated sonar runs as its own process, as the real one does.
+    The workstation's process and every process it starts keep freed memory for reuse
+    (live/allocator.py).
     """
+    keep_freed_memory()
     factories: dict = {}
     if settings["sim.enabled"]:
         pool = SimulatedPool(settings, free_ports=free_ports, processes=processes)

@@ -5,9 +5,9 @@ process the device threads (frame decoding, pilot assist on every ping), the chi
 sender and reader threads and Qt's own all run at the UI thread's niceness, so on a
 2-core laptop the UI thread queued behind them: bench_gui on the live pool with SLAM on,
 worst stall 170-190 ms of which 107-149 ms waiting for a core. With every thread but the UI
-thread at +4 the same run had 56 ms (36 ms waiting). The children and the sensor twins run
-at +5 (live/child_process.py, live/devices.py), so this keeps the order UI, in-process
-workers, children.
+thread at +4 the same run had 56 ms (36 ms waiting). The sensor twins run at +4 as well and
+the background children at +8 (live/devices.py, live/child_process.py): the order is the UI,
+then the in-process workers and the twins, then the children.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-WORKER_THREAD_NICENESS = 4  # above the UI thread's own, below the children's +5
+WORKER_THREAD_NICENESS = 4  # below the UI thread, above the background children (+8)
 
 
 def lower_other_threads(keep_tid: int, increment: int = WORKER_THREAD_NICENESS) -> int:
@@ -53,7 +53,17 @@ def nice_below_parent(increment: int) -> None:
     can only be lowered, so one started lower stays there."""
     try:
         target = min(os.getpriority(os.PRIO_PROCESS, os.getppid()) + int(increment), 19)
-        if os.getpriority(os.PRIO_PROCESS, 0) < target:
-            os.setpriority(os.PRIO_PROCESS, 0, target)
     except (OSError, AttributeError):
-        pass
+        return
+    # every thread already running too (the maths libraries start their pools at import, at the
+    # niceness of the moment: found at 0 in a child at +8)
+    try:
+        tids = [int(p.name) for p in Path("/proc/self/task").iterdir()]
+    except (OSError, ValueError):
+        tids = [0]
+    for tid in tids:
+        try:
+            if os.getpriority(os.PRIO_PROCESS, tid) < target:
+                os.setpriority(os.PRIO_PROCESS, tid, target)
+        except OSError:
+            continue

@@ -63,7 +63,6 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import scipy.ndimage as ndi
 import scipy.sparse as sp
@@ -650,12 +649,11 @@ class SonarRenderer:
         np.maximum(beams, 0.0, out=beams)
         beams *= (g.tvg * (gain / REFERENCE_POWER)).astype(np.float32)[None, :]
         np.sqrt(beams, out=beams)  # amplitude
-        # soft knee 1 - exp(-a): monotonic, so peaks stay where they are. OpenCV's exp, as numpy's
-        # float32 expm1 took 6.7 ms of a 43 ms ping (cv2.exp 0.3 ms; 1 - exp(-a) differs from
-        # -expm1(-a) by < 2e-7, a hundredth of a 16-bit step)
-        beams = np.ascontiguousarray(beams)
+        # soft knee 1 - exp(-a): monotonic, so peaks stay where they are. numpy's float32 exp is
+        # vectorised, its expm1 is not (512 x 500: 1.4 against 6.7 ms); 1 - exp(-a) differs from
+        # -expm1(-a) by < 2e-7, a hundredth of a 16-bit step
         np.negative(beams, out=beams)
-        cv2.exp(beams, beams)
+        np.exp(beams, out=beams)
         np.subtract(np.float32(1.0), beams, out=beams)
         return SonarImage(np.ascontiguousarray(beams.T), g.bearings_deg.copy(), g.bin_m, config.mode)
 
@@ -947,6 +945,8 @@ def save_png(image: SonarImage, path: str | Path) -> Path:
     The fan drawing is the workstation's (sonar/fan.FanMapper, as the GUI and
     scripts/make_sonar_image.py draw it), so the simulator has no mapper of its own.
     """
+    import cv2
+
     path = Path(path)
     pixels = np.rint(np.clip(image.intensity[::-1], 0, 1) * 255).astype(np.uint8)
     ok, buf = cv2.imencode(".png", pixels)
