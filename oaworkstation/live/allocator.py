@@ -38,8 +38,6 @@ def keep_freed_memory() -> bool:
         mallopt = ctypes.CDLL("libc.so.6").mallopt
     except (OSError, AttributeError):
         return False
-    ok = True
-    for param, value in ((_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES), (_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES),
-                         (_M_TOP_PAD, TOP_PAD_BYTES)):
-        ok &= bool(mallopt(param, value))
-    return ok
+    settings = ((_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES), (_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES),
+                (_M_TOP_PAD, TOP_PAD_BYTES))
+    return all([bool(mallopt(param, size)) for param, size in settings])
