@@ -5,13 +5,19 @@ from the Qt-free TelemetryModel and HealthModel."""
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
-from PyQt5.QtCore import QPointF, QRectF, QSize, Qt
+from PyQt5.QtCore import QPointF, QRectF, QSize, Qt, QTimer
 from PyQt5.QtGui import QColor, QFont, QPainter, QPainterPath, QPen
 from PyQt5.QtWidgets import QWidget
 
 from oaworkstation.live.models import HealthModel, TelemetryModel
+
+# telemetry and health notify on every MAVLink message and device count (tens a second); the
+# pilot reads the HUD at 10 Hz at most, and each paint (antialiased compass and horizon) costs
+# the UI thread a few ms: repaints from those notifications come at most this often
+HUD_REPAINT_PERIOD_S = 0.1
 
 STATE_COLORS = {"live": QColor(80, 220, 120), "starting": QColor(230, 200, 80), "waiting": QColor(230, 200, 80), "lost": QColor(240, 80, 60),
                 "error": QColor(240, 80, 60), "not available": QColor(150, 150, 150),
@@ -24,6 +30,11 @@ class TelemetryHud(QWidget):
         self.telemetry = telemetry
         self.health = health
         self._dirty = True
+        self._painted_at = -math.inf  # time.monotonic() of the last paint
+        self._repaint = QTimer(self)
+        self._repaint.setSingleShot(True)
+        self._repaint.timeout.connect(self.update)
+        self.paints = 0
         self.guidance: dict | None = None  # tracking.guidance.Guidance.to_dict() of the selected target
         self.chosen_track: int | None = None  # the pilot's choice (None: guidance goes to the nearest track)
         self.slam_text: str = ""  # live SLAM: state, tracked features, keyframes, ms per frame
@@ -67,9 +78,18 @@ class TelemetryHud(QWidget):
 
     def _changed(self, *_: Any) -> None:
         self._dirty = True
-        self.update()  # coalesced by Qt into one repaint
+        if self._repaint.isActive():
+            return  # a repaint is already due
+        wait_s = self._painted_at + HUD_REPAINT_PERIOD_S - time.monotonic()
+        if wait_s <= 0:
+            self.update()  # coalesced by Qt into one repaint
+        else:
+            self._repaint.start(max(1, int(wait_s * 1000)))
 
     def paintEvent(self, event) -> None:
+        self._painted_at = time.monotonic()
+        self._dirty = False
+        self.paints += 1
         s = self.telemetry.state
         p = QPainter(self)
         p.setRenderHint(QPainter.Antialiasing)
