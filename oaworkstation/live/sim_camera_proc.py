@@ -37,7 +37,6 @@ def main() -> None:
         import cv2
 
         from oaworkstation.sensors.zed.backends import open_camera
-        from oaworkstation.sensors.zed.simulated import make_renderer
         from oaworkstation.sim.scenario import PoolScenario
 
         # one thread: beside the workstation on a laptop the cores are the limit, not this
@@ -45,8 +44,7 @@ def main() -> None:
         # they save in time (a VGA pair: 44 ms CPU on one thread, 69 ms with both)
         cv2.setNumThreads(1)
         scenario = PoolScenario.from_preset(preset, seed=seed, duration_s=duration)
-        renderer = make_renderer(scenario, resolution, 0, threads=False)
-        camera = open_camera("sim", scenario=scenario, resolution=resolution, fps=fps, renderer=renderer)
+        camera = open_camera("sim", scenario=scenario, resolution=resolution, fps=fps, render_threads=False)
         camera.open()
     except Exception as exc:
         send(("error", f"{type(exc).__name__}: {exc}"))

@@ -18,19 +18,13 @@ from pathlib import Path
 WORKER_THREAD_NICENESS = 4  # below the UI thread, above the background children (+8)
 
 
-def lower_other_threads(keep_tid: int, increment: int = WORKER_THREAD_NICENESS) -> int:
-    """Set every thread of this process but ``keep_tid`` to at least the UI's niceness plus
-    ``increment``; returns how many were lowered now. Threads made later inherit their
-    maker's niceness, so call it again from time to time (the main window's 2 Hz tick).
-    A no-op where /proc or per-thread priorities are not available."""
-    if not hasattr(os, "setpriority"):
-        return 0
+def _lower_threads(target: int, keep_tid: int | None = None) -> int:
+    """Every thread of this process but ``keep_tid`` to niceness ``target`` at least; how many
+    were lowered. Threads that end meanwhile, or a refused call, are passed over."""
     try:
-        base = os.getpriority(os.PRIO_PROCESS, keep_tid)
         tids = [int(p.name) for p in Path("/proc/self/task").iterdir()]
     except (OSError, ValueError):
-        return 0
-    target = min(base + int(increment), 19)
+        tids = [0]  # this thread alone
     lowered = 0
     for tid in tids:
         if tid == keep_tid:
@@ -39,9 +33,21 @@ def lower_other_threads(keep_tid: int, increment: int = WORKER_THREAD_NICENESS) 
             if os.getpriority(os.PRIO_PROCESS, tid) < target:
                 os.setpriority(os.PRIO_PROCESS, tid, target)
                 lowered += 1
-        except OSError:  # the thread ended meanwhile, or the call is refused
+        except OSError:
             continue
     return lowered
+
+
+def lower_other_threads(keep_tid: int, increment: int = WORKER_THREAD_NICENESS) -> int:
+    """Set every thread of this process but ``keep_tid`` to at least the UI's niceness plus
+    ``increment``; returns how many were lowered now. Threads made later inherit their
+    maker's niceness, so call it again from time to time (the main window's 2 Hz tick).
+    A no-op where per-thread priorities are not available."""
+    try:
+        base = os.getpriority(os.PRIO_PROCESS, keep_tid)
+    except (OSError, AttributeError):
+        return 0
+    return _lower_threads(min(base + int(increment), 19), keep_tid)
 
 
 def nice_below_parent(increment: int) -> None:
@@ -49,21 +55,12 @@ def nice_below_parent(increment: int) -> None:
 
     Relative to the parent's main thread (the UI thread in the GUI), not to the thread that
     started this process: that one may itself have been lowered by ``lower_other_threads``,
-    and a plain ``os.nice`` would then add both. A no-op where that is refused; a process
-    can only be lowered, so one started lower stays there."""
+    and a plain ``os.nice`` would then add both. Every thread already running is lowered too
+    (the maths libraries start their pools at import, at the niceness of the moment: found at 0
+    in a child at +8). A no-op where that is refused; a process can only be lowered, so one
+    started lower stays there."""
     try:
         target = min(os.getpriority(os.PRIO_PROCESS, os.getppid()) + int(increment), 19)
     except (OSError, AttributeError):
         return
-    # every thread already running too (the maths libraries start their pools at import, at the
-    # niceness of the moment: found at 0 in a child at +8)
-    try:
-        tids = [int(p.name) for p in Path("/proc/self/task").iterdir()]
-    except (OSError, ValueError):
-        tids = [0]
-    for tid in tids:
-        try:
-            if os.getpriority(os.PRIO_PROCESS, tid) < target:
-                os.setpriority(os.PRIO_PROCESS, tid, target)
-        except OSError:
-            continue
+    _lower_threads(target)

@@ -16,12 +16,11 @@ def parabola_peak_offset(a: float, b: float, c: float) -> float:
     Only a true peak (negative curvature) moves the estimate, and never by more
     than half a sample: elsewhere (flat, or not a maximum) the offset is 0.
     """
-    den = a - 2.0 * b + c
-    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < 0 else 0.0
+    return float(parabola_peak_offsets(a, b, c))
 
 
-def parabola_peak_offsets(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """``parabola_peak_offset`` over arrays (element-wise, the same rule)."""
+def parabola_peak_offsets(a: np.ndarray | float, b: np.ndarray | float, c: np.ndarray | float) -> np.ndarray:
+    """``parabola_peak_offset`` over arrays (element-wise): the formula itself."""
     a, b, c = (np.asarray(v, dtype=float) for v in (a, b, c))
     den = a - 2.0 * b + c
     with np.errstate(divide="ignore", invalid="ignore"):

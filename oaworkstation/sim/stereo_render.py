@@ -74,6 +74,7 @@ _ANISO = 0.35  # pyramid level = isotropic footprint + this x log2(1 / cos(incid
 _LOD_BIAS = -0.5  # mip-mapping over-blurs (the pyramid's Gaussian is wider than a pixel): sharpen
 _BG_STEP = 8  # floor, walls and surface are ray cast every _BG_STEP pixels
 _KERNEL3 = np.ones((3, 3), np.uint8)
+_NEAR_Z = 0.01  # m: a cylinder's bounding-box corner nearer the camera plane than this is behind it
 
 
 # ---------------------------------------------------------------------------------------------
@@ -981,8 +982,9 @@ class StereoRenderer:
         # bounding-box corners of every cylinder, projected at once
         corners = (cyls[:, None, :3] + self._cyl_corner_unit[None] * cyls[:, None, [3, 3, 4]]).reshape(-1, 3)
         pc = (corners - o) @ rot  # world -> camera
-        ahead = (pc[:, 2] > 0.01).reshape(-1, 8)
-        px = project(np.where(pc[:, 2:3] > 0.01, pc, np.array([0.0, 0.0, 1.0])), cache.intr).reshape(-1, 8, 2)
+        pc8 = pc.reshape(-1, 8, 3)  # per cylinder
+        ahead = pc8[..., 2] > _NEAR_Z
+        px = project(np.where(pc[:, 2:3] > _NEAR_Z, pc, np.array([0.0, 0.0, 1.0])), cache.intr).reshape(-1, 8, 2)
         lo = np.floor(px.min(axis=1)).astype(int) - 2  # (N, 2) column, row
         hi = np.ceil(px.max(axis=1)).astype(int) + 3
         any_ahead, all_ahead = ahead.any(axis=1), ahead.all(axis=1)
@@ -991,7 +993,7 @@ class StereoRenderer:
             if not any_ahead[i]:
                 continue
             if not all_ahead[i]:
-                box = _straddling_box(pc.reshape(-1, 8, 3)[i], cache)
+                box = _straddling_box(pc8[i], cache)
                 if box is None:
                     continue
                 c0, r0, c1, r1 = box
@@ -1124,9 +1126,6 @@ class StereoRenderer:
         # round(unit x 16 sigma / 256) with the sign split: equal to the signed product
         return cv2.subtract(cv2.add(img, cv2.multiply(pos, sigma, scale=1.0 / 256.0)),
                             cv2.multiply(neg, sigma, scale=1.0 / 256.0))
-
-
-_NEAR_Z = 0.01
 
 
 def _straddling_box(corners_camera: np.ndarray, cache: _EyeCache) -> tuple[int, int, int, int] | None:

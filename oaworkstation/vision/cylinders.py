@@ -123,14 +123,14 @@ def refine_ellipse(image: np.ndarray, center: tuple[float, float], size_px: floa
         band = np.flatnonzero(in_band[k])
         order = band[np.argsort(-grad[k, band])[:6]]
         steepest[k, :order.size], listed[k, :order.size] = order, True
-    rows = np.arange(n_rays)[:, None]
+    ray = np.arange(n_rays)
+    rows = ray[:, None]
     falls = (listed & (grad[rows, steepest] > 0)
              & (prof[rows, np.maximum(steepest - 8, 0)] > level) & (prof[rows, np.minimum(steepest + 8, n_t - 1)] < level))
     found = falls.any(axis=1)
-    i_rim = steepest[np.arange(n_rays), np.argmax(falls, axis=1)]
+    i_rim = steepest[ray, np.argmax(falls, axis=1)]
     inner_i = (i_rim > 0) & (i_rim < n_t - 1)
     ip, im = np.minimum(i_rim + 1, n_t - 1), np.maximum(i_rim - 1, 0)
-    ray = np.arange(n_rays)
     off = np.where(inner_i, parabola_peak_offsets(grad[ray, im], grad[ray, i_rim], grad[ray, ip]), 0.0)
     edge_r[found] = (t[i_rim] + off * 0.1)[found]
     usable = np.isfinite(edge_r)

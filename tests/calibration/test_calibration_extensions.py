@@ -207,28 +207,22 @@ def test_a_tilt_all_views_share_is_in_the_rotation_stds(monkeypatch) -> None:
     # (20 seeds, phi error / std spread: 0.93 with it, 1.48 without it)
     import oaworkstation.calibration.adjustment as adjustment
 
-    def z_spread() -> np.ndarray:
-        z = []
+    def z_spread() -> tuple[np.ndarray, dict]:
+        """The error / std spread over 20 seeds, and the first seed's plate_onsets JSON."""
+        z, first = [], None
         for seed in range(20):
             rep = make_replica(700 + seed, 10, "spread", onset_beams=40, sigma_onset_m=0.01)
             obs = _onsets_on_tilted_planes(rep, 0.2, np.random.default_rng(seed), shared_deg=0.2)
             res = solve(obs, CalibrationOptions(sigma_onset_m=0.01, onset_elevation_per_view=True))
             z.append((res.parameters - rep.truth) / res.stds)
-        return np.array(z).std(axis=0)
+            first = first or res.to_json()["plate_onsets"]
+        return np.array(z).std(axis=0), first
 
-    with_share = z_spread()
+    with_share, summary = z_spread()
     assert with_share[3] <= 1.25 and with_share[4] <= 1.25, with_share
-    assert res_json_has_shared_tilt()
+    assert summary["shared_tilt_deg"] == pytest.approx(summary["view_tilt_deg"]) and summary["shared_tilt_deg"] > 0
     monkeypatch.setattr(adjustment, "SHARED_TILT_SHARE", 0.0)
-    assert z_spread()[4] >= 1.3  # without the shared tilt phi's std claims too much
-
-
-def res_json_has_shared_tilt() -> bool:
-    rep = make_replica(700, 10, "spread", onset_beams=40, sigma_onset_m=0.01)
-    res = solve(_onsets_on_tilted_planes(rep, 0.2, np.random.default_rng(0), shared_deg=0.2),
-                CalibrationOptions(sigma_onset_m=0.01, onset_elevation_per_view=True))
-    summary = res.to_json()["plate_onsets"]
-    return summary["shared_tilt_deg"] == pytest.approx(summary["view_tilt_deg"]) and summary["shared_tilt_deg"] > 0
+    assert z_spread()[0][4] >= 1.3  # without the shared tilt phi's std claims too much
 
 
 def test_correlated_onset_errors_widen_the_stds_to_the_true_spread() -> None:

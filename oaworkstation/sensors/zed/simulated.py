@@ -70,7 +70,7 @@ class SimulatedStereoCamera(StereoCamera):
 
     def __init__(self, scenario=None, resolution: str = "VGA", fps: float = 15, *, seed: int = 0,
                  noise: bool = True, latency_s: float = 0.045, jitter_s: float = 0.003, drop_rate: float = 0.0,
-                 realtime: bool = True, renderer=None, **kwargs: Any):
+                 realtime: bool = True, renderer=None, render_threads: bool = True, **kwargs: Any):
         if scenario is None:
             from oaworkstation.sim.scenario import PoolScenario
 
@@ -82,6 +82,7 @@ class SimulatedStereoCamera(StereoCamera):
         self.scenario, self.seed, self.noise = scenario, seed, noise
         self.latency_s, self.jitter_s, self.drop_rate, self.realtime = latency_s, jitter_s, drop_rate, realtime
         self._renderer = renderer
+        self.render_threads = render_threads  # False: both eyes on the capture thread (less CPU, more time)
         self._rng = np.random.default_rng(seed + 7)
         self._imu: ImuModel | None = None  # made by _do_open
         self._next_tick = 0.0
@@ -99,7 +100,8 @@ class SimulatedStereoCamera(StereoCamera):
         from oaworkstation.sim.imu import ImuModel
 
         if self._renderer is None:
-            self._renderer = make_renderer(self.scenario, self.resolution, self.seed, self.noise)
+            self._renderer = make_renderer(self.scenario, self.resolution, self.seed, self.noise,
+                                           threads=self.render_threads)
         self._imu = ImuModel(self.scenario.trajectory, seed=self.seed)
         period = 1.0 / self.fps
         self._next_tick = (np.floor(time.time() / period) + 1) * period
