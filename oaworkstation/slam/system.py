@@ -60,6 +60,10 @@ class SlamParams:
     ba_loss: str = "HUBER"
     ba_loss_px: float = 1.5
     ba_iterations: int = 8
+    # Ceres evaluates the Jacobians (about 60 % of a window adjustment) on this many threads: on a
+    # 2-core machine 2 take a window from ~118 to ~91 ms of solving; the live child's niceness keeps
+    # the second thread behind the UI and the sensors
+    ba_threads: int = 2
     relocalise_min_inliers: int = 30
     loop_min_gap_keyframes: int = 40  # a revisit is a keyframe at least this much older
     loop_check_every: int = 3  # keyframes
@@ -648,7 +652,7 @@ class StereoSLAM:
         poses = {kf.id: kf.world_to_camera for kf in use}
         result = adjust_stereo_keyframes(self.intr, poses, {int(i): self.points[int(i)] for i in pts}, obs, fixed,
                                          robust_loss=self.p.ba_loss, loss_scale_px=self.p.ba_loss_px,
-                                         max_iterations=self.p.ba_iterations)
+                                         max_iterations=self.p.ba_iterations, threads=self.p.ba_threads)
         self.ba_ms.append(result.seconds * 1000.0)
         self._backend_s += result.seconds
         for kf in use:
@@ -767,7 +771,7 @@ class StereoSLAM:
         seeds = {k: self.points[int(pid)] for k, pid in enumerate(original)}
         result = adjust_stereo_keyframes(self.intr, {kf.id: kf.world_to_camera for kf in use}, seeds, pieces, fixed,
                                          robust_loss=self.p.ba_loss, loss_scale_px=self.p.ba_loss_px,
-                                         max_iterations=iterations, control=control)
+                                         max_iterations=iterations, threads=self.p.ba_threads, control=control)
         solved = np.array(sorted(result.points_world), dtype=np.int64)
         # a point cut into pieces keeps its newest piece's position (the one its latest sightings fit);
         # the pieces of one point are consecutive in ``original`` and in increasing age order

@@ -151,23 +151,30 @@ def adjust_stereo_keyframes(intrinsics: StereoIntrinsics, world_to_camera: dict[
     left_index[order] = local_left
     right_index[order] = local_right
 
+    # tracks, grouped by point: per observation its left (image, keypoint) and, when it has one, its
+    # right; plain Python ints (numpy scalars cost ~10 x more per element in this loop)
     obs_order = np.argsort(observations.point, kind="stable")
     pt_sorted = observations.point[obs_order]
-    colmap_point = {}
+    kf_slot = {kf: n for n, kf in enumerate(kf_ids)}
+    slot = np.array([kf_slot[int(k)] for k in observations.keyframe.tolist()], dtype=np.int64)[obs_order]
+    left_img = (2 * slot + 1).tolist()
+    right_img = (2 * slot + 2).tolist()
+    left_kp_idx = left_index[obs_order].tolist()
+    right_kp_idx = right_index[obs_order].tolist()
+    n_right = np.cumsum(np.r_[0, has_right[obs_order]])
     uniq, first = np.unique(pt_sorted, return_index=True)
-    bounds = list(first) + [pt_sorted.size]
-    for k, pid in enumerate(uniq):
-        sel = obs_order[bounds[k]:bounds[k + 1]]
-        n_sightings = sel.size + int(np.count_nonzero(has_right[sel]))
-        if n_sightings < 2 or int(pid) not in points_world:
+    bounds = np.r_[first, pt_sorted.size]
+    sightings = np.diff(bounds) + (n_right[bounds[1:]] - n_right[bounds[:-1]])
+    colmap_point = {}
+    for pid, lo, hi, seen in zip(uniq.tolist(), bounds[:-1].tolist(), bounds[1:].tolist(), sightings.tolist()):
+        if seen < 2 or pid not in points_world:
             continue
         track = pycolmap.Track()
-        for o in sel:
-            left_id, right_id, _ = image_of[int(observations.keyframe[o])]
-            track.add_element(left_id, int(left_index[o]))
-            if right_index[o] >= 0:
-                track.add_element(right_id, int(right_index[o]))
-        colmap_point[int(pid)] = rec.add_point3D(np.asarray(points_world[int(pid)], dtype=np.float64), track)
+        for o in range(lo, hi):
+            track.add_element(left_img[o], left_kp_idx[o])
+            if right_kp_idx[o] >= 0:
+                track.add_element(right_img[o], right_kp_idx[o])
+        colmap_point[pid] = rec.add_point3D(np.asarray(points_world[pid], dtype=np.float64), track)
 
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = False
@@ -180,6 +187,8 @@ def adjust_stereo_keyframes(intrinsics: StereoIntrinsics, world_to_camera: dict[
     solver = options.ceres.solver_options
     solver.max_num_iterations = max_iterations
     solver.num_threads = threads
+    if threads > 1:  # pycolmap runs Ceres on one thread below 50k residuals; a window has ~26k
+        options.ceres.min_num_residuals_for_cpu_multi_threading = 1
     solver.function_tolerance = 1e-6
     solver.gradient_tolerance = 1e-10
     solver.parameter_tolerance = 1e-8
