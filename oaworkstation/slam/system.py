@@ -60,10 +60,14 @@ class SlamParams:
     ba_loss: str = "HUBER"
     ba_loss_px: float = 1.5
     ba_iterations: int = 8
-    # Ceres evaluates the Jacobians (about 60 % of a window adjustment) on this many threads: on a
-    # 2-core machine 2 take a window from ~118 to ~91 ms of solving; the live child's niceness keeps
-    # the second thread behind the UI and the sensors
-    ba_threads: int = 2
+    # a window adjustment stops when a step lowers its cost by < 0.01 %: on 15 windows of the pool survey
+    # the poses then lie within 0.01 mm of those at Ceres' 1e-6 (3 iterations instead of 4-6), and each
+    # window is solved again at the next keyframe. Whole-map adjustments keep 1e-6
+    ba_function_tolerance: float = 1e-4
+    # Ceres threads of the window adjustment. 2 take a window's solve from ~118 to ~91 ms on a 2-core
+    # machine, but Ceres' threaded sums are not reproducible (poses differ by ~1e-16 from run to run,
+    # which SLAM's later choices can amplify): one thread keeps a session's result the same every run
+    ba_threads: int = 1
     relocalise_min_inliers: int = 30
     loop_min_gap_keyframes: int = 40  # a revisit is a keyframe at least this much older
     loop_check_every: int = 3  # keyframes
@@ -652,7 +656,8 @@ class StereoSLAM:
         poses = {kf.id: kf.world_to_camera for kf in use}
         result = adjust_stereo_keyframes(self.intr, poses, {int(i): self.points[int(i)] for i in pts}, obs, fixed,
                                          robust_loss=self.p.ba_loss, loss_scale_px=self.p.ba_loss_px,
-                                         max_iterations=self.p.ba_iterations, threads=self.p.ba_threads)
+                                         max_iterations=self.p.ba_iterations, threads=self.p.ba_threads,
+                                         function_tolerance=self.p.ba_function_tolerance)
         self.ba_ms.append(result.seconds * 1000.0)
         self._backend_s += result.seconds
         for kf in use:

@@ -84,7 +84,7 @@ def _pycolmap():
 def adjust_stereo_keyframes(intrinsics: StereoIntrinsics, world_to_camera: dict[int, np.ndarray],
                             points_world: dict[int, np.ndarray], observations: BAObservations,
                             fixed: set[int], *, robust_loss: str = "HUBER", loss_scale_px: float = 1.5,
-                            max_iterations: int = 10, threads: int = 1,
+                            max_iterations: int = 10, threads: int = 1, function_tolerance: float = 1e-6,
                             control: ControlObservations | None = None) -> BAResult:
     """Refine the poses of the keyframes not in ``fixed`` and all the points.
 
@@ -189,7 +189,7 @@ def adjust_stereo_keyframes(intrinsics: StereoIntrinsics, world_to_camera: dict[
     solver.num_threads = threads
     if threads > 1:  # pycolmap runs Ceres on one thread below 50k residuals; a window has ~26k
         options.ceres.min_num_residuals_for_cpu_multi_threading = 1
-    solver.function_tolerance = 1e-6
+    solver.function_tolerance = function_tolerance
     solver.gradient_tolerance = 1e-10
     solver.parameter_tolerance = 1e-8
     config = pycolmap.BundleAdjustmentConfig()

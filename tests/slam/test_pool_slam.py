@@ -189,6 +189,7 @@ def _pool_survey_summaries(tmp_path, seed: int) -> dict[str, dict]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # 4-5 min alone on this 2-core host, over 300 s with any other load
 @pytest.mark.parametrize("seed", [0, 1])
 def test_two_minute_pool_survey(tmp_path, seed):
     """The issue's line on the lawnmower pool survey, whose heading turns face the tank's walls for seconds:
@@ -203,6 +204,7 @@ def test_two_minute_pool_survey(tmp_path, seed):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # 4-5 min alone on this 2-core host, over 300 s with any other load
 def test_two_minute_pool_survey_never_lost(tmp_path):
     """Tracked on every frame, live and with --global (seeds 0 and 1 measured: tracked_fraction 1.0, no lost
     event). It failed while the lawnmower took the camera 0.13-0.17 m from the north and west walls, nearer than
@@ -212,6 +214,7 @@ def test_two_minute_pool_survey_never_lost(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # 4-5 min alone on this 2-core host, over 300 s with any other load
 def test_two_minute_simulated_session(tmp_path):
     """`oaw slam SESSION` on a whole simulated plate survey at 15 fps (renders 1800 VGA pairs)."""
     import json
@@ -239,6 +242,7 @@ def test_two_minute_simulated_session(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # 4-5 min alone on this 2-core host, over 300 s with any other load
 def test_return_to_start_the_loop_closure_lowers_the_end_point_error():
     """The 2-minute plate survey back to its start (1800 VGA pairs): the revisits of the start are
     closed and the end lands nearer the truth than with loop detection off. Measured (seed 0): end
