@@ -86,12 +86,14 @@ def solve_bal(problem: BALProblem, *, max_iterations: int = 50, threads: int = 1
     order_by_point = np.argsort(problem.point_index, kind="stable")
     pt_bounds = np.searchsorted(problem.point_index[order_by_point], np.arange(problem.n_points + 1))
     point_ids = np.empty(problem.n_points, dtype=np.int64)
-    image_ids = problem.camera_index + 1
+    # per observation in point order, as plain ints (numpy scalars cost ~10 x more in this loop)
+    image_of_obs = (problem.camera_index[order_by_point] + 1).tolist()
+    index_of_obs = index_in_image[order_by_point].tolist()
+    bounds = pt_bounds.tolist()
     for j in range(problem.n_points):
-        sel = order_by_point[pt_bounds[j]:pt_bounds[j + 1]]
         track = pycolmap.Track()
-        for o in sel:
-            track.add_element(int(image_ids[o]), int(index_in_image[o]))
+        for o in range(bounds[j], bounds[j + 1]):
+            track.add_element(image_of_obs[o], index_of_obs[o])
         point_ids[j] = rec.add_point3D(problem.points[j], track)
 
     options = pycolmap.BundleAdjustmentOptions()
