@@ -92,8 +92,8 @@ def solve_bal(problem: BALProblem, *, max_iterations: int = 50, threads: int = 1
     bounds = pt_bounds.tolist()
     for j in range(problem.n_points):
         track = pycolmap.Track()
-        for o in range(bounds[j], bounds[j + 1]):
-            track.add_element(image_of_obs[o], index_of_obs[o])
+        for k in range(bounds[j], bounds[j + 1]):
+            track.add_element(image_of_obs[k], index_of_obs[k])
         point_ids[j] = rec.add_point3D(problem.points[j], track)
 
     options = pycolmap.BundleAdjustmentOptions()
