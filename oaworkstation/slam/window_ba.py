@@ -155,10 +155,12 @@ def adjust_stereo_keyframes(intrinsics: StereoIntrinsics, world_to_camera: dict[
     # right; plain Python ints (numpy scalars cost ~10 x more per element in this loop)
     obs_order = np.argsort(observations.point, kind="stable")
     pt_sorted = observations.point[obs_order]
-    kf_slot = {kf: n for n, kf in enumerate(kf_ids)}
-    slot = np.array([kf_slot[int(k)] for k in observations.keyframe.tolist()], dtype=np.int64)[obs_order]
-    left_img = (2 * slot + 1).tolist()
-    right_img = (2 * slot + 2).tolist()
+    slot = np.minimum(np.searchsorted(kf_ids, observations.keyframe), len(kf_ids) - 1)  # kf_ids is sorted
+    if not np.array_equal(np.asarray(kf_ids)[slot], observations.keyframe):
+        raise ValueError("observations on keyframes that have no pose in world_to_camera")
+    slot = slot[obs_order]
+    left_image_id = np.array([image_of[kf][0] for kf in kf_ids])[slot].tolist()
+    right_image_id = np.array([image_of[kf][1] for kf in kf_ids])[slot].tolist()
     left_kp_idx = left_index[obs_order].tolist()
     right_kp_idx = right_index[obs_order].tolist()
     n_right = np.cumsum(np.r_[0, has_right[obs_order]])
@@ -171,9 +173,9 @@ def adjust_stereo_keyframes(intrinsics: StereoIntrinsics, world_to_camera: dict[
             continue
         track = pycolmap.Track()
         for o in range(lo, hi):
-            track.add_element(left_img[o], left_kp_idx[o])
+            track.add_element(left_image_id[o], left_kp_idx[o])
             if right_kp_idx[o] >= 0:
-                track.add_element(right_img[o], right_kp_idx[o])
+                track.add_element(right_image_id[o], right_kp_idx[o])
         colmap_point[pid] = rec.add_point3D(np.asarray(points_world[pid], dtype=np.float64), track)
 
     options = pycolmap.BundleAdjustmentOptions()
