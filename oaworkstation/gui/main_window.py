@@ -33,6 +33,7 @@ from oaworkstation.live.marks import LiveMarks
 from oaworkstation.live.models import HealthModel, LogModel, ParameterModel, RecordingModel, SceneModel, TelemetryModel
 from oaworkstation.live.recorder import Recorder
 from oaworkstation.live.slam_worker import LiveSlamWorker
+from oaworkstation.live.station_hold import StationHold
 from oaworkstation.live.thread_priority import lower_other_threads
 
 LAYOUT_VERSION = 2  # bump when the dock set changes (old saved states are then ignored)
@@ -94,6 +95,10 @@ class MainWindow(QMainWindow):
         self.sonar_pane.assistUpdated.connect(self.stereo_pane.set_assist)  # and the target's arc in the image
         self.sonar_pane.targetSelected.connect(self.hud.set_selection)  # the HUD says chosen or nearest
         self.telemetry.subscribe(self.sonar_pane.update_vehicle)  # pilot assist's pose
+        # the automatic candidates only at stations (the calibration marks there; live/station_hold.py)
+        self.station_hold = StationHold(enabled=bool(settings["display.candidates_at_stations_only"]))
+        self.telemetry.subscribe(self.station_hold.update)
+        self.sonar_pane.preparer.gate = self.station_hold.holding
         self.session_bar = SessionBar(self.recording)
         self.log_panel = LogPanel(self.log, self.health)
         self.host = WorkerHost(self)
@@ -296,6 +301,7 @@ class MainWindow(QMainWindow):
                 from oaworkstation.gui.processing import CandidateWorker
 
                 self.candidate_worker = CandidateWorker()
+                self.candidate_worker.gate = self.station_hold.holding
                 self.candidate_worker.candidates.connect(self._stereo_candidates)
                 self.candidate_worker.logMessage.connect(self.log.log)
                 w.sinks.append(self.candidate_worker.sink)
@@ -415,6 +421,8 @@ class MainWindow(QMainWindow):
                 t.max_fps = float(value)
         elif key == "display.candidates":
             self.sonar_pane.preparer.detect = bool(value)
+        elif key == "display.candidates_at_stations_only":
+            self.station_hold.enabled = bool(value)
 
     def _stereo_candidates(self, found: list) -> None:
         if self.mode != "live":

@@ -35,6 +35,7 @@ class CandidateWorker(QObject):
         self.calibration = None
         self.interval_s = interval_s
         self.runs = 0
+        self.gate: Any = None  # a callable: runs only while it returns True (live.station_hold)
         self._timer: QTimer | None = None
         self._proc = None
         self._conn = None
@@ -67,6 +68,8 @@ class CandidateWorker(QObject):
 
     @pyqtSlot()
     def run_once(self) -> None:
+        if self.gate is not None and not self.gate():
+            return  # the newest frame stays in the slot for the first tick at a station
         frame = self.latest.take()
         if frame is None or self.calibration is None:
             return

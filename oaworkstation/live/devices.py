@@ -44,6 +44,14 @@ class DeviceUnavailable(RuntimeError):
 # threads (live/thread_priority.py) and above the background children (BACKGROUND_NICENESS), as
 # the real sensors, on their own hardware, are never slowed by the laptop's background work
 SIMULATOR_NICENESS = 4
+# The camera twin, once it has built its textures and sends frames, goes below the sonar twin,
+# level with the background children (live/sim_camera_proc.py): a VGA pair takes 44 ms of CPU,
+# so 15 fps needs two thirds of a core on its own, and on two cores something has to give. It is
+# the camera twin (fewer frames; SLAM tracks at the rate it gets): the sonar's every ping feeds
+# the obstacle warning and the sonar pane, and a real ZED renders nothing on the laptop
+# (bench_gui --replay shows the stereo pane at the camera's rate). Its start stays at
+# SIMULATOR_NICENESS, so that the first frame is as prompt as before.
+CAMERA_SIMULATOR_NICENESS = 8
 
 
 def _die_with_parent() -> None:

@@ -50,6 +50,10 @@ def main() -> None:
         send(("error", f"{type(exc).__name__}: {exc}"))
         return
     send(("ready", camera.info()))
+    from oaworkstation.live.devices import CAMERA_SIMULATOR_NICENESS
+    from oaworkstation.live.thread_priority import nice_below_parent
+
+    nice_below_parent(CAMERA_SIMULATOR_NICENESS)  # streaming: below the sonar twin (live/devices.py)
     stop = threading.Event()
 
     def commands() -> None:

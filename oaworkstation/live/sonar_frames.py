@@ -46,6 +46,7 @@ class SonarFramePreparer:
         self._mapper: FanMapper | None = None
         self._mapper_key: tuple | None = None
         self._last_detect = 0.0
+        self.gate: Any = None  # a callable: candidates only while it returns True (live.station_hold)
         self.pilot_assist: Any = None  # a live.pilot_assist.LivePilotAssist: run on every ping when set
 
     def mapper_for(self, ping: Any) -> FanMapper:
@@ -63,7 +64,8 @@ class SonarFramePreparer:
         fan = mapper.remap(FanMapper.to_uint8(np.ascontiguousarray(ping.image)))[::-1]
         candidates = None
         now = time.monotonic()
-        if self.detect and now - self._last_detect >= self.detect_interval_s:
+        if (self.detect and now - self._last_detect >= self.detect_interval_s
+                and (self.gate is None or self.gate())):
             self._last_detect = now
             try:
                 echoes = detect_cylinder_echoes(ping.image, np.asarray(ping.bearings_deg, float),

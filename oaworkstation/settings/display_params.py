@@ -11,6 +11,9 @@ SECTION = declare("display", "Display", [
     Param("max_fps", float, 30.0, "screen refresh cap of the live panes", "Hz", 1.0, 120.0),
     Param("rectified", bool, False, "show rectified stereo images"),
     Param("candidates", bool, True, "detect target candidates automatically (sonar and stereo, about 1 Hz)"),
+    Param("candidates_at_stations_only", bool, True,
+          "propose candidates only while the vehicle holds still (telemetry under 5 cm/s and 3 deg/s for "
+          "0.5 s); without telemetry always"),
     Param("render_3d", bool, True, "render the 3D pose viewer (open3d offscreen renderer)"),
     Param("opto_acoustic_calibration", str, "",
           "calibration.json of an opto-acoustic calibration; empty: none until the wizard solves one"),
