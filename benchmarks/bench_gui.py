@@ -93,7 +93,7 @@ def cpu_seconds() -> float:
     return total
 
 
-REPLAY_DURATION_S = 40.0  # longer than warm-up + measured run: the tlog replay does not loop
+REPLAY_DURATION_S = 80.0  # longer than warm-up (every child up: up to ~40 s) + measured run: the tlog does not loop
 
 
 def replayed_sensors(session: Path | None, tmp: Path) -> tuple[list[str], list]:
@@ -183,7 +183,10 @@ def print_stalls(stalls: list, top: int = 8) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="measured run after warm-up")
-    ap.add_argument("--warmup", type=float, default=6.0, help="start-up time not measured")
+    ap.add_argument("--warmup", type=float, default=6.0,
+                    help="start-up time not measured, at least; the run starts once every child is up as well")
+    ap.add_argument("--max-warmup", type=float, default=90.0,
+                    help="start measuring after this long even if a child is not up yet (it is then named)")
     ap.add_argument("--no-3d", action="store_true", help="without the open3d viewer")
     ap.add_argument("--without", action="append", default=[], choices=("sonar", "stereo", "vehicle"),
                     help="leave a device out (to see what each costs)")
@@ -284,8 +287,36 @@ def main(argv: list[str] | None = None) -> int:
         win.close()
         app.quit()
 
-    QTimer.singleShot(int(args.warmup * 1000), start_measure)
-    QTimer.singleShot(int((args.warmup + args.seconds) * 1000), stop_measure)
+    def children_up() -> list[str]:
+        """The helper processes that are not working yet (the steady state a dive runs in: on this
+        host their start, importing open3d, pycolmap and the sensors' twins, takes 10-30 s)."""
+        waiting = []
+        if win.render_worker is not None and win.render_worker.frames == 0 and not win.render_worker.error:
+            waiting.append("3D renderer")
+        for name, child in (("coarse model", win.coarse_model), ("live SLAM", win.live_slam)):
+            if child is not None and not child._ready and child.last_error is None:
+                waiting.append(name)
+        if settings["slam.live"] and win.live_slam is None:
+            waiting.append("live SLAM")
+        if settings["model.live"] and win.coarse_model is None:
+            waiting.append("coarse model")
+        if "sonar" not in args.without and rx("sonar") == 0:
+            waiting.append("sonar")
+        if "stereo" not in args.without and rx("stereo") == 0:
+            waiting.append("stereo")
+        return waiting
+
+    def begin_when_up() -> None:
+        elapsed = clock.nsecsElapsed() * 1e-9
+        waiting = children_up()
+        if waiting and elapsed < args.max_warmup:
+            QTimer.singleShot(250, begin_when_up)
+            return
+        marks["warmup_s"], marks["not_up"] = elapsed, waiting
+        start_measure()
+        QTimer.singleShot(int(args.seconds * 1000), stop_measure)
+
+    QTimer.singleShot(int(args.warmup * 1000), begin_when_up)
     app.exec_()
     win.shutdown()
     for server in servers:
@@ -296,7 +327,8 @@ def main(argv: list[str] | None = None) -> int:
 
     gaps = np.array(state["gaps"]) if state["gaps"] else np.zeros(1)
     worst = state["worst_ms"]
-    print(f"bench_gui: {marks['dt']:.1f} s measured after {args.warmup:.0f} s warm-up, 2-core machine, "
+    print(f"bench_gui: {marks['dt']:.1f} s measured after {marks['warmup_s']:.1f} s warm-up (every child up"
+          + (f"; still not up: {', '.join(marks['not_up'])}" if marks["not_up"] else "") + "), 2-core machine, "
           f"3D viewer {'off' if args.no_3d else 'on'}, sensors {'replayed' if args.replay else 'simulated live'}, "
           f"live SLAM {'on' if settings['slam.live'] else 'off'}")
     print(f"  devices           : {', '.join(f'{n} {h.state}' for n, h in sorted(win.health.devices.items()))}")

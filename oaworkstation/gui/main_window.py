@@ -109,7 +109,8 @@ class MainWindow(QMainWindow):
             d = self.dispatch["render"] = _Dispatch()
             d.render.connect(self.render_worker.render_pending)
             self.render_worker.logMessage.connect(self.log.log)
-        self.viewer = Viewer3DWidget(self.scene, self.render_worker)
+        self.viewer = Viewer3DWidget(self.scene, self.render_worker,
+                                     scene_max_hz=float(settings["display.render_3d_max_hz"]))
         if not render3d:
             self.viewer.set_unavailable("3D view not available: disabled (--no-3d)")
         else:
@@ -387,7 +388,8 @@ class MainWindow(QMainWindow):
         if self.coarse_model is not None or not self.settings["model.live"]:
             return
         worker = CoarseModelWorker(calibration, period_s=self.settings["model.live_period_s"],
-                                   voxel_m=self.settings["model.live_voxel_m"])
+                                   voxel_m=self.settings["model.live_voxel_m"],
+                                   publish_s=self.settings["model.live_publish_s"])
         self.coarse_model = worker
 
         def start() -> None:
@@ -421,6 +423,8 @@ class MainWindow(QMainWindow):
                 t.max_fps = float(value)
         elif key == "display.candidates":
             self.sonar_pane.preparer.detect = bool(value)
+        elif key == "display.render_3d_max_hz":
+            self.viewer.scene_max_hz = float(value)
         elif key == "display.candidates_at_stations_only":
             self.station_hold.enabled = bool(value)
 

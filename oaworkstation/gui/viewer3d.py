@@ -16,7 +16,7 @@ import threading
 from typing import Any
 
 import numpy as np
-from PyQt5.QtCore import QObject, QPoint, QSize, Qt, pyqtSignal, pyqtSlot
+from PyQt5.QtCore import QElapsedTimer, QObject, QPoint, QSize, Qt, QTimer, pyqtSignal, pyqtSlot
 from PyQt5.QtGui import QColor, QFont, QImage, QPainter
 from PyQt5.QtWidgets import QWidget
 
@@ -144,9 +144,17 @@ class Viewer3DWidget(QWidget):
 
     renderRequested = pyqtSignal()
 
-    def __init__(self, scene: SceneModel, worker: RenderWorker | None, parent: QWidget | None = None) -> None:
+    def __init__(self, scene: SceneModel, worker: RenderWorker | None, parent: QWidget | None = None,
+                 scene_max_hz: float = 0.0) -> None:
         super().__init__(parent)
         self.scene = scene
+        # scene changes (poses at the telemetry's rate, tracks at the sonar's) are rendered at most
+        # scene_max_hz (0: as fast as the renderer goes); dragging, zooming and resizing are not held
+        self.scene_max_hz = float(scene_max_hz)
+        self._since_submit = QElapsedTimer()
+        self._held = QTimer(self)
+        self._held.setSingleShot(True)
+        self._held.timeout.connect(self.request_render)
         self.worker = worker
         self.camera = OrbitCamera()
         self.image: QImage | None = None
@@ -159,7 +167,7 @@ class Viewer3DWidget(QWidget):
         self.setMinimumSize(240, 180)
         self.setMouseTracking(False)
         self.setFocusPolicy(Qt.StrongFocus)
-        self._unsub = scene.subscribe(lambda *_: self.request_render())
+        self._unsub = scene.subscribe(lambda *_: self._scene_changed())
         if worker is not None:
             worker.imageReady.connect(self._on_image)
             worker.unavailable.connect(self.set_unavailable)
@@ -172,6 +180,17 @@ class Viewer3DWidget(QWidget):
         self.worker = None
         self.update()
 
+    def _scene_changed(self) -> None:
+        """A scene change: rendered now, or once the scene period has passed since the last one."""
+        if self.scene_max_hz <= 0 or not self._since_submit.isValid():
+            self.request_render()
+            return
+        wait_ms = 1000.0 / self.scene_max_hz - self._since_submit.elapsed()
+        if wait_ms <= 0:
+            self.request_render()
+        elif not self._held.isActive():
+            self._held.start(int(wait_ms) + 1)
+
     def request_render(self) -> None:
         """Ask the render thread for a new frame (scene or view changed)."""
         if self.worker is None or not self.isVisible():
@@ -179,6 +198,8 @@ class Viewer3DWidget(QWidget):
         key = (self.scene.version, self.camera.key())
         if key == self._rendered_key:
             return
+        self._held.stop()
+        self._since_submit.start()
         self._rendered_key = key
         self._request_id += 1
         cam = {"fov": self.camera.fov_deg, "center": self.camera.center, "eye": self.camera.eye(),

@@ -13,7 +13,8 @@ what the viewer draws.
 integrating hold the interpreter lock for part of their time, and take tens of
 milliseconds): ``offer`` hands it a frame when the period has passed and the
 child is idle (otherwise the frame is simply not used), ``latest`` returns the
-newest cloud. Poses are camera_to_world of the left camera: the frame's own
+newest cloud, which the child extracts at most every ``publish_s`` (frames fused meanwhile
+count in ``fused``). Poses are camera_to_world of the left camera: the frame's own
 (``pose_of``: the ZED SDK's, or the simulator's stand-in for it) or a SLAM pose.
 """
 
@@ -33,6 +34,10 @@ COARSE_VOXEL_M = 0.02
 COARSE_SCALE = 0.5
 COARSE_PERIOD_S = 1.0
 COARSE_MAX_POINTS = 40000
+# the fused surface is extracted and published at most this often: extracting walks the whole
+# grid, so its cost grows with the model (about 140 ms a cloud 30 s into a pool survey, two
+# thirds of the child's CPU when it ran after every fused frame), while fusing one frame does not
+COARSE_PUBLISH_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -111,7 +116,9 @@ class CoarseModel:
 
 
 def child_main() -> None:
-    """Child entry: the first message is (calibration dict, voxel, scale), then (left, right, pose) frames."""
+    """Child entry: the first message is (calibration dict, voxel, scale, max points, publish period),
+    then (left, right, pose) frames, each answered ("cloud", CoarseCloud) when a period has passed
+    since the last cloud (the first frame's always), else ("fused", frames fused so far)."""
     from oaworkstation.geometry.stereo import StereoCalibration
     from oaworkstation.live.child_process import PipeConnection, run_below_the_ui
 
@@ -119,13 +126,14 @@ def child_main() -> None:
     os.dup2(2, 1)  # open3d and OpenCV must not write into the protocol stream
     run_below_the_ui()  # it runs back to back: it takes what the UI and the sensors leave
     conn = PipeConnection(sys.stdin.buffer, proto_out)
-    cal_dict, voxel_m, scale, max_points = conn.recv()
+    cal_dict, voxel_m, scale, max_points, publish_s = conn.recv()
     try:
         model = CoarseModel(StereoCalibration.from_dict(cal_dict, "coarse model"), voxel_m, scale)
     except Exception as exc:  # a bad calibration: say so, then exit
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
     conn.send(("ready", None))
+    last_cloud = -float("inf")
     while True:
         try:
             msg = conn.recv()
@@ -137,6 +145,10 @@ def child_main() -> None:
         t0 = time.perf_counter()
         try:
             model.integrate(left, right, pose)
+            if t0 - last_cloud < publish_s:
+                conn.send(("fused", model.tsdf.frames))
+                continue
+            last_cloud = t0
             pts, cols = model.cloud(max_points)
         except Exception as exc:
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
@@ -150,21 +162,26 @@ class CoarseModelWorker(IdleChildWorker):
     name = "coarse-model"
 
     def __init__(self, calibration: Any, period_s: float = COARSE_PERIOD_S, voxel_m: float = COARSE_VOXEL_M,
-                 scale: float = COARSE_SCALE, max_points: int = COARSE_MAX_POINTS) -> None:
+                 scale: float = COARSE_SCALE, max_points: int = COARSE_MAX_POINTS,
+                 publish_s: float = COARSE_PUBLISH_S) -> None:
         super().__init__()
-        self.calibration, self.period_s = calibration, float(period_s)
+        self.calibration, self.period_s, self.publish_s = calibration, float(period_s), float(publish_s)
         self.voxel_m, self.scale, self.max_points = float(voxel_m), float(scale), int(max_points)
         self._last_offer = -1e9
         self._latest: CoarseCloud | None = None
+        self.fused = 0  # frames the child has fused (published or not)
 
     def start(self) -> None:
         self._start_child("oaworkstation.live.coarse_model",
-                          (self.calibration.to_dict(), self.voxel_m, self.scale, self.max_points))
+                          (self.calibration.to_dict(), self.voxel_m, self.scale, self.max_points, self.publish_s))
 
     def _on_reply(self, kind: str, payload: Any) -> None:
         if kind == "cloud":
             self._latest = payload
+            self.fused = payload.frames
             self.version += 1
+        elif kind == "fused":
+            self.fused = int(payload)
 
     def offer(self, left: np.ndarray, right: np.ndarray, camera_to_world: np.ndarray | None,
               now: float | None = None) -> bool:

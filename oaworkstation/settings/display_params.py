@@ -15,6 +15,9 @@ SECTION = declare("display", "Display", [
           "propose candidates only while the vehicle holds still (telemetry under 5 cm/s and 3 deg/s for "
           "0.5 s); without telemetry always"),
     Param("render_3d", bool, True, "render the 3D pose viewer (open3d offscreen renderer)"),
+    Param("render_3d_max_hz", float, 1.0, "3D view renders of scene changes at most this often (a CPU render "
+          "takes 100-200 ms; dragging the view is not held back); 0: as fast as the renderer goes", "Hz", 0.0,
+          30.0),
     Param("opto_acoustic_calibration", str, "",
           "calibration.json of an opto-acoustic calibration; empty: none until the wizard solves one"),
 ])

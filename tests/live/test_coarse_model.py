@@ -44,7 +44,7 @@ def test_coarse_model_grows_and_lies_on_the_plate(survey) -> None:
 
 def test_worker_process_publishes_clouds_at_most_once_a_period(survey) -> None:
     _, cal, frames = survey
-    worker = CoarseModelWorker(cal, period_s=0.5)
+    worker = CoarseModelWorker(cal, period_s=0.5, publish_s=0.0)
     worker.start()
     try:
         sent, now = 0, 0.0
@@ -62,6 +62,25 @@ def test_worker_process_publishes_clouds_at_most_once_a_period(survey) -> None:
         assert cloud is not None and cloud.frames == sent and len(cloud.points_world) > 500
         assert worker.last_error is None
         assert not worker.offer(frames[0][0], frames[0][1], None, now=now + 10)  # no pose: nothing to fuse
+    finally:
+        worker.stop()
+
+
+def test_the_surface_is_extracted_at_most_once_a_publish_period(survey) -> None:
+    """Frames are fused at their period, the cloud (a walk of the whole grid) only every publish_s."""
+    _, cal, frames = survey
+    worker = CoarseModelWorker(cal, period_s=0.0, publish_s=60.0)
+    worker.start()
+    try:
+        for left, right, pose in frames[:4]:
+            deadline = time.monotonic() + 60
+            while not worker.offer(left, right, pose) and time.monotonic() < deadline:
+                time.sleep(0.02)
+        deadline = time.monotonic() + 60
+        while worker.fused < 4 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert worker.fused == 4 and worker.last_error is None
+        assert worker.version == 1 and worker.latest().frames == 1  # the first frame's cloud only
     finally:
         worker.stop()
 
