@@ -303,6 +303,7 @@ class MainWindow(QMainWindow):
 
                 self.candidate_worker = CandidateWorker()
                 self.candidate_worker.gate = self.station_hold.holding
+                self.candidate_worker.station = self.station_hold.station
                 self.candidate_worker.candidates.connect(self._stereo_candidates)
                 self.candidate_worker.logMessage.connect(self.log.log)
                 w.sinks.append(self.candidate_worker.sink)

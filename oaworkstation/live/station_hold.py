@@ -73,6 +73,16 @@ class StationHold:
             self._last_moving = t
         self._last_state = t
 
+    def station(self, now: float | None = None) -> float | None:
+        """Which station the vehicle holds (the time its last motion ended), or None when it moves
+        or its motion is not known: a finder that has served this station need not run again."""
+        if not self.enabled or not self.holding(now):
+            return None
+        t = time.monotonic() if now is None else now
+        if t - self._last_state > self.stale_s:
+            return None
+        return self._last_moving
+
     def holding(self, now: float | None = None) -> bool:
         """True at a station, and whenever the motion is not known (no or stale telemetry, or
         the gate switched off); False while moving and for ``hold_s`` after."""
