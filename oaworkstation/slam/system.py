@@ -508,7 +508,9 @@ class StereoSLAM:
         kf.point_ids = np.concatenate([kf.point_ids, ids[new]])
         kf.left_px = np.vstack([kf.left_px, px[new].astype(np.float64)])
         kf.right_x = np.concatenate([kf.right_x, np.full(np.count_nonzero(new), np.nan)])
-        self._adjust(self.keyframes, {self.keyframes[0].id}, self.p.global_iterations)
+        # with every control sighting so far, as the datum's revisits and the offline pass adjust:
+        # without them the closure's whole-map adjustment let the map leave the plate's frame
+        self._adjust(self.keyframes, {self.keyframes[0].id}, self.p.global_iterations, self.all_control())
         self._world_to_camera = kf.world_to_camera.copy()
 
     def control_revisit(self, control: ControlObservations) -> dict | None:

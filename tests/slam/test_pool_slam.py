@@ -245,8 +245,10 @@ def test_two_minute_simulated_session(tmp_path):
 @pytest.mark.timeout(900)  # 4-5 min alone on this 2-core host, over 300 s with any other load
 def test_return_to_start_the_loop_closure_lowers_the_end_point_error():
     """The 2-minute plate survey back to its start (1800 VGA pairs): the revisits of the start are
-    closed and the end lands nearer the truth than with loop detection off. Measured (seed 0): end
-    8.7 -> 5.0 mm from the truth in the plate frame (8.3 -> 6.4 mm after alignment), ATE 4.9 -> 3.5 mm;
+    closed and the end lands nearer the truth than with loop detection off. Measured (seed 0, the
+    closure's adjustment with the datum's control sightings): end 3.95 -> 2.92 mm from the truth in
+    the plate frame (3.71 -> 2.71 mm after alignment), ATE 1.39 -> 1.34 mm (without the control
+    sightings the closure worsened the aligned end and the ATE: 3.89 and 2.51 mm);
     the small twin is tests/slam/test_slam_parts.py::test_a_revisit_closes_the_loop_through_the_whole_map_adjustment."""
     from oaworkstation.sensors.zed.calibration import calibration_from_rig
     from oaworkstation.sim.scenario import plate_survey_scenario
@@ -274,6 +276,9 @@ def test_return_to_start_the_loop_closure_lowers_the_end_point_error():
     _, open_end, open_errors = end_errors(SlamParams(loop_min_gap_keyframes=10**6))
     closed, closed_end, closed_errors = end_errors(SlamParams())
     starts = [e for e in closed.slam.loop_events if e["matched_keyframe"] <= 10 and e["corrected"]]
+    print(f"return to start: end {open_end * 1e3:.2f} -> {closed_end * 1e3:.2f} mm in the plate frame, "
+          f"{open_errors.end_point_error_m * 1e3:.2f} -> {closed_errors.end_point_error_m * 1e3:.2f} mm aligned, "
+          f"ATE {open_errors.ate_rmse_m * 1e3:.2f} -> {closed_errors.ate_rmse_m * 1e3:.2f} mm")
     assert starts, closed.slam.loop_events
     assert closed_end < 0.8 * open_end, (open_end, closed_end)
     assert closed_errors.end_point_error_m < open_errors.end_point_error_m
