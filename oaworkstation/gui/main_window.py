@@ -302,8 +302,6 @@ class MainWindow(QMainWindow):
                 from oaworkstation.gui.processing import CandidateWorker
 
                 self.candidate_worker = CandidateWorker()
-                self.candidate_worker.gate = self.station_hold.holding
-                self.candidate_worker.station = self.station_hold.station
                 self.candidate_worker.candidates.connect(self._stereo_candidates)
                 self.candidate_worker.logMessage.connect(self.log.log)
                 w.sinks.append(self.candidate_worker.sink)

@@ -35,11 +35,6 @@ class CandidateWorker(QObject):
         self.calibration = None
         self.interval_s = interval_s
         self.runs = 0
-        self.gate: Any = None  # a callable: runs only while it returns True (live.station_hold)
-        self.station: Any = None  # a callable: the station held (None: unknown); one run serves one
-        self.rerun_s = 10.0  # ... unless the vehicle holds it this much longer (the light may change)
-        self._served: tuple[Any, float] | None = None  # (station, monotonic time) of the last run
-        self._shown = False  # candidates are on screen (cleared when the vehicle leaves the station)
         self._timer: QTimer | None = None
         self._proc = None
         self._conn = None
@@ -72,18 +67,6 @@ class CandidateWorker(QObject):
 
     @pyqtSlot()
     def run_once(self) -> None:
-        import time
-
-        if self.gate is not None and not self.gate():
-            if self._shown:  # moving: the last station's candidates no longer match the view
-                self._shown = False
-                self.candidates.emit([])
-            return  # the newest frame stays in the slot for the first tick at a station
-        station = self.station() if self.station is not None else None
-        now = time.monotonic()
-        if (station is not None and self._served is not None and self._served[0] == station
-                and now - self._served[1] < self.rerun_s):
-            return  # this station's candidates are found already (the scene has not moved)
         frame = self.latest.take()
         if frame is None or self.calibration is None:
             return
@@ -98,8 +81,6 @@ class CandidateWorker(QObject):
             self.logMessage.emit("WARNING", f"stereo candidates failed: {found}")
             return
         self.runs += 1
-        self._served = (station, now)
-        self._shown = bool(found)
         self.candidates.emit(found)
 
     def _stop_process(self) -> None:
