@@ -1,11 +1,10 @@
 """Whether the vehicle holds a station, from its telemetry (Qt-free).
 
-The automatic target candidates (cylinder tops in both images, cylinder echoes in the sonar)
-serve the calibration's marking, which is done at stations: a sonar mark and a stereo mark
-pair up only when the scene did not move between the two sensors' stamps. Proposing them
-while the vehicle moves costs a core's fifth on two cores (the stereo finder's ~0.3 s per
-pair every 2 s, the sonar's ~60 ms a second) for marks nobody should take, so the finders ask
-``holding()`` first. Without telemetry, or with telemetry that has gone stale, nothing is
+The sonar's automatic echo candidates serve the calibration's marking, which is done at
+stations: a sonar mark and a stereo mark pair up only when the scene did not move between the
+two sensors' stamps. Proposing them while the vehicle moves costs ~60 ms a second for marks
+nobody should take, so the sonar's preparer asks ``holding()`` first (the stereo finder is not
+gated: docs/internals.md says why). Without telemetry, or with telemetry that has gone stale, nothing is
 known of the motion and the finders run as before (a rig on a bench, a camera without a
 vehicle).
 """
@@ -31,7 +30,6 @@ def state_is_moving(state: Mapping[str, Any] | Any, max_speed_m_s: float = MAX_S
                     max_rate_deg_s: float = MAX_RATE_DEG_S) -> bool | None:
     """True when one telemetry state shows motion, False when it shows none, None when it has
     neither a velocity nor a body rate to tell by."""
-    known = False
     ned = _get(state, "velocity_ned_m_s")
     speeds = []
     if ned is not None:
@@ -42,9 +40,7 @@ def state_is_moving(state: Mapping[str, Any] | Any, max_speed_m_s: float = MAX_S
             speeds.append(abs(float(v)))
     rates = [abs(float(v)) for key in ("rollspeed_deg_s", "pitchspeed_deg_s", "yawspeed_deg_s")
              if (v := _get(state, key)) is not None]
-    if speeds or rates:
-        known = True
-    if not known:
+    if not (speeds or rates):
         return None
     return any(s > max_speed_m_s for s in speeds) or any(r > max_rate_deg_s for r in rates)
 
@@ -72,16 +68,6 @@ class StationHold:
         if moving:
             self._last_moving = t
         self._last_state = t
-
-    def station(self, now: float | None = None) -> float | None:
-        """Which station the vehicle holds (the time its last motion ended), or None when it moves
-        or its motion is not known: a finder that has served this station need not run again."""
-        if not self.enabled or not self.holding(now):
-            return None
-        t = time.monotonic() if now is None else now
-        if t - self._last_state > self.stale_s:
-            return None
-        return self._last_moving
 
     def holding(self, now: float | None = None) -> bool:
         """True at a station, and whenever the motion is not known (no or stale telemetry, or

@@ -12,7 +12,7 @@ SECTION = declare("display", "Display", [
     Param("rectified", bool, False, "show rectified stereo images"),
     Param("candidates", bool, True, "detect target candidates automatically (sonar and stereo, about 1 Hz)"),
     Param("candidates_at_stations_only", bool, True,
-          "propose candidates only while the vehicle holds still (telemetry under 5 cm/s and 3 deg/s for "
+          "propose sonar echo candidates only while the vehicle holds still (telemetry under 5 cm/s and 3 deg/s for "
           "0.5 s); without telemetry always"),
     Param("render_3d", bool, True, "render the 3D pose viewer (open3d offscreen renderer)"),
     Param("render_3d_max_hz", float, 1.0, "3D view renders of scene changes at most this often (a CPU render "

@@ -22,13 +22,17 @@ class CountingWorker(RenderWorker):
         super().submit(snapshot, camera, size, request_id)
 
 
-def test_scene_changes_are_held_to_the_scene_rate_and_view_changes_are_not(qtbot):
-    scene = SceneModel()
-    worker = CountingWorker()
-    view = Viewer3DWidget(scene, worker, scene_max_hz=2.0)
+def _shown_view(qtbot, scene_max_hz: float) -> tuple[SceneModel, CountingWorker, Viewer3DWidget]:
+    scene, worker = SceneModel(), CountingWorker()
+    view = Viewer3DWidget(scene, worker, scene_max_hz=scene_max_hz)
     qtbot.addWidget(view)
     view.show()
     qtbot.waitExposed(view)
+    return scene, worker, view
+
+
+def test_scene_changes_are_held_to_the_scene_rate_and_view_changes_are_not(qtbot):
+    scene, worker, view = _shown_view(qtbot, 2.0)
     qtbot.waitUntil(lambda: len(worker.submitted) >= 1, timeout=2000)  # the first render request
     start = len(worker.submitted)
     t0 = time.monotonic()
@@ -49,12 +53,7 @@ def test_scene_changes_are_held_to_the_scene_rate_and_view_changes_are_not(qtbot
 
 
 def test_without_a_scene_rate_every_change_is_requested(qtbot):
-    scene = SceneModel()
-    worker = CountingWorker()
-    view = Viewer3DWidget(scene, worker, scene_max_hz=0.0)
-    qtbot.addWidget(view)
-    view.show()
-    qtbot.waitExposed(view)
+    scene, worker, view = _shown_view(qtbot, 0.0)
     before = len(worker.submitted)
     for k in range(5):
         scene.set_static(targets=np.full((1, 3), float(k)))

@@ -85,20 +85,3 @@ def test_the_sonar_preparer_asks_the_gate_before_looking_for_echoes():
     prep.gate = lambda: True
     assert prep.prepare(_Received()).candidates is not None
 
-
-def test_each_station_has_its_own_identity_and_none_while_moving_or_unknown():
-    hold = StationHold()
-    assert hold.station(now=0.0) is None  # no telemetry
-    hold.update(_state(speed=0.2), now=1.0)
-    hold.update(_state(), now=1.1)
-    assert hold.station(now=1.2) is None  # still, but not for hold_s yet
-    hold.update(_state(), now=1.7)
-    first = hold.station(now=1.7)
-    assert first is not None
-    hold.update(_state(), now=5.0)
-    assert hold.station(now=5.0) == first  # the same station, however long it is held
-    hold.update(_state(yaw_rate=9.0), now=6.0)
-    assert hold.station(now=6.0) is None
-    hold.update(_state(), now=7.0)
-    assert hold.station(now=7.0) not in (None, first)  # the next station
-    assert hold.station(now=7.0 + hold.stale_s + 1.0) is None  # telemetry gone: unknown
