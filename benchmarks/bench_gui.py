@@ -383,8 +383,11 @@ def main(argv: list[str] | None = None) -> int:
     errors = [text for _, level, text in win.log.lines if level in ("ERROR", "WARNING")]
     if errors:
         print(f"  log warnings      : {len(errors)}; " + " | ".join(errors[-4:])[:400])
-    ok = worst <= 50 and marks["sonar_hz"] >= 15 * 0.97 and marks["cpu_pct"] < 150
-    print(f"  verdict           : {'PASS' if ok else 'MISS'} (stall, sonar rate, CPU)")
+    # the sonar pane cannot outrun the 15 Hz fire: 3 % below it is the count's window edge, not a lost ping
+    checks = {"stall": worst <= 50, "sonar rate": marks["sonar_hz"] >= 15 * 0.97, "CPU": marks["cpu_pct"] < 150}
+    missed = [name for name, ok in checks.items() if not ok]
+    print(f"  verdict           : {'MISS (' + ', '.join(missed) + ')' if missed else 'PASS'}"
+          f" of: {', '.join(checks)}")
     return 0
 
 
