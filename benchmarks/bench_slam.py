@@ -5,7 +5,9 @@ median and p95 ms per VGA frame (targets 40 / 66 ms: live at 15 fps), window BA 
 keyframe (target 150 ms), and resident memory growth over a long survey (target
 <= 200 MB over 10 minutes). The long survey replays the rendered frames forwards and
 backwards (a continuous motion, so tracking never breaks) to reach the duration
-without rendering 9000 pairs.
+without rendering 9000 pairs. Beside the growth it prints what grows: keyframes (none are
+culled; a revisit adds new ones), the SLAM object's own arrays, and the whole-map adjustments
+(loop closures) with their time, whose problem is the size of the whole map.
 
 Run: .venv/bin/python benchmarks/bench_slam.py [--render-s 40] [--minutes 10]
 """
@@ -54,6 +56,15 @@ def main(argv: list[str]) -> int:
     total = int(args.minutes * 60 * FPS)
     order = np.concatenate([np.arange(n), np.arange(n - 2, 0, -1)])  # ping-pong: continuous motion
     rss = []
+    whole_map: list[tuple[int, float]] = []  # (keyframes, seconds) of each whole-map adjustment
+    adjust = slam._adjust
+
+    def timed_adjust(use, *args, **kwargs):
+        t = time.perf_counter()
+        adjust(use, *args, **kwargs)
+        whole_map.append((len(use), time.perf_counter() - t))
+
+    slam._adjust = timed_adjust  # type: ignore[method-assign]
     for k in range(total):
         left, right = pairs[order[k % len(order)]]
         slam.process(left, right, k / FPS, k)
@@ -77,6 +88,18 @@ def main(argv: list[str]) -> int:
     for t, mb in rss:
         print(f"  t = {t:6.0f} s  RSS {mb:7.1f} MB  (+{mb - base:.1f})")
     growth = rss[-1][1] - base
+    kf_bytes = sum(kf.point_ids.nbytes + kf.left_px.nbytes + kf.right_x.nbytes
+                   + (kf.descriptors.nbytes if kf.descriptors is not None else 0)
+                   + (kf.descriptor_point_ids.nbytes if kf.descriptor_point_ids is not None else 0)
+                   for kf in slam.keyframes)
+    print(f"what grows: {len(slam.keyframes)} keyframes ({len(slam.keyframes) / args.minutes:.0f} per minute, none "
+          f"culled), their arrays {kf_bytes / 2**20:.1f} MB; {len(slam.points)} map points; "
+          f"{slam.loop_closures} loop closures")
+    if whole_map:
+        sizes = np.array([n for n, _ in whole_map])
+        secs = np.array([s for _, s in whole_map])
+        print(f"whole-map adjustments: {len(whole_map)}, over {sizes.min()}-{sizes.max()} keyframes, "
+              f"{secs.min():.1f}-{secs.max():.1f} s each ({secs.sum():.0f} s in all)")
     print(f"memory growth over {args.minutes:g} min: {growth:.1f} MB (target 200, ratio {growth / 200:.2f})")
     return 0
 
