@@ -31,6 +31,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from host_speed import host_speed_line, host_speed_probe
+
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
 
 
@@ -133,29 +135,6 @@ def replayed_sensors(session: Path | None, tmp: Path) -> tuple[list[str], list]:
                 "camera.backend=playback", f"camera.playback_session={session}", "camera.playback_loop=true",
                 f"vehicle.connection={session / files['telemetry']['tlog']}"]
     return settings, [server]
-
-
-def host_speed_probe(pings: int = 20) -> float:
-    """Median ms of one simulated pool sonar ping (512 beams, 2 m), rendered here before the run.
-
-    This host's speed swings up to 2 x within an hour (the same ping 30 ms in one hour, 59 ms in
-    the next, both on an idle machine), so every run prints it: a figure from a slow hour is
-    told apart from a regression by this line."""
-    import numpy as np
-
-    from oaworkstation.sim.scenario import PoolScenario
-    from oaworkstation.sim.sonar_render import SonarRenderConfig, SonarRenderer
-
-    scenario = PoolScenario.from_preset("pool-calibration", seed=0)
-    renderer = SonarRenderer(scenario.world, seed=0)
-    config = SonarRenderConfig(n_beams=512)
-    renderer.render(scenario.sonar_to_world(0.0), config)
-    times = []
-    for k in range(pings):
-        t0 = time.perf_counter()
-        renderer.render(scenario.sonar_to_world(k / 15.0), config)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
 
 
 def watch_stalls(state: dict, clock, threshold_ms: float = 30.0) -> list:
@@ -355,8 +334,7 @@ def main(argv: list[str] | None = None) -> int:
           + (f"; still not up: {', '.join(marks['not_up'])}" if marks["not_up"] else "") + "), 2-core machine, "
           f"3D viewer {'off' if args.no_3d else 'on'}, sensors {'replayed' if args.replay else 'simulated live'}, "
           f"live SLAM {'on' if settings['slam.live'] else 'off'}")
-    print(f"  host speed        : {probe_ms:7.1f} ms   (a simulated pool sonar ping rendered alone before the run; "
-          f"30 ms in this host's fast hours, 59 ms in its slow ones)")
+    print(f"  {host_speed_line(probe_ms)}")
     print(f"  devices           : {', '.join(f'{n} {h.state}' for n, h in sorted(win.health.devices.items()))}")
     print(f"  UI stall worst    : {worst:7.1f} ms   (target <= 50 ms, ratio {worst / 50.0:.2f}); "
           f"p99 {np.percentile(gaps, 99):.1f} ms, median {np.median(gaps):.2f} ms")

@@ -22,6 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from host_speed import host_speed_probe
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -80,6 +82,8 @@ def main() -> None:
     args = ap.parse_args()
     import numpy as np
 
+    probe_ms = host_speed_probe()
+
     from oaworkstation.model.metrics import seen_plate_cells, surface_errors
     from oaworkstation.recording.session import Session
     from oaworkstation.workflows.model_session import ModelOptions, build_model
@@ -123,6 +127,7 @@ def main() -> None:
         "model_wall_s": wall,
         "model_cpu_s": cpu,
         "cores": os.cpu_count(),
+        "host_speed_probe_ms": round(probe_ms, 1),  # host_speed.py: 17 ms in this host's fastest hour, 59 its slowest
         "load_average_1_5_15_before": [round(x, 2) for x in load_before],
         "load_average_1_5_15_after": [round(x, 2) for x in load_after],
         "survey_duration_s": args.duration,

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from host_speed import host_speed_line, host_speed_probe
 
 FPS = 15.0
 
@@ -48,7 +49,7 @@ def main(argv: list[str]) -> int:
     n = int(args.render_s * FPS)
     t0 = time.perf_counter()
     pairs = [rect.rectify(*renderer.render(scenario.camera_to_world(k / FPS), frame_index=k)) for k in range(n)]
-    print(f"rendered + rectified {n} VGA pairs in {time.perf_counter() - t0:.1f} s")
+    print(f"rendered + rectified {n} VGA pairs in {time.perf_counter() - t0:.1f} s; {host_speed_line(host_speed_probe())}")
 
     process = psutil.Process()
     slam = StereoSLAM(rect.intrinsics)

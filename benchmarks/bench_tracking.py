@@ -22,6 +22,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from host_speed import host_speed_line, host_speed_probe  # noqa: E402
 
 from oaworkstation.sim.open_water import OpenWaterScenario, OpenWaterSonarRenderer  # noqa: E402
 from oaworkstation.tracking.pipeline import PilotAssist  # noqa: E402
@@ -47,7 +48,7 @@ def main() -> int:
     ap.add_argument("--pings", type=int, default=120)
     a = ap.parse_args()
     cv2.setNumThreads(1)  # one core, as the target says
-    print(f"bench_tracking: {a.pings} simulated pings per case, one core")
+    print(f"bench_tracking: {a.pings} simulated pings per case, one core; {host_speed_line(host_speed_probe())}")
     for (n_ranges, bits), target in TARGETS_MS.items():
         data = pings(n_ranges, bits, a.pings)
         pa = PilotAssist()
