@@ -11,10 +11,10 @@ install: $(STAMP)
 sysdeps:
 	@bash scripts/sysdeps.sh
 
-$(STAMP): pyproject.toml scripts/sysdeps.sh
+$(STAMP): pyproject.toml constraints.txt scripts/sysdeps.sh
 	@bash scripts/sysdeps.sh
 	@test -x $(PY) || python3 -m venv $(VENV)
-	$(PY) -m pip install -q --disable-pip-version-check -e '.[test]'
+	$(PY) -m pip install -q --disable-pip-version-check -c constraints.txt -e '.[test]'
 	@touch $(STAMP)
 
 run: install
