@@ -127,7 +127,7 @@ def main() -> None:
         "model_wall_s": wall,
         "model_cpu_s": cpu,
         "cores": os.cpu_count(),
-        "host_speed_probe_ms": round(probe_ms, 1),  # host_speed.py: 17 ms in this host's fastest hour, 59 its slowest
+        "host_speed_probe_ms": round(probe_ms, 1),  # benchmarks/host_speed.py: its range on this host so far
         "load_average_1_5_15_before": [round(x, 2) for x in load_before],
         "load_average_1_5_15_after": [round(x, 2) for x in load_after],
         "survey_duration_s": args.duration,

@@ -4,9 +4,9 @@ The sonar's automatic echo candidates serve the calibration's marking, which is 
 stations: a sonar mark and a stereo mark pair up only when the scene did not move between the
 two sensors' stamps. Proposing them while the vehicle moves costs ~60 ms a second for marks
 nobody should take, so the sonar's preparer asks ``holding()`` first (the stereo finder is not
-gated: docs/internals.md says why). Without telemetry, or with telemetry that has gone stale, nothing is
-known of the motion and the finders run as before (a rig on a bench, a camera without a
-vehicle).
+gated: docs/internals.md says why). Without telemetry, or with telemetry that has gone stale,
+nothing is known of the motion and the preparer proposes candidates as before (a rig on a
+bench, a sonar without a vehicle).
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def state_is_moving(state: Mapping[str, Any] | Any, max_speed_m_s: float = MAX_S
 
 
 class StationHold:
-    """Fed every telemetry state (any thread), asked by the candidate finders (any thread).
+    """Fed every telemetry state (any thread), asked by the sonar's candidate preparer (any thread).
 
     Plain float attributes, each written whole, so no lock is needed between the two."""
 
